@@ -1,0 +1,3 @@
+from feedvib.cli import main
+
+main()

@@ -1,0 +1,374 @@
+"""Physics of the reference rig (DESIGN.md §3), vectorised over a batch of rigs.
+
+The translator is a velocity-controlled drive: its velocity follows the command like a
+first-order lag with time constant ``tau_v_s``, except that its acceleration is limited to
+``accel_limit_mm_s2``; viscous and Coulomb friction decelerate it. Each vibration mode of the
+attachment is base-excited by the translator's acceleration::
+
+    q̈ᵢ + 2ζᵢωᵢ q̇ᵢ + ωᵢ² qᵢ = −γᵢ ẍ,        y = Σ qᵢ
+
+State per rig: ``[x, v, q₁, q̇₁, …, q_M, q̇_M]`` (mm, mm/s). The command is held for a control
+step of ``K`` PLC cycles. In every cycle the drive is in one of two linear regimes:
+
+=============  ============================================  =============================
+regime         translator                                    when (at the cycle's start)
+=============  ============================================  =============================
+saturated      v̇ = ±a_max − c·v − f                          \\|v_cmd − v\\| > a_max·τ
+lag            v̇ = (v_cmd − v)/τ − c·v − f                   otherwise
+=============  ============================================  =============================
+
+with ``f = coulomb·sign(v_cmd)``. Both regimes are discretised exactly (zero-order hold via the
+matrix exponential) and their powers are tabulated for 0…K cycles, so that one control step
+costs a handful of batched matrix-vector products: the saturated cycles all come first (the
+velocity error only shrinks), so a step is ``k_s`` saturated cycles followed by ``K − k_s`` lag
+cycles, and ``k_s`` follows from the tabulated saturated velocity trace. This is identical to
+stepping cycle by cycle, only faster.
+
+The functions here are pure apart from :class:`BatchPlant`, which holds the state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from feedvib.config import RigConfig
+from feedvib.errors import ConfigError
+
+#: Row indices into the output vector returned by :meth:`BatchPlant.step`.
+OUT_POSITION, OUT_VELOCITY, OUT_DEFLECTION = 0, 1, 2
+
+
+@dataclass
+class PlantBatchParams:
+    """Per-rig plant parameters of a batch of ``B`` rigs with up to ``M`` modes.
+
+    Absent modes have zero gain. All arrays are float64.
+    """
+
+    tau_v_s: np.ndarray
+    """(B,) velocity-loop time constant, s."""
+    accel_limit_mm_s2: np.ndarray
+    """(B,) acceleration limit, mm/s²."""
+    coulomb_mm_s2: np.ndarray
+    """(B,) Coulomb friction deceleration, mm/s²."""
+    viscous_1_s: np.ndarray
+    """(B,) viscous friction coefficient, 1/s."""
+    freq_hz: np.ndarray
+    """(B, M) natural frequencies, Hz."""
+    damping: np.ndarray
+    """(B, M) damping ratios."""
+    gain: np.ndarray
+    """(B, M) participation factors (0 for an absent mode)."""
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.tau_v_s.shape[0])
+
+    @property
+    def n_modes(self) -> int:
+        return int(self.freq_hz.shape[1])
+
+    def subset(self, index: np.ndarray | slice) -> PlantBatchParams:
+        """The parameters of some rigs of the batch."""
+        return PlantBatchParams(**{k: v[index] for k, v in self.__dict__.items()})
+
+    def assign(self, index: np.ndarray, other: PlantBatchParams) -> None:
+        """Overwrite rigs ``index`` with the rigs of ``other`` (same number of modes)."""
+        for key, value in self.__dict__.items():
+            value[index] = getattr(other, key)
+
+
+def nominal_params(config: RigConfig, batch_size: int = 1, n_modes: int | None = None
+                   ) -> PlantBatchParams:
+    """The rig file's nominal parameters repeated for a batch.
+
+    :param config: the rig.
+    :param batch_size: number of identical rigs.
+    :param n_modes: number of mode slots (≥ the rig's modes); defaults to ``config.max_modes``.
+    """
+    n_modes = n_modes or config.max_modes
+    if n_modes < len(config.modes):
+        raise ConfigError(f"n_modes={n_modes} is fewer than the rig's {len(config.modes)} modes")
+    freq = np.ones((batch_size, n_modes))
+    damping = np.full((batch_size, n_modes), 0.05)
+    gain = np.zeros((batch_size, n_modes))
+    for i, mode in enumerate(config.modes):
+        freq[:, i], damping[:, i], gain[:, i] = mode.freq_hz, mode.damping, mode.gain
+    axis = config.axis
+    return PlantBatchParams(
+        tau_v_s=np.full(batch_size, axis.tau_v_s),
+        accel_limit_mm_s2=np.full(batch_size, axis.accel_limit_mm_s2),
+        coulomb_mm_s2=np.full(batch_size, axis.coulomb_mm_s2),
+        viscous_1_s=np.full(batch_size, axis.viscous_1_s),
+        freq_hz=freq,
+        damping=damping,
+        gain=gain,
+    )
+
+
+def sample_params(config: RigConfig, rng: np.random.Generator, batch_size: int) -> PlantBatchParams:
+    """Draw plant parameters within the rig's ``[randomize]`` ranges.
+
+    Nominal values are kept where no range is given. Damping is drawn log-uniformly (it spans
+    decades), everything else uniformly.
+    """
+    params = nominal_params(config, batch_size)
+    rnd = config.randomize
+    if rnd.freq_hz is not None:
+        first = rng.uniform(*rnd.freq_hz, size=batch_size)
+        # Higher configured modes keep their ratio to the first.
+        ratio = params.freq_hz / params.freq_hz[:, :1]
+        params.freq_hz[:, : len(config.modes)] = (first[:, None] * ratio)[:, : len(config.modes)]
+    if rnd.damping is not None:
+        lo, hi = np.log(rnd.damping[0]), np.log(rnd.damping[1])
+        params.damping[:] = np.exp(rng.uniform(lo, hi, size=params.damping.shape))
+    if rnd.gain is not None:
+        params.gain[:, : len(config.modes)] = rng.uniform(
+            *rnd.gain, size=(batch_size, len(config.modes)))
+    if rnd.tau_v_s is not None:
+        params.tau_v_s[:] = rng.uniform(*rnd.tau_v_s, size=batch_size)
+    if rnd.second_mode_prob > 0 and len(config.modes) == 1:
+        has_second = rng.random(batch_size) < rnd.second_mode_prob
+        params.freq_hz[:, 1] = params.freq_hz[:, 0] * rng.uniform(
+            *rnd.second_mode_freq_ratio, size=batch_size)
+        params.gain[:, 1] = np.where(
+            has_second, rng.uniform(*rnd.second_mode_gain, size=batch_size), 0.0)
+    return params
+
+
+def continuous_model(params: PlantBatchParams, saturated: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous-time matrices ``ṡ = A s + B u`` of one regime for every rig.
+
+    Inputs ``u = [u₀, f]``: in the lag regime ``u₀`` is the velocity command (mm/s), in the
+    saturated regime the drive's acceleration ±a_max (mm/s²); ``f`` is the Coulomb
+    deceleration (mm/s²).
+
+    :returns: ``A`` of shape (B, n, n) and ``B`` of shape (B, n, 2), n = 2 + 2M.
+    """
+    batch, n_modes = params.batch_size, params.n_modes
+    n = 2 + 2 * n_modes
+    if saturated:
+        alpha = -params.viscous_1_s
+        beta = np.ones(batch)
+    else:
+        alpha = -1.0 / params.tau_v_s - params.viscous_1_s
+        beta = 1.0 / params.tau_v_s
+    a = np.zeros((batch, n, n))
+    b = np.zeros((batch, n, 2))
+    a[:, 0, 1] = 1.0
+    a[:, 1, 1] = alpha
+    b[:, 1, 0] = beta
+    b[:, 1, 1] = -1.0
+    omega = 2.0 * np.pi * params.freq_hz
+    for i in range(n_modes):
+        r = 2 + 2 * i
+        g = params.gain[:, i]
+        a[:, r, r + 1] = 1.0
+        a[:, r + 1, r] = -omega[:, i] ** 2
+        a[:, r + 1, r + 1] = -2.0 * params.damping[:, i] * omega[:, i]
+        # Base excitation by the translator's acceleration v̇ = alpha·v + beta·u0 − f.
+        a[:, r + 1, 1] = -g * alpha
+        b[:, r + 1, 0] = -g * beta
+        b[:, r + 1, 1] = g
+    return a, b
+
+
+def discretize(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation of a batch of linear systems.
+
+    :returns: ``Φ = e^{A dt}`` (B, n, n) and ``Γ = ∫₀^dt e^{Aτ} dτ B`` (B, n, m).
+    """
+    batch, n, _ = a.shape
+    m = b.shape[2]
+    aug = np.zeros((batch, n + m, n + m))
+    aug[:, :n, :n] = a * dt_s
+    aug[:, :n, n:] = b * dt_s
+    e = scipy.linalg.expm(aug)
+    return e[:, :n, :n], e[:, :n, n:]
+
+
+def power_tables(phi: np.ndarray, gamma: np.ndarray, k_max: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """``Φʲ`` and ``Γⱼ = Σ_{i<j} Φⁱ Γ`` for j = 0…k_max: the j-cycle transition of a held input.
+
+    :returns: arrays of shape (B, k_max+1, n, n) and (B, k_max+1, n, m).
+    """
+    batch, n, _ = phi.shape
+    m = gamma.shape[2]
+    phis = np.empty((batch, k_max + 1, n, n))
+    gammas = np.empty((batch, k_max + 1, n, m))
+    phis[:, 0] = np.eye(n)
+    gammas[:, 0] = 0.0
+    for j in range(k_max):
+        phis[:, j + 1] = phi @ phis[:, j]
+        gammas[:, j + 1] = phi @ gammas[:, j] + gamma
+    return phis, gammas
+
+
+def output_matrix(n_modes: int) -> np.ndarray:
+    """Rows selecting position, velocity and deflection ``y = Σ qᵢ`` from the state, (3, n)."""
+    c = np.zeros((3, 2 + 2 * n_modes))
+    c[OUT_POSITION, 0] = 1.0
+    c[OUT_VELOCITY, 1] = 1.0
+    c[OUT_DEFLECTION, 2::2] = 1.0
+    return c
+
+
+def static_deflection_mm(params: PlantBatchParams, accel_mm_s2: np.ndarray) -> np.ndarray:
+    """Deflection at rest under a constant acceleration: ``−Σ γᵢ a / ωᵢ²`` per rig."""
+    omega = 2.0 * np.pi * params.freq_hz
+    return -(params.gain / omega**2).sum(axis=1) * accel_mm_s2
+
+
+class BatchPlant:
+    """A batch of simulated rigs stepped together, one control step at a time.
+
+    :param params: per-rig parameters.
+    :param dt_s: PLC cycle, s.
+    :param cycles_per_step: PLC cycles per control step (the command is held over them).
+    :param stroke_mm: hard travel limits ``(min, max)``; the axis stops dead there.
+    """
+
+    def __init__(self, params: PlantBatchParams, dt_s: float, cycles_per_step: int,
+                 stroke_mm: tuple[float, float] = (0.0, 500.0)) -> None:
+        if cycles_per_step < 1:
+            raise ConfigError(f"cycles_per_step must be ≥ 1, got {cycles_per_step}")
+        self.dt_s = float(dt_s)
+        self.cycles_per_step = int(cycles_per_step)
+        self.stroke_mm = (float(stroke_mm[0]), float(stroke_mm[1]))
+        self.n_modes = params.n_modes
+        self.n_states = 2 + 2 * self.n_modes
+        self._c = output_matrix(self.n_modes)
+        self.state = np.zeros((params.batch_size, self.n_states))
+        self.set_params(params)
+
+    @classmethod
+    def from_config(cls, config: RigConfig, params: PlantBatchParams | None = None,
+                    cycles_per_step: int | None = None) -> BatchPlant:
+        """A plant with the rig's timing and stroke; nominal parameters unless given."""
+        params = params if params is not None else nominal_params(config)
+        return cls(params, config.timing.plc_cycle_s,
+                   cycles_per_step or config.timing.cycles_per_step,
+                   (config.axis.stroke_min_mm, config.axis.stroke_max_mm))
+
+    @property
+    def batch_size(self) -> int:
+        return self.state.shape[0]
+
+    def set_params(self, params: PlantBatchParams, index: np.ndarray | None = None) -> None:
+        """Replace the parameters of all rigs, or of rigs ``index`` (their state is kept)."""
+        if params.n_modes != self.n_modes:
+            raise ConfigError(f"plant has {self.n_modes} mode slots, params have {params.n_modes}")
+        if index is None:
+            if params.batch_size != self.batch_size:
+                self.state = np.zeros((params.batch_size, self.n_states))
+            self.params = params
+            self._rows = np.arange(params.batch_size)
+            self._tables = self._build_tables(params)
+            return
+        self.params.assign(index, params)
+        new = self._build_tables(params)
+        for old_table, new_table in zip(self._tables, new):
+            old_table[index] = new_table
+
+    def _build_tables(self, params: PlantBatchParams) -> tuple[np.ndarray, ...]:
+        # Augmented transitions E_j = [Φʲ | Γⱼ] (B, K+1, n, n+2) act on [state; input], and
+        # their output rows C·E_j (B, K+1, 3, n+2) give samples inside a step.
+        k = self.cycles_per_step
+        tables = []
+        for saturated in (True, False):
+            phi, gamma = discretize(*continuous_model(params, saturated), self.dt_s)
+            phis, gammas = power_tables(phi, gamma, k)
+            aug = np.concatenate([phis, gammas], axis=3)
+            tables += [aug, self._c @ aug]
+        # Velocity rows of the saturated transitions, to find how many cycles saturate.
+        tables.append(np.ascontiguousarray(tables[0][:, :k, 1, :]))
+        tables.append(params.accel_limit_mm_s2 * params.tau_v_s)
+        return tuple(tables)
+
+    def reset(self, position_mm: np.ndarray | float, index: np.ndarray | None = None) -> None:
+        """Put rigs at rest at ``position_mm`` (all rigs, or rigs ``index``)."""
+        if index is None:
+            self.state[:] = 0.0
+            self.state[:, 0] = position_mm
+        else:
+            self.state[index] = 0.0
+            self.state[index, 0] = position_mm
+
+    @property
+    def position_mm(self) -> np.ndarray:
+        return self.state[:, 0]
+
+    @property
+    def velocity_mm_s(self) -> np.ndarray:
+        return self.state[:, 1]
+
+    @property
+    def deflection_mm(self) -> np.ndarray:
+        return self.state[:, 2::2].sum(axis=1)
+
+    def step(self, velocity_cmd_mm_s: np.ndarray, sample_cycles: np.ndarray | None = None
+             ) -> np.ndarray | None:
+        """Advance every rig by one control step with the command held.
+
+        :param velocity_cmd_mm_s: (B,) velocity command (already clamped by the caller).
+        :param sample_cycles: optional (S,) cycle indices in 0…K within this step at which to
+            return position, velocity and deflection (0 = the step's start).
+        :returns: None, or (B, S, 3) outputs at the requested cycles.
+        """
+        trans_sat, out_sat, trans_lag, out_lag, vrow_sat, sat_band = self._tables
+        k = self.cycles_per_step
+        rows = self._rows
+        cmd = np.asarray(velocity_cmd_mm_s, dtype=np.float64).reshape(-1)
+        s0 = self.state
+        p = self.params
+        friction = p.coulomb_mm_s2 * np.sign(cmd)
+        error = cmd - s0[:, 1]
+        x_lag = np.concatenate([s0, cmd[:, None], friction[:, None]], axis=1)[:, :, None]
+
+        if not (np.abs(error) > sat_band).any():
+            # Fast path: no rig saturates (the velocity error only shrinks within a step).
+            k_sat = None
+            x_mid = x_lag
+        else:
+            x_sat = np.concatenate(
+                [s0, (np.sign(error) * p.accel_limit_mm_s2)[:, None], friction[:, None]],
+                axis=1)
+            v_sat = (vrow_sat @ x_sat[:, :, None])[:, :, 0]
+            k_sat = np.cumprod(np.abs(cmd[:, None] - v_sat) > sat_band[:, None], axis=1).sum(1)
+            s_mid = trans_sat[rows, k_sat] @ x_sat[:, :, None]
+            x_mid = np.concatenate([s_mid, x_lag[:, -2:]], axis=1)
+            k_lag = k - k_sat
+        if k_sat is None:
+            s_end = (trans_lag[:, k] @ x_mid)[:, :, 0]
+        else:
+            s_end = (trans_lag[rows, k_lag] @ x_mid)[:, :, 0]
+
+        samples = None
+        if sample_cycles is not None:
+            j = np.asarray(sample_cycles, dtype=np.intp)
+            if k_sat is None:
+                samples = np.einsum("bsoj,bj->bso", out_lag[:, j], x_mid[:, :, 0])
+            else:
+                jj = j[None, :]
+                in_sat = jj <= k_sat[:, None]
+                r = rows[:, None]
+                samples_sat = np.einsum("bsoj,bj->bso", out_sat[r, np.minimum(jj, k_sat[:, None])],
+                                        x_sat)
+                samples_lag = np.einsum("bsoj,bj->bso",
+                                        out_lag[r, np.maximum(jj - k_sat[:, None], 0)],
+                                        x_mid[:, :, 0])
+                samples = np.where(in_sat[:, :, None], samples_sat, samples_lag)
+
+        # Hard end stops: the carriage stops dead at the end of travel.
+        lo, hi = self.stroke_mm
+        hit = (s_end[:, 0] < lo) | (s_end[:, 0] > hi)
+        if hit.any():
+            s_end[hit, 0] = np.clip(s_end[hit, 0], lo, hi)
+            s_end[hit, 1] = 0.0
+        self.end_stop_hit = hit
+        self.state = s_end
+        return samples

@@ -1,0 +1,101 @@
+"""Sensor models of the reference rig: encoder quantisation and a frame-based deflection sensor.
+
+The deflection sensor behaves like the camera of DESIGN.md §3: it exposes a frame at
+``camera_fps``, the frame's value becomes available ``camera_latency_s`` later, carries Gaussian
+noise, and a dropped frame leaves the previous value in place. Frame times are quantised to
+the PLC cycle, the time base of everything else.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from feedvib.config import SensorParams
+
+
+def quantize_position(position_mm: np.ndarray, resolution_mm: float) -> np.ndarray:
+    """Encoder reading: the position rounded to the encoder's resolution."""
+    return np.round(np.asarray(position_mm) / resolution_mm) * resolution_mm
+
+
+class FrameSensor:
+    """A batch of frame-based deflection sensors sharing one clock.
+
+    Use, once per control step: ``cycles = sensor.request()`` gives the cycles of the coming
+    step at which frames are exposed; ask the plant for the deflection there
+    (``plant.step(cmd, cycles)``), hand those values to :meth:`push`, then read :attr:`value`,
+    the newest frame available at the end of the step.
+
+    :param params: the sensor's rate, latency, noise and drop probability.
+    :param dt_s: the PLC cycle, s.
+    :param cycles_per_step: PLC cycles per control step.
+    :param batch_size: number of rigs.
+    """
+
+    def __init__(self, params: SensorParams, dt_s: float, cycles_per_step: int,
+                 batch_size: int) -> None:
+        self.params = params
+        self.dt_s = dt_s
+        self.cycles_per_step = cycles_per_step
+        self.batch_size = batch_size
+        self.latency_cycles = int(round(params.camera_latency_s / dt_s))
+        self.frame_period_s = 1.0 / params.camera_fps
+        self.value = np.zeros(batch_size)
+        self.reset()
+
+    def reset(self, index: np.ndarray | None = None, value: float = 0.0) -> None:
+        """Start (some) sensors over at the step clock's zero, showing ``value``."""
+        if index is None:
+            self.value = np.full(self.batch_size, value)
+            self.step_index = 0
+            self._pending_cycles = np.zeros(0, dtype=np.int64)
+            self._pending_values = np.zeros((self.batch_size, 0))
+            self._next_frame = 0
+        else:
+            self.value[index] = value
+            self._pending_values[index] = value
+
+    def capture_cycles(self) -> np.ndarray:
+        """Cycles (0…K, relative to the coming step's start) at which frames are exposed."""
+        k = self.cycles_per_step
+        start = self.step_index * k
+        cycles = []
+        n = self._next_frame
+        while True:
+            cycle = int(round(n * self.frame_period_s / self.dt_s))
+            if cycle > start + k:
+                break
+            if cycle > start or (start == 0 and cycle == 0):
+                cycles.append(cycle - start)
+            n += 1
+        self._next_frame = n
+        return np.asarray(cycles, dtype=np.intp)
+
+    def push(self, values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Take the true deflection (B, F) at the cycles from the last :meth:`request`.
+
+        Adds noise, drops frames, releases frames whose latency has passed and returns the
+        updated :attr:`value` (B,).
+        """
+        p = self.params
+        start = self.step_index * self.cycles_per_step
+        frame_cycles = start + self._last_request
+        noisy = values + rng.normal(0.0, p.camera_noise_mm, size=values.shape)
+        dropped = rng.random(values.shape) < p.camera_drop_prob
+        noisy = np.where(dropped, np.nan, noisy)
+        self._pending_cycles = np.concatenate([self._pending_cycles, frame_cycles])
+        self._pending_values = np.concatenate([self._pending_values, noisy], axis=1)
+        now = start + self.cycles_per_step
+        ready = self._pending_cycles + self.latency_cycles <= now
+        for f in np.flatnonzero(ready):
+            frame = self._pending_values[:, f]
+            self.value = np.where(np.isnan(frame), self.value, frame)
+        self._pending_cycles = self._pending_cycles[~ready]
+        self._pending_values = self._pending_values[:, ~ready]
+        self.step_index += 1
+        return self.value
+
+    def request(self) -> np.ndarray:
+        """Like :meth:`capture_cycles`, and remembers them for :meth:`push`."""
+        self._last_request = self.capture_cycles()
+        return self._last_request

@@ -1,0 +1,72 @@
+"""The decision problem of DESIGN.md §4, shared by the env, the policies and the judges.
+
+Observation vector (float32), all scaled to about unit range and clipped to ±:data:`OBS_CLIP`:
+
+=====  ==========================================  ==========================
+index  quantity                                    scale
+=====  ==========================================  ==========================
+0      position − goal, mm                         ÷ :data:`POSITION_SCALE_MM`
+1      measured velocity, mm/s                     ÷ velocity limit
+2…6    last 5 deflection samples, oldest first     ÷ :data:`DEFLECTION_SCALE_MM`
+=====  ==========================================  ==========================
+
+The goal holds when ``|position − goal| ≤ position_tolerance(distance)`` **and**
+``max |deflection|`` over the last samples ≤ ``vibration_tol_mm``. Reward is 0 when it holds,
+−1 otherwise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from feedvib.config import TaskParams
+
+POSITION_SCALE_MM = 100.0
+"""Position error that maps to 1.0 in the observation, mm."""
+DEFLECTION_SCALE_MM = 1.0
+"""Deflection that maps to 1.0 in the observation, mm."""
+OBS_CLIP = 10.0
+"""Observations are clipped to ±this (the observation space's bounds)."""
+
+
+def observation_size(task: TaskParams) -> int:
+    """Length of the observation vector."""
+    return 2 + task.deflection_history
+
+
+def position_tolerance_mm(task: TaskParams, distance_mm: np.ndarray | float) -> np.ndarray:
+    """Position tolerance of a move: a fraction of its distance, at least the minimum."""
+    return np.maximum(task.position_tol_frac * np.abs(distance_mm), task.position_tol_min_mm)
+
+
+def goal_holds(task: TaskParams, position_error_mm: np.ndarray, deflection_window_mm: np.ndarray,
+               distance_mm: np.ndarray | float) -> np.ndarray:
+    """Whether the goal of §4 holds.
+
+    :param position_error_mm: (…,) position − goal.
+    :param deflection_window_mm: (…, H) the last deflection samples.
+    :param distance_mm: (…,) the move distance (sets the position tolerance).
+    """
+    in_position = np.abs(position_error_mm) <= position_tolerance_mm(task, distance_mm)
+    calm = np.max(np.abs(deflection_window_mm), axis=-1) <= task.vibration_tol_mm
+    return in_position & calm
+
+
+def make_observation(position_error_mm: np.ndarray, velocity_mm_s: np.ndarray,
+                     deflection_window_mm: np.ndarray, velocity_limit_mm_s: float) -> np.ndarray:
+    """Build (…, 2+H) float32 observations from physical quantities."""
+    position_error_mm = np.asarray(position_error_mm, dtype=np.float64)
+    obs = np.concatenate(
+        [
+            (position_error_mm / POSITION_SCALE_MM)[..., None],
+            (np.asarray(velocity_mm_s) / velocity_limit_mm_s)[..., None],
+            np.asarray(deflection_window_mm) / DEFLECTION_SCALE_MM,
+        ],
+        axis=-1,
+    )
+    return np.clip(obs, -OBS_CLIP, OBS_CLIP).astype(np.float32)
+
+
+def position_error_from_observation(obs: np.ndarray) -> np.ndarray:
+    """Position − goal in mm, read back from observations (…, 2+H)."""
+    return np.asarray(obs)[..., 0].astype(np.float64) * POSITION_SCALE_MM
