@@ -212,6 +212,21 @@ class RandomizeParams:
     """Participation of every mode, drawn uniformly."""
     tau_v_s: Range | None = None
     """Velocity-loop time constant, s, drawn uniformly."""
+    accel_limit_mm_s2: Range | None = None
+    """Acceleration limit of the drive, mm/s², drawn uniformly."""
+    coulomb_mm_s2: Range | None = None
+    """Coulomb friction deceleration, mm/s², drawn uniformly."""
+    viscous_1_s: Range | None = None
+    """Viscous friction coefficient, 1/s, drawn uniformly."""
+    mode_freq_hz: tuple[Range, ...] | None = None
+    """Per-mode natural frequency ranges, Hz, one per ``[[modes]]`` entry, drawn uniformly;
+    overrides ``freq_hz`` (a fitted surrogate sets these from its confidence intervals)."""
+    mode_damping: tuple[Range, ...] | None = None
+    """Per-mode damping ranges, one per ``[[modes]]`` entry, drawn log-uniformly; overrides
+    ``damping``."""
+    mode_gain: tuple[Range, ...] | None = None
+    """Per-mode participation ranges, one per ``[[modes]]`` entry, drawn uniformly; overrides
+    ``gain``."""
     second_mode_prob: float = 0.0
     """Probability that a rig has a second mode."""
     second_mode_freq_ratio: Range = (2.0, 4.0)
@@ -220,20 +235,29 @@ class RandomizeParams:
     """Participation of the second mode when drawn."""
 
     def validate(self) -> None:
-        for name in ("freq_hz", "damping", "gain", "tau_v_s", "second_mode_freq_ratio",
+        for name in ("freq_hz", "damping", "gain", "tau_v_s", "accel_limit_mm_s2",
+                     "coulomb_mm_s2", "viscous_1_s", "second_mode_freq_ratio",
                      "second_mode_gain"):
-            value = getattr(self, name)
-            if value is None:
-                continue
-            lo, hi = value
-            if not (math.isfinite(lo) and math.isfinite(hi) and hi >= lo):
-                raise ConfigError(f"randomize.{name} must be [low, high] with low ≤ high")
-        for name in ("freq_hz", "tau_v_s", "second_mode_freq_ratio"):
+            _check_range(f"randomize.{name}", getattr(self, name))
+        for name in ("mode_freq_hz", "mode_damping", "mode_gain"):
+            for i, value in enumerate(getattr(self, name) or ()):
+                _check_range(f"randomize.{name}[{i}]", value)
+        for name in ("freq_hz", "tau_v_s", "accel_limit_mm_s2", "second_mode_freq_ratio"):
             value = getattr(self, name)
             if value is not None and value[0] <= 0:
                 raise ConfigError(f"randomize.{name} must be positive, got {list(value)}")
-        if self.damping is not None and not (0 < self.damping[0] and self.damping[1] < 1):
-            raise ConfigError(f"randomize.damping must lie in (0, 1), got {list(self.damping)}")
+        for name in ("coulomb_mm_s2", "viscous_1_s"):
+            value = getattr(self, name)
+            if value is not None and value[0] < 0:
+                raise ConfigError(f"randomize.{name} must be ≥ 0, got {list(value)}")
+        for i, value in enumerate(self.mode_freq_hz or ()):
+            if value[0] <= 0:
+                raise ConfigError(f"randomize.mode_freq_hz[{i}] must be positive, got {list(value)}")
+        dampings = [("damping", self.damping)] + [
+            (f"mode_damping[{i}]", v) for i, v in enumerate(self.mode_damping or ())]
+        for name, value in dampings:
+            if value is not None and not (0 < value[0] and value[1] < 1):
+                raise ConfigError(f"randomize.{name} must lie in (0, 1), got {list(value)}")
         if not 0.0 <= self.second_mode_prob <= 1.0:
             raise ConfigError(
                 f"randomize.second_mode_prob must be in [0, 1], got {self.second_mode_prob}"
@@ -280,9 +304,17 @@ class AdsParams:
     """``camera`` or the ADS symbol that carries the deflection, e.g. ``MAIN.fDeflection``."""
     symbols: SymbolNames = field(default_factory=SymbolNames)
     """Symbol names of the contract."""
+    local_net_id: str | None = None
+    """AMS Net ID this PC uses on Linux (the route on the PLC points to it); None keeps the
+    ADS library's default."""
+    connect_timeout_s: float = 2.0
+    """How long to keep retrying (with back-off) to reach the PLC before giving up, s."""
 
     def validate(self) -> None:
         validate_net_id(self.net_id, "ads.net_id")
+        if self.local_net_id is not None:
+            validate_net_id(self.local_net_id, "ads.local_net_id")
+        _positive("ads.connect_timeout_s", self.connect_timeout_s)
         if not 1 <= self.port <= 65535:
             raise ConfigError(f"ads.port must be in 1..65535, got {self.port}")
         self.symbols.validate()
@@ -331,6 +363,12 @@ class RigConfig:
         self.limits.validate()
         self.task.validate()
         self.randomize.validate()
+        for name in ("mode_freq_hz", "mode_damping", "mode_gain"):
+            ranges = getattr(self.randomize, name)
+            if ranges is not None and len(ranges) != len(self.modes):
+                raise ConfigError(
+                    f"randomize.{name} has {len(ranges)} ranges but the rig has "
+                    f"{len(self.modes)} [[modes]]; give one range per mode")
         self.ads.validate()
         if not (self.axis.stroke_min_mm <= self.limits.soft_min_mm
                 and self.limits.soft_max_mm <= self.axis.stroke_max_mm):
@@ -487,6 +525,14 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
             raise ConfigError(f"{where} must be true or false, got {value!r}")
         return value
     return value
+
+
+def _check_range(name: str, value: Range | None) -> None:
+    if value is None:
+        return
+    lo, hi = value
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi >= lo):
+        raise ConfigError(f"{name} must be [low, high] with low ≤ high")
 
 
 def _finite(name: str, value: float) -> None:
