@@ -130,6 +130,21 @@ def sample_params(config: RigConfig, rng: np.random.Generator, batch_size: int) 
             *rnd.gain, size=(batch_size, len(config.modes)))
     if rnd.tau_v_s is not None:
         params.tau_v_s[:] = rng.uniform(*rnd.tau_v_s, size=batch_size)
+    for name in ("accel_limit_mm_s2", "coulomb_mm_s2", "viscous_1_s"):
+        value = getattr(rnd, name)
+        if value is not None:
+            getattr(params, name)[:] = rng.uniform(*value, size=batch_size)
+    # Per-mode ranges (e.g. a fitted surrogate's confidence intervals) override the above.
+    n_cfg = len(config.modes)
+    if rnd.mode_freq_hz is not None:
+        lo, hi = np.array(rnd.mode_freq_hz).T
+        params.freq_hz[:, :n_cfg] = rng.uniform(lo, hi, size=(batch_size, n_cfg))
+    if rnd.mode_damping is not None:
+        lo, hi = np.log(np.array(rnd.mode_damping)).T
+        params.damping[:, :n_cfg] = np.exp(rng.uniform(lo, hi, size=(batch_size, n_cfg)))
+    if rnd.mode_gain is not None:
+        lo, hi = np.array(rnd.mode_gain).T
+        params.gain[:, :n_cfg] = rng.uniform(lo, hi, size=(batch_size, n_cfg))
     if rnd.second_mode_prob > 0 and len(config.modes) == 1:
         has_second = rng.random(batch_size) < rnd.second_mode_prob
         params.freq_hz[:, 1] = params.freq_hz[:, 0] * rng.uniform(
