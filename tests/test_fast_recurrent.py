@@ -1,0 +1,194 @@
+"""The fast recurrent PPO gives the stock sb3-contrib RecurrentPPO's numbers.
+
+Stock and fast models share weights and the same rollout buffer contents; short time limits
+put many episode starts into every minibatch so that the stock code takes its step-by-step
+loop. Pendulum stands in for the feed-drive env (the equivalence does not depend on the env).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from sb3_contrib import RecurrentPPO
+from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from feedvib.train.fast_recurrent import (
+    FastMlpLstmPolicy,
+    FastRecurrentPPO,
+    FastRecurrentRolloutBuffer,
+    process_sequence,
+)
+
+N_ENVS, N_STEPS, BATCH = 4, 48, 64
+HYPER = dict(n_steps=N_STEPS, batch_size=BATCH, n_epochs=2, ent_coef=0.01, seed=7,
+             policy_kwargs=dict(lstm_hidden_size=16, net_arch=[32]))
+
+
+def _env(seed: int = 0) -> DummyVecEnv:
+    # A 23-step time limit: episodes start twice inside every 48-step rollout, so minibatches
+    # hold sequences that open with an episode start.
+    return make_vec_env(lambda: gym.wrappers.TimeLimit(gym.make("Pendulum-v1"), 23),
+                        n_envs=N_ENVS, seed=seed, vec_env_cls=DummyVecEnv)
+
+
+def _stock_and_fast() -> tuple[RecurrentPPO, FastRecurrentPPO]:
+    """A stock model with one collected rollout and a fast model with the same weights and
+    the same buffer contents."""
+    stock = RecurrentPPO("MlpLstmPolicy", _env(), **HYPER)
+    fast = FastRecurrentPPO("MlpLstmPolicy", _env(), **HYPER)
+    fast.policy.load_state_dict(stock.policy.state_dict())
+    fast.policy.optimizer.load_state_dict(stock.policy.optimizer.state_dict())
+    for model in (stock, fast):
+        model._setup_learn(N_STEPS * N_ENVS)
+    callback = stock._init_callback(None)
+    assert stock.collect_rollouts(stock.env, callback, stock.rollout_buffer, N_STEPS)
+    for key, value in vars(stock.rollout_buffer).items():
+        if isinstance(value, np.ndarray):
+            setattr(fast.rollout_buffer, key, value.copy())
+    fast.rollout_buffer.full = True
+    fast.rollout_buffer.pos = stock.rollout_buffer.pos
+    return stock, fast
+
+
+def _ppo_loss(policy: RecurrentActorCriticPolicy, batch, clip: float = 0.2,
+              ent_coef: float = 0.01) -> tuple[th.Tensor, tuple[th.Tensor, ...]]:
+    """RecurrentPPO.train's loss for one minibatch (normalised advantages, masked means)."""
+    values, log_prob, entropy = policy.evaluate_actions(batch.observations, batch.actions,
+                                                        batch.lstm_states, batch.episode_starts)
+    mask = batch.mask > 1e-8
+    adv = batch.advantages
+    adv = (adv - adv[mask].mean()) / (adv[mask].std() + 1e-8)
+    ratio = th.exp(log_prob - batch.old_log_prob)
+    policy_loss = -th.mean(th.min(adv * ratio, adv * th.clamp(ratio, 1 - clip, 1 + clip))[mask])
+    value_loss = th.mean(((batch.returns - values.flatten()) ** 2)[mask])
+    loss = policy_loss - ent_coef * th.mean(entropy[mask]) + 0.5 * value_loss
+    return loss, (values, log_prob, entropy)
+
+
+def test_fast_model_uses_fast_parts() -> None:
+    fast = FastRecurrentPPO("MlpLstmPolicy", _env(), **HYPER)
+    assert isinstance(fast.policy, FastMlpLstmPolicy)
+    assert isinstance(fast.rollout_buffer, FastRecurrentRolloutBuffer)
+
+
+def test_minibatches_outputs_and_gradients_match_stock() -> None:
+    stock, fast = _stock_and_fast()
+    np.random.seed(11)
+    stock_batches = list(stock.rollout_buffer.get(BATCH))
+    np.random.seed(11)
+    fast_batches = list(fast.rollout_buffer.get(BATCH))
+    assert len(stock_batches) == len(fast_batches) == N_STEPS * N_ENVS // BATCH
+    starts_seen = 0
+    for sb, fb in zip(stock_batches, fast_batches, strict=True):
+        # The vectorised padding yields the very same tensors.
+        for name in ("observations", "actions", "old_values", "old_log_prob", "advantages",
+                     "returns", "episode_starts", "mask"):
+            a, b = getattr(sb, name), getattr(fb, name)
+            assert a.dtype == b.dtype and th.equal(a, b), name
+        for a, b in zip((*sb.lstm_states.pi, *sb.lstm_states.vf),
+                        (*fb.lstm_states.pi, *fb.lstm_states.vf), strict=True):
+            assert th.equal(a, b)
+        starts_seen += int(sb.episode_starts.sum().item())
+        stock.policy.zero_grad()
+        fast.policy.zero_grad()
+        loss_s, outs_s = _ppo_loss(stock.policy, sb)
+        loss_f, outs_f = _ppo_loss(fast.policy, fb)
+        loss_s.backward()
+        loss_f.backward()
+        for a, b in zip(outs_f, outs_s, strict=True):
+            th.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        for (name, p_s), p_f in zip(stock.policy.named_parameters(), fast.policy.parameters(),
+                                    strict=True):
+            assert p_s.grad is not None and p_f.grad is not None, name
+            th.testing.assert_close(p_f.grad, p_s.grad, rtol=1e-5, atol=1e-5, msg=name)
+    # The stock code only loops (and the comparison only means something) with starts inside.
+    assert starts_seen >= 4
+
+
+def test_one_training_update_matches_stock() -> None:
+    stock, fast = _stock_and_fast()
+    np.random.seed(5)
+    stock.train()
+    np.random.seed(5)
+    fast.train()
+    for (name, p_s), p_f in zip(stock.policy.named_parameters(), fast.policy.parameters(),
+                                strict=True):
+        th.testing.assert_close(p_f, p_s, rtol=1e-5, atol=1e-5, msg=name)
+    start = RecurrentPPO("MlpLstmPolicy", _env(), **HYPER)
+    moved = max((p - q).abs().max().item()
+                for p, q in zip(start.policy.parameters(), fast.policy.parameters(), strict=True))
+    assert moved > 1e-4, "the update must actually change the weights"
+
+
+@settings(max_examples=25, deadline=None)
+@given(n_seq=st.integers(1, 5), max_len=st.integers(1, 9), n_layers=st.integers(1, 2),
+       seed=st.integers(0, 2**31 - 1), start_prob=st.sampled_from([0.0, 0.3, 0.8]))
+def test_process_sequence_matches_stock_loop_with_mid_sequence_starts(
+        n_seq: int, max_len: int, n_layers: int, seed: int, start_prob: float) -> None:
+    """The general case: episode starts anywhere, including mid-sequence and the first step."""
+    gen = th.Generator().manual_seed(seed)
+    lstm = th.nn.LSTM(3, 5, num_layers=n_layers)
+    with th.no_grad():
+        for p in lstm.parameters():
+            p.copy_(th.randn(p.shape, generator=gen) * 0.5)
+    features = th.randn(n_seq * max_len, 3, generator=gen)
+    starts = (th.rand(n_seq * max_len, generator=gen) < start_prob).float()
+    h0 = th.randn(n_layers, n_seq, 5, generator=gen)
+    c0 = th.randn(n_layers, n_seq, 5, generator=gen)
+
+    def run(fn) -> tuple[list[th.Tensor], list[th.Tensor]]:
+        leaves = [t.clone().requires_grad_(True) for t in (features, h0, c0)]
+        lstm.zero_grad()
+        out, (h, c) = fn(leaves[0], (leaves[1], leaves[2]), starts, lstm)
+        # Weighted sums so that every output and state enters the gradient differently.
+        w = th.linspace(-1.0, 2.0, out.numel()).reshape(out.shape)
+        (th.sum(w * out) + 0.7 * h.sum() - 0.3 * c.sum()).backward()
+        grads = [t.grad for t in leaves] + [p.grad.clone() for p in lstm.parameters()]
+        return [out.detach(), h.detach(), c.detach()], grads
+
+    outs_stock, grads_stock = run(RecurrentActorCriticPolicy._process_sequence)
+    outs_fast, grads_fast = run(process_sequence)
+    for a, b in zip(outs_fast + grads_fast, outs_stock + grads_stock, strict=True):
+        th.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def _first_updates(seed: int) -> list[th.Tensor]:
+    model = FastRecurrentPPO("MlpLstmPolicy", _env(seed=seed), **{**HYPER, "seed": seed})
+    model.learn(2 * N_STEPS * N_ENVS)
+    return [p.detach().clone() for p in model.policy.parameters()]
+
+
+def test_same_seed_same_first_updates() -> None:
+    first, again = _first_updates(3), _first_updates(3)
+    for a, b in zip(first, again, strict=True):
+        assert th.equal(a, b)
+    other = _first_updates(4)
+    assert any(not th.equal(a, b) for a, b in zip(first, other, strict=True))
+
+
+def test_save_and_load_keep_the_fast_policy(tmp_path) -> None:
+    model = FastRecurrentPPO("MlpLstmPolicy", _env(), **HYPER)
+    model.learn(N_STEPS * N_ENVS)
+    model.save(tmp_path / "model.zip")
+    loaded = FastRecurrentPPO.load(tmp_path / "model.zip", device="cpu")
+    assert isinstance(loaded.policy, FastMlpLstmPolicy)
+    obs = np.random.default_rng(0).normal(size=(3, 3)).astype(np.float32)
+    a1, s1 = model.predict(obs, deterministic=True)
+    a2, s2 = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(s1[0], s2[0])
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # Deterministic, and friendly to the shared 2-core machine.
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
