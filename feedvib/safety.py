@@ -2,7 +2,7 @@
 
 A command is refused when it is not finite, clamped to the velocity limit, and clamped again
 to the speed from which the axis can still stop before the soft position limit it is heading
-for (so even a hostile policy can not drive the carriage into the end stop).
+for, so that even a hostile policy can not drive the carriage into the end stop.
 """
 
 from __future__ import annotations
@@ -11,24 +11,31 @@ import numpy as np
 
 from feedvib.config import LimitParams
 
+BRAKING_MARGIN = 0.8
+"""Fraction of the drive's acceleration limit the envelope plans to brake with (the rest
+covers friction and the lag catching up)."""
 
-def stopping_speed_mm_s(distance_mm: np.ndarray, accel_limit_mm_s2: float, tau_v_s: float,
-                        reaction_s: float) -> np.ndarray:
-    """Largest speed from which the axis stops within ``distance_mm``.
 
-    Stopping takes the reaction time (one control step of travel at full speed), the lag of
-    the velocity loop (≈ speed × τ) and the braking distance v²/(2a). Solving
-    ``v²/(2a) + v (τ + reaction) = d`` for v gives the limit.
+def stopping_speed_mm_s(distance_mm: np.ndarray, velocity_now_mm_s: np.ndarray,
+                        accel_limit_mm_s2: float, tau_v_s: float, reaction_s: float
+                        ) -> np.ndarray:
+    """Largest command from which the axis still stops within ``distance_mm``.
+
+    Commanding ``v`` for one control step (``reaction_s``) and then 0, a first-order velocity
+    loop travels ``v·T + v₀·τ`` (``v₀`` the velocity now, toward the limit) before braking
+    distance ``v²/(2a)`` is added by the acceleration limit. Solving
+    ``v²/(2a) + v·T = d − v₀·τ`` for v gives the limit.
     """
-    d = np.maximum(np.asarray(distance_mm, dtype=np.float64), 0.0)
-    lag = tau_v_s + reaction_s
-    a = accel_limit_mm_s2
-    return a * (np.sqrt(lag * lag + 2.0 * d / a) - lag)
+    a = BRAKING_MARGIN * accel_limit_mm_s2
+    d = np.asarray(distance_mm, dtype=np.float64) - np.maximum(velocity_now_mm_s, 0.0) * tau_v_s
+    d = np.maximum(d, 0.0)
+    t = reaction_s
+    return a * (np.sqrt(t * t + 2.0 * d / a) - t)
 
 
 def clamp_velocity(velocity_cmd_mm_s: np.ndarray | float, position_mm: np.ndarray | float,
                    limits: LimitParams, accel_limit_mm_s2: float, tau_v_s: float,
-                   reaction_s: float) -> np.ndarray:
+                   reaction_s: float, velocity_mm_s: np.ndarray | float = 0.0) -> np.ndarray:
     """Clamp commands to the envelope; NaN or ±inf becomes 0 (stop).
 
     :param velocity_cmd_mm_s: requested velocity (any shape).
@@ -37,12 +44,19 @@ def clamp_velocity(velocity_cmd_mm_s: np.ndarray | float, position_mm: np.ndarra
     :param accel_limit_mm_s2: the drive's deceleration capability.
     :param tau_v_s: velocity-loop time constant.
     :param reaction_s: time until the next command can stop the axis (the control step).
+    :param velocity_mm_s: current velocity (its lag adds travel before braking).
     :returns: float64 array of safe commands.
     """
     cmd = np.asarray(velocity_cmd_mm_s, dtype=np.float64)
     cmd = np.where(np.isfinite(cmd), cmd, 0.0)
-    cmd = np.clip(cmd, -limits.velocity_mm_s, limits.velocity_mm_s)
     pos = np.asarray(position_mm, dtype=np.float64)
-    up = stopping_speed_mm_s(limits.soft_max_mm - pos, accel_limit_mm_s2, tau_v_s, reaction_s)
-    down = stopping_speed_mm_s(pos - limits.soft_min_mm, accel_limit_mm_s2, tau_v_s, reaction_s)
-    return np.clip(cmd, -down, up)
+    vel = np.asarray(velocity_mm_s, dtype=np.float64)
+    up = stopping_speed_mm_s(limits.soft_max_mm - pos, vel, accel_limit_mm_s2, tau_v_s,
+                             reaction_s)
+    down = stopping_speed_mm_s(pos - limits.soft_min_mm, -vel, accel_limit_mm_s2, tau_v_s,
+                               reaction_s)
+    # minimum/maximum rather than np.clip: this runs every control step, and np.clip's
+    # wrapper costs more than the arithmetic for small batches.
+    up = np.minimum(up, limits.velocity_mm_s)
+    down = np.minimum(down, limits.velocity_mm_s)
+    return np.maximum(np.minimum(cmd, up), -down)

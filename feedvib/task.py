@@ -48,23 +48,22 @@ def goal_holds(task: TaskParams, position_error_mm: np.ndarray, deflection_windo
     :param distance_mm: (…,) the move distance (sets the position tolerance).
     """
     in_position = np.abs(position_error_mm) <= position_tolerance_mm(task, distance_mm)
-    calm = np.max(np.abs(deflection_window_mm), axis=-1) <= task.vibration_tol_mm
+    calm = np.abs(deflection_window_mm).max(axis=-1) <= task.vibration_tol_mm
     return in_position & calm
 
 
 def make_observation(position_error_mm: np.ndarray, velocity_mm_s: np.ndarray,
                      deflection_window_mm: np.ndarray, velocity_limit_mm_s: float) -> np.ndarray:
     """Build (…, 2+H) float32 observations from physical quantities."""
-    position_error_mm = np.asarray(position_error_mm, dtype=np.float64)
-    obs = np.concatenate(
-        [
-            (position_error_mm / POSITION_SCALE_MM)[..., None],
-            (np.asarray(velocity_mm_s) / velocity_limit_mm_s)[..., None],
-            np.asarray(deflection_window_mm) / DEFLECTION_SCALE_MM,
-        ],
-        axis=-1,
-    )
-    return np.clip(obs, -OBS_CLIP, OBS_CLIP).astype(np.float32)
+    window = np.asarray(deflection_window_mm)
+    obs = np.empty(window.shape[:-1] + (2 + window.shape[-1],), dtype=np.float32)
+    obs[..., 0] = np.asarray(position_error_mm) * (1.0 / POSITION_SCALE_MM)
+    obs[..., 1] = np.asarray(velocity_mm_s) * (1.0 / velocity_limit_mm_s)
+    obs[..., 2:] = window * (1.0 / DEFLECTION_SCALE_MM)
+    # ufuncs rather than np.clip: cheaper per call for the small arrays of one env.
+    np.minimum(obs, OBS_CLIP, out=obs)
+    np.maximum(obs, -OBS_CLIP, out=obs)
+    return obs
 
 
 def position_error_from_observation(obs: np.ndarray) -> np.ndarray:

@@ -286,7 +286,7 @@ class BatchPlant:
             return
         self.params.assign(index, params)
         new = self._build_tables(params)
-        for old_table, new_table in zip(self._tables, new):
+        for old_table, new_table in zip(self._tables, new, strict=False):
             old_table[index] = new_table
 
     def _build_tables(self, params: PlantBatchParams) -> tuple[np.ndarray, ...]:

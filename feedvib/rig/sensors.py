@@ -44,18 +44,19 @@ class FrameSensor:
         self.reset()
 
     def reset(self, index: np.ndarray | None = None, value: float = 0.0) -> None:
-        """Start (some) sensors over at the step clock's zero, showing ``value``."""
+        """Start (some) sensors over showing ``value``; without ``index`` also the clock."""
         if index is None:
             self.value = np.full(self.batch_size, value)
             self.step_index = 0
-            self._pending_cycles = np.zeros(0, dtype=np.int64)
-            self._pending_values = np.zeros((self.batch_size, 0))
+            self._pending: list[tuple[int, np.ndarray]] = []
             self._next_frame = 0
+            self._last_request = np.zeros(0, dtype=np.intp)
         else:
             self.value[index] = value
-            self._pending_values[index] = value
+            for _, frame in self._pending:
+                frame[index] = value
 
-    def capture_cycles(self) -> np.ndarray:
+    def request(self) -> np.ndarray:
         """Cycles (0…K, relative to the coming step's start) at which frames are exposed."""
         k = self.cycles_per_step
         start = self.step_index * k
@@ -69,33 +70,27 @@ class FrameSensor:
                 cycles.append(cycle - start)
             n += 1
         self._next_frame = n
-        return np.asarray(cycles, dtype=np.intp)
+        self._last_request = np.asarray(cycles, dtype=np.intp)
+        return self._last_request
 
     def push(self, values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Take the true deflection (B, F) at the cycles from the last :meth:`request`.
 
-        Adds noise, drops frames, releases frames whose latency has passed and returns the
-        updated :attr:`value` (B,).
+        Adds noise, drops frames, releases the frames whose latency has passed (in order, so
+        a dropped frame leaves the previous value) and returns the updated :attr:`value` (B,).
         """
         p = self.params
         start = self.step_index * self.cycles_per_step
-        frame_cycles = start + self._last_request
-        noisy = values + rng.normal(0.0, p.camera_noise_mm, size=values.shape)
-        dropped = rng.random(values.shape) < p.camera_drop_prob
-        noisy = np.where(dropped, np.nan, noisy)
-        self._pending_cycles = np.concatenate([self._pending_cycles, frame_cycles])
-        self._pending_values = np.concatenate([self._pending_values, noisy], axis=1)
+        n_frames = values.shape[1]
+        if n_frames:
+            noisy = values + p.camera_noise_mm * rng.standard_normal(values.shape)
+            if p.camera_drop_prob > 0:
+                noisy[rng.random(values.shape) < p.camera_drop_prob] = np.nan
+            for f in range(n_frames):
+                self._pending.append((start + int(self._last_request[f]), noisy[:, f]))
         now = start + self.cycles_per_step
-        ready = self._pending_cycles + self.latency_cycles <= now
-        for f in np.flatnonzero(ready):
-            frame = self._pending_values[:, f]
-            self.value = np.where(np.isnan(frame), self.value, frame)
-        self._pending_cycles = self._pending_cycles[~ready]
-        self._pending_values = self._pending_values[:, ~ready]
+        while self._pending and self._pending[0][0] + self.latency_cycles <= now:
+            _, frame = self._pending.pop(0)
+            self.value = np.where(frame != frame, self.value, frame)  # NaN = dropped
         self.step_index += 1
         return self.value
-
-    def request(self) -> np.ndarray:
-        """Like :meth:`capture_cycles`, and remembers them for :meth:`push`."""
-        self._last_request = self.capture_cycles()
-        return self._last_request

@@ -1,0 +1,181 @@
+"""The vibration-compensation task for a batch of rigs, without any RL framework around it.
+
+:class:`FeedDriveBatch` owns the plant, the deflection sensor and the per-rig episode state
+(start, target, deflection history, step count) and advances all rigs in one numpy call. The
+Gymnasium env (one rig) and the SB3 VecEnv (many rigs) are thin wrappers around it, so both
+step the same physics in the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from feedvib.config import RigConfig
+from feedvib.rig.plant import BatchPlant, PlantBatchParams, nominal_params, sample_params
+from feedvib.rig.sensors import FrameSensor, quantize_position
+from feedvib.safety import clamp_velocity
+from feedvib.task import goal_holds, make_observation
+
+
+@dataclass
+class StepResult:
+    """What one step of the batch produced (arrays of length B)."""
+
+    observation: np.ndarray
+    """(B, obs_dim) float32 observations."""
+    reward: np.ndarray
+    """(B,) float32: 0 where the goal holds, −1 elsewhere."""
+    goal: np.ndarray
+    """(B,) bool: the goal holds after this step."""
+    truncated: np.ndarray
+    """(B,) bool: the horizon is reached."""
+    command_mm_s: np.ndarray
+    """(B,) the command actually applied (after the safety envelope)."""
+
+
+class FeedDriveBatch:
+    """A batch of feed-drive episodes sharing one rig description.
+
+    :param config: the rig (nominal plant, sensors, limits, task, randomisation ranges).
+    :param batch_size: number of rigs.
+    :param randomize: draw plant parameters per episode within ``config.randomize``; when
+        False every episode uses the nominal plant.
+    """
+
+    def __init__(self, config: RigConfig, batch_size: int = 1, randomize: bool = True) -> None:
+        self.config = config
+        self.batch_size = batch_size
+        self.randomize = randomize
+        self.task = config.task
+        self.velocity_limit_mm_s = config.limits.velocity_mm_s
+        self.dt_s = config.timing.control_step_s
+        self.plant = BatchPlant.from_config(config, nominal_params(config, batch_size))
+        self.sensor = FrameSensor(config.sensors, config.timing.plc_cycle_s,
+                                  config.timing.cycles_per_step, batch_size)
+        self.start_mm = np.zeros(batch_size)
+        self.target_mm = np.zeros(batch_size)
+        self.history_mm = np.zeros((batch_size, config.task.deflection_history))
+        self.steps = np.zeros(batch_size, dtype=np.int64)
+        self.last_unsettled_step = np.zeros(batch_size, dtype=np.int64)
+        self.episode_return = np.zeros(batch_size)
+
+    # --- episodes -------------------------------------------------------------------------
+
+    def sample_move(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Random start and target positions inside the soft limits, ``min_move ≤ |d| ≤ max``."""
+        lim, task = self.config.limits, self.task
+        margin = 1.0
+        lo, hi = lim.soft_min_mm + margin, lim.soft_max_mm - margin
+        longest = min(task.max_move_mm, hi - lo)
+        distance = rng.uniform(min(task.min_move_mm, longest), longest, size=n)
+        start = rng.uniform(lo, hi, size=n)
+        up = rng.random(n) < 0.5
+        # Go the other way where the drawn direction leaves no room for the distance.
+        up = np.where(start + distance > hi, False, np.where(start - distance < lo, True, up))
+        target = np.where(up, start + distance, start - distance)
+        # Both directions too short (start near the middle of a short stroke): move the start.
+        start = np.where(target > hi, hi - distance, np.where(target < lo, lo + distance, start))
+        target = np.clip(target, lo, hi)
+        return start, target
+
+    def reset(self, rng: np.random.Generator, index: np.ndarray | None = None,
+              start_mm: np.ndarray | None = None, target_mm: np.ndarray | None = None,
+              params: PlantBatchParams | None = None) -> np.ndarray:
+        """Start new episodes for rigs ``index`` (all when None); return their observations.
+
+        :param rng: the random source (the env's ``np_random``).
+        :param start_mm: start positions (drawn when None).
+        :param target_mm: targets (drawn when None).
+        :param params: plant parameters for these rigs (drawn or nominal when None).
+        """
+        idx = np.arange(self.batch_size) if index is None else np.asarray(index)
+        n = len(idx)
+        if params is None:
+            params = (sample_params(self.config, rng, n) if self.randomize
+                      else nominal_params(self.config, n))
+        if params.n_modes < self.plant.n_modes:
+            params = _pad_modes(params, self.plant.n_modes)
+        if index is None:
+            self.plant.set_params(params)
+        else:
+            self.plant.set_params(params, idx)
+        if start_mm is None or target_mm is None:
+            s, t = self.sample_move(rng, n)
+            start_mm = s if start_mm is None else np.broadcast_to(start_mm, (n,))
+            target_mm = t if target_mm is None else np.broadcast_to(target_mm, (n,))
+        self.start_mm[idx] = start_mm
+        self.target_mm[idx] = target_mm
+        self.plant.reset(self.start_mm[idx], None if index is None else idx)
+        if index is None:
+            self.sensor.reset()
+        else:
+            self.sensor.reset(idx)
+        self.history_mm[idx] = 0.0
+        self.steps[idx] = 0
+        self.last_unsettled_step[idx] = 0
+        self.episode_return[idx] = 0.0
+        return self.observe()[idx]
+
+    # --- stepping -------------------------------------------------------------------------
+
+    def command_from_action(self, action: np.ndarray) -> np.ndarray:
+        """Map actions in [−1, 1] to safe velocity commands (mm/s)."""
+        # The envelope clips to the velocity limit; NaN stays NaN and becomes a stop there.
+        request = np.asarray(action, dtype=np.float64).reshape(self.batch_size) * \
+            self.velocity_limit_mm_s
+        axis = self.config.axis
+        return clamp_velocity(request, self.plant.position_mm, self.config.limits,
+                              axis.accel_limit_mm_s2, axis.tau_v_s, self.dt_s,
+                              self.plant.velocity_mm_s)
+
+    def step(self, action: np.ndarray, rng: np.random.Generator) -> StepResult:
+        """Apply one action per rig for one control step."""
+        command = self.command_from_action(action)
+        cycles = self.sensor.request()
+        samples = self.plant.step(command, cycles)
+        measured = self.sensor.push(samples[:, :, 2], rng)
+        self.history_mm[:, :-1] = self.history_mm[:, 1:]
+        self.history_mm[:, -1] = measured
+        self.steps += 1
+        error = self.measured_position_mm - self.target_mm
+        goal = goal_holds(self.task, error, self.history_mm, self.target_mm - self.start_mm)
+        self.last_unsettled_step = np.where(goal, self.last_unsettled_step, self.steps)
+        reward = np.where(goal, 0.0, -1.0).astype(np.float32)
+        self.episode_return += reward
+        truncated = self.steps >= self.task.horizon_steps
+        return StepResult(self._observation(error), reward, goal, truncated, command)
+
+    # --- views ----------------------------------------------------------------------------
+
+    @property
+    def measured_position_mm(self) -> np.ndarray:
+        """Encoder reading of every rig."""
+        return quantize_position(self.plant.position_mm,
+                                 self.config.sensors.encoder_resolution_mm)
+
+    def observe(self) -> np.ndarray:
+        """Observations of all rigs now."""
+        return self._observation(self.measured_position_mm - self.target_mm)
+
+    def _observation(self, error_mm: np.ndarray) -> np.ndarray:
+        return make_observation(error_mm, self.plant.velocity_mm_s, self.history_mm,
+                                self.velocity_limit_mm_s)
+
+    def settling_time_s(self) -> np.ndarray:
+        """Time until the goal held for good, for episodes whose goal holds now (else NaN)."""
+        settled = self.last_unsettled_step < self.steps
+        return np.where(settled, self.last_unsettled_step * self.dt_s, np.nan)
+
+
+def _pad_modes(params: PlantBatchParams, n_modes: int) -> PlantBatchParams:
+    """Add zero-gain mode slots so that ``params`` fits a plant with ``n_modes`` slots."""
+    extra = n_modes - params.n_modes
+    pad = lambda a, value: np.concatenate(  # noqa: E731
+        [a, np.full((a.shape[0], extra), value)], axis=1)
+    return PlantBatchParams(
+        tau_v_s=params.tau_v_s, accel_limit_mm_s2=params.accel_limit_mm_s2,
+        coulomb_mm_s2=params.coulomb_mm_s2, viscous_1_s=params.viscous_1_s,
+        freq_hz=pad(params.freq_hz, 1.0), damping=pad(params.damping, 0.05),
+        gain=pad(params.gain, 0.0))

@@ -1,0 +1,46 @@
+"""The safety envelope: no command sequence drives the axis past a soft limit."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from feedvib.config import reference_rig
+from feedvib.rig.plant import BatchPlant
+from feedvib.safety import clamp_velocity
+
+CFG = reference_rig()
+
+
+def test_nan_and_inf_become_stop_and_limits_hold():
+    cmd = clamp_velocity(np.array([np.nan, np.inf, -np.inf, 1e6, -1e6, 100.0]), 250.0,
+                         CFG.limits, 10_000.0, 0.008, 0.02)
+    np.testing.assert_array_equal(cmd, [0.0, 0.0, 0.0, 400.0, -400.0, 100.0])
+
+
+def test_no_motion_allowed_beyond_a_soft_limit():
+    lim = CFG.limits
+    assert clamp_velocity(50.0, lim.soft_max_mm + 1.0, lim, 10_000.0, 0.008, 0.02) == 0.0
+    assert clamp_velocity(-50.0, lim.soft_min_mm - 1.0, lim, 10_000.0, 0.008, 0.02) == 0.0
+    # Moving back inside is allowed.
+    assert clamp_velocity(-50.0, lim.soft_max_mm + 1.0, lim, 10_000.0, 0.008, 0.02) == -50.0
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    start=st.floats(min_value=5.0, max_value=495.0),
+    commands=st.lists(st.one_of(st.floats(min_value=-1e6, max_value=1e6),
+                                st.sampled_from([np.nan, np.inf, -np.inf])),
+                      min_size=1, max_size=40),
+)
+def test_any_command_sequence_stays_inside_the_soft_limits(start, commands):
+    lim, axis = CFG.limits, CFG.axis
+    plant = BatchPlant.from_config(CFG)
+    plant.reset(start)
+    for request in commands + [commands[-1]] * 40:
+        cmd = clamp_velocity(request, plant.position_mm, lim, axis.accel_limit_mm_s2,
+                             axis.tau_v_s, CFG.timing.control_step_s, plant.velocity_mm_s)
+        plant.step(cmd)
+        assert lim.soft_min_mm - 1e-6 <= plant.position_mm[0] <= lim.soft_max_mm + 1e-6
+
