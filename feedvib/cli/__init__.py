@@ -30,8 +30,8 @@ COMMANDS: dict[str, str] = {
     "export": "feedvib.cli.record_cmds:export",
     "fit": "feedvib.cli.fit_cmds:fit",
     "train": "feedvib.cli.train_cmds:train",
-    "tune": "feedvib.cli.train_cmds:tune",
-    "export-policy": "feedvib.cli.train_cmds:export_policy",
+    "tune": "feedvib.cli.tune_cmds:tune",
+    "export-policy": "feedvib.cli.tune_cmds:export_policy",
     "eval": "feedvib.cli.eval_cmds:eval_cmd",
 }
 
