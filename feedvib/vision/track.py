@@ -1,0 +1,299 @@
+"""Deflection from two ArUco markers: the tip on the vibrating structure, the reference on the
+carriage.
+
+Each frame gives one :class:`DeflectionSample`: the tip's centre minus the reference's centre
+along the measurement plane's X axis (the feed axis), in mm, minus the rest offset. Taking the
+difference makes the measurement blind to the carriage's own motion and to small camera shake.
+
+Speed comes from not searching the whole frame: once a marker is found, the next frame only
+looks in a small region around its predicted position (constant-velocity prediction, then a
+normalised cross-correlation of the marker's last appearance at quarter resolution to absorb the
+prediction error), and the corners are refined to sub-pixel precision with ``cornerSubPix``.
+Full-frame ArUco detection runs only when a marker is lost; both paths refine corners the same
+way, so switching between them does not step the signal. A marker that cannot be found gives a
+sample flagged ``"lost"`` with NaN deflection; :meth:`DeflectionTracker.update` never raises for
+an unusable frame.
+
+Corners are converted to plane millimetres through the camera model (undistortion and the
+plane's homography), and a marker's centre is the mean of its four corners on the plane: the
+inward bias that blur gives each corner of a black square is symmetric and cancels there.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from feedvib.errors import InputError
+from feedvib.rig.camera import MarkerLayout
+from feedvib.vision.camera_model import CameraModel
+
+Quality = Literal["tracked", "detected", "lost"]
+"""``tracked``: both markers followed by the ROI tracker; ``detected``: at least one needed a
+full-frame detection; ``lost``: a marker was not found (deflection is NaN)."""
+
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 1e-4)
+
+_COARSE = 4
+"""Down-sampling of the ROI search: matching a 4× smaller template is ~16× cheaper and still
+lands within a pixel or two, well inside the reach of the sub-pixel corner refinement."""
+
+
+@dataclass(frozen=True)
+class DeflectionSample:
+    """One deflection measurement."""
+
+    timestamp_s: float
+    """Time the frame shows, s (as given to :meth:`DeflectionTracker.update`)."""
+    deflection_mm: float
+    """Tip minus reference along the feed axis, minus the rest offset, mm; NaN when lost."""
+    quality: Quality
+    """How the value was obtained, see :data:`Quality`."""
+    raw_mm: float = math.nan
+    """Tip minus reference along the feed axis before the zero is taken off, mm."""
+    cross_mm: float = math.nan
+    """Tip minus reference across the axis (plane Y), mm."""
+    tip_px: tuple[float, float] = (math.nan, math.nan)
+    """Image position of the tip marker's centre (mean of corners), px."""
+    reference_px: tuple[float, float] = (math.nan, math.nan)
+    """Image position of the reference marker's centre, px."""
+
+
+@dataclass
+class _Track:
+    """State of one marker's track."""
+
+    corners: np.ndarray | None = None
+    """Last corners (4, 2) float32, px."""
+    velocity_px_s: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    timestamp_s: float = math.nan
+    template: np.ndarray | None = None
+    """Coarse-resolution patch of the marker from the last frame it was found in."""
+    template_origin: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    """Full-resolution image position of the template's top-left pixel."""
+    side_px: float = math.nan
+    """Mean side of the marker when last found, px (a sudden change means a wrong match)."""
+
+
+class DeflectionTracker:
+    """Tracks the tip and reference markers frame by frame and measures the deflection.
+
+    :param model: the camera model; it must know the measurement plane (pose or mm per px).
+    :param layout: marker ids, size and dictionary (default: the virtual rig's).
+    :param zero_mm: tip minus reference at rest, mm. ``None`` takes the first valid sample as
+        zero (start tracking with the structure at rest), see :meth:`set_zero`.
+    :param roi: use the fast region-of-interest tracker; ``False`` detects on the full frame
+        every time (the stock method, for comparison).
+    :param search_px: extra margin around the predicted marker box searched in the ROI, px.
+    :param min_score: smallest normalised cross-correlation that counts as found in the ROI.
+    """
+
+    def __init__(self, model: CameraModel, layout: MarkerLayout | None = None, *,
+                 zero_mm: float | None = None, roi: bool = True, search_px: int = 24,
+                 min_score: float = 0.6) -> None:
+        if not model.has_plane and model.mm_per_px is None:
+            raise InputError("the camera model has no measurement plane; run feedvib calibrate "
+                             "with --plane-image to measure mm per pixel")
+        self.model = model
+        self.layout = layout or MarkerLayout()
+        self.zero_mm = zero_mm
+        self.roi = roi
+        self.search_px = int(search_px)
+        self.min_score = float(min_score)
+        params = cv2.aruco.DetectorParameters()
+        # Our own cornerSubPix below refines both paths identically.
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        self._detector = cv2.aruco.ArucoDetector(self.layout.aruco_dictionary(), params)
+        self._ids = (self.layout.reference_id, self.layout.tip_id)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the tracks (the next frame runs a full detection)."""
+        self._tracks = {mid: _Track() for mid in self._ids}
+        self.full_detections = 0
+        """Number of full-frame detections run so far."""
+
+    def set_zero(self, raw_mm: float) -> None:
+        """Use ``raw_mm`` (tip minus reference at rest, mm) as the zero of the deflection."""
+        self.zero_mm = float(raw_mm)
+
+    # --- the per-frame work -------------------------------------------------------------
+
+    def update(self, frame: np.ndarray, timestamp_s: float) -> DeflectionSample:
+        """Measure the deflection in one frame.
+
+        :param frame: (H, W) uint8 grey image, or (H, W, 3) BGR (converted).
+        :param timestamp_s: time the frame shows, s.
+        """
+        gray = _as_gray(frame)
+        if gray is None:
+            return DeflectionSample(timestamp_s, math.nan, "lost")
+        found: dict[int, np.ndarray] = {}
+        need_full = []
+        for mid in self._ids:
+            corners = self._track_roi(gray, mid, timestamp_s) if self.roi else None
+            if corners is None:
+                need_full.append(mid)
+            else:
+                found[mid] = corners
+        if need_full:
+            found.update(self._detect_full(gray, need_full))
+        for mid in self._ids:
+            if mid in found:
+                self._remember(gray, mid, found[mid], timestamp_s)
+            else:
+                self._tracks[mid] = _Track()
+        if len(found) < 2:
+            return DeflectionSample(timestamp_s, math.nan, "lost")
+        return self._sample(found, timestamp_s, "detected" if need_full else "tracked")
+
+    def _sample(self, found: dict[int, np.ndarray], timestamp_s: float,
+                quality: Quality) -> DeflectionSample:
+        ref, tip = found[self.layout.reference_id], found[self.layout.tip_id]
+        plane = self.model.pixels_to_plane(np.vstack([ref, tip]).astype(np.float64))
+        ref_c, tip_c = plane[:4].mean(axis=0), plane[4:].mean(axis=0)
+        raw = float(tip_c[0] - ref_c[0])
+        if self.zero_mm is None:
+            self.zero_mm = raw
+        ref_px, tip_px = ref.mean(axis=0), tip.mean(axis=0)
+        return DeflectionSample(timestamp_s, raw - self.zero_mm, quality, raw,
+                                float(tip_c[1] - ref_c[1]),
+                                (float(tip_px[0]), float(tip_px[1])),
+                                (float(ref_px[0]), float(ref_px[1])))
+
+    # --- full-frame detection -----------------------------------------------------------
+
+    def _detect_full(self, gray: np.ndarray, wanted: list[int]) -> dict[int, np.ndarray]:
+        self.full_detections += 1
+        corners, ids, _ = self._detector.detectMarkers(gray)
+        out: dict[int, np.ndarray] = {}
+        if ids is None:
+            return out
+        for c, mid in zip(corners, np.asarray(ids).reshape(-1), strict=True):
+            mid = int(mid)
+            if mid in wanted and mid not in out:
+                refined = self._refine(gray, np.asarray(c, np.float32).reshape(4, 2))
+                if refined is not None:
+                    out[mid] = refined
+        return out
+
+    # --- ROI tracking -------------------------------------------------------------------
+
+    def _track_roi(self, gray: np.ndarray, mid: int, timestamp_s: float) -> np.ndarray | None:
+        track = self._tracks[mid]
+        if track.corners is None or track.template is None:
+            return None
+        dt = timestamp_s - track.timestamp_s
+        shift = track.velocity_px_s * dt if math.isfinite(dt) and 0 < dt < 0.5 else np.zeros(2)
+        h, w = gray.shape
+        tmpl = track.template
+        th, tw = tmpl.shape
+        f = _COARSE
+        # Search window (full res) = the template box moved by the prediction, grown by the
+        # margin, on the coarse grid so that window and template pixels line up.
+        ox = max(0, int(round(track.template_origin[0] + shift[0])) - self.search_px) // f * f
+        oy = max(0, int(round(track.template_origin[1] + shift[1])) - self.search_px) // f * f
+        ex = min(w, ox + f * tw + 2 * self.search_px + f) // f * f
+        ey = min(h, oy + f * th + 2 * self.search_px + f) // f * f
+        if ex - ox < f * (tw + 2) or ey - oy < f * (th + 2):
+            return None
+        window = cv2.resize(gray[oy:ey, ox:ex], ((ex - ox) // f, (ey - oy) // f),
+                            interpolation=cv2.INTER_AREA)
+        score = cv2.matchTemplate(window, tmpl, cv2.TM_CCOEFF_NORMED)
+        _, best, _, (px, py) = cv2.minMaxLoc(score)
+        if best < self.min_score:
+            return None
+        sh, sw = score.shape
+        dx = _parabola_peak(score[py, px - 1:px + 2]) if 0 < px < sw - 1 else 0.0
+        dy = _parabola_peak(score[py - 1:py + 2, px]) if 0 < py < sh - 1 else 0.0
+        # The template's top-left was found at (ox, oy) + f·(px + dx, py + dy).
+        mx = ox + f * (px + dx) - track.template_origin[0]
+        my = oy + f * (py + dy) - track.template_origin[1]
+        coarse = track.corners + np.array([mx, my], dtype=np.float32)
+        return self._refine(gray, coarse, reference_side_px=track.side_px)
+
+    def _refine(self, gray: np.ndarray, corners: np.ndarray,
+                reference_side_px: float | None = None) -> np.ndarray | None:
+        """Sub-pixel corners, or None when they do not look like the marker any more."""
+        side = _mean_side(corners)
+        cell = side / (self.layout.marker_bits + 2)
+        # The window must stay inside the black border cell and the white quiet zone so that
+        # only the two edges through the corner pull on it.
+        half = int(max(2, min(12, math.floor(0.7 * cell))))
+        h, w = gray.shape
+        if (corners.min() < half + 1 or corners[:, 0].max() > w - half - 2
+                or corners[:, 1].max() > h - half - 2):
+            return None
+        refined = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2).astype(np.float32),
+                                   (half, half), (-1, -1), _SUBPIX_CRITERIA).reshape(4, 2)
+        step = refined - corners
+        if not (np.all(np.isfinite(refined)) and float((step * step).sum(axis=1).max())
+                <= half * half):
+            return None
+        if reference_side_px is not None and \
+                abs(_mean_side(refined) - reference_side_px) > 0.1 * reference_side_px:
+            return None
+        return refined
+
+    def _remember(self, gray: np.ndarray, mid: int, corners: np.ndarray,
+                  timestamp_s: float) -> None:
+        track = self._tracks[mid]
+        if track.corners is not None and math.isfinite(track.timestamp_s):
+            dt = timestamp_s - track.timestamp_s
+            if 0 < dt < 0.5:
+                track.velocity_px_s = (corners - track.corners).sum(axis=0) / (4.0 * dt)
+        else:
+            track.velocity_px_s = np.zeros(2)
+        track.corners = corners
+        track.timestamp_s = timestamp_s
+        track.side_px = _mean_side(corners)
+        # Template: the marker with a little of its quiet zone, at coarse resolution, cut on
+        # the coarse grid so that the search window's pixels line up with it.
+        f = _COARSE
+        h, w = gray.shape
+        pad = 2
+        x0 = max(0, int(corners[:, 0].min()) - pad) // f * f
+        y0 = max(0, int(corners[:, 1].min()) - pad) // f * f
+        x1 = min(w, int(corners[:, 0].max()) + pad + f) // f * f
+        y1 = min(h, int(corners[:, 1].max()) + pad + f) // f * f
+        if x1 - x0 < 4 * f or y1 - y0 < 4 * f:
+            track.template = None
+            return
+        track.template = cv2.resize(gray[y0:y1, x0:x1], ((x1 - x0) // f, (y1 - y0) // f),
+                                    interpolation=cv2.INTER_AREA)
+        track.template_origin = np.array([x0, y0], dtype=np.float64)
+
+
+def _mean_side(corners: np.ndarray) -> float:
+    """Mean side length of a quadrilateral (4, 2), px."""
+    d = corners - corners[[1, 2, 3, 0]]
+    return float(np.sqrt((d * d).sum(axis=1)).mean())
+
+
+def _parabola_peak(values: np.ndarray) -> float:
+    """Sub-sample offset (−0.5…0.5) of the peak of three samples around their middle."""
+    if len(values) != 3:
+        return 0.0
+    a, b, c = (float(v) for v in values)
+    denom = a - 2 * b + c
+    if denom >= 0:
+        return 0.0
+    return float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5))
+
+
+def _as_gray(frame: np.ndarray) -> np.ndarray | None:
+    """An 8-bit single-channel view of a frame, or None when it is not an image."""
+    if not isinstance(frame, np.ndarray) or frame.size == 0:
+        return None
+    if frame.ndim == 3 and frame.shape[2] in (3, 4):
+        frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY if frame.shape[2] == 3
+                             else cv2.COLOR_BGRA2GRAY)
+    if frame.ndim != 2:
+        return None
+    if frame.dtype != np.uint8:
+        frame = cv2.convertScaleAbs(frame)
+    return frame
