@@ -1,0 +1,348 @@
+"""``AxisIO``: the one small interface between feedvib and an axis, and its pyads client.
+
+Everything that moves an axis (jog, recording, evaluation) talks to an :class:`AxisIO`:
+
+- :meth:`~AxisIO.read_state` — one sum-read of every PLC→PC symbol, as an :class:`AxisState`;
+- :meth:`~AxisIO.command` — write the velocity command and a new heartbeat (one sum-write);
+- :meth:`~AxisIO.enable` / :meth:`~AxisIO.stop` — power the drive / command zero and disable;
+- context-manager use, which always stops on exit.
+
+Two implementations: :class:`PyadsAxis` (this module, a real ADS client) and
+:class:`~feedvib.ads.sim_axis.SimAxis` (the simulated rig in-process). Neither clamps: wrap
+them in :class:`~feedvib.ads.safety.SafeAxis`, which every feedvib command does.
+
+A lost link is reported, never papered over: the failing call raises
+:class:`~feedvib.errors.DeviceError` after at most one ADS timeout (half a control step), and
+the PLC's own watchdog stops the axis. :meth:`PyadsAxis.open` and :meth:`PyadsAxis.reconnect`
+retry with exponential back-off; a move is not silently resumed after a reconnect.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+from feedvib.ads.symbols import SPECS, read_fields, uses_ads_deflection
+from feedvib.config import RigConfig, validate_net_id
+from feedvib.errors import ConfigError, DeviceError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AxisState:
+    """What the PLC reports in one cycle (one sum-read), plus what the PC last commanded."""
+
+    position_mm: float
+    """Actual position (encoder), mm."""
+    velocity_mm_s: float
+    """Actual velocity, mm/s."""
+    plc_cycle: int
+    """PLC cycle counter (1 ms per count): the time base of logs."""
+    deflection_mm: float
+    """Deflection from the ADS sensor symbol, mm; NaN when the deflection comes from a camera."""
+    error: bool
+    """The PLC reports a fault (it has halted the axis)."""
+    error_id: int
+    """Fault id, see :mod:`feedvib.ads.symbols` (``ERROR_*``)."""
+    command_mm_s: float
+    """Velocity last commanded by this PC (after the envelope), mm/s."""
+    enabled: bool
+    """Whether this PC has enabled the drive."""
+
+
+@runtime_checkable
+class AxisIO(Protocol):
+    """A velocity-controlled axis behind a PLC (real over ADS, or simulated)."""
+
+    def read_state(self) -> AxisState:
+        """Read every PLC→PC symbol at once."""
+        ...
+
+    def command(self, velocity_mm_s: float) -> None:
+        """Send a velocity command together with a new heartbeat."""
+        ...
+
+    def enable(self) -> None:
+        """Enable the drive (clears a latched PLC fault by disabling first)."""
+        ...
+
+    def stop(self) -> None:
+        """Command zero velocity and disable the drive."""
+        ...
+
+    def close(self) -> None:
+        """Release the connection (after :meth:`stop`)."""
+        ...
+
+    def __enter__(self) -> AxisIO: ...
+
+    def __exit__(self, *exc: object) -> None: ...
+
+
+class AxisBase:
+    """Context-manager behaviour shared by the implementations: exit always stops."""
+
+    def stop(self) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Nothing to release by default."""
+
+    def __enter__(self) -> AxisBase:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self.stop()
+        except Exception as err:  # noqa: BLE001 - the link may be gone; the watchdog stops it
+            log.warning("could not stop the axis on exit: %s", err)
+        finally:
+            self.close()
+
+
+# --- pyads client ----------------------------------------------------------------------------
+
+_LOCAL_ADDRESS_SET: str | None = None
+
+
+def _pyads() -> Any:
+    """Import pyads and silence the ADS library's own stderr log (feedvib reports errors)."""
+    import ctypes
+
+    import pyads
+    import pyads.pyads_ex
+
+    try:
+        # AdsLib logs every dropped frame to stderr; a level above ERROR (3) turns it off.
+        ctypes.c_size_t.in_dll(pyads.pyads_ex._adsDLL, "_ZN6Logger8logLevelE").value = 4
+    except (AttributeError, ValueError):  # Windows TcAdsDll has no such logger
+        pass
+    return pyads
+
+
+def _linux_setup(pyads: Any, local_net_id: str | None) -> None:
+    """Give the process's ADS router its local AMS Net ID (Linux, once per process).
+
+    On Linux pyads carries its own router: the local Net ID must match the route that was set
+    up on the PLC (see ``plc/README.md``). Routes *to* the PLC are added by ``Connection.open``.
+    """
+    global _LOCAL_ADDRESS_SET
+    if not sys.platform.startswith("linux") or local_net_id is None:
+        return
+    if _LOCAL_ADDRESS_SET == local_net_id:
+        return
+    pyads.open_port()
+    pyads.set_local_address(local_net_id)
+    _LOCAL_ADDRESS_SET = local_net_id
+
+
+class PyadsAxis(AxisBase):
+    """The axis behind a TwinCAT (or virtual) PLC, over ADS with pyads.
+
+    :param config: the rig (``[ads]``: address, symbol names, deflection source; ``[timing]``:
+        the control step, which sets the ADS timeout to half a step).
+    :param net_id: AMS Net ID of the PLC, overriding ``ads.net_id``.
+    :param ip: IP address (or ``host:port``) of the PLC, overriding ``ads.ip``.
+    :param ams_port: ADS port of the PLC runtime, overriding ``ads.port``.
+    :param timeout_s: ADS timeout per request; default half a control step.
+    """
+
+    def __init__(self, config: RigConfig, net_id: str | None = None, ip: str | None = None,
+                 ams_port: int | None = None, timeout_s: float | None = None) -> None:
+        ads = config.ads
+        self.config = config
+        self.net_id = validate_net_id(net_id if net_id is not None else ads.net_id, "--ads")
+        self.ip = ip or ads.ip
+        self.ams_port = ams_port or ads.port
+        step = config.timing.control_step_s
+        self.timeout_ms = max(1, round(1000.0 * (timeout_s if timeout_s else step / 2)))
+        symbols = ads.symbols
+        deflection = uses_ads_deflection(ads.deflection_source, symbols)
+        self._read_fields = read_fields(with_deflection=deflection is not None)
+        self._names = {f: getattr(symbols, f) for f in SPECS}
+        if deflection is not None:
+            self._names["deflection"] = deflection
+        self._read_names = [self._names[f] for f in self._read_fields]
+        self._conn: Any = None
+        self._heartbeat = 0
+        self._enabled = False
+        self._command_mm_s = 0.0
+        self._last: AxisState | None = None
+
+    @property
+    def address(self) -> str:
+        """``NETID:PORT at IP`` for messages."""
+        return f"PLC {self.net_id}:{self.ams_port} at {self.ip}"
+
+    # -- connection ---------------------------------------------------------------------------
+
+    def open(self) -> PyadsAxis:
+        """Connect (retrying with back-off for ``ads.connect_timeout_s``) and check the symbols.
+
+        :raises DeviceError: the PLC does not answer.
+        :raises ConfigError: a symbol is missing on the PLC or has the wrong type.
+        """
+        pyads = _pyads()
+        _linux_setup(pyads, self.config.ads.local_net_id)
+        deadline = time.monotonic() + self.config.ads.connect_timeout_s
+        delay_s = 0.05
+        while True:
+            try:
+                self._connect(pyads)
+                break
+            except (pyads.ADSError, RuntimeError, OSError) as err:
+                self._drop()
+                if time.monotonic() + delay_s > deadline:
+                    raise DeviceError(
+                        f"no ADS answer from {self.address} ({_ads_text(err)}); check that the "
+                        f"PLC runs, the address and the route") from None
+                time.sleep(delay_s)
+                delay_s = min(2 * delay_s, 0.5)
+        self._check_symbols(pyads)
+        state = self._raw_read()
+        self._last = state
+        # Continue the PLC's heartbeat value, so that our first step counts as a change.
+        self._heartbeat = int(self._conn.read_by_name(self._names["heartbeat"],
+                                                      pyads.PLCTYPE_UDINT))
+        return self
+
+    def _connect(self, pyads: Any) -> None:
+        conn = pyads.Connection(self.net_id, self.ams_port, self.ip)
+        self._conn = conn
+        conn.open()
+        conn.set_timeout(self.timeout_ms)
+        conn.read_state()  # the first real round trip: proves the PLC answers
+
+    def _drop(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                conn.close()
+            except Exception:  # noqa: BLE001 - closing a dead link
+                pass
+
+    def reconnect(self) -> None:
+        """Drop the link and open it again with back-off; the drive stays disabled."""
+        self._drop()
+        self._enabled = False
+        self.open()
+
+    def close(self) -> None:
+        """Close the ADS connection (idempotent)."""
+        self._drop()
+
+    def _check_symbols(self, pyads: Any) -> None:
+        for fld, name in self._names.items():
+            if fld == "deflection" and "deflection" not in self._read_fields:
+                continue
+            try:
+                symbol = self._conn.get_symbol(name)
+                plc_type = str(symbol.symbol_type).upper()
+            except pyads.ADSError as err:
+                if getattr(err, "err_code", None) in (0x710, 0x701):  # symbol not found
+                    raise ConfigError(
+                        f"{self.address} has no symbol {name!r} (ads.symbols.{fld}); fix the "
+                        f"name in the rig file's [ads.symbols] or the PLC program") from None
+                raise DeviceError(f"{self.address}: reading symbol {name!r} failed: "
+                                  f"{_ads_text(err)}") from None
+            want = SPECS[fld].plc_type
+            if plc_type != want:
+                raise ConfigError(
+                    f"{self.address}: symbol {name!r} (ads.symbols.{fld}) is {plc_type} on the "
+                    f"PLC, the contract needs {want}")
+
+    # -- AxisIO -------------------------------------------------------------------------------
+
+    def _require(self) -> Any:
+        if self._conn is None:
+            raise DeviceError(f"not connected to {self.address}; open the axis first")
+        return self._conn
+
+    def _raw_read(self) -> AxisState:
+        conn = self._require()
+        values = conn.read_list_by_name(self._read_names)
+        out: dict[str, Any] = {}
+        for fld, name in zip(self._read_fields, self._read_names, strict=True):
+            value = values.get(name)
+            if isinstance(value, str) or value is None:  # pyads puts the ADS error text here
+                raise DeviceError(f"{self.address}: reading {name!r} failed: {value}")
+            out[fld] = value
+        return AxisState(
+            position_mm=float(out["act_pos"]), velocity_mm_s=float(out["act_velo"]),
+            plc_cycle=int(out["cycle"]), deflection_mm=float(out.get("deflection", math.nan)),
+            error=bool(out["error"]), error_id=int(out["error_id"]),
+            command_mm_s=self._command_mm_s, enabled=self._enabled)
+
+    def read_state(self) -> AxisState:
+        """One sum-read (a single ADS round trip) of every PLC→PC symbol.
+
+        :raises DeviceError: the link is lost (after at most one ADS timeout).
+        """
+        try:
+            self._last = self._raw_read()
+        except DeviceError:
+            raise
+        except Exception as err:  # noqa: BLE001 - pyads.ADSError and ctypes errors alike
+            raise self._lost(err) from None
+        return self._last
+
+    def _write(self, velocity_mm_s: float, enabled: bool) -> None:
+        conn = self._require()
+        self._heartbeat = (self._heartbeat + 1) & 0xFFFFFFFF
+        names = self._names
+        try:
+            result = conn.write_list_by_name({
+                names["set_velo"]: float(velocity_mm_s),
+                names["heartbeat"]: self._heartbeat,
+                names["enable"]: bool(enabled),
+            })
+        except Exception as err:  # noqa: BLE001
+            raise self._lost(err) from None
+        bad = {k: v for k, v in result.items() if v != "no error"}
+        if bad:
+            name, text = next(iter(bad.items()))
+            raise DeviceError(f"{self.address}: writing {name!r} failed: {text}")
+        self._command_mm_s = float(velocity_mm_s)
+        self._enabled = bool(enabled)
+
+    def command(self, velocity_mm_s: float) -> None:
+        """Write the velocity, the next heartbeat and the enable flag in one sum-write.
+
+        The value is sent as given: clamping is :class:`~feedvib.ads.safety.SafeAxis`'s job
+        (and the PLC's).
+        """
+        self._write(velocity_mm_s, self._enabled)
+
+    def enable(self) -> None:
+        """Enable the drive; a latched PLC fault is cleared first by a disabled cycle."""
+        state = self.read_state()
+        if state.error:
+            self._write(0.0, False)
+            deadline = time.monotonic() + 0.5
+            while self.read_state().error:
+                if time.monotonic() > deadline:
+                    raise DeviceError(
+                        f"{self.address} keeps reporting fault {state.error_id} while disabled")
+                time.sleep(0.002)
+        self._write(0.0, True)
+
+    def stop(self) -> None:
+        """Command zero velocity and disable (one sum-write)."""
+        if self._conn is not None:
+            self._write(0.0, False)
+
+    def _lost(self, err: BaseException) -> DeviceError:
+        self._drop()
+        self._enabled = False
+        return DeviceError(f"lost the ADS link to {self.address} ({_ads_text(err)}); the PLC "
+                           f"watchdog stops the axis")
+
+
+def _ads_text(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.removeprefix("ADSError: ").rstrip(".") or type(err).__name__

@@ -1,0 +1,194 @@
+"""A fixed-rate control loop over an :class:`~feedvib.ads.axis.AxisIO`, measuring itself.
+
+Every control step (default 20 ms) the loop reads the state (one sum-read), calls the
+callback, and sends its command (one sum-write, carrying the heartbeat). Deadlines are absolute
+(``t₀ + k·step``), so timing errors do not accumulate. A step that starts more than a whole
+step late is *missed*: its deadline is skipped rather than run in a burst, because a burst of
+stale commands is worse than one lost step. :class:`LoopStats` reports the jitter (start time
+minus deadline), late and missed steps, and the time spent in I/O and in the callback.
+
+The loop does not stop the axis at its end: the ``with`` block around the axis does (see
+:class:`~feedvib.ads.safety.SafeAxis`). SIGTERM is turned into ``KeyboardInterrupt`` while
+the loop runs in the main thread, so ``kill`` stops the axis the same way Ctrl-C does.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from feedvib.ads.axis import AxisIO, AxisState
+from feedvib.ads.symbols import describe_error
+from feedvib.errors import ConfigError, SafetyError
+
+Callback = Callable[[AxisState, int], Any]
+"""``callback(state, step_index) -> velocity command (mm/s)``."""
+
+
+class Clock(Protocol):
+    """Where the loop gets its time from."""
+
+    def now(self) -> float: ...
+
+    def sleep_until(self, t_s: float) -> None: ...
+
+
+class WallClock:
+    """The monotonic wall clock: sleeps most of the wait, then spins the last ``spin_s``.
+
+    ``time.sleep`` on Linux wakes up 50–100 µs late, more under load; the short spin keeps the
+    start of each step within tens of microseconds of its deadline for ~2 % of one core.
+    """
+
+    def __init__(self, spin_s: float = 0.0005) -> None:
+        self.spin_s = spin_s
+
+    def now(self) -> float:
+        return time.perf_counter()
+
+    def sleep_until(self, t_s: float) -> None:
+        remaining = t_s - time.perf_counter()
+        if remaining > self.spin_s:
+            time.sleep(remaining - self.spin_s)
+        while time.perf_counter() < t_s:
+            pass
+
+
+@dataclass(frozen=True)
+class LoopStats:
+    """Timing of one run of the loop (times in ms)."""
+
+    steps: int
+    """Steps run."""
+    missed_steps: int
+    """Deadlines skipped because a step started more than one step late."""
+    late_steps: int
+    """Steps that started later than ``late_ms`` after their deadline."""
+    step_ms: float
+    late_ms: float
+    jitter_p50_ms: float
+    jitter_p99_ms: float
+    jitter_max_ms: float
+    io_p50_ms: float
+    """Read + command round trips of a step, median."""
+    io_p99_ms: float
+    callback_p99_ms: float
+    duration_s: float
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+
+def _percentiles(values_s: list[float]) -> tuple[float, float, float]:
+    if not values_s:
+        return (math.nan, math.nan, math.nan)
+    ms = 1000.0 * np.asarray(values_s)
+    p50, p99 = np.percentile(ms, [50, 99])
+    return float(p50), float(p99), float(ms.max())
+
+
+class ControlLoop:
+    """Run ``callback`` every ``step_s`` against ``axis``.
+
+    :param axis: the axis, normally a :class:`~feedvib.ads.safety.SafeAxis`.
+    :param callback: ``callback(state, step_index) -> velocity command``.
+    :param step_s: control step, s.
+    :param clock: time source; default the wall clock (a manual
+        :class:`~feedvib.ads.sim_axis.SimAxis` offers ``axis.clock`` for simulated time).
+    :param late_s: a step starting later than this after its deadline counts as late.
+    :param stop_on_fault: raise :class:`~feedvib.errors.SafetyError` when the PLC reports a
+        fault.
+    """
+
+    def __init__(self, axis: AxisIO, callback: Callback, step_s: float,
+                 clock: Clock | None = None, late_s: float = 0.002,
+                 stop_on_fault: bool = True) -> None:
+        if not (math.isfinite(step_s) and step_s > 0):
+            raise ConfigError(f"control step must be a positive time, got {step_s} s")
+        self.axis = axis
+        self.callback = callback
+        self.step_s = float(step_s)
+        self.clock: Clock = clock or WallClock()
+        self.late_s = late_s
+        self.stop_on_fault = stop_on_fault
+        self.last_state: AxisState | None = None
+
+    def run(self, duration_s: float | None = None, steps: int | None = None) -> LoopStats:
+        """Run for ``steps`` steps or ``duration_s`` seconds (one of them).
+
+        :raises SafetyError: the PLC reports a fault (with ``stop_on_fault``).
+        :raises DeviceError: the link to the PLC is lost.
+        """
+        if steps is None:
+            if duration_s is None or not (math.isfinite(duration_s) and duration_s >= 0):
+                raise ConfigError(f"the loop needs a duration ≥ 0 s, got {duration_s}")
+            steps = int(round(duration_s / self.step_s))
+        if steps < 0:
+            raise ConfigError(f"the loop needs steps ≥ 0, got {steps}")
+        in_main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGTERM, _interrupt) if in_main else None
+        try:
+            return self._run(steps)
+        finally:
+            if in_main:
+                signal.signal(signal.SIGTERM, previous)
+
+    def _run(self, steps: int) -> LoopStats:
+        clock, step_s = self.clock, self.step_s
+        jitter: list[float] = []
+        io: list[float] = []
+        compute: list[float] = []
+        missed = late = 0
+        t0 = clock.now()
+        k = 0  # deadline index
+        done = 0
+        while done < steps:
+            deadline = t0 + k * step_s
+            now = clock.now()
+            if now > deadline + step_s:
+                # Overran a whole step: skip the deadlines that have passed.
+                behind = int((now - t0) / step_s) - k
+                missed += behind
+                k += behind
+                continue
+            clock.sleep_until(deadline)
+            start = clock.now()
+            lag = start - deadline
+            jitter.append(lag)
+            if lag > self.late_s:
+                late += 1
+            state = self.axis.read_state()
+            self.last_state = state
+            if state.error and self.stop_on_fault:
+                raise SafetyError(f"the PLC reports fault {state.error_id} "
+                                  f"({describe_error(state.error_id)}) at cycle "
+                                  f"{state.plc_cycle}; the axis is halted")
+            t_read = clock.now()
+            command = self.callback(state, done)
+            t_cb = clock.now()
+            self.axis.command(command)
+            t_end = clock.now()
+            io.append((t_read - start) + (t_end - t_cb))
+            compute.append(t_cb - t_read)
+            done += 1
+            k += 1
+        duration = clock.now() - t0
+        j50, j99, jmax = _percentiles(jitter)
+        i50, i99, _ = _percentiles(io)
+        _, c99, _ = _percentiles(compute)
+        return LoopStats(steps=done, missed_steps=missed, late_steps=late,
+                         step_ms=1000.0 * step_s, late_ms=1000.0 * self.late_s,
+                         jitter_p50_ms=j50, jitter_p99_ms=j99, jitter_max_ms=jmax,
+                         io_p50_ms=i50, io_p99_ms=i99, callback_p99_ms=c99,
+                         duration_s=duration)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")

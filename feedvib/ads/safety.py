@@ -1,0 +1,118 @@
+"""The safety envelope around any :class:`~feedvib.ads.axis.AxisIO` (DESIGN.md "Safety").
+
+:class:`SafeAxis` is itself an ``AxisIO``; every feedvib command that moves an axis goes
+through it:
+
+- every command is clamped by :func:`feedvib.safety.clamp_velocity` to the velocity limit and
+  to a speed from which the axis still stops before the soft limit it heads for (reaction time:
+  one control step, since the next command can come no sooner);
+- NaN, ±inf and anything that is not a number become 0 and a logged fault (:attr:`faults`);
+- the heartbeat goes out with every command (the wrapped axis writes both in one request), so
+  a caller that stops commanding trips the PLC's watchdog;
+- leaving the ``with`` block — normally, on any exception, on Ctrl-C — commands zero and
+  disables; an ``atexit`` hook does the same if the interpreter exits while the axis is open.
+
+The PLC clamps again (DESIGN.md §8): this envelope is the first of two.
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import math
+from typing import Any
+
+from feedvib.ads.axis import AxisBase, AxisIO, AxisState
+from feedvib.config import RigConfig
+from feedvib.safety import clamp_velocity
+
+log = logging.getLogger(__name__)
+
+
+class SafeAxis(AxisBase):
+    """Clamp, refuse non-finite commands and always stop: the envelope around an axis.
+
+    :param axis: the axis (a :class:`~feedvib.ads.axis.PyadsAxis` or
+        :class:`~feedvib.ads.sim_axis.SimAxis`).
+    :param config: the rig (limits, drive acceleration and lag, control step).
+    """
+
+    def __init__(self, axis: AxisIO, config: RigConfig) -> None:
+        self.axis = axis
+        self.config = config
+        self.reaction_s = config.timing.control_step_s
+        self.faults: list[str] = []
+        """Refused commands (NaN, inf, not a number), newest last."""
+        self.n_commands = 0
+        self.n_clamped = 0
+        """Commands the envelope changed (clamped or refused)."""
+        self._last: AxisState | None = None
+        self._atexit_registered = False
+
+    def __enter__(self) -> SafeAxis:
+        if not self._atexit_registered:
+            atexit.register(self._stop_at_exit)
+            self._atexit_registered = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            super().__exit__(*exc)
+        finally:
+            if self._atexit_registered:
+                atexit.unregister(self._stop_at_exit)
+                self._atexit_registered = False
+
+    def _stop_at_exit(self) -> None:
+        try:
+            self.stop()
+        except Exception as err:  # noqa: BLE001 - last resort; the PLC watchdog remains
+            log.warning("could not stop the axis at exit: %s", err)
+
+    @property
+    def last_state(self) -> AxisState | None:
+        """The state of the last :meth:`read_state`."""
+        return self._last
+
+    def read_state(self) -> AxisState:
+        self._last = self.axis.read_state()
+        return self._last
+
+    def safe_command(self, velocity_mm_s: Any, position_mm: float) -> float:
+        """The command that would be sent for ``velocity_mm_s`` at ``position_mm``."""
+        try:
+            value = float(velocity_mm_s)
+        except (TypeError, ValueError):
+            value = math.nan
+        if not math.isfinite(value):
+            return 0.0
+        axis = self.config.axis
+        return float(clamp_velocity(value, position_mm, self.config.limits,
+                                    axis.accel_limit_mm_s2, axis.tau_v_s, self.reaction_s))
+
+    def command(self, velocity_mm_s: Any) -> None:
+        """Clamp and send; a non-finite or non-numeric command sends 0 and logs a fault."""
+        try:
+            value = float(velocity_mm_s)
+        except (TypeError, ValueError):
+            value = math.nan
+        if not math.isfinite(value):
+            fault = f"refused velocity command {velocity_mm_s!r}; sent 0"
+            self.faults.append(fault)
+            log.warning(fault)
+        state = self._last if self._last is not None else self.read_state()
+        safe = self.safe_command(value, state.position_mm)
+        self.n_commands += 1
+        if safe != value:
+            self.n_clamped += 1
+        self.axis.command(safe)
+
+    def enable(self) -> None:
+        self.axis.enable()
+        self._last = None
+
+    def stop(self) -> None:
+        self.axis.stop()
+
+    def close(self) -> None:
+        self.axis.close()

@@ -1,0 +1,166 @@
+"""``SimAxis``: the simulated rig behind the :class:`~feedvib.ads.axis.AxisIO` interface.
+
+It runs the virtual PLC's task (:class:`~feedvib.rig.plc.PlcProgram`: watchdog, faults, the
+PLC's clamp, the plant at 1 ms cycles and the deflection sensor) in-process, without ADS.
+Two clocks:
+
+- **manual** (default): simulated time passes only in :meth:`SimAxis.advance`, so a run is
+  deterministic and as fast as the CPU allows. :attr:`SimAxis.clock` hands a
+  :class:`~feedvib.ads.loop.ControlLoop` a clock whose "sleep" advances the simulation.
+- **real time** (``realtime=True``): every call first catches up with the wall clock, one PLC
+  cycle per elapsed millisecond, so a stalled caller trips the watchdog like on hardware.
+
+Example::
+
+    axis = SimAxis(reference_rig(), position_mm=100.0)
+    with SafeAxis(axis, axis.config) as safe:
+        safe.enable()
+        for _ in range(50):
+            state = safe.read_state()
+            safe.command(200.0)
+            axis.advance(0.02)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from feedvib.ads.axis import AxisBase, AxisState
+from feedvib.ads.symbols import uses_ads_deflection
+from feedvib.config import RigConfig
+from feedvib.errors import ConfigError, DeviceError
+from feedvib.rig.plant import PlantBatchParams
+from feedvib.rig.plc import PlcProgram
+
+
+class SimAxis(AxisBase):
+    """An in-process simulated axis.
+
+    :param config: the rig.
+    :param params: plant parameters of the one rig (default: nominal).
+    :param position_mm: start position (default: middle of the soft limits).
+    :param seed: seed of the deflection sensor's noise.
+    :param realtime: follow the wall clock instead of :meth:`advance`.
+    :param deflection: report the PLC's deflection sensor in :attr:`AxisState.deflection_mm`;
+        default: when the rig's ``ads.deflection_source`` is an ADS symbol, else NaN (camera).
+    """
+
+    def __init__(self, config: RigConfig, params: PlantBatchParams | None = None,
+                 position_mm: float | None = None, seed: int = 0, realtime: bool = False,
+                 deflection: bool | None = None) -> None:
+        self.config = config
+        self.program = PlcProgram(config, params, position_mm, seed)
+        self.realtime = bool(realtime)
+        self.dt_s = config.timing.plc_cycle_s
+        if deflection is None:
+            deflection = uses_ads_deflection(config.ads.deflection_source,
+                                             config.ads.symbols) is not None
+        self.deflection = bool(deflection)
+        self.cycles_run = 0
+        self._t0 = time.perf_counter()
+        self._command_mm_s = 0.0
+        self._closed = False
+
+    # -- time ---------------------------------------------------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time since start, s (PLC cycles × cycle time)."""
+        return self.cycles_run * self.dt_s
+
+    def advance(self, seconds: float) -> None:
+        """Run the PLC for ``seconds`` of simulated time (manual clock only)."""
+        if not (math.isfinite(seconds) and seconds >= 0):
+            raise ConfigError(f"advance needs a time ≥ 0 s, got {seconds}")
+        self.advance_cycles(round(seconds / self.dt_s))
+
+    def advance_cycles(self, n_cycles: int) -> None:
+        """Run ``n_cycles`` PLC cycles (manual clock only)."""
+        if self.realtime:
+            raise ConfigError("a real-time SimAxis follows the wall clock; do not advance it")
+        self._run(n_cycles)
+
+    def _run(self, n_cycles: int) -> None:
+        self.program.run(n_cycles)
+        self.cycles_run += int(n_cycles)
+
+    def _catch_up(self) -> None:
+        if self._closed:
+            raise DeviceError("the simulated axis is closed")
+        if self.realtime:
+            due = int((time.perf_counter() - self._t0) / self.dt_s)
+            if due > self.cycles_run:
+                self._run(due - self.cycles_run)
+
+    @property
+    def clock(self) -> SimClock:
+        """A clock for :class:`~feedvib.ads.loop.ControlLoop` that runs on simulated time."""
+        return SimClock(self)
+
+    # -- AxisIO -------------------------------------------------------------------------------
+
+    def read_state(self) -> AxisState:
+        """The PLC outputs of the last cycle."""
+        self._catch_up()
+        out = self.program.outputs
+        return AxisState(
+            position_mm=out.position_mm, velocity_mm_s=out.velocity_mm_s, plc_cycle=out.cycle,
+            deflection_mm=out.deflection_mm if self.deflection else math.nan,
+            error=out.error, error_id=out.error_id, command_mm_s=self._command_mm_s,
+            enabled=self.program.inputs.enable)
+
+    def command(self, velocity_mm_s: float) -> None:
+        """Set the velocity command and bump the heartbeat (taken by the next PLC cycle)."""
+        self._catch_up()
+        inputs = self.program.inputs
+        inputs.set_velo_mm_s = float(velocity_mm_s)
+        inputs.heartbeat = (inputs.heartbeat + 1) & 0xFFFFFFFF
+        self._command_mm_s = float(velocity_mm_s)
+
+    def enable(self) -> None:
+        """Enable the drive; a latched fault is first cleared by one disabled cycle."""
+        self._catch_up()
+        inputs = self.program.inputs
+        if self.program.outputs.error:
+            inputs.enable = False
+            if self.realtime:
+                time.sleep(2 * self.dt_s)
+                self._catch_up()
+            else:
+                self._run(1)
+        inputs.set_velo_mm_s = 0.0
+        self._command_mm_s = 0.0
+        inputs.heartbeat = (inputs.heartbeat + 1) & 0xFFFFFFFF
+        inputs.enable = True
+
+    def stop(self) -> None:
+        """Command zero and disable."""
+        if self._closed:
+            return
+        self._catch_up()
+        inputs = self.program.inputs
+        inputs.set_velo_mm_s = 0.0
+        inputs.enable = False
+        inputs.heartbeat = (inputs.heartbeat + 1) & 0xFFFFFFFF
+        self._command_mm_s = 0.0
+
+    def close(self) -> None:
+        self._closed = True
+
+
+class SimClock:
+    """Simulated time of a manual :class:`SimAxis`; sleeping advances the simulation."""
+
+    def __init__(self, axis: SimAxis) -> None:
+        if axis.realtime:
+            raise ConfigError("a real-time SimAxis runs on the wall clock; use the default clock")
+        self.axis = axis
+
+    def now(self) -> float:
+        return self.axis.time_s
+
+    def sleep_until(self, t_s: float) -> None:
+        due = math.ceil(t_s / self.axis.dt_s - 1e-9)
+        if due > self.axis.cycles_run:
+            self.axis.advance_cycles(due - self.axis.cycles_run)
