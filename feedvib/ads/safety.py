@@ -78,8 +78,10 @@ class SafeAxis(AxisBase):
         self._last = self.axis.read_state()
         return self._last
 
-    def safe_command(self, velocity_mm_s: Any, position_mm: float) -> float:
-        """The command that would be sent for ``velocity_mm_s`` at ``position_mm``."""
+    def safe_command(self, velocity_mm_s: Any, position_mm: float,
+                     actual_velocity_mm_s: float = 0.0) -> float:
+        """The command that would be sent for ``velocity_mm_s`` at ``position_mm`` while the
+        axis moves at ``actual_velocity_mm_s``."""
         try:
             value = float(velocity_mm_s)
         except (TypeError, ValueError):
@@ -88,7 +90,8 @@ class SafeAxis(AxisBase):
             return 0.0
         axis = self.config.axis
         return float(clamp_velocity(value, position_mm, self.config.limits,
-                                    axis.accel_limit_mm_s2, axis.tau_v_s, self.reaction_s))
+                                    axis.accel_limit_mm_s2, axis.tau_v_s, self.reaction_s,
+                                    velocity_mm_s=actual_velocity_mm_s))
 
     def command(self, velocity_mm_s: Any) -> None:
         """Clamp and send; a non-finite or non-numeric command sends 0 and logs a fault."""
@@ -101,7 +104,7 @@ class SafeAxis(AxisBase):
             self.faults.append(fault)
             log.warning(fault)
         state = self._last if self._last is not None else self.read_state()
-        safe = self.safe_command(value, state.position_mm)
+        safe = self.safe_command(value, state.position_mm, state.velocity_mm_s)
         self.n_commands += 1
         if safe != value:
             self.n_clamped += 1

@@ -21,13 +21,20 @@ held at zero velocity (a controlled stop, then standstill).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+import struct
+import threading
+import time
+from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from feedvib.ads.symbols import (
+    CONTRACT,
     ERROR_BAD_COMMAND,
     ERROR_END_STOP,
     ERROR_NONE,
@@ -36,9 +43,9 @@ from feedvib.ads.symbols import (
 )
 from feedvib.config import RigConfig
 from feedvib.errors import DeviceError
-from feedvib.rig.plant import OUT_DEFLECTION, BatchPlant, PlantBatchParams
-from feedvib.rig.sensors import FrameSensor, quantize_position
-from feedvib.safety import clamp_velocity
+from feedvib.rig.plant import BatchPlant, PlantBatchParams
+from feedvib.rig.sensors import FrameSensor
+from feedvib.safety import clamp_velocity, stopping_speed_mm_s
 
 log = logging.getLogger(__name__)
 
@@ -100,11 +107,9 @@ class PlcProgram:
         self._no_frames = np.zeros((1, 0))
         self._accel = float(self.plant.params.accel_limit_mm_s2[0])
         self._tau = float(self.plant.params.tau_v_s[0])
-        # Re-clamped every cycle, the stop-before-limit rule acts like a position controller
-        # with gain 1/(τ + reaction) on a drive that lags by τ; it approaches the limit without
-        # overshoot only when τ + reaction ≥ 4τ (critical damping); the 1 ms hold adds a little
-        # phase lag, so reaction = 4τ leaves a margin.
-        self._reaction_s = max(4.0 * self._tau, self.dt_s)
+        # The PLC re-clamps every cycle, so its reaction time is one cycle.
+        self._reaction_s = self.dt_s
+        self._free_mm = self._free_distance_mm()
         self._publish()
 
     # -- the task ---------------------------------------------------------------------------
@@ -142,16 +147,28 @@ class PlcProgram:
                 self._fault(ERROR_SOFT_LIMIT)
 
         if enable and not out.error:
-            target = float(clamp_velocity(raw, position, limits, self._accel, self._tau,
-                                          reaction_s=self._reaction_s))
+            vmax = limits.velocity_mm_s
+            if (abs(raw) <= vmax and abs(velocity) <= vmax
+                    and limits.soft_min_mm + self._free_mm <= position
+                    <= limits.soft_max_mm - self._free_mm):
+                target = raw  # far from the limits the clamp is the identity (see below)
+            else:
+                target = float(clamp_velocity(raw, position, limits, self._accel, self._tau,
+                                              self._reaction_s, velocity_mm_s=velocity))
         else:
             target = 0.0  # halt: the drive ramps down at its acceleration limit
         self._target_mm_s = target
         self._cmd[0] = target
+        # One-cycle steps expose frames only at the cycle's end (offset 1), or at its start on
+        # the very first cycle (offset 0): read the deflection from the state rather than
+        # asking the plant for samples, which costs more than the step itself.
         frames = self.sensor.request()
         if frames.size:
-            samples = self.plant.step(self._cmd, frames)
-            self.sensor.push(samples[:, :, OUT_DEFLECTION], self.rng)
+            before = self.plant.deflection_mm.copy() if frames[0] == 0 else None
+            self.plant.step(self._cmd)
+            after = self.plant.deflection_mm
+            values = np.stack([before if f == 0 else after for f in frames], axis=1)
+            self.sensor.push(values, self.rng)
         else:
             self.plant.step(self._cmd)
             self.sensor.push(self._no_frames, self.rng)
@@ -159,6 +176,29 @@ class PlcProgram:
             self._fault(ERROR_END_STOP)
         out.cycle = (out.cycle + 1) & _UDINT_MASK
         self._publish()
+
+    def _free_distance_mm(self) -> float:
+        """Distance from a soft limit beyond which the clamp never binds.
+
+        The stop-before-limit speed grows with the distance and shrinks with the speed toward
+        the limit, so once it reaches the velocity limit at full speed it does so at any
+        speed: commands within the velocity limit pass unchanged. Found by bisection on
+        :func:`feedvib.safety.stopping_speed_mm_s` itself, so the shortcut can not drift from
+        the rule it skips (it only saves the PLC a numpy call per cycle).
+        """
+        vmax = self.config.limits.velocity_mm_s
+
+        def binds(d: float) -> bool:
+            return float(stopping_speed_mm_s(d, vmax, self._accel, self._tau,
+                                             self._reaction_s)) < vmax
+
+        lo, hi = 0.0, 1.0
+        while binds(hi):
+            hi *= 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if binds(mid) else (lo, mid)
+        return hi
 
     def run(self, n_cycles: int) -> None:
         """Run ``n_cycles`` PLC cycles with the current inputs."""
@@ -173,8 +213,9 @@ class PlcProgram:
 
     def _publish(self) -> None:
         out = self.outputs
-        out.position_mm = float(quantize_position(self.plant.position_mm[0],
-                                                  self.config.sensors.encoder_resolution_mm))
+        # Encoder reading, as quantize_position() but on a Python float (called every cycle).
+        resolution = self.config.sensors.encoder_resolution_mm
+        out.position_mm = round(float(self.plant.position_mm[0]) / resolution) * resolution
         out.velocity_mm_s = float(self.plant.velocity_mm_s[0])
         out.deflection_mm = float(self.sensor.value[0])
 
@@ -197,3 +238,269 @@ class PlcProgram:
         """Put the axis at rest at ``position_mm`` (the clock and faults are kept)."""
         self.plant.reset(float(position_mm))
         self._publish()
+
+
+# --- the ADS server ----------------------------------------------------------------------------
+
+_ADS_TYPES = {"LREAL": ("ADST_REAL64", "<d", 0.0), "BOOL": ("ADST_BIT", "<?", False),
+              "UDINT": ("ADST_UINT32", "<I", 0)}
+_ADSERR_DEVICE_ERROR = 0x700
+_ADSERR_SYMBOL_NOT_FOUND = 0x710
+DEFAULT_ADS_TCP_PORT = 48898
+"""TCP port of an ADS router; clients reach the virtual PLC with the default settings."""
+
+
+def _guarded_handler(lock: threading.Lock) -> Any:
+    """A ``pyads.testserver`` handler that answers errors instead of dying.
+
+    The stock handler raises inside the connection thread on an unknown symbol, which kills
+    the connection silently (the client waits for its timeout). Here every request is served
+    under ``lock`` (so a sum-read sees one PLC cycle, never half of two) and any failure comes
+    back as an ADS error code naming the cause.
+    """
+    from pyads.testserver import AdvancedHandler
+    from pyads.testserver.handler import AmsResponseData
+
+    class GuardedHandler(AdvancedHandler):
+        def handle_request(self, request: Any) -> Any:
+            with lock:
+                try:
+                    return super().handle_request(request)
+                except KeyError as err:
+                    code = _ADSERR_SYMBOL_NOT_FOUND
+                    log.info("ADS request for an unknown symbol: %s", err)
+                except Exception:  # noqa: BLE001 - answer, never wedge the connection
+                    code = _ADSERR_DEVICE_ERROR
+                    log.exception("ADS request failed")
+            state = struct.unpack("<H", request.ams_header.state_flags)[0] | 0x0001
+            error = struct.pack("<I", code)
+            return AmsResponseData(struct.pack("<H", state), error, error + struct.pack("<I", 0))
+
+    return GuardedHandler()
+
+
+class VirtualPlc:
+    """The virtual PLC: an ADS server on loopback running :class:`PlcProgram` in real time.
+
+    Usable in-process (a context manager) and as ``feedvib rig serve``::
+
+        with VirtualPlc(reference_rig(), port=48900) as plc:
+            axis = PyadsAxis(plc.client_config()).open()
+
+    :param config: the rig; its ``[ads.symbols]`` names the variables served.
+    :param port: TCP port (the ADS router port 48898 by default).
+    :param host: address to bind; loopback unless told otherwise.
+    :param params: plant parameters (default nominal).
+    :param position_mm: start position (default: middle of the soft limits).
+    :param seed: seed of the sensor noise.
+    :param mjpeg_port: also serve the virtual camera as MJPEG on this port (None: no camera).
+    """
+
+    def __init__(self, config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT,
+                 host: str = "127.0.0.1", params: PlantBatchParams | None = None,
+                 position_mm: float | None = None, seed: int = 0,
+                 mjpeg_port: int | None = None) -> None:
+        self.config = config
+        self.host, self.port = host, int(port)
+        self.program = PlcProgram(config, params, position_mm, seed)
+        self.mjpeg_port = mjpeg_port
+        self.lock = threading.Lock()
+        self.received_commands: deque[float] = deque(maxlen=100_000)
+        """Every velocity command written over ADS, as received (before the PLC's clamp)."""
+        self.overruns = 0
+        """Wake-ups that found the task more than 10 cycles behind the wall clock."""
+        self.task_error: BaseException | None = None
+        self._vars: dict[str, Any] = {}
+        self._server: Any = None
+        self._task: threading.Thread | None = None
+        self._running = False
+        self._mjpeg: Any = None
+        self._camera_rng = np.random.default_rng(seed + 1)
+
+    # -- life cycle -----------------------------------------------------------------------------
+
+    @property
+    def address(self) -> str:
+        """``host:port`` — what a client puts in ``ads.ip``."""
+        return f"{self.host}:{self.port}"
+
+    @property
+    def mjpeg_url(self) -> str | None:
+        return self._mjpeg.url if self._mjpeg is not None else None
+
+    def client_config(self) -> RigConfig:
+        """The rig config with ``ads.ip`` pointing at this server."""
+        return self.config.replace(ads=dataclasses.replace(self.config.ads, ip=self.address))
+
+    def start(self) -> VirtualPlc:
+        """Create every variable, bind, and start the PLC task (and the camera stream)."""
+        from pyads.testserver import AdsTestServer
+
+        handler = _guarded_handler(self.lock)
+        self._create_variables(handler)  # all of them before any client connects
+        try:
+            server = AdsTestServer(handler=handler, ip_address=self.host, port=self.port,
+                                   logging=False)
+        except OSError as err:
+            raise DeviceError(f"cannot serve ADS on {self.address}: {err.strerror}; choose "
+                              f"another --port") from None
+        # The stock server keeps every request forever; a long serve must not grow.
+        server.request_history = deque(maxlen=64)
+        self._server = server
+        self._running = True
+        self._task = threading.Thread(target=self._run_task, name="virtual-plc-task",
+                                      daemon=True)
+        self._task.start()
+        server.start()
+        if self.mjpeg_port is not None:
+            self._start_camera()
+        log.info("virtual PLC serving ADS on %s", self.address)
+        return self
+
+    def stop(self) -> None:
+        """Stop the task, drop every client connection and release the ports."""
+        self._running = False
+        if self._mjpeg is not None:
+            self._mjpeg.stop()
+            self._mjpeg = None
+        if self._server is not None:
+            self._server.close()
+            self._server.join(timeout=2.0)
+            self._server = None
+        if self._task is not None:
+            self._task.join(timeout=2.0)
+            self._task = None
+
+    def __enter__(self) -> VirtualPlc:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- variables ------------------------------------------------------------------------------
+
+    def _create_variables(self, handler: Any) -> None:
+        from pyads import constants
+        from pyads.testserver import PLCVariable
+
+        received = self.received_commands
+
+        class CommandVariable(PLCVariable):
+            """fSetVelo: remembers every value written, for the envelope's tests."""
+
+            def write(self, value: bytes, request: Any = None) -> None:
+                super().write(value, request)
+                if len(value) == 8:
+                    received.append(struct.unpack("<d", value)[0])
+
+        symbols = self.config.ads.symbols
+        names = {spec.field: (getattr(symbols, spec.field), spec.plc_type) for spec in CONTRACT}
+        source = self.config.ads.deflection_source
+        if source != "camera" and source != symbols.deflection:
+            names["deflection"] = (source, "LREAL")  # the rig wires its sensor elsewhere
+        for fld, (name, plc_type) in names.items():
+            ads_type_name, _, initial = _ADS_TYPES[plc_type]
+            cls = CommandVariable if fld == "set_velo" else PLCVariable
+            var = cls(name, initial, getattr(constants, ads_type_name), plc_type)
+            handler.add_variable(var)
+            self._vars[fld] = var
+        self._write_outputs()
+
+    def _read_inputs(self) -> None:
+        inp, v = self.program.inputs, self._vars
+        inp.set_velo_mm_s = _decode(v["set_velo"], "<d", inp.set_velo_mm_s)
+        inp.enable = _decode(v["enable"], "<?", inp.enable)
+        inp.heartbeat = _decode(v["heartbeat"], "<I", inp.heartbeat)
+
+    def _write_outputs(self) -> None:
+        out, v = self.program.outputs, self._vars
+        v["act_pos"].value = struct.pack("<d", out.position_mm)
+        v["act_velo"].value = struct.pack("<d", out.velocity_mm_s)
+        v["cycle"].value = struct.pack("<I", out.cycle)
+        v["deflection"].value = struct.pack("<d", out.deflection_mm)
+        v["error"].value = struct.pack("<?", out.error)
+        v["error_id"].value = struct.pack("<I", out.error_id)
+
+    # -- the real-time task -----------------------------------------------------------------------
+
+    def _run_task(self) -> None:
+        dt = self.program.dt_s
+        t0 = time.perf_counter()
+        done = 0
+        try:
+            while self._running:
+                due = int((time.perf_counter() - t0) / dt)
+                if due - done > 10:
+                    self.overruns += 1
+                while done < due and self._running:
+                    with self.lock:
+                        self._read_inputs()
+                        self.program.cycle()
+                        self._write_outputs()
+                    done += 1
+                time.sleep(max(0.0, t0 + (done + 1) * dt - time.perf_counter()))
+        except BaseException as err:  # noqa: BLE001 - a dead task must look like a dead PLC
+            self.task_error = err
+            log.exception("virtual PLC task failed; stopping the server")
+            if self._server is not None:
+                self._server.close()
+
+    # -- the camera -------------------------------------------------------------------------------
+
+    def _start_camera(self) -> None:
+        from feedvib.rig.camera import VirtualCamera
+        from feedvib.rig.mjpeg import MjpegServer
+
+        camera = VirtualCamera()
+
+        def render() -> np.ndarray:
+            with self.lock:
+                position = self.program.true_position_mm
+                deflection = self.program.true_deflection_mm
+            return camera.render(position, deflection, self._camera_rng)
+
+        self._mjpeg = MjpegServer(render, self.config.sensors.camera_fps, self.host,
+                                  int(self.mjpeg_port)).start()
+
+    # -- for tests and tools ------------------------------------------------------------------------
+
+    def snapshot(self) -> tuple[PlcInputs, PlcOutputs, float, float]:
+        """Inputs, outputs, true position and true deflection of one cycle (consistent)."""
+        with self.lock:
+            p = self.program
+            return (dataclasses.replace(p.inputs), dataclasses.replace(p.outputs),
+                    p.true_position_mm, p.true_deflection_mm)
+
+
+def _decode(var: Any, fmt: str, previous: Any) -> Any:
+    """The value a client wrote; a write of the wrong size keeps the previous value."""
+    if len(var.value) != struct.calcsize(fmt):
+        return previous
+    return struct.unpack(fmt, var.value)[0]
+
+
+def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.0.0.1",
+          mjpeg_port: int | None = None, seed: int = 0, duration_s: float | None = None,
+          on_ready: Any = None) -> None:
+    """Run the virtual PLC until Ctrl-C, SIGTERM or ``duration_s`` (``feedvib rig serve``).
+
+    :param on_ready: called with the started :class:`VirtualPlc` (the CLI prints addresses).
+    """
+    import signal
+
+    def _terminate(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
+    with VirtualPlc(config, port=port, host=host, mjpeg_port=mjpeg_port, seed=seed) as plc:
+        if on_ready is not None:
+            on_ready(plc)
+        end = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            while end is None or time.monotonic() < end:
+                time.sleep(0.1)
+                if plc.task_error is not None:
+                    raise DeviceError(f"the virtual PLC task failed: {plc.task_error}")
+        except KeyboardInterrupt:
+            pass
