@@ -1,0 +1,203 @@
+"""Input shapers, the unshaped move and the optimal move as SB3-style policies.
+
+Every class here has Stable-Baselines3's prediction contract::
+
+    actions, state = policy.predict(observation, state=None, episode_start=None,
+                                    deterministic=False)
+
+on batched observations ``(n_envs, obs_dim)`` (a single ``(obs_dim,)`` observation works too)
+returning actions in [−1, 1] (= command / velocity limit), so that one evaluator scores a
+trained agent and these baselines alike. They are open-loop: at an episode's start a policy
+reads the distance to go from the observation (``−(position − goal)``, see
+:func:`feedvib.task.position_error_from_observation`), plans its command sequence on its
+MODEL (a :class:`~feedvib.config.RigConfig`, which may differ from the true plant — that is
+what the robustness tests vary), and then plays it, one command per step, 0 after the end.
+
+The recurrent ``state`` is a :class:`SequenceState` carrying every env's plan and step
+counter; pass back what ``predict`` returned, and ``None`` or ``episode_start=True`` to
+start over.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from feedvib.config import RigConfig
+from feedvib.control.moves import (
+    discrete_shaper,
+    model_plant,
+    shape_commands,
+    trim_to_distance,
+    unshaped_commands,
+)
+from feedvib.control.optimal import OptimalPlanner
+from feedvib.control.shapers import SHAPER_TYPES, Shaper, design_shaper
+from feedvib.errors import ConfigError, InputError
+from feedvib.rig.plant import PlantBatchParams
+from feedvib.task import position_error_from_observation
+
+METHODS = ("unshaped", *SHAPER_TYPES, "optimal")
+"""Method names :func:`make_policy` knows."""
+
+
+@dataclass
+class SequenceState:
+    """Per-env plan of an open-loop policy."""
+
+    commands_mm_s: np.ndarray
+    """(n_envs, L) planned commands, zero-padded."""
+    step: np.ndarray
+    """(n_envs,) index of the next command to play."""
+
+
+class SequencePolicy:
+    """Base class: plans a command sequence per distance and plays it.
+
+    :param config: the MODEL the policy plans on (velocity limit, timing, plant).
+    """
+
+    name = "sequence"
+
+    def __init__(self, config: RigConfig) -> None:
+        self.config = config
+        self.velocity_mm_s = config.limits.velocity_mm_s
+        self._plans: dict[float, np.ndarray] = {}
+
+    def plan(self, distance_mm: float) -> np.ndarray:
+        """The command sequence (mm/s per control step) for a signed distance; cached."""
+        key = round(float(distance_mm), 6)
+        if key not in self._plans:
+            self._plans[key] = np.asarray(self._plan(key), dtype=np.float64)
+        return self._plans[key]
+
+    def _plan(self, distance_mm: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def predict(self, observation: np.ndarray, state: SequenceState | None = None,
+                episode_start: np.ndarray | None = None, deterministic: bool = False
+                ) -> tuple[np.ndarray, SequenceState]:
+        """Next actions for a batch of observations (SB3's contract; always deterministic).
+
+        :param observation: (n_envs, obs_dim) or (obs_dim,) observations.
+        :param state: what the previous call returned, or None at the first step.
+        :param episode_start: (n_envs,) bool, True where an episode starts with this
+            observation (envs then re-plan from the distance they see).
+        :returns: actions of shape (n_envs, 1) (or (1,) for a single observation) and the
+            new state.
+        """
+        obs = np.asarray(observation)
+        single = obs.ndim == 1
+        obs = np.atleast_2d(obs)
+        n_envs = obs.shape[0]
+        if state is None or state.step.shape[0] != n_envs:
+            starting = np.ones(n_envs, dtype=bool)
+            state = SequenceState(np.zeros((n_envs, 0)), np.zeros(n_envs, dtype=np.int64))
+        else:
+            starting = (np.zeros(n_envs, dtype=bool) if episode_start is None
+                        else np.asarray(episode_start, dtype=bool).reshape(n_envs))
+            state = SequenceState(state.commands_mm_s.copy(), state.step.copy())
+        if starting.any():
+            distance = -position_error_from_observation(obs[starting])
+            if not np.isfinite(distance).all():
+                raise InputError("observation holds a non-finite position error")
+            plans = [self.plan(d) for d in distance]
+            width = max([state.commands_mm_s.shape[1], *(len(p) for p in plans)])
+            commands = np.pad(state.commands_mm_s,
+                              ((0, 0), (0, width - state.commands_mm_s.shape[1])))
+            for row, plan in zip(np.flatnonzero(starting), plans, strict=True):
+                commands[row] = 0.0
+                commands[row, :len(plan)] = plan
+            state.commands_mm_s = commands
+            state.step[starting] = 0
+        rows = np.arange(n_envs)
+        in_plan = state.step < state.commands_mm_s.shape[1]
+        command = np.where(in_plan, state.commands_mm_s[rows, np.minimum(
+            state.step, max(state.commands_mm_s.shape[1] - 1, 0))] if
+            state.commands_mm_s.shape[1] else 0.0, 0.0)
+        state.step += 1
+        actions = np.clip(command / self.velocity_mm_s, -1.0, 1.0).astype(np.float32)[:, None]
+        return (actions[0] if single else actions), state
+
+
+class UnshapedPolicy(SequencePolicy):
+    """The velocity step at the limit (ends exactly at the target on the model)."""
+
+    name = "unshaped"
+
+    def __init__(self, config: RigConfig) -> None:
+        super().__init__(config)
+        self._plant = model_plant(config)
+
+    def _plan(self, distance_mm: float) -> np.ndarray:
+        v, dt = self.velocity_mm_s, self.config.timing.control_step_s
+        return trim_to_distance(lambda d: unshaped_commands(d, v, dt), distance_mm, self._plant)
+
+
+class ShaperPolicy(SequencePolicy):
+    """The unshaped move convolved with an input shaper, realised at the control step.
+
+    :param config: the model; without ``shaper`` one shaper of ``kind`` is designed per mode
+        of the model (frequency and damping from the rig file) and they are convolved.
+    :param kind: ``zv``, ``zvd``, ``mzv`` or ``ei``.
+    :param shaper: a given shaper instead (then only it is used).
+    :param realisation: how impulses between control steps are realised
+        (:func:`feedvib.control.moves.discrete_shaper`).
+    """
+
+    def __init__(self, config: RigConfig, kind: str = "zv", shaper: Shaper | None = None,
+                 realisation: str = "matched") -> None:
+        super().__init__(config)
+        dt = config.timing.control_step_s
+        shapers = [shaper] if shaper is not None else [
+            design_shaper(kind, m.freq_hz, m.damping) for m in config.modes]
+        taps = np.ones(1)
+        for s in shapers:
+            taps = np.convolve(taps, discrete_shaper(s, dt, realisation,
+                                                     config.timing.plc_cycle_s))
+        self.shapers = tuple(shapers)
+        self.taps = taps
+        self.name = shapers[0].kind
+        self._plant = model_plant(config)
+
+    def _plan(self, distance_mm: float) -> np.ndarray:
+        v, dt = self.velocity_mm_s, self.config.timing.control_step_s
+        return trim_to_distance(
+            lambda d: shape_commands(unshaped_commands(d, v, dt), self.taps), distance_mm,
+            self._plant)
+
+
+class OptimalPolicy(SequencePolicy):
+    """The model-based time-optimal move (:mod:`feedvib.control.optimal`).
+
+    :param config: the model.
+    :param params: one rig's plant parameters to plan on instead of the rig file's (e.g.
+        the true plant, for the physical limit of a move).
+    """
+
+    name = "optimal"
+
+    def __init__(self, config: RigConfig, params: PlantBatchParams | None = None) -> None:
+        super().__init__(config)
+        self.planner = OptimalPlanner(config, params)
+
+    def _plan(self, distance_mm: float) -> np.ndarray:
+        return self.planner.solve(distance_mm).commands_mm_s
+
+
+def make_policy(method: str, config: RigConfig) -> SequencePolicy:
+    """A baseline policy by name: ``unshaped``, ``zv``, ``zvd``, ``mzv``, ``ei``, ``optimal``.
+
+    :param method: the method name (case-insensitive).
+    :param config: the model the policy plans on.
+    :raises ConfigError: unknown method.
+    """
+    key = method.lower()
+    if key == "unshaped":
+        return UnshapedPolicy(config)
+    if key in SHAPER_TYPES:
+        return ShaperPolicy(config, kind=key)
+    if key == "optimal":
+        return OptimalPolicy(config)
+    raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")

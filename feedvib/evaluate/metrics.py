@@ -1,0 +1,160 @@
+"""Judging a move (DESIGN.md §7) from plain trajectory arrays.
+
+A trajectory is sampled at the control step; index 0 is the move start::
+
+    time_s (T+1,)  position_mm (T+1,)  deflection_mm (T+1,)  command_mm_s (T,)
+    start_mm, target_mm, task: TaskParams
+
+The goal of §4 holds at sample i when ``|position_i − target| ≤ tol(distance)`` and the last
+``task.deflection_history`` deflection samples (fewer at the very start) are all within
+``task.vibration_tol_mm``.
+
+* settling time: ``time_s[i*] − time_s[0]`` for the first i* from which the goal holds at
+  every later sample up to the end; ``inf`` when it does not hold at the end.
+* residual vibration: peak |deflection| from the first sample inside the position tolerance
+  to the end (NaN if the position never gets there).
+* peak deflection: peak |deflection| over the whole trajectory.
+* final error: ``position[-1] − target``.
+* success: the move settled (finite settling time).
+
+Pass the TRUE deflection to judge the physics, or the measured one to judge what a sensor
+would have shown; the functions do not care.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from feedvib.config import TaskParams
+from feedvib.errors import InputError
+from feedvib.task import goal_holds, position_tolerance_mm
+
+
+@dataclass(frozen=True)
+class MoveMetrics:
+    """The §7 numbers of one move."""
+
+    distance_mm: float
+    """Signed move distance, target − start, mm."""
+    settling_time_s: float
+    """Time from the move start until the goal holds for good, s (inf if never)."""
+    residual_vibration_mm: float
+    """Peak |deflection| after the position first entered its tolerance, mm (NaN if never)."""
+    peak_deflection_mm: float
+    """Peak |deflection| over the whole trajectory, mm."""
+    final_error_mm: float
+    """Final position − target, mm."""
+    success: bool
+    """The move settled before the trajectory ended."""
+
+    def to_dict(self) -> dict[str, float | bool]:
+        return asdict(self)
+
+
+def goal_trace(position_mm: np.ndarray, deflection_mm: np.ndarray, start_mm: float,
+               target_mm: float, task: TaskParams) -> np.ndarray:
+    """Whether the goal holds at every sample, (T+1,) bool."""
+    position_mm = np.asarray(position_mm, dtype=np.float64)
+    deflection_mm = np.asarray(deflection_mm, dtype=np.float64)
+    h = task.deflection_history
+    # Pad the front with the first sample so that early windows see what exists so far.
+    padded = np.concatenate([np.full(h - 1, deflection_mm[0]), deflection_mm])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, h)
+    return goal_holds(task, position_mm - target_mm, windows, target_mm - start_mm)
+
+
+def settling_index(goal: np.ndarray) -> int | None:
+    """First index from which ``goal`` is True to the end; None if the last one is False."""
+    goal = np.asarray(goal, dtype=bool)
+    if goal.size == 0 or not goal[-1]:
+        return None
+    failing = np.flatnonzero(~goal)
+    return 0 if failing.size == 0 else int(failing[-1]) + 1
+
+
+def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.ndarray,
+                 start_mm: float, target_mm: float, task: TaskParams) -> MoveMetrics:
+    """The §7 metrics of one trajectory.
+
+    :param time_s: (T+1,) sample times, s (index 0 = move start).
+    :param position_mm: (T+1,) carriage position, mm.
+    :param deflection_mm: (T+1,) deflection, mm.
+    :param start_mm: start position, mm.
+    :param target_mm: target position, mm.
+    :param task: tolerances and deflection history length.
+    :raises InputError: arrays of different or zero length, or non-finite samples.
+    """
+    time_s = np.asarray(time_s, dtype=np.float64)
+    position_mm = np.asarray(position_mm, dtype=np.float64)
+    deflection_mm = np.asarray(deflection_mm, dtype=np.float64)
+    if not (time_s.ndim == position_mm.ndim == deflection_mm.ndim == 1
+            and len(time_s) == len(position_mm) == len(deflection_mm) > 0):
+        raise InputError("time, position and deflection must be 1-D arrays of one length (≥ 1)")
+    if not (np.isfinite(position_mm).all() and np.isfinite(deflection_mm).all()):
+        raise InputError("trajectory has non-finite position or deflection samples")
+    distance = float(target_mm - start_mm)
+    goal = goal_trace(position_mm, deflection_mm, start_mm, target_mm, task)
+    index = settling_index(goal)
+    settling = math.inf if index is None else float(time_s[index] - time_s[0])
+    in_position = np.abs(position_mm - target_mm) <= position_tolerance_mm(task, distance)
+    arrived = np.flatnonzero(in_position)
+    residual = (float(np.max(np.abs(deflection_mm[arrived[0]:]))) if arrived.size
+                else math.nan)
+    return MoveMetrics(
+        distance_mm=distance,
+        settling_time_s=settling,
+        residual_vibration_mm=residual,
+        peak_deflection_mm=float(np.max(np.abs(deflection_mm))),
+        final_error_mm=float(position_mm[-1] - target_mm),
+        success=index is not None,
+    )
+
+
+def trajectory_metrics(trajectory: object) -> MoveMetrics:
+    """:func:`move_metrics` of anything with the trajectory fields (e.g. the env's rollout)."""
+    t = trajectory
+    return move_metrics(t.time_s, t.position_mm, t.deflection_mm,  # type: ignore[attr-defined]
+                        t.start_mm, t.target_mm, t.task)  # type: ignore[attr-defined]
+
+
+def summarize(metrics: Sequence[MoveMetrics]) -> dict[str, float]:
+    """Aggregate the metrics of many moves.
+
+    Settling statistics are over the successful moves only (an unsettled move has no
+    settling time); ``settling_median_all_s`` counts unsettled moves as ``inf``.
+
+    :returns: ``n_moves``, ``success_rate``, ``settling_median_s``, ``settling_p90_s``,
+        ``settling_mean_s``, ``settling_median_all_s``, ``residual_mean_mm``,
+        ``residual_max_mm``, ``peak_deflection_mean_mm``, ``peak_deflection_max_mm``,
+        ``final_error_abs_mean_mm``, ``final_error_abs_max_mm``.
+    """
+    if not metrics:
+        raise InputError("no moves to summarise")
+    settling = np.array([m.settling_time_s for m in metrics])
+    ok = np.isfinite(settling)
+    residual = np.array([m.residual_vibration_mm for m in metrics])
+    peak = np.array([m.peak_deflection_mm for m in metrics])
+    error = np.abs(np.array([m.final_error_mm for m in metrics]))
+
+    def stat(fn, values: np.ndarray) -> float:
+        values = values[np.isfinite(values)]
+        return float(fn(values)) if values.size else math.nan
+
+    return {
+        "n_moves": len(metrics),
+        "success_rate": float(ok.mean()),
+        "settling_median_s": stat(np.median, settling),
+        "settling_p90_s": stat(lambda v: np.percentile(v, 90), settling),
+        "settling_mean_s": stat(np.mean, settling),
+        "settling_median_all_s": float(np.median(settling)),
+        "residual_mean_mm": stat(np.mean, residual),
+        "residual_max_mm": stat(np.max, residual),
+        "peak_deflection_mean_mm": float(peak.mean()),
+        "peak_deflection_max_mm": float(peak.max()),
+        "final_error_abs_mean_mm": float(error.mean()),
+        "final_error_abs_max_mm": float(error.max()),
+    }
