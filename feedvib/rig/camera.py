@@ -132,11 +132,12 @@ class VirtualCamera:
 
     def _pixel_plane_map(self) -> tuple[np.ndarray, np.ndarray]:
         """Plane coordinates (mm) seen by every pixel centre: the inverse camera, computed once."""
-        v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
-        plane = self.model.pixels_to_plane(np.column_stack([u.ravel(), v.ravel()]))
-        shape = (self.height, self.width)
-        return (plane[:, 0].reshape(shape).astype(np.float32),
-                plane[:, 1].reshape(shape).astype(np.float32))
+        nx, ny = self.model.ray_grid()
+        inv = self.model.plane_homography_inv().astype(np.float32)
+        hx = inv[0, 0] * nx + inv[0, 1] * ny + inv[0, 2]
+        hy = inv[1, 0] * nx + inv[1, 1] * ny + inv[1, 2]
+        hw = inv[2, 0] * nx + inv[2, 1] * ny + inv[2, 2]
+        return hx / hw, hy / hw
 
     @property
     def _footprint_texels(self) -> int:

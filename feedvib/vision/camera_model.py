@@ -169,6 +169,33 @@ class CameraModel:
                                   criteria)
         return out.reshape(-1, 2)
 
+    def ray_grid(self, supersample: int = 1, step_px: int = 4) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised undistorted coordinates (x/z, y/z) of a dense grid of image samples.
+
+        Sample (i, j) sits at pixel ``((j + 0.5) / s - 0.5, (i + 0.5) / s - 0.5)`` for
+        ``s = supersample``: the centres of an s × s split of every pixel. The iterative
+        undistortion runs on a grid every ``step_px`` pixels and is interpolated bicubically
+        (distortion is smooth; the error is far below a thousandth of a pixel), which makes
+        this cheap enough to run for every renderer.
+
+        :returns: (x, y) float32 arrays of shape (H·s, W·s).
+        """
+        from scipy.interpolate import RectBivariateSpline
+
+        w, h, s = self.image_width, self.image_height, int(supersample)
+        gu = np.arange(-step_px, w + 2 * step_px, step_px, dtype=np.float64)
+        gv = np.arange(-step_px, h + 2 * step_px, step_px, dtype=np.float64)
+        uu, vv = np.meshgrid(gu, gv)
+        norm = self.undistort_points(np.column_stack([uu.ravel(), vv.ravel()]))
+        su = (np.arange(w * s) + 0.5) / s - 0.5
+        sv = (np.arange(h * s) + 0.5) / s - 0.5
+        # (cv2.remap would quantise the interpolation to 1/32 of a grid step: too coarse.)
+        out = []
+        for k in range(2):
+            spline = RectBivariateSpline(gv, gu, norm[:, k].reshape(uu.shape), kx=3, ky=3)
+            out.append(spline(sv, su).astype(np.float32))
+        return out[0], out[1]
+
     def pixels_to_plane(self, points_px: np.ndarray) -> np.ndarray:
         """Plane coordinates (X, Y) in mm of pixel points (N, 2) seen on the measurement plane.
 
