@@ -7,6 +7,8 @@ for, so that even a hostile policy can not drive the carriage into the end stop.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from feedvib.config import LimitParams
@@ -60,3 +62,22 @@ def clamp_velocity(velocity_cmd_mm_s: np.ndarray | float, position_mm: np.ndarra
     up = np.minimum(up, limits.velocity_mm_s)
     down = np.minimum(down, limits.velocity_mm_s)
     return np.maximum(np.minimum(cmd, up), -down)
+
+
+def clamp_velocity_one(velocity_cmd_mm_s: float, position_mm: float, limits: LimitParams,
+                       accel_limit_mm_s2: float, tau_v_s: float, reaction_s: float,
+                       velocity_mm_s: float = 0.0) -> float:
+    """:func:`clamp_velocity` for one axis in plain floats (same result, no numpy overhead)."""
+    cmd = float(velocity_cmd_mm_s)
+    if not math.isfinite(cmd):
+        return 0.0
+    a = BRAKING_MARGIN * accel_limit_mm_s2
+    t = reaction_s
+
+    def speed(distance_mm: float, toward_mm_s: float) -> float:
+        d = max(distance_mm - max(toward_mm_s, 0.0) * tau_v_s, 0.0)
+        return min(a * (math.sqrt(t * t + 2.0 * d / a) - t), limits.velocity_mm_s)
+
+    up = speed(limits.soft_max_mm - position_mm, velocity_mm_s)
+    down = speed(position_mm - limits.soft_min_mm, -velocity_mm_s)
+    return max(min(cmd, up), -down)

@@ -163,3 +163,22 @@ def test_bad_surrogate_path_is_a_clear_error():
 
     with pytest.raises(FeedvibError):
         FeedDriveEnv(surrogate="/nonexistent/surrogate.json")
+
+
+def test_single_rig_fast_path_equals_the_batch_path():
+    cfg = randomized_rig()
+    rng_actions = np.random.default_rng(5)
+    for seed in range(3):
+        fast, generic = FeedDriveBatch(cfg, 1), FeedDriveBatch(cfg, 1)
+        rng_fast, rng_generic = np.random.default_rng(seed), np.random.default_rng(seed)
+        fast.reset(rng_fast)
+        generic.reset(rng_generic)
+        for step in range(cfg.task.horizon_steps):
+            action = rng_actions.uniform(-1.2, 1.2) if step % 3 else float(step % 2 * 2 - 1)
+            obs, reward, goal, truncated, command = fast.step_one(action, rng_fast)
+            result = generic.step(np.array([action]), rng_generic)
+            np.testing.assert_allclose(obs, result.observation[0], rtol=0, atol=1e-6)
+            assert (reward, goal, truncated) == (result.reward[0], result.goal[0],
+                                                 result.truncated[0])
+            assert command == pytest.approx(result.command_mm_s[0], abs=1e-9)
+        np.testing.assert_allclose(fast.plant.state, generic.plant.state, atol=1e-9)

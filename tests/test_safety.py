@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from feedvib.config import reference_rig
 from feedvib.rig.plant import BatchPlant
-from feedvib.safety import clamp_velocity
+from feedvib.safety import clamp_velocity, clamp_velocity_one
 
 CFG = reference_rig()
 
@@ -44,3 +45,16 @@ def test_any_command_sequence_stays_inside_the_soft_limits(start, commands):
         plant.step(cmd)
         assert lim.soft_min_mm - 1e-6 <= plant.position_mm[0] <= lim.soft_max_mm + 1e-6
 
+
+
+@settings(max_examples=200, deadline=None)
+@given(cmd=st.one_of(st.floats(min_value=-1e6, max_value=1e6),
+                     st.sampled_from([np.nan, np.inf, -np.inf])),
+       position=st.floats(min_value=-10.0, max_value=510.0),
+       velocity=st.floats(min_value=-400.0, max_value=400.0))
+def test_scalar_clamp_equals_the_array_clamp(cmd, position, velocity):
+    lim = CFG.limits
+    args = (lim, 10_000.0, 0.008, 0.02)
+    expected = float(clamp_velocity(cmd, position, *args, velocity_mm_s=velocity))
+    assert clamp_velocity_one(cmd, position, *args, velocity_mm_s=velocity) == \
+        pytest.approx(expected, abs=1e-9)

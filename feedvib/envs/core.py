@@ -15,7 +15,7 @@ import numpy as np
 from feedvib.config import RigConfig
 from feedvib.rig.plant import BatchPlant, PlantBatchParams, nominal_params, sample_params
 from feedvib.rig.sensors import FrameSensor, quantize_position
-from feedvib.safety import clamp_velocity
+from feedvib.safety import clamp_velocity, clamp_velocity_one
 from feedvib.task import goal_holds, make_observation
 
 
@@ -146,6 +146,39 @@ class FeedDriveBatch:
         self.episode_return += reward
         truncated = self.steps >= self.task.horizon_steps
         return StepResult(self._observation(error), reward, goal, truncated, command)
+
+    def step_one(self, action: float, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, float, bool, bool, float]:
+        """:meth:`step` for a batch of one rig in scalar arithmetic (same results, tested).
+
+        :returns: observation (obs_dim,), reward, goal, truncated, applied command (mm/s).
+        """
+        cfg = self.config
+        axis, task = cfg.axis, self.task
+        plant = self.plant
+        position, velocity = plant.state[0, 0], plant.state[0, 1]
+        command = clamp_velocity_one(float(action) * self.velocity_limit_mm_s, position, cfg.limits,
+                                     axis.accel_limit_mm_s2, axis.tau_v_s, self.dt_s, velocity)
+        cycles = self.sensor.request()
+        samples = plant.step_one(command, cycles)
+        measured = float(self.sensor.push(samples[None, :, 2], rng)[0])
+        history = self.history_mm[0]
+        history[:-1] = history[1:]
+        history[-1] = measured
+        self.steps += 1
+        resolution = cfg.sensors.encoder_resolution_mm
+        target = float(self.target_mm[0])
+        error = round(float(plant.state[0, 0]) / resolution) * resolution - target
+        distance = abs(target - float(self.start_mm[0]))
+        tolerance = max(task.position_tol_frac * distance, task.position_tol_min_mm)
+        goal = abs(error) <= tolerance and float(np.abs(history).max()) <= task.vibration_tol_mm
+        if not goal:
+            self.last_unsettled_step[0] = self.steps[0]
+        reward = 0.0 if goal else -1.0
+        self.episode_return[0] += reward
+        truncated = bool(self.steps[0] >= task.horizon_steps)
+        obs = make_observation(error, plant.state[0, 1], history, self.velocity_limit_mm_s)
+        return obs, reward, goal, truncated, command
 
     # --- views ----------------------------------------------------------------------------
 

@@ -120,13 +120,13 @@ class FeedDriveEnv(gym.Env):
         return obs[0], self._info()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        result = self.batch.step(action, self.np_random)
-        info = self._info(result.command_mm_s[0], bool(result.goal[0]))
-        truncated = bool(result.truncated[0])
+        obs, reward, goal, truncated, command = self.batch.step_one(
+            np.asarray(action, dtype=np.float64).reshape(-1)[0], self.np_random)
+        info = self._info(command, goal)
         if truncated:
-            info["is_success"] = bool(result.goal[0])
+            info["is_success"] = goal
             info["settling_time_s"] = float(self.batch.settling_time_s()[0])
-        return result.observation[0], float(result.reward[0]), False, truncated, info
+        return obs, reward, False, truncated, info
 
     def _info(self, command_mm_s: float = 0.0, goal: bool = False) -> dict[str, Any]:
         b = self.batch

@@ -37,6 +37,28 @@ import scipy.linalg
 from feedvib.config import RigConfig
 from feedvib.errors import ConfigError
 
+_BLAS_LIMITED = False
+
+
+def limit_blas_threads() -> None:
+    """Run numpy/scipy BLAS on one thread from now on (once per process).
+
+    The plant multiplies many tiny matrices; a multithreaded OpenBLAS spends far more on
+    waking threads than on arithmetic (measured here: ``expm`` of a 10×10 matrix 4 ms with two
+    threads under load, 31 µs with one). Set ``FEEDVIB_BLAS_THREADS`` to keep another number.
+    """
+    global _BLAS_LIMITED
+    if _BLAS_LIMITED:
+        return
+    _BLAS_LIMITED = True
+    import os
+
+    from threadpoolctl import threadpool_limits
+
+    threads = int(os.environ.get("FEEDVIB_BLAS_THREADS", "1"))
+    threadpool_limits(limits=threads, user_api="blas")
+
+
 #: Row indices into the output vector returned by :meth:`BatchPlant.step`.
 OUT_POSITION, OUT_VELOCITY, OUT_DEFLECTION = 0, 1, 2
 
@@ -251,6 +273,7 @@ class BatchPlant:
                  stroke_mm: tuple[float, float] = (0.0, 500.0)) -> None:
         if cycles_per_step < 1:
             raise ConfigError(f"cycles_per_step must be ≥ 1, got {cycles_per_step}")
+        limit_blas_threads()
         self.dt_s = float(dt_s)
         self.cycles_per_step = int(cycles_per_step)
         self.stroke_mm = (float(stroke_mm[0]), float(stroke_mm[1]))
@@ -386,4 +409,57 @@ class BatchPlant:
             s_end[hit, 1] = 0.0
         self.end_stop_hit = hit
         self.state = s_end
+        return samples
+
+    def step_one(self, velocity_cmd_mm_s: float, sample_cycles: np.ndarray | None = None
+                 ) -> np.ndarray | None:
+        """:meth:`step` for a batch of one rig, with scalar bookkeeping.
+
+        Gives the same result as ``step(np.array([cmd]), sample_cycles)`` (tested); it exists
+        because a single Gymnasium env pays numpy's per-call overhead on every tiny array.
+
+        :returns: None, or (S, 3) outputs at the requested cycles.
+        """
+        trans_sat, out_sat, trans_lag, out_lag, vrow_sat, sat_band = self._tables
+        k = self.cycles_per_step
+        p = self.params
+        cmd = float(velocity_cmd_mm_s)
+        s0 = self.state[0]
+        v0 = float(s0[1])
+        friction = float(p.coulomb_mm_s2[0]) * ((cmd > 0) - (cmd < 0))
+        error = cmd - v0
+        x_lag = np.concatenate((s0, (cmd, friction)))
+        band = float(sat_band[0])
+        if abs(error) <= band:
+            k_sat = 0
+            s_end = trans_lag[0, k] @ x_lag
+            x_mid = x_lag
+        else:
+            accel = float(p.accel_limit_mm_s2[0]) * ((error > 0) - (error < 0))
+            x_sat = np.concatenate((s0, (accel, friction)))
+            v_sat = (vrow_sat[0] @ x_sat).tolist()
+            k_sat = 0
+            while k_sat < k and abs(cmd - v_sat[k_sat]) > band:
+                k_sat += 1
+            x_mid = np.concatenate((trans_sat[0, k_sat] @ x_sat, (cmd, friction)))
+            s_end = trans_lag[0, k - k_sat] @ x_mid
+
+        samples = None
+        if sample_cycles is not None:
+            rows = []
+            for j in np.asarray(sample_cycles).tolist():
+                if j <= k_sat and k_sat > 0:
+                    rows.append(out_sat[0, j] @ x_sat)
+                else:
+                    rows.append(out_lag[0, j - k_sat] @ x_mid)
+            samples = np.array(rows).reshape(-1, 3)
+
+        lo, hi = self.stroke_mm
+        x_end = float(s_end[0])
+        hit = x_end < lo or x_end > hi
+        if hit:
+            s_end[0] = min(max(x_end, lo), hi)
+            s_end[1] = 0.0
+        self.end_stop_hit = np.array([hit])
+        self.state = s_end[None, :]
         return samples
