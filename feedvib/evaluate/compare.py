@@ -1,0 +1,224 @@
+"""Score baseline methods on the simulated rig: one move, or the §7 table over many moves.
+
+Every method runs as a policy (:mod:`feedvib.control.policies`) through the same env and
+:func:`feedvib.envs.rollout.rollout`, and is judged by :mod:`feedvib.evaluate.metrics` on the
+TRUE carriage position and deflection. The plant is the rig file's nominal one (no
+randomisation), which is also every policy's model here: the optimal move is then solved on
+the true plant, the physical limit of the move, and each method's settling time is reported
+as a ratio to it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from feedvib.config import RigConfig
+from feedvib.control.policies import METHODS, make_policy
+from feedvib.control.shapers import Shaper, residual_vibration_curve
+from feedvib.errors import ConfigError, OutputError
+from feedvib.evaluate.metrics import MoveMetrics, summarize, trajectory_metrics
+
+
+@dataclass
+class MoveResult:
+    """One simulated move of one method."""
+
+    method: str
+    metrics: MoveMetrics
+    trajectory: Any
+    """The env's :class:`~feedvib.envs.rollout.Trajectory`."""
+
+
+@dataclass
+class Comparison:
+    """The §7 table: every method over the same moves."""
+
+    methods: tuple[str, ...]
+    start_mm: np.ndarray
+    target_mm: np.ndarray
+    metrics: dict[str, list[MoveMetrics]] = field(default_factory=dict)
+
+    def settling_ratios(self, method: str, reference: str = "optimal") -> np.ndarray:
+        """Per-move settling time of ``method`` ÷ that of ``reference`` (inf if unsettled)."""
+        mine = np.array([m.settling_time_s for m in self.metrics[method]])
+        ref = np.array([m.settling_time_s for m in self.metrics[reference]])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return mine / ref
+
+    def table(self) -> dict[str, dict[str, float]]:
+        """Per method: :func:`summarize` plus the settling ratio to the optimal move."""
+        rows = {}
+        for method in self.methods:
+            row = summarize(self.metrics[method])
+            if "optimal" in self.metrics:
+                ratio = self.settling_ratios(method)
+                finite = ratio[np.isfinite(ratio)]
+                row["settling_ratio_median"] = float(np.median(ratio))
+                row["settling_ratio_mean"] = float(finite.mean()) if finite.size else math.nan
+                row["settling_ratio_max"] = float(finite.max()) if finite.size else math.nan
+            rows[method] = row
+        return rows
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "methods": self.table(),
+            "moves": [{"start_mm": float(s), "target_mm": float(t)}
+                      for s, t in zip(self.start_mm, self.target_mm, strict=True)],
+            "settling_time_s": {m: [x.settling_time_s for x in self.metrics[m]]
+                                for m in self.methods},
+        }
+
+
+def _env(config: RigConfig) -> Any:
+    from feedvib.envs import FeedDriveEnv  # the env is a later stage than control/
+
+    return FeedDriveEnv(config, randomize=False)
+
+
+def centred_move(config: RigConfig, distance_mm: float) -> tuple[float, float]:
+    """Start and target of a move of ``distance_mm`` centred in the soft limits.
+
+    :raises ConfigError: zero, non-finite, or longer than the soft limits allow.
+    """
+    lim = config.limits
+    span = lim.soft_max_mm - lim.soft_min_mm
+    if not (math.isfinite(distance_mm) and distance_mm != 0):
+        raise ConfigError(f"--distance must be a non-zero number of mm, got {distance_mm}")
+    if abs(distance_mm) > span - 2.0:
+        raise ConfigError(f"a move of {distance_mm} mm does not fit the soft limits "
+                          f"{lim.soft_min_mm}–{lim.soft_max_mm} mm (at most {span - 2.0} mm)")
+    centre = 0.5 * (lim.soft_min_mm + lim.soft_max_mm)
+    return centre - distance_mm / 2, centre + distance_mm / 2
+
+
+def simulate_move(config: RigConfig, method: str, distance_mm: float,
+                  start_mm: float | None = None, seed: int = 0) -> MoveResult:
+    """One move of one method on the simulated rig.
+
+    :param config: the rig (true plant and the method's model).
+    :param method: ``unshaped``, ``zv``, ``zvd``, ``mzv``, ``ei`` or ``optimal``.
+    :param distance_mm: signed distance, mm.
+    :param start_mm: start position (default: the move centred in the soft limits).
+    :param seed: seed of the env (sensor noise, dropped frames).
+    """
+    from feedvib.envs.rollout import rollout
+
+    policy = make_policy(method, config)
+    start, target = centred_move(config, distance_mm)
+    if start_mm is not None:
+        start, target = start_mm, start_mm + distance_mm
+        lim = config.limits
+        if not (lim.soft_min_mm <= min(start, target) and max(start, target) <= lim.soft_max_mm):
+            raise ConfigError(f"move {start}→{target} mm leaves the soft limits "
+                              f"{lim.soft_min_mm}–{lim.soft_max_mm} mm")
+    trajectory = rollout(_env(config), policy, options={"start_mm": start, "target_mm": target},
+                         seed=seed)
+    return MoveResult(method, trajectory_metrics(trajectory), trajectory)
+
+
+def compare_methods(config: RigConfig, n_moves: int = 20, seed: int = 0,
+                    methods: Sequence[str] = METHODS,
+                    progress: Callable[[int, int], None] | None = None) -> Comparison:
+    """Every method over the same ``n_moves`` random moves of the rig's task distribution.
+
+    :param config: the rig.
+    :param n_moves: number of moves (≥ 1).
+    :param seed: seed of the move draw and of the env.
+    :param methods: method names; ``optimal`` is added when missing (it is the reference).
+    :param progress: called with (done, total) after each rollout.
+    """
+    if n_moves < 1:
+        raise ConfigError(f"--moves must be ≥ 1, got {n_moves}")
+    methods = tuple(dict.fromkeys([*(m.lower() for m in methods), "optimal"]))
+    policies = {m: make_policy(m, config) for m in methods}  # unknown names fail here
+    from feedvib.envs.rollout import rollout
+
+    env = _env(config)
+    rng = np.random.default_rng(seed)
+    start, target = env.unwrapped.batch.sample_move(rng, n_moves)
+    result = Comparison(methods, start, target, {m: [] for m in methods})
+    total, done = n_moves * len(methods), 0
+    for i in range(n_moves):
+        for method, policy in policies.items():
+            trajectory = rollout(env, policy, seed=seed + i,
+                                 options={"start_mm": start[i], "target_mm": target[i]})
+            result.metrics[method].append(trajectory_metrics(trajectory))
+            done += 1
+            if progress is not None:
+                progress(done, total)
+    return result
+
+
+# --- plots ---------------------------------------------------------------------------------
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: Path) -> Path:
+    path = Path(path)
+    try:
+        fig.savefig(path, dpi=120)
+    except OSError as exc:
+        raise OutputError(f"cannot write plot {path}: {exc.strerror or exc}") from None
+    finally:
+        _pyplot().close(fig)
+    return path
+
+
+def plot_move(result: MoveResult, path: str | Path) -> Path:
+    """Position, velocity command and deflection over time of one move, as a PNG."""
+    plt = _pyplot()
+    t = result.trajectory
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    axes[0].plot(t.time_s, t.position_mm, label="position")
+    axes[0].axhline(t.target_mm, color="k", lw=0.8, ls="--", label="target")
+    axes[0].set_ylabel("position [mm]")
+    axes[0].legend(loc="lower right")
+    axes[1].step(t.time_s[:-1], t.command_mm_s, where="post")
+    axes[1].set_ylabel("velocity command [mm/s]")
+    axes[2].plot(t.time_s, t.deflection_mm, label="true")
+    axes[2].plot(t.time_s, t.measured_deflection_mm, lw=0.8, alpha=0.7, label="measured")
+    tol = t.task.vibration_tol_mm
+    axes[2].axhspan(-tol, tol, color="g", alpha=0.15, label="tolerance")
+    settle = result.metrics.settling_time_s
+    for ax in axes:
+        if math.isfinite(settle):
+            ax.axvline(settle, color="r", lw=0.8)
+    axes[2].set_ylabel("deflection [mm]")
+    axes[2].set_xlabel("time [s]")
+    axes[2].legend(loc="upper right")
+    axes[0].set_title(f"{result.method}: {result.metrics.distance_mm:g} mm, settled after "
+                      f"{settle:.3f} s" if math.isfinite(settle)
+                      else f"{result.method}: not settled")
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_shaper_curve(shaper: Shaper, path: str | Path) -> Path:
+    """The residual-vibration ratio V(f) around the design frequency, as a PNG."""
+    plt = _pyplot()
+    freq, v = residual_vibration_curve(shaper, shaper.damping)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(freq / shaper.freq_hz, 100 * v)
+    ax.axvline(1.0, color="k", lw=0.8, ls="--")
+    ax.axhline(5.0, color="r", lw=0.8, ls=":", label="5 %")
+    ax.set_xlabel("true frequency / design frequency")
+    ax.set_ylabel("residual vibration V [%]")
+    ax.set_title(f"{shaper.kind.upper()} shaper, {shaper.freq_hz:g} Hz, ζ = {shaper.damping:g}")
+    ax.set_ylim(0, 105)
+    ax.legend()
+    fig.tight_layout()
+    return _save(fig, Path(path))
