@@ -29,7 +29,7 @@ import time
 from feedvib.ads.axis import AxisBase, AxisState
 from feedvib.ads.symbols import uses_ads_deflection
 from feedvib.config import RigConfig
-from feedvib.errors import ConfigError, DeviceError
+from feedvib.errors import ConfigError
 from feedvib.rig.plant import PlantBatchParams
 from feedvib.rig.plc import PlcProgram
 
@@ -60,7 +60,6 @@ class SimAxis(AxisBase):
         self.cycles_run = 0
         self._t0 = time.perf_counter()
         self._command_mm_s = 0.0
-        self._closed = False
 
     # -- time ---------------------------------------------------------------------------------
 
@@ -86,8 +85,6 @@ class SimAxis(AxisBase):
         self.cycles_run += int(n_cycles)
 
     def _catch_up(self) -> None:
-        if self._closed:
-            raise DeviceError("the simulated axis is closed")
         if self.realtime:
             due = int((time.perf_counter() - self._t0) / self.dt_s)
             if due > self.cycles_run:
@@ -136,8 +133,6 @@ class SimAxis(AxisBase):
 
     def stop(self) -> None:
         """Command zero and disable."""
-        if self._closed:
-            return
         self._catch_up()
         inputs = self.program.inputs
         inputs.set_velo_mm_s = 0.0
@@ -146,7 +141,7 @@ class SimAxis(AxisBase):
         self._command_mm_s = 0.0
 
     def close(self) -> None:
-        self._closed = True
+        """Nothing to release: the simulation stays inspectable after a ``with`` block."""
 
 
 class SimClock:

@@ -100,7 +100,9 @@ class PlcProgram:
         self.inputs = PlcInputs()
         self.outputs = PlcOutputs()
         self._last_heartbeat = 0
-        self._heartbeat_age_s = 0.0
+        self._heartbeat_age = 0
+        """PLC cycles since the heartbeat last changed (counted, not summed: no drift)."""
+        self._watchdog_cycles = round(config.limits.watchdog_s / self.dt_s)
         self._was_enabled = False
         self._target_mm_s = 0.0
         self._cmd = np.zeros(1)
@@ -122,15 +124,15 @@ class PlcProgram:
             # A disabled cycle resets latched faults (the PC's way to acknowledge them).
             out.error, out.error_id = False, ERROR_NONE
         elif not self._was_enabled:
-            self._heartbeat_age_s = 0.0  # the watchdog starts counting at enable
+            self._heartbeat_age = 0  # the watchdog starts counting at enable
         self._was_enabled = enable
 
         if inp.heartbeat != self._last_heartbeat:
             self._last_heartbeat = inp.heartbeat
-            self._heartbeat_age_s = 0.0
+            self._heartbeat_age = 0
         else:
-            self._heartbeat_age_s += self.dt_s
-        if enable and self._heartbeat_age_s > limits.watchdog_s:
+            self._heartbeat_age += 1
+        if enable and self._heartbeat_age > self._watchdog_cycles:
             self._fault(ERROR_WATCHDOG)
 
         raw = float(inp.set_velo_mm_s)

@@ -1,0 +1,122 @@
+"""``feedvib rig``: show a rig file, serve the virtual PLC, jog an axis, read its status."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from feedvib.cli._common import console, emit_json, json_option, load_rig_option, rig_option
+
+
+@click.group()
+def rig() -> None:
+    """The axis: rig files, the virtual PLC, and the smallest hardware commands.
+
+    Example: feedvib rig serve --port 48898
+    """
+
+
+@rig.command()
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
+@json_option
+def show(file: Path, as_json: bool) -> None:
+    """Validate a rig file and print it with every default filled in.
+
+    Example: feedvib rig show feedvib/rigs/reference.toml
+    """
+    from feedvib.config import load_rig, to_toml
+
+    config = load_rig(file)
+    if as_json:
+        emit_json(config.to_dict())
+    else:
+        click.echo(to_toml(config))
+    console.print(f"[green]{file}: valid rig file[/green] ({config.name})")
+
+
+def _plc_options(func: object) -> object:
+    func = click.option("--ip", default=None,
+                        help="IP (or host:port) of the PLC; default from the rig file or NETID.")(
+        func)
+    func = click.option("--ads", "net_id", default=None, metavar="NETID",
+                        help="AMS Net ID of the PLC, e.g. 5.12.34.56.1.1.")(func)
+    return rig_option(func)
+
+
+@rig.command()
+@rig_option
+@click.option("--port", default=48898, show_default=True, help="TCP port of the ADS server.")
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="Address to bind (loopback unless you mean otherwise).")
+@click.option("--mjpeg-port", type=int, default=None,
+              help="Also serve the virtual camera as MJPEG on this HTTP port.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the sensor noise.")
+@click.option("--duration", type=float, default=None, help="Stop after this many seconds.")
+@json_option
+def serve(rig_path: Path | None, port: int, host: str, mjpeg_port: int | None, seed: int,
+          duration: float | None, as_json: bool) -> None:
+    """Run the virtual PLC: the simulated rig behind a real ADS server, in real time.
+
+    Example: feedvib rig serve --port 48898 --mjpeg-port 8090
+    """
+    from feedvib.rig.plc import serve as serve_plc
+
+    def ready(plc: object) -> None:
+        info = {"ads": plc.address, "net_id": plc.config.ads.net_id,  # type: ignore[attr-defined]
+                "ams_port": plc.config.ads.port, "mjpeg": plc.mjpeg_url}  # type: ignore[attr-defined]
+        if as_json:
+            click.echo(json.dumps(info))
+            return
+        console.print(
+            f"virtual PLC {info['net_id']}:{info['ams_port']} serving ADS on {info['ads']}"
+            + (f", camera at {info['mjpeg']}" if info["mjpeg"] else "") + " (Ctrl-C stops)")
+
+    serve_plc(load_rig_option(rig_path), port=port, host=host, mjpeg_port=mjpeg_port, seed=seed,
+              duration_s=duration, on_ready=ready)
+
+
+@rig.command()
+@_plc_options
+@click.option("--velocity", type=float, required=True, help="Velocity, mm/s (signed).")
+@click.option("--duration", type=float, required=True, help="How long to move, s.")
+@json_option
+def jog(rig_path: Path | None, net_id: str | None, ip: str | None, velocity: float,
+        duration: float, as_json: bool) -> None:
+    """Move the axis at a constant velocity, then stop, through the safety envelope.
+
+    Example: feedvib rig jog --ads 127.0.0.1.1.1 --velocity 50 --duration 1
+    """
+    from feedvib.ads.commands import jog as jog_axis
+    from feedvib.ads.commands import resolve_plc
+
+    config = resolve_plc(load_rig_option(rig_path), net_id, ip, rig_path is not None, True)
+    result = jog_axis(config, velocity, duration)
+    if as_json:
+        emit_json(result)
+        return
+    console.print(
+        f"{result['plc']}: moved {result['moved_mm']:.3f} mm, now at "
+        f"{result['state']['position_mm']:.3f} mm; loop p99 jitter "
+        f"{result['loop']['jitter_p99_ms']:.2f} ms, {result['loop']['missed_steps']} missed")
+
+
+@rig.command()
+@_plc_options
+@json_option
+def status(rig_path: Path | None, net_id: str | None, ip: str | None, as_json: bool) -> None:
+    """Read the axis state once (does not enable or move anything).
+
+    Example: feedvib rig status --ads 127.0.0.1.1.1 --ip 127.0.0.1:48898
+    """
+    from feedvib.ads.commands import resolve_plc
+    from feedvib.ads.commands import status as read_status
+
+    result = read_status(resolve_plc(load_rig_option(rig_path), net_id, ip,
+                                     rig_path is not None, False))
+    if as_json:
+        emit_json(result)
+        return
+    console.print(
+        result["plc"] + ": " + ", ".join(f"{k}={v}" for k, v in result["state"].items()))
