@@ -114,3 +114,15 @@ def test_end_stop_stops_the_carriage():
         plant.step(np.array([400.0]))
     assert plant.position_mm[0] == pytest.approx(500.0)
     assert plant.velocity_mm_s[0] == 0.0
+
+
+@pytest.mark.parametrize("command_mm_s", [-0.1, 0.05, 0.15])
+def test_friction_never_drives_the_axis_against_a_small_command(command_mm_s):
+    plant = BatchPlant.from_config(reference_rig())
+    plant.reset(250.0)
+    for _ in range(20):
+        plant.step(np.array([command_mm_s]))
+    moved = plant.position_mm[0] - 250.0
+    # Commands below τ·coulomb = 0.16 mm/s are held by friction; none move backwards.
+    assert moved * command_mm_s >= 0.0
+    assert abs(moved) < 1e-9

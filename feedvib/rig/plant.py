@@ -17,8 +17,8 @@ saturated      v̇ = ±a_max − c·v − f                          \\|v_cmd �
 lag            v̇ = (v_cmd − v)/τ − c·v − f                   otherwise
 =============  ============================================  =============================
 
-with ``f = coulomb·sign(v_cmd)``. Both regimes are discretised exactly (zero-order hold via the
-matrix exponential) and their powers are tabulated for 0…K cycles, so that one control step
+with ``f = sign(v_cmd)·min(coulomb, |v_cmd|/τ)`` (:func:`coulomb_deceleration`). Both
+regimes are discretised exactly (zero-order hold via the matrix exponential) and their powers are tabulated for 0…K cycles, so that one control step
 costs a handful of batched matrix-vector products: the saturated cycles all come first (the
 velocity error only shrinks), so a step is ``k_s`` saturated cycles followed by ``K − k_s`` lag
 cycles, and ``k_s`` follows from the tabulated saturated velocity trace. This is identical to
@@ -254,6 +254,18 @@ def output_matrix(n_modes: int) -> np.ndarray:
     return c
 
 
+def coulomb_deceleration(velocity_cmd_mm_s: np.ndarray, coulomb_mm_s2: np.ndarray,
+                         tau_v_s: np.ndarray) -> np.ndarray:
+    """Coulomb friction as a deceleration against the commanded direction, mm/s².
+
+    Its magnitude is ``coulomb``, except that it never exceeds ``|v_cmd|/τ``: a command too
+    small to overcome friction leaves the axis standing (the steady-state velocity
+    ``v_cmd − τ·f`` is then 0) instead of driving it backwards.
+    """
+    cmd = np.asarray(velocity_cmd_mm_s)
+    return np.sign(cmd) * np.minimum(coulomb_mm_s2, np.abs(cmd) / tau_v_s)
+
+
 def static_deflection_mm(params: PlantBatchParams, accel_mm_s2: np.ndarray) -> np.ndarray:
     """Deflection at rest under a constant acceleration: ``−Σ γᵢ a / ωᵢ²`` per rig."""
     omega = 2.0 * np.pi * params.freq_hz
@@ -363,7 +375,7 @@ class BatchPlant:
         cmd = np.asarray(velocity_cmd_mm_s, dtype=np.float64).reshape(-1)
         s0 = self.state
         p = self.params
-        friction = p.coulomb_mm_s2 * np.sign(cmd)
+        friction = coulomb_deceleration(cmd, p.coulomb_mm_s2, p.tau_v_s)
         error = cmd - s0[:, 1]
         x_lag = np.concatenate([s0, cmd[:, None], friction[:, None]], axis=1)[:, :, None]
 
@@ -426,7 +438,8 @@ class BatchPlant:
         cmd = float(velocity_cmd_mm_s)
         s0 = self.state[0]
         v0 = float(s0[1])
-        friction = float(p.coulomb_mm_s2[0]) * ((cmd > 0) - (cmd < 0))
+        friction = min(float(p.coulomb_mm_s2[0]), abs(cmd) / float(p.tau_v_s[0])) * (
+            (cmd > 0) - (cmd < 0))
         error = cmd - v0
         x_lag = np.concatenate((s0, (cmd, friction)))
         band = float(sat_band[0])
