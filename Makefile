@@ -11,7 +11,6 @@ install: $(STAMP)
 # torch first, pinned: 2.13.0 is a CPU build already on disk; anything else downloads CUDA.
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
