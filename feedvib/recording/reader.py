@@ -1,0 +1,488 @@
+"""Load a recording into pandas DataFrames: :func:`load_recording`, the fitting stage's input.
+
+Reading goes straight from the file's summary section to its chunks: every chunk is
+decompressed into one buffer, and each channel's messages are located through the chunks'
+message indexes (numpy views, no per-message Python). Channels whose field order the writer
+declared (``/axis/state``, ``/deflection``; see :mod:`feedvib.recording.schema`) are then
+turned into CSV by one vectorised mask over that buffer — the key of every field is checked
+at its expected place, so a file that breaks the declared layout is noticed — and parsed by
+Arrow's CSV reader. Every other channel, and any file without the declaration or the indexes,
+goes through ``json.loads`` per message: slower, never wrong.
+
+Example::
+
+    rec = load_recording("recordings/sample-virtual-rig.mcap")
+    rec.axis.position_mm.to_numpy(), rec.deflection.deflection_mm.to_numpy()
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import pandas as pd
+
+from feedvib.config import RigConfig, rig_from_toml
+from feedvib.errors import InputError
+from feedvib.recording import schema as sc
+from feedvib.recording.mcapfile import (
+    FOOTER_LENGTH,
+    MAGIC,
+    Truncated,
+    decompress_chunk,
+    iter_records,
+    read_record,
+)
+
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x03, 0x04, 0x05, 0x06
+_OP_MESSAGE_INDEX, _OP_CHUNK_INDEX, _OP_METADATA = 0x07, 0x08, 0x0C
+_OP_METADATA_INDEX, _OP_STATISTICS, _OP_FOOTER = 0x0D, 0x0B, 0x02
+
+
+def recover_hint(name: str) -> str:
+    """The one-line advice for a file that was not closed cleanly."""
+    return (f"{name} was not closed cleanly (truncated, e.g. the recorder was killed); run "
+            f"`feedvib recover {name} -o FIXED.mcap` to restore its complete chunks")
+
+
+@dataclass
+class Recording:
+    """One recording, loaded.
+
+    ``axis``: time_s, plc_cycle, position_mm, velocity_mm_s, command_mm_s.
+    ``deflection``: time_s, deflection_mm, source, quality, latency_s.
+    ``events``: time_s, kind, data (dict). ``policy``: time_s, observation, action, value
+    (may be empty). ``images``: time_s, frame_id, format, data (bytes), only if asked for.
+    """
+
+    path: str
+    axis: pd.DataFrame
+    deflection: pd.DataFrame
+    events: pd.DataFrame
+    policy: pd.DataFrame
+    metadata: dict[str, Any]
+    counts: dict[str, int]
+    images: pd.DataFrame | None = None
+    rig_toml: str | None = field(default=None, repr=False)
+
+    @property
+    def rig(self) -> RigConfig | None:
+        """The rig config stored in the recording, or None."""
+        return rig_from_toml(self.rig_toml, source=f"{self.path} (rig metadata)") \
+            if self.rig_toml else None
+
+    @property
+    def duration_s(self) -> float:
+        """Time from the first to the last axis sample, s."""
+        t = self.axis["time_s"].to_numpy()
+        return float(t[-1] - t[0]) if len(t) else 0.0
+
+    def arrays(self, channel: str = "axis") -> dict[str, np.ndarray]:
+        """The numeric columns of ``axis`` / ``deflection`` / ``policy`` as numpy arrays."""
+        frame: pd.DataFrame = getattr(self, channel)
+        out = {}
+        for name in frame.columns:
+            column = frame[name]
+            if pd.api.types.is_numeric_dtype(column.dtype):
+                out[name] = column.to_numpy()
+            elif name in ("observation", "action"):
+                out[name] = (np.vstack(column.to_numpy()) if len(column)
+                             else np.zeros((0, 0)))
+        return out
+
+    def deflection_on_axis_time(self) -> np.ndarray:
+        """The newest valid deflection at each axis sample's time (NaN before the first)."""
+        d = self.deflection
+        valid = d["deflection_mm"].notna().to_numpy() & (d["quality"].to_numpy() > 0)
+        t_d = d["time_s"].to_numpy()[valid]
+        y = d["deflection_mm"].to_numpy()[valid]
+        t_a = self.axis["time_s"].to_numpy()
+        idx = np.searchsorted(t_d, t_a, side="right") - 1
+        out = np.full(len(t_a), np.nan)
+        ok = idx >= 0
+        out[ok] = y[idx[ok]]
+        return out
+
+
+# --- file structure ----------------------------------------------------------------------
+
+
+def _read_bytes(source: str | Path | bytes | IO[bytes]) -> tuple[bytes, str]:
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        return bytes(source), "<bytes>"
+    if hasattr(source, "read"):
+        stream: Any = source
+        if hasattr(stream, "getvalue"):
+            return stream.getvalue(), "<stream>"
+        stream.seek(0)
+        return stream.read(), str(getattr(stream, "name", "<stream>"))
+    path = Path(source)  # type: ignore[arg-type]
+    try:
+        return path.read_bytes(), str(path)
+    except FileNotFoundError:
+        raise InputError(f"recording {path} does not exist") from None
+    except IsADirectoryError:
+        raise InputError(f"{path} is a directory, not an MCAP recording") from None
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
+
+
+def check_mcap(data: bytes, name: str) -> None:
+    """Refuse data that is not MCAP (one-line :class:`InputError`)."""
+    if not data.startswith(MAGIC):
+        raise InputError(f"{name} is not an MCAP file (it does not start with the MCAP magic); "
+                         f"give a recording made by `feedvib record`")
+
+
+def closed_cleanly(data: bytes) -> bool:
+    """Whether the data ends with a footer and the closing magic (a finished MCAP file)."""
+    if len(data) < 2 * len(MAGIC) + FOOTER_LENGTH or not data.endswith(MAGIC):
+        return False
+    return data[-len(MAGIC) - FOOTER_LENGTH] == _OP_FOOTER
+
+
+@dataclass
+class _Summary:
+    schemas: dict[int, Any] = field(default_factory=dict)
+    channels: dict[int, Any] = field(default_factory=dict)
+    chunk_indexes: list[Any] = field(default_factory=list)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    statistics: Any = None
+
+
+def _read_summary(data: bytes, name: str) -> _Summary | None:
+    """The summary section of a cleanly closed file (None if the file has none)."""
+    from mcap.records import Channel, ChunkIndex, Metadata, MetadataIndex, Schema, Statistics
+
+    footer_at = len(data) - len(MAGIC) - FOOTER_LENGTH
+    summary_start, _offset_start = struct.unpack_from("<QQ", data, footer_at + 9)
+    if summary_start == 0:
+        return None
+    if not len(MAGIC) < summary_start <= footer_at:
+        raise InputError(f"{name} has a corrupt footer; try `feedvib recover {name} -o FIXED.mcap`")
+    out = _Summary()
+    metadata_indexes = []
+    try:
+        for opcode, a, b in iter_records(data, summary_start, footer_at):
+            if opcode == _OP_SCHEMA:
+                s = read_record(Schema, data, a, b)
+                out.schemas[s.id] = s
+            elif opcode == _OP_CHANNEL:
+                c = read_record(Channel, data, a, b)
+                out.channels[c.id] = c
+            elif opcode == _OP_CHUNK_INDEX:
+                out.chunk_indexes.append(read_record(ChunkIndex, data, a, b))
+            elif opcode == _OP_METADATA_INDEX:
+                metadata_indexes.append(read_record(MetadataIndex, data, a, b))
+            elif opcode == _OP_STATISTICS:
+                out.statistics = read_record(Statistics, data, a, b)
+        for index in metadata_indexes:
+            record = read_record(Metadata, data, index.offset + 9, index.offset + index.length)
+            out.metadata[record.name] = record.metadata
+    except (Truncated, struct.error, UnicodeDecodeError) as exc:
+        raise InputError(f"{name} has a corrupt summary section ({type(exc).__name__}); try "
+                         f"`feedvib recover {name} -o FIXED.mcap`") from None
+    return out
+
+
+def _decode_metadata(raw: dict[str, dict[str, str]]) -> tuple[dict[str, Any], str | None]:
+    out: dict[str, Any] = {}
+    for name, values in raw.items():
+        if "json" in values:
+            try:
+                out[name] = json.loads(values["json"])
+                continue
+            except json.JSONDecodeError:
+                pass
+        out[name] = dict(values)
+    rig = raw.get(sc.META_RIG, {})
+    return out, rig.get("toml")
+
+
+# --- messages ----------------------------------------------------------------------------
+
+
+def _scan_chunk(records: bytes) -> dict[int, list[int]]:
+    """Offsets of each channel's messages, by walking the chunk (no message index)."""
+    out: dict[int, list[int]] = {}
+    for opcode, a, _b in iter_records(records, 0, len(records)):
+        if opcode == _OP_MESSAGE:
+            (channel_id,) = struct.unpack_from("<H", records, a)
+            out.setdefault(channel_id, []).append(a - 9)
+    return out
+
+
+class _Messages:
+    """All messages of a file: one buffer of every chunk's records plus per-channel offsets."""
+
+    def __init__(self, buffer: np.ndarray, offsets: dict[int, np.ndarray]) -> None:
+        self.buffer = buffer
+        self.offsets = offsets
+        self._colons: np.ndarray | None = None
+
+    def lengths(self, offsets: np.ndarray) -> np.ndarray:
+        """Record lengths (the u64 after each opcode)."""
+        b = self.buffer
+        idx = offsets[:, None] + np.arange(1, 9)
+        return b[idx].view("<u8").ravel().astype(np.int64)
+
+    def payloads(self, channel_id: int) -> list[bytes]:
+        """The message data of one channel, in file order."""
+        offsets = self.offsets.get(channel_id, np.zeros(0, np.int64))
+        if not len(offsets):
+            return []
+        ends = offsets + 9 + self.lengths(offsets)
+        raw = self.buffer
+        return [raw[a + 31:b].tobytes() for a, b in zip(offsets.tolist(), ends.tolist(), strict=True)]
+
+    def colons(self) -> np.ndarray:
+        if self._colons is None:
+            self._colons = np.flatnonzero(self.buffer == ord(":"))
+        return self._colons
+
+
+def _collect(data: bytes, summary: _Summary | None, name: str) -> _Messages:
+    """Decompress every chunk (in file order) and locate each channel's messages."""
+    pieces: list[bytes] = []
+    per_channel: dict[int, list[np.ndarray]] = {}
+    base = 0
+    if summary is not None:
+        chunk_indexes = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    else:
+        chunk_indexes = []
+    try:
+        for ci in chunk_indexes:
+            a = ci.chunk_start_offset + 9
+            records, _, _ = decompress_chunk(data, a, ci.chunk_start_offset + ci.chunk_length)
+            if ci.message_index_offsets:
+                for channel_id, offset in ci.message_index_offsets.items():
+                    (rec_len,) = struct.unpack_from("<I", data, offset + 11)
+                    entries = np.frombuffer(data, "<u8", count=rec_len // 8, offset=offset + 15)
+                    per_channel.setdefault(channel_id, []).append(
+                        entries[1::2].astype(np.int64) + base)
+            else:
+                for channel_id, offs in _scan_chunk(records).items():
+                    per_channel.setdefault(channel_id, []).append(
+                        np.asarray(offs, np.int64) + base)
+            pieces.append(records)
+            base += len(records)
+    except (ValueError, struct.error, Truncated) as exc:
+        raise InputError(f"{name} has a corrupt chunk ({exc}); try "
+                         f"`feedvib recover {name} -o FIXED.mcap`") from None
+    return messages_from_pieces(pieces, per_channel)
+
+
+def messages_from_pieces(pieces: list[bytes], per_channel: dict[int, list[np.ndarray]]
+                         ) -> _Messages:
+    """Join record buffers into one and sort each channel's (global) offsets into file order."""
+    buffer = np.empty(sum(len(p) for p in pieces), np.uint8)
+    pos = 0
+    for piece in pieces:
+        buffer[pos:pos + len(piece)] = np.frombuffer(piece, np.uint8)
+        pos += len(piece)
+    offsets = {}
+    for channel_id, parts in per_channel.items():
+        o = np.concatenate(parts)
+        if len(o) > 1 and not (np.diff(o) > 0).all():
+            o = np.sort(o, kind="stable")  # file order is write order
+        offsets[channel_id] = o
+    return _Messages(buffer, offsets)
+
+
+def _fast_table(msgs: _Messages, channel_id: int, spec: sc.ChannelSpec) -> pd.DataFrame | None:
+    """Vectorised parse of a fixed-layout channel; None if the layout does not hold."""
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    offsets = msgs.offsets.get(channel_id)
+    n = 0 if offsets is None else len(offsets)
+    if n == 0:
+        return _empty(spec)
+    buf = msgs.buffer
+    fields = spec.fields
+    k = len(fields)
+    starts = offsets + 31  # data start: opcode 1, length 8, channel 2, sequence 4, 2 × time 8
+    ends = offsets + 9 + msgs.lengths(offsets)  # exclusive
+    colons = msgs.colons()
+    which = np.searchsorted(starts, colons, side="right") - 1
+    inside = which >= 0
+    inside[inside] &= colons[inside] < ends[which[inside]]
+    per_message = np.bincount(which[inside], minlength=n)
+    if len(per_message) != n or not (per_message == k).all():
+        return None
+    colon = colons[inside].reshape(n, k)
+    key_len = np.array([len(f) for f in fields])
+    # The key of field j must sit right before its colon, opened by a quote that follows
+    # '{' (j = 0, at the data start) or ',' — otherwise the declared order does not hold.
+    opening = colon - key_len - 2
+    if not ((buf[colon - 1] == ord('"')).all() and (buf[opening] == ord('"')).all()
+            and (opening[:, 0] == starts + 1).all() and (buf[starts] == ord("{")).all()
+            and (buf[opening[:, 1:] - 1] == ord(",")).all() and (buf[ends - 1] == ord("}")).all()):
+        return None
+    # Value j spans colon_j + 1 … the comma before key j+1 (kept as the separator); the last
+    # spans to the closing brace, which becomes the line end.
+    value_start = (colon + 1).ravel()
+    value_end = np.concatenate([opening[:, 1:] - 1, (ends - 1)[:, None]], axis=1).ravel()
+    delta = np.zeros(len(buf) + 1, np.int8)
+    delta[value_start] = 1
+    delta[value_end + 1] = -1
+    mask = np.cumsum(delta[:-1], dtype=np.int8).view(np.bool_)
+    saved = buf[ends - 1].copy()
+    buf[ends - 1] = ord("\n")
+    try:
+        text = buf[mask].tobytes()
+    finally:
+        buf[ends - 1] = saved
+    if b"\\" in text:
+        return None  # JSON string escapes: leave them to the JSON parser
+    types = {"float64": pa.float64(), "int64": pa.int64(), "string": pa.string()}
+    try:
+        table = pcsv.read_csv(
+            io.BytesIO(text),
+            read_options=pcsv.ReadOptions(column_names=list(fields), block_size=1 << 22),
+            parse_options=pcsv.ParseOptions(delimiter=",", quote_char='"', escape_char=False,
+                                            double_quote=False, newlines_in_values=False),
+            convert_options=pcsv.ConvertOptions(
+                column_types={f: types[t] for f, t in zip(fields, spec.dtypes, strict=True)},
+                null_values=["null"], strings_can_be_null=False,
+                quoted_strings_can_be_null=False))
+    except pa.ArrowInvalid:
+        return None
+    if table.num_rows != n:
+        return None
+    frame = table.to_pandas()
+    return _typed(frame, spec)
+
+
+def _typed(frame: pd.DataFrame, spec: sc.ChannelSpec) -> pd.DataFrame:
+    for name, dtype in zip(spec.fields, spec.dtypes, strict=True):
+        if dtype == "string":
+            frame[name] = frame[name].astype(object)
+        elif frame[name].dtype != dtype:
+            frame[name] = frame[name].astype(dtype)
+    return frame
+
+
+def _empty(spec: sc.ChannelSpec, columns: Iterable[str] | None = None) -> pd.DataFrame:
+    if spec.fields:
+        return pd.DataFrame({f: pd.Series([], dtype=object if t == "string" else t)
+                             for f, t in zip(spec.fields, spec.dtypes, strict=True)})
+    return pd.DataFrame({c: pd.Series([], dtype=object) for c in (columns or ())})
+
+
+def _json_table(payloads: list[bytes], spec: sc.ChannelSpec, name: str) -> pd.DataFrame:
+    """General path: ``json.loads`` per message."""
+    try:
+        rows = [json.loads(p) for p in payloads]
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{name}: a {spec.topic} message is not valid JSON ({exc})") from None
+    if spec.fields:
+        if not rows:
+            return _empty(spec)
+        frame = pd.DataFrame.from_records(rows, columns=list(spec.fields))
+        for f, t in zip(spec.fields, spec.dtypes, strict=True):
+            if t != "string":
+                frame[f] = pd.to_numeric(frame[f], errors="coerce").astype(t) \
+                    if t == "float64" else frame[f].astype(t)
+        return frame
+    if spec is sc.EVENTS:
+        return pd.DataFrame({"time_s": pd.Series([r.get("time_s") for r in rows], dtype=float),
+                             "kind": pd.Series([r.get("kind") for r in rows], dtype=object),
+                             "data": pd.Series([r.get("data") or {} for r in rows], dtype=object)})
+    if spec is sc.POLICY:
+        return pd.DataFrame({
+            "time_s": pd.Series([r.get("time_s") for r in rows], dtype=float),
+            "observation": pd.Series([np.asarray(r.get("observation", []), float) for r in rows],
+                                     dtype=object),
+            "action": pd.Series([np.asarray(r.get("action", []), float) for r in rows],
+                                dtype=object),
+            "value": pd.Series([r.get("value") for r in rows], dtype=float)})
+    if spec is sc.IMAGE:
+        import base64
+
+        return pd.DataFrame({
+            "time_s": pd.Series([r["timestamp"]["sec"] + r["timestamp"]["nsec"] * 1e-9
+                                 for r in rows], dtype=float),
+            "frame_id": pd.Series([r.get("frame_id", "") for r in rows], dtype=object),
+            "format": pd.Series([r.get("format", "") for r in rows], dtype=object),
+            "data": pd.Series([base64.b64decode(r.get("data", "")) for r in rows],
+                              dtype=object)})
+    return pd.DataFrame(rows)
+
+
+def load_recording(source: str | Path | bytes | IO[bytes], *,
+                   require: Iterable[str] = sc.REQUIRED_TOPICS,
+                   images: bool = False) -> Recording:
+    """Load a recording made by :class:`~feedvib.recording.writer.RecordingWriter`.
+
+    :param source: path of the ``.mcap`` file, its bytes, or a binary stream.
+    :param require: topics that must be present with at least one message.
+    :param images: also decode ``/camera/image`` (JPEG bytes per frame).
+    :raises InputError: not MCAP, truncated (advice: ``feedvib recover``), corrupt, or
+        without a required channel.
+    """
+    data, name = _read_bytes(source)
+    check_mcap(data, name)
+    if not closed_cleanly(data):
+        raise InputError(recover_hint(name))
+    summary = _read_summary(data, name)
+    if summary is None:
+        from feedvib.recording.recover import scan
+
+        scanned = scan(data, name)
+        summary = _Summary(schemas=scanned.schemas, channels=scanned.channels,
+                           metadata=scanned.metadata)
+        msgs = scanned.messages()
+    else:
+        msgs = _collect(data, summary, name)
+    return build_recording(msgs, summary.channels, summary.metadata, name, require=require,
+                           images=images)
+
+
+def build_recording(msgs: _Messages, channels: dict[int, Any],
+                    raw_metadata: dict[str, dict[str, str]], name: str, *,
+                    require: Iterable[str] = sc.REQUIRED_TOPICS,
+                    images: bool = False) -> Recording:
+    """Turn located messages into a :class:`Recording` (used by the reader and inspect)."""
+    by_topic = {c.topic: c for c in channels.values()}
+    counts = {topic: len(msgs.offsets.get(c.id, ())) for topic, c in by_topic.items()}
+    for topic in require:
+        if topic not in by_topic:
+            raise InputError(f"{name} has no {topic} channel (channels: "
+                             f"{', '.join(sorted(by_topic)) or 'none'}); it is not a feedvib "
+                             f"axis recording")
+        if counts[topic] == 0:
+            raise InputError(f"{name} has no {topic} messages; record again with a working "
+                             f"{'deflection source' if topic == sc.DEFLECTION_TOPIC else 'axis'}")
+    tables: dict[str, pd.DataFrame] = {}
+    for spec in sc.CHANNELS:
+        channel = by_topic.get(spec.topic)
+        if channel is None:
+            tables[spec.topic] = _empty(spec, spec.properties)
+            continue
+        if spec is sc.IMAGE and not images:
+            continue
+        frame = None
+        if spec.fields and channel.metadata.get(sc.LAYOUT_KEY) == ",".join(spec.fields):
+            frame = _fast_table(msgs, channel.id, spec)
+        if frame is None:
+            frame = _json_table(msgs.payloads(channel.id), spec, name)
+        tables[spec.topic] = frame
+    metadata, rig_toml = _decode_metadata(raw_metadata)
+    return Recording(
+        path=name,
+        axis=tables[sc.AXIS_TOPIC],
+        deflection=tables[sc.DEFLECTION_TOPIC],
+        events=tables[sc.EVENTS_TOPIC],
+        policy=tables[sc.POLICY_TOPIC],
+        images=tables.get(sc.IMAGE_TOPIC) if images else None,
+        metadata=metadata,
+        counts=counts,
+        rig_toml=rig_toml,
+    )
