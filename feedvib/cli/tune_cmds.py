@@ -1,0 +1,95 @@
+"""``feedvib tune`` (Optuna search over the PPO-LSTM settings) and ``feedvib export-policy``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+
+from feedvib.cli._common import console, emit_json, json_option, rig_option
+
+
+def _print_trial(trial: Any) -> None:
+    value = "-" if trial.value is None else f"{trial.value:.4g}"
+    console.print(f"trial {trial.number}: {trial.state.name.lower()}, value {value}, "
+                  f"success {trial.user_attrs.get('success_rate', float('nan')):.0%}")
+
+
+@click.command()
+@rig_option
+@click.option("--surrogate", "surrogate_path", type=click.Path(dir_okay=False, path_type=Path),
+              default=None, help="Fitted surrogate file to train on instead of the rig.")
+@click.option("--trials", default=20, show_default=True, help="Trials this worker runs.")
+@click.option("--steps-per-trial", default=50_000, show_default=True,
+              help="Environment steps each trial trains for.")
+@click.option("--storage", default=None, metavar="URL",
+              help="Shared study storage: postgresql://user@host:port/db, sqlite:///f.db or a "
+                   ".journal file (default: RUN/study.journal).")
+@click.option("--study", "study_name", default=None,
+              help="Study to create or join (default: the run folder's name).")
+@click.option("--seed", default=0, show_default=True, help="Seed of trial 0 (trial k: seed+k).")
+@click.option("--n-envs", default=None, type=int,
+              help="Rigs simulated in parallel (default: feedvib train's).")
+@click.option("--eval-every", "eval_every_steps", default=None, type=int,
+              help="Steps between evaluations (default: a quarter of the budget).")
+@click.option("--eval-episodes", default=32, show_default=True, help="Held-out moves per eval.")
+@click.option("--metric", type=click.Choice(["success", "return"]), default="success",
+              show_default=True, help="Objective: success rate or mean return.")
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              required=True, help="Run folder for best_params.json, the plot, best_model.zip.")
+@json_option
+def tune(rig_path: Path | None, surrogate_path: Path | None, trials: int, steps_per_trial: int,
+         storage: str | None, study_name: str | None, seed: int, n_envs: int | None,
+         eval_every_steps: int | None, eval_episodes: int, metric: str, out_dir: Path,
+         as_json: bool) -> None:
+    """Search PPO-LSTM hyperparameters with Optuna (TPE sampler, median pruner).
+
+    Several workers (processes or machines) fill one study when given the same --storage
+    URL and --study name.
+
+    Example: feedvib tune --trials 20 --steps-per-trial 50000 --storage postgresql://optuna@db/optuna --study axis1 -o runs/tune-axis1
+    """
+    from feedvib.train.tune import TuneConfig, run_study
+
+    config = TuneConfig(out_dir=out_dir, n_trials=trials, steps_per_trial=steps_per_trial,
+                        rig=rig_path, surrogate=surrogate_path, storage=storage,
+                        study_name=study_name, seed=seed, n_envs=n_envs,
+                        eval_every_steps=eval_every_steps, eval_episodes=eval_episodes,
+                        metric=metric)
+    result = run_study(config, on_trial=None if as_json else _print_trial)
+    if as_json:
+        emit_json(result.to_dict())
+    else:
+        console.print(f"study {result.study_name!r} ({result.storage}): {result.n_trials} trials, "
+                      f"{result.n_complete} complete, {result.n_pruned} pruned; best trial "
+                      f"{result.best_trial} value {result.best_value}; "
+                      f"wrote {result.paths.get('best_params')}")
+
+
+@click.command("export-policy")
+@click.argument("run", type=click.Path(path_type=Path))
+@click.option("-o", "--out", "onnx_path", type=click.Path(dir_okay=False, path_type=Path),
+              required=True, help="ONNX file to write.")
+@click.option("--opset", default=17, show_default=True, help="ONNX opset.")
+@click.option("--check-episodes", default=2, show_default=True,
+              help="Feed-drive episodes to compare onnxruntime with torch over (0: no check).")
+@rig_option
+@json_option
+def export_policy(run: Path, onnx_path: Path, opset: int, check_episodes: int,
+                  rig_path: Path | None, as_json: bool) -> None:
+    """Export a trained LSTM policy to ONNX: (obs, h, c, episode_start) -> (action, h, c).
+
+    RUN is a run folder (best_model.zip or model.zip inside) or a model .zip.
+
+    Example: feedvib export-policy runs/ppo-lstm -o policy.onnx
+    """
+    from feedvib.train.export import export_policy as export
+
+    result = export(run, onnx_path, opset=opset, check_episodes=check_episodes, config=rig_path)
+    if as_json:
+        emit_json(result.to_dict())
+    else:
+        console.print(f"wrote {result.onnx_path} from {result.model_path} (opset {result.opset},"
+                      f" LSTM {result.lstm_layers}×{result.lstm_hidden}); max |onnx − torch| "
+                      f"{result.max_abs_diff:.2g} over {result.checked_steps} steps")

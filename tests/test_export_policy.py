@@ -1,0 +1,154 @@
+"""The exported ONNX policy computes what the torch policy computes, in onnxruntime.
+
+Tiny RecurrentPPO models are trained here (a few hundred steps on the feed-drive env) so the
+test does not depend on a training run; the comparison runs real episodes, each side carrying
+its own LSTM state.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch as th
+from sb3_contrib import RecurrentPPO
+from stable_baselines3 import PPO
+
+from feedvib.cli import main
+from feedvib.envs import FeedDriveVecEnv
+from feedvib.train.export import (
+    compare_with_torch,
+    export_onnx,
+    feed_drive_observations,
+    load_recurrent_policy,
+)
+from feedvib.train.fast_recurrent import FastRecurrentPPO
+
+TINY = dict(n_steps=32, batch_size=64, n_epochs=1, seed=3, device="cpu")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    # Tiny networks on a shared 2-core machine: more threads only oversubscribe the cores.
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def fast_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run folder holding a fast RecurrentPPO trained for 256 steps (``model.zip``)."""
+    run = tmp_path_factory.mktemp("run")
+    model = FastRecurrentPPO("MlpLstmPolicy", FeedDriveVecEnv(n_envs=4, seed=0), **TINY,
+                             policy_kwargs=dict(lstm_hidden_size=16, net_arch=[32]))
+    model.learn(256)
+    model.save(run / "model.zip")
+    return run
+
+
+@pytest.fixture(scope="module")
+def stock_two_layer(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A stock sb3-contrib RecurrentPPO with a two-layer LSTM."""
+    path = tmp_path_factory.mktemp("stock") / "best_model.zip"
+    model = RecurrentPPO("MlpLstmPolicy", FeedDriveVecEnv(n_envs=2, seed=1), **TINY,
+                         policy_kwargs=dict(lstm_hidden_size=8, n_lstm_layers=2, net_arch=[16]))
+    model.learn(128)
+    model.save(path)
+    return path
+
+
+def test_cli_export_matches_torch_over_real_episodes(fast_run: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "policy.onnx"
+    main(["export-policy", str(fast_run), "-o", str(out), "--check-episodes", "2", "--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert report["checked_steps"] == 300  # two whole 150-step episodes
+    assert report["max_abs_diff"] <= 1e-5
+    assert report["model_path"].endswith("model.zip")
+
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == ["obs", "h", "c", "episode_start"]
+    assert [o.name for o in session.get_outputs()] == ["action", "h_out", "c_out"]
+    meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    assert meta["lstm_hidden"] == "16" and meta["obs_dim"] == "7"
+
+    # Independently of the command's own check: drive the ONNX graph over a fresh episode.
+    policy = load_recurrent_policy(fast_run / "model.zip")
+    obs, starts = feed_drive_observations(policy, episodes=2, seed=99)
+    assert compare_with_torch(policy, out, obs, starts) <= 1e-5
+
+
+def test_stock_two_layer_lstm_batch_with_mid_sequence_starts(stock_two_layer: Path,
+                                                             tmp_path: Path) -> None:
+    policy = load_recurrent_policy(stock_two_layer)
+    out = export_onnx(policy, tmp_path / "stock.onnx")
+    # A batch of 3 rigs whose episodes start at different times (resets mid-sequence).
+    env = FeedDriveVecEnv(n_envs=3, seed=5)
+    obs = env.reset()
+    observations, starts = [], []
+    start = np.ones(3, dtype=bool)
+    state = None
+    for t in range(200):
+        if t in (40, 120):
+            start[t % 3] = True  # force a reset of one rig in the middle
+        observations.append(obs.copy())
+        starts.append(start.astype(np.float32))
+        action, state = policy.predict(obs, state=state, episode_start=start, deterministic=True)
+        obs, _, dones, _ = env.step(action)
+        start = dones.copy()
+    worst = compare_with_torch(policy, out, np.asarray(observations), np.asarray(starts))
+    assert worst <= 1e-5
+
+
+def test_episode_start_resets_the_state(fast_run: Path, tmp_path: Path) -> None:
+    policy = load_recurrent_policy(fast_run / "model.zip")
+    out = export_onnx(policy, tmp_path / "p.onnx")
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(2, 7)).astype(np.float32)
+    h = rng.normal(size=(1, 2, 16)).astype(np.float32)
+    c = rng.normal(size=(1, 2, 16)).astype(np.float32)
+    zeros = np.zeros_like(h)
+    reset = session.run(None, {"obs": obs, "h": h, "c": c,
+                               "episode_start": np.ones(2, np.float32)})
+    fresh = session.run(None, {"obs": obs, "h": zeros, "c": zeros,
+                               "episode_start": np.zeros(2, np.float32)})
+    carried = session.run(None, {"obs": obs, "h": h, "c": c,
+                                 "episode_start": np.zeros(2, np.float32)})
+    for a, b in zip(reset, fresh, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(carried[1] - fresh[1]).max() > 1e-3  # the state does matter
+    assert np.all(np.abs(reset[0]) <= 1.0)  # actions are clipped to the action box
+
+
+def _error_line(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err, err
+    return err
+
+
+def test_bad_runs_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                       ) -> None:
+    out = str(tmp_path / "p.onnx")
+    assert "does not exist" in _error_line(capsys, ["export-policy", str(tmp_path / "nope"),
+                                                    "-o", out])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "no model" in _error_line(capsys, ["export-policy", str(empty), "-o", out])
+    junk = tmp_path / "junk.zip"
+    junk.write_text("not a zip")
+    assert "not an SB3 model" in _error_line(capsys, ["export-policy", str(junk), "-o", out])
+    ppo = PPO("MlpPolicy", FeedDriveVecEnv(n_envs=1, seed=0), n_steps=16, batch_size=16,
+              device="cpu")
+    ppo.save(tmp_path / "ppo.zip")
+    assert "not a recurrent" in _error_line(capsys, ["export-policy", str(tmp_path / "ppo.zip"),
+                                                     "-o", out])
