@@ -1,0 +1,305 @@
+"""Fitting data as plain arrays: from recordings, from the simulated rig, and its segments.
+
+The fitting core never sees a file format. One recording becomes one :class:`FitData`:
+
+* axis samples on the PLC cycle grid ``time_s[k] = t₀ + k·dt``: the state (position,
+  velocity) measured at ``t_k`` and the velocity command sent at ``t_k``, which acts over
+  ``[t_k, t_{k+1})``;
+* deflection frames at the times they were *logged* (``frame_time_s``); the sensor latency
+  (logged minus exposed) is a fit parameter, not something the data carry.
+
+Held frames (a camera repeating its last value after a dropped frame, or a logger writing
+the latest frame every cycle) are removed: only a change of value is a new frame.
+
+:func:`simulate_recording` produces the same arrays from the simulated rig with known true
+parameters (DESIGN.md §3 sensors: 1 µm encoder, 120 fps camera, latency, noise, drops).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from feedvib.config import LimitParams, SensorParams
+from feedvib.errors import InputError
+from feedvib.rig.plant import (
+    OUT_DEFLECTION,
+    OUT_POSITION,
+    OUT_VELOCITY,
+    BatchPlant,
+    PlantBatchParams,
+)
+from feedvib.rig.sensors import quantize_position
+
+#: The shortest recording the fit accepts, s.
+MIN_DURATION_S = 5.0
+#: The fewest deflection frames the fit accepts.
+MIN_FRAMES = 200
+
+NEEDED = ("a recording of at least 10 s of fast moves (e.g. `feedvib record --sim --program "
+          "moves --duration 60`) with the axis state and a deflection channel")
+
+
+@dataclass
+class FitData:
+    """One recording as arrays (see the module docstring for the time conventions)."""
+
+    time_s: np.ndarray
+    """(N,) axis sample times on a uniform grid, s."""
+    command_mm_s: np.ndarray
+    """(N,) velocity command sent at each sample, mm/s."""
+    position_mm: np.ndarray
+    """(N,) measured position, mm."""
+    velocity_mm_s: np.ndarray
+    """(N,) measured velocity, mm/s."""
+    frame_time_s: np.ndarray
+    """(F,) times at which deflection frames were logged, s (increasing)."""
+    deflection_mm: np.ndarray
+    """(F,) measured deflection of each frame, mm."""
+    name: str = "<arrays>"
+    """Where the data came from (file name)."""
+    info: dict[str, Any] = field(default_factory=dict)
+    """Extra facts about the source (sha256, metadata, true parameters for simulations)."""
+
+    @property
+    def dt_s(self) -> float:
+        """The axis sample period, s."""
+        return float(self.time_s[1] - self.time_s[0])
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.time_s[-1] - self.time_s[0])
+
+    @property
+    def frame_period_s(self) -> float:
+        """Estimated frame period: mean of the frame intervals that are not drops, s."""
+        intervals = np.diff(self.frame_time_s)
+        median = np.median(intervals)
+        return float(intervals[intervals < 1.5 * median].mean())
+
+    @property
+    def drop_fraction(self) -> float:
+        """Fraction of frames missing, from the gaps between logged frames."""
+        period = self.frame_period_s
+        expected = (self.frame_time_s[-1] - self.frame_time_s[0]) / period + 1.0
+        return float(max(0.0, 1.0 - len(self.frame_time_s) / expected))
+
+    def validate(self) -> FitData:
+        """Check that the data can identify the plant.
+
+        :raises InputError: too short, missing deflection, no excitation or constant signals;
+            the message says what recording is needed.
+        """
+        n = len(self.time_s)
+        for name in ("command_mm_s", "position_mm", "velocity_mm_s"):
+            if len(getattr(self, name)) != n:
+                raise InputError(f"{self.name}: axis column {name} has {len(getattr(self, name))}"
+                                 f" samples, time has {n}")
+        if n < 3 or self.duration_s < MIN_DURATION_S:
+            raise InputError(f"{self.name} is too short ({max(self.duration_s, 0.0):.1f} s of "
+                             f"axis data; at least {MIN_DURATION_S:.0f} s needed): use {NEEDED}")
+        steps = np.diff(self.time_s)
+        if not np.allclose(steps, steps[0], rtol=1e-3, atol=1e-9) or steps[0] <= 0:
+            raise InputError(f"{self.name}: axis samples are not on a uniform PLC-cycle grid "
+                             f"(gaps or reordering); record with the PLC cycle as the time base "
+                             f"or repair the file with `feedvib recover`")
+        if len(self.frame_time_s) == 0:
+            raise InputError(f"{self.name} has no deflection samples: the fit needs {NEEDED}")
+        if len(self.frame_time_s) < MIN_FRAMES:
+            raise InputError(f"{self.name} has only {len(self.frame_time_s)} deflection frames "
+                             f"(at least {MIN_FRAMES} needed): use {NEEDED}")
+        for name in ("command_mm_s", "velocity_mm_s", "deflection_mm"):
+            values = getattr(self, name)
+            if not np.all(np.isfinite(values)):
+                raise InputError(f"{self.name}: {name} holds NaN or infinite values")
+        if np.ptp(self.command_mm_s) == 0.0 or np.ptp(self.velocity_mm_s) == 0.0:
+            raise InputError(f"{self.name}: the velocity command/velocity is constant, so "
+                             f"nothing excites the plant: use {NEEDED}")
+        if np.ptp(self.deflection_mm) == 0.0:
+            raise InputError(f"{self.name}: the deflection signal is constant (sensor not "
+                             f"tracking?): use {NEEDED}")
+        # A plant is identifiable only if the axis accelerates noticeably: ask for moves that
+        # reach at least 5 % of a typical velocity limit.
+        if np.ptp(self.velocity_mm_s) < 20.0:
+            raise InputError(f"{self.name}: the axis barely moves (velocity range "
+                             f"{np.ptp(self.velocity_mm_s):.2f} mm/s), so there is no "
+                             f"excitation to identify: use {NEEDED}")
+        return self
+
+
+def frames_from_samples(time_s: np.ndarray, value_mm: np.ndarray,
+                        valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Frames from a logged deflection column: drop invalid rows and held (repeated) values.
+
+    :param time_s: (R,) times of the logged rows.
+    :param value_mm: (R,) logged deflection.
+    :param valid: (R,) optional mask of rows whose quality is good.
+    :returns: frame times and values (a new frame is a change of value).
+    """
+    time_s = np.asarray(time_s, dtype=np.float64)
+    value_mm = np.asarray(value_mm, dtype=np.float64)
+    keep = np.isfinite(value_mm) & np.isfinite(time_s)
+    if valid is not None:
+        keep &= np.asarray(valid, dtype=bool)
+    time_s, value_mm = time_s[keep], value_mm[keep]
+    order = np.argsort(time_s, kind="stable")
+    time_s, value_mm = time_s[order], value_mm[order]
+    if len(value_mm) == 0:
+        return time_s, value_mm
+    new = np.concatenate([[True], np.diff(value_mm) != 0.0])
+    return time_s[new], value_mm[new]
+
+
+def from_recording(recording: Any, name: str = "<recording>") -> FitData:
+    """Arrays from a :class:`feedvib.recording.reader.Recording` (pandas DataFrames).
+
+    :raises InputError: a needed channel or column is missing.
+    """
+    axis = getattr(recording, "axis", None)
+    deflection = getattr(recording, "deflection", None)
+    columns = ("time_s", "position_mm", "velocity_mm_s", "command_mm_s")
+    if axis is None or len(axis) == 0:
+        raise InputError(f"{name} has no /axis/state samples: the fit needs {NEEDED}")
+    missing = [c for c in columns if c not in axis.columns]
+    if missing:
+        raise InputError(f"{name}: /axis/state lacks {', '.join(missing)}: the fit needs {NEEDED}")
+    if deflection is None or len(deflection) == 0 or "deflection_mm" not in deflection.columns:
+        raise InputError(f"{name} has no /deflection channel: the fit needs {NEEDED}")
+    axis = axis.sort_values("time_s", kind="stable")
+    valid = None
+    if "quality" in deflection.columns:
+        quality = deflection["quality"]
+        if quality.dtype.kind in "fiub":
+            valid = quality.to_numpy(dtype=float) > 0
+        else:
+            valid = ~quality.astype(str).str.lower().isin(["dropped", "lost", "bad", "invalid"])
+            valid = valid.to_numpy()
+    frame_t, frame_y = frames_from_samples(deflection["time_s"].to_numpy(),
+                                           deflection["deflection_mm"].to_numpy(), valid)
+    metadata = getattr(recording, "metadata", {}) or {}
+    return FitData(
+        time_s=axis["time_s"].to_numpy(dtype=np.float64),
+        command_mm_s=axis["command_mm_s"].to_numpy(dtype=np.float64),
+        position_mm=axis["position_mm"].to_numpy(dtype=np.float64),
+        velocity_mm_s=axis["velocity_mm_s"].to_numpy(dtype=np.float64),
+        frame_time_s=frame_t, deflection_mm=frame_y, name=name,
+        info={"metadata": metadata})
+
+
+# --- held-out blocks -----------------------------------------------------------------------
+
+
+def holdout_mask(n_samples: int, dt_s: float, holdout: float, block_s: float = 5.0
+                 ) -> np.ndarray:
+    """Which axis samples are held out: evenly spaced blocks covering ``holdout`` of the data.
+
+    :param n_samples: axis samples of the recording.
+    :param holdout: fraction to hold out (0 = none).
+    :param block_s: block length, s.
+    :returns: (N,) bool, True where held out.
+    """
+    mask = np.zeros(n_samples, dtype=bool)
+    if holdout <= 0:
+        return mask
+    block = max(int(round(block_s / dt_s)), 1)
+    n_blocks = max(n_samples // block, 1)
+    n_hold = min(max(int(round(holdout * n_blocks)), 1), max(n_blocks - 1, 1))
+    # Spread the held-out blocks over the recording, never the very first one (start-up).
+    chosen = np.unique(np.round(np.linspace(0, n_blocks - 1, n_hold + 2)[1:-1]).astype(int))
+    for b in chosen:
+        mask[b * block:(b + 1) * block] = True
+    return mask
+
+
+# --- the simulated rig ---------------------------------------------------------------------
+
+
+class _MovesProgram:
+    """Random moves: targets within the soft limits, random speeds, random dwell times.
+
+    The command is a saturated proportional position loop, so a move starts with a velocity
+    step (the drive saturates) and ends with a decelerating approach (the lag regime): both
+    regimes of the drive and a broad band of frequencies are excited.
+    """
+
+    def __init__(self, rng: np.random.Generator, batch_size: int, step_s: float,
+                 limits: LimitParams) -> None:
+        self.rng, self.step_s, self.limits = rng, step_s, limits
+        self.batch = batch_size
+        self.target = np.full(batch_size, np.nan)
+        self.speed = np.zeros(batch_size)
+        self.dwell_s = np.zeros(batch_size)
+        self.gain_1_s = np.zeros(batch_size)
+
+    def __call__(self, position_mm: np.ndarray) -> np.ndarray:
+        lo, hi = self.limits.soft_min_mm + 10.0, self.limits.soft_max_mm - 10.0
+        new = np.isnan(self.target)
+        if new.any():
+            k = int(new.sum())
+            self.target[new] = self.rng.uniform(lo, hi, size=k)
+            self.speed[new] = self.rng.uniform(0.15, 1.0, size=k) * self.limits.velocity_mm_s
+            self.gain_1_s[new] = self.rng.uniform(10.0, 60.0, size=k)
+            self.dwell_s[new] = self.rng.uniform(0.2, 1.2, size=k)
+        error = self.target - position_mm
+        cmd = np.clip(self.gain_1_s * error, -self.speed, self.speed)
+        arrived = np.abs(error) < 0.5
+        self.dwell_s[arrived] -= self.step_s
+        done = arrived & (self.dwell_s <= 0)
+        self.target[done] = np.nan
+        return cmd
+
+
+def simulate_recording(params: PlantBatchParams, sensors: SensorParams, duration_s: float,
+                       rng: np.random.Generator, *, dt_s: float = 0.001,
+                       command_period_s: float = 0.01, velocity_noise_mm_s: float = 0.2,
+                       limits: LimitParams | None = None, start_mm: float = 250.0
+                       ) -> list[FitData]:
+    """Record random moves on a batch of simulated rigs with known parameters.
+
+    The plant is the exact one of :mod:`feedvib.rig.plant`; the command is updated every
+    ``command_period_s`` (like an agent) and held; the encoder quantises position; the
+    velocity reading carries white noise; the camera exposes frames at ``camera_fps``, logs
+    them ``camera_latency_s`` later (rounded to the cycle), adds Gaussian noise and drops
+    frames with ``camera_drop_prob``.
+
+    :returns: one :class:`FitData` per rig, with the true parameters in ``info["true"]``.
+    """
+    limits = limits or LimitParams()
+    k = max(int(round(command_period_s / dt_s)), 1)
+    n_steps = int(round(duration_s / (k * dt_s)))
+    batch = params.batch_size
+    plant = BatchPlant(params, dt_s, k)
+    plant.reset(start_mm)
+    program = _MovesProgram(rng, batch, k * dt_s, limits)
+    n = n_steps * k + 1
+    out = np.empty((batch, n, 3))
+    cmd = np.zeros((batch, n))
+    out[:, 0] = np.stack([plant.position_mm, plant.velocity_mm_s, plant.deflection_mm], axis=1)
+    cycles = np.arange(1, k + 1)
+    for step in range(n_steps):
+        u = program(out[:, step * k, OUT_POSITION])
+        cmd[:, step * k:(step + 1) * k] = u[:, None]
+        out[:, step * k + 1:(step + 1) * k + 1] = plant.step(u, cycles)
+    cmd[:, -1] = cmd[:, -2]
+    time_s = np.arange(n) * dt_s
+    latency_cycles = int(round(sensors.camera_latency_s / dt_s))
+    n_frames = int((n - 1 - latency_cycles) * dt_s * sensors.camera_fps)
+    exposure = np.round(np.arange(n_frames) / sensors.camera_fps / dt_s).astype(int)
+    data = []
+    for b in range(batch):
+        values = out[b, exposure, OUT_DEFLECTION] + rng.normal(
+            0.0, sensors.camera_noise_mm, size=n_frames)
+        kept = rng.random(n_frames) >= sensors.camera_drop_prob
+        true = params.subset(slice(b, b + 1))
+        data.append(FitData(
+            time_s=time_s, command_mm_s=cmd[b],
+            position_mm=quantize_position(out[b, :, OUT_POSITION], sensors.encoder_resolution_mm),
+            velocity_mm_s=out[b, :, OUT_VELOCITY] + rng.normal(0.0, velocity_noise_mm_s, n),
+            frame_time_s=time_s[exposure[kept] + latency_cycles],
+            deflection_mm=values[kept], name=f"simulated rig {b}",
+            info={"true": {k_: v[0].tolist() for k_, v in true.__dict__.items()},
+                  "latency_s": latency_cycles * dt_s, "noise_mm": sensors.camera_noise_mm,
+                  "true_deflection_mm": out[b, :, OUT_DEFLECTION]}))
+    return data

@@ -1,0 +1,479 @@
+"""Grey-box identification: the DESIGN.md §3 plant fitted by nonlinear least squares.
+
+Model (the structure of :mod:`feedvib.rig.plant`, cycle by cycle):
+
+* drive: ``v̇ = (u − v)/τ − c·v − f·sign(u)`` (lag regime) or ``v̇ = ±a_max − c·v − f·sign(u)``
+  when ``|u − v| > a_max·τ`` at the cycle's start (saturated regime), both integrated exactly
+  over the PLC cycle;
+* modes: ``q̈ᵢ + 2ζᵢωᵢq̇ᵢ + ωᵢ²qᵢ = −γᵢ v̇``, deflection ``y = Σ qᵢ``, logged ``L`` seconds
+  after exposure, plus a constant sensor offset.
+
+The fit runs in three stages so that every stage starts close to its minimum:
+
+1. the drive from command → measured velocity (ARX start, then simulation error over short
+   segments that start from the measured velocity, simulated all at once with numpy);
+2. the modes from the simulated velocity → measured deflection, per candidate number of
+   modes (spectral-peak start, latency by a grid search, then least squares), the number
+   chosen by BIC when asked for ``auto``; every mode is a linear filter (``lfilter``);
+3. everything jointly, with residuals weighted by their noise levels.
+
+The 95 % intervals come from :mod:`feedvib.surrogate.uncertainty` applied to the joint fit.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.optimize
+import scipy.signal
+
+from feedvib.errors import InputError
+from feedvib.surrogate import spectral
+from feedvib.surrogate.data import NEEDED, FitData
+from feedvib.surrogate.uncertainty import interval, sandwich_covariance, standard_errors
+
+#: Names of the fit coordinates of the drive (log where the parameter is positive).
+TRANSLATOR_COORDS = ("log_tau_v_s", "log_accel_limit_mm_s2", "coulomb_mm_s2", "viscous_1_s")
+#: Names of the fit coordinates of one mode.
+MODE_COORDS = ("log_freq_hz", "log_damping", "gain")
+#: Names of the sensor coordinates.
+SENSOR_COORDS = ("latency_s", "offset_mm")
+
+MAX_AUTO_MODES = 3
+
+
+@dataclass(frozen=True)
+class Translator:
+    """Drive parameters in natural units."""
+
+    tau_v_s: float
+    accel_limit_mm_s2: float
+    coulomb_mm_s2: float
+    viscous_1_s: float
+
+    def coords(self) -> np.ndarray:
+        return np.array([np.log(self.tau_v_s), np.log(self.accel_limit_mm_s2),
+                         self.coulomb_mm_s2, self.viscous_1_s])
+
+    @classmethod
+    def from_coords(cls, x: np.ndarray) -> Translator:
+        return cls(float(np.exp(x[0])), float(np.exp(x[1])), float(x[2]), float(x[3]))
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One vibration mode in natural units."""
+
+    freq_hz: float
+    damping: float
+    gain: float
+
+
+def simulate_velocity(tr: Translator, v0_mm_s: np.ndarray, command_mm_s: np.ndarray,
+                      dt_s: float) -> np.ndarray:
+    """Velocity of ``S`` independent runs of the drive, cycle by cycle, vectorised over runs.
+
+    :param v0_mm_s: (S,) initial velocities.
+    :param command_mm_s: (S, L) command held over each cycle.
+    :returns: (S, L+1) velocity at the start of every cycle and after the last.
+    """
+    runs, steps = command_mm_s.shape
+    alpha_lag = -1.0 / tr.tau_v_s - tr.viscous_1_s
+    e_lag = np.exp(alpha_lag * dt_s)
+    g_lag = np.expm1(alpha_lag * dt_s) / alpha_lag
+    if abs(tr.viscous_1_s) > 1e-12:
+        e_sat = np.exp(-tr.viscous_1_s * dt_s)
+        g_sat = np.expm1(-tr.viscous_1_s * dt_s) / -tr.viscous_1_s
+    else:
+        e_sat, g_sat = 1.0, dt_s
+    # As in the plant: friction opposes the commanded direction but never exceeds |u|/τ, so
+    # a command too small to overcome it leaves the axis standing.
+    friction = np.sign(command_mm_s) * np.minimum(abs(tr.coulomb_mm_s2),
+                                                  np.abs(command_mm_s) / tr.tau_v_s)
+    friction *= np.sign(tr.coulomb_mm_s2)
+    # Input terms of both regimes for every cycle, computed at once; the loop only decides
+    # the regime, which depends on the velocity reached.
+    w_lag = (command_mm_s / tr.tau_v_s - friction) * g_lag
+    w_sat_pos = (tr.accel_limit_mm_s2 - friction) * g_sat
+    w_sat_neg = (-tr.accel_limit_mm_s2 - friction) * g_sat
+    band = tr.accel_limit_mm_s2 * tr.tau_v_s
+    out = np.empty((runs, steps + 1))
+    v = np.asarray(v0_mm_s, dtype=np.float64).copy()
+    out[:, 0] = v
+    for k in range(steps):
+        error = command_mm_s[:, k] - v
+        v_lag = e_lag * v + w_lag[:, k]
+        v_sat = e_sat * v + np.where(error > 0, w_sat_pos[:, k], w_sat_neg[:, k])
+        v = np.where(np.abs(error) > band, v_sat, v_lag)
+        out[:, k + 1] = v
+    return out
+
+
+def mode_filter(mode: Mode, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Discrete filter (b, a) from per-cycle acceleration to the mode's deflection.
+
+    Exact zero-order hold of ``q̈ + 2ζωq̇ + ω²q = −γ a`` with ``a`` constant over a cycle
+    (the mean acceleration, i.e. a first-order hold on the velocity), in closed form for
+    ζ < 1; the output at sample ``k`` is ``q(t_k)``.
+    """
+    omega = 2.0 * np.pi * mode.freq_hz
+    sigma = mode.damping * omega
+    omega_d = omega * np.sqrt(1.0 - mode.damping**2)
+    decay = np.exp(-sigma * dt_s)
+    c, s = np.cos(omega_d * dt_s), np.sin(omega_d * dt_s)
+    phi = decay * np.array([[c + sigma / omega_d * s, s / omega_d],
+                            [-omega**2 / omega_d * s, c - sigma / omega_d * s]])
+    # Step response from rest to a constant input u: q = u/ω² (1 − Φ₁₁), q̇ = −u/ω² Φ₂₁.
+    gamma = -mode.gain / omega**2 * np.array([1.0 - phi[0, 0], -phi[1, 0]])
+    b = np.array([0.0, gamma[0], phi[0, 1] * gamma[1] - phi[1, 1] * gamma[0]])
+    den = np.array([1.0, -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]])
+    return b, den
+
+
+def deflection_grid(modes: list[Mode], velocity_mm_s: np.ndarray, dt_s: float) -> np.ndarray:
+    """Modelled deflection at every axis sample, from rest, driven by ``velocity_mm_s``."""
+    acc = np.append(np.diff(velocity_mm_s) / dt_s, 0.0)
+    y = np.zeros_like(acc)
+    for mode in modes:
+        b, a = mode_filter(mode, dt_s)
+        y += scipy.signal.lfilter(b, a, acc)
+    return y
+
+
+class Problem:
+    """The data of one or more recordings arranged for fast residual evaluation.
+
+    :param data: recordings (same PLC cycle).
+    :param train_masks: per recording, (N,) True where a sample may be used for fitting.
+    :param command_delay: command transport delay applied to every recording, cycles.
+    :param segment: axis samples per simulated segment.
+    :param warmup: samples simulated before each segment so that its start-up error decays.
+    :param skip_s: initial time whose frames are ignored (the modes' unknown initial state).
+    """
+
+    def __init__(self, data: list[FitData], train_masks: list[np.ndarray],
+                 command_delay: int = 0, segment: int = 250, warmup: int = 60,
+                 skip_s: float = 0.5) -> None:
+        self.data = data
+        self.dt_s = data[0].dt_s
+        self.command_delay = command_delay
+        self.segment, self.warmup = segment, warmup
+        lengths = [len(d.time_s) for d in data]
+        self.offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(int)
+        self.v_meas = np.concatenate([d.velocity_mm_s for d in data])
+        self.command = np.concatenate(
+            [spectral.shift_command(d.command_mm_s, command_delay) for d in data])
+        idx, owned = [], []
+        for off, n in zip(self.offsets, lengths, strict=True):
+            starts = off + np.arange(0, n - 1, segment)
+            i = starts[:, None] - warmup + np.arange(warmup + segment + 1)[None, :]
+            idx.append(np.clip(i, off, off + n - 1))
+            o = starts[:, None] + 1 + np.arange(segment)[None, :]
+            owned.append(np.where(o <= off + n - 1, o, -1))
+        self.seg_idx = np.concatenate(idx)
+        self.seg_command = self.command[self.seg_idx[:, :-1]]
+        # Warm-up cycles before a recording's first sample (clipped indices) hold the initial
+        # velocity instead of replaying the first command.
+        clipped = np.zeros_like(self.seg_idx[:, :-1], dtype=bool)
+        clipped[:, :-1] = self.seg_idx[:, 1:-1] == self.seg_idx[:, :-2]
+        self.seg_command = np.where(clipped, self.v_meas[self.seg_idx[:, :-1]], self.seg_command)
+        owned_all = np.concatenate(owned)
+        self.owned_valid = owned_all >= 0
+        self.owned_idx = owned_all[self.owned_valid]
+        train = np.concatenate(train_masks)
+        self.v_train = train[self.owned_idx]
+        # Frames: logged time, value, and which ones count.
+        self.frames = []
+        for d, mask in zip(data, train_masks, strict=True):
+            k = np.clip(np.round((d.frame_time_s - d.time_s[0]) / self.dt_s).astype(int), 0,
+                        len(d.time_s) - 1)
+            use = mask[k] & (d.frame_time_s - d.time_s[0] >= skip_s)
+            self.frames.append((d.frame_time_s, d.deflection_mm, use))
+        self.n_velocity = int(self.v_train.sum())
+        self.n_frames = int(sum(f[2].sum() for f in self.frames))
+
+    # --- drive --------------------------------------------------------------------------
+
+    def velocity_full(self, tr: Translator) -> np.ndarray:
+        """Simulated velocity at every sample (segments from the measured velocity)."""
+        v0 = self.v_meas[self.seg_idx[:, 0]]
+        sim = simulate_velocity(tr, v0, self.seg_command, self.dt_s)[:, self.warmup + 1:]
+        full = self.v_meas.copy()
+        full[self.owned_idx] = sim[self.owned_valid]
+        return full
+
+    def velocity_residual(self, full: np.ndarray) -> np.ndarray:
+        return (full - self.v_meas)[self.owned_idx][self.v_train]
+
+    # --- modes --------------------------------------------------------------------------
+
+    def deflection_predictions(self, modes: list[Mode], latency_s: float, offset_mm: float,
+                               velocity_full: np.ndarray) -> list[np.ndarray]:
+        """Modelled deflection at every logged frame of every recording."""
+        out = []
+        for d, off in zip(self.data, self.offsets, strict=True):
+            v = velocity_full[off:off + len(d.time_s)]
+            y = deflection_grid(modes, v, self.dt_s)
+            out.append(np.interp(d.frame_time_s - latency_s, d.time_s, y) + offset_mm)
+        return out
+
+    def deflection_residual(self, modes: list[Mode], latency_s: float, offset_mm: float,
+                            velocity_full: np.ndarray) -> np.ndarray:
+        pred = self.deflection_predictions(modes, latency_s, offset_mm, velocity_full)
+        return np.concatenate([(p - y)[use] for p, (_, y, use) in zip(pred, self.frames,
+                                                                        strict=True)])
+
+    def unit_grids(self, modes: list[Mode], velocity_full: np.ndarray) -> list[np.ndarray]:
+        """Per recording, (N, M) deflection of each mode with unit gain on the axis grid."""
+        out = []
+        for d, off in zip(self.data, self.offsets, strict=True):
+            v = velocity_full[off:off + len(d.time_s)]
+            out.append(np.stack([deflection_grid([Mode(m.freq_hz, m.damping, 1.0)], v,
+                                                 self.dt_s) for m in modes], axis=1))
+        return out
+
+    def unit_responses(self, grids: list[np.ndarray], latency_s: float) -> np.ndarray:
+        """(n_used_frames, M) unit-gain mode responses at the used frames for a latency."""
+        rows = []
+        for d, grid, (t, _, use) in zip(self.data, grids, self.frames, strict=True):
+            tq = t[use] - latency_s
+            rows.append(np.stack([np.interp(tq, d.time_s, grid[:, i])
+                                  for i in range(grid.shape[1])], axis=1))
+        return np.concatenate(rows)
+
+    def measured_frames(self) -> np.ndarray:
+        return np.concatenate([y[use] for _, y, use in self.frames])
+
+
+@dataclass
+class GreyBoxFit:
+    """Result of :func:`fit_greybox`."""
+
+    translator: Translator
+    modes: list[Mode]
+    latency_s: float
+    offset_mm: float
+    coords: np.ndarray
+    """Estimate in fit coordinates (see :attr:`names`)."""
+    cov: np.ndarray
+    """Covariance of :attr:`coords` (sandwich, Newey–West)."""
+    names: list[str]
+    sigma_velocity_mm_s: float
+    """Residual standard deviation of the velocity fit."""
+    sigma_deflection_mm: float
+    """Residual standard deviation of the deflection fit (the sensor noise estimate)."""
+    command_delay_cycles: int
+    selection: dict[str, Any] = field(default_factory=dict)
+    """Number-of-modes selection: BIC per candidate and the choice."""
+    initial: dict[str, Any] = field(default_factory=dict)
+    """The spectral/ARX initial estimates."""
+    stats: dict[str, Any] = field(default_factory=dict)
+    """Solver statistics (evaluations, time per stage)."""
+
+    def estimates(self) -> dict[str, tuple[float, tuple[float, float], float]]:
+        """Value, 95 % interval and standard error of every parameter, in natural units.
+
+        Keys: ``tau_v_s``, ``accel_limit_mm_s2``, ``coulomb_mm_s2``, ``viscous_1_s``,
+        ``modes[i].freq_hz`` / ``.damping`` / ``.gain``, ``latency_s``, ``offset_mm``.
+        """
+        std = standard_errors(self.cov, self.coords)
+        out = {}
+        for name, x, s in zip(self.names, self.coords, std, strict=True):
+            log = ".log_" in name or name.startswith("log_")
+            key = name.replace("log_", "")
+            out[key] = interval(float(x), float(s), log_scale=log)
+        return out
+
+
+def _mode_coords(modes: list[Mode]) -> np.ndarray:
+    return np.array([c for m in modes for c in (np.log(m.freq_hz), np.log(m.damping), m.gain)])
+
+
+def _modes_from(x: np.ndarray) -> list[Mode]:
+    return [Mode(float(np.exp(x[3 * i])), float(np.exp(x[3 * i + 1])), float(x[3 * i + 2]))
+            for i in range(len(x) // 3)]
+
+
+def _mode_bounds(n_modes: int, dt_s: float, frame_period_s: float) -> tuple[list, list]:
+    f_max = min(0.5 / dt_s, 2.0 / frame_period_s)
+    lo = [np.log(0.1), np.log(1e-4), -np.inf] * n_modes
+    hi = [np.log(f_max), np.log(0.9), np.inf] * n_modes
+    return lo, hi
+
+
+def fit_translator(problem: Problem, guess: Translator) -> tuple[Translator, dict[str, Any]]:
+    """Stage 1: least squares of the simulated velocity, from ``guess``."""
+    def residual(x: np.ndarray) -> np.ndarray:
+        return problem.velocity_residual(problem.velocity_full(Translator.from_coords(x)))
+
+    sol = scipy.optimize.least_squares(residual, guess.coords(), method="trf", x_scale="jac",
+                                       xtol=1e-10, ftol=1e-10, max_nfev=100)
+    return Translator.from_coords(sol.x), {"nfev": int(sol.nfev), "cost": float(sol.cost)}
+
+
+def latency_grid_search(problem: Problem, modes: list[Mode], velocity_full: np.ndarray,
+                        max_latency_s: float = 0.1) -> tuple[float, np.ndarray, float]:
+    """Latency on a 1-cycle grid, with the gains and offset by linear least squares.
+
+    This is the cross-correlation of measured and modelled deflection, made exact for
+    several modes: for each candidate latency the best linear combination of the unit-gain
+    mode responses is found.
+
+    :returns: latency (s), gains (M,) and offset (mm).
+    """
+    y = problem.measured_frames()
+    grids = problem.unit_grids(modes, velocity_full)
+    best = None
+    for latency in np.arange(0.0, max_latency_s + 1e-12, problem.dt_s):
+        basis = problem.unit_responses(grids, latency)
+        basis = np.concatenate([basis, np.ones((len(y), 1))], axis=1)
+        coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
+        rss = float(np.sum((basis @ coef - y) ** 2))
+        if best is None or rss < best[0]:
+            best = (rss, latency, coef)
+    _, latency, coef = best
+    return float(latency), coef[:-1], float(coef[-1])
+
+
+def fit_modes(problem: Problem, modes: list[Mode], latency_s: float, offset_mm: float,
+              velocity_full: np.ndarray) -> tuple[list[Mode], float, float, Any]:
+    """Stage 2: least squares of the deflection for a fixed simulated velocity."""
+    m = len(modes)
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        return problem.deflection_residual(_modes_from(x[:3 * m]), x[3 * m], x[3 * m + 1],
+                                           velocity_full)
+
+    x0 = np.concatenate([_mode_coords(modes), [latency_s, offset_mm]])
+    lo, hi = _mode_bounds(m, problem.dt_s, problem.data[0].frame_period_s)
+    x0[:3 * m] = np.clip(x0[:3 * m], np.array(lo) + 1e-9, np.array(hi) - 1e-9)
+    sol = scipy.optimize.least_squares(residual, x0, method="trf", x_scale="jac",
+                                       bounds=(lo + [-0.05, -np.inf], hi + [0.5, np.inf]),
+                                       max_nfev=60)
+    return _modes_from(sol.x[:3 * m]), float(sol.x[3 * m]), float(sol.x[3 * m + 1]), sol
+
+
+def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None,
+                n_modes: int | str = "auto", start: str = "spectral",
+                nominal: tuple[Translator, list[Mode], float] | None = None) -> GreyBoxFit:
+    """Identify the plant from recordings.
+
+    :param data: validated recordings (same PLC cycle).
+    :param train_masks: per recording, True where a sample may be used (default: all).
+    :param n_modes: number of modes, or ``"auto"`` (1…3 by BIC).
+    :param start: ``"spectral"`` (ARX + spectral peaks, no guess needed) or ``"nominal"`` (start
+        every stage from ``nominal``, the stock alternative the benchmark compares against).
+    :param nominal: (drive, modes, latency) start for ``start="nominal"``.
+    :raises InputError: no resonance is visible, or fewer than ``n_modes``.
+    """
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    masks = train_masks or [np.ones(len(d.time_s), dtype=bool) for d in data]
+    if start == "spectral":
+        arx = spectral.translator_arx(data)
+        guess = Translator(arx.tau_v_s, arx.accel_limit_mm_s2, arx.coulomb_mm_s2,
+                           arx.viscous_1_s)
+        delay = arx.command_delay_cycles
+    else:
+        if nominal is None:
+            raise ValueError("start='nominal' needs nominal=(translator, modes, latency)")
+        guess, delay, arx = nominal[0], 0, None
+    problem = Problem(data, masks, command_delay=delay)
+    translator, stage1 = fit_translator(problem, guess)
+    timings["drive_s"] = time.perf_counter() - t_start
+    v_full = problem.velocity_full(translator)
+    sigma_v = float(np.std(problem.velocity_residual(v_full)))
+
+    # Stage 2: candidate numbers of modes.
+    t2 = time.perf_counter()
+    if start == "spectral":
+        peaks = []
+        for d in data:
+            f, g, coh = spectral.frequency_response(d, v_full[: len(d.time_s)] if len(data) == 1
+                                                    else None)
+            peaks += spectral.mode_peaks(f, g, coh, MAX_AUTO_MODES, fs_hz=1.0 / d.frame_period_s)
+            break  # the longest/first recording suffices for a start
+        peaks = spectral.require_peaks(peaks, data[0].name)
+        candidates = ([int(n_modes)] if n_modes != "auto" else
+                      list(range(1, min(MAX_AUTO_MODES, len(peaks)) + 1)))
+        if candidates[-1] > len(peaks):
+            raise InputError(f"{data[0].name}: {n_modes} modes asked for but only {len(peaks)} "
+                             f"resonance(s) are visible in the deflection spectrum; use "
+                             f"--modes auto or {NEEDED}")
+    else:
+        candidates = [len(nominal[1]) if n_modes == "auto" else int(n_modes)]
+    results = {}
+    for m in candidates:
+        if start == "spectral":
+            init = sorted((Mode(p.freq_hz, p.damping, p.gain) for p in peaks[:m]),
+                          key=lambda mode: mode.freq_hz)
+            latency, gains, offset = latency_grid_search(problem, init, v_full)
+            init = [Mode(md.freq_hz, md.damping, float(g)) for md, g in
+                    zip(init, gains, strict=True)]
+        else:
+            init = list(nominal[1])[:m] + [Mode(20.0 * (i + 1), 0.05, 0.1)
+                                           for i in range(m - len(nominal[1]))]
+            latency, offset = nominal[2], 0.0
+        modes, latency, offset, sol = fit_modes(problem, init, latency, offset, v_full)
+        n = len(sol.fun)
+        rss = float(np.sum(sol.fun**2))
+        bic = n * np.log(rss / n) + (3 * m + 2) * np.log(n)
+        results[m] = {"modes": modes, "latency": latency, "offset": offset, "rss": rss,
+                      "bic": float(bic), "nfev": int(sol.nfev)}
+    chosen = min(results, key=lambda m: results[m]["bic"])
+    best = results[chosen]
+    timings["modes_s"] = time.perf_counter() - t2
+
+    # Stage 3: joint refinement with noise-weighted residuals.
+    t3 = time.perf_counter()
+    sigma_y = float(np.sqrt(best["rss"] / max(problem.n_frames, 1)))
+    w_v = 1.0 / max(sigma_v, 1e-6)
+    w_y = 1.0 / max(sigma_y, 1e-9)
+    m = chosen
+    n_v = problem.n_velocity
+
+    def unpack(x: np.ndarray) -> tuple[Translator, list[Mode], float, float]:
+        return Translator.from_coords(x[:4]), _modes_from(x[4:4 + 3 * m]), x[4 + 3 * m], \
+            x[5 + 3 * m]
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        tr, modes, latency, offset = unpack(x)
+        full = problem.velocity_full(tr)
+        return np.concatenate([w_v * problem.velocity_residual(full),
+                               w_y * problem.deflection_residual(modes, latency, offset, full)])
+
+    x0 = np.concatenate([translator.coords(), _mode_coords(best["modes"]),
+                         [best["latency"], best["offset"]]])
+    lo, hi = _mode_bounds(m, problem.dt_s, data[0].frame_period_s)
+    bounds = ([-np.inf] * 4 + lo + [-0.05, -np.inf], [np.inf] * 4 + hi + [0.5, np.inf])
+    x0 = np.clip(x0, np.array(bounds[0]) + 1e-9, np.array(bounds[1]) - 1e-9)
+    sol = scipy.optimize.least_squares(residual, x0, method="trf", x_scale="jac",
+                                       bounds=bounds, xtol=1e-10, ftol=1e-10, max_nfev=30)
+    timings["joint_s"] = time.perf_counter() - t3
+    jac, res = sol.jac, sol.fun
+    jac = jac.toarray() if hasattr(jac, "toarray") else np.asarray(jac)
+    cov = sandwich_covariance([(jac[:n_v], res[:n_v], None), (jac[n_v:], res[n_v:], None)])
+    tr, modes, latency, offset = unpack(sol.x)
+    full = problem.velocity_full(tr)
+    sigma_v = float(np.std(problem.velocity_residual(full)))
+    sigma_y = float(np.std(problem.deflection_residual(modes, latency, offset, full)))
+    # Report modes lowest frequency first (the coordinates follow the same order).
+    order = np.argsort([md.freq_hz for md in modes])
+    perm = np.concatenate([np.arange(4)] + [4 + 3 * i + np.arange(3) for i in order]
+                          + [np.array([4 + 3 * m, 5 + 3 * m])])
+    names = list(TRANSLATOR_COORDS) + [f"modes[{i}].{c}" for i in range(m) for c in MODE_COORDS] \
+        + list(SENSOR_COORDS)
+    timings["total_s"] = time.perf_counter() - t_start
+    return GreyBoxFit(
+        translator=tr, modes=[modes[i] for i in order], latency_s=float(latency),
+        offset_mm=float(offset), coords=sol.x[perm], cov=cov[np.ix_(perm, perm)], names=names,
+        sigma_velocity_mm_s=sigma_v, sigma_deflection_mm=sigma_y, command_delay_cycles=delay,
+        selection={"chosen": chosen, "requested": n_modes,
+                   "bic": {str(k): v["bic"] for k, v in results.items()},
+                   "nfev": {str(k): v["nfev"] for k, v in results.items()}},
+        initial={"translator": None if arx is None else arx.__dict__,
+                 "peaks": [] if start != "spectral" else [p.__dict__ for p in peaks]},
+        stats={"nfev_drive": stage1["nfev"], "nfev_joint": int(sol.nfev), **timings})

@@ -1,0 +1,211 @@
+"""Initial estimates that need no initial guess: ARX for the drive, spectral peaks for modes.
+
+The nonlinear least-squares fit of :mod:`feedvib.surrogate.greybox` only converges to the
+right minimum from a start near it (the deflection of a lightly damped mode is an almost
+periodic function of the frequency parameter). These estimates supply that start from the data
+alone:
+
+* **drive**: in the lag regime the exact discretisation of ``v̇ = (u − v)/τ − c·v − f·sign(u)``
+  is the linear ARX model ``v_{k+1} = a·v_k + b·u_k + d·sign(u_k)``, solved by linear least
+  squares; the acceleration limit is the plateau of the measured acceleration;
+* **modes**: peaks of the measured frequency response from base acceleration to deflection
+  (Welch H1 estimate), their half-power bandwidth (damping) and height (gain).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.signal
+
+from feedvib.errors import InputError
+from feedvib.surrogate.data import NEEDED, FitData
+
+#: Candidate command transport delays tried by :func:`translator_arx`, PLC cycles.
+MAX_COMMAND_DELAY = 3
+
+
+@dataclass(frozen=True)
+class TranslatorGuess:
+    """A drive estimate: lag, acceleration limit, friction and the command delay."""
+
+    tau_v_s: float
+    accel_limit_mm_s2: float
+    coulomb_mm_s2: float
+    viscous_1_s: float
+    command_delay_cycles: int
+    saturated_fraction: float
+    """Fraction of samples in the acceleration-limited regime (0: limit not identifiable)."""
+
+
+@dataclass(frozen=True)
+class ModeGuess:
+    """A resonance seen in the frequency response."""
+
+    freq_hz: float
+    damping: float
+    gain: float
+    prominence: float
+    """Peak height over its surroundings, in decades of |G|."""
+
+
+def translator_arx(data: list[FitData]) -> TranslatorGuess:
+    """Linear least-squares estimate of the drive from command and measured velocity.
+
+    Also picks the command transport delay (0…:data:`MAX_COMMAND_DELAY` cycles) with the
+    smallest ARX residual, to absorb how a logger time-stamps commands.
+    """
+    dt = data[0].dt_s
+    acc = np.concatenate([np.diff(d.velocity_mm_s) / dt for d in data])
+    accel0 = float(np.percentile(np.abs(acc), 99.5))
+    best = None
+    for delay in range(MAX_COMMAND_DELAY + 1):
+        v, vn, u = _pairs(data, delay)
+        keep = np.abs(vn - v) / dt < 0.5 * accel0
+        guess, rss = _arx(v[keep], vn[keep], u[keep], dt)
+        # Second pass: keep the samples the first estimate places in the lag regime.
+        keep = np.abs(u - v) < 0.9 * accel0 * guess[0]
+        if keep.sum() > 10:
+            guess, rss = _arx(v[keep], vn[keep], u[keep], dt)
+        rss /= max(keep.sum(), 1)
+        if best is None or rss < best[0]:
+            best = (rss, delay, guess)
+    _, delay, (tau, viscous, coulomb) = best
+    v, vn, u = _pairs(data, delay)
+    saturated = np.abs(u - v) > 1.1 * accel0 * tau
+    if saturated.sum() >= 5:
+        # v̇ = ±a − c v − f  ⇒  a = |v̇| + sign(e)(c v + f)
+        s = np.sign(u - v)[saturated]
+        accel = float(np.median(s * (vn - v)[saturated] / dt + s * viscous * v[saturated]
+                                + coulomb * s * np.sign(u[saturated])))
+    else:
+        accel = 10.0 * float(np.abs(acc).max())
+    return TranslatorGuess(tau, max(accel, 1.0), max(coulomb, 0.0), viscous, delay,
+                           float(saturated.mean()))
+
+
+def _pairs(data: list[FitData], delay: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    v, vn, u = [], [], []
+    for d in data:
+        cmd = shift_command(d.command_mm_s, delay)
+        v.append(d.velocity_mm_s[:-1])
+        vn.append(d.velocity_mm_s[1:])
+        u.append(cmd[:-1])
+    return np.concatenate(v), np.concatenate(vn), np.concatenate(u)
+
+
+def shift_command(command_mm_s: np.ndarray, delay: int) -> np.ndarray:
+    """The command as the drive sees it ``delay`` cycles later."""
+    if delay == 0:
+        return command_mm_s
+    return np.concatenate([np.full(delay, command_mm_s[0]), command_mm_s[:-delay]])
+
+
+def _arx(v: np.ndarray, vn: np.ndarray, u: np.ndarray, dt: float
+         ) -> tuple[tuple[float, float, float], float]:
+    """Solve ``vn = a v + b u + d sign(u)``; map (a, b, d) to (τ, viscous, Coulomb)."""
+    regressors = np.stack([v, u, np.sign(u)], axis=1)
+    (a, b, d), *_ = np.linalg.lstsq(regressors, vn, rcond=None)
+    rss = float(np.sum((regressors @ np.array([a, b, d]) - vn) ** 2))
+    a = min(max(a, 1e-6), 1.0 - 1e-9)
+    alpha = np.log(a) / dt                    # −1/τ − c
+    g = (a - 1.0) / alpha                     # ∫ e^{αs} ds over one cycle
+    beta = b / g if g != 0 else 1.0 / dt      # 1/τ
+    tau = 1.0 / beta if beta > 0 else dt
+    viscous = -alpha - beta
+    coulomb = -d / g
+    return (float(tau), float(viscous), float(coulomb)), rss
+
+
+def frequency_response(data: FitData, velocity_mm_s: np.ndarray | None = None,
+                       nperseg: int | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Welch H1 estimate of the frequency response base acceleration → deflection.
+
+    The frames are resampled onto a uniform grid at the frame period (linear interpolation
+    over dropped frames); the velocity is averaged over each frame period (an anti-alias
+    boxcar) before it is sampled on the same grid. The sensor latency only rotates the
+    phase; magnitudes are unaffected.
+
+    :param velocity_mm_s: the velocity to use as input (default: the measured one).
+    :returns: frequencies (Hz), the complex response G (mm per mm/s²) and the coherence.
+    """
+    v = data.velocity_mm_s if velocity_mm_s is None else velocity_mm_s
+    period = data.frame_period_s
+    grid = np.arange(data.frame_time_s[0], data.frame_time_s[-1], period)
+    y = np.interp(grid, data.frame_time_s, data.deflection_mm)
+    cumulative = np.concatenate([[0.0], np.cumsum(v[:-1]) * data.dt_s])
+    v_avg = (np.interp(grid, data.time_s, cumulative)
+             - np.interp(grid - period, data.time_s, cumulative)) / period
+    fs = 1.0 / period
+    nperseg = nperseg or int(min(1024, 2 ** np.floor(np.log2(max(len(grid) // 4, 16)))))
+    f, p_vv = scipy.signal.welch(v_avg, fs=fs, nperseg=nperseg)
+    _, p_yy = scipy.signal.welch(y, fs=fs, nperseg=nperseg)
+    _, p_vy = scipy.signal.csd(v_avg, y, fs=fs, nperseg=nperseg)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h_vy = p_vy / p_vv
+        g = h_vy / (2j * np.pi * f)
+        coherence = np.abs(p_vy) ** 2 / (p_vv * p_yy)
+    return f[1:], g[1:], coherence[1:]
+
+
+def mode_peaks(freq_hz: np.ndarray, response: np.ndarray, coherence: np.ndarray,
+               max_modes: int = 3, nyquist_fraction: float = 0.45, fs_hz: float | None = None,
+               min_coherence: float = 0.5) -> list[ModeGuess]:
+    """Resonances of a frequency response, largest participation (gain) first.
+
+    :param freq_hz: frequencies of ``response``.
+    :param response: complex response acceleration → deflection.
+    :param coherence: magnitude-squared coherence input/deflection; peaks where it is below
+        ``min_coherence`` are noise, not modes.
+    :param max_modes: most peaks returned.
+    :param fs_hz: sample rate of the response (default: 2 × the highest frequency).
+    """
+    fs_hz = fs_hz or 2.0 * float(freq_hz[-1])
+    band = (freq_hz >= max(2.0 * freq_hz[0], 0.5)) & (freq_hz <= nyquist_fraction * fs_hz)
+    f, mag, coh = freq_hz[band], np.abs(response[band]), coherence[band]
+    ok = np.isfinite(mag) & (mag > 0)
+    f, mag, coh = f[ok], mag[ok], coh[ok]
+    if len(f) < 8:
+        return []
+    log_mag = np.log10(mag)
+    peaks, props = scipy.signal.find_peaks(log_mag, prominence=0.3)
+    guesses = []
+    df = f[1] - f[0]
+    for i in range(len(peaks)):
+        p = peaks[i]
+        if coh[max(p - 1, 0):p + 2].max() < min_coherence:
+            continue
+        half = mag[p] / np.sqrt(2.0)
+        lo_f = _crossing(f, mag, p, half, -1)
+        hi_f = _crossing(f, mag, p, half, +1)
+        # The Welch window widens every peak to about two bins; do not read more into it.
+        bandwidth = max(hi_f - lo_f, 0.5 * df)
+        damping = float(np.clip(bandwidth / (2.0 * f[p]), 0.002, 0.3))
+        omega = 2.0 * np.pi * f[p]
+        gain = float(mag[p] * 2.0 * damping * omega**2)
+        guesses.append(ModeGuess(float(f[p]), damping, gain, float(props["prominences"][i])))
+    return sorted(guesses, key=lambda g: -g.gain)[:max_modes]
+
+
+def _crossing(f: np.ndarray, mag: np.ndarray, p: int, level: float, direction: int) -> float:
+    """Frequency where |G| first falls to ``level`` walking from peak ``p`` (interpolated)."""
+    i = p
+    while 0 < i < len(f) - 1 and mag[i + direction] > level:
+        i += direction
+    j = i + direction
+    if not 0 <= j < len(f):
+        return float(f[i])
+    # Linear interpolation between i (above) and j (below the level).
+    w = (mag[i] - level) / max(mag[i] - mag[j], 1e-300)
+    return float(f[i] + w * (f[j] - f[i]))
+
+
+def require_peaks(guesses: list[ModeGuess], name: str) -> list[ModeGuess]:
+    """Raise a helpful :class:`InputError` when no resonance is visible."""
+    if not guesses:
+        raise InputError(f"{name}: no resonance is visible in the deflection spectrum, so the "
+                         f"recording does not excite the structure (or the deflection is not "
+                         f"measured): use {NEEDED}")
+    return guesses
