@@ -1,0 +1,616 @@
+"""Run seeded point-to-point moves with each method on an axis, and keep everything.
+
+The runner is the evaluation's only contact with an axis. For every method it plays the same
+sequence of moves (:func:`plan_moves`, seeded) through the safety envelope
+(:class:`~feedvib.ads.safety.SafeAxis`) and the fixed-rate control loop
+(:class:`~feedvib.ads.loop.ControlLoop`): in real time on a PLC, as fast as the CPU allows on
+a manual-clock :class:`~feedvib.ads.sim_axis.SimAxis`.
+
+One move, as the env defines an episode (DESIGN.md §4):
+
+1. **positioning** — a slow proportional approach to the move's start, then a dwell until the
+   axis is at rest and calm (the previous move usually ended there already);
+2. **the move** — ``task.horizon_steps`` control steps. Every step reads the state (one
+   sum-read), takes the deflection from the :class:`DeflectionSource`, builds the observation
+   exactly like :class:`~feedvib.envs.core.FeedDriveBatch` (position from the encoder, the
+   drive velocity, the last deflection samples — zeros before the first step, like the env's
+   reset), asks the policy, and commands ``action × velocity limit``. The LSTM state is
+   carried from step to step and reset at the move's start (``episode_start``);
+3. one more read closes the trajectory (T+1 samples), and the move is judged by
+   :func:`feedvib.evaluate.metrics.move_metrics` on what the sensors reported.
+
+Faults end the move, never the process: the axis is stopped (zero command, disabled), the
+move is kept with ``fault`` set and counts as failed, a ``fault`` event goes to the log, and
+the run goes on with the next move (``on_fault="continue"``) or ends cleanly
+(``on_fault="abort"``). Faults detected here: the policy returns a non-finite action, the
+deflection source loses the marker for more than ``max_lost_steps`` steps, the PLC reports a
+fault (:class:`~feedvib.errors.SafetyError`), the link to the PLC is lost
+(:class:`~feedvib.errors.DeviceError`; the run ends unless the axis can reconnect).
+
+Everything goes to an MCAP recording (:class:`~feedvib.recording.writer.RecordingWriter`)
+with the channels of ``feedvib record`` — ``/axis/state`` and ``/deflection`` once per control
+step, ``/events`` (``method_start``, ``move_start``, ``target``, ``settled``, ``move_end``,
+``fault``) — plus ``/policy`` (observation, action, the critic's value for the RL policy).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from feedvib.ads.axis import AxisState
+from feedvib.ads.loop import Clock, ControlLoop, LoopStats
+from feedvib.ads.safety import SafeAxis
+from feedvib.config import RigConfig
+from feedvib.errors import ConfigError, DeviceError, SafetyError
+from feedvib.evaluate.metrics import MoveMetrics, move_metrics
+from feedvib.task import (
+    make_observation,
+    position_error_from_observation,
+    position_tolerance_mm,
+)
+
+log = logging.getLogger(__name__)
+
+OnFault = Literal["continue", "abort"]
+
+
+# --- moves ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Move:
+    """One point-to-point move of the evaluation."""
+
+    index: int
+    start_mm: float
+    target_mm: float
+
+    @property
+    def distance_mm(self) -> float:
+        return self.target_mm - self.start_mm
+
+
+def plan_moves(config: RigConfig, n_moves: int, seed: int = 0, margin_mm: float = 1.0
+               ) -> list[Move]:
+    """A seeded chain of random moves inside the soft limits; each starts where the last ended.
+
+    Distances are drawn like the env's (``task.min_move_mm``…``max_move_mm``, capped by the
+    stroke), the direction at random unless only one fits. Chaining keeps the positioning
+    between moves short on a real axis.
+
+    :param config: the rig (soft limits, task).
+    :param n_moves: number of moves (≥ 1).
+    :param seed: seed of the draw; the same seed gives the same moves.
+    """
+    if n_moves < 1:
+        raise ConfigError(f"the evaluation needs at least one move, got {n_moves}")
+    rng = np.random.default_rng(seed)
+    lim, task = config.limits, config.task
+    lo, hi = lim.soft_min_mm + margin_mm, lim.soft_max_mm - margin_mm
+    longest = min(task.max_move_mm, hi - lo)
+    shortest = min(task.min_move_mm, longest)
+    position = float(rng.uniform(lo, hi))
+    moves = []
+    for i in range(n_moves):
+        distance = float(rng.uniform(shortest, longest))
+        up = bool(rng.random() < 0.5)
+        if up and position + distance > hi:
+            up = False
+        elif not up and position - distance < lo:
+            up = True
+        target = position + distance if up else position - distance
+        target = float(min(max(target, lo), hi))  # neither direction fits: go to the end
+        if abs(target - position) < shortest:  # only possible when the stroke is short
+            target = hi if position - lo < hi - position else lo
+        moves.append(Move(i, position, target))
+        position = target
+    return moves
+
+
+# --- deflection sources ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DeflectionReading:
+    """One deflection value as the control step sees it."""
+
+    deflection_mm: float
+    """Newest measurement, mm; NaN when there is none (marker lost, sensor failed)."""
+    quality: float = 1.0
+    """0 = no measurement … 1 = good."""
+    latency_s: float | None = None
+    """Age of the measurement when read, s, if known."""
+
+
+class DeflectionSource(Protocol):
+    """Where the deflection comes from: an ADS sensor symbol, a camera, a simulation."""
+
+    name: str
+
+    def reset(self) -> None:
+        """Forget the past (a new move)."""
+        ...
+
+    def read(self, state: AxisState) -> DeflectionReading:
+        """The newest deflection at the time ``state`` was read."""
+        ...
+
+
+class StateDeflection:
+    """The deflection the PLC reports (``MAIN.fDeflection``, or the simulated sensor).
+
+    :param name: the source's name in the log.
+    """
+
+    def __init__(self, name: str = "MAIN.fDeflection") -> None:
+        self.name = name
+
+    def reset(self) -> None:
+        pass
+
+    def read(self, state: AxisState) -> DeflectionReading:
+        value = float(state.deflection_mm)
+        return DeflectionReading(value, 1.0 if math.isfinite(value) else 0.0)
+
+
+class TrackerDeflection:
+    """Deflection measured by a camera tracker on the newest frame.
+
+    :param grab: returns ``(timestamp_s, frame)`` of the newest frame (a frame source's
+        iterator wrapped in a callable, or a renderer of the virtual camera).
+    :param tracker: a :class:`~feedvib.vision.track.DeflectionTracker` (anything with
+        ``update(frame, t) -> sample`` where ``sample.deflection_mm`` is NaN when lost).
+    :param name: the source's name in the log.
+    """
+
+    def __init__(self, grab: Callable[[], tuple[float, np.ndarray]], tracker: Any,
+                 name: str = "camera") -> None:
+        self.grab = grab
+        self.tracker = tracker
+        self.name = name
+
+    def reset(self) -> None:
+        pass
+
+    def read(self, state: AxisState) -> DeflectionReading:
+        t_s, frame = self.grab()
+        sample = self.tracker.update(frame, t_s)
+        value = float(sample.deflection_mm)
+        return DeflectionReading(value, 1.0 if math.isfinite(value) else 0.0)
+
+
+# --- results ---------------------------------------------------------------------------------
+
+
+@dataclass
+class MoveRecord:
+    """Everything about one move of one method (arrays sampled at the control step)."""
+
+    method: str
+    move: Move
+    time_s: np.ndarray
+    """(T+1,) time since the move start (PLC cycles × cycle time), s."""
+    position_mm: np.ndarray
+    """(T+1,) encoder position, mm."""
+    velocity_mm_s: np.ndarray
+    """(T+1,) drive velocity, mm/s."""
+    deflection_mm: np.ndarray
+    """(T+1,) deflection as measured (held over short marker losses), mm."""
+    command_mm_s: np.ndarray
+    """(T,) command sent after the safety envelope, mm/s."""
+    action: np.ndarray
+    """(T,) the policy's action in [−1, 1]."""
+    inference_s: np.ndarray
+    """(T,) time spent in the policy per step, s."""
+    metrics: MoveMetrics | None = None
+    """The §7 judgement (None when the move faulted before any step)."""
+    fault: str | None = None
+    """Why the move was aborted (None: it ran to the horizon)."""
+    loop: LoopStats | None = None
+    """Timing of the move's control loop."""
+
+    @property
+    def success(self) -> bool:
+        return self.fault is None and self.metrics is not None and self.metrics.success
+
+    @property
+    def settling_time_s(self) -> float:
+        if not self.success or self.metrics is None:
+            return math.inf
+        return self.metrics.settling_time_s
+
+
+@dataclass
+class RunResult:
+    """All moves of all methods of one run against one axis."""
+
+    records: dict[str, list[MoveRecord]] = field(default_factory=dict)
+    """Per method, its moves in order."""
+    aborted: str | None = None
+    """Why the run ended early (None: every move ran)."""
+
+    def faults(self) -> list[tuple[str, int, str]]:
+        """``(method, move index, fault)`` of every faulted move."""
+        return [(m, r.move.index, r.fault) for m, recs in self.records.items() for r in recs
+                if r.fault is not None]
+
+
+# --- the runner ------------------------------------------------------------------------------
+
+
+class MoveFault(Exception):
+    """Raised inside a control step to end the move with a fault."""
+
+
+@dataclass(frozen=True)
+class RunnerSettings:
+    """How moves are run (not what is run)."""
+
+    on_fault: OnFault = "continue"
+    """After a faulted move: go on with the next move, or end the run cleanly."""
+    max_lost_steps: int = 2
+    """Consecutive control steps without a deflection measurement tolerated (the last value
+    is held meanwhile); one more is a fault."""
+    positioning_speed_mm_s: float = 50.0
+    """Largest speed of the approach to a move's start, mm/s."""
+    positioning_gain_1_s: float = 10.0
+    """Proportional gain of that approach, 1/s."""
+    positioning_timeout_s: float = 20.0
+    """Give up positioning after this long (a fault)."""
+    dwell_steps: int = 5
+    """Control steps the axis must be at rest and calm before a move starts."""
+    late_s: float = 0.002
+    """A step starting later than this after its deadline counts as late."""
+
+
+class Runner:
+    """Runs moves with policies on one axis, logging to a recording.
+
+    :param axis: the axis inside its safety envelope (entered as a context manager by the
+        caller, who therefore always stops it at the end).
+    :param config: the rig the axis is (limits, timing, task).
+    :param deflection: where the deflection comes from.
+    :param clock: the control loop's clock (``SimAxis.clock`` for simulated time; None =
+        the wall clock, real time).
+    :param writer: a :class:`~feedvib.recording.writer.RecordingWriter`, or None.
+    :param settings: fault handling and positioning.
+    """
+
+    def __init__(self, axis: SafeAxis, config: RigConfig, deflection: DeflectionSource,
+                 clock: Clock | None = None, writer: Any = None,
+                 settings: RunnerSettings | None = None) -> None:
+        self.axis = axis
+        self.config = config
+        self.deflection = deflection
+        self.clock = clock
+        self.writer = writer
+        self.settings = settings or RunnerSettings()
+        self.step_s = config.timing.control_step_s
+        self.cycle_s = config.timing.plc_cycle_s
+        self.velocity_limit = config.limits.velocity_mm_s
+        self.task = config.task
+        self.context: dict[str, Any] = {}
+        """Added to every event (e.g. the table of a robustness run)."""
+        self._enabled = False
+
+    # -- logging ------------------------------------------------------------------------------
+
+    def _time(self, state: AxisState) -> float:
+        return state.plc_cycle * self.cycle_s
+
+    def _event(self, state: AxisState | None, kind: str, **data: Any) -> None:
+        if self.writer is not None:
+            t = self._time(state) if state is not None else math.nan
+            self.writer.write_event(t if math.isfinite(t) else 0.0, kind,
+                                    {**self.context, **data})
+
+    def _log_step(self, state: AxisState, command: float, reading: DeflectionReading,
+                  obs: np.ndarray | None = None, action: float | None = None,
+                  value: float | None = None) -> None:
+        w = self.writer
+        if w is None:
+            return
+        t = self._time(state)
+        w.write_axis(t, state.plc_cycle, state.position_mm, state.velocity_mm_s, command)
+        d = reading.deflection_mm
+        w.write_deflection(t, d if math.isfinite(d) else None, self.deflection.name,
+                           reading.quality, reading.latency_s)
+        if obs is not None:
+            v = value if value is not None and math.isfinite(value) else None
+            w.write_policy(t, [float(x) for x in obs],
+                           [float(action) if action is not None else math.nan], v)
+
+    def _loop(self, callback: Callable[[AxisState, int], float]) -> ControlLoop:
+        return ControlLoop(self.axis, callback, self.step_s, clock=self.clock,
+                           late_s=self.settings.late_s)
+
+    # -- positioning --------------------------------------------------------------------------
+
+    def _ensure_enabled(self) -> None:
+        if not self._enabled:
+            self.axis.enable()
+            self._enabled = True
+
+    def position_to(self, start_mm: float) -> None:
+        """Approach ``start_mm`` slowly and wait until the axis is at rest and calm there.
+
+        :raises MoveFault: not there within ``positioning_timeout_s``.
+        """
+        s = self.settings
+        self._ensure_enabled()
+        tol_mm = 0.5 * self.task.position_tol_min_mm
+        calm_mm = 0.5 * self.task.vibration_tol_mm
+        history = self.task.deflection_history
+        window: list[float] = []
+        ready = [0]
+
+        def callback(state: AxisState, _: int) -> float:
+            reading = self.deflection.read(state)
+            d = reading.deflection_mm
+            window.append(d if math.isfinite(d) else math.inf)
+            del window[:-history]
+            error = start_mm - state.position_mm
+            at_rest = (abs(error) <= tol_mm and abs(state.velocity_mm_s) < 1.0
+                       and len(window) == history and max(map(abs, window)) <= calm_mm)
+            ready[0] = ready[0] + 1 if at_rest else 0
+            command = s.positioning_gain_1_s * error
+            command = max(-s.positioning_speed_mm_s, min(s.positioning_speed_mm_s, command))
+            self._log_step(state, command, reading)
+            return command
+
+        loop = self._loop(callback)
+        chunk = max(1, s.dwell_steps)
+        max_chunks = math.ceil(s.positioning_timeout_s / (chunk * self.step_s))
+        for _ in range(max_chunks):
+            loop.run(steps=chunk)
+            if ready[0] >= s.dwell_steps:
+                return
+        raise MoveFault(f"positioning to {start_mm:.3f} mm did not settle within "
+                        f"{s.positioning_timeout_s:g} s")
+
+    # -- one move -----------------------------------------------------------------------------
+
+    def plan_ahead(self, policy: Any, moves: Iterable[Move]) -> None:
+        """Let an open-loop policy plan every move before the axis moves.
+
+        The optimal move solves LPs (up to ~0.5 s per distance), far more than a control
+        step; planned during the move's first step it would miss deadlines and stall the
+        PLC's heartbeat. Baseline policies cache plans by the distance they read from the
+        first observation, so that distance is computed here exactly as they will see it.
+        """
+        plan = getattr(policy, "plan", None)
+        if not callable(plan):
+            return
+        zeros = np.zeros(self.task.deflection_history)
+        for move in moves:
+            obs = make_observation(-move.distance_mm, 0.0, zeros, self.velocity_limit)
+            plan(-position_error_from_observation(obs))
+
+    def run_move(self, method: str, policy: Any, planned: Move) -> MoveRecord:
+        """Position, run one move with ``policy`` and judge it; faults end up in the record.
+
+        :param planned: the move; it starts where positioning ends (within a fraction of the
+            position tolerance of ``planned.start_mm``) and goes ``planned.distance_mm``.
+        """
+        horizon = self.task.horizon_steps
+        n_hist = self.task.deflection_history
+        move = planned
+        tol = float(position_tolerance_mm(self.task, move.distance_mm))
+        rows: list[tuple[float, float, float, float, int]] = []
+        commands: list[float] = []
+        actions: list[float] = []
+        inference: list[float] = []
+        history = np.zeros(n_hist)
+        lost = [0]
+        recurrent: dict[str, Any] = {"state": None}
+        held = [0.0]
+        marks = {"target": False}
+        first_cycle = [None]
+        stats: list[LoopStats] = []
+        reset = getattr(policy, "reset", None)
+
+        def callback(state: AxisState, k: int) -> float:
+            if first_cycle[0] is None:
+                first_cycle[0] = state.plc_cycle
+            reading = self.deflection.read(state)
+            value = reading.deflection_mm
+            if math.isfinite(value):
+                lost[0] = 0
+                held[0] = value
+            else:
+                lost[0] += 1
+                if lost[0] > self.settings.max_lost_steps:
+                    self._log_step(state, 0.0, reading)
+                    raise MoveFault(f"deflection source {self.deflection.name!r} lost the "
+                                    f"measurement for {lost[0]} control steps")
+            if k > 0:  # the env's history is zeros at the reset, then one sample per step
+                history[:-1] = history[1:]
+                history[-1] = held[0]
+            t = (state.plc_cycle - first_cycle[0]) * self.cycle_s
+            rows.append((t, state.position_mm, state.velocity_mm_s, held[0], state.plc_cycle))
+            error = state.position_mm - move.target_mm
+            if not marks["target"] and abs(error) <= tol:
+                marks["target"] = True
+                self._event(state, "target", method=method, move=move.index, time_s=t)
+            if k == horizon:  # the closing sample: the move is over, hold still
+                self._log_step(state, 0.0, reading)
+                return 0.0
+            obs = make_observation(error, state.velocity_mm_s, history, self.velocity_limit)
+            started = time.perf_counter()
+            action, recurrent["state"] = policy.predict(
+                obs[None], state=recurrent["state"], episode_start=np.array([k == 0]),
+                deterministic=True)
+            inference.append(time.perf_counter() - started)
+            a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+            value_estimate = getattr(policy, "last_value", None)
+            if not math.isfinite(a):
+                self._log_step(state, 0.0, reading, obs, a, value_estimate)
+                raise MoveFault(f"the {method} policy returned a non-finite action ({a})")
+            a = min(max(a, -1.0), 1.0)
+            command = self.axis.safe_command(a * self.velocity_limit, state.position_mm,
+                                             state.velocity_mm_s)
+            actions.append(a)
+            commands.append(command)
+            self._log_step(state, command, reading, obs, a, value_estimate)
+            return command
+
+        fault: str | None = None
+        try:
+            self.position_to(planned.start_mm)
+            # The move goes the planned distance from where positioning left the axis (within
+            # a fraction of the tolerance of the planned start), so that the distance the
+            # policy reads from its first observation is the one warmed up in plan_ahead.
+            here = self.axis.read_state().position_mm
+            move = Move(planned.index, here, here + planned.distance_mm)
+            tol = float(position_tolerance_mm(self.task, move.distance_mm))
+            self.deflection.reset()
+            if callable(reset):
+                reset()
+            self._event(self.axis.last_state, "move_start", method=method, move=move.index,
+                        start_mm=move.start_mm, target_mm=move.target_mm)
+            stats.append(self._loop(callback).run(steps=horizon + 1))
+        except MoveFault as err:
+            fault = str(err)
+        except SafetyError as err:
+            fault = str(err)
+        except DeviceError as err:
+            fault = str(err)
+            self._stop_quietly()
+            self._record_fault(method, move, fault)
+            raise _LinkLost(self._record(method, move, rows, commands, actions, inference,
+                                         fault, stats)) from err
+        if fault is not None:
+            self._stop_quietly()
+            self._record_fault(method, move, fault)
+        record = self._record(method, move, rows, commands, actions, inference, fault, stats)
+        if record.metrics is not None and record.metrics.success:
+            self._event(self.axis.last_state, "settled", method=method, move=move.index,
+                        settling_time_s=record.metrics.settling_time_s)
+        self._event(self.axis.last_state, "move_end", method=method, move=move.index,
+                    success=record.success, fault=fault)
+        return record
+
+    def _record_fault(self, method: str, move: Move, fault: str) -> None:
+        log.warning("%s move %d: %s", method, move.index, fault)
+        try:
+            self._event(self.axis.last_state, "fault", method=method, move=move.index,
+                        message=fault)
+        except Exception as err:  # noqa: BLE001 - the log must not hide the fault
+            log.warning("could not log the fault: %s", err)
+
+    def _stop_quietly(self) -> None:
+        """Command zero and disable; a dead link is left to the PLC's watchdog."""
+        self._enabled = False
+        try:
+            self.axis.stop()
+        except Exception as err:  # noqa: BLE001
+            log.warning("could not stop the axis: %s", err)
+
+    def _record(self, method: str, move: Move, rows: list, commands: list, actions: list,
+                inference: list, fault: str | None, stats: list[LoopStats]) -> MoveRecord:
+        arr = np.array(rows, dtype=np.float64).reshape(-1, 5)
+        horizon = self.task.horizon_steps
+        metrics = None
+        if len(arr):
+            if fault is None and len(arr) == horizon + 1:
+                metrics = move_metrics(arr[:, 0], arr[:, 1], arr[:, 3], move.start_mm,
+                                       move.target_mm, self.task)
+            else:
+                # An aborted move is judged on what happened (and counts as failed).
+                full = move_metrics(arr[:, 0], arr[:, 1], arr[:, 3], move.start_mm,
+                                    move.target_mm, self.task)
+                metrics = MoveMetrics(full.distance_mm, math.inf, full.residual_vibration_mm,
+                                      full.peak_deflection_mm, full.final_error_mm, False)
+        return MoveRecord(
+            method=method, move=move, time_s=arr[:, 0], position_mm=arr[:, 1],
+            velocity_mm_s=arr[:, 2], deflection_mm=arr[:, 3],
+            command_mm_s=np.array(commands), action=np.array(actions),
+            inference_s=np.array(inference), metrics=metrics, fault=fault,
+            loop=stats[0] if stats else None)
+
+    # -- many moves ---------------------------------------------------------------------------
+
+    def run(self, policies: dict[str, Any], moves: Iterable[Move],
+            progress: Callable[[str, int, MoveRecord], None] | None = None,
+            result: RunResult | None = None) -> RunResult:
+        """Every method over the same moves, method by method.
+
+        :param policies: method name → policy (SB3 ``predict`` contract).
+        :param moves: the moves (see :func:`plan_moves`).
+        :param progress: called after each move with (method, move index, record).
+        :param result: add to this result (e.g. several tables on one recording).
+        """
+        moves = list(moves)
+        result = result or RunResult()
+        for method, policy in policies.items():
+            records = result.records.setdefault(method, [])
+            self.plan_ahead(policy, moves)
+            self._event(self.axis.last_state, "method_start", method=method,
+                        n_moves=len(moves))
+            for move in moves:
+                try:
+                    record = self.run_move(method, policy, move)
+                except _LinkLost as lost:
+                    records.append(lost.record)
+                    if progress:
+                        progress(method, move.index, lost.record)
+                    if not self._reconnect():
+                        result.aborted = f"{method} move {move.index}: {lost.record.fault}"
+                        return result
+                    continue
+                records.append(record)
+                if progress:
+                    progress(method, move.index, record)
+                if record.fault is not None and self.settings.on_fault == "abort":
+                    result.aborted = f"{method} move {move.index}: {record.fault}"
+                    return result
+        return result
+
+    def _reconnect(self) -> bool:
+        """Try to get the link back (only when continuing after faults)."""
+        if self.settings.on_fault != "continue":
+            return False
+        inner = getattr(self.axis, "axis", None)
+        reconnect = getattr(inner, "reconnect", None)
+        if not callable(reconnect):
+            return False
+        try:
+            reconnect()
+        except Exception as err:  # noqa: BLE001 - DeviceError mostly
+            log.warning("reconnect failed: %s", err)
+            return False
+        self._enabled = False
+        return True
+
+
+class _LinkLost(Exception):
+    def __init__(self, record: MoveRecord) -> None:
+        super().__init__(record.fault)
+        self.record = record
+
+
+def loop_timing(records: Iterable[MoveRecord]) -> dict[str, float]:
+    """Inference and loop timing over many moves (ms): p50/p99 inference, jitter, late steps."""
+    records = list(records)
+    inf = np.concatenate([r.inference_s for r in records if r.inference_s.size] or
+                         [np.zeros(0)]) * 1000.0
+    stats = [r.loop for r in records if r.loop is not None]
+    pct = (lambda q: float(np.percentile(inf, q))) if inf.size else (lambda q: math.nan)
+    return {
+        "inference_p50_ms": pct(50),
+        "inference_p99_ms": pct(99),
+        "inference_max_ms": float(inf.max()) if inf.size else math.nan,
+        "jitter_p50_ms": float(np.median([s.jitter_p50_ms for s in stats])) if stats
+        else math.nan,
+        "jitter_p99_ms": float(max(s.jitter_p99_ms for s in stats)) if stats else math.nan,
+        "late_steps": int(sum(s.late_steps for s in stats)),
+        "missed_steps": int(sum(s.missed_steps for s in stats)),
+        "steps": int(sum(s.steps for s in stats)),
+    }
