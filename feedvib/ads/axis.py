@@ -108,6 +108,7 @@ class AxisBase:
 # --- pyads client ----------------------------------------------------------------------------
 
 _LOCAL_ADDRESS_SET: str | None = None
+_ROUTERERR_PORTALREADYINUSE = 1286
 
 
 def _pyads() -> Any:
@@ -197,6 +198,11 @@ class PyadsAxis(AxisBase):
                 break
             except (pyads.ADSError, RuntimeError, OSError) as err:
                 self._drop()
+                if getattr(err, "err_code", None) == _ROUTERERR_PORTALREADYINUSE:
+                    raise DeviceError(
+                        f"this process already has an ADS route to AMS Net ID {self.net_id} "
+                        f"through another address than {self.ip}; close that connection "
+                        f"first") from None
                 if time.monotonic() + delay_s > deadline:
                     raise DeviceError(
                         f"no ADS answer from {self.address} ({_ads_text(err)}); check that the "
@@ -204,11 +210,14 @@ class PyadsAxis(AxisBase):
                 time.sleep(delay_s)
                 delay_s = min(2 * delay_s, 0.5)
         self._check_symbols(pyads)
-        state = self._raw_read()
-        self._last = state
-        # Continue the PLC's heartbeat value, so that our first step counts as a change.
-        self._heartbeat = int(self._conn.read_by_name(self._names["heartbeat"],
-                                                      pyads.PLCTYPE_UDINT))
+        self._last = self._raw_read()
+        # Reading the PC→PLC symbols once caches their symbol info (pyads shares one cache
+        # for reads and writes), so that every command is a single sum-write; and our
+        # heartbeat continues the PLC's value, so that the first step counts as a change.
+        names = self._names
+        written = self._conn.read_list_by_name([names["set_velo"], names["heartbeat"],
+                                                names["enable"]])
+        self._heartbeat = int(written[names["heartbeat"]])
         return self
 
     def _connect(self, pyads: Any) -> None:

@@ -408,11 +408,15 @@ class VirtualPlc:
             self._vars[fld] = var
         self._write_outputs()
 
-    def _read_inputs(self) -> None:
+    def _written_inputs(self) -> PlcInputs:
+        """The PC→PLC variables as the clients last wrote them."""
         inp, v = self.program.inputs, self._vars
-        inp.set_velo_mm_s = _decode(v["set_velo"], "<d", inp.set_velo_mm_s)
-        inp.enable = _decode(v["enable"], "<?", inp.enable)
-        inp.heartbeat = _decode(v["heartbeat"], "<I", inp.heartbeat)
+        return PlcInputs(set_velo_mm_s=_decode(v["set_velo"], "<d", inp.set_velo_mm_s),
+                         enable=_decode(v["enable"], "<?", inp.enable),
+                         heartbeat=_decode(v["heartbeat"], "<I", inp.heartbeat))
+
+    def _read_inputs(self) -> None:
+        self.program.inputs = self._written_inputs()
 
     def _write_outputs(self) -> None:
         out, v = self.program.outputs, self._vars
@@ -467,10 +471,11 @@ class VirtualPlc:
     # -- for tests and tools ------------------------------------------------------------------------
 
     def snapshot(self) -> tuple[PlcInputs, PlcOutputs, float, float]:
-        """Inputs, outputs, true position and true deflection of one cycle (consistent)."""
+        """What the clients wrote last, and the outputs, true position and true deflection of
+        the last cycle (taken together, under the PLC's lock)."""
         with self.lock:
             p = self.program
-            return (dataclasses.replace(p.inputs), dataclasses.replace(p.outputs),
+            return (self._written_inputs(), dataclasses.replace(p.outputs),
                     p.true_position_mm, p.true_deflection_mm)
 
 
