@@ -36,6 +36,7 @@ from feedvib.errors import ConfigError
 from feedvib.rig.plant import (
     OUT_DEFLECTION,
     OUT_VELOCITY,
+    BatchPlant,
     PlantBatchParams,
     continuous_model,
     discretize,
@@ -47,6 +48,8 @@ MIN_COMMAND_FRACTION = 1e-6
 """Smallest command during the move as a fraction of the limit (keeps sign(u) = +1)."""
 SATURATION_MARGIN = 1e-6
 """Relative margin below a_max·τ, so that round-off never tips a cycle into saturation."""
+SATURATION_SEEDS = ("mzv", "zv")
+"""Shapers whose moves seed the regime patterns of the saturating search."""
 DEFLECTION_SAMPLE_CYCLES = 5
 """PLC cycles between the deflection samples whose peak the final LP minimises."""
 
@@ -88,9 +91,12 @@ class OptimalPlanner:
     :param config: the rig (velocity limit, timing, nominal model).
     :param params: model parameters (one rig) instead of the rig's nominal ones, e.g. the
         TRUE plant to get the physical limit of a move.
+    :param use_saturation: also search moves that saturate the acceleration limit in a
+        fixed pattern (see the module docstring); False keeps the drive linear throughout.
     """
 
-    def __init__(self, config: RigConfig, params: PlantBatchParams | None = None) -> None:
+    def __init__(self, config: RigConfig, params: PlantBatchParams | None = None,
+                 use_saturation: bool = True) -> None:
         self.config = config
         self.params = params if params is not None else model_params(config)
         if self.params.batch_size != 1:
@@ -100,74 +106,115 @@ class OptimalPlanner:
         self.velocity_mm_s = config.limits.velocity_mm_s
         self.coulomb_mm_s2 = float(self.params.coulomb_mm_s2[0])
         self.accel_band_mm_s = float(self.params.accel_limit_mm_s2[0] * self.params.tau_v_s[0])
-        phi, gamma = discretize(*continuous_model(self.params, saturated=False),
-                                config.timing.plc_cycle_s)
-        phis, gammas = power_tables(phi, gamma, self.cycles)
-        self._phis, self._gammas = phis[0], gammas[0]  # (K+1, n, n), (K+1, n, 2)
+        self.accel_mm_s2 = float(self.params.accel_limit_mm_s2[0])
+        self.use_saturation = use_saturation
+        tables = []
+        for saturated in (False, True):
+            phi, gamma = discretize(*continuous_model(self.params, saturated=saturated),
+                                    config.timing.plc_cycle_s)
+            phis, gammas = power_tables(phi, gamma, self.cycles)
+            tables.append((phis[0], gammas[0]))  # (K+1, n, n), (K+1, n, 2)
+        self._lag, self._sat = tables
         self._c = output_matrix(self.params.n_modes)
+        self._plant = model_plant(config, self.params)
         self._cache: dict[float, OptimalMove] = {}
 
     # --- the LP -------------------------------------------------------------------------
 
-    def _affine(self, n_steps: int) -> tuple[np.ndarray, ...]:
-        """States as affine functions of the (scaled) commands ``x = u / v_max``.
+    def _affine(self, pattern: np.ndarray) -> tuple[np.ndarray, ...]:
+        """States as affine functions of the scaled commands ``x = u / v_max``.
 
-        :returns: ``P`` (N+1, n, N) and ``c`` (N+1, n) with ``s_k = P_k x + c_k`` at step
-            boundaries, and the velocity/deflection at every cycle start of every step as
-            ``(Av, bv)``, ``(Ay, by)`` of shapes (N, K, N), (N, K).
+        :param pattern: (N,) signed saturated-cycle counts: step k starts with
+            ``|pattern[k]|`` cycles saturated at ``sign(pattern[k])·a_max``, then lags.
+        :returns: ``p_end`` (n, N), ``c_end`` (n,) with the final state ``p_end x + c_end``;
+            velocity and deflection at every cycle start as ``av, bv, ay, by`` of shapes
+            (N, K, N), (N, K), (N, K, N), (N, K).
         """
-        n = self._phis.shape[1]
+        n_steps = len(pattern)
+        n = self._lag[0].shape[1]
         k_cyc = self.cycles
-        vmax, f = self.velocity_mm_s, self.coulomb_mm_s2
-        phi_k, gam_k = self._phis[k_cyc], self._gammas[k_cyc]
-        p = np.zeros((n_steps + 1, n, n_steps))
-        c = np.zeros((n_steps + 1, n))
-        for k in range(n_steps):
-            p[k + 1] = phi_k @ p[k]
-            p[k + 1, :, k] += gam_k[:, 0] * vmax
-            c[k + 1] = phi_k @ c[k] + gam_k[:, 1] * f
-        rows = self._c[[OUT_VELOCITY, OUT_DEFLECTION]]  # (2, n)
-        out_phi = np.einsum("on,jnm->jom", rows, self._phis[:k_cyc])  # (K, 2, n)
-        out_gam = np.einsum("on,jnm->jom", rows, self._gammas[:k_cyc])  # (K, 2, 2)
-        a = np.einsum("jon,knm->okjm", out_phi, p[:-1])  # (2, N, K, N)
-        idx = np.arange(n_steps)
-        a[:, idx, :, idx] += (out_gam[:, :, 0] * vmax).T[None, :, :]
-        b = np.einsum("jon,kn->okj", out_phi, c[:-1]) + (out_gam[:, :, 1] * f).T[:, None, :]
-        return p, c, a[0], b[0], a[1], b[1]
-
-    def _solve(self, distance_mm: float, n_steps: int, objective: bool
-               ) -> np.ndarray | None:
-        """Scaled commands for a positive distance in ``n_steps``, or None if infeasible."""
-        p, c, av, bv, ay, by = self._affine(n_steps)
-        n = p.shape[1]
-        band = self.accel_band_mm_s * (1.0 - SATURATION_MARGIN)
         vmax = self.velocity_mm_s
-        # u_k − v_{k,j} ≤ band and v_{k,j} − u_k ≤ band, per step k and cycle j.
-        # In the lag regime |u − v| decays within a step (up to the friction offset
-        # (c·v + f)·τ < 1 mm/s ≪ a_max·τ), so the first and last cycle bound all of them;
-        # the replay on the simulator in _predict checks every cycle.
-        check = [0, self.cycles - 1]
-        av, bv = av[:, check], bv[:, check]
-        eye = np.zeros((n_steps, len(check), n_steps))
-        eye[np.arange(n_steps), :, np.arange(n_steps)] = vmax
-        lag = (eye - av).reshape(-1, n_steps)
-        lag_b = bv.reshape(-1)
-        a_ub = np.vstack([lag, -lag])
-        b_ub = np.concatenate([band + lag_b, band - lag_b])
-        a_eq = p[-1]
+        friction = self.coulomb_mm_s2 * self._direction(n_steps)
+        rows = self._c[[OUT_VELOCITY, OUT_DEFLECTION]]  # (2, n)
+        (lag_phi, lag_gam), (sat_phi, sat_gam) = self._lag, self._sat
+        p = np.zeros((n, n_steps))
+        c = np.zeros(n)
+        a_out = np.zeros((2, n_steps, k_cyc, n_steps))
+        b_out = np.zeros((2, n_steps, k_cyc))
+        for k in range(n_steps):
+            f = friction[k]
+            m = abs(int(pattern[k]))
+            accel = math.copysign(self.accel_mm_s2, pattern[k]) if m else 0.0
+            if m:
+                # Saturated cycles 0…m: the command does not act, only ±a_max and friction.
+                sat_p = sat_phi[:m + 1] @ p  # (m+1, n, N)
+                sat_c = sat_phi[:m + 1] @ c + sat_gam[:m + 1] @ np.array([accel, f])
+                a_out[:, k, :m] = np.einsum("on,jnm->ojm", rows, sat_p[:m])
+                b_out[:, k, :m] = (sat_c[:m] @ rows.T).T
+                p, c = sat_p[m], sat_c[m]
+            lag_p = lag_phi[:k_cyc - m + 1] @ p  # (K−m+1, n, N)
+            lag_p[:, :, k] += lag_gam[:k_cyc - m + 1, :, 0] * vmax
+            lag_c = lag_phi[:k_cyc - m + 1] @ c + lag_gam[:k_cyc - m + 1, :, 1] * f
+            a_out[:, k, m:] = np.einsum("on,jnm->ojm", rows, lag_p[:k_cyc - m])
+            b_out[:, k, m:] = (lag_c[:k_cyc - m] @ rows.T).T
+            p, c = lag_p[-1], lag_c[-1]
+        return p, c, a_out[0], b_out[0], a_out[1], b_out[1]
+
+    def _solve(self, distance_mm: float, pattern: np.ndarray, objective: bool
+               ) -> np.ndarray | None:
+        """Scaled commands for a positive distance under a regime pattern, or None."""
+        n_steps = len(pattern)
+        p_end, c_end, av, bv, ay, by = self._affine(pattern)
+        n = p_end.shape[0]
+        band = self.accel_band_mm_s
+        vmax = self.velocity_mm_s
+        steps = np.arange(n_steps)
+        m = np.abs(pattern).astype(int)
+        sign = np.sign(pattern)
+        # v at a cycle start minus the command, as rows over x: (v_j − u_k).
+        rows_a, rows_b = [], []
+
+        def v_minus_u(k: int, j: int) -> tuple[np.ndarray, float]:
+            row = av[k, j].copy()
+            row[k] -= vmax
+            return row, bv[k, j]
+
+        for k in steps:
+            # Lag cycles: |u − v| only decays within the lag part of a step (up to the
+            # friction offset (c·v + f)·τ < 1 mm/s ≪ a_max·τ), so its first and last
+            # cycle bound all; saturated cycles: the error shrinks towards the switch, so
+            # the last saturated cycle is the binding one. _predict replays every cycle.
+            for j in sorted({int(m[k]), self.cycles - 1}):
+                if j < m[k]:
+                    continue
+                row, b0 = v_minus_u(k, j)
+                hi = band * (1.0 - SATURATION_MARGIN)
+                rows_a += [row, -row]
+                rows_b += [hi - b0, hi + b0]
+            if m[k]:
+                row, b0 = v_minus_u(k, int(m[k]) - 1)
+                # sign·(u − v) > a_max·τ  ⇔  sign·(v − u) ≤ −a_max·τ(1 + margin)
+                rows_a.append(sign[k] * row)
+                rows_b.append(-band * (1.0 + SATURATION_MARGIN) - sign[k] * b0)
+        a_ub = np.array(rows_a)
+        b_ub = np.array(rows_b)
+        a_eq = p_end
         target = np.zeros(n)
         target[0] = distance_mm
-        b_eq = target - c[-1]
+        b_eq = target - c_end
         # Row scaling: velocities and mode rates to about the size of positions.
         scale = np.ones(n)
         scale[1] = self.step_s
         omega = 2 * np.pi * self.params.freq_hz[0]
         scale[3::2] = 1.0 / omega
         a_eq, b_eq = a_eq * scale[:, None], b_eq * scale
-        bounds = [(MIN_COMMAND_FRACTION, 1.0)] * n_steps
+        # Commands stay beyond the stiction band so that the friction is ±coulomb exactly.
+        low = max(self.coulomb_mm_s2 * float(self.params.tau_v_s[0]) * (1.0 + 1e-3),
+                  MIN_COMMAND_FRACTION * vmax) / vmax
+        bounds = [(low, 1.0) if sg > 0 else (-1.0, -low) for sg in self._direction(n_steps)]
         cost = np.zeros(n_steps)
         if objective:
-            # Extra variable t ≥ |y| at every cycle: minimise the peak deflection.
+            # Extra variable t ≥ |y| at sampled cycles: minimise the peak deflection.
             # Sampled every DEFLECTION_SAMPLE_CYCLES cycles (the peak of a ≤ 30 Hz mode is
             # then within 1 − cos(π·30·0.005) ≈ 1 % of the sampled one).
             every = slice(0, None, DEFLECTION_SAMPLE_CYCLES)
@@ -189,6 +236,39 @@ class OptimalPlanner:
             return None
         return np.asarray(result.x[:n_steps])
 
+    @staticmethod
+    def _direction(n_steps: int) -> np.ndarray:
+        """Sign of every step's command: forward, except a final braking step.
+
+        The plant's friction ``sign(u)·min(coulomb, |u|/τ)`` can not stop the axis in
+        finite time under a forward (or zero) command, so the last step commands a small
+        reverse velocity that brings it exactly to rest at the step's end.
+        """
+        direction = np.ones(n_steps)
+        if n_steps > 1:
+            direction[-1] = -1.0
+        return direction
+
+    def regime_pattern(self, commands_mm_s: np.ndarray) -> np.ndarray:
+        """The signed saturated-cycle count of every step when the model plays ``commands``.
+
+        Stepped cycle by cycle on the simulator, whose regime test this mirrors.
+        """
+        commands = np.asarray(commands_mm_s, dtype=np.float64)
+        plant = BatchPlant(self.params, self.config.timing.plc_cycle_s, 1)
+        plant.reset(0.0)
+        pattern = np.zeros(len(commands), dtype=int)
+        for k, cmd in enumerate(commands):
+            leading = True
+            for _ in range(self.cycles):
+                error = cmd - plant.velocity_mm_s[0]
+                if leading and abs(error) > self.accel_band_mm_s:
+                    pattern[k] += int(np.sign(error))
+                else:
+                    leading = False
+                plant.step(np.array([cmd]))
+        return pattern
+
     # --- the search ---------------------------------------------------------------------
 
     def solve(self, distance_mm: float) -> OptimalMove:
@@ -204,37 +284,75 @@ class OptimalPlanner:
             return self._cache[key]
         started = time.perf_counter()
         d = abs(distance_mm)
-        if d == 0:
-            x = np.zeros(0)
-        else:
-            x = self._search(d)
+        x = np.zeros(0) if d == 0 else self._search(d)
         sign = 1.0 if distance_mm >= 0 else -1.0
         commands = sign * x * self.velocity_mm_s
         move = self._predict(commands, float(distance_mm), time.perf_counter() - started)
         self._cache[key] = move
         return move
 
-    def _search(self, d: float) -> np.ndarray:
+    def _search_linear(self, d: float) -> int:
+        """Fewest steps of a move that never saturates (all-lag pattern)."""
         # Start near the usual answer (the distance at full speed plus the ramps' cost) and
         # walk: down while feasible, or up until feasible. Feasibility is monotone in N.
         at_speed = d / (self.velocity_mm_s * self.step_s)
         ramp = 2.0 * self.velocity_mm_s / (0.9 * self.accel_band_mm_s) / 2.0
-        guess = max(1, math.ceil(at_speed + min(ramp, at_speed)))
-        limit = 4 * guess + 40
-        n = guess
-        if self._solve(d, n, objective=False) is not None:
-            while n > 1 and self._solve(d, n - 1, objective=False) is not None:
+        n = max(1, math.ceil(at_speed + min(ramp, at_speed)))
+        limit = 4 * n + 40
+        if self._solve(d, np.zeros(n, dtype=int), objective=False) is not None:
+            while n > 1 and self._solve(d, np.zeros(n - 1, dtype=int), False) is not None:
                 n -= 1
-        else:
+            return n
+        while True:
             n += 1
-            while self._solve(d, n, objective=False) is None:
-                n += 1
-                if n > limit:
-                    raise ConfigError(f"no vibration-free move of {d} mm found within {limit} "
-                                      "control steps; check the rig's model")
-        x = self._solve(d, n, objective=True)
+            if n > limit:
+                raise ConfigError(f"no vibration-free move of {d} mm found within {limit} "
+                                  "control steps; check the rig's model")
+            if self._solve(d, np.zeros(n, dtype=int), objective=False) is not None:
+                return n
+
+    def _shrink(self, d: float, pattern: np.ndarray) -> np.ndarray | None:
+        """Shortest feasible pattern obtained by dropping unsaturated cruise steps."""
+        if self._solve(d, pattern, objective=False) is None:
+            return None
+        while True:
+            zero = np.flatnonzero(pattern == 0)
+            # Drop a step from the middle of the longest run of lag steps (the cruise).
+            if zero.size == 0:
+                return pattern
+            runs = np.split(zero, np.flatnonzero(np.diff(zero) != 1) + 1)
+            run = max(runs, key=len)
+            candidate = np.delete(pattern, run[len(run) // 2])
+            if self._solve(d, candidate, objective=False) is None:
+                return pattern
+            pattern = candidate
+
+    def _search(self, d: float) -> np.ndarray:
+        best = np.zeros(self._search_linear(d), dtype=int)
+        if self.use_saturation:
+            # Seeds: the regime patterns of shaped moves, which use the acceleration limit
+            # fully; the LP keeps each seed's pattern and re-plans every command.
+            from feedvib.control.moves import shaped_move
+            from feedvib.control.shapers import design_shaper
+
+            mode = self.params
+            for kind in SATURATION_SEEDS:
+                shaper = design_shaper(kind, float(mode.freq_hz[0, 0]),
+                                       float(mode.damping[0, 0]))
+                seed = self.regime_pattern(shaped_move(self.config, d, shaper,
+                                                       plant=self._plant))
+                # A shaped move is only nearly at rest when its commands end; lag steps
+                # appended give the LP room to stop exactly, the shrink then removes any
+                # that the cruise can spare.
+                for extra in range(3):
+                    pattern = self._shrink(d, np.concatenate([seed, np.zeros(extra, int)]))
+                    if pattern is not None:
+                        if len(pattern) < len(best):
+                            best = pattern
+                        break
+        x = self._solve(d, best, objective=True)
         if x is None:  # the same polytope as the feasibility LP; HiGHS tolerances only
-            x = self._solve(d, n, objective=False)
+            x = self._solve(d, best, objective=False)
         assert x is not None
         return x
 
