@@ -3,8 +3,8 @@
 The env (and the PLC) holds each command for one control step (default 20 ms). A move is an
 array ``commands_mm_s`` of length N, after which the command is 0.
 
-* :func:`unshaped_commands`: the velocity step at the limit, the last step fractional so that
-  ``Σ cmd·Δ`` is the distance.
+* :func:`unshaped_commands`: the velocity step at the limit, one step fractional so that
+  ``Σ cmd·Δ`` is the distance (the first, see there).
 * :func:`discrete_shaper`: a shaper's impulses realised as taps at the control step, and
   :func:`shape_commands` to convolve a sequence with them.
 * :func:`unshaped_move` / :func:`shaped_move`: the same, trimmed on the plant MODEL so that
@@ -30,11 +30,24 @@ Three realisations (``realisation=``):
     regime. Taps are positive for θ < π (mode below the control step's Nyquist frequency,
     25 Hz at 20 ms); above that (θ ≥ 0.95π) it falls back to ``split``.
 
-Measured on the reference plant (12 Hz, ζ = 0.02, τ = 8 ms) with a 100 mm move, residual
-vibration amplitude after the move (``benchmarks/bench_optimal.py`` prints these; see
-``tests/test_shapers.py::test_matched_realisation_beats_split``): without the acceleration
-limit ZV leaves ≈1e-15 mm with ``matched`` versus ≈0.08 mm with ``split``/``average``; ZVD
-≈1e-15 versus ≈0.01 mm. ``matched`` is therefore the default.
+Measured (``tests/test_shapers.py::test_matched_realisation_cancels_exactly`` checks the
+first row), mean residual mode amplitude in mm on the model after moves of 20, 55,
+100, 230 and 400 mm, design = true mode (12 Hz, ζ = 0.02):
+
+=====================  ==========  ==========  ==========
+plant                  matched     split       average
+=====================  ==========  ==========  ==========
+linear (no a_max, no   ZV 6e-12    ZV 0.14     ZV 0.15
+friction)              ZVD 4e-12   ZVD 0.016   ZVD 0.049
+                       MZV 4e-12   MZV 0.26    MZV 0.27
+reference (saturates)  ZV 0.11     ZV 0.19     ZV 0.19
+                       ZVD 0.23    ZVD 0.23    ZVD 0.27
+                       MZV 0.014   MZV 0.25    MZV 0.27
+=====================  ==========  ==========  ==========
+
+``matched`` is therefore the default. On the reference drive the velocity steps of a shaped
+move saturate the acceleration limit, which no linear shaper accounts for; that nonlinearity,
+not the discretisation, is what is left (MZV's smaller steps saturate least).
 """
 
 from __future__ import annotations

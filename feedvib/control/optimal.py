@@ -1,23 +1,38 @@
-"""The model-based time-optimal move: a linear program over the exactly discretised plant.
+"""The model-based time-optimal move: linear programs over the exactly discretised plant.
 
 Find the fewest control steps N and commands ``u₀…u_{N−1}`` (held for a step each, within
 the velocity limit) that take the model from rest at 0 to rest at the distance ``d``: position
 ``d``, velocity 0 and every mode state 0, i.e. no residual vibration at all.
 
-Keeping the model linear. The drive saturates its acceleration whenever
-``|u − v| > a_max·τ`` at a PLC cycle's start (see :mod:`feedvib.rig.plant`); the LP forbids
-that at every cycle, so the lag regime's exact zero-order-hold model is the whole truth. The
-Coulomb friction ``coulomb·sign(u)`` is made a known input by restricting the commands to the
-move's direction (``u ≥ ε > 0`` while the move lasts, 0 after it): the friction is then the
-constant ``coulomb`` for N steps and 0 afterwards, matching the plant exactly.
+Keeping the model linear. In every PLC cycle the drive is either in its lag regime or
+saturates its acceleration (``|u − v| > a_max·τ`` at the cycle's start, see
+:mod:`feedvib.rig.plant`); both regimes are linear. Given a *regime pattern* — for each step,
+how many leading cycles saturate and in which direction — every state is an affine function
+of the commands (tabulated powers of each regime's exact zero-order-hold transition), and the
+pattern itself is a set of linear inequalities (``|u − v| ≤ a_max·τ`` in lag cycles,
+``±(u − v) > a_max·τ`` in saturated ones). So for a fixed N and pattern, "reach rest at the
+target" is a linear feasibility problem (HiGHS via ``scipy.optimize.linprog``).
 
-For a given N every state is affine in ``u``: with the one-cycle transition ``Φ, Γ`` of the
-lag regime and its tabulated powers, the state at cycle j of step k is
-``Φʲ s_k + Γⱼ [u_k, f]`` and ``s_{k+1} = Φᴷ s_k + Γ_K [u_k, f]``. Feasibility in N is
-monotone in practice, so the smallest feasible N is found by doubling then bisection on
-feasibility LPs (HiGHS via ``scipy.optimize.linprog``); the final LP at that N picks, among
-the fastest moves, the one with the least peak |deflection|. The solution is then replayed on
-:class:`~feedvib.rig.plant.BatchPlant` (the simulator, with its regime switching) as a check.
+Friction. The plant's Coulomb friction is ``sign(u)·min(coulomb, |u|/τ)``. Commands are kept
+beyond the stiction band ``coulomb·τ`` and in the move's direction, so the friction is the
+known input ``+coulomb``; a forward command can then never stop the axis in finite time, so
+the last step brakes with a small reverse command (friction ``−coulomb``) that ends exactly
+at rest. After the move the command is 0 and the axis stays put.
+
+The search.
+
+1. All-lag pattern (the drive never saturates, the brief's "linear lag model is exact"):
+   walk N from a good guess to the smallest feasible N (feasibility is monotone in N).
+2. Saturating patterns: the regime patterns of the MZV and ZV moves (which use the
+   acceleration limit fully) seed LPs that keep the pattern and re-plan every command; lag
+   steps are then dropped from the cruise while the LP stays feasible.
+
+The shortest feasible pattern wins (``use_saturation=False`` keeps step 1 only); the final LP
+at that pattern picks, among those moves, the one with the least peak |deflection|. The
+solution is replayed on :class:`~feedvib.rig.plant.BatchPlant` (the simulator, with its own
+regime switching) and the remaining error is reported as ``verify_error``. The result is the
+shortest move within these patterns, not a proof of global optimality over all hybrid
+patterns; on the reference rig it is never slower than any shaper (``tests/test_optimal.py``).
 """
 
 from __future__ import annotations
