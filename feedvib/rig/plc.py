@@ -340,10 +340,16 @@ class VirtualPlc:
 
         handler = _guarded_handler(self.lock)
         self._create_variables(handler)  # all of them before any client connects
+        server = None
         try:
             server = AdsTestServer(handler=handler, ip_address=self.host, port=self.port,
                                    logging=False)
+            # The stock server binds with SO_REUSEADDR and listens only in its thread, where a
+            # busy port would fail silently: listen here, so that a busy port is an error.
+            server.server.listen(5)
         except OSError as err:
+            if server is not None:
+                server.server.close()
             raise DeviceError(f"cannot serve ADS on {self.address}: {err.strerror}; choose "
                               f"another --port") from None
         # The stock server keeps every request forever; a long serve must not grow.

@@ -1,0 +1,180 @@
+"""``feedvib rig show/serve/jog/status`` end to end (ports 48940–48948; 48949 is never served).
+
+In-process through ``feedvib.cli.main`` where that suffices; as real subprocesses where a
+process must die (the server killed mid-move) or receive a signal (Ctrl-C during a jog).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from feedvib.cli import main
+from feedvib.config import reference_rig, rig_from_toml
+from feedvib.rig.plc import VirtualPlc
+
+CFG = reference_rig()
+REFERENCE = Path(__file__).resolve().parents[1] / "feedvib" / "rigs" / "reference.toml"
+CLI = [sys.executable, "-m", "feedvib.cli"]
+NOBODY = "127.0.0.1:48949"
+
+
+def run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+        raise SystemExit(0)
+    out, err = capsys.readouterr()
+    return int(exc.value.code or 0), out, err
+
+
+def one_error_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("error: ")
+    return lines[0]
+
+
+def test_show_prints_the_validated_rig(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run_cli(["rig", "show", str(REFERENCE)], capsys)
+    assert code == 0
+    assert rig_from_toml(out) == CFG
+    assert "valid rig file" in err
+    code, out, _ = run_cli(["rig", "show", str(REFERENCE), "--json"], capsys)
+    assert json.loads(out)["ads"]["symbols"]["act_pos"] == "MAIN.fActPos"
+
+
+@pytest.mark.parametrize("text, named", [
+    ('[ads]\nnet_id = "5.12.34.56.1"\n', "ads.net_id"),
+    ('[ads.symbols]\nact_pos = "fActPos"\n', "ads.symbols.act_pos"),
+    ('[ads.symbols]\nact_poz = "MAIN.fActPos"\n', "ads.symbols.act_poz"),
+    ("[limits]\nvelocity_mm_s = \"fast\"\n", "limits.velocity_mm_s"),
+])
+def test_show_rejects_a_bad_rig_file_in_one_line(tmp_path: Path, text: str, named: str,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    code, _, err = run_cli(["rig", "show", str(path)], capsys)
+    assert code == 2
+    assert named in one_error_line(err)
+
+
+def test_status_and_jog_against_the_virtual_plc(capsys: pytest.CaptureFixture[str]) -> None:
+    with VirtualPlc(CFG, port=48940) as plc:
+        code, out, _ = run_cli(["rig", "status", "--ip", plc.address, "--json"], capsys)
+        assert code == 0
+        status = json.loads(out)
+        assert status["state"]["position_mm"] == pytest.approx(250.0)
+        code, out, _ = run_cli(["rig", "jog", "--ads", "127.0.0.1.1.1", "--ip", plc.address,
+                                "--velocity", "-100", "--duration", "0.4", "--json"], capsys)
+        assert code == 0
+        jog = json.loads(out)
+        # 0.4 s at −100 mm/s: −40 mm, give or take the lag at start and the stop at the end.
+        assert jog["moved_mm"] == pytest.approx(-40.0, abs=2.0)
+        assert jog["loop"]["steps"] == 20 and jog["loop"]["missed_steps"] == 0
+        assert jog["state"]["enabled"] is False
+        inputs = plc.snapshot()[0]
+        assert inputs.enable is False and inputs.set_velo_mm_s == 0.0
+
+
+@pytest.mark.parametrize("args, named", [
+    (["--velocity", "10", "--duration", "1"], "--ads NETID"),
+    (["--ads", "5.12.34.56.1", "--velocity", "10", "--duration", "1"], "'5.12.34.56.1'"),
+    (["--ads", "127.0.0.1.1.1", "--velocity", "nan", "--duration", "1"], "--velocity"),
+    (["--ads", "127.0.0.1.1.1", "--velocity", "1e6", "--duration", "1"], "--velocity"),
+    (["--ads", "127.0.0.1.1.1", "--velocity", "10", "--duration", "600"], "--duration"),
+    (["--ads", "127.0.0.1.1.1", "--velocity", "ten", "--duration", "1"], "--velocity"),
+])
+def test_jog_bad_options_exit_2_in_one_line(args: list[str], named: str,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(["rig", "jog", *args], capsys)
+    assert code == 2
+    assert named in err.strip().splitlines()[-1]
+
+
+def test_jog_to_a_plc_that_is_not_there(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    rig = tmp_path / "rig.toml"
+    rig.write_text(f'[ads]\nip = "{NOBODY}"\nconnect_timeout_s = 0.3\n')
+    code, _, err = run_cli(["rig", "jog", "--rig", str(rig), "--velocity", "10",
+                            "--duration", "1"], capsys)
+    assert code == 2
+    assert f"PLC 127.0.0.1.1.1:851 at {NOBODY}" in one_error_line(err)
+
+
+def test_status_names_an_unknown_symbol(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    with VirtualPlc(CFG, port=48941) as plc:
+        rig = tmp_path / "rig.toml"
+        rig.write_text(f'[ads]\nip = "{plc.address}"\n[ads.symbols]\ncycle = "MAIN.nCycles"\n')
+        code, _, err = run_cli(["rig", "status", "--rig", str(rig)], capsys)
+    assert code == 2
+    assert "'MAIN.nCycles' (ads.symbols.cycle)" in one_error_line(err)
+
+
+def test_serve_on_a_busy_port_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    with VirtualPlc(CFG, port=48942):
+        code, _, err = run_cli(["rig", "serve", "--port", "48942", "--duration", "0.1"], capsys)
+    assert code == 2
+    assert "127.0.0.1:48942" in one_error_line(err)
+
+
+def _start_server(port: int) -> subprocess.Popen[str]:
+    proc = subprocess.Popen([*CLI, "rig", "serve", "--port", str(port), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready = json.loads(proc.stdout.readline())  # printed once the server listens
+    assert ready["ads"] == f"127.0.0.1:{port}"
+    return proc
+
+
+def test_server_killed_mid_jog_makes_the_cli_exit_2_in_one_line() -> None:
+    server = _start_server(48943)
+    try:
+        jog = subprocess.Popen([*CLI, "rig", "jog", "--ads", "127.0.0.1.1.1", "--ip",
+                                "127.0.0.1:48943", "--velocity", "50", "--duration", "5"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(2.0)  # the jog is under way (import, connect, enable, move)
+        assert jog.poll() is None
+        server.kill()
+        killed = time.monotonic()
+        _, err = jog.communicate(timeout=10)
+        assert jog.returncode == 2
+        assert time.monotonic() - killed < 1.0
+        line = one_error_line(err)
+        assert "lost the ADS link to PLC 127.0.0.1.1.1:851 at 127.0.0.1:48943" in line
+    finally:
+        server.kill()
+        server.wait(timeout=5)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_during_a_jog_leaves_the_axis_at_zero_and_disabled(sig: int) -> None:
+    port = 48944 if sig == signal.SIGINT else 48945
+    with VirtualPlc(CFG, port=port) as plc:
+        jog = subprocess.Popen([*CLI, "rig", "jog", "--ads", "127.0.0.1.1.1", "--ip",
+                                plc.address, "--velocity", "-80", "--duration", "10"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            inputs, outputs, _, _ = plc.snapshot()
+            if inputs.enable and outputs.velocity_mm_s < -70.0:
+                break
+            time.sleep(0.02)
+        else:
+            jog.kill()
+            pytest.fail("the jog never got moving")
+        os.kill(jog.pid, sig)
+        jog.communicate(timeout=10)
+        assert jog.returncode == 130
+        inputs, outputs, _, _ = plc.snapshot()
+        assert inputs.enable is False and inputs.set_velo_mm_s == 0.0
+        assert not outputs.error  # it stopped because it was told to, not by the watchdog
+        time.sleep(0.2)
+        assert math.isclose(plc.snapshot()[1].velocity_mm_s, 0.0, abs_tol=1e-3)
