@@ -28,9 +28,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from feedvib.config import RigConfig
-from feedvib.errors import ConfigError
+from feedvib.errors import ConfigError, InputError, OutputError
 from feedvib.evaluate.metrics import summarize
-from feedvib.evaluate.robustness import NOMINAL, Detuning, true_params
+from feedvib.evaluate.robustness import NOMINAL, Detuning, parse_detune, true_params
 from feedvib.evaluate.runner import (
     MoveRecord,
     OnFault,
@@ -120,6 +120,8 @@ class EvalResult:
     aborted: str | None
     wall_time_s: float
     model_source: str
+    report: Path | None = None
+    """``report.md`` when a report was written."""
 
     @property
     def nominal(self) -> Table:
@@ -138,6 +140,7 @@ class EvalResult:
             "seed": o.seed, "model": self.model_source,
             "policy": str(o.policy) if o.policy else None,
             "recording": str(self.recording) if self.recording else None,
+            "report": str(self.report) if self.report else None,
             "aborted": self.aborted, "wall_time_s": self.wall_time_s,
             "tables": [{"detune": t.detuning.shift, "label": t.label,
                         "reference": t.reference, "methods": t.summary}
@@ -195,6 +198,46 @@ def build_policies(options: EvalOptions, model: RigConfig) -> dict[str, Any]:
         if method != RL:
             policies[method] = make_policy(method, model)
     return policies
+
+
+def resolve_options(rig: RigConfig, *, sim: bool, net_id: str | None, rig_given: bool,
+                    methods: str, policy: Path | None, surrogate: Path | None, n_moves: int,
+                    seed: int, detune: str | None, report_dir: Path | None,
+                    recording: Path | None, force: bool, on_fault: str) -> EvalOptions:
+    """:class:`EvalOptions` from the command line, checked.
+
+    The target: ``--sim`` simulates the rig; ``--ads NETID`` names a PLC; a rig file alone
+    names the PLC of its ``[ads]`` section (hardware never moves without one of these).
+
+    :raises ConfigError: no target or two, a bad method or detune list.
+    :raises InputError: the policy run or the surrogate does not exist.
+    """
+    if sim and net_id:
+        raise ConfigError("choose one target: --sim or --ads NETID, not both")
+    if not (sim or net_id or rig_given):
+        raise ConfigError("name the axis: --sim (simulated rig), --ads NETID (a PLC) or "
+                          "--rig FILE (the PLC of the file's [ads] section)")
+    parsed = parse_methods(methods)
+    if RL in parsed and policy is None:
+        raise ConfigError("--methods rl needs --policy runs/NAME (a `feedvib train` run); "
+                          "or leave rl out of --methods")
+    if RL in parsed:
+        from feedvib.evaluate.inference import find_model_file
+
+        find_model_file(policy)  # type: ignore[arg-type]
+    if surrogate is not None and not surrogate.is_file():
+        raise InputError(f"surrogate {surrogate} does not exist; fit one with "
+                         "`feedvib fit recordings/*.mcap -o surrogate.json`")
+    if recording is None and report_dir is not None:
+        recording = report_dir / "eval.mcap"
+    if recording is not None and recording.exists() and not force:
+        raise OutputError(f"recording {recording} exists; pass --force to overwrite it or "
+                          "choose another --report/--recording")
+    return EvalOptions(
+        rig=rig, target="sim" if sim else "ads", net_id=net_id, methods=parsed,
+        policy=policy, surrogate=surrogate, n_moves=n_moves, seed=seed,
+        detune=parse_detune(detune), recording=recording, force=force,
+        on_fault="abort" if on_fault == "abort" else "continue")
 
 
 Progress = Callable[[str, str, int, MoveRecord], None]
