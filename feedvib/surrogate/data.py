@@ -176,8 +176,18 @@ def from_recording(recording: Any, name: str = "<recording>") -> FitData:
         else:
             valid = ~quality.astype(str).str.lower().isin(["dropped", "lost", "bad", "invalid"])
             valid = valid.to_numpy()
-    frame_t, frame_y = frames_from_samples(deflection["time_s"].to_numpy(),
-                                           deflection["deflection_mm"].to_numpy(), valid)
+    # time_s is the exposure time; the sample reached the logger latency_s later (when the
+    # recorder knew it). The fit estimates the whole exposure-to-availability latency from
+    # the availability times, so that it works whether or not latency_s was logged.
+    logged = deflection["time_s"].to_numpy(dtype=np.float64)
+    recorded_latency = None
+    if "latency_s" in deflection.columns:
+        lat = pd_float(deflection["latency_s"])
+        if np.isfinite(lat).any():
+            recorded_latency = float(np.nanmedian(lat))
+            logged = logged + np.where(np.isfinite(lat), lat, recorded_latency)
+    frame_t, frame_y = frames_from_samples(logged, deflection["deflection_mm"].to_numpy(
+        dtype=np.float64, na_value=np.nan), valid)
     metadata = getattr(recording, "metadata", {}) or {}
     return FitData(
         time_s=axis["time_s"].to_numpy(dtype=np.float64),
@@ -185,7 +195,12 @@ def from_recording(recording: Any, name: str = "<recording>") -> FitData:
         position_mm=axis["position_mm"].to_numpy(dtype=np.float64),
         velocity_mm_s=axis["velocity_mm_s"].to_numpy(dtype=np.float64),
         frame_time_s=frame_t, deflection_mm=frame_y, name=name,
-        info={"metadata": metadata})
+        info={"metadata": metadata, "recorded_latency_s": recorded_latency})
+
+
+def pd_float(column: Any) -> np.ndarray:
+    """A pandas column as float64 with missing values as NaN."""
+    return column.to_numpy(dtype=np.float64, na_value=np.nan)
 
 
 # --- held-out blocks -----------------------------------------------------------------------

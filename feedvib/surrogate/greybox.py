@@ -477,3 +477,49 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
         initial={"translator": None if arx is None else arx.__dict__,
                  "peaks": [] if start != "spectral" else [p.__dict__ for p in peaks]},
         stats={"nfev_drive": stage1["nfev"], "nfev_joint": int(sol.nfev), **timings})
+
+
+def blocks(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Runs ``[start, stop)`` of True in a boolean mask."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(),
+                    strict=True))
+
+
+@dataclass
+class Simulation:
+    """The grey-box model's simulated response on one recording's evaluation blocks."""
+
+    velocity_mm_s: np.ndarray
+    """(N,) simulated velocity (free run from each block's first measured velocity)."""
+    deflection_mm: np.ndarray
+    """(F,) simulated deflection at the recording's frames."""
+    axis_mask: np.ndarray
+    """(N,) samples inside the evaluation blocks."""
+    frame_mask: np.ndarray
+    """(F,) frames inside the evaluation blocks."""
+
+
+def simulate(fit: GreyBoxFit, data: FitData, mask: np.ndarray) -> Simulation:
+    """Simulate the fitted model on the blocks where ``mask`` is True.
+
+    In each block the velocity runs free from the block's first measured velocity, driven
+    only by the command; the deflection is the modes' response to the simulated motion of the
+    whole recording (so the modes enter a block with the state the model gives them).
+    """
+    problem = Problem([data], [np.ones(len(data.time_s), dtype=bool)],
+                      command_delay=fit.command_delay_cycles, skip_s=0.0)
+    v = problem.velocity_full(fit.translator)
+    runs = blocks(mask)
+    if runs:
+        length = max(stop - start for start, stop in runs)
+        idx = np.clip(np.array([s for s, _ in runs])[:, None] + np.arange(length)[None, :],
+                      0, len(v) - 1)
+        sim = simulate_velocity(fit.translator, problem.v_meas[idx[:, 0]],
+                                problem.command[idx[:, :-1]], problem.dt_s)
+        for row, (start, stop) in enumerate(runs):
+            v[start:stop] = sim[row, :stop - start]
+    y = problem.deflection_predictions(fit.modes, fit.latency_s, fit.offset_mm, v)[0]
+    k = np.clip(np.round((data.frame_time_s - data.time_s[0]) / problem.dt_s).astype(int), 0,
+                len(data.time_s) - 1)
+    return Simulation(v, y, mask, mask[k])

@@ -1,0 +1,44 @@
+"""``feedvib fit``: identify a surrogate plant (with its uncertainty) from recordings."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from feedvib.cli._common import console, emit_json, json_option
+
+
+@click.command()
+@click.argument("recordings", nargs=-1, required=True,
+                type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              default=Path("surrogate.json"), show_default=True, help="Surrogate file to write.")
+@click.option("--modes", default="auto", show_default=True,
+              help="Number of vibration modes, or 'auto' (chosen by BIC, up to 3).")
+@click.option("--holdout", type=float, default=0.2, show_default=True,
+              help="Fraction of every recording held out for validation (0 = none).")
+@click.option("--model", type=click.Choice(["greybox", "neural"]), default="greybox",
+              show_default=True, help="'neural' also fits a small network and compares it.")
+@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for the frequency-response and residual PNGs.")
+@click.option("--force", is_flag=True, help="Overwrite an existing surrogate file.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the neural fit.")
+@json_option
+def fit(recordings: tuple[Path, ...], output: Path, modes: str, holdout: float, model: str,
+        report_dir: Path | None, force: bool, seed: int, as_json: bool) -> None:
+    """Fit the drive, the vibration modes and the deflection sensor to RECORDINGS.
+
+    Example: feedvib fit recordings/run.mcap -o surrogate.json --report fit-report
+    """
+    from feedvib.surrogate.fit import fit_recordings
+    from feedvib.surrogate.report import summary_table
+
+    with console.status("fitting…"):
+        result = fit_recordings(list(recordings), output, modes=modes, holdout=holdout,
+                                model=model, report_dir=report_dir, force=force, seed=seed)
+    if as_json:
+        emit_json(result.summary())
+        return
+    console.print(summary_table(result))
+    console.print(f"wrote {', '.join(result.paths.values())}")

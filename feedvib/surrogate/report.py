@@ -1,0 +1,188 @@
+"""Validation of a fitted surrogate: NRMSE fit %, frequency-response and residual plots, summary.
+
+NRMSE fit % is the system-identification convention ``100·(1 − ‖y − ŷ‖ / ‖y − ȳ‖)``: 100 is
+a perfect simulation, 0 is no better than the mean, negative is worse.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from feedvib.errors import OutputError
+from feedvib.surrogate import spectral
+from feedvib.surrogate.data import FitData
+from feedvib.surrogate.greybox import Simulation
+
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from feedvib.surrogate.fit import FitResult
+
+
+def nrmse_pct(measured: np.ndarray, modelled: np.ndarray) -> float:
+    """NRMSE fit % of ``modelled`` against ``measured`` (nan when there is nothing to judge)."""
+    measured, modelled = np.asarray(measured), np.asarray(modelled)
+    if measured.size == 0:
+        return float("nan")
+    spread = np.linalg.norm(measured - measured.mean())
+    if spread == 0:
+        return float("nan")
+    return float(100.0 * (1.0 - np.linalg.norm(measured - modelled) / spread))
+
+
+def nrmse_channels(data: list[FitData], sims: list[Simulation]) -> dict[str, float]:
+    """NRMSE fit % of velocity and deflection over the evaluation blocks of all recordings."""
+    v_meas = np.concatenate([d.velocity_mm_s[s.axis_mask] for d, s in zip(data, sims,
+                                                                          strict=True)])
+    v_sim = np.concatenate([s.velocity_mm_s[s.axis_mask] for s in sims])
+    y_meas = np.concatenate([d.deflection_mm[s.frame_mask] for d, s in zip(data, sims,
+                                                                           strict=True)])
+    y_sim = np.concatenate([s.deflection_mm[s.frame_mask] for s in sims])
+    return {"velocity": nrmse_pct(v_meas, v_sim), "deflection": nrmse_pct(y_meas, y_sim)}
+
+
+def model_response(modes: list[Any], freq_hz: np.ndarray, latency_s: float = 0.0) -> np.ndarray:
+    """Frequency response base acceleration → logged deflection of the fitted modes."""
+    s = 2j * np.pi * freq_hz
+    g = np.zeros_like(s)
+    for m in modes:
+        wn = 2.0 * np.pi * m.freq_hz
+        g += -m.gain / (s**2 + 2.0 * m.damping * wn * s + wn**2)
+    return g * np.exp(-s * latency_s)
+
+
+def plot_frequency_response(result: FitResult, path: Path) -> Path:
+    """Measured (Welch H1) and modelled frequency response, magnitude and phase, as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = result.data[0]
+    f, g_meas, coherence = spectral.frequency_response(data)
+    # The estimator averages the velocity over a frame period (a boxcar ending at the frame):
+    # undo its delay T/2 and its sinc gain so that the measurement is comparable to G(jω).
+    period = data.frame_period_s
+    g_meas = g_meas * np.exp(-1j * np.pi * f * period) / np.sinc(f * period)
+    g_model = model_response(result.greybox.modes, f, result.greybox.latency_s)
+    fig, (ax_mag, ax_ph) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    ax_mag.loglog(f, np.abs(g_meas), ".", ms=3, color="0.5", label="measured (H1)")
+    ax_mag.loglog(f, np.abs(g_model), "C0", label="grey-box model")
+    for m in result.greybox.modes:
+        ax_mag.axvline(m.freq_hz, color="C1", lw=0.8, ls="--")
+    ax_mag.set_ylabel("|deflection / acceleration|  [mm/(mm/s²)]")
+    ax_mag.legend()
+    ax_mag.set_title("Frequency response: base acceleration → deflection (incl. latency)")
+    good = coherence > 0.5
+    ax_ph.semilogx(f[good], np.degrees(np.angle(g_meas[good])), ".", ms=3, color="0.5")
+    ax_ph.semilogx(f, np.degrees(np.angle(g_model)), "C0")
+    ax_ph.set_ylabel("phase [deg]")
+    ax_ph.set_xlabel("frequency [Hz]")
+    for ax in (ax_mag, ax_ph):
+        ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_residuals(result: FitResult, path: Path, window_s: float = 4.0) -> Path:
+    """Measured vs simulated traces on the first evaluation block, and residual statistics."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data, sim = result.data[0], result.simulations[0]
+    axis_idx = np.flatnonzero(sim.axis_mask)
+    start = data.time_s[axis_idx[0]] if len(axis_idx) else data.time_s[0]
+    in_window = (data.time_s >= start) & (data.time_s < start + window_s) & sim.axis_mask
+    frames = (data.frame_time_s >= start) & (data.frame_time_s < start + window_s) \
+        & sim.frame_mask
+    fig, axes = plt.subplots(2, 2, figsize=(11, 6))
+    ax = axes[0, 0]
+    ax.plot(data.time_s[in_window], data.velocity_mm_s[in_window], color="0.5", label="measured")
+    ax.plot(data.time_s[in_window], sim.velocity_mm_s[in_window], "C0--", label="grey-box")
+    ax.set_ylabel("velocity [mm/s]")
+    ax.legend()
+    ax.set_title("held-out block" if result.validation["holdout"] > 0 else "fitting data")
+    ax = axes[1, 0]
+    ax.plot(data.frame_time_s[frames], data.deflection_mm[frames], ".", ms=3, color="0.5",
+            label="measured")
+    ax.plot(data.frame_time_s[frames], sim.deflection_mm[frames], "C0", label="grey-box")
+    if result.neural is not None:
+        t_n, y_n = result.neural.simulate_deflection(data, sim.axis_mask)
+        keep = (t_n >= start) & (t_n < start + window_s)
+        ax.plot(t_n[keep], y_n[keep], "C2", lw=1, label="neural")
+    ax.set_ylabel("deflection [mm]")
+    ax.set_xlabel("time [s]")
+    ax.legend()
+    residual = (data.deflection_mm - sim.deflection_mm)[sim.frame_mask]
+    ax = axes[0, 1]
+    ax.hist(residual * 1000.0, bins=60, color="C0")
+    ax.set_xlabel("deflection residual [µm]")
+    ax.set_title(f"residual std {np.std(residual) * 1000:.2f} µm")
+    ax = axes[1, 1]
+    r = residual - residual.mean()
+    lags = np.arange(0, min(60, len(r) - 1))
+    acf = np.array([np.dot(r[: len(r) - k], r[k:]) for k in lags]) / max(np.dot(r, r), 1e-300)
+    ax.stem(lags, acf)
+    ax.axhline(1.96 / np.sqrt(max(len(r), 1)), color="0.5", ls="--")
+    ax.axhline(-1.96 / np.sqrt(max(len(r), 1)), color="0.5", ls="--")
+    ax.set_xlabel("lag [frames]")
+    ax.set_ylabel("residual autocorrelation")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(result: FitResult, folder: Path) -> dict[str, str]:
+    """Write the report PNGs into ``folder``; returns their paths.
+
+    :raises OutputError: the folder cannot be created or written.
+    """
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        return {"frequency_response_png": str(plot_frequency_response(
+                    result, folder / "frequency_response.png")),
+                "residuals_png": str(plot_residuals(result, folder / "residuals.png"))}
+    except OSError as exc:
+        raise OutputError(f"cannot write the report into {folder}: {exc}") from None
+
+
+def summary_table(result: FitResult) -> Table:
+    """One-screen summary: every parameter with its 95 % interval, then the validation."""
+    from rich.table import Table
+
+    s = result.surrogate
+    table = Table(title=f"feedvib fit: {len(s.modes)} mode(s), "
+                        f"{', '.join(d.name for d in result.data)}", title_justify="left")
+    for col in ("parameter", "estimate", "95 % interval"):
+        table.add_column(col, justify="right" if col != "parameter" else "left")
+
+    def row(name: str, est: Any, scale: float = 1.0, unit: str = "") -> None:
+        lo, hi = est.ci95
+        table.add_row(name, f"{est.value * scale:.5g} {unit}",
+                      f"[{lo * scale:.5g}, {hi * scale:.5g}]")
+
+    row("drive lag τ", s.axis["tau_v_s"], 1000.0, "ms")
+    row("acceleration limit", s.axis["accel_limit_mm_s2"], 1.0, "mm/s²")
+    row("Coulomb friction", s.axis["coulomb_mm_s2"], 1.0, "mm/s²")
+    row("viscous friction", s.axis["viscous_1_s"], 1.0, "1/s")
+    for i, m in enumerate(s.modes):
+        row(f"mode {i + 1} frequency", m["freq_hz"], 1.0, "Hz")
+        row(f"mode {i + 1} damping", m["damping"])
+        row(f"mode {i + 1} gain", m["gain"])
+    row("deflection latency", s.sensor.latency_s, 1000.0, "ms")
+    table.add_row("deflection noise", f"{s.sensor.noise_mm * 1000:.3g} µm", "")
+    table.add_row("dropped frames", f"{100 * s.sensor.drop_prob:.2g} %", "")
+    v = result.validation
+    for model in ("greybox", "neural"):
+        if model in v:
+            table.add_row(f"NRMSE fit ({model}, {v['on']})",
+                          f"v {v[model]['velocity']:.1f} %  y {v[model]['deflection']:.1f} %", "")
+    return table
