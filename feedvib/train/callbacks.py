@@ -1,0 +1,275 @@
+"""SB3 callbacks of a training run: statistics, periodic evaluation, checkpoints, progress.
+
+Each callback does one thing and writes into the run folder:
+
+* :class:`TrainingStats` → ``training.csv`` (episode reward, deflection, velocity commands,
+  entropy loss over steps: the curves of the paper's Figure 4),
+* :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip``,
+* :class:`Checkpoints` → ``checkpoints/step_<N>.zip`` (resumable),
+* :class:`RichProgress` → a progress bar with the latest success rate and settling time.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from feedvib.config import RigConfig
+from feedvib.task import DEFLECTION_SCALE_MM
+from feedvib.train.evaluation import EvalResult, evaluate_policy_batch
+
+EVAL_FIELDS = ("steps", "success_rate", "mean_settling_s", "median_settling_s", "mean_return",
+               "wall_s")
+TRAINING_FIELDS = ("steps", "episode_reward", "mean_abs_deflection_mm", "max_abs_deflection_mm",
+                   "mean_abs_command_mm_s", "entropy_loss")
+
+
+def _append_row(path: Path, fields: tuple[str, ...], row: dict[str, Any]) -> None:
+    """Append one CSV row, writing the header when the file is new."""
+    new = not path.exists()
+    with path.open("a", newline="", encoding="utf-8") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields)
+        if new:
+            writer.writeheader()
+        writer.writerow({k: row[k] for k in fields})
+
+
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    """A CSV written by these callbacks as columns of floats (empty when missing)."""
+    if not path.exists():
+        return {}
+    with path.open(newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return {}
+    return {k: np.array([float(r[k]) if r[k] not in ("", "None") else math.nan for r in rows])
+            for k in rows[0]}
+
+
+class TrainingStats(BaseCallback):
+    """Aggregates what the agent does over windows of ``every_steps`` env steps.
+
+    Deflection is the latest measured sample (the last entry of the observation, also of a
+    frame-stacked one); the command is the clipped action times the velocity limit; the
+    entropy loss is the learner's latest ``train/entropy_loss`` (NaN for algorithms that do
+    not log one).
+
+    :param path: ``training.csv``.
+    :param every_steps: window length, env steps.
+    :param velocity_limit_mm_s: action scale.
+    """
+
+    def __init__(self, path: Path, every_steps: int, velocity_limit_mm_s: float) -> None:
+        super().__init__()
+        self.path = path
+        self.every_steps = every_steps
+        self.velocity_limit_mm_s = velocity_limit_mm_s
+        self._reset_window()
+        self._next_row = 0
+
+    def _reset_window(self) -> None:
+        self._abs_deflection: list[float] = []
+        self._max_deflection = 0.0
+        self._abs_command: list[float] = []
+        self._returns: list[float] = []
+
+    def _on_training_start(self) -> None:
+        self._next_row = self.num_timesteps + self.every_steps
+
+    def _on_step(self) -> bool:
+        obs = np.asarray(self.locals["new_obs"])
+        deflection = np.abs(obs[..., -1]) * DEFLECTION_SCALE_MM
+        self._abs_deflection.append(float(deflection.mean()))
+        self._max_deflection = max(self._max_deflection, float(deflection.max()))
+        actions = np.clip(np.asarray(self.locals["actions"], dtype=np.float64), -1.0, 1.0)
+        self._abs_command.append(float(np.abs(actions).mean()) * self.velocity_limit_mm_s)
+        for info in self.locals["infos"]:
+            if "episode" in info:
+                self._returns.append(float(info["episode"]["r"]))
+        if self.num_timesteps >= self._next_row:
+            self._write_row()
+        return True
+
+    def _write_row(self) -> None:
+        entropy = self.model.logger.name_to_value.get("train/entropy_loss", math.nan)
+        _append_row(self.path, TRAINING_FIELDS, {
+            "steps": self.num_timesteps,
+            "episode_reward": float(np.mean(self._returns)) if self._returns else math.nan,
+            "mean_abs_deflection_mm": float(np.mean(self._abs_deflection)),
+            "max_abs_deflection_mm": self._max_deflection,
+            "mean_abs_command_mm_s": float(np.mean(self._abs_command)),
+            "entropy_loss": float(entropy),
+        })
+        self._reset_window()
+        self._next_row = self.num_timesteps + self.every_steps
+
+
+class PeriodicEval(BaseCallback):
+    """Evaluates on held-out moves every ``every_steps``; keeps the best model.
+
+    Better means a higher success rate, ties broken by a shorter mean settling time.
+
+    :param run_dir: the run folder (``eval.csv``, ``best_model.zip``).
+    :param config: the rig the moves are drawn on.
+    :param every_steps: evaluation interval, env steps.
+    :param n_moves: held-out moves per evaluation.
+    :param seed: seed of the held-out moves.
+    :param frame_stack: frames to stack for non-recurrent models (None: recurrent).
+    """
+
+    def __init__(self, run_dir: Path, config: RigConfig, every_steps: int, n_moves: int,
+                 seed: int, frame_stack: int | None = None) -> None:
+        super().__init__()
+        self.run_dir = run_dir
+        self.config = config
+        self.every_steps = every_steps
+        self.n_moves = n_moves
+        self.seed = seed
+        self.frame_stack = frame_stack
+        self.last: EvalResult | None = None
+        self.last_steps = -1
+        self.best_key = (-math.inf, -math.inf)
+        self._next_eval = 0
+        self._start = time.perf_counter()
+        previous = read_csv(run_dir / "eval.csv")
+        if previous:
+            # On resume the best so far is the best of the rows already written.
+            keys = zip(previous["success_rate"], -np.nan_to_num(previous["mean_settling_s"],
+                                                              nan=math.inf), strict=True)
+            self.best_key = max(keys)
+
+    def _on_training_start(self) -> None:
+        self._next_eval = self.num_timesteps + self.every_steps
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next_eval:
+            self.evaluate()
+            self._next_eval = self.num_timesteps + self.every_steps
+        return True
+
+    def evaluate(self) -> EvalResult:
+        """Evaluate now, log the row, save ``best_model.zip`` when it is the best so far."""
+        result = evaluate_policy_batch(self.model, self.config, self.n_moves, self.seed,
+                                       self.frame_stack)
+        self.last, self.last_steps = result, self.num_timesteps
+        _append_row(self.run_dir / "eval.csv", EVAL_FIELDS, {
+            "steps": self.num_timesteps, "success_rate": result.success_rate,
+            "mean_settling_s": result.mean_settling_s,
+            "median_settling_s": result.median_settling_s, "mean_return": result.mean_return,
+            "wall_s": round(time.perf_counter() - self._start, 2)})
+        self.logger.record("eval/success_rate", result.success_rate)
+        self.logger.record("eval/mean_settling_s", result.mean_settling_s)
+        self.logger.record("eval/mean_return", result.mean_return)
+        settle = result.mean_settling_s if math.isfinite(result.mean_settling_s) else math.inf
+        key = (result.success_rate, -settle)
+        if key > self.best_key:
+            self.best_key = key
+            self.model.save(self.run_dir / "best_model.zip")
+        return result
+
+
+def checkpoint_path(run_dir: Path, steps: int) -> Path:
+    """Where the checkpoint after ``steps`` env steps lives."""
+    return run_dir / "checkpoints" / f"step_{steps:010d}.zip"
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The checkpoint with the most steps in a run folder (None when there is none)."""
+    found = sorted((run_dir / "checkpoints").glob("step_*.zip"))
+    return found[-1] if found else None
+
+
+class Checkpoints(BaseCallback):
+    """Saves a resumable checkpoint every ``every_steps`` env steps.
+
+    :param run_dir: the run folder (``checkpoints/``).
+    :param every_steps: interval, env steps.
+    """
+
+    def __init__(self, run_dir: Path, every_steps: int) -> None:
+        super().__init__()
+        self.run_dir = run_dir
+        self.every_steps = every_steps
+        self._next = 0
+
+    def _on_training_start(self) -> None:
+        self._next = self.num_timesteps + self.every_steps
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self.save()
+            self._next = self.num_timesteps + self.every_steps
+        return True
+
+    def save(self) -> Path:
+        """Save a checkpoint now; return its path."""
+        path = checkpoint_path(self.run_dir, self.num_timesteps)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.model.save(path)
+        return path
+
+
+class RichProgress(BaseCallback):
+    """A rich progress bar: steps, steps/s, the latest evaluation's success and settling.
+
+    :param total_steps: the run's target step count.
+    :param evaluator: the :class:`PeriodicEval` whose last result is shown.
+    :param disable: draw nothing (e.g. for ``--json`` or tests).
+    """
+
+    def __init__(self, total_steps: int, evaluator: PeriodicEval, disable: bool = False) -> None:
+        super().__init__()
+        self.total_steps = total_steps
+        self.evaluator = evaluator
+        self.disable = disable
+        self._progress: Any = None
+        self._task: Any = None
+
+    def _on_training_start(self) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        from feedvib.cli._common import console
+
+        self._progress = Progress(
+            TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[rate]:>6.0f} steps/s"),
+            TextColumn("success {task.fields[success]}"),
+            TextColumn("settling {task.fields[settling]}"),
+            TimeElapsedColumn(), TimeRemainingColumn(),
+            console=console, disable=self.disable, transient=False)
+        self._progress.start()
+        self._task = self._progress.add_task("train", total=self.total_steps,
+                                             completed=self.num_timesteps, rate=0.0,
+                                             success="  —", settling="  —")
+        self._t0, self._n0 = time.perf_counter(), self.num_timesteps
+
+    def _on_step(self) -> bool:
+        # Redrawing every step would cost more than a step; every 1 % is plenty.
+        if self.n_calls % max(1, self.total_steps // (100 * self.training_env.num_envs)):
+            return True
+        last = self.evaluator.last
+        rate = (self.num_timesteps - self._n0) / max(time.perf_counter() - self._t0, 1e-9)
+        self._progress.update(
+            self._task, completed=self.num_timesteps, rate=rate,
+            success="  —" if last is None else f"{100 * last.success_rate:5.1f} %",
+            settling="  —" if last is None or not math.isfinite(last.mean_settling_s)
+            else f"{last.mean_settling_s:.2f} s")
+        return True
+
+    def _on_training_end(self) -> None:
+        if self._progress is not None:
+            self._progress.update(self._task, completed=self.num_timesteps)
+            self._progress.stop()

@@ -1,0 +1,150 @@
+"""``TrainConfig``: every setting of one training run, in one flat dataclass (cleanrl style).
+
+The run folder keeps it as ``config.json``; :func:`load_train_config` reads it back for
+``--resume``. Defaults are the tuned PPO-LSTM settings of ``benchmarks/bench_learning.py``
+and finish in well under 15 minutes on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from feedvib.errors import ConfigError, InputError
+
+ALGOS = ("ppo-lstm", "ppo", "sac", "ddpg")
+"""Algorithms ``train`` knows: the recurrent agent of the paper and three frame-stacked
+SB3 baselines for the comparison the paper mentions."""
+
+
+@dataclass
+class TrainConfig:
+    """Settings of one training run."""
+
+    run_dir: str = "runs/ppo-lstm"
+    """Run folder: config.json, model.zip, best_model.zip, checkpoints/, eval.csv, tb/, PNGs."""
+    rig_path: str | None = None
+    """Rig TOML file (plant, limits, task, ``[randomize]`` ranges); None: the reference rig."""
+    surrogate_path: str | None = None
+    """Fitted surrogate file; its plant and uncertainty ranges replace the rig's."""
+    algo: str = "ppo-lstm"
+    """``ppo-lstm`` (fast RecurrentPPO, MlpLstmPolicy) or ``ppo``/``sac``/``ddpg`` on
+    frame-stacked observations."""
+    total_steps: int = 300_000
+    """Environment steps to train for (summed over all envs)."""
+    seed: int = 0
+    """Seed of the training envs, the network initialisation and the sampling."""
+    n_envs: int = 32
+    """Rigs simulated in parallel (one numpy call per step)."""
+
+    # --- PPO / PPO-LSTM ---------------------------------------------------------------------
+    learning_rate: float = 3e-4
+    """Adam learning rate."""
+    n_steps: int = 150
+    """Steps per env and rollout; the default is one whole episode (the horizon)."""
+    batch_size: int = 1200
+    """Minibatch size in steps (PPO-LSTM pads it into sequences)."""
+    n_epochs: int = 10
+    """Passes over each rollout."""
+    gamma: float = 0.98
+    """Discount factor (0.98 ≈ a 1 s look-ahead at 20 ms steps)."""
+    gae_lambda: float = 0.95
+    """GAE λ."""
+    clip_range: float = 0.2
+    """PPO's ratio clipping."""
+    ent_coef: float = 0.0
+    """Entropy bonus (the paper's entropy regularisation); 0 switches it off."""
+    vf_coef: float = 0.5
+    """Weight of the value loss."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clipping."""
+    lstm_hidden_size: int = 64
+    """Hidden units of the actor's and the critic's LSTM."""
+    net_arch: list[int] = field(default_factory=lambda: [64, 64])
+    """Hidden layers of the MLP heads after the LSTM (or of the frame-stacked policies)."""
+    log_std_init: float = -1.0
+    """Initial log standard deviation of the Gaussian action (−1: σ ≈ 0.37 of full speed)."""
+
+    # --- reward shaping (training only; evaluation uses the task's reward) ------------------
+    shaping_position_weight: float = 1.0
+    """w_p of the potential Φ (per e-fold of position error over the tolerance); 0: off."""
+    shaping_vibration_weight: float = 1.0
+    """w_y of the potential Φ (per e-fold of deflection over the tolerance); 0: off."""
+
+    # --- frame-stacked baselines ------------------------------------------------------------
+    frame_stack: int = 8
+    """Observations stacked for ``ppo``/``sac``/``ddpg`` (they have no memory)."""
+    buffer_size: int = 200_000
+    """Replay buffer of ``sac``/``ddpg``, transitions."""
+    learning_starts: int = 5_000
+    """Steps of random actions before ``sac``/``ddpg`` learn."""
+
+    # --- evaluation, checkpoints, logging ---------------------------------------------------
+    eval_every_steps: int = 30_000
+    """Evaluate (and maybe save the best model) every this many steps."""
+    eval_episodes: int = 100
+    """Held-out moves per evaluation, run as one batch."""
+    eval_seed: int = 1_000_003
+    """Seed of the held-out moves and plants (fixed, so evaluations compare)."""
+    checkpoint_every_steps: int = 60_000
+    """Save a resumable checkpoint every this many steps."""
+    torch_threads: int = 1
+    """Torch intra-op threads (1 is fastest for these small networks on a shared machine)."""
+    plot_moves: int = 3
+    """Moves shown in the evaluation-trace plot."""
+
+    def validate(self) -> TrainConfig:
+        """Check value ranges; raise :class:`ConfigError` naming the field."""
+        if self.algo not in ALGOS:
+            raise ConfigError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+        for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs",
+                     "lstm_hidden_size", "frame_stack", "buffer_size", "eval_every_steps",
+                     "eval_episodes", "checkpoint_every_steps", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be ≥ 1, got {getattr(self, name)}")
+        if self.learning_starts < 0 or self.plot_moves < 0:
+            raise ConfigError("learning_starts and plot_moves must be ≥ 0")
+        if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
+            raise ConfigError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got "
+                              f"{self.gamma}, {self.gae_lambda}")
+        for name in ("learning_rate", "clip_range", "max_grad_norm"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("ent_coef", "vf_coef", "shaping_position_weight",
+                     "shaping_vibration_weight"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be ≥ 0, got {getattr(self, name)}")
+        if not self.net_arch or any(n < 1 for n in self.net_arch):
+            raise ConfigError(f"net_arch must list positive layer sizes, got {self.net_arch}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, JSON-friendly dict."""
+        return dataclasses.asdict(self)
+
+
+def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
+    """Build a validated :class:`TrainConfig`; unknown keys raise :class:`ConfigError`."""
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown training setting {unknown[0]!r}")
+    return TrainConfig(**data).validate()
+
+
+def load_train_config(path: str | Path) -> TrainConfig:
+    """Read a run folder's ``config.json`` (its ``train`` section).
+
+    :raises InputError: the file is missing or not a training config.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return train_config_from_dict(data["train"])
+    except FileNotFoundError:
+        raise InputError(f"{path} does not exist: not a run folder of feedvib train") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path} is not a feedvib training config ({exc})") from None

@@ -1,0 +1,90 @@
+"""Judging a policy during training: many held-out moves at once, on the task's own reward.
+
+All moves run as one :class:`~feedvib.envs.FeedDriveVecEnv` batch (one numpy call per step),
+one whole episode per rig, with deterministic actions. Success and settling time follow
+DESIGN.md §7 as the env reports them at the episode's end (``is_success``: the goal holds at
+the end; ``settling_time_s``: since when it has held for good).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from feedvib.config import RigConfig
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Outcome of one evaluation over ``n_moves`` held-out moves."""
+
+    n_moves: int
+    """Moves run."""
+    success_rate: float
+    """Fraction of moves whose goal holds at the episode's end."""
+    mean_settling_s: float
+    """Mean settling time of the successful moves, s (NaN when none succeeded)."""
+    median_settling_s: float
+    """Median settling time over all moves, a failed move counting as never settled (inf
+    when half or more failed), s."""
+    mean_return: float
+    """Mean undiscounted return of the task's reward (−steps outside the goal)."""
+    settling_s: tuple[float, ...]
+    """Settling time of every move, s (NaN where it failed)."""
+
+
+def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int,
+                          frame_stack: int | None = None) -> EvalResult:
+    """Run ``model`` deterministically on ``n_moves`` moves drawn with ``seed``.
+
+    :param model: an SB3 model (recurrent or not); its ``predict`` is called once per step
+        for the whole batch, carrying the LSTM state.
+    :param config: the rig whose ``[randomize]`` ranges the plants are drawn from.
+    :param n_moves: moves (and rigs) in the batch.
+    :param seed: seed of the moves, plants and sensor noise (the same seed, the same moves).
+    :param frame_stack: stack this many observations (for the frame-stacked baselines).
+    """
+    from stable_baselines3.common.vec_env import VecFrameStack
+
+    from feedvib.envs import FeedDriveVecEnv
+
+    env: Any = FeedDriveVecEnv(config, n_envs=n_moves, seed=seed)
+    if frame_stack:
+        env = VecFrameStack(env, frame_stack)
+    obs = env.reset()
+    state = None
+    episode_start = np.ones(n_moves, dtype=bool)
+    returns = np.zeros(n_moves)
+    for _ in range(config.task.horizon_steps):
+        action, state = model.predict(obs, state=state, episode_start=episode_start,
+                                      deterministic=True)
+        obs, reward, dones, infos = env.step(action)
+        returns += reward
+        episode_start = dones
+    # Every rig ends its episode on the same (last) step: the horizon is fixed.
+    assert bool(np.all(dones)), "all evaluation episodes end together at the horizon"
+    return summarize(np.array([info["is_success"] for info in infos]),
+                     np.array([info["settling_time_s"] for info in infos]), returns)
+
+
+def summarize(success: np.ndarray, settling_s: np.ndarray, returns: np.ndarray) -> EvalResult:
+    """Condense per-move outcomes into an :class:`EvalResult`."""
+    success = np.asarray(success, dtype=bool)
+    settling_s = np.where(success, np.asarray(settling_s, dtype=np.float64), np.nan)
+    counted = np.where(success, settling_s, np.inf)
+    return EvalResult(
+        n_moves=len(success),
+        success_rate=float(success.mean()),
+        mean_settling_s=float(np.mean(settling_s[success])) if success.any() else float("nan"),
+        median_settling_s=float(np.median(counted)),
+        mean_return=float(np.mean(returns)),
+        settling_s=tuple(float(s) for s in settling_s),
+    )
+
+
+def steps_to_success(steps: np.ndarray, success_rate: np.ndarray, level: float) -> int | None:
+    """First evaluated step count at which the success rate reached ``level`` (None: never)."""
+    reached = np.flatnonzero(np.asarray(success_rate) >= level)
+    return int(np.asarray(steps)[reached[0]]) if len(reached) else None

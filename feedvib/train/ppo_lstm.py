@@ -1,0 +1,315 @@
+"""``train(config) -> TrainResult``: one training run, from rig to saved policy.
+
+Read top to bottom, a run is:
+
+1. the rig: a rig file or a fitted surrogate (its uncertainty becomes the ``[randomize]``
+   ranges: domain randomisation),
+2. the run folder: ``config.json`` (the training settings and the resolved rig), or, with
+   ``resume``, the settings and the latest checkpoint already there,
+3. the training env: all rigs in one :class:`~feedvib.envs.FeedDriveVecEnv`, with
+   potential-based reward shaping (:mod:`feedvib.train.shaping`) and, for the memoryless
+   baselines, frame stacking,
+4. the model: :class:`~feedvib.train.fast_recurrent.FastRecurrentPPO` with ``MlpLstmPolicy``
+   (or SB3's PPO/SAC/DDPG), TensorBoard logs in ``tb/``,
+5. learning with callbacks: statistics (``training.csv``), periodic evaluation on held-out
+   moves (``eval.csv``, ``best_model.zip``), checkpoints, a progress bar; Ctrl-C saves a
+   resumable checkpoint and ends the run cleanly,
+6. the final model (``model.zip``), a last evaluation and the plots.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from feedvib.config import RigConfig, rig_from_dict
+from feedvib.errors import ConfigError, InputError, OutputError
+from feedvib.train.config import TrainConfig, load_train_config
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a run produced."""
+
+    run_dir: Path
+    """The run folder."""
+    algo: str
+    """The algorithm trained."""
+    steps: int
+    """Env steps trained in total (including those before a resume)."""
+    wall_time_s: float
+    """Wall time of this call, s."""
+    steps_per_s: float
+    """Env steps per second of this call (training, evaluation and checkpoints included)."""
+    success_rate: float
+    """Success rate of the final model on the held-out moves."""
+    mean_settling_s: float
+    """Mean settling time of the final model's successful held-out moves, s."""
+    median_settling_s: float
+    """Median settling time over all held-out moves (inf when half or more failed), s."""
+    best_success_rate: float
+    """Best success rate seen by the periodic evaluations (and the final one)."""
+    interrupted: bool
+    """True when Ctrl-C ended the run early (a resumable checkpoint was saved)."""
+    model_path: Path
+    """``model.zip`` (or the interrupt checkpoint)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
+
+
+def resolve_rig(config: TrainConfig, rig: RigConfig | None = None) -> RigConfig:
+    """The rig to train on: ``rig`` if given, else the config's surrogate over its rig file.
+
+    :raises InputError: a missing or malformed surrogate file.
+    """
+    from feedvib.envs import resolve_config
+
+    base = rig if rig is not None else config.rig_path
+    try:
+        return resolve_config(base, config.surrogate_path)
+    except ImportError:
+        raise InputError("training on a surrogate needs feedvib.surrogate, which is not "
+                         "installed; train on a rig file with --rig instead") from None
+
+
+def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = False,
+          progress: bool = True, callbacks: list[Any] | None = None) -> TrainResult:
+    """Train a policy for the feed-drive task as ``config`` says.
+
+    :param config: the run's settings (``run_dir`` is where everything lands).
+    :param rig: train on this rig instead of ``config.rig_path``/``surrogate_path`` (for
+        programmatic callers such as benchmarks and tuning).
+    :param resume: continue the run in ``config.run_dir`` from its latest checkpoint, with
+        the settings saved there (``config.total_steps`` may extend it).
+    :param progress: draw the rich progress bar.
+    :param callbacks: extra SB3 callbacks (e.g. an Optuna pruner).
+    :raises OutputError: the run folder holds a run already and ``resume`` is false.
+    :raises InputError: ``resume`` without a resumable run, or a bad surrogate file.
+    """
+    import torch as th
+    from stable_baselines3.common.callbacks import CallbackList
+
+    from feedvib.train.callbacks import (
+        Checkpoints,
+        PeriodicEval,
+        RichProgress,
+        TrainingStats,
+        checkpoint_path,
+    )
+
+    run_dir = Path(config.run_dir)
+    # 1–2. Settings, rig and run folder.
+    if resume:
+        config, rig, checkpoint = _resume_state(run_dir, config.total_steps)
+        run_dir = Path(config.run_dir)
+    else:
+        config.validate()
+        rig = resolve_rig(config, rig)
+        checkpoint = None
+        _new_run_dir(run_dir, config, rig)
+    th.set_num_threads(config.torch_threads)
+    stacked = config.algo != "ppo-lstm"
+
+    # 3–4. Env and model.
+    env = make_train_env(config, rig)
+    model = (_load_model(config, checkpoint, env) if checkpoint is not None
+             else make_model(config, env, tensorboard_log=str(run_dir / "tb")))
+    if model.num_timesteps >= config.total_steps:
+        raise InputError(f"{run_dir} already trained {model.num_timesteps} steps; pass more "
+                         f"--steps to continue it")
+
+    # 5. Learn.
+    evaluator = PeriodicEval(run_dir, rig, config.eval_every_steps, config.eval_episodes,
+                             config.eval_seed, config.frame_stack if stacked else None)
+    checkpoints = Checkpoints(run_dir, config.checkpoint_every_steps)
+    stats_every = config.n_steps * config.n_envs if config.algo in ("ppo-lstm", "ppo") \
+        else 10 * config.n_envs * rig.task.horizon_steps
+    all_callbacks = [TrainingStats(run_dir / "training.csv", stats_every,
+                                   rig.limits.velocity_mm_s),
+                     evaluator, checkpoints,
+                     RichProgress(config.total_steps, evaluator, disable=not progress),
+                     *(callbacks or [])]
+    start_steps, t0 = model.num_timesteps, time.perf_counter()
+    interrupted = False
+    try:
+        model.learn(config.total_steps - model.num_timesteps, callback=CallbackList(all_callbacks),
+                    reset_num_timesteps=checkpoint is None, tb_log_name=config.algo)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        env.close()
+    wall = time.perf_counter() - t0
+
+    if interrupted:
+        # A checkpoint is the state to resume from; the final-model files are left alone.
+        path = checkpoint_path(run_dir, model.num_timesteps)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        model.save(path)
+        last = evaluator.last
+        return TrainResult(run_dir, config.algo, model.num_timesteps, wall,
+                           (model.num_timesteps - start_steps) / max(wall, 1e-9),
+                           last.success_rate if last else math.nan,
+                           last.mean_settling_s if last else math.nan,
+                           last.median_settling_s if last else math.nan,
+                           _best(evaluator), True, path)
+
+    # 6. Final model, a checkpoint to extend the run from, last evaluation, plots.
+    model.save(run_dir / "model.zip")
+    if not checkpoint_path(run_dir, model.num_timesteps).exists():
+        checkpoints.save()
+    final = evaluator.last
+    if final is None or evaluator.last_steps != model.num_timesteps:
+        final = evaluator.evaluate()
+    _write_plots(run_dir, model, rig, config)
+    return TrainResult(run_dir, config.algo, model.num_timesteps, wall,
+                       (model.num_timesteps - start_steps) / max(wall, 1e-9),
+                       final.success_rate, final.mean_settling_s, final.median_settling_s,
+                       _best(evaluator), False, run_dir / "model.zip")
+
+
+def train_from_options(run_dir: Path, rig_path: Path | None = None,
+                       surrogate_path: Path | None = None, steps: int | None = None,
+                       seed: int = 0, resume: bool = False, algo: str = "ppo-lstm",
+                       n_envs: int | None = None, progress: bool = True) -> TrainResult:
+    """``feedvib train``'s options → :func:`train` (defaults of :class:`TrainConfig`).
+
+    With ``resume`` the settings saved in the run folder apply; ``steps`` may extend them.
+
+    :raises ConfigError: zero or negative ``steps`` or ``n_envs``.
+    """
+    if steps is not None and steps < 1:
+        raise ConfigError(f"--steps must be at least 1, got {steps}")
+    if n_envs is not None and n_envs < 1:
+        raise ConfigError(f"--n-envs must be at least 1, got {n_envs}")
+    if resume:
+        saved = load_train_config(Path(run_dir) / "config.json")
+        saved.run_dir = str(run_dir)
+        if steps is not None:
+            saved.total_steps = steps
+        return train(saved, resume=True, progress=progress)
+    config = TrainConfig(run_dir=str(run_dir),
+                         rig_path=None if rig_path is None else str(rig_path),
+                         surrogate_path=None if surrogate_path is None else str(surrogate_path),
+                         algo=algo, seed=seed)
+    if steps is not None:
+        config.total_steps = steps
+    if n_envs is not None:
+        config.n_envs = n_envs
+    return train(config, progress=progress)
+
+
+# --- the pieces ----------------------------------------------------------------------------
+
+
+def make_train_env(config: TrainConfig, rig: RigConfig) -> Any:
+    """The vectorised, shaped (and for the baselines frame-stacked) training env."""
+    from stable_baselines3.common.vec_env import VecFrameStack
+
+    from feedvib.envs import FeedDriveVecEnv
+    from feedvib.train.shaping import PotentialShaping
+
+    env: Any = FeedDriveVecEnv(rig, n_envs=config.n_envs, seed=config.seed)
+    if config.shaping_position_weight > 0 or config.shaping_vibration_weight > 0:
+        env = PotentialShaping(env, rig.task, config.gamma, config.shaping_position_weight,
+                               config.shaping_vibration_weight)
+    if config.algo != "ppo-lstm":
+        env = VecFrameStack(env, config.frame_stack)
+    return env
+
+
+def algo_class(algo: str) -> type:
+    """The SB3 class of an algorithm name."""
+    if algo == "ppo-lstm":
+        from feedvib.train.fast_recurrent import FastRecurrentPPO
+
+        return FastRecurrentPPO
+    import stable_baselines3 as sb3
+
+    return {"ppo": sb3.PPO, "sac": sb3.SAC, "ddpg": sb3.DDPG}[algo]
+
+
+def make_model(config: TrainConfig, env: Any, tensorboard_log: str | None = None) -> Any:
+    """A fresh model of ``config.algo`` on ``env`` with the run's hyperparameters."""
+    cls = algo_class(config.algo)
+    common = dict(learning_rate=config.learning_rate, gamma=config.gamma, seed=config.seed,
+                  tensorboard_log=tensorboard_log, device="cpu", verbose=0)
+    if config.algo == "ppo-lstm":
+        return cls("MlpLstmPolicy", env, n_steps=config.n_steps, batch_size=config.batch_size,
+                   n_epochs=config.n_epochs, gae_lambda=config.gae_lambda,
+                   clip_range=config.clip_range, ent_coef=config.ent_coef,
+                   vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm,
+                   policy_kwargs=dict(lstm_hidden_size=config.lstm_hidden_size,
+                                      net_arch=list(config.net_arch),
+                                      log_std_init=config.log_std_init),
+                   **common)
+    if config.algo == "ppo":
+        return cls("MlpPolicy", env, n_steps=config.n_steps, batch_size=config.batch_size,
+                   n_epochs=config.n_epochs, gae_lambda=config.gae_lambda,
+                   clip_range=config.clip_range, ent_coef=config.ent_coef,
+                   vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm,
+                   policy_kwargs=dict(net_arch=list(config.net_arch),
+                                      log_std_init=config.log_std_init),
+                   **common)
+    # Off-policy baselines: one gradient step per env step of every rig.
+    return cls("MlpPolicy", env, buffer_size=config.buffer_size,
+               learning_starts=config.learning_starts, batch_size=256,
+               train_freq=1, gradient_steps=max(1, config.n_envs // 4),
+               policy_kwargs=dict(net_arch=list(config.net_arch)), **common)
+
+
+def _load_model(config: TrainConfig, checkpoint: Path, env: Any) -> Any:
+    cls = algo_class(config.algo)
+    return cls.load(checkpoint, env=env, device="cpu",
+                    tensorboard_log=str(Path(config.run_dir) / "tb"))
+
+
+def _new_run_dir(run_dir: Path, config: TrainConfig, rig: RigConfig) -> None:
+    """Create the run folder and write ``config.json``; refuse to overwrite a run."""
+    if (run_dir / "config.json").exists():
+        raise OutputError(f"{run_dir} holds a training run already; pass --resume to continue "
+                          f"it or choose another -o folder")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(
+            json.dumps({"train": config.to_dict(), "rig": rig.to_dict()}, indent=2) + "\n",
+            encoding="utf-8")
+    except OSError as exc:
+        raise OutputError(f"cannot write the run folder {run_dir}: {exc}") from None
+
+
+def _resume_state(run_dir: Path, total_steps: int) -> tuple[TrainConfig, RigConfig, Path]:
+    """Settings, rig and latest checkpoint of an existing run."""
+    from feedvib.train.callbacks import latest_checkpoint
+
+    saved = load_train_config(run_dir / "config.json")
+    try:
+        rig = rig_from_dict(json.loads((run_dir / "config.json").read_text())["rig"],
+                            source=str(run_dir / "config.json"))
+    except (KeyError, ConfigError) as exc:
+        raise InputError(f"{run_dir}/config.json holds no usable rig ({exc})") from None
+    checkpoint = latest_checkpoint(run_dir)
+    if checkpoint is None:
+        raise InputError(f"{run_dir} has no checkpoint to resume from "
+                         f"(checkpoints/step_*.zip)")
+    saved.total_steps = total_steps
+    saved.run_dir = str(run_dir)
+    return saved.validate(), rig, checkpoint
+
+
+def _best(evaluator: Any) -> float:
+    return evaluator.best_key[0] if math.isfinite(evaluator.best_key[0]) else math.nan
+
+
+def _write_plots(run_dir: Path, model: Any, rig: RigConfig, config: TrainConfig) -> None:
+    from feedvib.train.plots import plot_eval_traces, plot_training
+
+    plot_training(run_dir / "training.csv", run_dir / "eval.csv", run_dir / "training.png")
+    if config.plot_moves:
+        plot_eval_traces(model, rig, run_dir / "eval_traces.png", n_moves=config.plot_moves,
+                         frame_stack=config.frame_stack if config.algo != "ppo-lstm" else None,
+                         seed=config.eval_seed)

@@ -1,0 +1,462 @@
+"""Hyperparameter search for the PPO-LSTM agent with Optuna.
+
+One *trial* is one ordinary training run (:func:`feedvib.train.ppo_lstm.train`, so exactly
+what ``feedvib train`` trains: fast RecurrentPPO, reward shaping, vectorised rigs) for a fixed
+step budget, with the hyperparameters the TPE sampler proposes (:func:`sample_hyperparameters`)
+and its own run folder ``RUN/trials/<study>/<number>``. Every ``eval_every_steps`` the policy
+runs a fixed set of held-out moves (the same moves in every evaluation of every trial, so the
+values compare); the success rate or the mean return is reported to the trial, and the median
+pruner stops trials that fall below the median of earlier trials at the same step.
+
+Studies live in an Optuna storage. By default it is a journal file inside the run folder;
+``storage="postgresql://user@host/db"`` (any SQLAlchemy URL) lets many worker processes on
+many machines fill one study: each worker loads the study by name (``load_if_exists``) and
+asks the shared storage for its next trial, so trial numbers never collide. Workers on a shared
+storage draw their sampler seed from fresh entropy (two workers started with the same
+``seed`` would otherwise propose the same first trials), and TPE's constant liar keeps
+concurrent workers from proposing the point another one is still evaluating.
+
+Outputs in the run folder: ``best_params.json`` (best value, its Optuna params and the
+``TrainConfig`` settings that reproduce it), ``trials.csv``, ``optimization_history.png`` and,
+when this worker ran the best trial, ``best_model.zip`` (``feedvib export-policy`` reads it).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import secrets
+import shutil
+import socket
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from feedvib.errors import DeviceError, InputError, OutputError
+
+if TYPE_CHECKING:
+    import optuna
+
+    from feedvib.config import RigConfig
+    from feedvib.train.evaluation import EvalResult
+
+#: Named MLP shapes between the LSTM and the policy/value heads (Optuna categoricals must be
+#: plain values, so the search picks a name).
+NET_ARCHS: dict[str, list[int]] = {"tiny": [32], "small": [64, 64], "medium": [128, 128]}
+
+METRICS = ("return", "success")
+
+#: An interval (steps) that a trial never reaches.
+NEVER = 1 << 40
+
+#: Storage URL schemes handed to SQLAlchemy (Optuna's RDBStorage).
+DB_SCHEMES = ("postgresql", "postgres", "mysql", "sqlite")
+
+
+@dataclass(frozen=True)
+class TuneConfig:
+    """Settings of one tuning worker.
+
+    :param out_dir: run folder for the outputs (and the default journal storage).
+    :param n_trials: trials this worker runs (a shared study holds all workers' trials).
+    :param steps_per_trial: environment steps each trial trains for.
+    :param rig: rig TOML file (default: the reference rig).
+    :param surrogate: fitted surrogate file whose plant and uncertainty replace the rig's
+        (the rig, or the reference rig, supplies everything else).
+    :param storage: SQLAlchemy URL (``postgresql://…``, ``sqlite:///…``) or a ``.journal``
+        file; default: ``out_dir/study.journal``.
+    :param study_name: study to create or join (default: the run folder's name).
+    :param seed: seeds the models and envs of trial ``k`` with ``seed + k``, and the sampler
+        when the storage is the run folder's own.
+    :param n_envs: rigs stepped together in training (default: ``TrainConfig``'s).
+    :param eval_every_steps: environment steps between evaluations (default: a quarter of
+        the budget).
+    :param eval_episodes: held-out moves per evaluation (one batch).
+    :param metric: ``"return"`` (mean episode return) or ``"success"`` (success rate).
+    """
+
+    out_dir: Path
+    n_trials: int = 20
+    steps_per_trial: int = 50_000
+    rig: Path | None = None
+    surrogate: Path | None = None
+    storage: str | None = None
+    study_name: str | None = None
+    seed: int = 0
+    n_envs: int | None = None
+    eval_every_steps: int | None = None
+    eval_episodes: int = 32
+    metric: str = "success"
+    eval_seed: int = 1_000_003
+    """Seed of the held-out moves, the same for every trial (``TrainConfig``'s default)."""
+
+    def validate(self) -> TuneConfig:
+        if self.n_trials < 1:
+            raise InputError(f"--trials must be at least 1, got {self.n_trials}")
+        if self.steps_per_trial < 1:
+            raise InputError(f"--steps-per-trial must be positive, got {self.steps_per_trial}")
+        if self.n_envs is not None and self.n_envs < 1:
+            raise InputError(f"--n-envs must be at least 1, got {self.n_envs}")
+        if self.eval_episodes < 1:
+            raise InputError(f"--eval-episodes must be at least 1, got {self.eval_episodes}")
+        if self.eval_every_steps is not None and self.eval_every_steps < 1:
+            raise InputError(f"--eval-every must be positive, got {self.eval_every_steps}")
+        if self.metric not in METRICS:
+            raise InputError(f"--metric must be one of {', '.join(METRICS)}, not {self.metric!r}")
+        for name, path in (("rig", self.rig), ("surrogate", self.surrogate)):
+            if path is not None and not Path(path).is_file():
+                raise InputError(f"--{name} {str(path)!r} is not a file")
+        return self
+
+    @property
+    def eval_interval(self) -> int:
+        return self.eval_every_steps or max(1, self.steps_per_trial // 4)
+
+    @property
+    def name(self) -> str:
+        return self.study_name or Path(self.out_dir).resolve().name
+
+
+@dataclass
+class TuneResult:
+    """What a tuning worker left behind."""
+
+    study_name: str
+    storage: str
+    """The storage, with any password hidden."""
+    metric: str
+    n_trials: int
+    """Trials in the whole study (all workers)."""
+    n_complete: int
+    n_pruned: int
+    n_failed: int
+    best_trial: int | None
+    best_value: float | None
+    best_params: dict[str, Any]
+    """The sampler's parameters of the best trial."""
+    best_train_config: dict[str, Any]
+    """The best trial's ``TrainConfig`` settings (``TrainConfig(**these)`` trains it again)."""
+    best_run_dir: str | None
+    """The best trial's run folder (on the machine of the worker that ran it)."""
+    paths: dict[str, str] = field(default_factory=dict)
+    interrupted: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# --- search space ---------------------------------------------------------------------------
+
+def sample_hyperparameters(trial: optuna.Trial, n_envs: int) -> dict[str, Any]:
+    """``TrainConfig`` settings proposed by ``trial``: the PPO-LSTM hyperparameters.
+
+    Rollouts are whole episodes or halves/doubles of one (the horizon is 150 steps). The
+    minibatch is capped at the rollout (``n_steps × n_envs``): a larger one is not another
+    setting, just a full-batch update.
+    """
+    n_steps = trial.suggest_categorical("n_steps", [75, 150, 300])
+    batch_size = trial.suggest_categorical("batch_size", [300, 600, 1200, 2400])
+    return {
+        "learning_rate": trial.suggest_float("learning_rate", 3e-5, 3e-3, log=True),
+        "n_steps": n_steps,
+        "batch_size": min(batch_size, n_steps * n_envs),
+        "n_epochs": trial.suggest_categorical("n_epochs", [4, 10]),
+        "gamma": trial.suggest_categorical("gamma", [0.95, 0.98, 0.99, 0.995]),
+        "gae_lambda": trial.suggest_categorical("gae_lambda", [0.8, 0.9, 0.95, 0.98, 1.0]),
+        "ent_coef": trial.suggest_float("ent_coef", 1e-6, 0.03, log=True),
+        "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
+        "lstm_hidden_size": trial.suggest_categorical("lstm_hidden_size", [16, 32, 64, 128]),
+        "net_arch": NET_ARCHS[trial.suggest_categorical("net_arch", list(NET_ARCHS))],
+    }
+
+
+# --- reporting to the trial -----------------------------------------------------------------
+
+def metric_value(result: EvalResult, metric: str) -> float:
+    """The objective of one evaluation: success rate or mean return (higher is better)."""
+    return result.success_rate if metric == "success" else result.mean_return
+
+
+def trial_callback(trial: optuna.Trial, rig: RigConfig, config: TuneConfig) -> Any:
+    """An SB3 callback for :func:`~feedvib.train.ppo_lstm.train`: evaluates every
+    ``config.eval_interval`` steps on the held-out moves, reports to ``trial``, stops the run
+    when the pruner says so, and evaluates once more at the end (the trial's value)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from feedvib.train.evaluation import evaluate_policy_batch
+
+    class OptunaTrialReport(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.next_eval = config.eval_interval
+            self.pruned = False
+            self.last: EvalResult | None = None
+            self.last_step = -1
+
+        def evaluate(self) -> None:
+            self.last = evaluate_policy_batch(self.model, rig, config.eval_episodes,
+                                              config.eval_seed)
+            self.last_step = self.num_timesteps
+            trial.report(metric_value(self.last, config.metric), step=self.num_timesteps)
+            trial.set_user_attr("success_rate", self.last.success_rate)
+            trial.set_user_attr("mean_return", self.last.mean_return)
+            trial.set_user_attr("mean_settling_s", _finite_or_none(self.last.mean_settling_s))
+            trial.set_user_attr("steps", self.num_timesteps)
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps < self.next_eval:
+                return True
+            self.evaluate()
+            while self.next_eval <= self.num_timesteps:
+                self.next_eval += config.eval_interval
+            if trial.should_prune():
+                self.pruned = True
+                return False  # ends model.learn; train() then saves and returns
+            return True
+
+        def _on_training_end(self) -> None:
+            if not self.pruned and self.last_step != self.num_timesteps:
+                self.evaluate()
+
+    return OptunaTrialReport()
+
+
+# --- storage --------------------------------------------------------------------------------
+
+def open_storage(storage: str | None, out_dir: Path) -> tuple[Any, str, bool]:
+    """The Optuna storage named by ``storage``.
+
+    :return: the storage object, a printable description (password hidden) and whether it is
+        shared (an external database or journal, rather than the run folder's own file).
+    :raises InputError: a malformed URL or an unknown scheme.
+    :raises DeviceError: the database cannot be reached.
+    """
+    import optuna
+    from optuna.storages.journal import JournalFileBackend, JournalStorage
+
+    if storage is None or not storage.strip():
+        path = out_dir / "study.journal"
+        return JournalStorage(JournalFileBackend(str(path))), str(path), False
+    if "://" not in storage:
+        if not storage.endswith(".journal"):
+            raise InputError(f"--storage {storage!r} is neither a database URL "
+                             "(postgresql://user@host:port/db, sqlite:///file.db) nor a "
+                             ".journal file")
+        path = Path(storage)
+        if not path.parent.is_dir():
+            raise InputError(f"--storage: folder {str(path.parent)!r} does not exist")
+        return JournalStorage(JournalFileBackend(str(path))), str(path), True
+
+    import sqlalchemy
+    from sqlalchemy.engine import make_url
+
+    try:
+        url = make_url(storage)
+    except sqlalchemy.exc.ArgumentError as exc:
+        raise InputError(f"--storage {storage!r} is not a valid database URL: {exc}") from exc
+    scheme = url.get_backend_name()
+    if scheme not in DB_SCHEMES:
+        raise InputError(f"--storage: unsupported database {scheme!r}; use one of "
+                         f"{', '.join(DB_SCHEMES)} (e.g. postgresql://user@host:5432/db)")
+    shown = url.render_as_string(hide_password=True)
+    engine_kwargs: dict[str, Any] = {"pool_pre_ping": True}
+    if scheme in ("postgresql", "postgres"):
+        # Fail within seconds on an unreachable server instead of the OS's TCP timeout.
+        engine_kwargs["connect_args"] = {"connect_timeout": 10}
+    try:
+        rdb = optuna.storages.RDBStorage(storage, engine_kwargs=engine_kwargs)
+    except sqlalchemy.exc.OperationalError as exc:
+        reason = str(exc.orig if exc.orig is not None else exc).strip().splitlines()[0]
+        raise DeviceError(f"cannot reach the study storage {shown}: {reason}; check that the "
+                          "database server runs and the URL (host, port, user, db)") from exc
+    except (sqlalchemy.exc.ArgumentError, sqlalchemy.exc.NoSuchModuleError, ImportError,
+            ValueError) as exc:
+        raise InputError(f"--storage {shown}: {exc}".splitlines()[0]) from exc
+    return rdb, shown, True
+
+
+# --- the search -----------------------------------------------------------------------------
+
+def _finite_or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def _rig_config(config: TuneConfig) -> RigConfig:
+    from feedvib.envs.feed_drive import resolve_config
+
+    return resolve_config(config.rig, config.surrogate)
+
+
+def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial], float]:
+    """The Optuna objective: one training run with the trial's settings; its value is the
+    last evaluation's metric."""
+    import optuna
+
+    from feedvib.train.config import TrainConfig
+    from feedvib.train.ppo_lstm import train
+
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+    n_envs = config.n_envs or TrainConfig().n_envs
+
+    def objective(trial: optuna.Trial) -> float:
+        settings = sample_hyperparameters(trial, n_envs)
+        run_dir = Path(config.out_dir) / "trials" / trial.study.study_name / f"{trial.number:04d}"
+        trial.set_user_attr("worker", worker)
+        trial.set_user_attr("train_config", settings)
+        trial.set_user_attr("run_dir", str(run_dir.resolve()))
+        train_config = TrainConfig(
+            run_dir=str(run_dir), total_steps=config.steps_per_trial,
+            seed=config.seed + trial.number, n_envs=n_envs,
+            # The trial's own callback evaluates; train()'s evaluator and checkpoints only act
+            # at the end (a trial is not resumed: a new trial is cheaper).
+            eval_every_steps=NEVER, eval_episodes=config.eval_episodes,
+            eval_seed=config.eval_seed, checkpoint_every_steps=NEVER, plot_moves=0, **settings)
+        report = trial_callback(trial, rig, config)
+        result = train(train_config, rig=rig, progress=False, callbacks=[report])
+        if result.interrupted:
+            raise KeyboardInterrupt
+        if report.pruned:
+            raise optuna.TrialPruned(f"pruned at step {report.last_step}")
+        value = metric_value(report.last, config.metric)
+        if not math.isfinite(value):
+            raise FloatingPointError(f"trial {trial.number}: evaluation gave {value}")
+        return value
+
+    return objective
+
+
+def run_study(config: TuneConfig, on_trial: Callable[[Any], None] | None = None) -> TuneResult:
+    """Run ``config.n_trials`` trials into the study and write the outputs.
+
+    :param config: the worker's settings.
+    :param on_trial: called with each finished ``FrozenTrial`` (progress output).
+    :raises InputError: bad settings, rig or surrogate, malformed storage URL.
+    :raises DeviceError: the storage cannot be reached.
+    :raises OutputError: the run folder cannot be written.
+    """
+    import optuna
+
+    config.validate()
+    out_dir = Path(config.out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create run folder {str(out_dir)!r}: {exc.strerror}") from exc
+    rig = _rig_config(config)
+    storage, shown, shared = open_storage(config.storage, out_dir)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    sampler_seed = secrets.randbits(32) if shared else config.seed
+    sampler = optuna.samplers.TPESampler(seed=sampler_seed, n_startup_trials=5,
+                                         constant_liar=True)
+    pruner = optuna.pruners.MedianPruner(n_startup_trials=3,
+                                         n_warmup_steps=config.eval_interval)
+    try:
+        study = optuna.create_study(storage=storage, sampler=sampler, pruner=pruner,
+                                    study_name=config.name, direction="maximize",
+                                    load_if_exists=True)
+    except ValueError as exc:  # e.g. an existing study with another direction
+        raise InputError(f"study {config.name!r} in {shown}: {exc}") from exc
+    if "metric" not in study.user_attrs:
+        study.set_user_attr("metric", config.metric)
+    elif study.user_attrs["metric"] != config.metric:
+        raise InputError(f"study {config.name!r} optimises {study.user_attrs['metric']!r}, not "
+                         f"{config.metric!r}; use the same --metric or another --study")
+    callbacks = [lambda _study, frozen: on_trial(frozen)] if on_trial else []
+    interrupted = False
+    try:
+        study.optimize(make_objective(config, rig), n_trials=config.n_trials,
+                       callbacks=callbacks, catch=(ValueError, FloatingPointError, RuntimeError),
+                       gc_after_trial=True)
+    except KeyboardInterrupt:
+        interrupted = True  # the finished trials are in the storage; write what there is
+    result = summarize(study, shown, config.metric, interrupted)
+    result.paths = write_outputs(study, result, out_dir)
+    if interrupted:
+        raise KeyboardInterrupt  # after the outputs: Ctrl-C still ends the program
+    return result
+
+
+def summarize(study: optuna.Study, storage: str, metric: str,
+              interrupted: bool = False) -> TuneResult:
+    """Counts and the best trial of ``study``."""
+    import optuna
+
+    trials = study.get_trials(deepcopy=False)
+    state = optuna.trial.TrialState
+    complete = [t for t in trials if t.state == state.COMPLETE]
+    best = max(complete, key=lambda t: t.value) if complete else None
+    return TuneResult(
+        study_name=study.study_name, storage=storage, metric=metric, n_trials=len(trials),
+        n_complete=len(complete),
+        n_pruned=sum(t.state == state.PRUNED for t in trials),
+        n_failed=sum(t.state == state.FAIL for t in trials),
+        best_trial=best.number if best else None,
+        best_value=best.value if best else None,
+        best_params=dict(best.params) if best else {},
+        best_train_config=dict(best.user_attrs.get("train_config", {})) if best else {},
+        best_run_dir=best.user_attrs.get("run_dir") if best else None,
+        interrupted=interrupted,
+    )
+
+
+def write_outputs(study: optuna.Study, result: TuneResult, out_dir: Path) -> dict[str, str]:
+    """``best_params.json``, ``trials.csv`` and ``optimization_history.png`` in ``out_dir``."""
+    paths = {"best_params": out_dir / "best_params.json", "trials": out_dir / "trials.csv",
+             "history_plot": out_dir / "optimization_history.png"}
+    try:
+        paths["best_params"].write_text(json.dumps(
+            {k: v for k, v in result.to_dict().items() if k != "paths"}, indent=2) + "\n")
+        study.trials_dataframe().to_csv(paths["trials"], index=False)
+        plot_history(study, paths["history_plot"], result.metric)
+    except OSError as exc:
+        raise OutputError(f"cannot write the tuning results to {str(out_dir)!r}: "
+                          f"{exc.strerror}") from exc
+    # The best trial's model, when this machine ran it (another worker's folder is elsewhere).
+    best_model = Path(result.best_run_dir or "/nonexistent") / "best_model.zip"
+    if best_model.is_file():
+        try:
+            shutil.copyfile(best_model, out_dir / "best_model.zip")
+        except OSError as exc:
+            raise OutputError(f"cannot copy the best model to {str(out_dir)!r}: "
+                              f"{exc.strerror}") from exc
+        paths["best_model"] = out_dir / "best_model.zip"
+    return {k: str(v) for k, v in paths.items()}
+
+
+def plot_history(study: optuna.Study, path: Path, metric: str) -> None:
+    """Objective value per trial (pruned trials at their last report), best so far as a line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+    from matplotlib.ticker import MaxNLocator
+
+    state = optuna.trial.TrialState
+    fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    done = [t for t in study.get_trials(deepcopy=False) if t.state == state.COMPLETE]
+    pruned = [t for t in study.get_trials(deepcopy=False)
+              if t.state == state.PRUNED and t.intermediate_values]
+    if done:
+        numbers = [t.number for t in done]
+        values = [t.value for t in done]
+        order = np.argsort(numbers)
+        best = np.maximum.accumulate(np.asarray(values)[order])
+        ax.plot(numbers, values, "o", label="complete")
+        ax.step(np.asarray(numbers)[order], best, where="post", label="best so far")
+    if pruned:
+        ax.plot([t.number for t in pruned],
+                [t.intermediate_values[max(t.intermediate_values)] for t in pruned],
+                "x", color="grey", label="pruned (last report)")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("trial")
+    ax.set_ylabel("success rate" if metric == "success" else "mean episode return")
+    ax.set_title(f"Optuna study {study.study_name!r}")
+    if done or pruned:
+        ax.legend()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,160 @@
+"""``train(config)`` and ``feedvib train`` on the real feed-drive env, with tiny budgets.
+
+Learning quality is benchmarked in ``benchmarks/bench_learning.py``; these tests check that
+a run produces everything it promises, resumes, survives Ctrl-C, and rejects bad input.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from feedvib.cli import main
+from feedvib.config import RandomizeParams, reference_rig
+from feedvib.train.callbacks import latest_checkpoint, read_csv
+from feedvib.train.config import TrainConfig, load_train_config
+from feedvib.train.ppo_lstm import train, train_from_options
+
+TINY = dict(n_envs=4, n_steps=150, batch_size=300, n_epochs=1, lstm_hidden_size=16,
+            net_arch=[16], eval_every_steps=600, eval_episodes=6, checkpoint_every_steps=600,
+            plot_moves=1)
+
+
+def _png(path: Path) -> bool:
+    return path.exists() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> None:
+    from feedvib.train.fast_recurrent import FastRecurrentPPO
+
+    run = tmp_path / "run"
+    rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
+    config = TrainConfig(run_dir=str(run), total_steps=1200, seed=3, **TINY)
+    result = train(config, rig=rig, progress=False)
+    assert result.steps == 1200 and not result.interrupted
+    for name in ("config.json", "model.zip", "best_model.zip", "eval.csv", "training.csv"):
+        assert (run / name).exists(), name
+    assert _png(run / "training.png") and _png(run / "eval_traces.png")
+    assert list((run / "tb").rglob("events.out.tfevents.*"))
+    assert latest_checkpoint(run).name == "step_0000001200.zip"
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["rig"]["randomize"]["freq_hz"] == [8.0, 16.0]
+    assert load_train_config(run / "config.json") == config
+    evals = read_csv(run / "eval.csv")
+    np.testing.assert_array_equal(evals["steps"], [600, 1200])
+    assert np.all((evals["success_rate"] >= 0) & (evals["success_rate"] <= 1))
+    assert result.success_rate == evals["success_rate"][-1]
+    stats = read_csv(run / "training.csv")
+    assert stats["steps"][-1] == 1200
+    # Every episode lasts the horizon; returns count the steps outside the goal.
+    assert np.all((stats["episode_reward"] <= 0) & (stats["episode_reward"] >= -150))
+    assert np.all(stats["mean_abs_command_mm_s"] <= 400.0)
+
+    model = FastRecurrentPPO.load(run / "model.zip", device="cpu")
+    action, state = model.predict(np.zeros((2, 7), np.float32), deterministic=True)
+    assert action.shape == (2, 1) and state[0].shape == (1, 2, 16)
+
+    # Resume with more steps: continues from the checkpoint, appends to eval.csv.
+    more = train_from_options(run, steps=1800, resume=True, progress=False)
+    assert more.steps == 1800
+    assert read_csv(run / "eval.csv")["steps"].tolist() == [600, 1200, 1800]
+    assert load_train_config(run / "config.json").total_steps == 1200  # the record stays
+
+
+def test_same_seed_same_run(tmp_path: Path) -> None:
+    first = [TrainConfig(run_dir=str(tmp_path / f"r{i}"), total_steps=600, seed=5,
+                         **{**TINY, "plot_moves": 0}) for i in range(2)]
+    results = [train(c, progress=False) for c in first]
+    from feedvib.train.fast_recurrent import FastRecurrentPPO
+
+    params = [FastRecurrentPPO.load(Path(r.run_dir) / "model.zip").policy.state_dict()
+              for r in results]
+    for key in params[0]:
+        assert np.array_equal(params[0][key].numpy(), params[1][key].numpy()), key
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_frame_stacked_baselines_train(tmp_path: Path, algo: str) -> None:
+    config = TrainConfig(run_dir=str(tmp_path / algo), algo=algo, total_steps=600,
+                         learning_starts=150, buffer_size=2000, frame_stack=4,
+                         **{**TINY, "eval_every_steps": 600})
+    result = train(config, progress=False)
+    assert result.steps >= 600 and _png(tmp_path / algo / "eval_traces.png")
+    assert read_csv(tmp_path / algo / "eval.csv")["steps"].tolist() == [result.steps]
+
+
+def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "feedvib.cli", "train", "-o", str(run), "--steps", "10000000",
+         "--n-envs", "4"], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 90
+        # training.csv appears after the first 150×4 steps: training is under way.
+        while not (run / "training.csv").exists():
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "training did not start"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "--resume" in stderr
+    checkpoint = latest_checkpoint(run)
+    assert checkpoint is not None
+    steps = int(checkpoint.stem.split("_")[1])
+    assert steps >= 600
+    assert not (run / "model.zip").exists()
+    resumed = train_from_options(run, steps=steps + 600, resume=True, progress=False)
+    assert resumed.steps == steps + 600 and (run / "model.zip").exists()
+
+
+def _cli(capsys: pytest.CaptureFixture[str], *args: str) -> str:
+    with pytest.raises(SystemExit) as exc:
+        main(["train", *args])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err, err
+    return err
+
+
+def test_bad_input_exits_2_with_one_line(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "run")
+    assert "does not exist" in _cli(capsys, "--surrogate", str(tmp_path / "none.json"),
+                                    "-o", out)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert "not JSON" in _cli(capsys, "--surrogate", str(bad), "-o", out)
+    wrong = tmp_path / "wrong.json"
+    wrong.write_text('{"kind": "something else"}')
+    _cli(capsys, "--surrogate", str(wrong), "-o", out)
+    assert "--steps" in _cli(capsys, "--steps", "0", "-o", out)
+    assert "--n-envs" in _cli(capsys, "--n-envs", "0", "-o", out)
+    assert "config.json" in _cli(capsys, "--resume", "-o", out)
+    rig = tmp_path / "rig.toml"
+    rig.write_text("[axis]\ntau_v_s = -1.0\n")
+    assert "tau_v_s" in _cli(capsys, "--rig", str(rig), "-o", out)
+    assert not (tmp_path / "run").exists()
+
+
+def test_existing_run_is_not_overwritten(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"train": TrainConfig().to_dict(),
+                                                 "rig": reference_rig().to_dict()}))
+    assert "--resume" in _cli(capsys, "-o", str(run), "--steps", "100")
+    # Resuming a run without checkpoints says so.
+    assert "checkpoint" in _cli(capsys, "-o", str(run), "--resume")
