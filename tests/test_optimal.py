@@ -1,0 +1,92 @@
+"""The time-optimal move: exact rest on the model, limits kept, never slower than the shapers."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from feedvib.config import reference_rig
+from feedvib.control.moves import model_plant, simulate_commands
+from feedvib.control.optimal import OptimalPlanner
+from feedvib.control.policies import make_policy
+from feedvib.envs import FeedDriveEnv
+from feedvib.envs.rollout import rollout
+from feedvib.errors import ConfigError
+from feedvib.evaluate.metrics import trajectory_metrics
+
+DISTANCES = [20.0, 63.0, -150.0, 310.0]
+
+
+@pytest.fixture(scope="module")
+def planner() -> OptimalPlanner:
+    return OptimalPlanner(reference_rig())
+
+
+@pytest.mark.parametrize("distance", DISTANCES)
+def test_model_comes_to_rest_at_the_target(planner, distance):
+    cfg = reference_rig()
+    move = planner.solve(distance)
+    assert np.all(np.abs(move.commands_mm_s) <= cfg.limits.velocity_mm_s + 1e-9)
+    # Replayed on the simulator and left alone for another second: nothing moves.
+    states = simulate_commands(model_plant(cfg), move.commands_mm_s, tail_steps=50)[0]
+    tail = states[move.n_steps:]
+    assert np.abs(tail[:, 0] - distance).max() < 1e-5
+    assert np.abs(tail[:, 1]).max() < 1e-4
+    deflection = tail[:, 2::2].sum(axis=1)
+    assert np.abs(deflection).max() < 1e-5 < cfg.task.vibration_tol_mm
+    assert move.verify_error < 1e-5
+
+
+def test_linear_variant_never_saturates():
+    cfg = reference_rig()
+    linear = OptimalPlanner(cfg, use_saturation=False)
+    for distance in (20.0, 200.0):
+        move = linear.solve(distance)
+        assert np.all(linear.regime_pattern(move.commands_mm_s) == 0)
+        assert move.verify_error < 1e-5
+        # Using the acceleration limit can only help.
+        assert OptimalPlanner(cfg).solve(distance).n_steps <= move.n_steps
+
+
+def test_direction_symmetry_and_cache(planner):
+    up, down = planner.solve(137.0), planner.solve(-137.0)
+    np.testing.assert_allclose(down.commands_mm_s, -up.commands_mm_s, atol=1e-6)
+    assert planner.solve(137.0) is up
+
+
+def test_two_mode_model_is_calmed_too():
+    cfg = reference_rig()
+    cfg = cfg.replace(modes=(cfg.modes[0], dataclasses.replace(cfg.modes[0], freq_hz=31.0,
+                                                               damping=0.01, gain=0.3)))
+    move = OptimalPlanner(cfg).solve(90.0)
+    states = simulate_commands(model_plant(cfg), move.commands_mm_s, tail_steps=20)[0]
+    assert np.abs(states[move.n_steps:, 2:]).max() < 1e-4
+
+
+def test_non_finite_distance_is_refused(planner):
+    with pytest.raises(ConfigError):
+        planner.solve(float("nan"))
+
+
+@pytest.fixture(scope="module")
+def settling() -> dict[str, list[float]]:
+    """Settling time of every method on the (nominal = model) rig, through the env."""
+    cfg = reference_rig()
+    env = FeedDriveEnv(cfg, randomize=False)
+    out: dict[str, list[float]] = {}
+    for method in ("optimal", "zv", "mzv", "unshaped"):
+        policy = make_policy(method, cfg)
+        out[method] = [
+            trajectory_metrics(rollout(env, policy, seed=1, options={
+                "start_mm": 250.0 - d / 2, "target_mm": 250.0 + d / 2})).settling_time_s
+            for d in DISTANCES]
+    return out
+
+
+def test_optimal_settles_no_later_than_the_shapers(settling):
+    optimal = np.array(settling["optimal"])
+    assert np.isfinite(optimal).all()
+    for method in ("zv", "mzv", "unshaped"):
+        assert np.all(optimal <= np.array(settling[method])), method
