@@ -177,11 +177,13 @@ class VirtualCamera:
     def marker_centers_mm(self, carriage_mm: float, deflection_mm: float
                           ) -> dict[int, tuple[float, float]]:
         """Plane positions (mm) of the marker centres, by marker id."""
-        shift = carriage_mm - self.view_center_mm if self.mount == "fixed" else 0.0
+        # Python floats: a numpy float64 here would turn the float32 sampling maps to float64.
+        shift = float(carriage_mm) - self.view_center_mm if self.mount == "fixed" else 0.0
         lay = self.layout
-        rx, ry = lay.reference_center_mm
-        tx, ty = lay.tip_rest_center_mm
-        return {lay.reference_id: (rx + shift, ry), lay.tip_id: (tx + shift + deflection_mm, ty)}
+        rx, ry = (float(v) for v in lay.reference_center_mm)
+        tx, ty = (float(v) for v in lay.tip_rest_center_mm)
+        return {lay.reference_id: (rx + shift, ry),
+                lay.tip_id: (tx + shift + float(deflection_mm), ty)}
 
     def marker_corners_px(self, carriage_mm: float, deflection_mm: float
                           ) -> dict[int, np.ndarray]:
@@ -248,7 +250,9 @@ class VirtualCamera:
         # Sub-frames half a pixel apart make the blur smooth; 32 bound the cost.
         n_sub = 1 if abs(motion_mm) < 1e-9 else int(min(32, math.ceil(
             abs(motion_mm) / self.model.mm_per_px * 2) + 1))
-        offsets = [0.0] if n_sub == 1 else np.linspace(-motion_mm / 2, motion_mm / 2, n_sub)
+        # Python floats keep the float32 maps float32 (cv2.remap needs that).
+        offsets = [0.0] if n_sub == 1 else [float(v) for v in
+                                           np.linspace(-motion_mm / 2, motion_mm / 2, n_sub)]
         acc = np.zeros_like(base)
         inv_texel = 1.0 / self._texel_mm
         tv = (px_y - (center_mm[1] - half_mm)) * inv_texel - 0.5

@@ -3,8 +3,9 @@
 Board coordinates are millimetres on the board, X to the right, Y down, Z = 0 on the board.
 
 * ``chessboard``: ``cols`` × ``rows`` **inner** corners, the first inner corner at the origin;
-  found with ``findChessboardCorners`` and refined with ``cornerSubPix`` (the saddle-point
-  refinement is unbiased by blur), with ``findChessboardCornersSB`` as a fallback.
+  found with ``findChessboardCorners`` (with the fast check, so views without a board are
+  rejected quickly) and refined with ``cornerSubPix`` (the saddle-point refinement is unbiased
+  by blur).
 * ``charuco``: ``cols`` × ``rows`` **squares** with ArUco markers in the white squares, the
   board's outer top-left corner at the origin (OpenCV's convention); found with the OpenCV ≥ 4.7
   ``CharucoDetector``, which refines the corners to sub-pixel precision. A partly visible
@@ -120,18 +121,13 @@ class Board:
         flags = (cv2.CALIB_CB_ADAPTIVE_THRESH + cv2.CALIB_CB_NORMALIZE_IMAGE
                  + cv2.CALIB_CB_FAST_CHECK)
         found, corners = cv2.findChessboardCorners(gray, size, None, flags)
-        if found:
-            pts = np.asarray(corners, np.float32).reshape(-1, 2)
-            half = _subpix_half_window(pts, self.cols)
-            criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
-            pts = cv2.cornerSubPix(gray, pts.reshape(-1, 1, 2), (half, half), (-1, -1),
-                                   criteria).reshape(-1, 2)
-        else:
-            found, corners = cv2.findChessboardCornersSB(gray, size, None,
-                                                         cv2.CALIB_CB_ACCURACY)
-            if not found:
-                return None
-            pts = np.asarray(corners, np.float32).reshape(-1, 2)
+        if not found:
+            return None
+        pts = np.asarray(corners, np.float32).reshape(-1, 2)
+        half = _subpix_half_window(pts, self.cols)
+        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+        pts = cv2.cornerSubPix(gray, pts.reshape(-1, 1, 2), (half, half), (-1, -1),
+                               criteria).reshape(-1, 2)
         return self.object_points(), pts
 
     def _detect_charuco(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:

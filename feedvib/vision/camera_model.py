@@ -309,7 +309,9 @@ class CameraModel:
         try:
             fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
             ok = fs.isOpened()
-        except cv2.error:
+        except (cv2.error, SystemError):
+            # The parser raises cv2.error (wrapped in SystemError by the bindings) on text
+            # that is not FileStorage.
             ok = False
         if not ok:
             raise InputError(f"camera model {path} is not OpenCV FileStorage YAML{hint}")

@@ -98,8 +98,11 @@ class BoardRenderer:
                          [lo, lo + ny * sq]])
 
     def random_pose(self, rng: np.random.Generator, target_px: tuple[float, float],
-                    tries: int = 100) -> tuple[np.ndarray, np.ndarray]:
+                    tries: int = 100, span: tuple[float, float] = (0.45, 0.8)
+                    ) -> tuple[np.ndarray, np.ndarray]:
         """A pose whose board centre lands near ``target_px`` with all squares in view.
+
+        :param span: range of the board's size in the image as a fraction of its diagonal.
 
         Targets that admit no such pose are moved towards the image centre.
         """
@@ -107,14 +110,15 @@ class BoardRenderer:
         centre_px = np.array([m.cx, m.cy])
         for shrink in (1.0, 0.8, 0.6, 0.4, 0.2, 0.0):
             target = centre_px + shrink * (np.asarray(target_px, float) - centre_px)
-            pose = self._try_poses(rng, (float(target[0]), float(target[1])), tries)
+            pose = self._try_poses(rng, (float(target[0]), float(target[1])), tries, span)
             if pose is not None:
                 return pose
         raise ConfigError("the board is too large to fit into the image at any pose; "
                           "use fewer or smaller squares")
 
     def _try_poses(self, rng: np.random.Generator, target_px: tuple[float, float],
-                   tries: int) -> tuple[np.ndarray, np.ndarray] | None:
+                   tries: int, span_range: tuple[float, float]
+                   ) -> tuple[np.ndarray, np.ndarray] | None:
         m = self.model
         outline = self.squares_outline_mm()
         center = outline.mean(axis=0)
@@ -123,8 +127,8 @@ class BoardRenderer:
             tilt = np.radians(rng.uniform(-35, 35, size=2))
             roll = math.radians(rng.uniform(-20, 20))
             rvec = np.array([tilt[0], tilt[1], roll])
-            # Distance so that the board spans 45–80 % of the image diagonal.
-            span = rng.uniform(0.45, 0.8) * math.hypot(m.image_width, m.image_height)
+            # Distance so that the board spans the wanted share of the image diagonal.
+            span = rng.uniform(*span_range) * math.hypot(m.image_width, m.image_height)
             z = m.fx * diag / span
             ray = m.undistort_points(np.array([target_px]))[0]
             r = _rodrigues(rvec)
@@ -161,6 +165,8 @@ def render_calibration_set(out_dir: str | Path, board: Board, model: CameraModel
     :returns: summary dict (folder, files, true intrinsics).
     :raises OutputError: the folder cannot be written.
     """
+    if views < 1 or blank_views < 0:
+        raise ConfigError(f"--views must be ≥ 1 and --blank ≥ 0, got {views} and {blank_views}")
     model = model or CameraModel.default()
     out = Path(out_dir)
     try:

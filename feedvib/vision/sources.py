@@ -23,6 +23,7 @@ A source that cannot be used raises :class:`~feedvib.errors.InputError` (files, 
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -34,6 +35,10 @@ import numpy as np
 from feedvib.config import SensorParams
 from feedvib.errors import ConfigError, DeviceError, InputError
 from feedvib.rig.camera import VirtualCamera
+
+# FFmpeg prints its own connection errors; ours says the same in one line (-8 = quiet). Read
+# by OpenCV when its FFmpeg backend starts, so it must be set before the first capture.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 """File name endings a folder source reads."""
@@ -98,10 +103,16 @@ class VideoCaptureSource(FrameSource):
         timeout_ms = int(open_timeout_s * 1000)
         params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, timeout_ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC,
                   timeout_ms]
-        if isinstance(target, int):
-            self._cap = cv2.VideoCapture(target, cv2.CAP_ANY, params)
-        else:
-            self._cap = cv2.VideoCapture(target, cv2.CAP_FFMPEG, params)
+        # OpenCV logs its own warnings about a failed open; the error below says it once.
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        try:
+            if isinstance(target, int):
+                self._cap = cv2.VideoCapture(target, cv2.CAP_ANY, params)
+            else:
+                self._cap = cv2.VideoCapture(target, cv2.CAP_FFMPEG, params)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
         if not self._cap.isOpened():
             self._cap.release()
             if isinstance(target, int):
