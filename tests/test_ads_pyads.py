@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 import struct
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -25,8 +28,9 @@ from feedvib.rig.plc import VirtualPlc
 
 CFG = reference_rig()
 STEP_S = CFG.timing.control_step_s
-_PORTS = itertools.cycle(range(48910, 48940))
+_PORTS = itertools.cycle(range(48910, 48936))
 ADSIGRP_SUMUP_READ, ADSIGRP_SUMUP_WRITE = 0xF080, 0xF081
+RT_PRIORITY = 20
 
 
 @pytest.fixture
@@ -171,6 +175,60 @@ def test_server_gone_mid_move_raises_device_error_within_two_steps() -> None:
     timer.join()
     assert len(steps_after) <= 2
     assert raised_at - stopped_at[0] < 2 * STEP_S + 0.02
+
+
+def _serve(port: int) -> subprocess.Popen[str]:
+    """``feedvib rig serve`` in its own process, like a PLC on another machine."""
+    server = subprocess.Popen([sys.executable, "-m", "feedvib.cli", "rig", "serve", "--port",
+                               str(port), "--json"], stdout=subprocess.PIPE, text=True)
+    json.loads(server.stdout.readline())  # printed once it listens
+    return server
+
+
+def test_loop_at_50_hz_keeps_time_against_a_plc_process() -> None:
+    port = 48937
+    server = _serve(port)
+    try:
+        cfg = CFG.replace(ads=dataclasses.replace(CFG.ads, ip=f"127.0.0.1:{port}"))
+        with SafeAxis(PyadsAxis(cfg).open(), CFG) as safe:
+            safe.enable()
+            stats = ControlLoop(safe, lambda s, k: 50.0 if (k // 50) % 2 else -50.0,
+                                STEP_S, rt_priority=RT_PRIORITY).run(duration_s=3.0)
+    finally:
+        server.kill()
+        server.wait(timeout=5)
+    assert stats.steps == 150
+    assert stats.missed_steps == 0
+    assert stats.jitter_p99_ms <= 2.0
+    assert stats.duration_s == pytest.approx(149 * STEP_S, abs=0.01)
+
+
+def test_server_process_killed_mid_move_raises_within_two_steps() -> None:
+    port = 48936
+    server = _serve(port)
+    try:
+        cfg = CFG.replace(ads=dataclasses.replace(CFG.ads, ip=f"127.0.0.1:{port}"))
+        killed_at: list[float] = []
+        steps_after: list[int] = []
+
+        def callback(state, k):
+            if k == 15:
+                server.kill()  # SIGKILL: no goodbye from the PLC
+                killed_at.append(time.perf_counter())
+            elif killed_at:
+                steps_after.append(k)
+            return 100.0
+
+        with SafeAxis(PyadsAxis(cfg).open(), CFG) as safe:
+            safe.enable()
+            with pytest.raises(DeviceError, match=f"lost the ADS link .* 127.0.0.1:{port}"):
+                ControlLoop(safe, callback, STEP_S).run(duration_s=2.0)
+            raised_at = time.perf_counter()
+        assert len(steps_after) <= 2
+        assert raised_at - killed_at[0] < 2 * STEP_S + 0.02
+    finally:
+        server.kill()
+        server.wait(timeout=5)
 
 
 def test_unknown_symbol_is_named(plc: VirtualPlc) -> None:

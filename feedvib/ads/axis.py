@@ -12,7 +12,7 @@ Two implementations: :class:`PyadsAxis` (this module, a real ADS client) and
 them in :class:`~feedvib.ads.safety.SafeAxis`, which every feedvib command does.
 
 A lost link is reported, never papered over: the failing call raises
-:class:`~feedvib.errors.DeviceError` after at most one ADS timeout (half a control step), and
+:class:`~feedvib.errors.DeviceError` after at most one ADS timeout (one control step), and
 the PLC's own watchdog stops the axis. :meth:`PyadsAxis.open` and :meth:`PyadsAxis.reconnect`
 retry with exponential back-off; a move is not silently resumed after a reconnect.
 """
@@ -146,11 +146,12 @@ class PyadsAxis(AxisBase):
     """The axis behind a TwinCAT (or virtual) PLC, over ADS with pyads.
 
     :param config: the rig (``[ads]``: address, symbol names, deflection source; ``[timing]``:
-        the control step, which sets the ADS timeout to half a step).
+        the control step, which is also the ADS timeout).
     :param net_id: AMS Net ID of the PLC, overriding ``ads.net_id``.
     :param ip: IP address (or ``host:port``) of the PLC, overriding ``ads.ip``.
     :param ams_port: ADS port of the PLC runtime, overriding ``ads.port``.
-    :param timeout_s: ADS timeout per request; default half a control step.
+    :param timeout_s: ADS timeout per request; default one control step, so that a lost link
+        surfaces within two steps while a loaded PC does not time out spuriously.
     """
 
     def __init__(self, config: RigConfig, net_id: str | None = None, ip: str | None = None,
@@ -161,7 +162,7 @@ class PyadsAxis(AxisBase):
         self.ip = ip or ads.ip
         self.ams_port = ams_port or ads.port
         step = config.timing.control_step_s
-        self.timeout_ms = max(1, round(1000.0 * (timeout_s if timeout_s else step / 2)))
+        self.timeout_ms = max(1, round(1000.0 * (timeout_s if timeout_s else step)))
         symbols = ads.symbols
         deflection = uses_ads_deflection(ads.deflection_source, symbols)
         self._read_fields = read_fields(with_deflection=deflection is not None)

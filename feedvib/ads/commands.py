@@ -21,6 +21,8 @@ from feedvib.errors import ConfigError
 
 MAX_JOG_S = 60.0
 """Longest jog, s: a jog is for checking an axis, not for running it."""
+RT_PRIORITY = 20
+"""SCHED_FIFO priority the control loop asks for (granted to root or CAP_SYS_NICE)."""
 
 
 def resolve_plc(config: RigConfig, net_id: str | None, ip: str | None,
@@ -98,7 +100,7 @@ def jog(config: RigConfig, velocity_mm_s: float, duration_s: float) -> dict[str,
         start = safe.read_state()
         safe.enable()
         loop = ControlLoop(safe, lambda state, step: velocity_mm_s,
-                           config.timing.control_step_s)
+                           config.timing.control_step_s, rt_priority=RT_PRIORITY)
         stats = loop.run(duration_s=duration_s)
         safe.stop()
         end = _wait_standstill(safe, timeout_s=1.0)

@@ -14,7 +14,9 @@ the loop runs in the main thread, so ``kill`` stops the axis the same way Ctrl-C
 
 from __future__ import annotations
 
+import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -27,6 +29,8 @@ import numpy as np
 from feedvib.ads.axis import AxisIO, AxisState
 from feedvib.ads.symbols import describe_error
 from feedvib.errors import ConfigError, SafetyError
+
+log = logging.getLogger(__name__)
 
 Callback = Callable[[AxisState, int], Any]
 """``callback(state, step_index) -> velocity command (mm/s)``."""
@@ -81,6 +85,8 @@ class LoopStats:
     io_p99_ms: float
     callback_p99_ms: float
     duration_s: float
+    realtime_priority: bool = False
+    """Whether the loop ran under SCHED_FIFO."""
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -105,11 +111,14 @@ class ControlLoop:
     :param late_s: a step starting later than this after its deadline counts as late.
     :param stop_on_fault: raise :class:`~feedvib.errors.SafetyError` when the PLC reports a
         fault.
+    :param rt_priority: run under the real-time ``SCHED_FIFO`` policy at this priority (1–99)
+        while the loop runs, so a busy machine does not delay its steps; needs root or
+        ``CAP_SYS_NICE`` (else the loop runs at normal priority and says so in its stats).
     """
 
     def __init__(self, axis: AxisIO, callback: Callback, step_s: float,
                  clock: Clock | None = None, late_s: float = 0.002,
-                 stop_on_fault: bool = True) -> None:
+                 stop_on_fault: bool = True, rt_priority: int | None = None) -> None:
         if not (math.isfinite(step_s) and step_s > 0):
             raise ConfigError(f"control step must be a positive time, got {step_s} s")
         self.axis = axis
@@ -118,6 +127,9 @@ class ControlLoop:
         self.clock: Clock = clock or WallClock()
         self.late_s = late_s
         self.stop_on_fault = stop_on_fault
+        if rt_priority is not None and not 1 <= rt_priority <= 99:
+            raise ConfigError(f"rt_priority must be in 1..99, got {rt_priority}")
+        self.rt_priority = rt_priority
         self.last_state: AxisState | None = None
 
     def run(self, duration_s: float | None = None, steps: int | None = None) -> LoopStats:
@@ -134,13 +146,16 @@ class ControlLoop:
             raise ConfigError(f"the loop needs steps ≥ 0, got {steps}")
         in_main = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGTERM, _interrupt) if in_main else None
+        restore = _enter_realtime(self.rt_priority) if self.rt_priority else None
         try:
-            return self._run(steps)
+            return self._run(steps, realtime=restore is not None)
         finally:
+            if restore is not None:
+                restore()
             if in_main:
                 signal.signal(signal.SIGTERM, previous)
 
-    def _run(self, steps: int) -> LoopStats:
+    def _run(self, steps: int, realtime: bool) -> LoopStats:
         clock, step_s = self.clock, self.step_s
         jitter: list[float] = []
         io: list[float] = []
@@ -187,7 +202,21 @@ class ControlLoop:
                          step_ms=1000.0 * step_s, late_ms=1000.0 * self.late_s,
                          jitter_p50_ms=j50, jitter_p99_ms=j99, jitter_max_ms=jmax,
                          io_p50_ms=i50, io_p99_ms=i99, callback_p99_ms=c99,
-                         duration_s=duration)
+                         duration_s=duration, realtime_priority=realtime)
+
+
+def _enter_realtime(priority: int) -> Callable[[], None] | None:
+    """Switch the calling thread to SCHED_FIFO; a function that switches back, or None."""
+    if not hasattr(os, "sched_setscheduler"):
+        return None
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as err:
+        log.info("no real-time priority for the control loop (%s); running at normal "
+                 "priority", err)
+        return None
+    return lambda: os.sched_setscheduler(0, policy, param)
 
 
 def _interrupt(signum: int, frame: object) -> None:
