@@ -1,0 +1,514 @@
+"""Run an excitation program against an axis and record it: the engine of ``feedvib record``.
+
+Two ways to get the data, one file format:
+
+- :func:`record_sim` — the embedded simulated rig stepped directly (exact plant at 1 ms PLC
+  cycles, camera-like frames at the sensor's rate with its noise, drops and latency). It runs
+  as fast as the CPU allows (or paced with ``realtime``), deterministic for a seed, and logs
+  every PLC cycle: a 60 s recording takes seconds.
+- :func:`record_axis` — any :class:`~feedvib.ads.axis.AxisIO` (the PLC over ADS, or a
+  ``SimAxis``) in a real-time :class:`~feedvib.ads.loop.ControlLoop`, one axis sample per
+  control step; deflection from an ADS symbol (same sum-read) or from a camera tracked on
+  its own thread (:class:`CameraThread`), mapped onto the PLC time base.
+
+In both, the writer (:class:`~feedvib.recording.writer.RecordingWriter`) encodes and writes
+on its own thread; the control loop only appends to a queue.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from feedvib.config import RigConfig, load_rig
+from feedvib.errors import ConfigError, InputError
+from feedvib.recording.programs import Program, make_program
+from feedvib.recording.writer import RecordingWriter
+
+VELOCITY_RESOLUTION_MM_S = 0.001
+"""Resolution of the simulated drive's velocity reading, mm/s (like a real drive's estimate)."""
+
+
+def cycle_time_s(cycle: int, plc_cycle_s: float) -> float:
+    """Time of a PLC cycle, s, computed so that it prints exactly (12345 → 12.345, not …01)."""
+    per_s = 1.0 / plc_cycle_s
+    if abs(per_s - round(per_s)) < 1e-9:
+        return cycle / round(per_s)
+    return cycle * plc_cycle_s
+
+
+Progress = Callable[[dict[str, Any]], None]
+
+
+# --- the simulated rig, stepped directly ---------------------------------------------------
+
+
+def record_sim(config: RigConfig, program: Program, duration_s: float, writer: RecordingWriter,
+               seed: int = 0, realtime: bool = False, progress: Progress | None = None,
+               start_mm: float | None = None, axis_rate_hz: float | None = None
+               ) -> dict[str, Any]:
+    """Record the simulated rig running ``program`` for ``duration_s`` (simulated) seconds.
+
+    :param config: the rig (nominal plant parameters are used).
+    :param program: the excitation.
+    :param writer: where the samples go.
+    :param seed: seed of the sensor noise and frame drops.
+    :param realtime: pace the simulation to the wall clock.
+    :param progress: called about 4 times a second with live numbers.
+    :param start_mm: start position (default the program's centre).
+    :param axis_rate_hz: axis samples per second; default every PLC cycle. Must divide the
+        PLC rate.
+    :returns: counts and the camera latency used.
+    :raises ConfigError: ``axis_rate_hz`` does not divide the PLC rate.
+    """
+    from feedvib.rig.plant import OUT_DEFLECTION, OUT_POSITION, OUT_VELOCITY, BatchPlant
+    from feedvib.rig.sensors import quantize_position
+    from feedvib.safety import clamp_velocity_one
+
+    rng = np.random.default_rng(seed)
+    k = config.timing.cycles_per_step
+    dt = config.timing.plc_cycle_s
+    step_s = config.timing.control_step_s
+    plant = BatchPlant.from_config(config, cycles_per_step=k)
+    position0 = program.center_mm if start_mm is None else start_mm
+    plant.reset(position0)
+    sensors = config.sensors
+    # Frame n is exposed at PLC cycle round(n / fps / dt), the clock of FrameSensor.
+    frame_cycle = np.round(np.arange(int(duration_s * sensors.camera_fps) + 2)
+                           / sensors.camera_fps / dt).astype(np.int64)
+    res = sensors.encoder_resolution_mm
+    latency = round(sensors.camera_latency_s / dt) * dt
+    every = 1
+    if axis_rate_hz is not None:
+        ratio = 1.0 / (dt * axis_rate_hz)
+        if not (ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
+            raise ConfigError(f"--axis-rate must divide the PLC rate {1 / dt:g} Hz, got "
+                              f"{axis_rate_hz:g}")
+        every = round(ratio)
+    axis_cycles = np.arange(1, k + 1)
+    n_steps = int(round(duration_s / step_s))
+    limits, axis = config.limits, config.axis
+    counts = {"axis": 0, "frames": 0, "dropped_frames": 0, "clamped": 0}
+    t_wall0 = time.monotonic()
+    next_report = 0.0
+    position = float(quantize_position(position0, res))
+    writer.write_axis(0.0, 0, position, 0.0, 0.0)
+    writer.write_event(0.0, "recording_start", {"source": "sim", **program.describe()})
+    counts["axis"] += 1
+    last_deflection = math.nan
+    for step in range(n_steps):
+        cycle0 = step * k
+        t_step = cycle_time_s(cycle0, dt)
+        wanted, events = program.step(t_step, position)
+        for kind, data in events:
+            writer.write_event(t_step, kind, data)
+        velocity = float(plant.velocity_mm_s[0])
+        command = clamp_velocity_one(wanted, float(plant.position_mm[0]), limits,
+                                     axis.accel_limit_mm_s2, axis.tau_v_s, step_s,
+                                     velocity_mm_s=velocity)
+        counts["clamped"] += command != wanted
+        in_step = (frame_cycle > cycle0) & (frame_cycle <= cycle0 + k) if step else \
+            (frame_cycle <= k)
+        frame_cycles = frame_cycle[in_step] - cycle0
+        sample_at = np.union1d(axis_cycles, frame_cycles)
+        out = plant.step(np.array([command]), sample_cycles=sample_at)[0]
+        # Axis: every PLC cycle of the step, as the PLC would report it.
+        pos = quantize_position(out[:, OUT_POSITION], res)
+        vel = np.round(out[:, OUT_VELOCITY] / VELOCITY_RESOLUTION_MM_S) * \
+            VELOCITY_RESOLUTION_MM_S
+        for j, c in enumerate(sample_at.tolist()):
+            cycle = cycle0 + c
+            if c >= 1 and cycle % every == 0:
+                writer.write_axis(cycle_time_s(cycle, dt), cycle, float(pos[j]), float(vel[j]),
+                                  command)
+                counts["axis"] += 1
+        # Camera: one measurement per exposed frame, stamped with its exposure time.
+        if len(frame_cycles):
+            index = np.searchsorted(sample_at, frame_cycles)
+            true = out[index, OUT_DEFLECTION]
+            noisy = true + rng.normal(0.0, sensors.camera_noise_mm, size=len(true))
+            dropped = rng.random(len(true)) < sensors.camera_drop_prob
+            for c, value, drop in zip(frame_cycles.tolist(), noisy.tolist(), dropped.tolist(),
+                                      strict=True):
+                t_frame = cycle_time_s(cycle0 + c, dt)
+                if drop:
+                    writer.write_deflection(t_frame, None, "sim-camera", 0.0, None)
+                else:
+                    writer.write_deflection(t_frame, value, "sim-camera", 1.0, latency)
+                    last_deflection = value
+            counts["frames"] += len(true)
+            counts["dropped_frames"] += int(dropped.sum())
+        position = float(pos[-1])
+        if realtime:
+            ahead = (step + 1) * step_s - (time.monotonic() - t_wall0)
+            if ahead > 0:
+                time.sleep(ahead)
+        if progress is not None and time.monotonic() >= next_report:
+            next_report = time.monotonic() + 0.25
+            progress({"time_s": t_step, "duration_s": duration_s, "position_mm": position,
+                      "deflection_mm": last_deflection, **counts,
+                      "written": writer.written, "backlog": writer.backlog})
+    t_end = cycle_time_s(n_steps * k, dt)
+    writer.write_event(t_end, "program_end", {})
+    writer.add_summary(source="sim", program=program.describe(), seed=seed,
+                       camera_latency_s=latency, **counts)
+    return {"source": "sim", "duration_s": t_end, "camera_latency_s": latency, **counts}
+
+
+# --- a real axis (or SimAxis) in a real-time loop ------------------------------------------
+
+
+class PlcClock:
+    """Maps the PC's monotonic clock onto the PLC time base from (monotonic, cycle) pairs.
+
+    Every sum-read gives the PLC cycle at some instant inside the read's round trip. The
+    offset ``plc_time − monotonic`` is estimated from the *shortest* round trips (the ones
+    whose midpoint is best known), over a sliding window so that the two clocks may drift.
+    """
+
+    def __init__(self, plc_cycle_s: float, window: int = 200) -> None:
+        self.plc_cycle_s = plc_cycle_s
+        self.window = window
+        self._pairs: list[tuple[float, float]] = []  # (round trip s, offset s)
+        self._lock = threading.Lock()
+        self.offset_s: float | None = None
+
+    def observe(self, before_s: float, after_s: float, cycle: int) -> None:
+        """A read that started at ``before_s`` and returned ``cycle`` at ``after_s``."""
+        offset = cycle_time_s(cycle, self.plc_cycle_s) - 0.5 * (before_s + after_s)
+        with self._lock:
+            self._pairs.append((after_s - before_s, offset))
+            if len(self._pairs) > self.window:
+                del self._pairs[0]
+            best = sorted(self._pairs)[: max(1, len(self._pairs) // 5)]
+            self.offset_s = float(np.median([o for _, o in best]))
+
+    def to_plc_s(self, monotonic_s: float) -> float | None:
+        """The PLC time of a monotonic instant (None before the first observation)."""
+        return None if self.offset_s is None else monotonic_s + self.offset_s
+
+
+class CameraThread:
+    """Read frames from a source, track the deflection, log each sample on the PLC time base.
+
+    :param source: a frame source yielding ``(monotonic_timestamp_s, frame)``.
+    :param tracker: ``tracker.update(frame, t) -> DeflectionSample``.
+    :param clock: maps monotonic time to PLC time.
+    :param writer: the recording.
+    :param jpeg_every: also log every n-th frame as ``/camera/image`` (0 = never).
+    """
+
+    def __init__(self, source: Any, tracker: Any, clock: PlcClock, writer: RecordingWriter,
+                 source_name: str = "camera", jpeg_every: int = 0) -> None:
+        self.source, self.tracker, self.clock, self.writer = source, tracker, clock, writer
+        self.source_name = source_name
+        self.jpeg_every = jpeg_every
+        self.frames = 0
+        self.failed = 0
+        self.latencies_s: list[float] = []
+        self.last_deflection_mm = math.nan
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="feedvib-camera", daemon=True)
+
+    def start(self) -> CameraThread:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        try:
+            for stamp_s, frame in self.source:
+                if self._stop.is_set():
+                    break
+                sample = self.tracker.update(frame, stamp_s)
+                done_s = time.monotonic()
+                t_plc = self.clock.to_plc_s(stamp_s)
+                if t_plc is None:
+                    continue  # no PLC time yet: nothing to align the frame with
+                value = getattr(sample, "deflection_mm", math.nan)
+                quality = float(getattr(sample, "quality", 1.0 if math.isfinite(value) else 0.0))
+                ok = value is not None and math.isfinite(value) and quality > 0
+                latency = done_s - stamp_s
+                self.latencies_s.append(latency)
+                self.writer.write_deflection(t_plc, value if ok else None, self.source_name,
+                                             quality if ok else 0.0, latency)
+                if ok:
+                    self.last_deflection_mm = value
+                else:
+                    self.failed += 1
+                if self.jpeg_every and self.frames % self.jpeg_every == 0:
+                    import cv2
+
+                    good, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 70])
+                    if good:
+                        self.writer.write_image(t_plc, jpeg.tobytes())
+                self.frames += 1
+        except BaseException as exc:  # noqa: BLE001 - reported by the recorder after the run
+            self.error = exc
+
+
+def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: float,
+                writer: RecordingWriter, *, deflection_symbol: str | None = None,
+                camera: CameraThread | None = None, clock: Any = None,
+                progress: Progress | None = None) -> dict[str, Any]:
+    """Record an :class:`~feedvib.ads.axis.AxisIO` running ``program`` in a control loop.
+
+    :param axis: the axis, wrapped in :class:`~feedvib.ads.safety.SafeAxis` here.
+    :param deflection_symbol: log ``AxisState.deflection_mm`` (read in the same sum-read).
+    :param camera: a camera thread (started here once PLC time is known), or None.
+    :param clock: the loop's clock (default the wall clock; a manual ``SimAxis`` gives its own).
+    :returns: loop timing, counts and camera latency.
+    """
+    from feedvib.ads.loop import ControlLoop
+    from feedvib.ads.safety import SafeAxis
+
+    dt = config.timing.plc_cycle_s
+    plc_clock = camera.clock if camera is not None else PlcClock(dt)
+    counts = {"axis": 0, "deflection": 0}
+    last_cycle = [None]
+    steps_with_gap = [0]
+    next_report = [0.0]
+    with SafeAxis(axis, config) as safe:
+        safe.enable()
+
+        class TimedAxis:
+            """SafeAxis whose reads also feed the PLC clock estimate."""
+
+            def read_state(self):  # noqa: ANN202
+                before = time.monotonic()
+                state = safe.read_state()
+                plc_clock.observe(before, time.monotonic(), state.plc_cycle)
+                return state
+
+            def command(self, value: float) -> None:
+                safe.command(value)
+
+        def step(state: Any, index: int) -> float:
+            t = cycle_time_s(state.plc_cycle, dt)
+            wanted, events = program.step(t, state.position_mm)
+            for kind, data in events:
+                writer.write_event(t, kind, data)
+            writer.write_axis(t, state.plc_cycle, state.position_mm, state.velocity_mm_s,
+                              state.command_mm_s)
+            counts["axis"] += 1
+            if deflection_symbol is not None:
+                writer.write_deflection(t, state.deflection_mm, deflection_symbol,
+                                        1.0 if math.isfinite(state.deflection_mm) else 0.0, 0.0)
+                counts["deflection"] += 1
+            if last_cycle[0] is not None and state.plc_cycle - last_cycle[0] > \
+                    1.5 * config.timing.cycles_per_step:
+                steps_with_gap[0] += 1
+            last_cycle[0] = state.plc_cycle
+            if progress is not None and time.monotonic() >= next_report[0]:
+                next_report[0] = time.monotonic() + 0.25
+                progress({"time_s": t, "duration_s": duration_s, "position_mm": state.position_mm,
+                          "deflection_mm": camera.last_deflection_mm if camera else
+                          state.deflection_mm, "axis": counts["axis"],
+                          "frames": camera.frames if camera else counts["deflection"],
+                          "dropped_frames": camera.failed if camera else 0,
+                          "written": writer.written, "backlog": writer.backlog})
+            return wanted
+
+        timed = TimedAxis()
+        timed.read_state()
+        t0 = cycle_time_s(safe.last_state.plc_cycle, dt)
+        writer.write_event(t0, "recording_start", {"source": "axis", **program.describe()})
+        if camera is not None:
+            camera.start()
+        try:
+            stats = ControlLoop(timed, step, config.timing.control_step_s, clock=clock).run(
+                duration_s=duration_s)
+        finally:
+            if camera is not None:
+                camera.stop()
+            safe.command(0.0)
+        state = safe.read_state()
+        writer.write_event(cycle_time_s(state.plc_cycle, dt), "program_end", {})
+    result: dict[str, Any] = {"source": "axis", "loop": stats.to_dict(), **counts,
+                              "steps_with_cycle_gap": steps_with_gap[0],
+                              "clock_offset_s": plc_clock.offset_s}
+    if camera is not None:
+        lat = np.asarray(camera.latencies_s)
+        result.update(frames=camera.frames, failed_frames=camera.failed,
+                      camera_latency_median_s=float(np.median(lat)) if len(lat) else None,
+                      camera_latency_max_s=float(lat.max()) if len(lat) else None)
+        if camera.error is not None:
+            result["camera_error"] = str(camera.error)
+    writer.add_summary(**result)
+    return result
+
+
+# --- the command -------------------------------------------------------------------------
+
+
+@dataclass
+class RecordOptions:
+    """The options of ``feedvib record``."""
+
+    sim: bool = False
+    net_id: str | None = None
+    ip: str | None = None
+    rig_path: Path | None = None
+    camera_source: str | None = None
+    calibration: Path | None = None
+    deflection_symbol: str | None = None
+    program: str = "moves"
+    duration_s: float = 60.0
+    seed: int = 0
+    realtime: bool = False
+    axis_rate_hz: float | None = None
+    output: Path | None = None
+    force: bool = False
+    command_line: list[str] | None = None
+    live: bool = True
+
+
+def default_output(program: str, directory: Path = Path("recordings")) -> Path:
+    """``recordings/<UTC timestamp>-<program>.mcap``."""
+    return directory / f"{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-{program}.mcap"
+
+
+class LiveDisplay:
+    """The live rich panel: samples written, rates, dropped frames, current deflection."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self._live: Any = None
+        self._t0 = time.monotonic()
+
+    def __enter__(self) -> LiveDisplay:
+        if self.enabled:
+            from rich.live import Live
+
+            from feedvib.cli._common import console
+
+            self._live = Live(console=console, refresh_per_second=4, transient=True)
+            self._live.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._live is not None:
+            self._live.__exit__(*exc)
+
+    def __call__(self, info: dict[str, Any]) -> None:
+        if self._live is None:
+            return
+        from rich.table import Table
+
+        wall = max(time.monotonic() - self._t0, 1e-9)
+        table = Table(show_header=False, title="feedvib record")
+        table.add_row("time", f"{info['time_s']:.2f} / {info['duration_s']:.0f} s "
+                      f"({info['time_s'] / wall:.1f}× real time)")
+        table.add_row("axis samples", f"{info['axis']} ({info['axis'] / wall:.0f}/s)")
+        table.add_row("frames", f"{info['frames']} ({info['dropped_frames']} dropped)")
+        table.add_row("position", f"{info['position_mm']:.3f} mm")
+        table.add_row("deflection", f"{info['deflection_mm']:+.4f} mm")
+        written = info["written"]
+        table.add_row("written", f"{sum(written.values())} messages (queue {info['backlog']})")
+        self._live.update(table)
+
+
+def record_run(options: RecordOptions) -> dict[str, Any]:
+    """``feedvib record``: choose the axis and deflection source, run, write, report.
+
+    :raises ConfigError: contradictory or missing options.
+    :raises OutputError: the output exists without ``force`` or cannot be written.
+    :raises DeviceError: the PLC or camera cannot be reached.
+    """
+    sources = sum([options.sim, options.net_id is not None])
+    if sources != 1 and not (options.rig_path is not None and sources == 0):
+        raise ConfigError("choose the axis: --sim (simulated rig), --ads NETID, or --rig FILE "
+                          "with an [ads] section")
+    if not (math.isfinite(options.duration_s) and options.duration_s > 0):
+        raise ConfigError(f"--duration must be a positive number of seconds, got "
+                          f"{options.duration_s}")
+    if options.camera_source is not None and options.deflection_symbol is not None:
+        raise ConfigError("give either --camera or --deflection-symbol, not both")
+    if options.axis_rate_hz is not None and not options.sim:
+        raise ConfigError("--axis-rate applies to --sim; over ADS the axis is logged once per "
+                          "control step")
+    if options.sim and (options.camera_source or options.deflection_symbol):
+        raise ConfigError("--sim simulates its own camera-like sensor; --camera and "
+                          "--deflection-symbol are for a PLC (--ads / --rig)")
+    config = load_rig(options.rig_path)
+    camera_model = None
+    if options.camera_source is not None:
+        if options.calibration is None:
+            raise ConfigError("--camera needs --calibration FILE (from `feedvib calibrate`)")
+        camera_model = _load_camera_model(options.calibration)
+    output = options.output or default_output(options.program)
+    rng = np.random.default_rng(options.seed)
+    program = make_program(options.program, config, rng)
+    writer = RecordingWriter(output, config, camera=camera_model.to_dict()
+                             if hasattr(camera_model, "to_dict") else camera_model,
+                             force=options.force, command_line=options.command_line,
+                             time_base="plc_cycle")
+    with writer, LiveDisplay(options.live) as live:
+        if options.sim:
+            result = record_sim(config, program, options.duration_s, writer, seed=options.seed,
+                                realtime=options.realtime, progress=live,
+                                axis_rate_hz=options.axis_rate_hz)
+        else:
+            result = _record_plc(config, program, options, writer, camera_model, live)
+    result["output"] = str(output)
+    result["messages"] = writer.written
+    return result
+
+
+def _load_camera_model(path: Path) -> Any:
+    try:
+        from feedvib.vision.camera_model import CameraModel
+    except ImportError as exc:  # pragma: no cover - the vision package is part of feedvib
+        raise ConfigError(f"the camera stack is not available: {exc}") from None
+    loader = getattr(CameraModel, "load", None) or getattr(CameraModel, "from_file", None)
+    if loader is None:
+        raise ConfigError("CameraModel has no loader")
+    if not Path(path).exists():
+        raise InputError(f"calibration file {path} does not exist; run `feedvib calibrate` "
+                         f"first")
+    return loader(path)
+
+
+def _record_plc(config: RigConfig, program: Program, options: RecordOptions,
+                writer: RecordingWriter, camera_model: Any, live: Progress) -> dict[str, Any]:
+    from feedvib.ads.axis import PyadsAxis
+
+    symbol = options.deflection_symbol
+    if symbol is not None:
+        config = config.replace(ads=_with_deflection(config, symbol))
+    axis = PyadsAxis(config, net_id=options.net_id, ip=options.ip).open()
+    camera = None
+    if options.camera_source is not None:
+        from feedvib.vision.sources import open_source
+        from feedvib.vision.track import DeflectionTracker
+
+        source = open_source(options.camera_source, sensors=config.sensors)
+        camera = CameraThread(source, DeflectionTracker(camera_model),
+                              PlcClock(config.timing.plc_cycle_s), writer,
+                              source_name=f"camera:{options.camera_source}", jpeg_every=12)
+    elif symbol is None:
+        raise ConfigError("a PLC recording needs a deflection source: --camera SOURCE "
+                          "--calibration FILE, or --deflection-symbol SYM")
+    return record_axis(axis, config, program, options.duration_s, writer,
+                       deflection_symbol=symbol, camera=camera, progress=live)
+
+
+def _with_deflection(config: RigConfig, symbol: str) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(config.ads, deflection_source=symbol)
+
+
+__all__ = ["CameraThread", "PlcClock", "RecordOptions", "record_axis", "record_run",
+           "record_sim"]
