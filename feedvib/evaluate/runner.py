@@ -45,7 +45,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from feedvib.ads.axis import AxisState
-from feedvib.ads.loop import Clock, ControlLoop, LoopStats
+from feedvib.ads.loop import Clock, ControlLoop, LoopStats, WallClock
 from feedvib.ads.safety import SafeAxis
 from feedvib.config import RigConfig
 from feedvib.errors import ConfigError, DeviceError, SafetyError
@@ -235,6 +235,8 @@ class RunResult:
     """Per method, its moves in order."""
     aborted: str | None = None
     """Why the run ended early (None: every move ran)."""
+    cycles: int = 0
+    """PLC cycle counter at the end of the run."""
 
     def faults(self) -> list[tuple[str, int, str]]:
         """``(method, move index, fault)`` of every faulted move."""
@@ -289,7 +291,7 @@ class Runner:
         self.axis = axis
         self.config = config
         self.deflection = deflection
-        self.clock = clock
+        self.clock: Clock = clock or WallClock()
         self.writer = writer
         self.settings = settings or RunnerSettings()
         self.step_s = config.timing.control_step_s
@@ -298,12 +300,16 @@ class Runner:
         self.task = config.task
         self.context: dict[str, Any] = {}
         """Added to every event (e.g. the table of a robustness run)."""
+        self.cycle_offset = 0
+        """Added to the PLC cycle in the log, so that several simulated axes run one after
+        the other (one per robustness table) share one time line."""
         self._enabled = False
+        self._next_step_s: float | None = None
 
     # -- logging ------------------------------------------------------------------------------
 
     def _time(self, state: AxisState) -> float:
-        return state.plc_cycle * self.cycle_s
+        return (state.plc_cycle + self.cycle_offset) * self.cycle_s
 
     def _event(self, state: AxisState | None, kind: str, **data: Any) -> None:
         if self.writer is not None:
@@ -318,7 +324,7 @@ class Runner:
         if w is None:
             return
         t = self._time(state)
-        w.write_axis(t, state.plc_cycle, state.position_mm, state.velocity_mm_s, command)
+        w.write_axis(t, state.plc_cycle + self.cycle_offset, state.position_mm, state.velocity_mm_s, command)
         d = reading.deflection_mm
         w.write_deflection(t, d if math.isfinite(d) else None, self.deflection.name,
                            reading.quality, reading.latency_s)
@@ -327,9 +333,23 @@ class Runner:
             w.write_policy(t, [float(x) for x in obs],
                            [float(action) if action is not None else math.nan], v)
 
-    def _loop(self, callback: Callable[[AxisState, int], float]) -> ControlLoop:
-        return ControlLoop(self.axis, callback, self.step_s, clock=self.clock,
+    def _run_loop(self, callback: Callable[[AxisState, int], float], steps: int) -> LoopStats:
+        """Run the control loop for ``steps`` steps, continuing the previous run's rhythm.
+
+        Each :class:`ControlLoop` run starts its first step at once; waiting one control step
+        after the previous run's last step keeps every command in force for a whole step
+        across the phases of a move (positioning chunks, the move, the closing sample).
+        """
+        if self._next_step_s is not None:
+            self.clock.sleep_until(self._next_step_s)
+
+        def timed(state: AxisState, k: int) -> float:
+            self._next_step_s = self.clock.now() + self.step_s
+            return callback(state, k)
+
+        loop = ControlLoop(self.axis, timed, self.step_s, clock=self.clock,
                            late_s=self.settings.late_s)
+        return loop.run(steps=steps)
 
     # -- positioning --------------------------------------------------------------------------
 
@@ -365,11 +385,10 @@ class Runner:
             self._log_step(state, command, reading)
             return command
 
-        loop = self._loop(callback)
         chunk = max(1, s.dwell_steps)
         max_chunks = math.ceil(s.positioning_timeout_s / (chunk * self.step_s))
         for _ in range(max_chunks):
-            loop.run(steps=chunk)
+            self._run_loop(callback, chunk)
             if ready[0] >= s.dwell_steps:
                 return
         raise MoveFault(f"positioning to {start_mm:.3f} mm did not settle within "
@@ -475,7 +494,7 @@ class Runner:
                 reset()
             self._event(self.axis.last_state, "move_start", method=method, move=move.index,
                         start_mm=move.start_mm, target_mm=move.target_mm)
-            stats.append(self._loop(callback).run(steps=horizon + 1))
+            stats.append(self._run_loop(callback, horizon + 1))
         except MoveFault as err:
             fault = str(err)
         except SafetyError as err:
@@ -547,8 +566,16 @@ class Runner:
         :param progress: called after each move with (method, move index, record).
         :param result: add to this result (e.g. several tables on one recording).
         """
-        moves = list(moves)
         result = result or RunResult()
+        try:
+            return self._run(policies, list(moves), progress, result)
+        finally:
+            last = self.axis.last_state
+            result.cycles = last.plc_cycle if last is not None else 0
+
+    def _run(self, policies: dict[str, Any], moves: list[Move],
+             progress: Callable[[str, int, MoveRecord], None] | None,
+             result: RunResult) -> RunResult:
         for method, policy in policies.items():
             records = result.records.setdefault(method, [])
             self.plan_ahead(policy, moves)

@@ -262,6 +262,7 @@ def run_eval(options: EvalOptions, progress: Progress | None = None) -> EvalResu
     writer = _open_writer(options)
     tables: list[Table] = []
     aborted: str | None = None
+    cycle_offset = 0
     try:
         plants = (NOMINAL, *options.detune) if options.target == "sim" else (NOMINAL,)
         for detuning in plants:
@@ -274,7 +275,9 @@ def run_eval(options: EvalOptions, progress: Progress | None = None) -> EvalResu
                                                       true_params(options.rig, detuning))
                 reference = LIMIT
             run = _run_table(options, detuning, table_policies, moves, settings, writer,
-                             progress)
+                             progress, cycle_offset)
+            # The next simulated axis starts its PLC clock at 0; keep one time line in the log.
+            cycle_offset += run.cycles + 1
             table = Table(detuning, run.records, reference=reference)
             _finish_table(table)
             tables.append(table)
@@ -302,14 +305,14 @@ def _open_writer(options: EvalOptions) -> Any:
 
 def _run_table(options: EvalOptions, detuning: Detuning, policies: dict[str, Any],
                moves: list, settings: RunnerSettings, writer: Any,
-               progress: Progress | None) -> RunResult:
+               progress: Progress | None, cycle_offset: int = 0) -> RunResult:
     def report(method: str, index: int, record: MoveRecord) -> None:
         if progress is not None:
             progress(detuning.label, method, index, record)
 
     if writer is not None:
-        writer.write_event(0.0, "table_start", {"table": detuning.label,
-                                                "detune": detuning.shift})
+        writer.write_event(cycle_offset * options.rig.timing.plc_cycle_s, "table_start",
+                           {"table": detuning.label, "detune": detuning.shift})
     if options.target == "sim":
         from feedvib.ads.safety import SafeAxis
         from feedvib.ads.sim_axis import SimAxis
@@ -320,6 +323,7 @@ def _run_table(options: EvalOptions, detuning: Detuning, policies: dict[str, Any
             runner = Runner(safe, options.rig, StateDeflection("sim-sensor"), clock=axis.clock,
                             writer=writer, settings=settings)
             runner.context = {"table": detuning.label}
+            runner.cycle_offset = cycle_offset
             return runner.run(policies, moves, report)
     return run_on_ads(options, policies, moves, settings, writer, report)
 
