@@ -107,8 +107,6 @@ def simulate_move(config: RigConfig, method: str, distance_mm: float,
     :param start_mm: start position (default: the move centred in the soft limits).
     :param seed: seed of the env (sensor noise, dropped frames).
     """
-    from feedvib.envs.rollout import rollout
-
     policy = make_policy(method, config)
     start, target = centred_move(config, distance_mm)
     if start_mm is not None:
@@ -117,6 +115,8 @@ def simulate_move(config: RigConfig, method: str, distance_mm: float,
         if not (lim.soft_min_mm <= min(start, target) and max(start, target) <= lim.soft_max_mm):
             raise ConfigError(f"move {start}→{target} mm leaves the soft limits "
                               f"{lim.soft_min_mm}–{lim.soft_max_mm} mm")
+    from feedvib.envs.rollout import rollout  # imports gymnasium and SB3: after validation
+
     trajectory = rollout(_env(config), policy, options={"start_mm": start, "target_mm": target},
                          seed=seed)
     return MoveResult(method, trajectory_metrics(trajectory), trajectory)
