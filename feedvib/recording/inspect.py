@@ -133,7 +133,8 @@ def print_report(report: dict[str, Any]) -> None:
     state = "[green]closed cleanly[/]" if report["closed_cleanly"] else \
         f"[red]NOT closed cleanly[/] ({report.get('problem')}; {report.get('advice')})"
     console.print(f"[bold]{report['path']}[/]  {report['size_bytes'] / 1e6:.2f} MB, "
-                  f"{report['chunks']} chunks, {report['duration_s']:.2f} s — {state}")
+                  f"{report['chunks']} chunks, {report['duration_s']:.2f} s — {state}",
+                  soft_wrap=True)
     table = Table("topic", "messages", "rate Hz", "span s", "gaps", "dropped", "notes")
     for topic, t in report["channels"].items():
         notes = []
@@ -151,4 +152,4 @@ def print_report(report: dict[str, Any]) -> None:
     console.print(table)
     meta = report["metadata"]
     for name, value in meta.items():
-        console.print(f"[bold]{name}[/]: {value}")
+        console.print(f"[bold]{name}[/]: {value}", soft_wrap=True)
