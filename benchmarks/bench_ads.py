@@ -33,14 +33,17 @@ from feedvib.ads.commands import RT_PRIORITY
 from feedvib.config import reference_rig
 
 PORT = 48948
+PLC_RT_PRIORITY = 30
 ROUND_TRIPS = 2000
 NAIVE_S = 10.0
 """Length of the stock sleep loop, s (its drift is plain after a few seconds)."""
 
 
 def _server() -> subprocess.Popen[str]:
+    # The virtual PLC runs its task real time (SCHED_FIFO) when allowed, as a real PLC does.
     proc = subprocess.Popen([sys.executable, "-m", "feedvib.cli", "rig", "serve", "--port",
-                             str(PORT), "--json"], stdout=subprocess.PIPE, text=True)
+                             str(PORT), "--rt-priority", str(PLC_RT_PRIORITY), "--json"],
+                            stdout=subprocess.PIPE, text=True)
     json.loads(proc.stdout.readline())  # the server prints one line once it listens
     return proc
 

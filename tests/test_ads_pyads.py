@@ -178,9 +178,11 @@ def test_server_gone_mid_move_raises_device_error_within_two_steps() -> None:
 
 
 def _serve(port: int) -> subprocess.Popen[str]:
-    """``feedvib rig serve`` in its own process, like a PLC on another machine."""
+    """``feedvib rig serve`` in its own process, like a PLC on another machine (and, like a
+    PLC, real time when the OS allows it)."""
     server = subprocess.Popen([sys.executable, "-m", "feedvib.cli", "rig", "serve", "--port",
-                               str(port), "--json"], stdout=subprocess.PIPE, text=True)
+                               str(port), "--rt-priority", "30", "--json"],
+                              stdout=subprocess.PIPE, text=True)
     json.loads(server.stdout.readline())  # printed once it listens
     return server
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import struct
 import threading
 import time
@@ -296,13 +297,16 @@ class VirtualPlc:
     :param position_mm: start position (default: middle of the soft limits).
     :param seed: seed of the sensor noise.
     :param mjpeg_port: also serve the virtual camera as MJPEG on this port (None: no camera).
+    :param rt_priority: run the PLC task and the ADS connections under SCHED_FIFO at this
+        priority, as a real PLC runs real time (needs root or CAP_SYS_NICE; else normal).
     """
 
     def __init__(self, config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT,
                  host: str = "127.0.0.1", params: PlantBatchParams | None = None,
                  position_mm: float | None = None, seed: int = 0,
-                 mjpeg_port: int | None = None) -> None:
+                 mjpeg_port: int | None = None, rt_priority: int | None = None) -> None:
         self.config = config
+        self.rt_priority = rt_priority
         self.host, self.port = host, int(port)
         self.program = PlcProgram(config, params, position_mm, seed)
         self.mjpeg_port = mjpeg_port
@@ -315,6 +319,7 @@ class VirtualPlc:
         self._vars: dict[str, Any] = {}
         self._server: Any = None
         self._task: threading.Thread | None = None
+        self._ads_thread: threading.Thread | None = None
         self._running = False
         self._mjpeg: Any = None
         self._camera_rng = np.random.default_rng(seed + 1)
@@ -359,7 +364,11 @@ class VirtualPlc:
         self._task = threading.Thread(target=self._run_task, name="virtual-plc-task",
                                       daemon=True)
         self._task.start()
-        server.start()
+        # The server's accept loop runs in our own thread so that it (and the connection
+        # threads it spawns, which inherit its scheduling) can get the real-time priority.
+        self._ads_thread = threading.Thread(target=self._serve_ads, name="virtual-plc-ads",
+                                            daemon=True)
+        self._ads_thread.start()
         if self.mjpeg_port is not None:
             self._start_camera()
         log.info("virtual PLC serving ADS on %s", self.address)
@@ -373,8 +382,10 @@ class VirtualPlc:
             self._mjpeg = None
         if self._server is not None:
             self._server.close()
-            self._server.join(timeout=2.0)
             self._server = None
+        if self._ads_thread is not None:
+            self._ads_thread.join(timeout=2.0)
+            self._ads_thread = None
         if self._task is not None:
             self._task.join(timeout=2.0)
             self._task = None
@@ -435,7 +446,12 @@ class VirtualPlc:
 
     # -- the real-time task -----------------------------------------------------------------------
 
+    def _serve_ads(self) -> None:
+        _realtime(self.rt_priority)
+        self._server.run()
+
     def _run_task(self) -> None:
+        _realtime(self.rt_priority)
         dt = self.program.dt_s
         t0 = time.perf_counter()
         done = 0
@@ -485,6 +501,18 @@ class VirtualPlc:
                     p.true_position_mm, p.true_deflection_mm)
 
 
+def _realtime(priority: int | None) -> bool:
+    """Put the calling thread under SCHED_FIFO at ``priority``; whether that worked."""
+    if not priority or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as err:
+        log.info("virtual PLC runs without real-time priority: %s", err)
+        return False
+    return True
+
+
 def _decode(var: Any, fmt: str, previous: Any) -> Any:
     """The value a client wrote; a write of the wrong size keeps the previous value."""
     if len(var.value) != struct.calcsize(fmt):
@@ -494,7 +522,7 @@ def _decode(var: Any, fmt: str, previous: Any) -> Any:
 
 def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.0.0.1",
           mjpeg_port: int | None = None, seed: int = 0, duration_s: float | None = None,
-          on_ready: Any = None) -> None:
+          on_ready: Any = None, rt_priority: int | None = None) -> None:
     """Run the virtual PLC until Ctrl-C, SIGTERM or ``duration_s`` (``feedvib rig serve``).
 
     :param on_ready: called with the started :class:`VirtualPlc` (the CLI prints addresses).
@@ -506,7 +534,8 @@ def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _terminate)
-    with VirtualPlc(config, port=port, host=host, mjpeg_port=mjpeg_port, seed=seed) as plc:
+    with VirtualPlc(config, port=port, host=host, mjpeg_port=mjpeg_port, seed=seed,
+                    rt_priority=rt_priority) as plc:
         if on_ready is not None:
             on_ready(plc)
         end = None if duration_s is None else time.monotonic() + duration_s

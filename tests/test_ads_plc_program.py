@@ -1,0 +1,105 @@
+"""The TwinCAT program in plc/ keeps the contract the virtual PLC and the client rely on.
+
+No TwinCAT here: the .TcPOU files are parsed as the XML they are, their declarations checked
+against feedvib.ads.symbols and the reference rig, and the stop-before-limit function executed
+(its three ST statements translated to Python) against feedvib.safety.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from feedvib.ads import symbols
+from feedvib.config import reference_rig
+from feedvib.safety import BRAKING_MARGIN, stopping_speed_mm_s
+
+PLC = Path(__file__).resolve().parents[1] / "plc"
+CFG = reference_rig()
+
+
+def _pou(name: str) -> tuple[str, str]:
+    pou = ET.parse(PLC / f"{name}.TcPOU").getroot().find("POU")
+    assert pou is not None and pou.get("Name") == name
+    return pou.findtext("Declaration") or "", pou.findtext("Implementation/ST") or ""
+
+
+def _declarations(text: str) -> dict[str, tuple[str, str | None]]:
+    """``name : TYPE [:= value];`` lines outside comments → {name: (type, value)}."""
+    text = re.sub(r"\(\*.*?\*\)", "", text, flags=re.S)
+    found = {}
+    for m in re.finditer(r"^\s*(\w+)(?:\s+AT\s+\S+)?\s*:\s*(\w+)\s*(?::=\s*([^;]+))?;", text,
+                         flags=re.M):
+        found[m.group(1)] = (m.group(2), m.group(3).strip() if m.group(3) else None)
+    return found
+
+
+def test_main_declares_every_contract_symbol_with_its_type() -> None:
+    decl = _declarations(_pou("MAIN")[0])
+    for spec in symbols.CONTRACT:
+        program, name = getattr(CFG.ads.symbols, spec.field).split(".")
+        assert program == "MAIN"
+        assert decl[name][0] == spec.plc_type, name
+
+
+def test_error_ids_match_the_client() -> None:
+    decl = _declarations(_pou("MAIN")[0])
+    assert int(decl["ERR_NONE"][1]) == symbols.ERROR_NONE
+    assert int(decl["ERR_WATCHDOG"][1]) == symbols.ERROR_WATCHDOG
+    assert int(decl["ERR_SOFT_LIMIT"][1]) == symbols.ERROR_SOFT_LIMIT
+    assert int(decl["ERR_BAD_COMMAND"][1]) == symbols.ERROR_BAD_COMMAND
+
+
+def test_configuration_defaults_are_the_reference_rig() -> None:
+    decl = _declarations(_pou("MAIN")[0])
+    value = {k: v[1] for k, v in decl.items()}
+    assert float(value["fVeloLimit"]) == CFG.limits.velocity_mm_s
+    assert float(value["fSoftMin"]) == CFG.limits.soft_min_mm
+    assert float(value["fSoftMax"]) == CFG.limits.soft_max_mm
+    assert value["tWatchdog"] == f"T#{round(CFG.limits.watchdog_s * 1000)}MS"
+    assert float(value["fAccelLimit"]) == CFG.axis.accel_limit_mm_s2
+    assert float(value["fTauV"]) == CFG.axis.tau_v_s
+    assert float(value["fCycleTime"]) == CFG.timing.plc_cycle_s
+
+
+def test_main_drives_the_axis_with_tc2_mc2() -> None:
+    decl = _declarations(_pou("MAIN")[0])
+    assert {decl[n][0] for n in ("fbPower", "fbMove", "fbHalt")} == {
+        "MC_Power", "MC_MoveVelocity", "MC_Halt"}
+    body = _pou("MAIN")[1]
+    for call in ("fbPower(", "fbMove(", "fbHalt(", "fbWatchdog(", "F_StoppingSpeed("):
+        assert call in body
+
+
+def _stopping_speed_from_st() -> object:
+    decl, body = _pou("F_StoppingSpeed")
+    margin = float(_declarations(decl)["BRAKING_MARGIN"][1])
+    py = body.replace(":=", "=").replace(";", "").replace("MAX(", "max(").replace(
+        "SQRT(", "math.sqrt(").replace("BRAKING_MARGIN", repr(margin))
+    source = "def f(fDistance, fVeloToward, fAccel, fTau, fReaction):\n" + "".join(
+        f"    {line.strip()}\n" for line in py.strip().splitlines()) + \
+        "    return F_StoppingSpeed\n"
+    namespace: dict[str, object] = {"math": math}
+    exec(compile(source, "F_StoppingSpeed.TcPOU", "exec"), namespace)  # noqa: S102
+    return namespace["f"]
+
+
+def test_braking_margin_is_the_client_s() -> None:
+    decl = _declarations(_pou("F_StoppingSpeed")[0])
+    assert float(decl["BRAKING_MARGIN"][1]) == BRAKING_MARGIN
+
+
+@settings(max_examples=200, deadline=None)
+@given(distance=st.floats(-50.0, 600.0), velocity=st.floats(-500.0, 500.0),
+       accel=st.floats(100.0, 50_000.0), tau=st.floats(0.0, 0.05),
+       reaction=st.floats(0.0005, 0.05))
+def test_st_stopping_speed_equals_feedvib_safety(distance: float, velocity: float, accel: float,
+                                                 tau: float, reaction: float) -> None:
+    plc = _stopping_speed_from_st()(distance, velocity, accel, tau, reaction)
+    pc = float(stopping_speed_mm_s(distance, velocity, accel, tau, reaction))
+    assert math.isclose(plc, pc, rel_tol=1e-12, abs_tol=1e-9)
