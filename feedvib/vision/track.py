@@ -36,7 +36,8 @@ Quality = Literal["tracked", "detected", "lost"]
 """``tracked``: both markers followed by the ROI tracker; ``detected``: at least one needed a
 full-frame detection; ``lost``: a marker was not found (deflection is NaN)."""
 
-_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 1e-4)
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-3)
+"""cornerSubPix stops when a step is below a thousandth of a pixel."""
 
 _COARSE = 4
 """Down-sampling of the ROI search: matching a 4× smaller template is ~16× cheaper and still
@@ -133,18 +134,19 @@ class DeflectionTracker:
         if gray is None:
             return DeflectionSample(timestamp_s, math.nan, "lost")
         found: dict[int, np.ndarray] = {}
+        windows: dict[int, tuple[np.ndarray, int, int]] = {}
         need_full = []
         for mid in self._ids:
-            corners = self._track_roi(gray, mid, timestamp_s) if self.roi else None
-            if corners is None:
+            hit = self._track_roi(gray, mid, timestamp_s) if self.roi else None
+            if hit is None:
                 need_full.append(mid)
             else:
-                found[mid] = corners
+                found[mid], windows[mid] = hit
         if need_full:
             found.update(self._detect_full(gray, need_full))
         for mid in self._ids:
             if mid in found:
-                self._remember(gray, mid, found[mid], timestamp_s)
+                self._remember(gray, mid, found[mid], timestamp_s, windows.get(mid))
             else:
                 self._tracks[mid] = _Track()
         if len(found) < 2:
@@ -155,15 +157,15 @@ class DeflectionTracker:
                 quality: Quality) -> DeflectionSample:
         ref, tip = found[self.layout.reference_id], found[self.layout.tip_id]
         plane = self.model.pixels_to_plane(np.vstack([ref, tip]).astype(np.float64))
-        ref_c, tip_c = plane[:4].mean(axis=0), plane[4:].mean(axis=0)
-        raw = float(tip_c[0] - ref_c[0])
+        # Centre = mean of the four corners on the plane; tip minus reference in one go.
+        diff = (plane[4:].sum(axis=0) - plane[:4].sum(axis=0)) * 0.25
+        raw = float(diff[0])
         if self.zero_mm is None:
             self.zero_mm = raw
-        ref_px, tip_px = ref.mean(axis=0), tip.mean(axis=0)
-        return DeflectionSample(timestamp_s, raw - self.zero_mm, quality, raw,
-                                float(tip_c[1] - ref_c[1]),
-                                (float(tip_px[0]), float(tip_px[1])),
-                                (float(ref_px[0]), float(ref_px[1])))
+        rx, ry = (ref.sum(axis=0) * 0.25).tolist()
+        tx, ty = (tip.sum(axis=0) * 0.25).tolist()
+        return DeflectionSample(timestamp_s, raw - self.zero_mm, quality, raw, float(diff[1]),
+                                (tx, ty), (rx, ry))
 
     # --- full-frame detection -----------------------------------------------------------
 
@@ -183,7 +185,9 @@ class DeflectionTracker:
 
     # --- ROI tracking -------------------------------------------------------------------
 
-    def _track_roi(self, gray: np.ndarray, mid: int, timestamp_s: float) -> np.ndarray | None:
+    def _track_roi(self, gray: np.ndarray, mid: int, timestamp_s: float
+                   ) -> tuple[np.ndarray, tuple[np.ndarray, int, int]] | None:
+        """Corners found near the prediction, with the coarse search window (image, x, y)."""
         track = self._tracks[mid]
         if track.corners is None or track.template is None:
             return None
@@ -208,13 +212,15 @@ class DeflectionTracker:
         if best < self.min_score:
             return None
         sh, sw = score.shape
-        dx = _parabola_peak(score[py, px - 1:px + 2]) if 0 < px < sw - 1 else 0.0
-        dy = _parabola_peak(score[py - 1:py + 2, px]) if 0 < py < sh - 1 else 0.0
+        row, col = score[py].tolist(), score[:, px].tolist()
+        dx = _parabola_peak(row[px - 1], best, row[px + 1]) if 0 < px < sw - 1 else 0.0
+        dy = _parabola_peak(col[py - 1], best, col[py + 1]) if 0 < py < sh - 1 else 0.0
         # The template's top-left was found at (ox, oy) + f·(px + dx, py + dy).
         mx = ox + f * (px + dx) - track.template_origin[0]
         my = oy + f * (py + dy) - track.template_origin[1]
         coarse = track.corners + np.array([mx, my], dtype=np.float32)
-        return self._refine(gray, coarse, reference_side_px=track.side_px)
+        refined = self._refine(gray, coarse, reference_side_px=track.side_px)
+        return None if refined is None else (refined, (window, ox, oy))
 
     def _refine(self, gray: np.ndarray, corners: np.ndarray,
                 reference_side_px: float | None = None) -> np.ndarray | None:
@@ -225,22 +231,21 @@ class DeflectionTracker:
         # only the two edges through the corner pull on it.
         half = int(max(2, min(12, math.floor(0.7 * cell))))
         h, w = gray.shape
-        if (corners.min() < half + 1 or corners[:, 0].max() > w - half - 2
-                or corners[:, 1].max() > h - half - 2):
+        x, y, bw, bh = cv2.boundingRect(corners)
+        if x < half + 1 or y < half + 1 or x + bw > w - half - 2 or y + bh > h - half - 2:
             return None
         refined = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2).astype(np.float32),
                                    (half, half), (-1, -1), _SUBPIX_CRITERIA).reshape(4, 2)
         step = refined - corners
-        if not (np.all(np.isfinite(refined)) and float((step * step).sum(axis=1).max())
-                <= half * half):
+        if not float((step * step).sum(axis=1).max()) <= half * half:  # also catches NaN
             return None
         if reference_side_px is not None and \
                 abs(_mean_side(refined) - reference_side_px) > 0.1 * reference_side_px:
             return None
         return refined
 
-    def _remember(self, gray: np.ndarray, mid: int, corners: np.ndarray,
-                  timestamp_s: float) -> None:
+    def _remember(self, gray: np.ndarray, mid: int, corners: np.ndarray, timestamp_s: float,
+                  window: tuple[np.ndarray, int, int] | None = None) -> None:
         track = self._tracks[mid]
         if track.corners is not None and math.isfinite(track.timestamp_s):
             dt = timestamp_s - track.timestamp_s
@@ -256,33 +261,38 @@ class DeflectionTracker:
         f = _COARSE
         h, w = gray.shape
         pad = 2
-        x0 = max(0, int(corners[:, 0].min()) - pad) // f * f
-        y0 = max(0, int(corners[:, 1].min()) - pad) // f * f
-        x1 = min(w, int(corners[:, 0].max()) + pad + f) // f * f
-        y1 = min(h, int(corners[:, 1].max()) + pad + f) // f * f
+        bx, by, bw, bh = cv2.boundingRect(corners)
+        x0 = max(0, bx - pad) // f * f
+        y0 = max(0, by - pad) // f * f
+        x1 = min(w, bx + bw + pad + f - 1) // f * f
+        y1 = min(h, by + bh + pad + f - 1) // f * f
         if x1 - x0 < 4 * f or y1 - y0 < 4 * f:
             track.template = None
             return
+        track.template_origin = np.array([x0, y0], dtype=np.float64)
+        if window is not None:
+            # The ROI search already has this frame at coarse resolution: cut the template out.
+            coarse, ox, oy = window
+            i0, j0 = (y0 - oy) // f, (x0 - ox) // f
+            i1, j1 = i0 + (y1 - y0) // f, j0 + (x1 - x0) // f
+            if i0 >= 0 and j0 >= 0 and i1 <= coarse.shape[0] and j1 <= coarse.shape[1]:
+                track.template = coarse[i0:i1, j0:j1]
+                return
         track.template = cv2.resize(gray[y0:y1, x0:x1], ((x1 - x0) // f, (y1 - y0) // f),
                                     interpolation=cv2.INTER_AREA)
-        track.template_origin = np.array([x0, y0], dtype=np.float64)
 
 
 def _mean_side(corners: np.ndarray) -> float:
-    """Mean side length of a quadrilateral (4, 2), px."""
-    d = corners - corners[[1, 2, 3, 0]]
-    return float(np.sqrt((d * d).sum(axis=1)).mean())
+    """Mean side length of a quadrilateral (4, 2) float32, px."""
+    return cv2.arcLength(corners, True) * 0.25
 
 
-def _parabola_peak(values: np.ndarray) -> float:
-    """Sub-sample offset (−0.5…0.5) of the peak of three samples around their middle."""
-    if len(values) != 3:
+def _parabola_peak(a: float, b: float, c: float) -> float:
+    """Sub-sample offset (−0.5…0.5) of the peak of three samples ``a, b, c`` around ``b``."""
+    denom = a - 2.0 * b + c
+    if denom >= 0.0:
         return 0.0
-    a, b, c = (float(v) for v in values)
-    denom = a - 2 * b + c
-    if denom >= 0:
-        return 0.0
-    return float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5))
+    return min(0.5, max(-0.5, 0.5 * (a - c) / denom))
 
 
 def _as_gray(frame: np.ndarray) -> np.ndarray | None:
