@@ -74,6 +74,9 @@ class TrainConfig:
     shaping_vibration_weight: float = 1.0
     """w_y of the potential Φ (per e-fold of deflection over the tolerance); 0: off."""
 
+    reward_scale: float = 0.1
+    """Factor on the (shaped) training reward, so that value and policy gradients compare."""
+
     # --- frame-stacked baselines ------------------------------------------------------------
     frame_stack: int = 8
     """Observations stacked for ``ppo``/``sac``/``ddpg`` (they have no memory)."""
@@ -110,7 +113,7 @@ class TrainConfig:
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ConfigError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got "
                               f"{self.gamma}, {self.gae_lambda}")
-        for name in ("learning_rate", "clip_range", "max_grad_norm"):
+        for name in ("learning_rate", "clip_range", "max_grad_norm", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("ent_coef", "vf_coef", "shaping_position_weight",

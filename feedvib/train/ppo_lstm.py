@@ -214,9 +214,10 @@ def make_train_env(config: TrainConfig, rig: RigConfig) -> Any:
     from feedvib.train.shaping import PotentialShaping
 
     env: Any = FeedDriveVecEnv(rig, n_envs=config.n_envs, seed=config.seed)
-    if config.shaping_position_weight > 0 or config.shaping_vibration_weight > 0:
+    if (config.shaping_position_weight > 0 or config.shaping_vibration_weight > 0
+            or config.reward_scale != 1.0):
         env = PotentialShaping(env, rig.task, config.gamma, config.shaping_position_weight,
-                               config.shaping_vibration_weight)
+                               config.shaping_vibration_weight, config.reward_scale)
     if config.algo != "ppo-lstm":
         env = VecFrameStack(env, config.frame_stack)
     return env
@@ -233,9 +234,14 @@ def algo_class(algo: str) -> type:
     return {"ppo": sb3.PPO, "sac": sb3.SAC, "ddpg": sb3.DDPG}[algo]
 
 
-def make_model(config: TrainConfig, env: Any, tensorboard_log: str | None = None) -> Any:
-    """A fresh model of ``config.algo`` on ``env`` with the run's hyperparameters."""
-    cls = algo_class(config.algo)
+def make_model(config: TrainConfig, env: Any, tensorboard_log: str | None = None,
+               cls: type | None = None) -> Any:
+    """A fresh model of ``config.algo`` on ``env`` with the run's hyperparameters.
+
+    :param cls: the algorithm class to use instead of ``config.algo``'s (e.g. stock
+        ``RecurrentPPO`` to compare against; it must take the same arguments).
+    """
+    cls = cls if cls is not None else algo_class(config.algo)
     common = dict(learning_rate=config.learning_rate, gamma=config.gamma, seed=config.seed,
                   tensorboard_log=tensorboard_log, device="cpu", verbose=0)
     if config.algo == "ppo-lstm":

@@ -12,7 +12,9 @@ for the discounted task. The tolerances ``e_tol`` (the smallest position toleran
 ``y_tol`` (the vibration tolerance) set the scale, and the logarithm makes the last
 millimetre count as much as the first hundred: halving the error is worth the same wherever
 it happens, so the shaping keeps pulling towards the tolerance band instead of flattening out
-just outside it, where a linear potential barely distinguishes 1 mm from 0.1 mm. The
+just outside it, where a linear potential barely distinguishes 1 mm from 0.1 mm. The shaped reward is then multiplied by a constant ``scale``: returns of −150 make the critic's
+gradient dwarf the actor's under PPO's global gradient-norm clipping; a scale of 0.1 keeps
+both of order one (a constant scale changes no optimal policy either). The
 episode statistics the env
 reports (``info["episode"]``, ``is_success``, ``settling_time_s``) stay those of the unshaped
 task: success and settling time are always judged on the real reward.
@@ -47,7 +49,7 @@ def potential(obs: np.ndarray, task: TaskParams, position_weight: float,
 
 
 class PotentialShaping(VecEnvWrapper):
-    """Adds ``γ·Φ(s') − Φ(s)`` to the rewards of a feed-drive VecEnv.
+    """Rewards ``scale·(r + γ·Φ(s') − Φ(s))`` for a feed-drive VecEnv.
 
     At an episode's end ``s'`` is the terminal observation, not the next episode's first.
 
@@ -56,11 +58,13 @@ class PotentialShaping(VecEnvWrapper):
     :param position_weight: w_p of :func:`potential`.
     :param vibration_weight: w_y of :func:`potential`.
     :param task: the task (tolerances, deflection history length).
+    :param scale: factor applied to the shaped reward.
     """
 
     def __init__(self, venv: VecEnv, task: TaskParams, gamma: float, position_weight: float,
-                 vibration_weight: float) -> None:
+                 vibration_weight: float, scale: float = 1.0) -> None:
         super().__init__(venv)
+        self.scale = scale
         self.task = task
         self.gamma = gamma
         self.position_weight = position_weight
@@ -83,7 +87,7 @@ class PotentialShaping(VecEnvWrapper):
             if terminal is not None:
                 next_obs[i] = terminal
         next_potential = self._phi(next_obs)
-        shaped = rewards + self.gamma * next_potential - self._last_potential
+        shaped = self.scale * (rewards + self.gamma * next_potential - self._last_potential)
         # After a reset the next step starts from the new episode's first observation.
         self._last_potential = np.where(dones, self._phi(obs), next_potential)
         return obs, shaped.astype(np.float32), dones, infos

@@ -1,12 +1,13 @@
 """Hyperparameter search for the PPO-LSTM agent with Optuna.
 
-One *trial* is one ordinary training run (:func:`feedvib.train.ppo_lstm.train`, so exactly
-what ``feedvib train`` trains: fast RecurrentPPO, reward shaping, vectorised rigs) for a fixed
-step budget, with the hyperparameters the TPE sampler proposes (:func:`sample_hyperparameters`)
-and its own run folder ``RUN/trials/<study>/<number>``. Every ``eval_every_steps`` the policy
-runs a fixed set of held-out moves (the same moves in every evaluation of every trial, so the
-values compare); the success rate or the mean return is reported to the trial, and the median
-pruner stops trials that fall below the median of earlier trials at the same step.
+One *trial* trains the agent ``feedvib train`` trains (the env and model of
+:mod:`feedvib.train.ppo_lstm`: fast RecurrentPPO, reward shaping, vectorised rigs) for a fixed
+step budget, with the hyperparameters the TPE sampler proposes (:func:`sample_hyperparameters`),
+into its own folder ``RUN/trials/<study>/<number>``. Every ``eval_every_steps`` the policy runs
+a fixed set of held-out moves (:func:`~feedvib.train.evaluation.evaluate_policy_batch`, the
+same moves in every evaluation of every trial, so the values compare); the success rate or the
+mean return is reported to the trial, and the median pruner stops trials that fall below the
+median of earlier trials at the same step.
 
 Studies live in an Optuna storage. By default it is a journal file inside the run folder;
 ``storage="postgresql://user@host/db"`` (any SQLAlchemy URL) lets many worker processes on
@@ -26,9 +27,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import random
 import secrets
 import shutil
 import socket
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -50,8 +53,6 @@ NET_ARCHS: dict[str, list[int]] = {"tiny": [32], "small": [64, 64], "medium": [1
 
 METRICS = ("return", "success")
 
-#: An interval (steps) that a trial never reaches.
-NEVER = 1 << 40
 
 #: Storage URL schemes handed to SQLAlchemy (Optuna's RDBStorage).
 DB_SCHEMES = ("postgresql", "postgres", "mysql", "sqlite")
@@ -235,7 +236,6 @@ def open_storage(storage: str | None, out_dir: Path) -> tuple[Any, str, bool]:
     :raises InputError: a malformed URL or an unknown scheme.
     :raises DeviceError: the database cannot be reached.
     """
-    import optuna
     from optuna.storages.journal import JournalFileBackend, JournalStorage
 
     if storage is None or not storage.strip():
@@ -262,13 +262,14 @@ def open_storage(storage: str | None, out_dir: Path) -> tuple[Any, str, bool]:
     if scheme not in DB_SCHEMES:
         raise InputError(f"--storage: unsupported database {scheme!r}; use one of "
                          f"{', '.join(DB_SCHEMES)} (e.g. postgresql://user@host:5432/db)")
-    shown = url.render_as_string(hide_password=True)
     engine_kwargs: dict[str, Any] = {"pool_pre_ping": True}
     if scheme in ("postgresql", "postgres"):
+        url = url.set(drivername=_postgres_driver(url.drivername))
         # Fail within seconds on an unreachable server instead of the OS's TCP timeout.
         engine_kwargs["connect_args"] = {"connect_timeout": 10}
+    shown = url.render_as_string(hide_password=True)
     try:
-        rdb = optuna.storages.RDBStorage(storage, engine_kwargs=engine_kwargs)
+        rdb = _rdb_storage(url.render_as_string(hide_password=False), engine_kwargs)
     except sqlalchemy.exc.OperationalError as exc:
         reason = str(exc.orig if exc.orig is not None else exc).strip().splitlines()[0]
         raise DeviceError(f"cannot reach the study storage {shown}: {reason}; check that the "
@@ -277,6 +278,35 @@ def open_storage(storage: str | None, out_dir: Path) -> tuple[Any, str, bool]:
             ValueError) as exc:
         raise InputError(f"--storage {shown}: {exc}".splitlines()[0]) from exc
     return rdb, shown, True
+
+
+def _rdb_storage(url: str, engine_kwargs: dict[str, Any], attempts: int = 5) -> Any:
+    """``RDBStorage(url)``, retried when workers that start together race to create Optuna's
+    tables in a fresh database (one wins, the others see "already exists" and retry, finding
+    the schema in place)."""
+    import optuna
+    import sqlalchemy
+
+    for attempt in range(attempts):
+        try:
+            return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
+        except (sqlalchemy.exc.ProgrammingError, sqlalchemy.exc.IntegrityError):
+            if attempt == attempts - 1:
+                raise
+            time.sleep(0.2 + 0.3 * random.random())
+    raise AssertionError("unreachable")
+
+
+def _postgres_driver(drivername: str) -> str:
+    """``postgresql`` with an installed driver: SQLAlchemy 2.1's default for a bare
+    ``postgresql://`` is psycopg 3, feedvib depends on psycopg2 (either works)."""
+    import importlib.util
+
+    if "+" in drivername:
+        return drivername  # the user chose the driver
+    if importlib.util.find_spec("psycopg") is None and importlib.util.find_spec("psycopg2"):
+        return "postgresql+psycopg2"
+    return "postgresql"
 
 
 # --- the search -----------------------------------------------------------------------------
@@ -292,12 +322,20 @@ def _rig_config(config: TuneConfig) -> RigConfig:
 
 
 def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial], float]:
-    """The Optuna objective: one training run with the trial's settings; its value is the
-    last evaluation's metric."""
+    """The Optuna objective: train the trial's settings and return its last evaluation.
+
+    The env and model come from :mod:`feedvib.train.ppo_lstm` (``make_train_env``,
+    ``make_model``), so a trial trains exactly the agent ``feedvib train`` trains, without a
+    run's TensorBoard logs, checkpoints and plots (a trial is not resumed, and those would
+    cost more than a small trial's training). Each trial's folder
+    ``RUN/trials/<study>/<number>`` holds ``config.json`` (as a training run writes it) and
+    the final ``model.zip``.
+    """
     import optuna
+    import torch as th
 
     from feedvib.train.config import TrainConfig
-    from feedvib.train.ppo_lstm import train
+    from feedvib.train.ppo_lstm import make_model, make_train_env
 
     worker = f"{socket.gethostname()}:{os.getpid()}"
     n_envs = config.n_envs or TrainConfig().n_envs
@@ -310,15 +348,20 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
         trial.set_user_attr("run_dir", str(run_dir.resolve()))
         train_config = TrainConfig(
             run_dir=str(run_dir), total_steps=config.steps_per_trial,
+            rig_path=None if config.rig is None else str(config.rig),
+            surrogate_path=None if config.surrogate is None else str(config.surrogate),
             seed=config.seed + trial.number, n_envs=n_envs,
-            # The trial's own callback evaluates; train()'s evaluator and checkpoints only act
-            # at the end (a trial is not resumed: a new trial is cheaper).
-            eval_every_steps=NEVER, eval_episodes=config.eval_episodes,
-            eval_seed=config.eval_seed, checkpoint_every_steps=NEVER, plot_moves=0, **settings)
+            eval_every_steps=config.eval_interval, eval_episodes=config.eval_episodes,
+            eval_seed=config.eval_seed, **settings).validate()
+        th.set_num_threads(train_config.torch_threads)
+        env = make_train_env(train_config, rig)
+        model = make_model(train_config, env)
         report = trial_callback(trial, rig, config)
-        result = train(train_config, rig=rig, progress=False, callbacks=[report])
-        if result.interrupted:
-            raise KeyboardInterrupt
+        try:
+            model.learn(config.steps_per_trial, callback=report)
+        finally:
+            env.close()
+        _save_trial(run_dir, model, train_config, rig)
         if report.pruned:
             raise optuna.TrialPruned(f"pruned at step {report.last_step}")
         value = metric_value(report.last, config.metric)
@@ -327,6 +370,19 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
         return value
 
     return objective
+
+
+def _save_trial(run_dir: Path, model: Any, train_config: Any, rig: RigConfig) -> None:
+    """``config.json`` (the layout of a training run's) and ``model.zip`` of a trial."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(
+            {"train": train_config.to_dict(), "rig": rig.to_dict()}, indent=2) + "\n",
+            encoding="utf-8")
+        model.save(run_dir / "model.zip")
+    except OSError as exc:
+        raise OutputError(f"cannot write the trial folder {str(run_dir)!r}: "
+                          f"{exc.strerror}") from exc
 
 
 def run_study(config: TuneConfig, on_trial: Callable[[Any], None] | None = None) -> TuneResult:
@@ -416,7 +472,7 @@ def write_outputs(study: optuna.Study, result: TuneResult, out_dir: Path) -> dic
         raise OutputError(f"cannot write the tuning results to {str(out_dir)!r}: "
                           f"{exc.strerror}") from exc
     # The best trial's model, when this machine ran it (another worker's folder is elsewhere).
-    best_model = Path(result.best_run_dir or "/nonexistent") / "best_model.zip"
+    best_model = Path(result.best_run_dir or "/nonexistent") / "model.zip"
     if best_model.is_file():
         try:
             shutil.copyfile(best_model, out_dir / "best_model.zip")
