@@ -195,20 +195,31 @@ class PlcClock:
         return None if self.offset_s is None else monotonic_s + self.offset_s
 
 
-class CameraThread:
-    """Read frames from a source, track the deflection, log each sample on the PLC time base.
+_QUALITY = {"tracked": 1.0, "detected": 0.8, "lost": 0.0}
+"""Numeric quality of the tracker's labels (0 = no measurement)."""
 
-    :param source: a frame source yielding ``(monotonic_timestamp_s, frame)``.
+
+class CameraThread:
+    """Read frames, track the deflection, log each sample on the PLC time base.
+
+    A frame's exposure time is taken as its arrival on the monotonic clock minus the
+    camera's nominal latency (``sensors.camera_latency_s``), then mapped onto PLC time by
+    :class:`PlcClock`; ``latency_s`` logs the nominal latency plus the measured tracking time.
+
+    :param source: a frame source yielding ``(timestamp_s, frame)``.
     :param tracker: ``tracker.update(frame, t) -> DeflectionSample``.
     :param clock: maps monotonic time to PLC time.
     :param writer: the recording.
+    :param latency_s: nominal exposure-to-arrival latency of the camera, s.
     :param jpeg_every: also log every n-th frame as ``/camera/image`` (0 = never).
     """
 
     def __init__(self, source: Any, tracker: Any, clock: PlcClock, writer: RecordingWriter,
-                 source_name: str = "camera", jpeg_every: int = 0) -> None:
+                 source_name: str = "camera", latency_s: float = 0.0,
+                 jpeg_every: int = 0) -> None:
         self.source, self.tracker, self.clock, self.writer = source, tracker, clock, writer
         self.source_name = source_name
+        self.latency_s = float(latency_s)
         self.jpeg_every = jpeg_every
         self.frames = 0
         self.failed = 0
@@ -229,17 +240,19 @@ class CameraThread:
     def _run(self) -> None:
         try:
             for stamp_s, frame in self.source:
+                arrived_s = time.monotonic()
                 if self._stop.is_set():
                     break
                 sample = self.tracker.update(frame, stamp_s)
                 done_s = time.monotonic()
-                t_plc = self.clock.to_plc_s(stamp_s)
+                t_plc = self.clock.to_plc_s(arrived_s - self.latency_s)
                 if t_plc is None:
                     continue  # no PLC time yet: nothing to align the frame with
-                value = getattr(sample, "deflection_mm", math.nan)
-                quality = float(getattr(sample, "quality", 1.0 if math.isfinite(value) else 0.0))
-                ok = value is not None and math.isfinite(value) and quality > 0
-                latency = done_s - stamp_s
+                value = float(getattr(sample, "deflection_mm", math.nan))
+                label = getattr(sample, "quality", 1.0)
+                quality = _QUALITY.get(label, 0.0) if isinstance(label, str) else float(label)
+                ok = math.isfinite(value) and quality > 0
+                latency = self.latency_s + (done_s - arrived_s)
                 self.latencies_s.append(latency)
                 self.writer.write_deflection(t_plc, value if ok else None, self.source_name,
                                              quality if ok else 0.0, latency)
@@ -496,7 +509,8 @@ def _record_plc(config: RigConfig, program: Program, options: RecordOptions,
         source = open_source(options.camera_source, sensors=config.sensors)
         camera = CameraThread(source, DeflectionTracker(camera_model),
                               PlcClock(config.timing.plc_cycle_s), writer,
-                              source_name=f"camera:{options.camera_source}", jpeg_every=12)
+                              source_name="camera", latency_s=config.sensors.camera_latency_s,
+                              jpeg_every=12)
     elif symbol is None:
         raise ConfigError("a PLC recording needs a deflection source: --camera SOURCE "
                           "--calibration FILE, or --deflection-symbol SYM")
