@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from feedvib.config import RigConfig
+from feedvib.config import RigConfig, validate_net_id
 from feedvib.errors import ConfigError, InputError, OutputError
 from feedvib.evaluate.metrics import summarize
 from feedvib.evaluate.robustness import NOMINAL, Detuning, parse_detune, true_params
@@ -214,6 +214,8 @@ def resolve_options(rig: RigConfig, *, sim: bool, net_id: str | None, rig_given:
     """
     if sim and net_id:
         raise ConfigError("choose one target: --sim or --ads NETID, not both")
+    if net_id:
+        validate_net_id(net_id, "--ads")
     if not (sim or net_id or rig_given):
         raise ConfigError("name the axis: --sim (simulated rig), --ads NETID (a PLC) or "
                           "--rig FILE (the PLC of the file's [ads] section)")

@@ -1,0 +1,165 @@
+"""``feedvib eval`` end to end: a tiny trained policy, the report, ADS, and bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from feedvib.cli import main
+from feedvib.config import reference_rig, to_toml
+from feedvib.evaluate.inference import LstmPolicy, load_recurrent_model
+from feedvib.evaluate.session import EvalOptions, run_eval
+from feedvib.recording.reader import load_recording
+from feedvib.rig.plc import VirtualPlc
+
+REF = reference_rig()
+CFG = REF.replace(task=dataclasses.replace(REF.task, horizon_steps=50, max_move_mm=100.0))
+
+
+@pytest.fixture(scope="module")
+def policy_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny RecurrentPPO trained for a few hundred steps on the env: exercises the rl path."""
+    from feedvib.envs import FeedDriveVecEnv
+    from feedvib.train.fast_recurrent import FastRecurrentPPO
+
+    run = tmp_path_factory.mktemp("runs") / "tiny"
+    env = FeedDriveVecEnv(CFG, n_envs=4, seed=0)
+    model = FastRecurrentPPO("MlpLstmPolicy", env, n_steps=32, batch_size=64, n_epochs=1,
+                             seed=0, device="cpu",
+                             policy_kwargs={"lstm_hidden_size": 16, "net_arch": [16]})
+    model.learn(128)
+    model.save(run / "model.zip")
+    return run
+
+
+@pytest.fixture(scope="module")
+def rig_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("rig") / "short.toml"
+    path.write_text(to_toml(CFG))
+    return path
+
+
+def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exc:
+        main(["eval", *args])
+        raise SystemExit(0)
+    out = capsys.readouterr()
+    return int(exc.value.code or 0), out.out, out.err
+
+
+def test_rl_keeps_its_lstm_state_within_a_move_and_resets_it_between_moves(
+        policy_run: Path, tmp_path: Path) -> None:
+    path = tmp_path / "rl.mcap"
+    result = run_eval(EvalOptions(rig=CFG, methods=("rl",), policy=policy_run, n_moves=3,
+                                  recording=path))
+    assert len(result.nominal.records["rl"]) == 3
+    policy = load_recording(path).policy
+    obs = np.stack(policy["observation"].to_numpy()).astype(np.float32)
+    logged = np.array([a[0] for a in policy["action"]])
+    horizon = CFG.task.horizon_steps
+    assert len(obs) == 3 * horizon
+    # Stock SB3 predict, state carried step to step and reset at each move's first step,
+    # gives the actions the fast path sent.
+    model = load_recurrent_model(policy_run)
+    state = None
+    for k, o in enumerate(obs):
+        action, state = model.predict(o[None], state=state,
+                                      episode_start=np.array([k % horizon == 0]),
+                                      deterministic=True)
+        assert float(action[0, 0]) == pytest.approx(logged[k], abs=1e-5)
+    # The critic's value is logged too.
+    assert np.isfinite(policy["value"].to_numpy(dtype=float)).all()
+    # Without the resets the actions would differ: the state matters.
+    fast = LstmPolicy(model.policy)
+    unreset = [fast.predict(o[None], episode_start=np.array([k == 0]))[0][0, 0]
+               for k, o in enumerate(obs)]
+    assert np.max(np.abs(np.array(unreset) - logged)) > 1e-4
+
+
+def test_eval_sim_cli_writes_report_and_json(policy_run: Path, rig_file: Path,
+                                             tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    report = tmp_path / "report"
+    code, out, err = _run(capsys, "--sim", "--rig", str(rig_file), "--policy", str(policy_run),
+                          "--methods", "rl,zvd,optimal", "--moves", "2", "--detune", "+0.2",
+                          "--report", str(report), "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    assert [t["label"] for t in data["tables"]] == ["nominal", "+20%"]
+    assert set(data["tables"][0]["methods"]) == {"rl", "zvd", "optimal"}
+    assert data["tables"][0]["methods"]["optimal"]["success_rate"] == 1.0
+    for name in ("report.md", "results.json", "moves.csv", "settling.png", "robustness.png",
+                 "traces_rl.png", "traces_zvd.png", "traces_optimal.png", "eval.mcap"):
+        assert (report / name).is_file(), name
+    image = cv2.imread(str(report / "traces_optimal.png"))
+    assert image is not None and image.shape[0] > 300
+    md = (report / "report.md").read_text()
+    assert "| optimal |" in md and "robustness.png" in md
+    assert json.loads((report / "results.json").read_text())["n_moves"] == 2
+
+
+def test_eval_over_ads_on_the_virtual_plc(rig_file: Path, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    ads = dataclasses.replace(CFG.ads, ip="127.0.0.1:49003",
+                              deflection_source="MAIN.fDeflection")
+    rig = tmp_path / "plc.toml"
+    rig.write_text(to_toml(CFG.replace(ads=ads)))
+    with VirtualPlc(CFG.replace(ads=ads), port=49003):
+        code, out, err = _run(capsys, "--rig", str(rig), "--methods", "optimal",
+                              "--moves", "2", "--json", "--recording",
+                              str(tmp_path / "ads.mcap"))
+    assert code == 0, err
+    stats = json.loads(out)["tables"][0]["methods"]["optimal"]
+    # Whether the open-loop optimum settles on a loaded machine depends on how evenly the
+    # commands arrive (±ms of jitter per step); that it ran, on time, to the target does not.
+    # (The no-missed-steps target at 50 Hz is benchmarks/bench_eval.py's, on a quiet machine;
+    # the test machine runs other test suites at the same time.)
+    assert stats["faults"] == 0 and stats["steps"] == 2 * 51 and stats["missed_steps"] <= 2
+    assert stats["final_error_abs_max_mm"] < 0.5
+    rec = load_recording(tmp_path / "ads.mcap")
+    # Real time: the PLC's 1 ms cycle advances ~20 per control step.
+    cycles = np.diff(rec.axis["plc_cycle"].to_numpy())
+    assert 15 <= np.median(cycles) <= 25
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--sim", "--policy", "no/such/run"], "does not exist"),
+    (["--sim", "--methods", "zvd,banana"], "unknown method 'banana'"),
+    (["--sim", "--methods", "zvd", "--detune", "0.2,abc"], "'abc' is not a number"),
+    (["--sim", "--methods", "zvd", "--detune", "1.5"], "within ±0.9"),
+    (["--sim", "--methods", "rl,zvd"], "needs --policy"),
+    (["--methods", "zvd"], "name the axis"),
+    (["--ads", "1.2.3"], "not an AMS Net ID"),
+    (["--ads", "127.0.0.1.1.1", "--methods", "zvd", "--detune", "0.1"], "simulated target"),
+    (["--sim", "--methods", "zvd", "--surrogate", "missing.json"], "does not exist"),
+])
+def test_bad_input_exits_2_with_one_line(args: list[str], message: str,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = _run(capsys, *args)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], err
+
+
+def test_unreachable_plc_and_bad_policy_file_exit_2(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    ads = dataclasses.replace(CFG.ads, ip="127.0.0.1:49009", connect_timeout_s=0.3,
+                              deflection_source="MAIN.fDeflection")
+    rig = tmp_path / "away.toml"
+    rig.write_text(to_toml(CFG.replace(ads=ads)))
+    code, _, err = _run(capsys, "--rig", str(rig), "--methods", "zvd", "--moves", "1")
+    assert code == 2 and "no ADS answer" in err and len(err.strip().splitlines()) == 1
+    junk = tmp_path / "model.zip"
+    junk.write_bytes(b"not a zip")
+    code, _, err = _run(capsys, "--sim", "--policy", str(junk), "--methods", "rl")
+    assert code == 2 and "not a RecurrentPPO model" in err
+
+
+def test_help_has_an_example(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = _run(capsys, "--help")
+    assert code == 0 and "Example: feedvib eval" in out
