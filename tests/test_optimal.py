@@ -90,3 +90,25 @@ def test_optimal_settles_no_later_than_the_shapers(settling):
     assert np.isfinite(optimal).all()
     for method in ("zv", "mzv", "unshaped"):
         assert np.all(optimal <= np.array(settling[method])), method
+
+
+def test_envelope_aware_move_is_never_clamped_near_a_soft_limit(planner):
+    from feedvib.control.policies import ReplayPolicy
+
+    cfg = reference_rig()
+    env = FeedDriveEnv(cfg, randomize=False)
+    start, target = 360.0, cfg.limits.soft_min_mm + 1.0
+    aware = planner.solve(target - start, start_mm=start)
+    blind = planner.solve(target - start)
+    runs = {}
+    for name, move in (("aware", aware), ("blind", blind)):
+        trajectory = rollout(env, ReplayPolicy(cfg, move.commands_mm_s), seed=0,
+                             options={"start_mm": start, "target_mm": target})
+        runs[name] = (trajectory, trajectory_metrics(trajectory))
+    played = runs["aware"][0].command_mm_s[:aware.n_steps]
+    # Only the float32 action rounding separates plan and applied command.
+    np.testing.assert_allclose(played, aware.commands_mm_s, atol=1e-3)
+    assert np.abs(runs["blind"][0].command_mm_s[:blind.n_steps] - blind.commands_mm_s).max() > 1
+    assert runs["aware"][1].settling_time_s < runs["blind"][1].settling_time_s
+    with pytest.raises(ConfigError):
+        planner.solve(-400.0, start_mm=300.0)

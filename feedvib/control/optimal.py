@@ -51,13 +51,13 @@ from feedvib.errors import ConfigError
 from feedvib.rig.plant import (
     OUT_DEFLECTION,
     OUT_VELOCITY,
-    BatchPlant,
     PlantBatchParams,
     continuous_model,
     discretize,
     output_matrix,
     power_tables,
 )
+from feedvib.safety import stopping_speed_mm_s
 
 MIN_COMMAND_FRACTION = 1e-6
 """Smallest command during the move as a fraction of the limit (keeps sign(u) = +1)."""
@@ -65,6 +65,9 @@ SATURATION_MARGIN = 1e-6
 """Relative margin below a_max·τ, so that round-off never tips a cycle into saturation."""
 SATURATION_SEEDS = ("mzv", "zv")
 """Shapers whose moves seed the regime patterns of the saturating search."""
+ENVELOPE_GRID_MM = (0.0, 0.1, 0.3, 0.6, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 11.0, 15.0, 20.0,
+                    30.0, 45.0, 70.0, 120.0, 250.0, 1000.0)
+"""Remaining distances (mm) at which the envelope's stopping speed is interpolated."""
 DEFLECTION_SAMPLE_CYCLES = 5
 """PLC cycles between the deflection samples whose peak the final LP minimises."""
 
@@ -132,7 +135,7 @@ class OptimalPlanner:
         self._lag, self._sat = tables
         self._c = output_matrix(self.params.n_modes)
         self._plant = model_plant(config, self.params)
-        self._cache: dict[float, OptimalMove] = {}
+        self._cache: dict[tuple[float, float | None], OptimalMove] = {}
 
     # --- the LP -------------------------------------------------------------------------
 
@@ -143,7 +146,8 @@ class OptimalPlanner:
             ``|pattern[k]|`` cycles saturated at ``sign(pattern[k])·a_max``, then lags.
         :returns: ``p_end`` (n, N), ``c_end`` (n,) with the final state ``p_end x + c_end``;
             velocity and deflection at every cycle start as ``av, bv, ay, by`` of shapes
-            (N, K, N), (N, K), (N, K, N), (N, K).
+            (N, K, N), (N, K), (N, K, N), (N, K); the state at every step's start as
+            ``start_p`` (N, n, N), ``start_c`` (N, n).
         """
         n_steps = len(pattern)
         n = self._lag[0].shape[1]
@@ -156,7 +160,10 @@ class OptimalPlanner:
         c = np.zeros(n)
         a_out = np.zeros((2, n_steps, k_cyc, n_steps))
         b_out = np.zeros((2, n_steps, k_cyc))
+        start_p = np.zeros((n_steps, n, n_steps))
+        start_c = np.zeros((n_steps, n))
         for k in range(n_steps):
+            start_p[k], start_c[k] = p, c
             f = friction[k]
             m = abs(int(pattern[k]))
             accel = math.copysign(self.accel_mm_s2, pattern[k]) if m else 0.0
@@ -173,13 +180,17 @@ class OptimalPlanner:
             a_out[:, k, m:] = np.einsum("on,jnm->ojm", rows, lag_p[:k_cyc - m])
             b_out[:, k, m:] = (lag_c[:k_cyc - m] @ rows.T).T
             p, c = lag_p[-1], lag_c[-1]
-        return p, c, a_out[0], b_out[0], a_out[1], b_out[1]
+        return p, c, a_out[0], b_out[0], a_out[1], b_out[1], start_p, start_c
 
-    def _solve(self, distance_mm: float, pattern: np.ndarray, objective: bool
-               ) -> np.ndarray | None:
-        """Scaled commands for a positive distance under a regime pattern, or None."""
+    def _solve(self, distance_mm: float, pattern: np.ndarray, objective: bool,
+               room_mm: float | None = None) -> np.ndarray | None:
+        """Scaled commands for a positive distance under a regime pattern, or None.
+
+        :param room_mm: distance from the start to the soft limit ahead; when given, the
+            commands stay inside the safety envelope so that it never clamps them.
+        """
         n_steps = len(pattern)
-        p_end, c_end, av, bv, ay, by = self._affine(pattern)
+        p_end, c_end, av, bv, ay, by, start_p, start_c = self._affine(pattern)
         n = p_end.shape[0]
         band = self.accel_band_mm_s
         vmax = self.velocity_mm_s
@@ -211,6 +222,10 @@ class OptimalPlanner:
                 # sign·(u − v) > a_max·τ  ⇔  sign·(v − u) ≤ −a_max·τ(1 + margin)
                 rows_a.append(sign[k] * row)
                 rows_b.append(-band * (1.0 + SATURATION_MARGIN) - sign[k] * b0)
+        if room_mm is not None and self._envelope_may_bind(distance_mm, room_mm):
+            rows_a_env, rows_b_env = self._envelope_rows(start_p, start_c, room_mm)
+            rows_a += rows_a_env
+            rows_b += rows_b_env
         a_ub = np.array(rows_a)
         b_ub = np.array(rows_b)
         a_eq = p_end
@@ -251,6 +266,46 @@ class OptimalPlanner:
             return None
         return np.asarray(result.x[:n_steps])
 
+    def _envelope_may_bind(self, distance_mm: float, room_mm: float) -> bool:
+        """False when the target is so far from the soft limit that the envelope allows the
+        full velocity all the way (the remaining distance never drops below that speed's)."""
+        tau = float(self.params.tau_v_s[0])
+        margin = room_mm - distance_mm - self.velocity_mm_s * tau
+        return bool(stopping_speed_mm_s(margin, 0.0, self.accel_mm_s2, tau, self.step_s)
+                    < self.velocity_mm_s)
+
+    def _envelope_rows(self, start_p: np.ndarray, start_c: np.ndarray, room_mm: float
+                       ) -> tuple[list[np.ndarray], list[float]]:
+        """Rows keeping every command below the envelope's stopping speed.
+
+        :func:`feedvib.safety.stopping_speed_mm_s` is concave in the remaining distance
+        ``D = room − x − τ·v`` (affine in the commands while v ≥ 0), so its piecewise-linear
+        interpolant through :data:`ENVELOPE_GRID_MM` lies below it and is the minimum of its
+        chords: ``u ≤ chordᵢ(D)`` for every chord is linear and never asks for more than
+        the envelope allows.
+        """
+        axis_tau = float(self.params.tau_v_s[0])
+        grid = np.asarray(ENVELOPE_GRID_MM)
+        speed = stopping_speed_mm_s(grid, 0.0, self.accel_mm_s2, axis_tau, self.step_s)
+        slopes = np.diff(speed) / np.diff(grid)
+        n_steps = start_p.shape[0]
+        vmax = self.velocity_mm_s
+        # Chords starting at or above the velocity limit never bind (u ≤ v_max does).
+        useful = speed[:-1] < vmax
+        speed, slopes, grid = speed[:-1][useful], slopes[useful], grid[:-1][useful]
+        rows_a: list[np.ndarray] = []
+        rows_b: list[float] = []
+        for k in range(n_steps):
+            # u_k ≤ g_i + s_i (room − x_k − τ v_k − D_i)
+            travel_p = start_p[k, 0] + axis_tau * start_p[k, 1]
+            travel_c = start_c[k, 0] + axis_tau * start_c[k, 1]
+            for g, slope, d_i in zip(speed, slopes, grid, strict=True):
+                row = slope * travel_p
+                row[k] += vmax
+                rows_a.append(row)
+                rows_b.append(g + slope * (room_mm - d_i) - slope * travel_c)
+        return rows_a, rows_b
+
     @staticmethod
     def _direction(n_steps: int) -> np.ndarray:
         """Sign of every step's command: forward, except a final braking step.
@@ -267,46 +322,56 @@ class OptimalPlanner:
     def regime_pattern(self, commands_mm_s: np.ndarray) -> np.ndarray:
         """The signed saturated-cycle count of every step when the model plays ``commands``.
 
-        Stepped cycle by cycle on the simulator, whose regime test this mirrors.
+        Uses the simulator's velocity at every cycle start and its regime test
+        (``|u − v| > a_max·τ``; the saturated cycles are the leading ones of a step).
         """
         commands = np.asarray(commands_mm_s, dtype=np.float64)
-        plant = BatchPlant(self.params, self.config.timing.plc_cycle_s, 1)
+        plant = model_plant(self.config, self.params)
         plant.reset(0.0)
+        cycle_starts = np.arange(self.cycles)
         pattern = np.zeros(len(commands), dtype=int)
         for k, cmd in enumerate(commands):
-            leading = True
-            for _ in range(self.cycles):
-                error = cmd - plant.velocity_mm_s[0]
-                if leading and abs(error) > self.accel_band_mm_s:
-                    pattern[k] += int(np.sign(error))
-                else:
-                    leading = False
-                plant.step(np.array([cmd]))
+            velocity = plant.step(np.array([cmd]), cycle_starts)[0, :, OUT_VELOCITY]
+            error = cmd - velocity
+            leading = np.cumprod(np.abs(error) > self.accel_band_mm_s).sum()
+            pattern[k] = int(leading * np.sign(error[0])) if leading else 0
         return pattern
 
     # --- the search ---------------------------------------------------------------------
 
-    def solve(self, distance_mm: float) -> OptimalMove:
+    def solve(self, distance_mm: float, start_mm: float | None = None) -> OptimalMove:
         """The time-optimal rest-to-rest move over ``distance_mm`` (signed) on the model.
+
+        :param distance_mm: signed distance, mm.
+        :param start_mm: absolute start position; when given the move also stays inside the
+            safety envelope (:mod:`feedvib.safety`), which otherwise clamps fast arrivals
+            near a soft limit. A policy that only sees the observation does not know it.
 
         :raises ConfigError: the distance is not finite, or no move within 4× the unshaped
             duration exists (which would mean a broken model).
         """
         if not math.isfinite(distance_mm):
             raise ConfigError(f"move distance must be finite, got {distance_mm}")
-        key = round(float(distance_mm), 9)
+        room = None
+        if start_mm is not None:
+            lim = self.config.limits
+            room = (lim.soft_max_mm - start_mm) if distance_mm >= 0 else (start_mm - lim.soft_min_mm)
+            if not room >= abs(distance_mm):
+                raise ConfigError(f"a move of {distance_mm} mm from {start_mm} mm leaves the "
+                                  f"soft limits {lim.soft_min_mm}–{lim.soft_max_mm} mm")
+        key = (round(float(distance_mm), 9), None if room is None else round(room, 6))
         if key in self._cache:
             return self._cache[key]
         started = time.perf_counter()
         d = abs(distance_mm)
-        x = np.zeros(0) if d == 0 else self._search(d)
+        x = np.zeros(0) if d == 0 else self._search(d, room)
         sign = 1.0 if distance_mm >= 0 else -1.0
         commands = sign * x * self.velocity_mm_s
         move = self._predict(commands, float(distance_mm), time.perf_counter() - started)
         self._cache[key] = move
         return move
 
-    def _search_linear(self, d: float) -> int:
+    def _search_linear(self, d: float, room: float | None) -> int:
         """Fewest steps of a move that never saturates (all-lag pattern)."""
         # Start near the usual answer (the distance at full speed plus the ramps' cost) and
         # walk: down while feasible, or up until feasible. Feasibility is monotone in N.
@@ -314,8 +379,8 @@ class OptimalPlanner:
         ramp = 2.0 * self.velocity_mm_s / (0.9 * self.accel_band_mm_s) / 2.0
         n = max(1, math.ceil(at_speed + min(ramp, at_speed)))
         limit = 4 * n + 40
-        if self._solve(d, np.zeros(n, dtype=int), objective=False) is not None:
-            while n > 1 and self._solve(d, np.zeros(n - 1, dtype=int), False) is not None:
+        if self._solve(d, np.zeros(n, dtype=int), False, room) is not None:
+            while n > 1 and self._solve(d, np.zeros(n - 1, dtype=int), False, room) is not None:
                 n -= 1
             return n
         while True:
@@ -323,12 +388,12 @@ class OptimalPlanner:
             if n > limit:
                 raise ConfigError(f"no vibration-free move of {d} mm found within {limit} "
                                   "control steps; check the rig's model")
-            if self._solve(d, np.zeros(n, dtype=int), objective=False) is not None:
+            if self._solve(d, np.zeros(n, dtype=int), False, room) is not None:
                 return n
 
-    def _shrink(self, d: float, pattern: np.ndarray) -> np.ndarray | None:
+    def _shrink(self, d: float, pattern: np.ndarray, room: float | None) -> np.ndarray | None:
         """Shortest feasible pattern obtained by dropping unsaturated cruise steps."""
-        if self._solve(d, pattern, objective=False) is None:
+        if self._solve(d, pattern, False, room) is None:
             return None
         while True:
             zero = np.flatnonzero(pattern == 0)
@@ -338,12 +403,12 @@ class OptimalPlanner:
             runs = np.split(zero, np.flatnonzero(np.diff(zero) != 1) + 1)
             run = max(runs, key=len)
             candidate = np.delete(pattern, run[len(run) // 2])
-            if self._solve(d, candidate, objective=False) is None:
+            if self._solve(d, candidate, False, room) is None:
                 return pattern
             pattern = candidate
 
-    def _search(self, d: float) -> np.ndarray:
-        best = np.zeros(self._search_linear(d), dtype=int)
+    def _search(self, d: float, room: float | None) -> np.ndarray:
+        best = np.zeros(self._search_linear(d, room), dtype=int)
         if self.use_saturation:
             # Seeds: the regime patterns of shaped moves, which use the acceleration limit
             # fully; the LP keeps each seed's pattern and re-plans every command.
@@ -360,14 +425,14 @@ class OptimalPlanner:
                 # appended give the LP room to stop exactly, the shrink then removes any
                 # that the cruise can spare.
                 for extra in range(3):
-                    pattern = self._shrink(d, np.concatenate([seed, np.zeros(extra, int)]))
+                    pattern = self._shrink(d, np.concatenate([seed, np.zeros(extra, int)]), room)
                     if pattern is not None:
                         if len(pattern) < len(best):
                             best = pattern
                         break
-        x = self._solve(d, best, objective=True)
+        x = self._solve(d, best, True, room)
         if x is None:  # the same polytope as the feasibility LP; HiGHS tolerances only
-            x = self._solve(d, best, objective=False)
+            x = self._solve(d, best, False, room)
         assert x is not None
         return x
 

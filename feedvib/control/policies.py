@@ -111,11 +111,9 @@ class SequencePolicy:
                 commands[row, :len(plan)] = plan
             state.commands_mm_s = commands
             state.step[starting] = 0
-        rows = np.arange(n_envs)
-        in_plan = state.step < state.commands_mm_s.shape[1]
-        command = np.where(in_plan, state.commands_mm_s[rows, np.minimum(
-            state.step, max(state.commands_mm_s.shape[1] - 1, 0))] if
-            state.commands_mm_s.shape[1] else 0.0, 0.0)
+        # Past the end of its plan an env gets 0 (the padding column).
+        padded = np.pad(state.commands_mm_s, ((0, 0), (0, 1)))
+        command = padded[np.arange(n_envs), np.minimum(state.step, padded.shape[1] - 1)]
         state.step += 1
         actions = np.clip(command / self.velocity_mm_s, -1.0, 1.0).astype(np.float32)[:, None]
         return (actions[0] if single else actions), state
@@ -184,6 +182,26 @@ class OptimalPolicy(SequencePolicy):
 
     def _plan(self, distance_mm: float) -> np.ndarray:
         return self.planner.solve(distance_mm).commands_mm_s
+
+
+class ReplayPolicy(SequencePolicy):
+    """Plays one fixed command sequence in every episode, whatever the distance it sees.
+
+    For plans made with knowledge the observation does not carry, such as the absolute start
+    that the envelope-aware optimal move needs (``OptimalPlanner.solve(d, start_mm=...)``).
+
+    :param config: the rig (for the velocity limit that scales the actions).
+    :param commands_mm_s: the sequence, one command per control step.
+    """
+
+    name = "replay"
+
+    def __init__(self, config: RigConfig, commands_mm_s: np.ndarray) -> None:
+        super().__init__(config)
+        self.commands_mm_s = np.asarray(commands_mm_s, dtype=np.float64)
+
+    def plan(self, distance_mm: float) -> np.ndarray:
+        return self.commands_mm_s
 
 
 def make_policy(method: str, config: RigConfig) -> SequencePolicy:

@@ -4,8 +4,9 @@ Every method runs as a policy (:mod:`feedvib.control.policies`) through the same
 :func:`feedvib.envs.rollout.rollout`, and is judged by :mod:`feedvib.evaluate.metrics` on the
 TRUE carriage position and deflection. The plant is the rig file's nominal one (no
 randomisation), which is also every policy's model here: the optimal move is then solved on
-the true plant, the physical limit of the move, and each method's settling time is reported
-as a ratio to it.
+the true plant, knowing the move's absolute start so that it also respects the safety
+envelope near the soft limits — the physical limit of the move — and each method's settling
+time is reported as a ratio to it.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from feedvib.config import RigConfig
-from feedvib.control.policies import METHODS, make_policy
+from feedvib.control.optimal import OptimalPlanner
+from feedvib.control.policies import METHODS, ReplayPolicy, make_policy
 from feedvib.control.shapers import Shaper, residual_vibration_curve
 from feedvib.errors import ConfigError, OutputError
 from feedvib.evaluate.metrics import MoveMetrics, summarize, trajectory_metrics
@@ -115,6 +117,9 @@ def simulate_move(config: RigConfig, method: str, distance_mm: float,
         if not (lim.soft_min_mm <= min(start, target) and max(start, target) <= lim.soft_max_mm):
             raise ConfigError(f"move {start}→{target} mm leaves the soft limits "
                               f"{lim.soft_min_mm}–{lim.soft_max_mm} mm")
+    if method.lower() == "optimal":
+        policy = ReplayPolicy(config, OptimalPlanner(config).solve(
+            distance_mm, start_mm=start).commands_mm_s)
     from feedvib.envs.rollout import rollout  # imports gymnasium and SB3: after validation
 
     trajectory = rollout(_env(config), policy, options={"start_mm": start, "target_mm": target},
@@ -139,6 +144,10 @@ def compare_methods(config: RigConfig, n_moves: int = 20, seed: int = 0,
     policies = {m: make_policy(m, config) for m in methods}  # unknown names fail here
     from feedvib.envs.rollout import rollout
 
+    # The reference knows the true plant AND where the move is, so that it also keeps clear
+    # of the safety envelope near the soft limits: the physical limit of each move.
+    planner = OptimalPlanner(config)
+
     env = _env(config)
     rng = np.random.default_rng(seed)
     start, target = env.unwrapped.batch.sample_move(rng, n_moves)
@@ -146,6 +155,9 @@ def compare_methods(config: RigConfig, n_moves: int = 20, seed: int = 0,
     total, done = n_moves * len(methods), 0
     for i in range(n_moves):
         for method, policy in policies.items():
+            if method == "optimal":
+                policy = ReplayPolicy(config, planner.solve(
+                    target[i] - start[i], start_mm=start[i]).commands_mm_s)
             trajectory = rollout(env, policy, seed=seed + i,
                                  options={"start_mm": start[i], "target_mm": target[i]})
             result.metrics[method].append(trajectory_metrics(trajectory))
