@@ -97,7 +97,7 @@ def test_envelope_aware_move_is_never_clamped_near_a_soft_limit(planner):
 
     cfg = reference_rig()
     env = FeedDriveEnv(cfg, randomize=False)
-    start, target = 360.0, cfg.limits.soft_min_mm + 1.0
+    start, target = 372.8, cfg.limits.soft_min_mm + 1.0  # a draw of `sim compare`
     aware = planner.solve(target - start, start_mm=start)
     blind = planner.solve(target - start)
     runs = {}
