@@ -10,7 +10,7 @@ Stock alternatives measured in the same run:
 - loop: ``do the step; time.sleep(step)`` against :class:`feedvib.ads.loop.ControlLoop`'s
   absolute deadlines (the stock loop drifts: its "jitter" against the schedule grows). The
   ControlLoop asks for SCHED_FIFO as ``feedvib rig jog`` does (``realtime_priority`` in the
-  results says whether it got it).
+  results says whether it got it), and so does the stock loop, so only the method differs.
 
 The PLC runs as ``feedvib rig serve`` in a subprocess (as a real PLC is another machine), so
 the client's timing is not mixed up with the server's Python threads.
@@ -30,6 +30,7 @@ import numpy as np
 
 from feedvib.ads import ControlLoop, PyadsAxis, SafeAxis
 from feedvib.ads.commands import RT_PRIORITY
+from feedvib.ads.realtime import realtime
 from feedvib.config import reference_rig
 
 PORT = 48948
@@ -98,12 +99,13 @@ def control_loop(axis: PyadsAxis, duration_s: float) -> dict[str, Any]:
 def naive_loop(axis: PyadsAxis, duration_s: float, step_s: float = 0.02) -> dict[str, Any]:
     """The stock loop: step, then ``time.sleep(step)``; lateness against the ideal schedule."""
     lags = []
-    t0 = time.perf_counter()
-    for k in range(int(round(duration_s / step_s))):
-        lags.append(time.perf_counter() - (t0 + k * step_s))
-        axis.read_state()
-        axis.command(0.0)
-        time.sleep(step_s)
+    with realtime(RT_PRIORITY):  # same priority as the ControlLoop: only the method differs
+        t0 = time.perf_counter()
+        for k in range(int(round(duration_s / step_s))):
+            lags.append(time.perf_counter() - (t0 + k * step_s))
+            axis.read_state()
+            axis.command(0.0)
+            time.sleep(step_s)
     ms = 1000.0 * np.asarray(lags)
     return {"steps": len(lags), "lag_p99_ms": round(float(np.percentile(ms, 99)), 3),
             "lag_final_ms": round(float(ms[-1]), 3)}
@@ -115,7 +117,7 @@ def run(duration_s: float = 60.0) -> dict[str, Any]:
     server = _server()
     try:
         # A generous timeout: this measures latency; the naive path makes 3 requests per read.
-        axis = PyadsAxis(cfg, timeout_s=1.0).open()
+        axis = PyadsAxis(cfg, timeout_s=1.0, rt_priority=RT_PRIORITY).open()
         try:
             trips = round_trips(axis)
             naive = naive_loop(axis, min(NAIVE_S, duration_s))

@@ -192,7 +192,7 @@ def test_loop_at_50_hz_keeps_time_against_a_plc_process() -> None:
     server = _serve(port)
     try:
         cfg = CFG.replace(ads=dataclasses.replace(CFG.ads, ip=f"127.0.0.1:{port}"))
-        with SafeAxis(PyadsAxis(cfg).open(), CFG) as safe:
+        with SafeAxis(PyadsAxis(cfg, rt_priority=RT_PRIORITY).open(), CFG) as safe:
             safe.enable()
             stats = ControlLoop(safe, lambda s, k: 50.0 if (k // 50) % 2 else -50.0,
                                 STEP_S, rt_priority=RT_PRIORITY).run(duration_s=3.0)
@@ -270,3 +270,26 @@ def test_reconnect_after_the_plc_comes_back() -> None:
         axis.reconnect()
         assert axis.read_state().plc_cycle >= 0
         axis.close()
+
+
+def test_every_symbol_name_is_configurable_and_deflection_comes_over_ads() -> None:
+    renamed = {f.name: f"GVL_Axis.{f.name}" for f in dataclasses.fields(CFG.ads.symbols)}
+    ads = dataclasses.replace(CFG.ads, symbols=dataclasses.replace(CFG.ads.symbols, **renamed),
+                              deflection_source="GVL_Axis.fLaser")
+    cfg = CFG.replace(ads=ads)
+    with VirtualPlc(cfg, port=next(_PORTS)) as plc:
+        served = {var.name for var in plc._server.handler._data.values()}
+        at_rest = PyadsAxis(plc.client_config())
+        with SafeAxis(at_rest.open(), cfg) as safe:
+            noise = safe.read_state().deflection_mm
+            safe.enable()
+            peak = 0.0
+            for _ in range(10):
+                peak = max(peak, abs(safe.read_state().deflection_mm))
+                safe.command(300.0)
+                time.sleep(STEP_S)
+    assert served == set(renamed.values()) | {"GVL_Axis.fLaser"}
+    # At rest the sensor reads its noise (5 µm); accelerating at 10 m/s² bends the 12 Hz mode
+    # by about a/ω² ≈ 1.8 mm.
+    assert abs(noise) < 0.05
+    assert peak > 0.5

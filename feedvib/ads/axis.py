@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
+from feedvib.ads.realtime import realtime
 from feedvib.ads.symbols import SPECS, read_fields, uses_ads_deflection
 from feedvib.config import RigConfig, validate_net_id
 from feedvib.errors import ConfigError, DeviceError
@@ -152,10 +153,14 @@ class PyadsAxis(AxisBase):
     :param ams_port: ADS port of the PLC runtime, overriding ``ads.port``.
     :param timeout_s: ADS timeout per request; default one control step, so that a lost link
         surfaces within two steps while a loaded PC does not time out spuriously.
+    :param rt_priority: open the connection under SCHED_FIFO at this priority, so that the ADS
+        library's receive thread (started by the connection) answers a real-time loop at once
+        on a busy PC (see :mod:`feedvib.ads.realtime`).
     """
 
     def __init__(self, config: RigConfig, net_id: str | None = None, ip: str | None = None,
-                 ams_port: int | None = None, timeout_s: float | None = None) -> None:
+                 ams_port: int | None = None, timeout_s: float | None = None,
+                 rt_priority: int | None = None) -> None:
         ads = config.ads
         self.config = config
         self.net_id = validate_net_id(net_id if net_id is not None else ads.net_id, "--ads")
@@ -163,6 +168,7 @@ class PyadsAxis(AxisBase):
         self.ams_port = ams_port or ads.port
         step = config.timing.control_step_s
         self.timeout_ms = max(1, round(1000.0 * (timeout_s if timeout_s else step)))
+        self.rt_priority = rt_priority
         symbols = ads.symbols
         deflection = uses_ads_deflection(ads.deflection_source, symbols)
         self._read_fields = read_fields(with_deflection=deflection is not None)
@@ -224,7 +230,8 @@ class PyadsAxis(AxisBase):
     def _connect(self, pyads: Any) -> None:
         conn = pyads.Connection(self.net_id, self.ams_port, self.ip)
         self._conn = conn
-        conn.open()
+        with realtime(self.rt_priority):
+            conn.open()  # starts the ADS library's receive thread, which inherits the policy
         conn.set_timeout(self.timeout_ms)
         conn.read_state()  # the first real round trip: proves the PLC answers
 

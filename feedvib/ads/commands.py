@@ -95,13 +95,14 @@ def jog(config: RigConfig, velocity_mm_s: float, duration_s: float) -> dict[str,
                           f"(limits.velocity_mm_s), got {velocity_mm_s}")
     if not (math.isfinite(duration_s) and 0 < duration_s <= MAX_JOG_S):
         raise ConfigError(f"--duration must be in (0, {MAX_JOG_S:g}] s, got {duration_s}")
-    axis = PyadsAxis(config).open()
+    axis = PyadsAxis(config, rt_priority=RT_PRIORITY).open()
     with SafeAxis(axis, config) as safe:
         start = safe.read_state()
         safe.enable()
         loop = ControlLoop(safe, lambda state, step: velocity_mm_s,
                            config.timing.control_step_s, rt_priority=RT_PRIORITY)
         stats = loop.run(duration_s=duration_s)
+        loop.clock.sleep_until(loop.next_deadline_s)  # the last step's command runs its step
         safe.stop()
         end = _wait_standstill(safe, timeout_s=1.0)
     return {"plc": axis.address, "velocity_mm_s": velocity_mm_s,

@@ -14,9 +14,7 @@ the loop runs in the main thread, so ``kill`` stops the axis the same way Ctrl-C
 
 from __future__ import annotations
 
-import logging
 import math
-import os
 import signal
 import threading
 import time
@@ -27,10 +25,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from feedvib.ads.axis import AxisIO, AxisState
+from feedvib.ads.realtime import enter_realtime
 from feedvib.ads.symbols import describe_error
 from feedvib.errors import ConfigError, SafetyError
-
-log = logging.getLogger(__name__)
 
 Callback = Callable[[AxisState, int], Any]
 """``callback(state, step_index) -> velocity command (mm/s)``."""
@@ -131,6 +128,9 @@ class ControlLoop:
             raise ConfigError(f"rt_priority must be in 1..99, got {rt_priority}")
         self.rt_priority = rt_priority
         self.last_state: AxisState | None = None
+        self.next_deadline_s: float | None = None
+        """Clock time at which the step after the last one run would start: the last
+        command is in force until then (wait for it before stopping)."""
 
     def run(self, duration_s: float | None = None, steps: int | None = None) -> LoopStats:
         """Run for ``steps`` steps or ``duration_s`` seconds (one of them).
@@ -146,7 +146,7 @@ class ControlLoop:
             raise ConfigError(f"the loop needs steps ≥ 0, got {steps}")
         in_main = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGTERM, _interrupt) if in_main else None
-        restore = _enter_realtime(self.rt_priority) if self.rt_priority else None
+        restore = enter_realtime(self.rt_priority)
         try:
             return self._run(steps, realtime=restore is not None)
         finally:
@@ -195,6 +195,7 @@ class ControlLoop:
             done += 1
             k += 1
         duration = clock.now() - t0
+        self.next_deadline_s = t0 + k * step_s
         j50, j99, jmax = _percentiles(jitter)
         i50, i99, _ = _percentiles(io)
         _, c99, _ = _percentiles(compute)
@@ -203,20 +204,6 @@ class ControlLoop:
                          jitter_p50_ms=j50, jitter_p99_ms=j99, jitter_max_ms=jmax,
                          io_p50_ms=i50, io_p99_ms=i99, callback_p99_ms=c99,
                          duration_s=duration, realtime_priority=realtime)
-
-
-def _enter_realtime(priority: int) -> Callable[[], None] | None:
-    """Switch the calling thread to SCHED_FIFO; a function that switches back, or None."""
-    if not hasattr(os, "sched_setscheduler"):
-        return None
-    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except OSError as err:
-        log.info("no real-time priority for the control loop (%s); running at normal "
-                 "priority", err)
-        return None
-    return lambda: os.sched_setscheduler(0, policy, param)
 
 
 def _interrupt(signum: int, frame: object) -> None:

@@ -92,9 +92,7 @@ def names_of(symbols: SymbolNames, fields: tuple[str, ...]) -> list[str]:
 def uses_ads_deflection(deflection_source: str, symbols: SymbolNames) -> str | None:
     """The symbol that carries the deflection, or None when the camera does.
 
-    ``ads.deflection_source`` is ``camera`` or a symbol name; a name different from
-    ``symbols.deflection`` wins (a rig may wire a laser sensor to another variable).
+    ``ads.deflection_source`` is ``camera`` or a symbol name, usually ``symbols.deflection``;
+    another name wins (a rig may wire a laser sensor to another variable).
     """
-    if deflection_source == "camera":
-        return None
-    return deflection_source or symbols.deflection
+    return None if deflection_source == "camera" else deflection_source

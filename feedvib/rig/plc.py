@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
 import struct
 import threading
 import time
@@ -34,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from feedvib.ads.realtime import enter_realtime
 from feedvib.ads.symbols import (
     CONTRACT,
     ERROR_BAD_COMMAND,
@@ -416,7 +416,7 @@ class VirtualPlc:
         names = {spec.field: (getattr(symbols, spec.field), spec.plc_type) for spec in CONTRACT}
         source = self.config.ads.deflection_source
         if source != "camera" and source != symbols.deflection:
-            names["deflection"] = (source, "LREAL")  # the rig wires its sensor elsewhere
+            names["deflection_source"] = (source, "LREAL")  # a sensor wired elsewhere
         for fld, (name, plc_type) in names.items():
             ads_type_name, _, initial = _ADS_TYPES[plc_type]
             cls = CommandVariable if fld == "set_velo" else PLCVariable
@@ -441,17 +441,19 @@ class VirtualPlc:
         v["act_velo"].value = struct.pack("<d", out.velocity_mm_s)
         v["cycle"].value = struct.pack("<I", out.cycle)
         v["deflection"].value = struct.pack("<d", out.deflection_mm)
+        if "deflection_source" in v:
+            v["deflection_source"].value = v["deflection"].value
         v["error"].value = struct.pack("<?", out.error)
         v["error_id"].value = struct.pack("<I", out.error_id)
 
     # -- the real-time task -----------------------------------------------------------------------
 
     def _serve_ads(self) -> None:
-        _realtime(self.rt_priority)
+        enter_realtime(self.rt_priority)
         self._server.run()
 
     def _run_task(self) -> None:
-        _realtime(self.rt_priority)
+        enter_realtime(self.rt_priority)
         dt = self.program.dt_s
         t0 = time.perf_counter()
         done = 0
@@ -499,18 +501,6 @@ class VirtualPlc:
             p = self.program
             return (self._written_inputs(), dataclasses.replace(p.outputs),
                     p.true_position_mm, p.true_deflection_mm)
-
-
-def _realtime(priority: int | None) -> bool:
-    """Put the calling thread under SCHED_FIFO at ``priority``; whether that worked."""
-    if not priority or not hasattr(os, "sched_setscheduler"):
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except OSError as err:
-        log.info("virtual PLC runs without real-time priority: %s", err)
-        return False
-    return True
 
 
 def _decode(var: Any, fmt: str, previous: Any) -> Any:
