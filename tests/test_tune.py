@@ -66,6 +66,11 @@ def test_local_study_outputs_and_resume(tmp_path: Path, capsys: pytest.CaptureFi
     exported = json.loads(capsys.readouterr().out)
     assert exported["model_path"].endswith("best_model.zip")
     assert exported["max_abs_diff"] <= 1e-5
+    # So is each trial's folder (model.zip, and config.json naming the rig of the check).
+    main(["export-policy", first["best_run_dir"], "-o", str(tmp_path / "t.onnx"),
+          "--check-episodes", "1", "--json"])
+    exported = json.loads(capsys.readouterr().out)
+    assert exported["model_path"].endswith("model.zip") and exported["checked_steps"] == 150
 
 
 def test_median_pruner_stops_a_trial_below_earlier_ones(tmp_path: Path,

@@ -86,6 +86,21 @@ def find_model(run: str | Path) -> Path:
                      "train one with 'feedvib train -o RUN' first")
 
 
+def run_rig(run_dir: Path) -> Any:
+    """The rig a training run recorded in ``run_dir/config.json`` (None when there is none)."""
+    from feedvib.config import rig_from_dict
+    from feedvib.errors import ConfigError
+
+    path = Path(run_dir) / "config.json"
+    try:
+        return rig_from_dict(json.loads(path.read_text(encoding="utf-8"))["rig"],
+                             source=str(path))
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError, ConfigError) as exc:
+        raise InputError(f"{str(path)!r} holds no usable rig ({exc}); pass --rig") from None
+
+
 def load_recurrent_policy(model_path: str | Path) -> RecurrentActorCriticPolicy:
     """Load the recurrent policy of an SB3 model file (stock or fast RecurrentPPO), on CPU.
 
@@ -292,11 +307,14 @@ def export_policy(run: str | Path, onnx_path: str | Path, opset: int = DEFAULT_O
     :param check_episodes: feed-drive episodes over which onnxruntime is compared with torch
         (0 skips the check, e.g. for a policy of another env).
     :param tolerance: largest accepted |onnx − torch| over actions and states.
-    :param config: rig config or file for the check episodes (default: the reference rig).
+    :param config: rig config or file for the check episodes (default: the rig the run's
+        ``config.json`` records next to the model, else the reference rig).
     :raises InputError: no model, not a recurrent policy.
     :raises OutputError: the file cannot be written or does not match torch.
     """
     model_path = find_model(run)
+    if config is None:
+        config = run_rig(model_path.parent)
     policy = load_recurrent_policy(model_path)
     out = export_onnx(policy, onnx_path, opset=opset,
                       metadata={"source_model": model_path.name})
