@@ -158,3 +158,16 @@ def test_existing_run_is_not_overwritten(tmp_path: Path,
     assert "--resume" in _cli(capsys, "-o", str(run), "--steps", "100")
     # Resuming a run without checkpoints says so.
     assert "checkpoint" in _cli(capsys, "-o", str(run), "--resume")
+
+
+def test_trains_on_a_surrogate_with_its_uncertainty(tmp_path: Path) -> None:
+    from feedvib.surrogate.model import Surrogate
+
+    path = Surrogate.from_rig(reference_rig(), rel_halfwidth=0.2).save(tmp_path / "s.json")
+    run = tmp_path / "run"
+    result = train(TrainConfig(run_dir=str(run), surrogate_path=str(path), total_steps=600,
+                               **{**TINY, "plot_moves": 0}), progress=False)
+    assert result.steps == 600 and (run / "model.zip").exists()
+    rig = json.loads((run / "config.json").read_text())["rig"]
+    # Domain randomisation over the surrogate's 95 % intervals: 12 Hz ± 20 %.
+    np.testing.assert_allclose(rig["randomize"]["mode_freq_hz"], [[9.6, 14.4]])

@@ -19,12 +19,12 @@ from feedvib.train.shaping import PotentialShaping, potential
 
 
 def test_potential_closed_form() -> None:
-    task = TaskParams()
+    rig = reference_rig()
     obs = np.zeros((3, 7), np.float32)
-    obs[1, 0] = task.position_tol_min_mm / 100.0  # error = the tolerance: ln 2
-    obs[2, 4] = -task.vibration_tol_mm  # deflection = the tolerance: ln 2
-    phi = potential(obs, task, position_weight=2.0, vibration_weight=3.0)
-    np.testing.assert_allclose(phi, [0.0, -2.0 * math.log(2), -3.0 * math.log(2)], rtol=1e-6)
+    obs[1, 0] = -0.4  # 40 mm to go: 5 steps of 20 ms at 400 mm/s
+    obs[2, 4] = -rig.task.vibration_tol_mm  # deflection = the tolerance: ln 2
+    phi = potential(obs, rig, position_weight=2.0, vibration_weight=3.0)
+    np.testing.assert_allclose(phi, [0.0, -2.0 * 5.0, -3.0 * math.log(2)], rtol=1e-6)
 
 
 def test_shaping_telescopes_per_episode_and_keeps_the_task_statistics() -> None:
@@ -33,7 +33,7 @@ def test_shaping_telescopes_per_episode_and_keeps_the_task_statistics() -> None:
                                   randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
     gamma, scale, wp, wy = 0.9, 0.1, 1.5, 0.7
     raw, shaped = FeedDriveVecEnv(rig, 3, seed=4), FeedDriveVecEnv(rig, 3, seed=4)
-    shaped = PotentialShaping(shaped, rig.task, gamma, wp, wy, scale)
+    shaped = PotentialShaping(shaped, rig, gamma, wp, wy, scale)
     obs_raw, obs_shaped = raw.reset(), shaped.reset()
     rng = np.random.default_rng(0)
     first = obs_raw.copy()
@@ -55,8 +55,8 @@ def test_shaping_telescopes_per_episode_and_keeps_the_task_statistics() -> None:
         if d_raw.any():
             assert d_raw.all()  # a fixed horizon ends every episode together
             terminal = np.stack([i["terminal_observation"] for i in i_raw])
-            expected = (discount * potential(terminal, rig.task, wp, wy)
-                        - potential(first, rig.task, wp, wy))
+            expected = (discount * potential(terminal, rig, wp, wy)
+                        - potential(first, rig, wp, wy))
             np.testing.assert_allclose(disc_shaped - disc_raw, expected, rtol=1e-4, atol=1e-4)
             first = obs_raw.copy()
             disc_raw[:], disc_shaped[:], discount[:] = 0.0, 0.0, 1.0

@@ -70,9 +70,9 @@ class TrainConfig:
 
     # --- reward shaping (training only; evaluation uses the task's reward) ------------------
     shaping_position_weight: float = 1.0
-    """w_p of the potential Φ (per e-fold of position error over the tolerance); 0: off."""
-    shaping_vibration_weight: float = 1.0
-    """w_y of the potential Φ (per e-fold of deflection over the tolerance); 0: off."""
+    """w_p of the potential Φ, per control step the position error takes at full speed."""
+    shaping_vibration_weight: float = 3.0
+    """w_y of the potential Φ, per e-fold of deflection above the vibration tolerance."""
 
     reward_scale: float = 0.1
     """Factor on the (shaped) training reward, so that value and policy gradients compare."""

@@ -216,7 +216,7 @@ def make_train_env(config: TrainConfig, rig: RigConfig) -> Any:
     env: Any = FeedDriveVecEnv(rig, n_envs=config.n_envs, seed=config.seed)
     if (config.shaping_position_weight > 0 or config.shaping_vibration_weight > 0
             or config.reward_scale != 1.0):
-        env = PotentialShaping(env, rig.task, config.gamma, config.shaping_position_weight,
+        env = PotentialShaping(env, rig, config.gamma, config.shaping_position_weight,
                                config.shaping_vibration_weight, config.reward_scale)
     if config.algo != "ppo-lstm":
         env = VecFrameStack(env, config.frame_stack)

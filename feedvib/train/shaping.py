@@ -4,20 +4,25 @@ The task's reward is −1 per step outside the goal and 0 inside (DESIGN.md §4)
 commands about zero velocity and never reaches the goal by chance, so every return is
 −horizon and PPO sees no gradient. Shaping with a potential Φ (Ng, Harada & Russell 1999)
 
-    r' = r + γ·Φ(s') − Φ(s),     Φ(s) = −w_p·ln(1 + |e|/e_tol) − w_y·ln(1 + max|y|/y_tol)
+    r' = r + γ·Φ(s') − Φ(s)
 
-rewards progress towards the target (``e`` the position error) and calming the attachment
-(``y`` the last deflection samples) at every step, without changing which policy is optimal
-for the discounted task. The tolerances ``e_tol`` (the smallest position tolerance) and
-``y_tol`` (the vibration tolerance) set the scale, and the logarithm makes the last
-millimetre count as much as the first hundred: halving the error is worth the same wherever
-it happens, so the shaping keeps pulling towards the tolerance band instead of flattening out
-just outside it, where a linear potential barely distinguishes 1 mm from 0.1 mm. The shaped reward is then multiplied by a constant ``scale``: returns of −150 make the critic's
+changes no optimal policy of the discounted task but rewards progress at every step. The
+best potential is the optimal value itself, −(steps still to spend outside the goal); Φ is a
+cheap estimate of it from the observation:
+
+    Φ(s) = −w_p·|e|/(v_max·Δt) − w_y·ln(1 + max|y|/y_tol)
+
+The first term counts the control steps the axis needs at full speed to cover the position
+error ``e``: a lower bound on the steps to go, like an admissible A* heuristic. The second
+term prices the vibration: a mode left alone decays exponentially, so the time it needs to
+fall from ``max|y|`` (the last deflection samples) to the tolerance ``y_tol`` grows with the
+logarithm of their ratio.
+
+The shaped reward is then multiplied by a constant ``scale``: returns of −150 make the critic's
 gradient dwarf the actor's under PPO's global gradient-norm clipping; a scale of 0.1 keeps
-both of order one (a constant scale changes no optimal policy either). The
-episode statistics the env
-reports (``info["episode"]``, ``is_success``, ``settling_time_s``) stay those of the unshaped
-task: success and settling time are always judged on the real reward.
+both of order one (a constant scale changes no optimal policy either). The episode statistics
+the env reports (``info["episode"]``, ``is_success``, ``settling_time_s``) stay those of the
+unshaped task: success and settling time are always judged on the real reward.
 """
 
 from __future__ import annotations
@@ -26,25 +31,27 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from feedvib.config import TaskParams
+from feedvib.config import RigConfig
 from feedvib.task import DEFLECTION_SCALE_MM, POSITION_SCALE_MM
 
 
-def potential(obs: np.ndarray, task: TaskParams, position_weight: float,
+def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
               vibration_weight: float) -> np.ndarray:
     """Φ of feed-drive observations (…, 2 + history), see the module docstring.
 
     :param obs: observations as :func:`feedvib.task.make_observation` builds them (scaled
         position error at index 0, deflection samples at 2 … 2 + history).
-    :param task: the task (tolerances, deflection history length).
+    :param config: the rig (velocity limit, control step, task tolerances).
     :param position_weight: w_p.
     :param vibration_weight: w_y.
     """
+    task = config.task
     obs = np.asarray(obs, dtype=np.float64)
     error_mm = np.abs(obs[..., 0]) * POSITION_SCALE_MM
     vibration_mm = np.max(np.abs(obs[..., 2:2 + task.deflection_history]),
                           axis=-1) * DEFLECTION_SCALE_MM
-    return -(position_weight * np.log1p(error_mm / task.position_tol_min_mm)
+    steps_to_go = error_mm / (config.limits.velocity_mm_s * config.timing.control_step_s)
+    return -(position_weight * steps_to_go
              + vibration_weight * np.log1p(vibration_mm / task.vibration_tol_mm))
 
 
@@ -57,22 +64,22 @@ class PotentialShaping(VecEnvWrapper):
     :param gamma: the learner's discount factor.
     :param position_weight: w_p of :func:`potential`.
     :param vibration_weight: w_y of :func:`potential`.
-    :param task: the task (tolerances, deflection history length).
+    :param config: the rig (velocity limit, control step, task tolerances).
     :param scale: factor applied to the shaped reward.
     """
 
-    def __init__(self, venv: VecEnv, task: TaskParams, gamma: float, position_weight: float,
+    def __init__(self, venv: VecEnv, config: RigConfig, gamma: float, position_weight: float,
                  vibration_weight: float, scale: float = 1.0) -> None:
         super().__init__(venv)
         self.scale = scale
-        self.task = task
+        self.config = config
         self.gamma = gamma
         self.position_weight = position_weight
         self.vibration_weight = vibration_weight
         self._last_potential = np.zeros(venv.num_envs)
 
     def _phi(self, obs: np.ndarray) -> np.ndarray:
-        return potential(obs, self.task, self.position_weight, self.vibration_weight)
+        return potential(obs, self.config, self.position_weight, self.vibration_weight)
 
     def reset(self) -> np.ndarray:
         obs = self.venv.reset()
