@@ -316,6 +316,7 @@ class VirtualPlc:
         self.overruns = 0
         """Wake-ups that found the task more than 10 cycles behind the wall clock."""
         self.task_error: BaseException | None = None
+        self.task_failed = threading.Event()
         self._vars: dict[str, Any] = {}
         self._server: Any = None
         self._task: threading.Thread | None = None
@@ -468,9 +469,12 @@ class VirtualPlc:
                         self.program.cycle()
                         self._write_outputs()
                     done += 1
+                    if done < due:
+                        time.sleep(0)  # catching up: let a waiting ADS request have the GIL
                 time.sleep(max(0.0, t0 + (done + 1) * dt - time.perf_counter()))
         except BaseException as err:  # noqa: BLE001 - a dead task must look like a dead PLC
             self.task_error = err
+            self.task_failed.set()
             log.exception("virtual PLC task failed; stopping the server")
             if self._server is not None:
                 self._server.close()
@@ -528,11 +532,10 @@ def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.
                     rt_priority=rt_priority) as plc:
         if on_ready is not None:
             on_ready(plc)
-        end = None if duration_s is None else time.monotonic() + duration_s
         try:
-            while end is None or time.monotonic() < end:
-                time.sleep(0.1)
-                if plc.task_error is not None:
-                    raise DeviceError(f"the virtual PLC task failed: {plc.task_error}")
+            # Block without polling: a main thread that wakes up to poll takes the GIL from
+            # the real-time task at random moments.
+            if plc.task_failed.wait(timeout=duration_s):
+                raise DeviceError(f"the virtual PLC task failed: {plc.task_error}")
         except KeyboardInterrupt:
             pass
