@@ -188,6 +188,12 @@ def from_recording(recording: Any, name: str = "<recording>") -> FitData:
             logged = logged + np.where(np.isfinite(lat), lat, recorded_latency)
     frame_t, frame_y = frames_from_samples(logged, deflection["deflection_mm"].to_numpy(
         dtype=np.float64, na_value=np.nan), valid)
+    raw = pd_float(deflection["deflection_mm"])
+    raw = raw[np.isfinite(raw)]
+    if len(raw) >= MIN_FRAMES and np.ptp(raw) == 0.0:
+        # Removing held frames would leave one; say what is actually wrong.
+        raise InputError(f"{name}: the deflection signal is constant ({raw[0]:g} mm in all "
+                         f"{len(raw)} samples; sensor not tracking?): use {NEEDED}")
     metadata = getattr(recording, "metadata", {}) or {}
     return FitData(
         time_s=axis["time_s"].to_numpy(dtype=np.float64),

@@ -71,7 +71,7 @@ def parse_modes(value: str | int) -> int | str:
 
 def fit_data(data: list[FitData], modes: int | str = "auto", holdout: float = 0.2,
              model: str = "greybox", sources: list[dict[str, Any]] | None = None,
-             seed: int = 0) -> FitResult:
+             seed: int = 0, neural_epochs: int = 40) -> FitResult:
     """Identify a surrogate from recordings given as arrays.
 
     :param data: the recordings (validated here).
@@ -80,6 +80,8 @@ def fit_data(data: list[FitData], modes: int | str = "auto", holdout: float = 0.
         the fitting data).
     :param model: ``greybox``, or ``neural`` to also fit and compare the neural model.
     :param sources: descriptions of the source files for the model file.
+    :param seed: seed of the neural model's initialisation and batches.
+    :param neural_epochs: training epochs of the neural model.
     :raises InputError: unusable data (the message says what recording is needed).
     """
     if not 0.0 <= holdout < 0.9:
@@ -111,7 +113,7 @@ def fit_data(data: list[FitData], modes: int | str = "auto", holdout: float = 0.
     if model == "neural":
         from feedvib.surrogate import neural as neural_mod
 
-        neural = neural_mod.fit_neural(data, train, seed=seed)
+        neural = neural_mod.fit_neural(data, train, epochs=neural_epochs, seed=seed)
         validation["neural"] = neural_mod.evaluate(neural, data, evaluation)
     surrogate = to_surrogate(fit, data, validation, sources or [], fit_time, model)
     return FitResult(surrogate, fit, data, masks, sims, validation, neural)

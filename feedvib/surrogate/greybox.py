@@ -112,12 +112,43 @@ def simulate_velocity(tr: Translator, v0_mm_s: np.ndarray, command_mm_s: np.ndar
     return out
 
 
-def mode_filter(mode: Mode, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete filter (b, a) from per-cycle acceleration to the mode's deflection.
+@dataclass
+class Motion:
+    """The drive's simulated motion: what excites the modes, cycle by cycle."""
 
-    Exact zero-order hold of ``q̈ + 2ζωq̇ + ω²q = −γ a`` with ``a`` constant over a cycle
-    (the mean acceleration, i.e. a first-order hold on the velocity), in closed form for
-    ζ < 1; the output at sample ``k`` is ``q(t_k)``.
+    velocity_mm_s: np.ndarray
+    """(N,) velocity at every sample."""
+    saturated: np.ndarray
+    """(N,) True where cycle ``k`` (from sample k to k+1) runs acceleration-limited."""
+    alpha_lag_1_s: float
+    """Velocity pole of the lag regime, ``−1/τ − c``, 1/s."""
+    alpha_sat_1_s: float
+    """Velocity pole of the saturated regime, ``−c``, 1/s."""
+
+    def part(self, start: int, stop: int) -> Motion:
+        return Motion(self.velocity_mm_s[start:stop], self.saturated[start:stop],
+                      self.alpha_lag_1_s, self.alpha_sat_1_s)
+
+
+def motion_of(tr: Translator, velocity_mm_s: np.ndarray, command_mm_s: np.ndarray) -> Motion:
+    """The :class:`Motion` of a velocity trace under the drive model ``tr``."""
+    saturated = np.abs(command_mm_s - velocity_mm_s) > tr.accel_limit_mm_s2 * tr.tau_v_s
+    return Motion(velocity_mm_s, saturated, -1.0 / tr.tau_v_s - tr.viscous_1_s,
+                  -tr.viscous_1_s)
+
+
+def mode_filters(mode: Mode, dt_s: float, alphas: tuple[float, ...]
+                 ) -> tuple[list[np.ndarray], np.ndarray]:
+    """Exact discrete filters from a cycle's velocity change to the mode's deflection.
+
+    Within a cycle the drive's velocity relaxes exponentially with pole ``α`` (one per
+    regime), so its acceleration is ``Δv · α e^{αs} / (e^{α dt} − 1)``. The mode's state
+    after the cycle is ``Φ x + Γ(α) Δv`` with ``Φ = e^{A dt}`` and
+    ``Γ(α) = α/(e^{α dt} − 1) · (A − αI)⁻¹ (Φ − e^{α dt} I) B``, ``B = (0, −γ)``: no
+    approximation, the same numbers as the plant's matrix exponential. Closed forms for ζ < 1.
+
+    :returns: one numerator per ``α`` and the common denominator; the output at sample ``k``
+        is ``q(t_k)``.
     """
     omega = 2.0 * np.pi * mode.freq_hz
     sigma = mode.damping * omega
@@ -126,20 +157,30 @@ def mode_filter(mode: Mode, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     c, s = np.cos(omega_d * dt_s), np.sin(omega_d * dt_s)
     phi = decay * np.array([[c + sigma / omega_d * s, s / omega_d],
                             [-omega**2 / omega_d * s, c - sigma / omega_d * s]])
-    # Step response from rest to a constant input u: q = u/ω² (1 − Φ₁₁), q̇ = −u/ω² Φ₂₁.
-    gamma = -mode.gain / omega**2 * np.array([1.0 - phi[0, 0], -phi[1, 0]])
-    b = np.array([0.0, gamma[0], phi[0, 1] * gamma[1] - phi[1, 1] * gamma[0]])
+    a_mat = np.array([[0.0, 1.0], [-omega**2, -2.0 * sigma]])
     den = np.array([1.0, -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]])
-    return b, den
+    nums = []
+    for alpha in alphas:
+        m = a_mat - alpha * np.eye(2)
+        weight = alpha / np.expm1(alpha * dt_s) if abs(alpha * dt_s) > 1e-12 else 1.0 / dt_s
+        rhs = (phi - np.exp(alpha * dt_s) * np.eye(2)) @ np.array([0.0, -mode.gain])
+        gamma = weight * np.linalg.solve(m, rhs)
+        nums.append(np.array([0.0, gamma[0], phi[0, 1] * gamma[1] - phi[1, 1] * gamma[0]]))
+    return nums, den
 
 
-def deflection_grid(modes: list[Mode], velocity_mm_s: np.ndarray, dt_s: float) -> np.ndarray:
-    """Modelled deflection at every axis sample, from rest, driven by ``velocity_mm_s``."""
-    acc = np.append(np.diff(velocity_mm_s) / dt_s, 0.0)
-    y = np.zeros_like(acc)
+def deflection_grid(modes: list[Mode], motion: Motion, dt_s: float) -> np.ndarray:
+    """Modelled deflection at every axis sample, from rest, driven by ``motion``."""
+    dv = np.append(np.diff(motion.velocity_mm_s), 0.0)
+    dv_sat = np.where(motion.saturated, dv, 0.0)
+    dv_lag = dv - dv_sat
+    y = np.zeros_like(dv)
     for mode in modes:
-        b, a = mode_filter(mode, dt_s)
-        y += scipy.signal.lfilter(b, a, acc)
+        (b_lag, b_sat), a = mode_filters(mode, dt_s, (motion.alpha_lag_1_s,
+                                                      motion.alpha_sat_1_s))
+        y += scipy.signal.lfilter(b_lag, a, dv_lag)
+        if motion.saturated.any():
+            y += scipy.signal.lfilter(b_sat, a, dv_sat)
     return y
 
 
@@ -197,41 +238,40 @@ class Problem:
 
     # --- drive --------------------------------------------------------------------------
 
-    def velocity_full(self, tr: Translator) -> np.ndarray:
-        """Simulated velocity at every sample (segments from the measured velocity)."""
+    def motion(self, tr: Translator) -> Motion:
+        """Simulated motion at every sample (segments from the measured velocity)."""
         v0 = self.v_meas[self.seg_idx[:, 0]]
         sim = simulate_velocity(tr, v0, self.seg_command, self.dt_s)[:, self.warmup + 1:]
         full = self.v_meas.copy()
         full[self.owned_idx] = sim[self.owned_valid]
-        return full
+        return motion_of(tr, full, self.command)
 
-    def velocity_residual(self, full: np.ndarray) -> np.ndarray:
-        return (full - self.v_meas)[self.owned_idx][self.v_train]
+    def velocity_residual(self, motion: Motion) -> np.ndarray:
+        return (motion.velocity_mm_s - self.v_meas)[self.owned_idx][self.v_train]
 
     # --- modes --------------------------------------------------------------------------
 
     def deflection_predictions(self, modes: list[Mode], latency_s: float, offset_mm: float,
-                               velocity_full: np.ndarray) -> list[np.ndarray]:
+                               velocity_full: Motion) -> list[np.ndarray]:
         """Modelled deflection at every logged frame of every recording."""
         out = []
         for d, off in zip(self.data, self.offsets, strict=True):
-            v = velocity_full[off:off + len(d.time_s)]
-            y = deflection_grid(modes, v, self.dt_s)
+            y = deflection_grid(modes, velocity_full.part(off, off + len(d.time_s)), self.dt_s)
             out.append(np.interp(d.frame_time_s - latency_s, d.time_s, y) + offset_mm)
         return out
 
     def deflection_residual(self, modes: list[Mode], latency_s: float, offset_mm: float,
-                            velocity_full: np.ndarray) -> np.ndarray:
+                            velocity_full: Motion) -> np.ndarray:
         pred = self.deflection_predictions(modes, latency_s, offset_mm, velocity_full)
         return np.concatenate([(p - y)[use] for p, (_, y, use) in zip(pred, self.frames,
                                                                         strict=True)])
 
-    def unit_grids(self, modes: list[Mode], velocity_full: np.ndarray) -> list[np.ndarray]:
+    def unit_grids(self, modes: list[Mode], velocity_full: Motion) -> list[np.ndarray]:
         """Per recording, (N, M) deflection of each mode with unit gain on the axis grid."""
         out = []
         for d, off in zip(self.data, self.offsets, strict=True):
-            v = velocity_full[off:off + len(d.time_s)]
-            out.append(np.stack([deflection_grid([Mode(m.freq_hz, m.damping, 1.0)], v,
+            part = velocity_full.part(off, off + len(d.time_s))
+            out.append(np.stack([deflection_grid([Mode(m.freq_hz, m.damping, 1.0)], part,
                                                  self.dt_s) for m in modes], axis=1))
         return out
 
@@ -304,17 +344,40 @@ def _mode_bounds(n_modes: int, dt_s: float, frame_period_s: float) -> tuple[list
     return lo, hi
 
 
+def drive_steps(x: np.ndarray) -> np.ndarray:
+    """Central-difference steps of the drive coordinates.
+
+    The drive's regime is decided at each cycle's start, so the simulated velocity jumps
+    (by a few % of a cycle's velocity change) when a parameter moves a regime switch by one
+    cycle. A tiny step may straddle one such jump and see a huge slope; steps of 0.1 %
+    average over many switch events and give the slope of the smooth trend.
+    """
+    return np.array([1e-3, 1e-3, 1e-3 * max(abs(x[2]), 1.0), 1e-3 * max(abs(x[3]), 0.1)])
+
+
+def central_jacobian(fun: Any, x: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Jacobian of ``fun`` by central differences with the given steps."""
+    cols = []
+    for k, h in enumerate(steps):
+        xp, xm = x.copy(), x.copy()
+        xp[k] += h
+        xm[k] -= h
+        cols.append((fun(xp) - fun(xm)) / (2.0 * h))
+    return np.stack(cols, axis=1)
+
+
 def fit_translator(problem: Problem, guess: Translator) -> tuple[Translator, dict[str, Any]]:
     """Stage 1: least squares of the simulated velocity, from ``guess``."""
     def residual(x: np.ndarray) -> np.ndarray:
-        return problem.velocity_residual(problem.velocity_full(Translator.from_coords(x)))
+        return problem.velocity_residual(problem.motion(Translator.from_coords(x)))
 
-    sol = scipy.optimize.least_squares(residual, guess.coords(), method="trf", x_scale="jac",
-                                       xtol=1e-10, ftol=1e-10, max_nfev=100)
+    sol = scipy.optimize.least_squares(
+        residual, guess.coords(), jac=lambda x: central_jacobian(residual, x, drive_steps(x)),
+        method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10, max_nfev=100)
     return Translator.from_coords(sol.x), {"nfev": int(sol.nfev), "cost": float(sol.cost)}
 
 
-def latency_grid_search(problem: Problem, modes: list[Mode], velocity_full: np.ndarray,
+def latency_grid_search(problem: Problem, modes: list[Mode], velocity_full: Motion,
                         max_latency_s: float = 0.1) -> tuple[float, np.ndarray, float]:
     """Latency on a 1-cycle grid, with the gains and offset by linear least squares.
 
@@ -338,21 +401,52 @@ def latency_grid_search(problem: Problem, modes: list[Mode], velocity_full: np.n
     return float(latency), coef[:-1], float(coef[-1])
 
 
+def deflection_terms(problem: Problem, x: np.ndarray, velocity_full: Motion,
+                     jac: bool = True, step: float = 1e-6
+                     ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Deflection residual and its Jacobian in the mode coordinates, cheaply.
+
+    ``x`` = per mode (log f, log ζ, γ), then latency and offset. The gains and the offset
+    enter linearly (their columns are the unit-gain responses and ones), the latency's column
+    is the negative slope of the response, and only frequency and damping need a finite
+    difference, one filter run each.
+    """
+    m = (len(x) - 2) // 3
+    modes = _modes_from(x[:3 * m])
+    latency, offset = x[3 * m], x[3 * m + 1]
+    gains = np.array([md.gain for md in modes])
+    grids = problem.unit_grids(modes, velocity_full)
+    basis = problem.unit_responses(grids, latency)
+    residual = basis @ gains + offset - problem.measured_frames()
+    if not jac:
+        return residual, None
+    out = np.zeros((len(residual), 3 * m + 2))
+    out[:, 3 * m + 1] = 1.0
+    slopes = problem.unit_responses([np.gradient(g, problem.dt_s, axis=0) for g in grids],
+                                    latency)
+    out[:, 3 * m] = -(slopes @ gains)
+    for i, md in enumerate(modes):
+        out[:, 3 * i + 2] = basis[:, i]
+        for k, changed in ((0, Mode(md.freq_hz * np.exp(step), md.damping, 1.0)),
+                           (1, Mode(md.freq_hz, md.damping * np.exp(step), 1.0))):
+            moved = problem.unit_responses(problem.unit_grids([changed], velocity_full), latency)
+            out[:, 3 * i + k] = md.gain * (moved[:, 0] - basis[:, i]) / step
+    return residual, out
+
+
 def fit_modes(problem: Problem, modes: list[Mode], latency_s: float, offset_mm: float,
-              velocity_full: np.ndarray) -> tuple[list[Mode], float, float, Any]:
+              velocity_full: Motion, max_nfev: int = 60
+              ) -> tuple[list[Mode], float, float, Any]:
     """Stage 2: least squares of the deflection for a fixed simulated velocity."""
     m = len(modes)
-
-    def residual(x: np.ndarray) -> np.ndarray:
-        return problem.deflection_residual(_modes_from(x[:3 * m]), x[3 * m], x[3 * m + 1],
-                                           velocity_full)
-
     x0 = np.concatenate([_mode_coords(modes), [latency_s, offset_mm]])
     lo, hi = _mode_bounds(m, problem.dt_s, problem.data[0].frame_period_s)
-    x0[:3 * m] = np.clip(x0[:3 * m], np.array(lo) + 1e-9, np.array(hi) - 1e-9)
-    sol = scipy.optimize.least_squares(residual, x0, method="trf", x_scale="jac",
-                                       bounds=(lo + [-0.05, -np.inf], hi + [0.5, np.inf]),
-                                       max_nfev=60)
+    lo, hi = lo + [-0.05, -np.inf], hi + [0.5, np.inf]
+    x0 = np.clip(x0, np.array(lo) + 1e-9, np.array(hi) - 1e-9)
+    sol = scipy.optimize.least_squares(
+        lambda x: deflection_terms(problem, x, velocity_full, jac=False)[0], x0,
+        jac=lambda x: deflection_terms(problem, x, velocity_full)[1],
+        method="trf", x_scale="jac", bounds=(lo, hi), max_nfev=max_nfev)
     return _modes_from(sol.x[:3 * m]), float(sol.x[3 * m]), float(sol.x[3 * m + 1]), sol
 
 
@@ -384,7 +478,7 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     problem = Problem(data, masks, command_delay=delay)
     translator, stage1 = fit_translator(problem, guess)
     timings["drive_s"] = time.perf_counter() - t_start
-    v_full = problem.velocity_full(translator)
+    v_full = problem.motion(translator)
     sigma_v = float(np.std(problem.velocity_residual(v_full)))
 
     # Stage 2: candidate numbers of modes.
@@ -392,7 +486,7 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     if start == "spectral":
         peaks = []
         for d in data:
-            f, g, coh = spectral.frequency_response(d, v_full[: len(d.time_s)] if len(data) == 1
+            f, g, coh = spectral.frequency_response(d, v_full.velocity_mm_s[: len(d.time_s)] if len(data) == 1
                                                     else None)
             peaks += spectral.mode_peaks(f, g, coh, MAX_AUTO_MODES, fs_hz=1.0 / d.frame_period_s)
             break  # the longest/first recording suffices for a start
@@ -423,6 +517,8 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
         bic = n * np.log(rss / n) + (3 * m + 2) * np.log(n)
         results[m] = {"modes": modes, "latency": latency, "offset": offset, "rss": rss,
                       "bic": float(bic), "nfev": int(sol.nfev)}
+        if m - 1 in results and results[m]["bic"] >= results[m - 1]["bic"]:
+            break  # one more mode did not pay for its parameters; more will not either
     chosen = min(results, key=lambda m: results[m]["bic"])
     best = results[chosen]
     timings["modes_s"] = time.perf_counter() - t2
@@ -440,26 +536,36 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
             x[5 + 3 * m]
 
     def residual(x: np.ndarray) -> np.ndarray:
-        tr, modes, latency, offset = unpack(x)
-        full = problem.velocity_full(tr)
+        full = problem.motion(Translator.from_coords(x[:4]))
         return np.concatenate([w_v * problem.velocity_residual(full),
-                               w_y * problem.deflection_residual(modes, latency, offset, full)])
+                               w_y * deflection_terms(problem, x[4:], full, jac=False)[0]])
+
+    def jacobian(x: np.ndarray) -> np.ndarray:
+        # Block structure: the velocity residual does not depend on the mode coordinates;
+        # only the four drive columns need whole re-simulations (finite differences).
+        full = problem.motion(Translator.from_coords(x[:4]))
+        r_y, j_yy = deflection_terms(problem, x[4:], full)
+        out = np.zeros((n_v + len(r_y), len(x)))
+        out[n_v:, 4:] = w_y * j_yy
+        out[:, :4] = central_jacobian(lambda xd: residual(np.concatenate([xd, x[4:]])),
+                                      x[:4], drive_steps(x))
+        return out
 
     x0 = np.concatenate([translator.coords(), _mode_coords(best["modes"]),
                          [best["latency"], best["offset"]]])
     lo, hi = _mode_bounds(m, problem.dt_s, data[0].frame_period_s)
     bounds = ([-np.inf] * 4 + lo + [-0.05, -np.inf], [np.inf] * 4 + hi + [0.5, np.inf])
     x0 = np.clip(x0, np.array(bounds[0]) + 1e-9, np.array(bounds[1]) - 1e-9)
-    sol = scipy.optimize.least_squares(residual, x0, method="trf", x_scale="jac",
+    sol = scipy.optimize.least_squares(residual, x0, jac=jacobian, method="trf", x_scale="jac",
                                        bounds=bounds, xtol=1e-10, ftol=1e-10, max_nfev=30)
     timings["joint_s"] = time.perf_counter() - t3
     jac, res = sol.jac, sol.fun
     jac = jac.toarray() if hasattr(jac, "toarray") else np.asarray(jac)
     cov = sandwich_covariance([(jac[:n_v], res[:n_v], None), (jac[n_v:], res[n_v:], None)])
     tr, modes, latency, offset = unpack(sol.x)
-    full = problem.velocity_full(tr)
+    full = problem.motion(tr)
     sigma_v = float(np.std(problem.velocity_residual(full)))
-    sigma_y = float(np.std(problem.deflection_residual(modes, latency, offset, full)))
+    sigma_y = float(np.std(deflection_terms(problem, sol.x[4:], full, jac=False)[0]))
     # Report modes lowest frequency first (the coordinates follow the same order).
     order = np.argsort([md.freq_hz for md in modes])
     perm = np.concatenate([np.arange(4)] + [4 + 3 * i + np.arange(3) for i in order]
@@ -509,7 +615,7 @@ def simulate(fit: GreyBoxFit, data: FitData, mask: np.ndarray) -> Simulation:
     """
     problem = Problem([data], [np.ones(len(data.time_s), dtype=bool)],
                       command_delay=fit.command_delay_cycles, skip_s=0.0)
-    v = problem.velocity_full(fit.translator)
+    v = problem.motion(fit.translator).velocity_mm_s.copy()
     runs = blocks(mask)
     if runs:
         length = max(stop - start for start, stop in runs)
@@ -519,7 +625,8 @@ def simulate(fit: GreyBoxFit, data: FitData, mask: np.ndarray) -> Simulation:
                                 problem.command[idx[:, :-1]], problem.dt_s)
         for row, (start, stop) in enumerate(runs):
             v[start:stop] = sim[row, :stop - start]
-    y = problem.deflection_predictions(fit.modes, fit.latency_s, fit.offset_mm, v)[0]
+    motion = motion_of(fit.translator, v, problem.command)
+    y = problem.deflection_predictions(fit.modes, fit.latency_s, fit.offset_mm, motion)[0]
     k = np.clip(np.round((data.frame_time_s - data.time_s[0]) / problem.dt_s).astype(int), 0,
                 len(data.time_s) - 1)
     return Simulation(v, y, mask, mask[k])

@@ -50,22 +50,29 @@ def sandwich_covariance(blocks: list[tuple[np.ndarray, np.ndarray, int | None]])
     variance instead of a meaningless finite one.
     """
     p = blocks[0][0].shape[1]
+    # Work with unit-norm Jacobian columns so that the rank test does not depend on the
+    # parameters' units (a latency in s next to a log-frequency).
+    norm = np.sqrt(sum((jac**2).sum(axis=0) for jac, _, _ in blocks))
+    scale = np.where(norm > 0, 1.0 / np.where(norm > 0, norm, 1.0), 0.0)
     h = np.zeros((p, p))
     s = np.zeros((p, p))
     for jac, residual, lag in blocks:
+        jac = jac * scale
         h += jac.T @ jac
         s += long_run_score_covariance(jac, residual, lag)
     u, sv, vt = np.linalg.svd(h)
-    tol = sv.max() * 1e-12 if sv.size and sv.max() > 0 else 1.0
+    tol = sv.max() * 1e-10 if sv.size and sv.max() > 0 else 1.0
     inv_sv = np.where(sv > tol, 1.0 / np.where(sv > tol, sv, 1.0), 0.0)
     h_inv = (vt.T * inv_sv) @ u.T
     cov = h_inv @ s @ h_inv
     # A parameter that loads on a null direction of H is unidentified.
     null = vt[sv <= tol]
+    cov = cov * np.outer(scale, scale)
+    unidentified = norm == 0
     if len(null):
-        unidentified = (np.abs(null) > 1e-6).any(axis=0)
-        cov[unidentified, :] = np.inf
-        cov[:, unidentified] = np.inf
+        unidentified |= (np.abs(null) > 1e-6).any(axis=0)
+    cov[unidentified, :] = np.inf
+    cov[:, unidentified] = np.inf
     return cov
 
 
