@@ -46,7 +46,8 @@ import scipy.optimize
 import scipy.sparse
 
 from feedvib.config import RigConfig
-from feedvib.control.moves import model_params, model_plant, simulate_commands
+from feedvib.control.moves import model_params, model_plant, shaped_move, simulate_commands
+from feedvib.control.shapers import design_shaper
 from feedvib.errors import ConfigError
 from feedvib.rig.plant import (
     OUT_DEFLECTION,
@@ -391,44 +392,43 @@ class OptimalPlanner:
             if self._solve(d, np.zeros(n, dtype=int), False, room) is not None:
                 return n
 
-    def _shrink(self, d: float, pattern: np.ndarray, room: float | None) -> np.ndarray | None:
-        """Shortest feasible pattern obtained by dropping unsaturated cruise steps."""
-        if self._solve(d, pattern, False, room) is None:
-            return None
-        while True:
+    @staticmethod
+    def _drop_cruise(pattern: np.ndarray, length: int) -> np.ndarray | None:
+        """``pattern`` shortened to ``length`` by dropping lag steps from the cruise (the
+        middle of the longest run of lag steps); None if it has too few."""
+        pattern = np.asarray(pattern)
+        while len(pattern) > length:
             zero = np.flatnonzero(pattern == 0)
-            # Drop a step from the middle of the longest run of lag steps (the cruise).
             if zero.size == 0:
-                return pattern
+                return None
             runs = np.split(zero, np.flatnonzero(np.diff(zero) != 1) + 1)
             run = max(runs, key=len)
-            candidate = np.delete(pattern, run[len(run) // 2])
-            if self._solve(d, candidate, False, room) is None:
-                return pattern
-            pattern = candidate
+            pattern = np.delete(pattern, run[len(run) // 2])
+        return pattern
 
     def _search(self, d: float, room: float | None) -> np.ndarray:
         best = np.zeros(self._search_linear(d, room), dtype=int)
         if self.use_saturation:
             # Seeds: the regime patterns of shaped moves, which use the acceleration limit
-            # fully; the LP keeps each seed's pattern and re-plans every command.
-            from feedvib.control.moves import shaped_move
-            from feedvib.control.shapers import design_shaper
-
-            mode = self.params
+            # fully; the LP keeps a seed's pattern and re-plans every command. A seed only
+            # matters if it beats the best so far, so it is cut to one step shorter at once
+            # and, while feasible, shortened further.
             for kind in SATURATION_SEEDS:
-                shaper = design_shaper(kind, float(mode.freq_hz[0, 0]),
-                                       float(mode.damping[0, 0]))
+                shaper = design_shaper(kind, float(self.params.freq_hz[0, 0]),
+                                       float(self.params.damping[0, 0]))
                 seed = self.regime_pattern(shaped_move(self.config, d, shaper,
                                                        plant=self._plant))
-                # A shaped move is only nearly at rest when its commands end; lag steps
-                # appended give the LP room to stop exactly, the shrink then removes any
-                # that the cruise can spare.
+                # A shaped move is only nearly at rest when its commands end: lag steps
+                # appended give the LP room to stop exactly.
                 for extra in range(3):
-                    pattern = self._shrink(d, np.concatenate([seed, np.zeros(extra, int)]), room)
-                    if pattern is not None:
-                        if len(pattern) < len(best):
-                            best = pattern
+                    padded = np.concatenate([seed, np.zeros(extra, dtype=int)])
+                    candidate = self._drop_cruise(padded, len(best) - 1)
+                    improved = False
+                    while (candidate is not None
+                           and self._solve(d, candidate, False, room) is not None):
+                        best, improved = candidate, True
+                        candidate = self._drop_cruise(best, len(best) - 1)
+                    if improved:
                         break
         x = self._solve(d, best, True, room)
         if x is None:  # the same polytope as the feasibility LP; HiGHS tolerances only
@@ -458,7 +458,8 @@ class OptimalPlanner:
             verify_error=verify, solve_time_s=solve_time_s)
 
 
-def optimal_move(config: RigConfig, distance_mm: float,
+def optimal_move(config: RigConfig, distance_mm: float, start_mm: float | None = None,
                  params: PlantBatchParams | None = None) -> OptimalMove:
-    """Solve one time-optimal move (no caching across calls; use :class:`OptimalPlanner`)."""
-    return OptimalPlanner(config, params).solve(distance_mm)
+    """Solve one time-optimal move (see :meth:`OptimalPlanner.solve`; no caching across
+    calls, keep an :class:`OptimalPlanner` for many moves)."""
+    return OptimalPlanner(config, params).solve(distance_mm, start_mm)
