@@ -152,3 +152,17 @@ def test_bad_runs_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFix
     ppo.save(tmp_path / "ppo.zip")
     assert "not a recurrent" in _error_line(capsys, ["export-policy", str(tmp_path / "ppo.zip"),
                                                      "-o", out])
+
+
+def test_actions_beyond_the_box_are_clipped_like_predict(fast_run: Path, tmp_path: Path) -> None:
+    policy = load_recurrent_policy(fast_run / "model.zip")
+    with th.no_grad():  # push the Gaussian's mean far outside [-1, 1], both ways
+        policy.action_net.bias.fill_(3.0)
+    out = export_onnx(policy, tmp_path / "big.onnx")
+    obs, starts = feed_drive_observations(policy, episodes=1, seed=4)
+    assert compare_with_torch(policy, out, obs, starts) <= 1e-5
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    zeros = np.zeros((1, 1, 16), np.float32)
+    action = session.run(None, {"obs": obs[0], "h": zeros, "c": zeros,
+                                "episode_start": np.ones(1, np.float32)})[0]
+    np.testing.assert_array_equal(action, np.ones((1, 1), np.float32))

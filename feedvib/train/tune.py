@@ -397,12 +397,12 @@ def run_study(config: TuneConfig, on_trial: Callable[[Any], None] | None = None)
     import optuna
 
     config.validate()
+    rig = _rig_config(config)  # a bad rig or surrogate fails before anything is written
     out_dir = Path(config.out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"cannot create run folder {str(out_dir)!r}: {exc.strerror}") from exc
-    rig = _rig_config(config)
     storage, shown, shared = open_storage(config.storage, out_dir)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     sampler_seed = secrets.randbits(32) if shared else config.seed
