@@ -216,15 +216,23 @@ class PyadsAxis(AxisBase):
                         f"PLC runs, the address and the route") from None
                 time.sleep(delay_s)
                 delay_s = min(2 * delay_s, 0.5)
-        self._check_symbols(pyads)
-        self._last = self._raw_read()
-        # Reading the PC→PLC symbols once caches their symbol info (pyads shares one cache
-        # for reads and writes), so that every command is a single sum-write; and our
-        # heartbeat continues the PLC's value, so that the first step counts as a change.
-        names = self._names
-        written = self._conn.read_list_by_name([names["set_velo"], names["heartbeat"],
-                                                names["enable"]])
-        self._heartbeat = int(written[names["heartbeat"]])
+        try:
+            self._check_symbols(pyads)
+            self._last = self._raw_read()
+            # Reading the PC→PLC symbols once caches their symbol info (pyads shares one
+            # cache for reads and writes), so that every command is a single sum-write; and
+            # our heartbeat continues the PLC's value, so the first step counts as a change.
+            names = self._names
+            written = self._conn.read_list_by_name([names["set_velo"], names["heartbeat"],
+                                                    names["enable"]])
+            self._heartbeat = int(written[names["heartbeat"]])
+        except pyads.ADSError as err:
+            self._drop()
+            raise DeviceError(f"{self.address} stopped answering while connecting "
+                              f"({_ads_text(err)})") from None
+        except BaseException:
+            self._drop()  # never leave a half-open link (and its route) behind
+            raise
         return self
 
     def _connect(self, pyads: Any) -> None:

@@ -47,6 +47,7 @@ class SafeAxis(AxisBase):
         self.n_clamped = 0
         """Commands the envelope changed (clamped or refused)."""
         self._last: AxisState | None = None
+        self._fresh = False
         self._atexit_registered = False
 
     def __enter__(self) -> SafeAxis:
@@ -76,6 +77,7 @@ class SafeAxis(AxisBase):
 
     def read_state(self) -> AxisState:
         self._last = self.axis.read_state()
+        self._fresh = True
         return self._last
 
     def safe_command(self, velocity_mm_s: Any, position_mm: float,
@@ -103,16 +105,19 @@ class SafeAxis(AxisBase):
             fault = f"refused velocity command {velocity_mm_s!r}; sent 0"
             self.faults.append(fault)
             log.warning(fault)
-        state = self._last if self._last is not None else self.read_state()
+        # Clamp against a state read since the last command (the loop reads once per step;
+        # a caller that only commands gets a read here), never against an old position.
+        state = self._last if self._fresh else self.read_state()
         safe = self.safe_command(value, state.position_mm, state.velocity_mm_s)
         self.n_commands += 1
         if safe != value:
             self.n_clamped += 1
+        self._fresh = False
         self.axis.command(safe)
 
     def enable(self) -> None:
         self.axis.enable()
-        self._last = None
+        self._fresh = False
 
     def stop(self) -> None:
         self.axis.stop()
