@@ -37,14 +37,16 @@ def _solve_times(n_moves: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name, kwargs in (("optimal", {}), ("optimal_linear_only", {"use_saturation": False})):
         planner = OptimalPlanner(cfg, **kwargs)
-        times, steps = [], []
+        wall, cpu, steps = [], [], []
         for s, t in zip(start, target, strict=True):
-            began = time.perf_counter()
+            began, began_cpu = time.perf_counter(), time.process_time()
             move = planner.solve(t - s, start_mm=s)
-            times.append(time.perf_counter() - began)
+            wall.append(time.perf_counter() - began)
+            cpu.append(time.process_time() - began_cpu)
             steps.append(move.n_steps)
-        out[name] = {"solve_mean_s": round(float(np.mean(times)), 4),
-                     "solve_max_s": round(float(np.max(times)), 4),
+        out[name] = {"solve_cpu_mean_s": round(float(np.mean(cpu)), 4),
+                     "solve_cpu_max_s": round(float(np.max(cpu)), 4),
+                     "solve_wall_mean_s": round(float(np.mean(wall)), 4),
                      "steps_mean": float(np.mean(steps))}
     out["steps_saved_by_saturation"] = round(
         out["optimal_linear_only"]["steps_mean"] - out["optimal"]["steps_mean"], 3)
@@ -77,7 +79,7 @@ def run() -> dict[str, Any]:
     shapers = ("zv", "zvd", "mzv", "ei")
     best_ratio_min = min(float(np.min(comparison.settling_ratios(m))) for m in shapers)
     return {
-        "target": f"optimal solve < {SOLVE_TARGET_S} s mean; settling ≤ every shaper's on "
+        "target": f"optimal solve < {SOLVE_TARGET_S} s CPU mean; settling ≤ every shaper's on "
                   "every move (ratio ≥ 1)",
         "solve": solve,
         "settling_median_s": {m: table[m]["settling_median_s"] for m in table},
@@ -85,6 +87,7 @@ def run() -> dict[str, Any]:
         "shaper_ratio_min": round(best_ratio_min, 4),
         "success_rate": {m: table[m]["success_rate"] for m in table},
         "residual_amplitude_linear_plant_mm": _realisations(),
-        "passed": bool(solve["optimal"]["solve_mean_s"] < SOLVE_TARGET_S
+        # CPU time: the benchmark machine is shared, wall time there measures the neighbours.
+        "passed": bool(solve["optimal"]["solve_cpu_mean_s"] < SOLVE_TARGET_S
                        and best_ratio_min >= 1.0),
     }
