@@ -1,0 +1,244 @@
+"""``make demo``: the whole feedvib pipeline on the embedded virtual rig, end to end.
+
+Nothing here is special to the demo: every stage is the ``feedvib`` command a user would type,
+run in-process, against the virtual rig — a virtual PLC speaking real ADS on loopback, with
+the virtual camera served as MJPEG over HTTP::
+
+    1 calibrate   render board views with the virtual camera, calibrate them (+ mm per px)
+    2 record      random moves over ADS, deflection tracked on the MJPEG camera stream
+    3 fit         grey-box surrogate with confidence intervals from the recording
+    4 train       PPO-LSTM on the surrogate, randomised over its uncertainty (a few minutes)
+    5 eval        the policy vs. unshaped, ZV, ZVD, EI and the optimal move, over ADS
+    6 robustness  the same on the simulated rig with the true frequency ±20 % off the model
+
+It ends by printing where the report is. ``python -m feedvib.demo --quick`` runs the same
+pipeline with tiny budgets (the smoke test does that).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from feedvib.config import RigConfig, reference_rig, to_toml
+from feedvib.errors import FeedvibError, OutputError
+
+ADS_PORT = 49040
+"""TCP port of the demo's virtual PLC (loopback only); the next two ports are used too."""
+MJPEG_PORT = 8118
+"""HTTP port of the demo's virtual camera stream (loopback only)."""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much work each stage does."""
+
+    calibration_views: int = 15
+    record_s: float = 60.0
+    train_steps: int = 150_000
+    train_envs: int = 32
+    eval_moves: int = 8
+    eval_methods: str = "rl,unshaped,zv,zvd,ei,optimal"
+    sim_moves: int = 30
+    detune: str | None = "0.2"
+
+
+FULL = Budget()
+QUICK = Budget(calibration_views=5, record_s=4.0, train_steps=256, train_envs=4,
+               eval_moves=1, eval_methods="rl,optimal", sim_moves=1, detune=None)
+
+
+class DemoError(FeedvibError):
+    """A stage of the demo failed (its own error line was printed above)."""
+
+
+def demo_rig(ads_port: int = ADS_PORT) -> RigConfig:
+    """The reference rig, reached over ADS on loopback, deflection from the PLC's sensor."""
+    rig = reference_rig()
+    ads = dataclasses.replace(rig.ads, ip=f"127.0.0.1:{ads_port}",
+                              deflection_source=rig.ads.symbols.deflection)
+    return rig.replace(name="virtual-rig", ads=ads)
+
+
+def _on_port(rig: RigConfig, port: int) -> RigConfig:
+    """The same rig, its PLC on another loopback port."""
+    return rig.replace(ads=dataclasses.replace(rig.ads, ip=f"127.0.0.1:{port}"))
+
+
+def _feedvib(*args: str) -> None:
+    """Run one ``feedvib`` command in-process; raise :class:`DemoError` if it fails."""
+    from feedvib.cli import main
+
+    try:
+        main(list(args))
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            raise DemoError(f"`feedvib {' '.join(args)}` failed (exit {exc.code})") from None
+
+
+def _plane_image(path: Path) -> tuple[float, int]:
+    """A frame of the rig's markers at rest: the measurement-plane scale reference."""
+    import cv2
+
+    from feedvib.rig.camera import MarkerLayout, VirtualCamera
+
+    layout = MarkerLayout()
+    cv2.imwrite(str(path), VirtualCamera(layout=layout, seed=7).render(0.0, 0.0))
+    return layout.marker_mm, layout.reference_id
+
+
+def run_demo(workdir: str | Path = "demo", budget: Budget = FULL, ads_port: int = ADS_PORT,
+             mjpeg_port: int = MJPEG_PORT, force: bool = True,
+             say: Callable[[str], None] | None = None) -> Path:
+    """Run every stage; return the path of the evaluation report (``report.md``).
+
+    :param workdir: folder for everything the pipeline writes (cleared first with ``force``).
+    :param budget: how much work each stage does (:data:`FULL` or :data:`QUICK`).
+    :param ads_port: TCP port of the virtual PLC.
+    :param mjpeg_port: HTTP port of the virtual camera.
+    :param force: replace an existing ``workdir``.
+    :param say: progress lines (default: the rich console).
+    :raises DemoError: a stage failed.
+    """
+    from feedvib.cli._common import console
+
+    say = say or (lambda text: console.print(f"[bold cyan]demo[/bold cyan] {text}"))
+    work = Path(workdir)
+    if work.exists():
+        if not force:
+            raise OutputError(f"{work} exists; remove it or pass --force")
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    rig = demo_rig(ads_port)
+    rig_file = work / "virtual-rig.toml"
+    rig_file.write_text(to_toml(rig))
+    b = budget
+    started = time.perf_counter()
+    times: dict[str, float] = {}
+
+    def stage(name: str, text: str) -> Callable[[], None]:
+        say(f"{len(times) + 1}/6 {name}: {text}")
+        t0 = time.perf_counter()
+
+        def done() -> None:
+            times[name] = time.perf_counter() - t0
+
+        return done
+
+    done = stage("calibrate", f"{b.calibration_views} rendered board views")
+    _feedvib("camera", "render-calibration", "--out", str(work / "calib"),
+             "--views", str(b.calibration_views), "--seed", "1")
+    marker_mm, marker_id = _plane_image(work / "plane.png")
+    _feedvib("calibrate", "--source", str(work / "calib"), "--out", str(work / "camera.yaml"),
+             "--plane-image", str(work / "plane.png"), "--plane-marker-mm", str(marker_mm),
+             "--plane-marker-id", str(marker_id), "--force")
+    done()
+
+    from feedvib.rig.plc import VirtualPlc
+
+    # One virtual PLC per ADS stage: it burns a core in real time, which training needs.
+    recording = work / "recording.mcap"
+    record = ["record", "--ads", rig.ads.net_id, "--rig", str(rig_file), "--program", "moves",
+              "--duration", str(b.record_s), "-o", str(recording), "--force"]
+    with VirtualPlc(rig, port=ads_port, mjpeg_port=mjpeg_port) as plc:
+        done = stage("record", f"{b.record_s:g} s of random moves over ADS "
+                     f"({plc.address}), camera {plc.mjpeg_url}")
+        try:
+            _feedvib(*record, "--camera", str(plc.mjpeg_url),
+                     "--calibration", str(work / "camera.yaml"))
+        except DemoError:
+            camera_failed = True
+        else:
+            camera_failed = False
+    if camera_failed:
+        # Rendering, JPEG coding and tracking 120 frames/s share the CPU with the real-time
+        # ADS loop; on a machine too busy for both, the link times out. The PLC's own
+        # camera-like deflection sensor (same fps, latency, noise) measures the same rig.
+        say("the camera recording failed (see above); recording the PLC's deflection "
+            "sensor instead")
+        # A fresh server on the next port: pyads keeps one connection per address per process.
+        backup = _on_port(rig, ads_port + 1)
+        backup_file = work / "virtual-rig-b.toml"
+        backup_file.write_text(to_toml(backup))
+        record[record.index(str(rig_file))] = str(backup_file)
+        with VirtualPlc(backup, port=ads_port + 1):
+            _feedvib(*record, "--deflection-symbol", rig.ads.symbols.deflection)
+    done()
+
+    done = stage("fit", "grey-box surrogate with 95 % intervals")
+    # One mode: the virtual rig has one. (With --modes auto a short recording can earn a
+    # spurious, heavily damped second mode by BIC, on which no vibration-free move exists.)
+    fit = ["fit", "-o", str(work / "surrogate.json"), "--report", str(work / "fit-report"),
+           "--modes", "1", "--force"]
+    try:
+        _feedvib(*fit, str(recording))
+    except DemoError:
+        # The fit wants the 1 kHz PLC-cycle grid; a recording read over ADS once per control
+        # step does not have it. The simulated recorder samples the same virtual rig at 1 kHz.
+        say("the fit refused the ADS recording (see above); recording the virtual rig at "
+            "1 kHz in simulation and fitting that")
+        sim_recording = work / "recording-sim.mcap"
+        _feedvib("record", "--sim", "--rig", str(rig_file), "--program", "moves",
+                 "--duration", str(max(b.record_s, 20.0)), "-o", str(sim_recording),
+                 "--force")
+        _feedvib(*fit, str(sim_recording))
+    done()
+
+    done = stage("train", f"PPO-LSTM for {b.train_steps} steps on the surrogate")
+    _feedvib("train", "--rig", str(rig_file), "--surrogate", str(work / "surrogate.json"),
+             "--steps", str(b.train_steps), "--n-envs", str(b.train_envs),
+             "-o", str(work / "run"))
+    done()
+
+    eval_rig = _on_port(rig, ads_port + 2)
+    eval_file = work / "virtual-rig-eval.toml"
+    eval_file.write_text(to_toml(eval_rig))
+    with VirtualPlc(eval_rig, port=ads_port + 2) as plc:
+        done = stage("eval", f"{b.eval_moves} moves per method over ADS ({plc.address}), "
+                     "real time")
+        _feedvib("eval", "--ads", rig.ads.net_id, "--rig", str(eval_file),
+                 "--policy", str(work / "run"), "--surrogate", str(work / "surrogate.json"),
+                 "--methods", b.eval_methods, "--moves", str(b.eval_moves),
+                 "--report", str(work / "report"))
+        done()
+
+    done = stage("robustness", f"{b.sim_moves} moves on the simulated rig, detune {b.detune}")
+    args = ["eval", "--sim", "--rig", str(rig_file), "--policy", str(work / "run"),
+            "--surrogate", str(work / "surrogate.json"), "--methods", b.eval_methods,
+            "--moves", str(b.sim_moves), "--report", str(work / "report-sim")]
+    if b.detune:
+        args += ["--detune", b.detune]
+    _feedvib(*args)
+    done()
+
+    total = time.perf_counter() - started
+    report = work / "report" / "report.md"
+    say("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
+        + f"; total {total:.0f} s")
+    say(f"report: {report}  (robustness on the simulated rig: "
+        f"{work / 'report-sim' / 'report.md'})")
+    return report
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m feedvib.demo [--quick] [--workdir DIR]``."""
+    parser = argparse.ArgumentParser(prog="python -m feedvib.demo", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="tiny budgets (a smoke test)")
+    parser.add_argument("--workdir", default="demo", help="output folder (replaced)")
+    args = parser.parse_args(argv)
+    try:
+        run_demo(args.workdir, QUICK if args.quick else FULL)
+    except FeedvibError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(exc.exit_code)
+
+
+if __name__ == "__main__":
+    main()

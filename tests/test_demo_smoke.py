@@ -1,0 +1,29 @@
+"""``make demo`` in miniature: every stage of the pipeline on the virtual rig, tiny budgets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from feedvib.demo import QUICK, run_demo
+
+
+def test_quick_demo_runs_every_stage_and_writes_the_report(tmp_path: Path) -> None:
+    said: list[str] = []
+    report = run_demo(tmp_path / "demo", QUICK, ads_port=49020, mjpeg_port=8112,
+                      say=said.append)
+    work = tmp_path / "demo"
+    assert report == work / "report" / "report.md" and report.is_file()
+    stages = [line.split(":")[0] for line in said if line[:1].isdigit()]
+    assert stages == ["1/6 calibrate", "2/6 record", "3/6 fit", "4/6 train", "5/6 eval",
+                      "6/6 robustness"]
+    assert (work / "camera.yaml").is_file() and (work / "surrogate.json").is_file()
+    assert any((work / "run").glob("*.zip"))
+    for folder in ("report", "report-sim"):
+        data = json.loads((work / folder / "results.json").read_text())
+        assert set(data["tables"][0]["methods"]) >= {"rl", "optimal"}
+        assert (work / folder / "eval.mcap").is_file()
+    # The simulated eval is deterministic enough to demand the optimum settles.
+    sim = json.loads((work / "report-sim" / "results.json").read_text())
+    assert sim["tables"][0]["methods"]["optimal"]["success_rate"] == 1.0
+    assert "report:" in said[-1]
