@@ -201,7 +201,7 @@ class PlcProgram:
         for _ in range(60):
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if binds(mid) else (lo, mid)
-        return hi
+        return hi + 1e-6  # a nanometre more, so that rounding of the distance can not bind
 
     def run(self, n_cycles: int) -> None:
         """Run ``n_cycles`` PLC cycles with the current inputs."""
