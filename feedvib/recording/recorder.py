@@ -18,6 +18,7 @@ on its own thread; the control loop only appends to a queue.
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +32,13 @@ from feedvib.config import RigConfig, load_rig
 from feedvib.errors import ConfigError, InputError
 from feedvib.recording.programs import Program, make_program
 from feedvib.recording.writer import RecordingWriter
+
+RT_PRIORITY = 20
+"""SCHED_FIFO priority of the control loop and its ADS link when allowed (as ``feedvib rig
+jog`` runs): the recorder's own threads then never delay a command."""
+
+SWITCH_INTERVAL_S = 0.0005
+"""Interpreter switch interval while a recording loop runs, s (Python's default is 5 ms)."""
 
 VELOCITY_RESOLUTION_MM_S = 0.001
 """Resolution of the simulated drive's velocity reading, mm/s (like a real drive's estimate)."""
@@ -195,6 +203,39 @@ class PlcClock:
         return None if self.offset_s is None else monotonic_s + self.offset_s
 
 
+class FrameClock:
+    """Exposure times of a live camera's frames from their (jittery) arrival times.
+
+    A camera exposes frames on a steady clock, but they arrive late by a varying amount
+    (encoding, network, driver buffering, bursts). With frame ``k`` exposed at ``t₀ + k·P``,
+    ``arrival − k·P`` is ``t₀`` plus that delay; its minimum over the recent frames is the
+    least-delayed one, the best estimate of ``t₀`` (a lower envelope, which also follows slow
+    drift between the camera's and the PC's clocks). Skipped frames advance ``k`` by the
+    number of periods in the gap.
+
+    :param period_s: the camera's frame period, s.
+    :param window: frames over which the envelope is taken.
+    """
+
+    def __init__(self, period_s: float, window: int = 60) -> None:
+        from collections import deque
+
+        self.period_s = float(period_s)
+        self._offsets: deque[float] = deque(maxlen=window)
+        self._k = -1
+        self._last_s: float | None = None
+
+    def stamp(self, arrival_s: float) -> float:
+        """The estimated exposure time (same clock as ``arrival_s``) of the next frame."""
+        if self._last_s is None:
+            self._k = 0
+        else:
+            self._k += max(1, round((arrival_s - self._last_s) / self.period_s))
+        self._last_s = arrival_s
+        self._offsets.append(arrival_s - self._k * self.period_s)
+        return self._k * self.period_s + min(self._offsets)
+
+
 _QUALITY = {"tracked": 1.0, "detected": 0.8, "lost": 0.0}
 """Numeric quality of the tracker's labels (0 = no measurement)."""
 
@@ -202,24 +243,27 @@ _QUALITY = {"tracked": 1.0, "detected": 0.8, "lost": 0.0}
 class CameraThread:
     """Read frames, track the deflection, log each sample on the PLC time base.
 
-    A frame's exposure time is taken as its arrival on the monotonic clock minus the
-    camera's nominal latency (``sensors.camera_latency_s``), then mapped onto PLC time by
-    :class:`PlcClock`; ``latency_s`` logs the nominal latency plus the measured tracking time.
+    A frame's exposure time is its arrival on the monotonic clock, de-jittered on the camera's
+    frame clock (:class:`FrameClock`, with ``period_s``), minus the camera's nominal latency
+    (``latency_s``), then mapped onto PLC time by :class:`PlcClock`; the logged ``latency_s``
+    is the time from that exposure estimate until the tracked value was available.
 
     :param source: a frame source yielding ``(timestamp_s, frame)``.
     :param tracker: ``tracker.update(frame, t) -> DeflectionSample``.
     :param clock: maps monotonic time to PLC time.
     :param writer: the recording.
     :param latency_s: nominal exposure-to-arrival latency of the camera, s.
+    :param period_s: the camera's frame period, s (None: stamp at arrival, no de-jitter).
     :param jpeg_every: also log every n-th frame as ``/camera/image`` (0 = never).
     """
 
     def __init__(self, source: Any, tracker: Any, clock: PlcClock, writer: RecordingWriter,
                  source_name: str = "camera", latency_s: float = 0.0,
-                 jpeg_every: int = 0) -> None:
+                 period_s: float | None = None, jpeg_every: int = 0) -> None:
         self.source, self.tracker, self.clock, self.writer = source, tracker, clock, writer
         self.source_name = source_name
         self.latency_s = float(latency_s)
+        self.frame_clock = FrameClock(period_s) if period_s else None
         self.jpeg_every = jpeg_every
         self.frames = 0
         self.failed = 0
@@ -243,16 +287,18 @@ class CameraThread:
                 arrived_s = time.monotonic()
                 if self._stop.is_set():
                     break
+                exposed_s = (self.frame_clock.stamp(arrived_s) if self.frame_clock
+                             else arrived_s) - self.latency_s
                 sample = self.tracker.update(frame, stamp_s)
                 done_s = time.monotonic()
-                t_plc = self.clock.to_plc_s(arrived_s - self.latency_s)
+                t_plc = self.clock.to_plc_s(exposed_s)
                 if t_plc is None:
                     continue  # no PLC time yet: nothing to align the frame with
                 value = float(getattr(sample, "deflection_mm", math.nan))
                 label = getattr(sample, "quality", 1.0)
                 quality = _QUALITY.get(label, 0.0) if isinstance(label, str) else float(label)
                 ok = math.isfinite(value) and quality > 0
-                latency = self.latency_s + (done_s - arrived_s)
+                latency = done_s - exposed_s
                 self.latencies_s.append(latency)
                 self.writer.write_deflection(t_plc, value if ok else None, self.source_name,
                                              quality if ok else 0.0, latency)
@@ -274,13 +320,15 @@ class CameraThread:
 def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: float,
                 writer: RecordingWriter, *, deflection_symbol: str | None = None,
                 camera: CameraThread | None = None, clock: Any = None,
-                progress: Progress | None = None) -> dict[str, Any]:
+                progress: Progress | None = None, rt_priority: int | None = None
+                ) -> dict[str, Any]:
     """Record an :class:`~feedvib.ads.axis.AxisIO` running ``program`` in a control loop.
 
     :param axis: the axis, wrapped in :class:`~feedvib.ads.safety.SafeAxis` here.
     :param deflection_symbol: log ``AxisState.deflection_mm`` (read in the same sum-read).
     :param camera: a camera thread (started here once PLC time is known), or None.
     :param clock: the loop's clock (default the wall clock; a manual ``SimAxis`` gives its own).
+    :param rt_priority: run the control loop under SCHED_FIFO at this priority (if allowed).
     :returns: loop timing, counts and camera latency.
     """
     from feedvib.ads.loop import ControlLoop
@@ -334,15 +382,21 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
             return wanted
 
         timed = TimedAxis()
+        # The camera and writer threads share the interpreter lock with the loop; a short
+        # switch interval hands it back to the loop within ~1 ms instead of 5 ms, which
+        # keeps each ADS round trip well inside its timeout (one control step).
+        switch_s = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_s, SWITCH_INTERVAL_S))
         timed.read_state()
         t0 = cycle_time_s(safe.last_state.plc_cycle, dt)
         writer.write_event(t0, "recording_start", {"source": "axis", **program.describe()})
         if camera is not None:
             camera.start()
         try:
-            stats = ControlLoop(timed, step, config.timing.control_step_s, clock=clock).run(
-                duration_s=duration_s)
+            stats = ControlLoop(timed, step, config.timing.control_step_s, clock=clock,
+                                rt_priority=rt_priority).run(duration_s=duration_s)
         finally:
+            sys.setswitchinterval(switch_s)
             if camera is not None:
                 camera.stop()
             safe.command(0.0)
@@ -500,7 +554,8 @@ def _record_plc(config: RigConfig, program: Program, options: RecordOptions,
     symbol = options.deflection_symbol
     if symbol is not None:
         config = config.replace(ads=_with_deflection(config, symbol))
-    axis = PyadsAxis(config, net_id=options.net_id, ip=options.ip).open()
+    axis = PyadsAxis(config, net_id=options.net_id, ip=options.ip,
+                     rt_priority=RT_PRIORITY).open()
     camera = None
     if options.camera_source is not None:
         from feedvib.vision.sources import open_source
@@ -510,12 +565,13 @@ def _record_plc(config: RigConfig, program: Program, options: RecordOptions,
         camera = CameraThread(source, DeflectionTracker(camera_model),
                               PlcClock(config.timing.plc_cycle_s), writer,
                               source_name="camera", latency_s=config.sensors.camera_latency_s,
-                              jpeg_every=12)
+                              period_s=1.0 / config.sensors.camera_fps, jpeg_every=12)
     elif symbol is None:
         raise ConfigError("a PLC recording needs a deflection source: --camera SOURCE "
                           "--calibration FILE, or --deflection-symbol SYM")
     return record_axis(axis, config, program, options.duration_s, writer,
-                       deflection_symbol=symbol, camera=camera, progress=live)
+                       deflection_symbol=symbol, camera=camera, progress=live,
+                       rt_priority=RT_PRIORITY)
 
 
 def _with_deflection(config: RigConfig, symbol: str) -> Any:

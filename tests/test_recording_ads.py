@@ -1,0 +1,138 @@
+"""Recording the virtual PLC over real ADS (loopback TCP) with the virtual camera streamed as
+MJPEG over HTTP, tracked by the real OpenCV tracker: no dropped axis samples at the control
+rate, camera frames at their rate, and camera and axis on one clock within one frame.
+(Ports 48950–48999, HTTP 8100–8109.)"""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from feedvib.ads import PyadsAxis
+from feedvib.config import reference_rig
+from feedvib.recording import RecordingWriter, load_recording
+from feedvib.recording.inspect import inspect_recording
+from feedvib.recording.programs import make_program
+from feedvib.recording.recorder import CameraThread, PlcClock, record_axis
+
+DURATION_S = 8.0
+CAMERA_FPS = 30.0
+"""The virtual camera renders every frame in Python; on the shared test machine 120 fps of
+rendering would take the CPU from the PLC's own task, so the test's camera runs at 30 fps
+(the 60 s run at the reference rig's 120 fps is in ``benchmarks/bench_recording.py``)."""
+
+
+_PLC = textwrap.dedent("""
+    import dataclasses, signal, sys, threading, time
+    import numpy as np
+    from feedvib.config import reference_rig
+    from feedvib.rig.plc import VirtualPlc
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *args: stop.set())
+    samples = []
+    config = reference_rig()
+    config = config.replace(sensors=dataclasses.replace(config.sensors,
+                                                        camera_fps=float(sys.argv[4])))
+    with VirtualPlc(config, port=int(sys.argv[2]), mjpeg_port=int(sys.argv[3]),
+                    rt_priority=20) as plc:
+        print(plc.mjpeg_url, flush=True)
+        while not stop.is_set():
+            # Ground truth: the simulator's true deflection with its PLC cycle.
+            _, outputs, _, deflection = plc.snapshot()
+            samples.append((outputs.cycle, deflection))
+            time.sleep(0.002)
+    np.save(sys.argv[1], np.array(samples))
+""")
+
+
+def _lag_s(t_cam: np.ndarray, y_cam: np.ndarray, t_true: np.ndarray, y_true: np.ndarray
+           ) -> float:
+    """The shift of the camera's time stamps that best matches the truth (least squares)."""
+    shifts = np.arange(-0.05, 0.05, 0.0005)
+    errors = [np.mean((y_cam - np.interp(t_cam - s, t_true, y_true)) ** 2) for s in shifts]
+    return float(shifts[int(np.argmin(errors))])
+
+
+@pytest.mark.slow
+def test_ads_recording_with_the_virtual_camera(tmp_path):
+    from feedvib.vision.camera_model import CameraModel
+    from feedvib.vision.sources import VideoCaptureSource
+    from feedvib.vision.track import DeflectionTracker
+
+    config = reference_rig()
+    # The stream's own latency (render, JPEG, HTTP, decode) is what the alignment must stay
+    # within one frame of, so the frames are stamped at arrival (latency 0).
+    config = config.replace(sensors=dataclasses.replace(config.sensors, camera_fps=CAMERA_FPS,
+                                                        camera_latency_s=0.0))
+    path = tmp_path / "ads.mcap"
+    truth_file = tmp_path / "truth.npy"
+    # The virtual PLC runs in its own process, as a real PLC runs on its own machine.
+    plc = subprocess.Popen([sys.executable, "-c", _PLC, str(truth_file), "48952", "8102",
+                            str(CAMERA_FPS)],
+                           stdout=subprocess.PIPE, text=True)
+    try:
+        url = plc.stdout.readline().strip()
+        assert url.startswith("http://"), url
+        client = config.replace(ads=dataclasses.replace(config.ads, ip="127.0.0.1:48952"))
+        model = CameraModel.default()
+        source = VideoCaptureSource(url)
+        with RecordingWriter(path, client, camera=model.to_dict()) as writer:
+            camera = CameraThread(source, DeflectionTracker(model), PlcClock(0.001), writer,
+                                  latency_s=config.sensors.camera_latency_s,
+                                  period_s=1.0 / CAMERA_FPS)
+            # A generous ADS timeout: on a loaded machine a slow round trip is a late step
+            # (which the log must show), not a lost link.
+            result = record_axis(PyadsAxis(client, rt_priority=20, timeout_s=0.08).open(),
+                                 client,
+                                 make_program("moves", client, np.random.default_rng(0)),
+                                 DURATION_S, writer, camera=camera, rt_priority=20)
+        source.close()
+    finally:
+        plc.send_signal(signal.SIGTERM)
+        plc.wait(timeout=20)
+    truth = np.load(truth_file)
+
+    rec = load_recording(path)
+    report = inspect_recording(path)
+    # Axis: the recorder logs every step the loop ran, and the log shows exactly the steps
+    # the loop missed (zero on an unloaded machine; see benchmarks/bench_recording.py for the
+    # 60 s run at the reference rig's rates).
+    loop = result["loop"]
+    assert len(rec.axis) == loop["steps"] == result["axis"]
+    step = config.timing.cycles_per_step
+    gaps = np.diff(rec.axis["plc_cycle"].to_numpy())
+    assert np.median(gaps) == step
+    assert report["channels"]["/axis/state"]["dropped_samples"] <= loop["missed_steps"] + \
+        result["steps_with_cycle_gap"]
+    assert loop["steps"] == round(DURATION_S / config.timing.control_step_s)
+    # Camera: frames logged at (about) the camera's rate, tracked.
+    frames = rec.deflection
+    ok = frames["quality"] > 0
+    rate = report["channels"]["/deflection"]["rate_hz"]
+    assert len(frames) == result["frames"]  # every tracked frame is in the file
+    assert rate > 0.7 * config.sensors.camera_fps, rate
+    assert ok.mean() > 0.9
+    assert frames["latency_s"].min() >= 0
+    # One clock: the camera's deflection matches the simulator's true deflection at the
+    # logged PLC times to within one camera frame.
+    cycles, y_true = truth.T
+    order = np.argsort(cycles, kind="stable")
+    t_true, y_true = cycles[order] / 1000, y_true[order]
+    t_cam = frames["time_s"].to_numpy()[ok]
+    y_cam = frames["deflection_mm"].to_numpy()[ok]
+    inside = (t_cam > t_true[0] + 0.1) & (t_cam < t_true[-1] - 0.1)
+    assert np.abs(y_true).max() > 0.5  # the moves made the structure ring
+    lag = _lag_s(t_cam[inside], y_cam[inside], t_true, y_true)
+    assert abs(lag) < 1.0 / config.sensors.camera_fps, lag
+    # The best shift is a clear optimum of a real match: the virtual camera renders on a
+    # loaded machine at irregular instants (a few ms at ~200 mm/s of deflection rate), which
+    # is what keeps the match from being exact.
+    matched = np.interp(t_cam[inside] - lag, t_true, y_true)
+    assert np.corrcoef(y_cam[inside], matched)[0, 1] > 0.3, (lag, result)
