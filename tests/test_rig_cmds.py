@@ -178,3 +178,31 @@ def test_signal_during_a_jog_leaves_the_axis_at_zero_and_disabled(sig: int) -> N
         assert not outputs.error  # it stopped because it was told to, not by the watchdog
         time.sleep(0.2)
         assert math.isclose(plc.snapshot()[1].velocity_mm_s, 0.0, abs_tol=1e-3)
+
+
+def test_serve_streams_the_camera_for_video_capture() -> None:
+    import cv2
+
+    proc = subprocess.Popen([*CLI, "rig", "serve", "--port", "48946", "--mjpeg-port", "8093",
+                             "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ready = json.loads(proc.stdout.readline())
+        assert ready["mjpeg"] == "http://127.0.0.1:8093/stream.mjpg"
+        cap = cv2.VideoCapture(ready["mjpeg"])
+        try:
+            ok, frame = cap.read()
+        finally:
+            cap.release()
+        assert ok and frame.shape[:2] == (480, 640)
+    finally:
+        proc.send_signal(signal.SIGINT)  # Ctrl-C ends serve cleanly
+        proc.communicate(timeout=10)
+    assert proc.returncode == 0
+
+
+@pytest.mark.parametrize("command", ["show", "serve", "jog", "status"])
+def test_every_rig_command_has_an_example(command: str,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run_cli(["rig", command, "--help"], capsys)
+    assert code == 0
+    assert "Example: feedvib rig " + command in out

@@ -63,17 +63,16 @@ def serve(rig_path: Path | None, port: int, host: str, mjpeg_port: int | None, s
 
     Example: feedvib rig serve --port 48898 --mjpeg-port 8090
     """
+    from feedvib.rig.plc import VirtualPlc
     from feedvib.rig.plc import serve as serve_plc
 
-    def ready(plc: object) -> None:
-        info = {"ads": plc.address, "net_id": plc.config.ads.net_id,  # type: ignore[attr-defined]
-                "ams_port": plc.config.ads.port, "mjpeg": plc.mjpeg_url}  # type: ignore[attr-defined]
+    def ready(plc: VirtualPlc) -> None:
+        info = plc.info()
         if as_json:
-            click.echo(json.dumps(info))
-            return
-        console.print(
-            f"virtual PLC {info['net_id']}:{info['ams_port']} serving ADS on {info['ads']}"
-            + (f", camera at {info['mjpeg']}" if info["mjpeg"] else "") + " (Ctrl-C stops)")
+            click.echo(json.dumps(info))  # one line: scripts wait for it
+        else:
+            console.print(f"virtual PLC {info['net_id']}:{info['ams_port']} serving ADS on "
+                          f"{info['ads']}; camera: {info['mjpeg'] or 'off'} (Ctrl-C stops)")
 
     serve_plc(load_rig_option(rig_path), port=port, host=host, mjpeg_port=mjpeg_port, seed=seed,
               duration_s=duration, on_ready=ready, rt_priority=rt_priority)

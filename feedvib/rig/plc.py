@@ -336,6 +336,11 @@ class VirtualPlc:
     def mjpeg_url(self) -> str | None:
         return self._mjpeg.url if self._mjpeg is not None else None
 
+    def info(self) -> dict[str, Any]:
+        """Where to reach this PLC: ADS address, AMS Net ID and port, MJPEG URL (or None)."""
+        return {"ads": self.address, "net_id": self.config.ads.net_id,
+                "ams_port": self.config.ads.port, "mjpeg": self.mjpeg_url}
+
     def client_config(self) -> RigConfig:
         """The rig config with ``ads.ip`` pointing at this server."""
         return self.config.replace(ads=dataclasses.replace(self.config.ads, ip=self.address))
