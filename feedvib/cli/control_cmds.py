@@ -90,6 +90,7 @@ def compare(n_moves: int, seed: int, rig_path: Path | None, as_json: bool) -> No
 
     Example: feedvib sim compare --moves 20 --seed 1 --json
     """
+    from rich import box
     from rich.progress import Progress
     from rich.table import Table
 
@@ -104,10 +105,11 @@ def compare(n_moves: int, seed: int, rig_path: Path | None, as_json: bool) -> No
     if as_json:
         emit_json(result.to_dict())
         return
-    table = Table(title=f"{n_moves} moves on rig {config.name!r} (settling ratio: ÷ optimal)")
-    for name in ("method", "success", "settling median s", "settling p90 s", "ratio median",
-                 "ratio max", "residual mean mm", "residual max mm", "peak defl. mm",
-                 "|final err| max mm"):
+    table = Table(title=f"{n_moves} moves on rig {config.name!r}; ÷opt = settling time ÷ "
+                        "the optimal move's; residual and peak: |deflection| in mm",
+                  box=box.SIMPLE_HEAD)
+    for name in ("method", "ok", "settle med s", "p90 s", "÷opt med", "÷opt max",
+                 "resid mean", "resid max", "peak max", "|err| max mm"):
         table.add_column(name, justify="right")
     fmt = lambda x: "—" if not math.isfinite(x) else f"{x:.3f}"  # noqa: E731
     for method, row in result.table().items():
