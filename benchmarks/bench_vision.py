@@ -42,6 +42,40 @@ def _timed(func, frames, passes: int) -> tuple[float, float]:
     return n / (time.process_time() - cpu0), n / (time.perf_counter() - wall0)
 
 
+def _accuracy(camera: VirtualCamera, frames: list, edges: bool) -> dict:
+    """Errors of marker centres (px) and deflection (µm) against the renderer's truth."""
+    tracker = DeflectionTracker(camera.model, camera.layout,
+                                zero_mm=camera.layout.rest_offset_mm, edges=edges)
+    centre_err, defl_err, ts, ys = [], [], [], []
+    for f in frames:
+        s = tracker.update(f.image, f.exposure_time_s)
+        truth = camera.marker_corners_px(f.carriage_mm, f.deflection_mm)
+        centre_err.append(np.hypot(*(np.array(s.tip_px) - truth[1].mean(axis=0))))
+        centre_err.append(np.hypot(*(np.array(s.reference_px) - truth[0].mean(axis=0))))
+        defl_err.append(s.deflection_mm - f.deflection_mm)
+        ts.append(s.timestamp_s)
+        ys.append(s.deflection_mm)
+    err = np.array(centre_err)
+    return {"centre_error_rms_px": float(np.sqrt(np.mean(err ** 2))),
+            "centre_error_max_px": float(err.max()),
+            "deflection_error_rms_um": float(np.sqrt(np.mean(np.square(defl_err))) * 1000),
+            "fit": fit_sinusoid(np.array(ts), np.array(ys))}
+
+
+def _pixel_locking(camera_noisy: VirtualCamera) -> dict:
+    """Peak-to-peak deflection error (px) over sub-pixel steps on noise-free frames."""
+    cam = VirtualCamera(camera_noisy.model, camera_noisy.layout, noise_gray=0.0)
+    steps = np.arange(33) * cam.model.mm_per_px / 32
+    out = {}
+    for name, edges in (("edge_fit", True), ("cornersubpix_only", False)):
+        tracker = DeflectionTracker(cam.model, cam.layout,
+                                    zero_mm=cam.layout.rest_offset_mm, edges=edges)
+        err = [tracker.update(cam.render(0, d), k / 120).deflection_mm - d
+               for k, d in enumerate(steps)]
+        out[name] = float(np.ptp(err) / cam.model.mm_per_px)
+    return out
+
+
 def run() -> dict:
     cv2.setNumThreads(1)
     camera = VirtualCamera()
@@ -58,6 +92,10 @@ def run() -> dict:
     roi = DeflectionTracker(camera.model, camera.layout, zero_mm=zero)
     clock = iter(range(10**9))
     roi_fps, roi_wall = _timed(lambda im: roi.update(im, next(clock) / fps), images, PASSES)
+    plain = DeflectionTracker(camera.model, camera.layout, zero_mm=zero, edges=False)
+    clock2 = iter(range(10**9))
+    plain_fps, plain_wall = _timed(lambda im: plain.update(im, next(clock2) / fps), images,
+                                   PASSES)
     full = DeflectionTracker(camera.model, camera.layout, zero_mm=zero, roi=False)
     full_fps, full_wall = _timed(lambda im: full.update(im, 0.0), images, 1)
     stock = cv2.aruco.ArucoDetector(camera.layout.aruco_dictionary(),
@@ -65,18 +103,10 @@ def run() -> dict:
     stock_fps, stock_wall = _timed(lambda im: stock.detectMarkers(im), images, 1)
 
     # --- accuracy against the ground truth --------------------------------------------------
-    tracker = DeflectionTracker(camera.model, camera.layout, zero_mm=zero)
-    centre_err, defl_err, ts, ys = [], [], [], []
-    for f in frames:
-        s = tracker.update(f.image, f.exposure_time_s)
-        truth = camera.marker_corners_px(f.carriage_mm, f.deflection_mm)
-        centre_err.append(np.hypot(*(np.array(s.tip_px) - truth[1].mean(axis=0))))
-        centre_err.append(np.hypot(*(np.array(s.reference_px) - truth[0].mean(axis=0))))
-        defl_err.append(s.deflection_mm - f.deflection_mm)
-        ts.append(s.timestamp_s)
-        ys.append(s.deflection_mm)
-    centre_err = np.array(centre_err)
-    fit = fit_sinusoid(np.array(ts), np.array(ys))
+    accuracy = {name: _accuracy(camera, frames, edges) for name, edges in
+                (("edge_fit", True), ("cornersubpix_only", False))}
+    fit = accuracy["edge_fit"].pop("fit")
+    accuracy["cornersubpix_only"].pop("fit")
 
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -99,17 +129,22 @@ def run() -> dict:
     result = {
         "frames": N_FRAMES, "image": "640x480", "threads": cv2.getNumThreads(),
         "roi_tracker_fps": round(roi_fps, 1),
+        "roi_tracker_cornersubpix_only_fps": round(plain_fps, 1),
         "full_frame_tracker_fps": round(full_fps, 1),
         "stock_detectMarkers_fps": round(stock_fps, 1),
         "ratio_roi_vs_stock_full_frame": round(roi_fps / stock_fps, 2),
-        "wall_clock_fps": {"roi_tracker": round(roi_wall, 1), "full_frame_tracker":
+        "wall_clock_fps": {"roi_tracker": round(roi_wall, 1),
+                           "roi_tracker_cornersubpix_only": round(plain_wall, 1),
+                           "full_frame_tracker":
                            round(full_wall, 1), "stock_detectMarkers": round(stock_wall, 1)},
         "fps_basis": "frames per CPU-second of this process, one OpenCV thread",
         "roi_full_detections": roi.full_detections,
-        "centre_error_rms_px": float(np.sqrt(np.mean(centre_err ** 2))),
-        "centre_error_max_px": float(centre_err.max()),
+        "centre_error_rms_px": accuracy["edge_fit"]["centre_error_rms_px"],
+        "centre_error_max_px": accuracy["edge_fit"]["centre_error_max_px"],
+        "deflection_error_rms_um": accuracy["edge_fit"]["deflection_error_rms_um"],
+        "cornersubpix_only": accuracy["cornersubpix_only"],
         "stock_subpix_centre_error_rms_px": float(np.sqrt(np.mean(np.square(stock_err)))),
-        "deflection_error_rms_um": float(np.sqrt(np.mean(np.square(defl_err))) * 1000),
+        "pixel_locking_px": _pixel_locking(camera),
         "amplitude_error_pct": 100 * (fit.amplitude_mm / AMP_MM - 1),
         "frequency_error_pct": 100 * (fit.freq_hz / FREQ_HZ - 1),
         "noise_floor_um": floor,

@@ -49,6 +49,22 @@ def test_sinusoid_amplitude_and_frequency_are_recovered(camera: VirtualCamera) -
     assert {s.quality for s in samples[1:]} == {"tracked"}
 
 
+def test_sub_pixel_motion_is_measured_without_pixel_locking() -> None:
+    """A tip moved in steps of 1/16 px (noise-free frames): errors stay well below 0.01 px."""
+    cam = VirtualCamera(noise_gray=0.0)
+    tracker = DeflectionTracker(cam.model, cam.layout, zero_mm=cam.layout.rest_offset_mm)
+    steps = np.arange(17) * cam.model.mm_per_px / 16
+    errors = [tracker.update(cam.render(0, d), k / 120).deflection_mm - d
+              for k, d in enumerate(steps)]
+    assert np.ptp(errors) / cam.model.mm_per_px < 0.01
+    # cornerSubPix alone locks to the pixel grid by a few hundredths of a pixel.
+    plain = DeflectionTracker(cam.model, cam.layout, zero_mm=cam.layout.rest_offset_mm,
+                              edges=False)
+    plain_errors = [plain.update(cam.render(0, d), k / 120).deflection_mm - d
+                    for k, d in enumerate(steps)]
+    assert np.ptp(plain_errors) > 3 * np.ptp(errors)
+
+
 def test_static_noise_floor_is_micrometres(camera: VirtualCamera) -> None:
     t = np.array([0.0, 0.5])
     frames = list(render_sequence(camera, t, np.zeros(2), np.zeros(2),
@@ -69,7 +85,11 @@ def test_roi_and_full_frame_paths_agree(camera: VirtualCamera) -> None:
     full_tracker, full = _track(camera, frames, roi=False)
     a = np.array([s.deflection_mm for s in fast])
     b = np.array([s.deflection_mm for s in full])
-    assert np.abs(a - b).max() < 1e-3
+    truth = np.array([f.deflection_mm for f in frames])
+    # Both paths end in the same edge fit; they start it from slightly different corners and
+    # so sample slightly different pixels: they agree to the noise level (µm).
+    assert np.abs(a - b).max() < 0.005
+    assert np.abs(a - truth).max() < 0.01 and np.abs(b - truth).max() < 0.01
     assert full_tracker.full_detections == len(frames)
 
 

@@ -202,8 +202,12 @@ class CameraModel:
         Undistorts, then intersects each pixel's ray with the plane (an exact homography for a
         plane), so perspective and lens distortion do not bias the measurement.
         """
+        return self.normalized_to_plane(self.undistort_points(points_px))
+
+    def normalized_to_plane(self, norm: np.ndarray) -> np.ndarray:
+        """Plane coordinates (X, Y) in mm of normalised undistorted image points (N, 2)."""
+        norm = np.asarray(norm, dtype=np.float64).reshape(-1, 2)
         if self.has_plane:
-            norm = self.undistort_points(points_px)
             inv = self.plane_homography_inv()
             homog = norm @ inv[:, :2].T + inv[:, 2]
             return homog[:, :2] / homog[:, 2:3]
@@ -211,8 +215,17 @@ class CameraModel:
             raise InputError("the camera model has no measurement-plane scale; "
                              "run feedvib calibrate with --plane-image")
         # Without a pose: a fronto-parallel plane at the scale measured at the image centre.
-        norm = self.undistort_points(points_px)
         return norm * self.fx * self.mm_per_px
+
+    def normalized_to_pixels(self, norm: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (N, 2), with distortion, of normalised undistorted points (N, 2)."""
+        import cv2
+
+        norm = np.asarray(norm, dtype=np.float64).reshape(-1, 2)
+        rays = np.column_stack([norm, np.ones(len(norm))])
+        px, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), self.camera_matrix,
+                                  self.distortion)
+        return px.reshape(-1, 2)
 
     def project_plane_points(self, plane_mm: np.ndarray) -> np.ndarray:
         """Pixel coordinates (N, 2) of plane points (N, 2) in mm, with distortion."""

@@ -21,6 +21,7 @@ inward bias that blur gives each corner of a black square is symmetric and cance
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -76,6 +77,10 @@ class _Track:
     """Coarse-resolution patch of the marker from the last frame it was found in."""
     template_origin: np.ndarray = field(default_factory=lambda: np.zeros(2))
     """Full-resolution image position of the template's top-left pixel."""
+    template_corners: np.ndarray | None = None
+    """The marker's corners in the frame the template was cut from, px."""
+    history: list[tuple[float, tuple[float, float]]] = field(default_factory=list)
+    """(timestamp, centre) of the last three frames the marker was found in."""
     side_px: float = math.nan
     """Mean side of the marker when last found, px (a sudden change means a wrong match)."""
 
@@ -91,11 +96,13 @@ class DeflectionTracker:
         every time (the stock method, for comparison).
     :param search_px: extra margin around the predicted marker box searched in the ROI, px.
     :param min_score: smallest normalised cross-correlation that counts as found in the ROI.
+    :param edges: refine each marker by its four outer edges (see :func:`_edge_corners`);
+        ``False`` uses the ``cornerSubPix`` corners directly.
     """
 
     def __init__(self, model: CameraModel, layout: MarkerLayout | None = None, *,
                  zero_mm: float | None = None, roi: bool = True, search_px: int = 24,
-                 min_score: float = 0.6) -> None:
+                 min_score: float = 0.6, edges: bool = True) -> None:
         if not model.has_plane and model.mm_per_px is None:
             raise InputError("the camera model has no measurement plane; run feedvib calibrate "
                              "with --plane-image to measure mm per pixel")
@@ -105,6 +112,8 @@ class DeflectionTracker:
         self.roi = roi
         self.search_px = int(search_px)
         self.min_score = float(min_score)
+        self.edges = edges
+        self._rays = model.ray_grid() if edges else None
         params = cv2.aruco.DetectorParameters()
         # Our own cornerSubPix below refines both paths identically.
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
@@ -133,37 +142,87 @@ class DeflectionTracker:
         gray = _as_gray(frame)
         if gray is None:
             return DeflectionSample(timestamp_s, math.nan, "lost")
-        found: dict[int, np.ndarray] = {}
-        windows: dict[int, tuple[np.ndarray, int, int]] = {}
-        need_full = []
-        for mid in self._ids:
-            hit = self._track_roi(gray, mid, timestamp_s) if self.roi else None
-            if hit is None:
-                need_full.append(mid)
-            else:
-                found[mid], windows[mid] = hit
+        # mid -> (pixel corners (4, 2) float32, normalised corners (4, 2) or None)
+        found: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
+        how: dict[int, str] = {}
+        tracked = [m for m in self._ids if self._tracks[m].corners is not None] if self.roi \
+            else []
+        if tracked and self.edges:
+            # 1. The edge fit straight from the predicted corners: it checks itself (each edge
+            #    must lie near the middle of its profiles), so no search is needed while the
+            #    motion is smooth.
+            predicted = {m: self._predict(m, timestamp_s) for m in tracked}
+            for mid, hit in self._edge_refine(gray, predicted, check_side=True).items():
+                found[mid], how[mid] = hit, "predicted"
+        # 2. Markers that moved unpredictably: search around the prediction.
+        coarse: dict[int, tuple[np.ndarray, tuple[np.ndarray, int, int]]] = {}
+        for mid in tracked:
+            if mid not in found:
+                hit = self._track_roi(gray, mid, timestamp_s)
+                if hit is not None:
+                    coarse[mid] = hit
+        if coarse and self.edges:
+            for mid, hit in self._edge_refine(gray, {m: c for m, (c, _) in coarse.items()},
+                                              check_side=True).items():
+                found[mid], how[mid] = hit, "searched"
+        for mid, (corners, _) in coarse.items():
+            if mid not in found:
+                refined = self._refine(gray, corners, self._tracks[mid].side_px)
+                if refined is not None:
+                    found[mid], how[mid] = (refined, None), "searched"
+        # 3. Lost markers: full-frame detection.
+        need_full = [mid for mid in self._ids if mid not in found]
         if need_full:
-            found.update(self._detect_full(gray, need_full))
+            for mid, corners in self._detect_full(gray, need_full).items():
+                found[mid], how[mid] = (corners, None), "detected"
+        if self.edges:
+            # Markers found by cornerSubPix (full detection, or ROI fallback): edges too.
+            pending = {m: c for m, (c, n) in found.items() if n is None}
+            if pending:
+                found.update(self._edge_refine(gray, pending, check_side=False))
         for mid in self._ids:
             if mid in found:
-                self._remember(gray, mid, found[mid], timestamp_s, windows.get(mid))
+                window = coarse[mid][1] if how[mid] == "searched" else None
+                self._remember(gray, mid, found[mid][0], timestamp_s, window,
+                               keep_template=how[mid] == "predicted")
             else:
                 self._tracks[mid] = _Track()
         if len(found) < 2:
             return DeflectionSample(timestamp_s, math.nan, "lost")
         return self._sample(found, timestamp_s, "detected" if need_full else "tracked")
 
-    def _sample(self, found: dict[int, np.ndarray], timestamp_s: float,
-                quality: Quality) -> DeflectionSample:
+    def _edge_refine(self, gray: np.ndarray, corners: dict[int, np.ndarray], check_side: bool
+                     ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Edge-refined (pixel, normalised) corners of the markers whose edges are clean."""
+        mids = list(corners)
+        stack = np.stack([corners[m] for m in mids]).astype(np.float64)
+        norm, ok = _edge_corners(gray, stack, self._rays)
+        if not ok.any():
+            return {}
+        px = self.model.normalized_to_pixels(norm[ok].reshape(-1, 2)).reshape(-1, 4, 2)
+        out = {}
+        for j, mid in enumerate(m for m, good in zip(mids, ok, strict=True) if good):
+            pixel = px[j].astype(np.float32)
+            side = self._tracks[mid].side_px
+            if check_side and not abs(_mean_side(pixel) - side) <= 0.1 * side:
+                continue  # a wrong match (the NaN of a fresh track also lands here)
+            out[mid] = (pixel, norm[ok][j])
+        return out
+
+    def _sample(self, found: dict[int, tuple[np.ndarray, np.ndarray | None]],
+                timestamp_s: float, quality: Quality) -> DeflectionSample:
         ref, tip = found[self.layout.reference_id], found[self.layout.tip_id]
-        plane = self.model.pixels_to_plane(np.vstack([ref, tip]).astype(np.float64))
+        corners = np.vstack([ref[0], tip[0]]).astype(np.float64)
+        norm = np.vstack([self.model.undistort_points(c) if n is None else n
+                          for c, n in ((ref[0], ref[1]), (tip[0], tip[1]))])
+        plane = self.model.normalized_to_plane(norm)
         # Centre = mean of the four corners on the plane; tip minus reference in one go.
         diff = (plane[4:].sum(axis=0) - plane[:4].sum(axis=0)) * 0.25
         raw = float(diff[0])
         if self.zero_mm is None:
             self.zero_mm = raw
-        rx, ry = (ref.sum(axis=0) * 0.25).tolist()
-        tx, ty = (tip.sum(axis=0) * 0.25).tolist()
+        rx, ry = (corners[:4].sum(axis=0) * 0.25).tolist()
+        tx, ty = (corners[4:].sum(axis=0) * 0.25).tolist()
         return DeflectionSample(timestamp_s, raw - self.zero_mm, quality, raw, float(diff[1]),
                                 (tx, ty), (rx, ry))
 
@@ -185,14 +244,41 @@ class DeflectionTracker:
 
     # --- ROI tracking -------------------------------------------------------------------
 
+    def _predict(self, mid: int, timestamp_s: float) -> np.ndarray:
+        """Corners of a tracked marker extrapolated to ``timestamp_s``.
+
+        A parabola through the last three centres (Lagrange extrapolation, so dropped frames
+        are fine): a vibrating tip accelerates hard, and a constant-velocity guess would miss
+        it by several pixels at every turning point.
+        """
+        track = self._tracks[mid]
+        hist = track.history
+        if len(hist) < 2 or not 0 < timestamp_s - hist[-1][0] < 0.5:
+            return track.corners
+        ts = [h[0] for h in hist[-3:]]
+        xs = [h[1] for h in hist[-3:]]
+        t = timestamp_s
+        weights = []
+        for i, ti in enumerate(ts):
+            wgt = 1.0
+            for j, tj in enumerate(ts):
+                if j != i:
+                    wgt *= (t - tj) / (ti - tj)
+            weights.append(wgt)
+        cx = sum(wi * x[0] for wi, x in zip(weights, xs, strict=True))
+        cy = sum(wi * x[1] for wi, x in zip(weights, xs, strict=True))
+        last = xs[-1]
+        return track.corners + np.array([cx - last[0], cy - last[1]], dtype=np.float32)
+
     def _track_roi(self, gray: np.ndarray, mid: int, timestamp_s: float
                    ) -> tuple[np.ndarray, tuple[np.ndarray, int, int]] | None:
-        """Corners found near the prediction, with the coarse search window (image, x, y)."""
+        """Coarse corners (within a pixel or two) found near the prediction, with the search
+        window at coarse resolution (image, x, y)."""
         track = self._tracks[mid]
         if track.corners is None or track.template is None:
             return None
-        dt = timestamp_s - track.timestamp_s
-        shift = track.velocity_px_s * dt if math.isfinite(dt) and 0 < dt < 0.5 else np.zeros(2)
+        # Predicted displacement of the marker since the template was cut.
+        shift = (self._predict(mid, timestamp_s) - track.template_corners).mean(axis=0)
         h, w = gray.shape
         tmpl = track.template
         th, tw = tmpl.shape
@@ -218,13 +304,12 @@ class DeflectionTracker:
         # The template's top-left was found at (ox, oy) + f·(px + dx, py + dy).
         mx = ox + f * (px + dx) - track.template_origin[0]
         my = oy + f * (py + dy) - track.template_origin[1]
-        coarse = track.corners + np.array([mx, my], dtype=np.float32)
-        refined = self._refine(gray, coarse, reference_side_px=track.side_px)
-        return None if refined is None else (refined, (window, ox, oy))
+        coarse = track.template_corners + np.array([mx, my], dtype=np.float32)
+        return coarse, (window, ox, oy)
 
     def _refine(self, gray: np.ndarray, corners: np.ndarray,
                 reference_side_px: float | None = None) -> np.ndarray | None:
-        """Sub-pixel corners, or None when they do not look like the marker any more."""
+        """``cornerSubPix`` corners, or None when they do not look like the marker any more."""
         side = _mean_side(corners)
         cell = side / (self.layout.marker_bits + 2)
         # The window must stay inside the black border cell and the white quiet zone so that
@@ -245,7 +330,9 @@ class DeflectionTracker:
         return refined
 
     def _remember(self, gray: np.ndarray, mid: int, corners: np.ndarray, timestamp_s: float,
-                  window: tuple[np.ndarray, int, int] | None = None) -> None:
+                  window: tuple[np.ndarray, int, int] | None = None,
+                  keep_template: bool = False) -> None:
+        """Update a track with the marker's new corners (and, unless kept, its template)."""
         track = self._tracks[mid]
         if track.corners is not None and math.isfinite(track.timestamp_s):
             dt = timestamp_s - track.timestamp_s
@@ -253,9 +340,17 @@ class DeflectionTracker:
                 track.velocity_px_s = (corners - track.corners).sum(axis=0) / (4.0 * dt)
         else:
             track.velocity_px_s = np.zeros(2)
+        if track.history and not timestamp_s > track.history[-1][0]:
+            track.history.clear()  # time went backwards: a new sequence
+        centre = corners.sum(axis=0) * 0.25
+        track.history.append((timestamp_s, (float(centre[0]), float(centre[1]))))
+        del track.history[:-3]
         track.corners = corners
         track.timestamp_s = timestamp_s
         track.side_px = _mean_side(corners)
+        if keep_template and track.template is not None:
+            return  # the marker looks as before; its template (and reference corners) hold
+        track.template_corners = corners
         # Template: the marker with a little of its quiet zone, at coarse resolution, cut on
         # the coarse grid so that the search window's pixels line up with it.
         f = _COARSE
@@ -280,6 +375,146 @@ class DeflectionTracker:
                 return
         track.template = cv2.resize(gray[y0:y1, x0:x1], ((x1 - x0) // f, (y1 - y0) // f),
                                     interpolation=cv2.INTER_AREA)
+
+
+_EDGE_HALF_PX = 6
+"""Half-length of the intensity profiles across a marker's outer edge, px: they must reach the
+flat black of the border and the flat white of the quiet zone (one cell, ~13 px, each)."""
+
+_EDGE_FLAT_PX = 3
+"""Least distance from an edge to its profile's ends, px, for the end samples to be flat."""
+
+_EDGE_PROFILES = 24
+"""Profiles per edge, spread over its middle 70 % (away from the corners)."""
+
+_EDGE_TS = np.linspace(0.15, 0.85, _EDGE_PROFILES)
+_EDGE_SS_INT = np.arange(2 * _EDGE_HALF_PX + 1, dtype=np.intp)
+
+
+def _edge_corners(gray: np.ndarray, corners: np.ndarray,
+                  rays: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Marker corners in normalised undistorted coordinates, from the markers' outer edges.
+
+    Each edge is crossed by short pixel columns (for a flat edge) or rows (for a steep one),
+    and located on each by the *area* method: the integral of the profile's normalised
+    whiteness from its dark end equals the distance from the edge to the profile's bright end.
+    Blur and the pixels' area integration leave that integral unchanged and the samples are
+    whole pixels (no interpolation), so — unlike gradient-based corner refinement — the
+    estimate does not lock to the pixel grid. The edge points are undistorted, a straight
+    line is fitted to each edge (a square's edges stay straight under perspective once the
+    lens distortion is removed; least squares across the edge, the direction that was
+    measured) and neighbouring lines are intersected.
+
+    Vectorised over all edges of all markers, in edge coordinates (p along the edge, q across
+    it): each marker's corners are first rotated so that its edges 0 and 2 are the flat ones.
+
+    :param gray: contiguous (H, W) uint8 image.
+    :param corners: (K, 4, 2) pixel corners of K markers in ArUco order (clockwise), each
+        within a pixel or two.
+    :param rays: the camera's normalised undistorted coordinates of every pixel
+        (:meth:`CameraModel.ray_grid`).
+    :returns: (K, 4, 2) normalised corners and (K,) flags: False for a marker with an edge
+        that is too short, leaves the image or does not look like a black-to-white edge (the
+        caller then refines it another way).
+    """
+    k = corners.shape[0]
+    h, w = gray.shape
+    d0 = corners[:, 1] - corners[:, 0]
+    rolled = np.abs(d0[:, 0]) < np.abs(d0[:, 1])  # edge 0 steep: start at corner 1 instead
+    c = np.where(rolled[:, None, None], corners[:, [1, 2, 3, 0]], corners)
+    d = c[:, [1, 2, 3, 0]] - c
+    # Edges in the order [flat edges 0, 2 of every marker, steep edges 1, 3 of every marker],
+    # with (x, y) swapped for the steep ones so that column 0 is p and column 1 is q.
+    a_pq = np.concatenate([c[:, 0::2].reshape(-1, 2), c[:, 1::2, ::-1].reshape(-1, 2)])
+    d_pq = np.concatenate([d[:, 0::2].reshape(-1, 2), d[:, 1::2, ::-1].reshape(-1, 2)])
+    n_flat = 2 * k
+    stride_q, stride_p, lim_q, lim_p = _edge_layout(k, w, h)
+    along = np.rint(a_pq[:, 0:1] + _EDGE_TS * d_pq[:, 0:1])  # (E, M) whole pixels
+    cross = a_pq[:, 1:2] + (along - a_pq[:, 0:1]) * (d_pq[:, 1:2] / d_pq[:, 0:1])
+    start = np.rint(cross) - _EDGE_HALF_PX
+    good = ((d_pq * d_pq).sum(axis=1) >= (4 * _EDGE_HALF_PX) ** 2) \
+        & (start.min(axis=1) >= 0) & (start.max(axis=1) + 2 * _EDGE_HALF_PX < lim_q) \
+        & (along.min(axis=1) >= 0) & (along.max(axis=1) < lim_p)
+    if not good.all():
+        start = np.where(good[:, None], start, 0.0)
+        along = np.where(good[:, None], along, 0.0)
+    base = (start * stride_q[:, None] + along * stride_p[:, None]).astype(np.intp)
+    prof = gray.ravel()[base[..., None] + _EDGE_SS_INT * stride_q[:, None, None]]
+    prof = prof.astype(np.float64)
+    # White (the quiet zone) at the high-q end? The outward normal is (d_y, −d_x): for a flat
+    # edge that is −d_x along q = y; for a steep one d_y along q = x.
+    high_white = np.concatenate([-d[:, 0::2, 0].ravel(), d[:, 1::2, 1].ravel()]) > 0
+    low = prof[:, :, :2].sum(axis=(1, 2))
+    high = prof[:, :, -2:].sum(axis=(1, 2))
+    scale = 1.0 / (2 * _EDGE_PROFILES)
+    white = np.where(high_white, high, low) * scale
+    black = np.where(high_white, low, high) * scale
+    contrast = white - black
+    good &= contrast >= 20.0
+    contrast = np.where(good, contrast, 1.0)
+    # Trapezoid integral of the whiteness over the profile = distance from its far end.
+    total = prof.sum(axis=2) - 0.5 * (prof[:, :, 0] + prof[:, :, -1])
+    integral = (total - 2 * _EDGE_HALF_PX * black[:, None]) / contrast[:, None]
+    offset = np.where(high_white[:, None], 2 * _EDGE_HALF_PX - integral, integral)
+    # The edge must sit near the middle of its profiles, or their ends are not flat black and
+    # white and the levels (hence the position) would be biased.
+    good &= (np.abs(offset - _EDGE_HALF_PX) <= _EDGE_HALF_PX - _EDGE_FLAT_PX).all(axis=1)
+    edge = start + offset
+    # Undistort through the per-pixel ray map: p is a whole pixel, so interpolating along q
+    # alone is exact (far below a thousandth of a pixel) and much cheaper than iterating
+    # cv2.undistortPoints on every point.
+    q0 = np.clip(np.floor(edge), 0, lim_q[:, None] - 2)
+    frac = edge - q0
+    i0 = (q0 * stride_q[:, None] + along * stride_p[:, None]).astype(np.intp)
+    i1 = i0 + stride_q[:, None]
+    ray_x, ray_y = (r.ravel() for r in rays)
+    nx = ray_x[i0] + (ray_x[i1] - ray_x[i0]) * frac
+    ny = ray_y[i0] + (ray_y[i1] - ray_y[i0]) * frac
+    p = np.concatenate([nx[:n_flat], ny[n_flat:]])
+    q = np.concatenate([ny[:n_flat], nx[n_flat:]])
+    # Least squares q = m·p + b per edge (q is the coordinate that was measured).
+    pm, qm = p.mean(axis=1), q.mean(axis=1)
+    dp = p - pm[:, None]
+    m = (dp * (q - qm[:, None])).sum(axis=1) / (dp * dp).sum(axis=1)
+    b = qm - m * pm
+    # As lines lx·x + ly·y = b: flat (q = y): −m·x + y = b; steep (q = x): x − m·y = b.
+    ones = np.ones(n_flat)
+    lx = np.concatenate([-m[:n_flat], ones])
+    ly = np.concatenate([ones, -m[n_flat:]])
+    # Corner i of a marker is where its edge i−1 meets its edge i.
+    e_prev, e_this = _edge_pairs(k)
+    det = lx[e_prev] * ly[e_this] - ly[e_prev] * lx[e_this]
+    x = (b[e_prev] * ly[e_this] - b[e_this] * ly[e_prev]) / det
+    y = (lx[e_prev] * b[e_this] - lx[e_this] * b[e_prev]) / det
+    out = np.stack([x, y], axis=-1)  # (K, 4, 2) in the rotated corner order
+    out = np.where(rolled[:, None, None], out[:, [3, 0, 1, 2]], out)
+    edge_ok = np.zeros((k, 4), bool)
+    edge_ok[:, 0::2] = good[:n_flat].reshape(k, 2)
+    edge_ok[:, 1::2] = good[n_flat:].reshape(k, 2)
+    ok = edge_ok.all(axis=1) & np.isfinite(out).all(axis=(1, 2))
+    return out, ok
+
+
+@functools.lru_cache(maxsize=32)
+def _edge_layout(k: int, width: int, height: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per edge (flat edges first): flat-index strides along q and p, and the q and p limits."""
+    flat, steep = np.ones(2 * k, bool), np.zeros(2 * k, bool)
+    is_flat = np.concatenate([flat, steep])
+    stride_q = np.where(is_flat, width, 1)  # flat: q = y (a row step); steep: q = x
+    stride_p = np.where(is_flat, 1, width)
+    lim_q = np.where(is_flat, height, width)
+    lim_p = np.where(is_flat, width, height)
+    return stride_q, stride_p, lim_q, lim_p
+
+
+@functools.lru_cache(maxsize=32)
+def _edge_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Edge indices (K, 4) of edge i−1 and edge i for every corner i of every marker."""
+    index = np.empty((k, 4), np.intp)
+    index[:, 0::2] = np.arange(2 * k).reshape(k, 2)
+    index[:, 1::2] = 2 * k + np.arange(2 * k).reshape(k, 2)
+    return index[:, [3, 0, 1, 2]], index
 
 
 def _mean_side(corners: np.ndarray) -> float:
