@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from feedvib.config import reference_rig
 from feedvib.control.moves import model_plant, simulate_commands
@@ -112,3 +114,21 @@ def test_envelope_aware_move_is_never_clamped_near_a_soft_limit(planner):
     assert runs["aware"][1].settling_time_s < runs["blind"][1].settling_time_s
     with pytest.raises(ConfigError):
         planner.solve(-400.0, start_mm=300.0)
+
+
+@settings(max_examples=6, deadline=None)
+@given(start=st.floats(6.0, 494.0), target=st.floats(6.0, 494.0))
+def test_envelope_aware_moves_stay_inside_the_envelope(planner, start, target):
+    from feedvib.safety import clamp_velocity
+
+    assume(abs(target - start) >= 1.0)
+    cfg = reference_rig()
+    move = planner.solve(target - start, start_mm=start)
+    states = simulate_commands(model_plant(cfg), move.commands_mm_s, tail_steps=0,
+                               start_mm=start)[0]
+    axis = cfg.axis
+    clamped = clamp_velocity(move.commands_mm_s, states[:-1, 0], cfg.limits,
+                             axis.accel_limit_mm_s2, axis.tau_v_s,
+                             cfg.timing.control_step_s, states[:-1, 1])
+    np.testing.assert_allclose(clamped, move.commands_mm_s, atol=1e-6)
+    assert abs(states[-1, 0] - target) < 1e-5 and np.abs(states[-1, 1:]).max() < 1e-4
