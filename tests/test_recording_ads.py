@@ -93,7 +93,6 @@ def test_ads_recording_with_the_virtual_camera(tmp_path):
                                  client,
                                  make_program("moves", client, np.random.default_rng(0)),
                                  DURATION_S, writer, camera=camera, rt_priority=20)
-        source.close()
     finally:
         plc.send_signal(signal.SIGTERM)
         plc.wait(timeout=20)
@@ -136,3 +135,36 @@ def test_ads_recording_with_the_virtual_camera(tmp_path):
     # is what keeps the match from being exact.
     matched = np.interp(t_cam[inside] - lag, t_true, y_true)
     assert np.corrcoef(y_cam[inside], matched)[0, 1] > 0.3, (lag, result)
+
+
+def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys):
+    """``feedvib record --ads NETID --ip HOST:PORT --deflection-symbol SYM`` end to end."""
+    import json
+
+    from feedvib.cli import main
+    from feedvib.rig.plc import VirtualPlc
+
+    path = tmp_path / "ads.mcap"
+    with VirtualPlc(reference_rig(), port=48955):
+        try:
+            main(["record", "--ads", "127.0.0.1.1.1", "--ip", "127.0.0.1:48955",
+                  "--deflection-symbol", "MAIN.fDeflection", "--program", "prbs",
+                  "--duration", "2", "-o", str(path), "--json"])
+        except SystemExit as exc:
+            assert exc.code == 0
+    result = json.loads(capsys.readouterr().out)
+    rec = load_recording(path)
+    assert len(rec.axis) == result["axis"] == 100
+    assert len(rec.deflection) == 100
+    assert set(rec.deflection["source"]) == {"MAIN.fDeflection"}
+    # Axis and deflection come from the same sum-read: same PLC cycles.
+    assert rec.deflection["time_s"].tolist() == rec.axis["time_s"].tolist()
+    assert rec.axis["position_mm"].max() - rec.axis["position_mm"].min() > 1.0
+    assert rec.metadata["recording"]["loop"]["steps"] == 100
+    with pytest.raises(SystemExit) as exc:
+        main(["record", "--ads", "127.0.0.1.1.1", "--ip", "127.0.0.1:48956", "--duration",
+              "1", "--deflection-symbol", "MAIN.fDeflection", "-o", str(tmp_path / "x.mcap")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no ADS answer" in err[0]
+    assert not (tmp_path / "x.mcap").exists()  # nothing written when nothing was recorded

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from feedvib.config import RigConfig, load_rig
-from feedvib.errors import ConfigError, InputError
+from feedvib.errors import ConfigError, InputError, OutputError
 from feedvib.recording.programs import Program, make_program
 from feedvib.recording.writer import RecordingWriter
 
@@ -278,8 +278,12 @@ class CameraThread:
         return self
 
     def stop(self) -> None:
+        """Stop tracking and release the source."""
         self._stop.set()
         self._thread.join(timeout=5.0)
+        close = getattr(self.source, "close", None)
+        if close is not None:
+            close()
 
     def _run(self) -> None:
         try:
@@ -515,19 +519,23 @@ def record_run(options: RecordOptions) -> dict[str, Any]:
             raise ConfigError("--camera needs --calibration FILE (from `feedvib calibrate`)")
         camera_model = _load_camera_model(options.calibration)
     output = options.output or default_output(options.program)
+    if output.exists() and not options.force:  # before moving anything
+        raise OutputError(f"{output} already exists; pass --force to overwrite it or choose "
+                          f"another -o path")
     rng = np.random.default_rng(options.seed)
     program = make_program(options.program, config, rng)
+    plc = None if options.sim else _open_plc(config, options)  # fails before any file exists
     writer = RecordingWriter(output, config, camera=camera_model.to_dict()
                              if hasattr(camera_model, "to_dict") else camera_model,
                              force=options.force, command_line=options.command_line,
                              time_base="plc_cycle")
     with writer, LiveDisplay(options.live) as live:
-        if options.sim:
+        if plc is None:
             result = record_sim(config, program, options.duration_s, writer, seed=options.seed,
                                 realtime=options.realtime, progress=live,
                                 axis_rate_hz=options.axis_rate_hz)
         else:
-            result = _record_plc(config, program, options, writer, camera_model, live)
+            result = _record_plc(plc, program, options, writer, camera_model, live)
     result["output"] = str(output)
     result["messages"] = writer.written
     return result
@@ -547,15 +555,23 @@ def _load_camera_model(path: Path) -> Any:
     return loader(path)
 
 
-def _record_plc(config: RigConfig, program: Program, options: RecordOptions,
-                writer: RecordingWriter, camera_model: Any, live: Progress) -> dict[str, Any]:
+def _open_plc(config: RigConfig, options: RecordOptions) -> tuple[Any, RigConfig]:
+    """Connect to the PLC named by the options; the rig as used (deflection symbol set)."""
     from feedvib.ads.axis import PyadsAxis
 
-    symbol = options.deflection_symbol
-    if symbol is not None:
-        config = config.replace(ads=_with_deflection(config, symbol))
+    if options.camera_source is None and options.deflection_symbol is None:
+        raise ConfigError("a PLC recording needs a deflection source: --camera SOURCE "
+                          "--calibration FILE, or --deflection-symbol SYM")
+    if options.deflection_symbol is not None:
+        config = config.replace(ads=_with_deflection(config, options.deflection_symbol))
     axis = PyadsAxis(config, net_id=options.net_id, ip=options.ip,
                      rt_priority=RT_PRIORITY).open()
+    return axis, config
+
+
+def _record_plc(plc: tuple[Any, RigConfig], program: Program, options: RecordOptions,
+                writer: RecordingWriter, camera_model: Any, live: Progress) -> dict[str, Any]:
+    axis, config = plc
     camera = None
     if options.camera_source is not None:
         from feedvib.vision.sources import open_source
@@ -566,12 +582,9 @@ def _record_plc(config: RigConfig, program: Program, options: RecordOptions,
                               PlcClock(config.timing.plc_cycle_s), writer,
                               source_name="camera", latency_s=config.sensors.camera_latency_s,
                               period_s=1.0 / config.sensors.camera_fps, jpeg_every=12)
-    elif symbol is None:
-        raise ConfigError("a PLC recording needs a deflection source: --camera SOURCE "
-                          "--calibration FILE, or --deflection-symbol SYM")
     return record_axis(axis, config, program, options.duration_s, writer,
-                       deflection_symbol=symbol, camera=camera, progress=live,
-                       rt_priority=RT_PRIORITY)
+                       deflection_symbol=options.deflection_symbol, camera=camera,
+                       progress=live, rt_priority=RT_PRIORITY)
 
 
 def _with_deflection(config: RigConfig, symbol: str) -> Any:
