@@ -254,6 +254,20 @@ def test_plc_that_is_not_there_is_named_after_back_off() -> None:
     assert 0.1 < time.monotonic() - t0 < 1.5  # retried with back-off, then gave up
 
 
+def test_linux_set_up_gives_the_router_the_configured_local_net_id(plc: VirtualPlc) -> None:
+    import pyads
+
+    cfg = plc.client_config()
+    cfg = cfg.replace(ads=dataclasses.replace(cfg.ads, local_net_id="10.11.12.13.1.1"))
+    axis = PyadsAxis(cfg).open()
+    try:
+        assert axis._conn.get_local_address().netid == "10.11.12.13.1.1"
+        assert axis.read_state().plc_cycle > 0
+    finally:
+        axis.close()
+    assert pyads.get_local_address().netid == "10.11.12.13.1.1"
+
+
 def test_malformed_net_id_is_named() -> None:
     with pytest.raises(ConfigError, match=r"'5.12.34.56.1' is not an AMS Net ID"):
         PyadsAxis(CFG, net_id="5.12.34.56.1")

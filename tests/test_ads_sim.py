@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -285,3 +286,18 @@ def test_ads_deflection_source_reports_the_sensor() -> None:
     # Accelerating at 10 m/s² bends a 12 Hz mode by up to ~2·a/ω² ≈ 3.5 mm.
     static = CFG.axis.accel_limit_mm_s2 / (2 * math.pi * CFG.modes[0].freq_hz) ** 2
     assert 0.5 * static < peak < 2.5 * static
+
+
+def test_real_time_sim_axis_follows_the_wall_clock_and_trips_its_watchdog() -> None:
+    sim = SimAxis(CFG, realtime=True)
+    # Each call catches up to the wall clock as of its start (the simulation then takes
+    # its time to compute the cycles), so the clock is read just before each call.
+    t0 = time.perf_counter()
+    c0 = sim.read_state().plc_cycle
+    sim.enable()
+    sim.command(50.0)
+    time.sleep(0.25)  # the caller stalls: no heartbeat for longer than the watchdog
+    t1 = time.perf_counter()
+    state = sim.read_state()
+    assert state.plc_cycle - c0 == pytest.approx(1000.0 * (t1 - t0), abs=2.0)
+    assert state.error and state.error_id == ERROR_WATCHDOG
