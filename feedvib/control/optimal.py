@@ -30,9 +30,16 @@ The search.
 The shortest feasible pattern wins (``use_saturation=False`` keeps step 1 only); the final LP
 at that pattern picks, among those moves, the one with the least peak |deflection|. The
 solution is replayed on :class:`~feedvib.rig.plant.BatchPlant` (the simulator, with its own
-regime switching) and the remaining error is reported as ``verify_error``. The result is the
-shortest move within these patterns, not a proof of global optimality over all hybrid
-patterns; on the reference rig it is never slower than any shaper (``tests/test_optimal.py``).
+regime switching) and the remaining error is reported as ``verify_error``.
+
+Limits. The result is the shortest move within these patterns, not a proof of global
+optimality over all hybrid patterns. It is time-optimal to EXACT rest; §7's settling time
+only asks for |deflection| ≤ the vibration tolerance, so on a stiff, well damped mode (e.g.
+30 Hz, ζ = 0.1, where even the unshaped move rings below 0.05 mm within a few steps) a move
+that is not exactly at rest can settle a step earlier. On the reference rig it settles no
+later than any shaper on every move tried (``tests/test_optimal.py``,
+``benchmarks/bench_optimal.py``). With ``start_mm`` it also keeps inside the safety envelope,
+which a policy reading only the observation can not know about.
 """
 
 from __future__ import annotations
