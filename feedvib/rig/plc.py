@@ -106,7 +106,6 @@ class PlcProgram:
         self._watchdog_cycles = round(config.limits.watchdog_s / self.dt_s)
         self._was_enabled = False
         self._target_mm_s = 0.0
-        self._cmd = np.zeros(1)
         self._no_frames = np.zeros((1, 0))
         self._accel = float(self.plant.params.accel_limit_mm_s2[0])
         self._tau = float(self.plant.params.tau_v_s[0])
@@ -161,19 +160,18 @@ class PlcProgram:
         else:
             target = 0.0  # halt: the drive ramps down at its acceleration limit
         self._target_mm_s = target
-        self._cmd[0] = target
         # One-cycle steps expose frames only at the cycle's end (offset 1), or at its start on
         # the very first cycle (offset 0): read the deflection from the state rather than
         # asking the plant for samples, which costs more than the step itself.
         frames = self.sensor.request()
         if frames.size:
             before = self.plant.deflection_mm.copy() if frames[0] == 0 else None
-            self.plant.step(self._cmd)
+            self.plant.step_one(target)
             after = self.plant.deflection_mm
             values = np.stack([before if f == 0 else after for f in frames], axis=1)
             self.sensor.push(values, self.rng)
         else:
-            self.plant.step(self._cmd)
+            self.plant.step_one(target)
             self.sensor.push(self._no_frames, self.rng)
         if self.plant.end_stop_hit[0] and enable:
             self._fault(ERROR_END_STOP)
