@@ -183,9 +183,9 @@ def metric_value(result: EvalResult, metric: str) -> float:
 
 
 def trial_callback(trial: optuna.Trial, rig: RigConfig, config: TuneConfig) -> Any:
-    """An SB3 callback for :func:`~feedvib.train.ppo_lstm.train`: evaluates every
-    ``config.eval_interval`` steps on the held-out moves, reports to ``trial``, stops the run
-    when the pruner says so, and evaluates once more at the end (the trial's value)."""
+    """The SB3 callback of a trial's ``model.learn``: evaluates every ``config.eval_interval``
+    steps on the held-out moves, reports to ``trial``, stops learning when the pruner says so,
+    and evaluates once more at the end (the trial's value)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     from feedvib.train.evaluation import evaluate_policy_batch
@@ -216,7 +216,7 @@ def trial_callback(trial: optuna.Trial, rig: RigConfig, config: TuneConfig) -> A
                 self.next_eval += config.eval_interval
             if trial.should_prune():
                 self.pruned = True
-                return False  # ends model.learn; train() then saves and returns
+                return False  # ends model.learn
             return True
 
         def _on_training_end(self) -> None:
@@ -287,14 +287,12 @@ def _rdb_storage(url: str, engine_kwargs: dict[str, Any], attempts: int = 5) -> 
     import optuna
     import sqlalchemy
 
-    for attempt in range(attempts):
+    for _ in range(attempts - 1):
         try:
             return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
         except (sqlalchemy.exc.ProgrammingError, sqlalchemy.exc.IntegrityError):
-            if attempt == attempts - 1:
-                raise
             time.sleep(0.2 + 0.3 * random.random())
-    raise AssertionError("unreachable")
+    return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
 
 
 def _postgres_driver(drivername: str) -> str:
@@ -344,7 +342,7 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
         settings = sample_hyperparameters(trial, n_envs)
         run_dir = Path(config.out_dir) / "trials" / trial.study.study_name / f"{trial.number:04d}"
         trial.set_user_attr("worker", worker)
-        trial.set_user_attr("train_config", settings)
+        trial.set_user_attr("train_config", {**settings, "n_envs": n_envs})
         trial.set_user_attr("run_dir", str(run_dir.resolve()))
         train_config = TrainConfig(
             run_dir=str(run_dir), total_steps=config.steps_per_trial,
