@@ -14,6 +14,7 @@ worse than ZVD's (failed moves count as never settled).
 from __future__ import annotations
 
 import math
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -71,6 +72,7 @@ def run(run_dir: str | None = None) -> dict:
         if math.isfinite(zvd.median_settling_s) else None,
         "policy_settling_p10_p50_p90_s": [_finite(x) for x in np.nanpercentile(
             np.array(test.settling_s), [10, 50, 90])] if test.success_rate > 0 else None,
+        "load_average_1min_at_end": round(os.getloadavg()[0], 2),
         "target": ">= 95 % success and median settling <= ZVD (12 Hz) on 200 held-out moves",
         "passed": bool(test.success_rate >= 0.95
                        and test.median_settling_s <= zvd.median_settling_s),

@@ -11,6 +11,7 @@ Target (issue 7): fast ≥ 10× stock and ≥ 2,000 env steps/s on 2 cores.
 
 from __future__ import annotations
 
+import os
 import time
 
 import torch as th
@@ -49,6 +50,7 @@ def run() -> dict:
         "stock_steps_per_s": round(stock, 1),
         "fast_steps_per_s": round(fast, 1),
         "ratio_fast_to_stock": round(ratio, 2),
+        "load_average_1min_at_end": round(os.getloadavg()[0], 2),
         "target": "fast >= 10x stock and >= 2000 steps/s",
         "passed": bool(ratio >= 10.0 and fast >= 2000.0),
     }

@@ -71,11 +71,13 @@ class TrainConfig:
     # --- reward shaping (training only; evaluation uses the task's reward) ------------------
     shaping_position_weight: float = 1.0
     """w_p of the potential Φ, per control step the position error takes at full speed."""
+    shaping_precision_weight: float = 0.0
+    """w_e of the potential Φ, per e-fold of position error above the smallest tolerance."""
     shaping_vibration_weight: float = 3.0
     """w_y of the potential Φ, per e-fold of deflection above the vibration tolerance."""
 
-    reward_scale: float = 0.1
-    """Factor on the (shaped) training reward, so that value and policy gradients compare."""
+    reward_scale: float = 1.0
+    """Factor on the (shaped) training reward (1: none; see :mod:`feedvib.train.shaping`)."""
 
     # --- frame-stacked baselines ------------------------------------------------------------
     frame_stack: int = 8
@@ -117,7 +119,7 @@ class TrainConfig:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("ent_coef", "vf_coef", "shaping_position_weight",
-                     "shaping_vibration_weight"):
+                     "shaping_precision_weight", "shaping_vibration_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be ≥ 0, got {getattr(self, name)}")
         if not self.net_arch or any(n < 1 for n in self.net_arch):

@@ -214,10 +214,11 @@ def make_train_env(config: TrainConfig, rig: RigConfig) -> Any:
     from feedvib.train.shaping import PotentialShaping
 
     env: Any = FeedDriveVecEnv(rig, n_envs=config.n_envs, seed=config.seed)
-    if (config.shaping_position_weight > 0 or config.shaping_vibration_weight > 0
-            or config.reward_scale != 1.0):
+    if (config.shaping_position_weight > 0 or config.shaping_precision_weight > 0
+            or config.shaping_vibration_weight > 0 or config.reward_scale != 1.0):
         env = PotentialShaping(env, rig, config.gamma, config.shaping_position_weight,
-                               config.shaping_vibration_weight, config.reward_scale)
+                               config.shaping_vibration_weight, config.reward_scale,
+                               config.shaping_precision_weight)
     if config.algo != "ppo-lstm":
         env = VecFrameStack(env, config.frame_stack)
     return env

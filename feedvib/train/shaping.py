@@ -10,17 +10,20 @@ changes no optimal policy of the discounted task but rewards progress at every s
 best potential is the optimal value itself, −(steps still to spend outside the goal); Φ is a
 cheap estimate of it from the observation:
 
-    Φ(s) = −w_p·|e|/(v_max·Δt) − w_y·ln(1 + max|y|/y_tol)
+    Φ(s) = −w_p·|e|/(v_max·Δt) − w_e·ln(1 + |e|/e_tol) − w_y·ln(1 + max|y|/y_tol)
 
 The first term counts the control steps the axis needs at full speed to cover the position
-error ``e``: a lower bound on the steps to go, like an admissible A* heuristic. The second
-term prices the vibration: a mode left alone decays exponentially, so the time it needs to
-fall from ``max|y|`` (the last deflection samples) to the tolerance ``y_tol`` grows with the
-logarithm of their ratio.
+error ``e``: a lower bound on the steps to go, like an admissible A* heuristic. It barely
+tells 1 mm from 0.1 mm, so the second term, logarithmic in the error over the smallest
+position tolerance ``e_tol``, rewards the last millimetre (each halving of the error is worth
+the same). The third prices the vibration: a mode left alone decays exponentially, so the
+time it needs to fall from ``max|y|`` (the last deflection samples) to the tolerance
+``y_tol`` grows with the logarithm of their ratio.
 
-The shaped reward is then multiplied by a constant ``scale``: returns of −150 make the critic's
-gradient dwarf the actor's under PPO's global gradient-norm clipping; a scale of 0.1 keeps
-both of order one (a constant scale changes no optimal policy either). The episode statistics
+The shaped reward may be multiplied by a constant ``scale`` (no optimal policy changes
+either). It is 1 by default: in the tuning runs behind the defaults a scale of 0.1 (with a
+higher learning rate) learned nothing in 300,000 steps while 1 reached 90 % success in under
+100,000. The episode statistics
 the env reports (``info["episode"]``, ``is_success``, ``settling_time_s``) stay those of the
 unshaped task: success and settling time are always judged on the real reward.
 """
@@ -36,7 +39,7 @@ from feedvib.task import DEFLECTION_SCALE_MM, POSITION_SCALE_MM
 
 
 def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
-              vibration_weight: float) -> np.ndarray:
+              vibration_weight: float, precision_weight: float = 0.0) -> np.ndarray:
     """Φ of feed-drive observations (…, 2 + history), see the module docstring.
 
     :param obs: observations as :func:`feedvib.task.make_observation` builds them (scaled
@@ -44,6 +47,7 @@ def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
     :param config: the rig (velocity limit, control step, task tolerances).
     :param position_weight: w_p.
     :param vibration_weight: w_y.
+    :param precision_weight: w_e.
     """
     task = config.task
     obs = np.asarray(obs, dtype=np.float64)
@@ -52,6 +56,7 @@ def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
                           axis=-1) * DEFLECTION_SCALE_MM
     steps_to_go = error_mm / (config.limits.velocity_mm_s * config.timing.control_step_s)
     return -(position_weight * steps_to_go
+             + precision_weight * np.log1p(error_mm / task.position_tol_min_mm)
              + vibration_weight * np.log1p(vibration_mm / task.vibration_tol_mm))
 
 
@@ -66,11 +71,14 @@ class PotentialShaping(VecEnvWrapper):
     :param vibration_weight: w_y of :func:`potential`.
     :param config: the rig (velocity limit, control step, task tolerances).
     :param scale: factor applied to the shaped reward.
+    :param precision_weight: w_e of :func:`potential`.
     """
 
     def __init__(self, venv: VecEnv, config: RigConfig, gamma: float, position_weight: float,
-                 vibration_weight: float, scale: float = 1.0) -> None:
+                 vibration_weight: float, scale: float = 1.0,
+                 precision_weight: float = 0.0) -> None:
         super().__init__(venv)
+        self.precision_weight = precision_weight
         self.scale = scale
         self.config = config
         self.gamma = gamma
@@ -79,7 +87,8 @@ class PotentialShaping(VecEnvWrapper):
         self._last_potential = np.zeros(venv.num_envs)
 
     def _phi(self, obs: np.ndarray) -> np.ndarray:
-        return potential(obs, self.config, self.position_weight, self.vibration_weight)
+        return potential(obs, self.config, self.position_weight, self.vibration_weight,
+                         self.precision_weight)
 
     def reset(self) -> np.ndarray:
         obs = self.venv.reset()
