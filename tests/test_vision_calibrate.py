@@ -98,13 +98,15 @@ def test_too_few_views_is_an_input_error(calibrated) -> None:
         calibrate_views(views, board, min_views=5)
 
 
-def test_wrong_board_size_finds_nothing(tmp_path) -> None:
-    board = BOARDS["chessboard"]
-    render_calibration_set(tmp_path, board, views=3, seed=2)
-    views = [(p.name, read_image(p)) for p in sorted(tmp_path.glob("view_*.png"))]
-    assert len(calibrate_views(views, board, min_views=3).views) == 3
-    with pytest.raises(InputError, match="inner corners"):
-        calibrate_views(views, Board("chessboard", 7, 5, 25.0), min_views=2)
+def test_wrong_board_size_finds_nothing(calibrated) -> None:
+    board, folder, _, _ = calibrated
+    views = [(p.name, read_image(p)) for p in sorted(folder.glob("view_00[01].png"))]
+    wrong = Board(board.kind, board.cols - 2, board.rows - 1, board.square_mm,
+                  board.marker_mm)
+    # A chessboard of another size is not found; a ChArUco board with other squares has
+    # other marker ids and does not match either.
+    with pytest.raises(InputError, match="found in only 0 of 2"):
+        calibrate_views(views, wrong, min_views=2)
 
 
 def test_coverage_warning_when_views_cluster_in_a_corner() -> None:

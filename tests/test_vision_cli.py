@@ -110,3 +110,18 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys) -> None:
     assert "--camera-model" in _fails(capsys, ["camera", "check", "--source", str(blanks)])
     assert "square" in _fails(capsys, ["calibrate", "--source", str(blanks), "--square-mm",
                                        "-1"])
+
+
+def test_calibrate_from_a_video_source(image_set, tmp_path, capsys) -> None:
+    """A live source (here a video) is sampled at --interval; views still calibrate."""
+    video = tmp_path / "views.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 2.0, (640, 480))
+    for png in sorted(image_set.glob("view_*.png")):
+        writer.write(cv2.cvtColor(cv2.imread(str(png), cv2.IMREAD_GRAYSCALE),
+                                  cv2.COLOR_GRAY2BGR))
+    writer.release()
+    out, _ = _run(capsys, ["calibrate", "--source", str(video), "--out",
+                           str(tmp_path / "v.yaml"), "--json"])
+    report = json.loads(out)
+    assert report["views_used"] == 9
+    assert report["fx"] == pytest.approx(800.0, rel=0.01)

@@ -136,3 +136,19 @@ def test_model_without_scale_is_refused() -> None:
                        640, 480)
     with pytest.raises(InputError, match="plane"):
         DeflectionTracker(bare)
+
+
+@pytest.mark.parametrize("rvec", [(0.25, -0.2, 1.0), (-0.3, 0.25, 2.6)])
+def test_tilted_and_rotated_plane(rvec: tuple[float, float, float]) -> None:
+    """Perspective and a marker turned by more than 45°: still the deflection along plane X."""
+    model = CameraModel.default().with_plane(np.array(rvec), np.array([0.0, 0.0, 130.0]),
+                                             130.0 / 800.0)
+    cam = VirtualCamera(model)
+    t = np.linspace(0.0, 0.5, 1001)
+    d = 1.2 * np.sin(2 * np.pi * 10.0 * t)
+    frames = list(render_sequence(cam, t, np.zeros_like(t), d, SensorParams(),
+                                  np.random.default_rng(3)))
+    _, samples = _track(cam, frames)
+    ys = np.array([s.deflection_mm for s in samples])
+    truth = np.array([f.deflection_mm for f in frames])
+    assert np.sqrt(np.mean((ys - truth) ** 2)) < 0.005

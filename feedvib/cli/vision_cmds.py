@@ -54,6 +54,12 @@ def _board(kind: str, cols: int, rows: int, square_mm: float, marker_mm: float |
 @click.option("--plane-marker-id", type=int, default=None, help="Id of that marker.")
 @click.option("--min-views", type=int, default=5, show_default=True,
               help="Fewest views that must show the board.")
+@click.option("--max-views", type=int, default=60, show_default=True,
+              help="Most views used.")
+@click.option("--interval", "interval_s", type=float, default=0.5, show_default=True,
+              help="Camera or video: seconds between two views taken (move the board).")
+@click.option("--seconds", type=float, default=60.0, show_default=True,
+              help="Camera: stop collecting views after this long.")
 @click.option("--k3", "fit_k3", is_flag=True, help="Also fit the k3 distortion term.")
 @click.option("--force", is_flag=True, help="Overwrite --out.")
 @json_option
@@ -61,7 +67,8 @@ def calibrate(source: str, kind: str, cols: int, rows: int, square_mm: float,
               marker_mm: float | None, dictionary: str, out_path: Path,
               preview_path: Path | None, plane_image: Path | None,
               plane_marker_mm: float | None, plane_marker_id: int | None, min_views: int,
-              fit_k3: bool, force: bool, as_json: bool) -> None:
+              max_views: int, interval_s: float, seconds: float, fit_k3: bool, force: bool,
+              as_json: bool) -> None:
     """Calibrate a camera (intrinsics, distortion, mm per pixel) from views of a board.
 
     Example: feedvib calibrate --source calib/ --board chessboard --cols 9 --rows 6
@@ -73,6 +80,7 @@ def calibrate(source: str, kind: str, cols: int, rows: int, square_mm: float,
     result = run_calibration(source, board, out_path, preview_path=preview_path,  # type: ignore[arg-type]
                              plane_image=plane_image, plane_marker_mm=plane_marker_mm,
                              plane_marker_id=plane_marker_id, min_views=min_views,
+                             max_views=max_views, interval_s=interval_s, seconds=seconds,
                              fix_k3=not fit_k3, force=force)
     for warning in result.warnings:
         console.print(f"[yellow]warning:[/] {warning}")

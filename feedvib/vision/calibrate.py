@@ -319,8 +319,8 @@ def run_calibration(source_spec: str, board: Board, out_path: str | Path, *,
                     preview_path: str | Path | None = None,
                     plane_image: str | Path | None = None, plane_marker_mm: float | None = None,
                     plane_marker_id: int | None = None, min_views: int = 5,
-                    max_views: int = 60, fix_k3: bool = True, force: bool = False
-                    ) -> CalibrationResult:
+                    max_views: int = 60, interval_s: float = 0.5, seconds: float = 60.0,
+                    fix_k3: bool = True, force: bool = False) -> CalibrationResult:
     """``feedvib calibrate``: views from a source → calibration → plane → YAML (+ preview).
 
     :param source_spec: folder of images, video, camera index or URL (see
@@ -332,6 +332,9 @@ def run_calibration(source_spec: str, board: Board, out_path: str | Path, *,
     :param plane_marker_mm: side of the ArUco marker in ``plane_image``; without it the
         calibration board is looked for there.
     :param plane_marker_id: which marker (default: the first found).
+    :param max_views: most views used.
+    :param interval_s: live sources and videos: least time between two views taken, s.
+    :param seconds: live sources: stop collecting after this long, s.
     :param force: overwrite ``out_path``.
     :raises OutputError: ``out_path`` exists without ``force`` or cannot be written.
     """
@@ -340,7 +343,8 @@ def run_calibration(source_spec: str, board: Board, out_path: str | Path, *,
         raise OutputError(f"{out_path} exists; pass --force to overwrite it")
     if out_path.suffix.lower() not in (".yaml", ".yml", ".json", ".xml"):
         raise OutputError(f"{out_path}: the camera model is FileStorage; name it *.yaml")
-    views = collect_views(source_spec, max_views=max_views)
+    views = collect_views(source_spec, max_views=max_views, interval_s=interval_s,
+                          seconds=seconds)
     result = calibrate_views(views, board, min_views=min_views, fix_k3=fix_k3)
     model = result.model
     if plane_image is not None:
