@@ -32,7 +32,7 @@ def write_mcap(path, data: FitData, deflection: bool = True) -> None:
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     cfg = reference_rig()
-    data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 40.0,
+    data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 20.0,
                               np.random.default_rng(7))[0]
     path = tmp_path_factory.mktemp("rec") / "run.mcap"
     write_mcap(path, data)

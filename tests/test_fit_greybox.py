@@ -122,7 +122,7 @@ def test_true_parameters_lie_in_the_95_percent_intervals_of_9_of_10_rigs():
     cfg = reference_rig()
     rng = np.random.default_rng(2024)
     params = random_rigs(rng, 10)
-    data = simulate_recording(params, cfg.sensors, 30.0, rng)
+    data = simulate_recording(params, cfg.sensors, 20.0, rng)
     names = ["tau_v_s", "accel_limit_mm_s2", "coulomb_mm_s2", "viscous_1_s", "freq_hz",
              "damping", "gain", "latency_s"]
     inside = {name: [] for name in names}

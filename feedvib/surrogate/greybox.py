@@ -33,7 +33,13 @@ import scipy.signal
 from feedvib.errors import InputError
 from feedvib.surrogate import spectral
 from feedvib.surrogate.data import NEEDED, FitData
-from feedvib.surrogate.uncertainty import interval, sandwich_covariance, standard_errors
+from feedvib.surrogate.uncertainty import (
+    add_block_uncertainty,
+    interval,
+    jackknife_cov,
+    sandwich_covariance,
+    standard_errors,
+)
 
 #: Names of the fit coordinates of the drive (log where the parameter is positive).
 TRANSLATOR_COORDS = ("log_tau_v_s", "log_accel_limit_mm_s2", "coulomb_mm_s2", "viscous_1_s")
@@ -184,6 +190,27 @@ def deflection_grid(modes: list[Mode], motion: Motion, dt_s: float) -> np.ndarra
     return y
 
 
+def sample_at(values: np.ndarray, time_s: np.ndarray, query_s: np.ndarray) -> np.ndarray:
+    """Values of a uniformly sampled signal at arbitrary times, by cubic Lagrange interpolation.
+
+    Linear interpolation would shrink a ringing deflection between samples (by ``(ωΔt)²/8``,
+    about a µm here, a bias on the mode gain); the 4-point cubic's error is ``O((ωΔt)⁴)``.
+    Times outside the grid take the end values.
+
+    :param values: (N,) or (N, M) samples at ``time_s`` (uniform).
+    """
+    dt = time_s[1] - time_s[0]
+    n = len(time_s)
+    pos = np.clip((query_s - time_s[0]) / dt, 0.0, n - 1.0)
+    i = np.clip(np.floor(pos).astype(int), 1, n - 3)
+    f = pos - i
+    w = np.stack([-f * (f - 1) * (f - 2) / 6, (f + 1) * (f - 1) * (f - 2) / 2,
+                  -(f + 1) * f * (f - 2) / 2, (f + 1) * f * (f - 1) / 6])
+    if values.ndim == 1:
+        return sum(w[k] * values[i - 1 + k] for k in range(4))
+    return sum(w[k][:, None] * values[i - 1 + k] for k in range(4))
+
+
 class Problem:
     """The data of one or more recordings arranged for fast residual evaluation.
 
@@ -257,7 +284,7 @@ class Problem:
         out = []
         for d, off in zip(self.data, self.offsets, strict=True):
             y = deflection_grid(modes, velocity_full.part(off, off + len(d.time_s)), self.dt_s)
-            out.append(np.interp(d.frame_time_s - latency_s, d.time_s, y) + offset_mm)
+            out.append(sample_at(y, d.time_s, d.frame_time_s - latency_s) + offset_mm)
         return out
 
     def deflection_residual(self, modes: list[Mode], latency_s: float, offset_mm: float,
@@ -279,9 +306,7 @@ class Problem:
         """(n_used_frames, M) unit-gain mode responses at the used frames for a latency."""
         rows = []
         for d, grid, (t, _, use) in zip(self.data, grids, self.frames, strict=True):
-            tq = t[use] - latency_s
-            rows.append(np.stack([np.interp(tq, d.time_s, grid[:, i])
-                                  for i in range(grid.shape[1])], axis=1))
+            rows.append(sample_at(grid, d.time_s, t[use] - latency_s))
         return np.concatenate(rows)
 
     def measured_frames(self) -> np.ndarray:
@@ -366,14 +391,15 @@ def central_jacobian(fun: Any, x: np.ndarray, steps: np.ndarray) -> np.ndarray:
     return np.stack(cols, axis=1)
 
 
-def fit_translator(problem: Problem, guess: Translator) -> tuple[Translator, dict[str, Any]]:
+def fit_translator(problem: Problem, guess: Translator, max_nfev: int = 100
+                   ) -> tuple[Translator, dict[str, Any]]:
     """Stage 1: least squares of the simulated velocity, from ``guess``."""
     def residual(x: np.ndarray) -> np.ndarray:
         return problem.velocity_residual(problem.motion(Translator.from_coords(x)))
 
     sol = scipy.optimize.least_squares(
         residual, guess.coords(), jac=lambda x: central_jacobian(residual, x, drive_steps(x)),
-        method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10, max_nfev=100)
+        method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10, max_nfev=max_nfev)
     return Translator.from_coords(sol.x), {"nfev": int(sol.nfev), "cost": float(sol.cost)}
 
 
@@ -448,6 +474,24 @@ def fit_modes(problem: Problem, modes: list[Mode], latency_s: float, offset_mm: 
         jac=lambda x: deflection_terms(problem, x, velocity_full)[1],
         method="trf", x_scale="jac", bounds=(lo, hi), max_nfev=max_nfev)
     return _modes_from(sol.x[:3 * m]), float(sol.x[3 * m]), float(sol.x[3 * m + 1]), sol
+
+
+def drive_jackknife(data: list[FitData], masks: list[np.ndarray], command_delay: int,
+                    estimate: Translator, n_blocks: int = 8) -> np.ndarray:
+    """Jackknife covariance of the drive coordinates: refit without each of ``n_blocks``
+    contiguous blocks (of every recording), starting from ``estimate``."""
+    refits = []
+    for b in range(n_blocks):
+        kept = []
+        for d, mask in zip(data, masks, strict=True):
+            n = len(d.time_s)
+            drop = np.zeros(n, dtype=bool)
+            drop[b * n // n_blocks:(b + 1) * n // n_blocks] = True
+            kept.append(mask & ~drop)
+        problem = Problem(data, kept, command_delay=command_delay)
+        tr, _ = fit_translator(problem, estimate, max_nfev=4)
+        refits.append(tr.coords())
+    return jackknife_cov(np.array(refits))
 
 
 def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None,
@@ -572,6 +616,10 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
                           + [np.array([4 + 3 * m, 5 + 3 * m])])
     names = list(TRANSLATOR_COORDS) + [f"modes[{i}].{c}" for i in range(m) for c in MODE_COORDS] \
         + list(SENSOR_COORDS)
+    t4 = time.perf_counter()
+    drive_cov = drive_jackknife(data, masks, delay, tr)
+    cov = add_block_uncertainty(cov, jac, np.arange(4), drive_cov)
+    timings["jackknife_s"] = time.perf_counter() - t4
     timings["total_s"] = time.perf_counter() - t_start
     return GreyBoxFit(
         translator=tr, modes=[modes[i] for i in order], latency_s=float(latency),

@@ -10,6 +10,11 @@ covariance of the score ``gᵢ = Jᵢ rᵢ``::
 
 which is consistent under serial correlation and unequal variances. Independent residual
 blocks (velocity, deflection, separate recordings) contribute separate terms to ``S``.
+
+The drive's regime (lag or acceleration-limited) is decided at every cycle's start, so its
+cost has small jumps wherever a parameter moves a regime switch by a cycle; there the
+Jacobian understates the estimator's spread, and a delete-one-block jackknife
+(:func:`jackknife_std`) gives the drive's standard errors (the larger of the two is used).
 """
 
 from __future__ import annotations
@@ -105,3 +110,38 @@ def interval(estimate: float, std: float, log_scale: bool = False
     value = float(np.exp(estimate))
     with np.errstate(over="ignore"):
         return value, (float(np.exp(lo)), float(np.exp(hi))), float(value * std)
+
+
+def jackknife_cov(estimates: np.ndarray) -> np.ndarray:
+    """Delete-one-block jackknife covariance from (K, q) leave-one-block-out estimates.
+
+    Used where the least-squares cost is not smooth (the drive's regime switches): its
+    spread measures the estimator's real variability, which the Jacobian cannot see.
+    """
+    k = len(estimates)
+    dev = estimates - estimates.mean(axis=0)
+    return (k - 1) / k * dev.T @ dev
+
+
+def add_block_uncertainty(cov: np.ndarray, jac: np.ndarray, block: np.ndarray,
+                          extra: np.ndarray) -> np.ndarray:
+    """Covariance with a larger covariance ``extra`` for the coordinates ``block``.
+
+    Where ``extra`` exceeds the block's own covariance, the excess (its positive part) is
+    added and carried into the other coordinates through the fit's conditional response
+    ``δθ_o = −H_oo⁻¹ H_ob δθ_b`` (``H = JᵀJ``), to first order.
+    """
+    p = cov.shape[0]
+    if not (np.all(np.isfinite(cov)) and np.all(np.isfinite(extra))):
+        return cov  # an unidentified parameter already has an infinite interval
+    other = np.setdiff1d(np.arange(p), block)
+    excess = extra - cov[np.ix_(block, block)]
+    w, v = np.linalg.eigh((excess + excess.T) / 2.0)
+    excess = (v * np.clip(w, 0.0, None)) @ v.T
+    h = jac.T @ jac
+    transfer = np.zeros((p, len(block)))
+    transfer[block, np.arange(len(block))] = 1.0
+    if len(other):
+        transfer[other] = -np.linalg.lstsq(h[np.ix_(other, other)], h[np.ix_(other, block)],
+                                           rcond=None)[0]
+    return cov + transfer @ excess @ transfer.T
