@@ -39,13 +39,19 @@ def plc() -> Iterator[VirtualPlc]:
         yield server
 
 
-def _open(plc: VirtualPlc, **symbols: str) -> PyadsAxis:
+# An in-process PLC shares the test's GIL: on a loaded machine its answer can take longer than
+# the default ADS timeout (one control step), which is meant for a PLC on its own machine.
+IN_PROCESS_TIMEOUT_S = 0.25
+
+
+def _open(plc: VirtualPlc, timeout_s: float | None = IN_PROCESS_TIMEOUT_S,
+          **symbols: str) -> PyadsAxis:
     cfg = plc.client_config()
     if symbols:
         ads = dataclasses.replace(cfg.ads,
                                   symbols=dataclasses.replace(cfg.ads.symbols, **symbols))
         cfg = cfg.replace(ads=ads)
-    return PyadsAxis(cfg).open()
+    return PyadsAxis(cfg, timeout_s=timeout_s).open()
 
 
 def _settle(plc: VirtualPlc, timeout_s: float = 1.0) -> float:
@@ -152,7 +158,7 @@ def test_ctrl_c_during_a_move_leaves_the_axis_at_zero_and_disabled(plc: VirtualP
 
 def test_server_gone_mid_move_raises_device_error_within_two_steps() -> None:
     plc = VirtualPlc(CFG, port=next(_PORTS)).start()
-    axis = _open(plc)
+    axis = _open(plc, timeout_s=None)  # the default timeout: the contract under test
     stopped_at: list[float] = []
     steps_after: list[int] = []
 
@@ -259,7 +265,7 @@ def test_linux_set_up_gives_the_router_the_configured_local_net_id(plc: VirtualP
 
     cfg = plc.client_config()
     cfg = cfg.replace(ads=dataclasses.replace(cfg.ads, local_net_id="10.11.12.13.1.1"))
-    axis = PyadsAxis(cfg).open()
+    axis = PyadsAxis(cfg, timeout_s=IN_PROCESS_TIMEOUT_S).open()
     try:
         assert axis._conn.get_local_address().netid == "10.11.12.13.1.1"
         assert axis.read_state().plc_cycle > 0
@@ -293,7 +299,7 @@ def test_every_symbol_name_is_configurable_and_deflection_comes_over_ads() -> No
     cfg = CFG.replace(ads=ads)
     with VirtualPlc(cfg, port=next(_PORTS)) as plc:
         served = {var.name for var in plc._server.handler._data.values()}
-        at_rest = PyadsAxis(plc.client_config())
+        at_rest = PyadsAxis(plc.client_config(), timeout_s=IN_PROCESS_TIMEOUT_S)
         with SafeAxis(at_rest.open(), cfg) as safe:
             noise = safe.read_state().deflection_mm
             safe.enable()

@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -66,22 +67,36 @@ def test_show_rejects_a_bad_rig_file_in_one_line(tmp_path: Path, text: str, name
     assert named in one_error_line(err)
 
 
-def test_status_and_jog_against_the_virtual_plc(capsys: pytest.CaptureFixture[str]) -> None:
-    with VirtualPlc(CFG, port=48940) as plc:
-        code, out, _ = run_cli(["rig", "status", "--ip", plc.address, "--json"], capsys)
-        assert code == 0
-        status = json.loads(out)
-        assert status["state"]["position_mm"] == pytest.approx(250.0)
-        code, out, _ = run_cli(["rig", "jog", "--ads", "127.0.0.1.1.1", "--ip", plc.address,
-                                "--velocity", "-100", "--duration", "0.4", "--json"], capsys)
-        assert code == 0
-        jog = json.loads(out)
-        # 0.4 s at −100 mm/s: −40 mm, give or take the lag at start and the stop at the end.
-        assert jog["moved_mm"] == pytest.approx(-40.0, abs=2.0)
-        assert jog["loop"]["steps"] == 20 and jog["loop"]["missed_steps"] == 0
-        assert jog["state"]["enabled"] is False
-        inputs = plc.snapshot()[0]
-        assert inputs.enable is False and inputs.set_velo_mm_s == 0.0
+@pytest.fixture(scope="module")
+def plc_process() -> Iterator[str]:
+    """``feedvib rig serve`` in its own process (as a PLC is its own machine); its address."""
+    server = _start_server(48940)
+    try:
+        yield "127.0.0.1:48940"
+    finally:
+        server.kill()
+        server.wait(timeout=5)
+
+
+def test_status_and_jog_against_the_virtual_plc(plc_process: str,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run_cli(["rig", "status", "--ip", plc_process, "--json"], capsys)
+    assert code == 0
+    before = json.loads(out)["state"]
+    assert not before["enabled"] and not before["error"]
+    code, out, _ = run_cli(["rig", "jog", "--ads", "127.0.0.1.1.1", "--ip", plc_process,
+                            "--velocity", "-100", "--duration", "0.4", "--json"], capsys)
+    assert code == 0
+    jog = json.loads(out)
+    # 0.4 s at −100 mm/s: −40 mm, give or take the lag at start and the stop at the end.
+    assert jog["moved_mm"] == pytest.approx(-40.0, abs=2.0)
+    assert jog["loop"]["steps"] == 20 and jog["loop"]["missed_steps"] == 0
+    assert jog["state"]["enabled"] is False
+    code, out, _ = run_cli(["rig", "status", "--ip", plc_process, "--json"], capsys)
+    after = json.loads(out)["state"]
+    assert after["position_mm"] == pytest.approx(before["position_mm"] + jog["moved_mm"],
+                                                 abs=0.01)
+    assert after["velocity_mm_s"] == pytest.approx(0.0, abs=0.5)
 
 
 @pytest.mark.parametrize("args, named", [
@@ -109,12 +124,11 @@ def test_jog_to_a_plc_that_is_not_there(tmp_path: Path,
     assert f"PLC 127.0.0.1.1.1:851 at {NOBODY}" in one_error_line(err)
 
 
-def test_status_names_an_unknown_symbol(tmp_path: Path,
+def test_status_names_an_unknown_symbol(plc_process: str, tmp_path: Path,
                                         capsys: pytest.CaptureFixture[str]) -> None:
-    with VirtualPlc(CFG, port=48941) as plc:
-        rig = tmp_path / "rig.toml"
-        rig.write_text(f'[ads]\nip = "{plc.address}"\n[ads.symbols]\ncycle = "MAIN.nCycles"\n')
-        code, _, err = run_cli(["rig", "status", "--rig", str(rig)], capsys)
+    rig = tmp_path / "rig.toml"
+    rig.write_text(f'[ads]\nip = "{plc_process}"\n[ads.symbols]\ncycle = "MAIN.nCycles"\n')
+    code, _, err = run_cli(["rig", "status", "--rig", str(rig)], capsys)
     assert code == 2
     assert "'MAIN.nCycles' (ads.symbols.cycle)" in one_error_line(err)
 
