@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
+import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from feedvib.config import SensorParams
 from feedvib.errors import InputError
@@ -13,6 +17,11 @@ from feedvib.rig.camera import VirtualCamera, render_sequence
 from feedvib.vision.camera_model import CameraModel
 from feedvib.vision.check import fit_sinusoid, frame_stats, noise_floor_um
 from feedvib.vision.track import DeflectionTracker
+
+
+@functools.cache
+def _fixed_camera() -> VirtualCamera:
+    return VirtualCamera(mount="fixed", view_center_mm=250.0)
 
 
 @pytest.fixture(scope="module")
@@ -110,6 +119,23 @@ def test_lost_marker_gives_a_flagged_sample_and_the_track_recovers(camera) -> No
     # Not an image at all: flagged, not raised.
     assert tracker.update(np.zeros((0, 0), np.uint8), 3 / 120).quality == "lost"
     assert tracker.update(np.zeros((480, 640), np.uint8), 4 / 120).quality == "lost"
+    small = cv2.resize(camera.render(0, 0.1, rng), (320, 240))  # not the calibrated size
+    assert tracker.update(small, 5 / 120).quality == "lost"
+    assert tracker.update(camera.render(0, 0.1, rng), 6 / 120).quality == "detected"
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.floats(-25.0, 25.0), st.floats(-3.0, 3.0), st.integers(0, 2**16))
+def test_any_single_frame_is_measured_to_micrometres(deflection_mm: float, shake_mm: float,
+                                                    seed: int) -> None:
+    """Fresh tracker, one frame, anywhere in the usable range and with the camera shaken
+    along the axis (a fixed mount seeing the carriage move): the full-frame path."""
+    cam = _fixed_camera()
+    tracker = DeflectionTracker(cam.model, cam.layout, zero_mm=cam.layout.rest_offset_mm)
+    frame = cam.render(250.0 + shake_mm, deflection_mm, np.random.default_rng(seed))
+    sample = tracker.update(frame, 0.0)
+    assert sample.quality == "detected"
+    assert sample.deflection_mm == pytest.approx(deflection_mm, abs=0.01)
 
 
 def test_fast_jump_falls_back_to_full_detection(camera: VirtualCamera) -> None:

@@ -136,11 +136,14 @@ class DeflectionTracker:
     def update(self, frame: np.ndarray, timestamp_s: float) -> DeflectionSample:
         """Measure the deflection in one frame.
 
-        :param frame: (H, W) uint8 grey image, or (H, W, 3) BGR (converted).
+        :param frame: (H, W) uint8 grey image, or (H, W, 3) BGR (converted), of the camera
+            model's size; anything else gives a ``"lost"`` sample.
         :param timestamp_s: time the frame shows, s.
         """
         gray = _as_gray(frame)
-        if gray is None:
+        if gray is None or gray.shape != (self.model.image_height, self.model.image_width):
+            # Not an image, or not of the size the camera was calibrated at (the model's
+            # intrinsics do not apply): no measurement.
             return DeflectionSample(timestamp_s, math.nan, "lost")
         # mid -> (pixel corners (4, 2) float32, normalised corners (4, 2) or None)
         found: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
