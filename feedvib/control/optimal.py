@@ -347,20 +347,26 @@ class OptimalPlanner:
 
     # --- the search ---------------------------------------------------------------------
 
-    def solve(self, distance_mm: float, start_mm: float | None = None) -> OptimalMove:
+    def solve(self, distance_mm: float, start_mm: float | None = None,
+              room_mm: float | None = None) -> OptimalMove:
         """The time-optimal rest-to-rest move over ``distance_mm`` (signed) on the model.
 
         :param distance_mm: signed distance, mm.
         :param start_mm: absolute start position; when given the move also stays inside the
             safety envelope (:mod:`feedvib.safety`), which otherwise clamps fast arrivals
             near a soft limit. A policy that only sees the observation does not know it.
+        :param room_mm: instead of ``start_mm``: the distance from the start to the soft
+            limit ahead (≥ ``|distance_mm|``), e.g. ``|d| + 1`` to plan for the worst case of
+            a target 1 mm inside a limit.
 
         :raises ConfigError: the distance is not finite, or no move within 4× the unshaped
             duration exists (which would mean a broken model).
         """
         if not math.isfinite(distance_mm):
             raise ConfigError(f"move distance must be finite, got {distance_mm}")
-        room = None
+        room = room_mm
+        if room is not None and not room >= abs(distance_mm):
+            raise ConfigError(f"room_mm ({room}) must be at least the distance {distance_mm}")
         if start_mm is not None:
             lim = self.config.limits
             room = (lim.soft_max_mm - start_mm) if distance_mm >= 0 else (start_mm - lim.soft_min_mm)

@@ -169,19 +169,32 @@ class ShaperPolicy(SequencePolicy):
 class OptimalPolicy(SequencePolicy):
     """The model-based time-optimal move (:mod:`feedvib.control.optimal`).
 
+    The observation does not say where the move is, so the policy can not know how close
+    its target lies to a soft limit, where the safety envelope would clamp a fast arrival
+    (and the clamped move rings). By default it plans every move as if its target were
+    ``limit_margin_mm`` inside a soft limit — the env draws targets at least 1 mm inside —
+    which on the reference rig costs one extra control step on about a third of the
+    distances and nothing otherwise; ``limit_margin_mm=None`` ignores the envelope. With the
+    absolute start known, ``OptimalPlanner.solve(d, start_mm=...)`` and
+    :class:`ReplayPolicy` give the true physical limit of a move.
+
     :param config: the model.
     :param params: one rig's plant parameters to plan on instead of the rig file's (e.g.
         the true plant, for the physical limit of a move).
+    :param limit_margin_mm: assumed distance of every target from the soft limit ahead, mm.
     """
 
     name = "optimal"
 
-    def __init__(self, config: RigConfig, params: PlantBatchParams | None = None) -> None:
+    def __init__(self, config: RigConfig, params: PlantBatchParams | None = None,
+                 limit_margin_mm: float | None = 1.0) -> None:
         super().__init__(config)
         self.planner = OptimalPlanner(config, params)
+        self.limit_margin_mm = limit_margin_mm
 
     def _plan(self, distance_mm: float) -> np.ndarray:
-        return self.planner.solve(distance_mm).commands_mm_s
+        room = None if self.limit_margin_mm is None else abs(distance_mm) + self.limit_margin_mm
+        return self.planner.solve(distance_mm, room_mm=room).commands_mm_s
 
 
 class ReplayPolicy(SequencePolicy):
