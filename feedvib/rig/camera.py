@@ -11,7 +11,8 @@ Rendering is exact up to sampling: every pixel's ray is undistorted and intersec
 plane once (the camera model's distortion is honoured), each frame samples high-resolution
 marker textures that were pre-filtered with the pixel footprint (area integration) and a small
 optical blur, so edges land at sub-pixel positions. Exposure blur averages sub-frames along the
-motion; sensor noise is white Gaussian in grey levels.
+motion; sensor noise is white Gaussian in grey levels, drawn once into a bank of noise fields
+that frames use at random shifts, so a frame costs one 8-bit copy plus the markers' regions.
 
 Frame timing (rate, latency, dropped frames) belongs to the caller; :func:`render_sequence`
 does it from :class:`~feedvib.config.SensorParams` for tests and for the ``virtual`` source.
@@ -36,7 +37,8 @@ _TEXELS_PER_CELL = 40
 bilinear sampling of the pre-filtered texture approximates area integration."""
 
 _NOISE_BANK = 6
-"""Pre-drawn full-frame noise fields; each frame uses one at a random shift."""
+"""Pre-drawn full-frame noise fields; each frame uses one at a random shift (6 × 48² distinct
+realisations, white in space; two frames share noise with probability 1/13,824)."""
 
 _NOISE_PAD = 48
 """Extra rows/columns of each noise field, so shifts give many distinct realisations."""
@@ -123,10 +125,11 @@ class VirtualCamera:
         self._texel_mm = self._cell_mm / _TEXELS_PER_CELL
         self._textures = {mid: self._marker_texture(mid)
                           for mid in (self.layout.reference_id, self.layout.tip_id)}
-        self._background = np.full((self.height, self.width), self.background, np.float32)
         bank_rng = np.random.default_rng(seed + 1)
         self._noise = bank_rng.standard_normal(
             (_NOISE_BANK, self.height + _NOISE_PAD, self.width + _NOISE_PAD), dtype=np.float32)
+        self._background_bank = np.clip(np.rint(self.background + self.noise_gray * self._noise),
+                                        0, 255).astype(np.uint8)
 
     # --- set-up -----------------------------------------------------------------------------
 
@@ -209,25 +212,36 @@ class VirtualCamera:
             markers with ``mount="fixed"``).
         """
         rng = rng or self._rng
-        frame = self._background.copy()
+        # Background and its noise come from the pre-rendered bank (one 8-bit copy per frame);
+        # only the markers' regions are rendered in floating point, with the same noise.
+        k = int(rng.integers(_NOISE_BANK))
+        dy, dx = (int(v) for v in rng.integers(_NOISE_PAD, size=2))
+        frame = self._background_bank[k, dy:dy + self.height, dx:dx + self.width].copy()
         lay = self.layout
         carriage_blur = carriage_motion_mm if self.mount == "fixed" else 0.0
         centers = self.marker_centers_mm(carriage_mm, deflection_mm)
         motion = {lay.reference_id: carriage_blur, lay.tip_id: carriage_blur + exposure_motion_mm}
-        for mid, center in centers.items():
-            self._draw_marker(frame, mid, center, motion[mid])
-        if self.noise_gray > 0:
-            k = int(rng.integers(_NOISE_BANK))
-            dy, dx = (int(v) for v in rng.integers(_NOISE_PAD, size=2))
-            sign = 1.0 if rng.random() < 0.5 else -1.0
-            noise = self._noise[k, dy:dy + self.height, dx:dx + self.width]
-            cv2.scaleAdd(noise, sign * self.noise_gray, frame, dst=frame)
-            np.maximum(frame, 0.0, out=frame)
-        # convertScaleAbs rounds and saturates at 255 (values are ≥ 0 here).
-        return cv2.convertScaleAbs(frame)
+        boxes = [(box, [mid]) for mid in centers
+                 if (box := self._marker_box(mid, centers[mid], motion[mid])) is not None]
+        if len(boxes) == 2 and _overlap(boxes[0][0], boxes[1][0]):
+            (a, ma), (b, mb) = boxes
+            boxes = [((min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])),
+                      ma + mb)]
+        for (x0, y0, x1, y1), mids in boxes:
+            canvas = np.full((y1 - y0, x1 - x0), self.background, np.float32)
+            for mid in mids:
+                self._draw_marker(canvas, (x0, y0, x1, y1), mid, centers[mid], motion[mid])
+            if self.noise_gray > 0:
+                noise = self._noise[k, dy + y0:dy + y1, dx + x0:dx + x1]
+                cv2.scaleAdd(noise, self.noise_gray, canvas, dst=canvas)
+                np.maximum(canvas, 0.0, out=canvas)
+            # convertScaleAbs rounds and saturates at 255 (values are ≥ 0 here).
+            frame[y0:y1, x0:x1] = cv2.convertScaleAbs(canvas)
+        return frame
 
-    def _draw_marker(self, frame: np.ndarray, marker_id: int, center_mm: tuple[float, float],
-                     motion_mm: float) -> None:
+    def _marker_box(self, marker_id: int, center_mm: tuple[float, float], motion_mm: float
+                    ) -> tuple[int, int, int, int] | None:
+        """Pixel box (x0, y0, x1, y1) that a marker's texture covers, or None if out of view."""
         tex = self._textures[marker_id]
         half_mm = tex.shape[0] * self._texel_mm / 2.0
         lo_x = center_mm[0] - half_mm - abs(motion_mm) / 2
@@ -243,24 +257,37 @@ class VirtualCamera:
         y0 = max(0, int(math.floor(px[:, 1].min())) - 2)
         y1 = min(self.height, int(math.ceil(px[:, 1].max())) + 3)
         if x1 <= x0 or y1 <= y0:
-            return
+            return None
+        return x0, y0, x1, y1
+
+    def _draw_marker(self, canvas: np.ndarray, box: tuple[int, int, int, int], marker_id: int,
+                     center_mm: tuple[float, float], motion_mm: float) -> None:
+        """Sample a marker's texture into ``canvas`` (the float image of ``box``)."""
+        tex = self._textures[marker_id]
+        half_mm = tex.shape[0] * self._texel_mm / 2.0
+        x0, y0, x1, y1 = box
         px_x = self._plane_x[y0:y1, x0:x1]
         px_y = self._plane_y[y0:y1, x0:x1]
-        base = frame[y0:y1, x0:x1].copy()
         # Sub-frames half a pixel apart make the blur smooth; 32 bound the cost.
         n_sub = 1 if abs(motion_mm) < 1e-9 else int(min(32, math.ceil(
             abs(motion_mm) / self.model.mm_per_px * 2) + 1))
         # Python floats keep the float32 maps float32 (cv2.remap needs that).
         offsets = [0.0] if n_sub == 1 else [float(v) for v in
                                            np.linspace(-motion_mm / 2, motion_mm / 2, n_sub)]
-        acc = np.zeros_like(base)
+        acc = np.zeros_like(canvas)
         inv_texel = 1.0 / self._texel_mm
         tv = (px_y - (center_mm[1] - half_mm)) * inv_texel - 0.5
         for off in offsets:
             tu = (px_x - (center_mm[0] + off - half_mm)) * inv_texel - 0.5
-            acc += cv2.remap(tex, tu, tv, cv2.INTER_LINEAR, dst=base.copy(),
+            # Transparent border: samples outside the texture keep what is already drawn.
+            acc += cv2.remap(tex, tu, tv, cv2.INTER_LINEAR, dst=canvas.copy(),
                              borderMode=cv2.BORDER_TRANSPARENT)
-        frame[y0:y1, x0:x1] = acc / len(offsets)
+        canvas[:] = acc / len(offsets)
+
+
+def _overlap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
+    """Whether two pixel boxes (x0, y0, x1, y1) overlap."""
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
 @dataclass(frozen=True)
