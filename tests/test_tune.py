@@ -6,6 +6,10 @@ The shared PostgreSQL study with two worker processes is in ``test_tune_postgres
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import matplotlib.image
@@ -136,3 +140,33 @@ def test_bad_input_exits_2_with_one_line(tmp_path: Path,
                                "postgresql://feedvib:secret@127.0.0.1:1/optuna", *out])
     assert "cannot reach the study storage" in err
     assert "secret" not in err  # the password is not printed
+
+
+def test_ctrl_c_ends_the_worker_cleanly_with_outputs(tmp_path: Path) -> None:
+    run = tmp_path / "tune-i"
+    argv = [sys.executable, "-m", "feedvib.cli", "tune", "--trials", "3",
+            "--steps-per-trial", "200000", "--n-envs", "8", "-o", str(run)]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        running = False
+        while not running and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.5)
+            if (run / "study.journal").is_file():
+                study = optuna.load_study(study_name="tune-i",
+                                          storage=_journal(run / "study.journal"))
+                running = any(t.state == optuna.trial.TrialState.RUNNING for t in study.trials)
+        assert running, "the worker never started a trial"
+        time.sleep(1.0)  # inside model.learn
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130
+    assert "Traceback" not in err and err.strip().endswith("aborted"), err
+    saved = json.loads((run / "best_params.json").read_text())
+    assert saved["interrupted"] is True and saved["n_failed"] == 1
+    trial = optuna.load_study(study_name="tune-i", storage=_journal(run / "study.journal")
+                              ).trials[0]
+    assert trial.user_attrs["fail_reason"] == "interrupted (Ctrl-C)"

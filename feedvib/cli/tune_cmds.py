@@ -12,8 +12,10 @@ from feedvib.cli._common import console, emit_json, json_option, rig_option
 
 def _print_trial(trial: Any) -> None:
     value = "-" if trial.value is None else f"{trial.value:.4g}"
+    reason = trial.user_attrs.get("fail_reason")
     console.print(f"trial {trial.number}: {trial.state.name.lower()}, value {value}, "
-                  f"success {trial.user_attrs.get('success_rate', float('nan')):.0%}")
+                  f"success {trial.user_attrs.get('success_rate', float('nan')):.0%}"
+                  + (f" ({reason})" if reason else ""))
 
 
 @click.command()

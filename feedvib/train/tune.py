@@ -54,6 +54,10 @@ NET_ARCHS: dict[str, list[int]] = {"tiny": [32], "small": [64, 64], "medium": [1
 METRICS = ("return", "success")
 
 
+#: Errors that fail one trial and let the study go on (diverging settings: NaN losses, NaN
+#: distribution parameters, non-finite evaluations).
+CAUGHT: tuple[type[Exception], ...] = (ValueError, FloatingPointError, RuntimeError)
+
 #: Storage URL schemes handed to SQLAlchemy (Optuna's RDBStorage).
 DB_SCHEMES = ("postgresql", "postgres", "mysql", "sqlite")
 
@@ -333,7 +337,6 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
     import torch as th
 
     from feedvib.train.config import TrainConfig
-    from feedvib.train.ppo_lstm import make_model, make_train_env
 
     worker = f"{socket.gethostname()}:{os.getpid()}"
     n_envs = config.n_envs or TrainConfig().n_envs
@@ -352,22 +355,38 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
             eval_every_steps=config.eval_interval, eval_episodes=config.eval_episodes,
             eval_seed=config.eval_seed, **settings).validate()
         th.set_num_threads(train_config.torch_threads)
-        env = make_train_env(train_config, rig)
-        model = make_model(train_config, env)
         report = trial_callback(trial, rig, config)
         try:
-            model.learn(config.steps_per_trial, callback=report)
-        finally:
-            env.close()
+            model = _learn(train_config, rig, report)
+        except KeyboardInterrupt:
+            trial.set_user_attr("fail_reason", "interrupted (Ctrl-C)")
+            raise
+        except CAUGHT as exc:  # the study goes on; the reason stays with the trial
+            trial.set_user_attr("fail_reason", f"{type(exc).__name__}: {exc}")
+            raise
         _save_trial(run_dir, model, train_config, rig)
         if report.pruned:
             raise optuna.TrialPruned(f"pruned at step {report.last_step}")
         value = metric_value(report.last, config.metric)
         if not math.isfinite(value):
+            trial.set_user_attr("fail_reason", f"evaluation gave {value}")
             raise FloatingPointError(f"trial {trial.number}: evaluation gave {value}")
         return value
 
     return objective
+
+
+def _learn(train_config: Any, rig: RigConfig, callback: Any) -> Any:
+    """A fresh model of ``train_config`` trained for its ``total_steps`` with ``callback``."""
+    from feedvib.train.ppo_lstm import make_model, make_train_env
+
+    env = make_train_env(train_config, rig)
+    try:
+        model = make_model(train_config, env)
+        model.learn(train_config.total_steps, callback=callback)
+    finally:
+        env.close()
+    return model
 
 
 def _save_trial(run_dir: Path, model: Any, train_config: Any, rig: RigConfig) -> None:
@@ -402,7 +421,9 @@ def run_study(config: TuneConfig, on_trial: Callable[[Any], None] | None = None)
     except OSError as exc:
         raise OutputError(f"cannot create run folder {str(out_dir)!r}: {exc.strerror}") from exc
     storage, shown, shared = open_storage(config.storage, out_dir)
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    # Optuna logs every failed trial with a traceback; feedvib reports trials itself
+    # (``on_trial``, the ``fail_reason`` user attribute, trials.csv).
+    optuna.logging.set_verbosity(optuna.logging.ERROR)
     sampler_seed = secrets.randbits(32) if shared else config.seed
     sampler = optuna.samplers.TPESampler(seed=sampler_seed, n_startup_trials=5,
                                          constant_liar=True)
@@ -423,8 +444,7 @@ def run_study(config: TuneConfig, on_trial: Callable[[Any], None] | None = None)
     interrupted = False
     try:
         study.optimize(make_objective(config, rig), n_trials=config.n_trials,
-                       callbacks=callbacks, catch=(ValueError, FloatingPointError, RuntimeError),
-                       gc_after_trial=True)
+                       callbacks=callbacks, catch=CAUGHT, gc_after_trial=True)
     except KeyboardInterrupt:
         interrupted = True  # the finished trials are in the storage; write what there is
     result = summarize(study, shown, config.metric, interrupted)
