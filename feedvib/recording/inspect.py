@@ -81,6 +81,10 @@ def inspect_recording(source: str | Path | bytes | IO[bytes]) -> dict[str, Any]:
         log_ns = msgs.buffer[offsets[:, None] + np.arange(15, 23)].view("<u8").ravel() \
             if len(offsets) else np.zeros(0, np.uint64)
         entry = _timing(log_ns.astype(np.float64) * 1e-9)
+        if channel.topic == sc.EVENTS_TOPIC:  # irregular by nature: no rate, no gaps
+            for key in ("rate_hz", "median_interval_s", "gaps", "largest_gap_s",
+                        "missing_in_gaps"):
+                entry.pop(key, None)
         entry["schema"] = channel.schema_id and getattr(
             (summary.schemas if summary else scanned.schemas).get(channel.schema_id), "name",
             None)
