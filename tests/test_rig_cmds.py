@@ -6,6 +6,7 @@ process must die (the server killed mid-move) or receive a signal (Ctrl-C during
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from feedvib.ads import PyadsAxis
 from feedvib.cli import main
 from feedvib.config import reference_rig, rig_from_toml
 from feedvib.rig.plc import VirtualPlc
@@ -148,14 +150,26 @@ def _start_server(port: int) -> subprocess.Popen[str]:
     return proc
 
 
+def _wait_until_moving(address: str, jog: subprocess.Popen[str]) -> None:
+    """Watch the axis with a read-only client until the jog (another process) moves it."""
+    cfg = CFG.replace(ads=dataclasses.replace(CFG.ads, ip=address))
+    watcher = PyadsAxis(cfg, timeout_s=0.5).open()
+    try:
+        deadline = time.monotonic() + 20
+        while abs(watcher.read_state().velocity_mm_s) < 40.0:
+            assert jog.poll() is None and time.monotonic() < deadline, "the jog never moved"
+            time.sleep(0.02)
+    finally:
+        watcher.close()
+
+
 def test_server_killed_mid_jog_makes_the_cli_exit_2_in_one_line() -> None:
     server = _start_server(48943)
     try:
         jog = subprocess.Popen([*CLI, "rig", "jog", "--ads", "127.0.0.1.1.1", "--ip",
                                 "127.0.0.1:48943", "--velocity", "50", "--duration", "5"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(2.0)  # the jog is under way (import, connect, enable, move)
-        assert jog.poll() is None
+        _wait_until_moving("127.0.0.1:48943", jog)
         server.kill()
         killed = time.monotonic()
         _, err = jog.communicate(timeout=10)
