@@ -52,9 +52,13 @@ def test_render_then_calibrate_json(image_set, tmp_path, capsys) -> None:
     assert fs.getNode("camera_matrix").mat()[0, 0] == pytest.approx(report["fx"])
     fs.release()
     assert (tmp_path / "p.png").stat().st_size > 1000
-    # An existing output is not overwritten without --force.
+    # An existing output is not overwritten without --force; with it, the human report.
     err = _fails(capsys, ["calibrate", "--source", str(image_set), "--out", str(out_yaml)])
     assert "--force" in err
+    out, err = _run(capsys, ["calibrate", "--source", str(image_set), "--out", str(out_yaml),
+                             "--force"])
+    assert out == ""
+    assert "rejected: board not found" in err and "RMS" in err and "from 9 views" in err
 
 
 def test_calibrate_with_plane_image_stores_the_scale(image_set, tmp_path, capsys) -> None:

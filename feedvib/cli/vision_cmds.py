@@ -87,6 +87,14 @@ def calibrate(source: str, kind: str, cols: int, rows: int, square_mm: float,
     if as_json:
         emit_json(result.to_dict() | {"out": str(out_path)})
         return
+    from rich.table import Table
+
+    table = Table("view", "corners", "RMS px", "", title="views")
+    for view in result.views:
+        table.add_row(view.name, str(view.corners) if view.used else "-",
+                      f"{view.rms_px:.3f}" if view.used else "-",
+                      "" if view.used else f"[yellow]rejected: {view.reason}[/]")
+    console.print(table)
     m = result.model
     console.print(f"RMS {result.rms_px:.3f} px from {result.views_used} views "
                   f"({result.views_rejected} rejected), coverage {result.coverage:.0%}")
@@ -94,7 +102,7 @@ def calibrate(source: str, kind: str, cols: int, rows: int, square_mm: float,
                   f"dist {', '.join(f'{v:.4f}' for v in m.distortion)}")
     if m.mm_per_px is not None:
         console.print(f"measurement plane: {m.mm_per_px * 1000:.1f} µm per pixel")
-    console.print(f"wrote {out_path}")
+    console.print(f"wrote {out_path}" + (f" and {preview_path}" if preview_path else ""))
 
 
 @click.group()
