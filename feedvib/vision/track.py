@@ -5,18 +5,23 @@ Each frame gives one :class:`DeflectionSample`: the tip's centre minus the refer
 along the measurement plane's X axis (the feed axis), in mm, minus the rest offset. Taking the
 difference makes the measurement blind to the carriage's own motion and to small camera shake.
 
-Speed comes from not searching the whole frame: once a marker is found, the next frame only
-looks in a small region around its predicted position (constant-velocity prediction, then a
-normalised cross-correlation of the marker's last appearance at quarter resolution to absorb the
-prediction error), and the corners are refined to sub-pixel precision with ``cornerSubPix``.
-Full-frame ArUco detection runs only when a marker is lost; both paths refine corners the same
-way, so switching between them does not step the signal. A marker that cannot be found gives a
-sample flagged ``"lost"`` with NaN deflection; :meth:`DeflectionTracker.update` never raises for
-an unusable frame.
+Speed comes from not searching the whole frame. Once a marker is found, each new frame tries,
+in order, until one succeeds:
+
+1. the *edge fit* (:func:`_edge_corners`) straight from the corners predicted by a parabola
+   through the last three positions — it checks itself, so smooth motion needs no search;
+2. a search around the prediction: normalised cross-correlation of the marker's last
+   appearance at quarter resolution, then the edge fit (or ``cornerSubPix``) from there;
+3. full-frame ArUco detection (``ArucoDetector.detectMarkers``), then the edge fit.
+
+All paths end in the same edge fit, so switching between them does not step the signal. The
+edge fit locates the four outer edges of the marker by the area method, which — unlike
+gradient-based corner refinement — does not lock to the pixel grid. A marker that cannot be
+found gives a sample flagged ``"lost"`` with NaN deflection; :meth:`DeflectionTracker.update`
+never raises for an unusable frame.
 
 Corners are converted to plane millimetres through the camera model (undistortion and the
-plane's homography), and a marker's centre is the mean of its four corners on the plane: the
-inward bias that blur gives each corner of a black square is symmetric and cancels there.
+plane's homography), and a marker's centre is the mean of its four corners on the plane.
 """
 
 from __future__ import annotations
