@@ -203,3 +203,19 @@ def test_files_from_the_plain_mcap_writer_are_read_by_the_general_path(tmp_path)
     rec = load_recording(path)
     assert list(rec.axis.itertuples(index=False, name=None)) == axis
     assert rec.deflection["source"].tolist() == ["laser"]
+
+
+def test_an_unencodable_value_is_counted_not_fatal():
+    buf = io.BytesIO()
+    with RecordingWriter(buf, reference_rig()) as w:
+        w.write_axis(0.0, 0, 1.0, 2.0, 3.0)
+        w.write_axis(0.001, 1, "not a number", 2.0, 3.0)
+        w.write_axis(0.002, 2, 1.5, 2.0, 3.0)
+        w.write_deflection(0.0, 0.1, "camera", 1.0, 0.0)
+        w.write_event(0.0, "note", {"array": np.arange(3), "nan": float("nan"), "obj": object})
+    assert w.rejected == 1
+    rec = load_recording(buf.getvalue())
+    assert rec.axis["plc_cycle"].tolist() == [0, 2]
+    assert rec.metadata["recording"]["rejected_messages"] == 1
+    data = rec.events["data"].iloc[0]
+    assert data["array"] == [0, 1, 2] and data["nan"] is None

@@ -143,6 +143,9 @@ class RecordingWriter:
         self._error: OutputError | None = None
         self._closed = False
         self._summary: dict[str, Any] = {}
+        self.rejected = 0
+        """Messages dropped because a value could not be encoded (e.g. a string position)."""
+        self.last_rejection: str | None = None
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._started_s = time.monotonic()
@@ -266,13 +269,14 @@ class RecordingWriter:
         if kind == _EVENT:
             t, event_kind, data = item
             return json.dumps({"time_s": float(t), "kind": str(event_kind),
-                               "data": _plain(data or {})})
+                               "data": _plain(data or {})}, default=str, allow_nan=False)
         if kind == _POLICY:
             t, obs, act, value = item
             act = _plain(act)
             return json.dumps({"time_s": float(t), "observation": _plain(obs),
                                "action": act if isinstance(act, list) else [act],
-                               "value": _plain(None if value is None else float(value))})
+                               "value": _plain(None if value is None else float(value))},
+                              allow_nan=False)
         t, data, fmt, frame_id = item
         ns = _ns(float(t))
         return json.dumps({"timestamp": {"sec": ns // 1_000_000_000,
@@ -289,7 +293,18 @@ class RecordingWriter:
                 items = [queue.popleft() for _ in range(n)]
                 encoded = _axis_batch(items) if kind == _AXIS else None
                 if encoded is None:
-                    texts = [self._encode(kind, item) for item in items]
+                    texts, kept = [], []
+                    for item in items:
+                        try:
+                            texts.append(self._encode(kind, item))
+                            kept.append(item)
+                        except (TypeError, ValueError, OverflowError) as exc:
+                            # One unencodable value must not end the recording: count it.
+                            self.rejected += 1
+                            self.last_rejection = f"{sc.CHANNELS[kind - 1].topic}: {exc}"
+                    items, n = kept, len(kept)
+                    if n == 0:
+                        continue
                     payload = "".join(texts).encode()
                     lengths = np.fromiter((len(t.encode()) for t in texts), np.int64, n)
                 else:
@@ -313,12 +328,18 @@ class RecordingWriter:
                 if stopping:
                     self._drain()  # whatever arrived while flushing
                     summary = {"messages": self.written, "duration_wall_s":
-                               round(time.monotonic() - self._started_s, 3), **self._summary}
+                               round(time.monotonic() - self._started_s, 3),
+                               "rejected_messages": self.rejected,
+                               "last_rejection": self.last_rejection, **self._summary}
                     self._sink.add_metadata(sc.META_SUMMARY, {"json": json.dumps(_plain(summary))})
                     self._sink.finish()
                     return
         except OSError as exc:
             self._error = self._os_error(exc)
+        except Exception as exc:  # noqa: BLE001 - a dead writer must say so, not go quiet
+            self._error = OutputError(f"the recording writer failed ({exc!r}); the chunks "
+                                      f"written so far are kept: run `feedvib recover`")
+        if self._error is not None:
             for queue in self._queues:  # nothing more can be written; do not grow unbounded
                 queue.clear()
 
