@@ -9,11 +9,12 @@ import pytest
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from feedvib.config import reference_rig
-from feedvib.control.policies import METHODS, ShaperPolicy, make_policy
+from feedvib.control.policies import METHODS, OptimalPolicy, ShaperPolicy, make_policy
 from feedvib.control.shapers import design_shaper
 from feedvib.envs import FeedDriveEnv, FeedDriveVecEnv
 from feedvib.envs.rollout import rollout
 from feedvib.errors import ConfigError
+from feedvib.evaluate.metrics import trajectory_metrics
 from feedvib.task import make_observation, position_tolerance_mm
 
 
@@ -86,3 +87,15 @@ def test_stable_baselines3_evaluate_policy_runs_the_baselines():
         returns[method] = mean
     horizon = cfg.task.horizon_steps
     assert -horizon <= returns["unshaped"] < returns["optimal"] < -5
+
+
+def test_optimal_policy_keeps_clear_of_the_envelope_without_knowing_the_start():
+    cfg = reference_rig()
+    env = FeedDriveEnv(cfg, randomize=False)
+    options = {"start_mm": 372.8, "target_mm": cfg.limits.soft_min_mm + 1.0}
+    aware = rollout(env, make_policy("optimal", cfg), seed=0, options=options)
+    blind = rollout(env, OptimalPolicy(cfg, limit_margin_mm=None), seed=0, options=options)
+    n = len(make_policy("optimal", cfg).plan(options["target_mm"] - options["start_mm"]))
+    np.testing.assert_allclose(aware.command_mm_s[:n], aware.action[:n] * 400.0, atol=1e-3)
+    assert np.abs(blind.command_mm_s - blind.action * 400.0).max() > 1.0  # clamped
+    assert trajectory_metrics(aware).settling_time_s < trajectory_metrics(blind).settling_time_s
