@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import click
+from rich.table import Table
 
 from feedvib.cli._common import console, emit_json, json_option, load_rig_option, rig_option
 
@@ -119,5 +120,7 @@ def status(rig_path: Path | None, net_id: str | None, ip: str | None, as_json: b
     if as_json:
         emit_json(result)
         return
-    console.print(
-        result["plc"] + ": " + ", ".join(f"{k}={v}" for k, v in result["state"].items()))
+    table = Table(title=result["plc"], show_header=False)
+    for key, value in result["state"].items():
+        table.add_row(key, f"{value:.4f}" if isinstance(value, float) else str(value))
+    console.print(table)
