@@ -13,10 +13,11 @@ Two layers, physics separate from I/O:
   the program's variables under the rig's symbol names and runs the task in real time, plus,
   optionally, the virtual camera as an MJPEG stream (:mod:`feedvib.rig.mjpeg`).
 
-Fault semantics (same as the TwinCAT program): a fault (watchdog, soft limit, bad command,
-end stop) latches ``bError``/``nErrorId`` and halts the axis (command 0, ramped by the drive's
-acceleration limit). It is cleared by a cycle with ``bEnable`` FALSE. A disabled drive is
-held at zero velocity (a controlled stop, then standstill).
+Fault semantics (same as the TwinCAT program): a fault (watchdog, soft limit, bad command;
+and, on the virtual rig only, the hard end stop) latches ``bError``/``nErrorId`` and halts the
+axis (command 0, ramped by the drive's acceleration limit). It is cleared by a cycle with
+``bEnable`` FALSE. A disabled drive is held at zero velocity (a controlled stop, then
+standstill). Error ids: :mod:`feedvib.ads.symbols`.
 """
 
 from __future__ import annotations
