@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import http.server
 import threading
+import time
 from collections.abc import Iterator
 
 import cv2
@@ -163,3 +164,13 @@ def test_virtual_source_with_a_motion_callable() -> None:
     for t, frame in source:
         assert tracker.update(frame, t).deflection_mm == pytest.approx(
             0.3 * np.sin(2 * np.pi * 10 * t), abs=0.01)
+
+
+def test_realtime_virtual_source_paces_frames_like_a_camera() -> None:
+    sensors = SensorParams(camera_fps=60.0, camera_latency_s=0.02, camera_drop_prob=0.0)
+    source = open_source("virtual?realtime=1", sensors=sensors, duration_s=0.1)
+    start = time.monotonic()
+    arrivals = [(t, time.monotonic() - start) for t, _ in source]
+    assert len(arrivals) == 7
+    # Each frame arrives no earlier than its exposure plus the latency.
+    assert all(wall >= t + 0.02 - 1e-3 for t, wall in arrivals)
