@@ -295,28 +295,29 @@ def messages_from_pieces(pieces: list[bytes], per_channel: dict[int, list[np.nda
     return _Messages(buffer, offsets)
 
 
-def _fast_table(msgs: _Messages, channel_id: int, spec: sc.ChannelSpec) -> pd.DataFrame | None:
-    """Vectorised parse of a fixed-layout channel; None if the layout does not hold."""
-    import pyarrow as pa
-    import pyarrow.csv as pcsv
+BLOCK_BYTES = 4 << 20
+"""The fast path works through the message buffer in blocks of about this size: every
+vectorised pass then stays in the CPU cache."""
 
-    offsets = msgs.offsets.get(channel_id)
-    n = 0 if offsets is None else len(offsets)
-    if n == 0:
-        return _empty(spec)
-    buf = msgs.buffer
-    fields = spec.fields
-    k = len(fields)
+
+def _fast_text(buf: np.ndarray, offsets: np.ndarray, fields: tuple[str, ...]) -> bytes | None:
+    """CSV text (one line per message) of fixed-layout messages at ``offsets`` in ``buf``;
+    None if any message breaks the declared layout."""
+    n, k = len(offsets), len(fields)
     starts = offsets + 31  # data start: opcode 1, length 8, channel 2, sequence 4, 2 × time 8
-    ends = offsets + 9 + msgs.lengths(offsets)  # exclusive
-    colons = msgs.colons()
+    ends = offsets + 9 + buf[offsets[:, None] + np.arange(1, 9)].view("<u8").ravel().astype(
+        np.int64)  # exclusive
+    lo, hi = int(starts[0]), int(ends[-1])
+    colons = np.flatnonzero(buf[lo:hi] == ord(":")) + lo
     which = np.searchsorted(starts, colons, side="right") - 1
-    inside = which >= 0
-    inside[inside] &= colons[inside] < ends[which[inside]]
-    per_message = np.bincount(which[inside], minlength=n)
-    if len(per_message) != n or not (per_message == k).all():
+    inside = colons < ends[which]  # which ≥ 0: no colon lies before the first start
+    if np.count_nonzero(inside) != n * k:
         return None
-    colon = colons[inside].reshape(n, k)
+    colon = colons[inside]
+    which = which[inside]
+    if not (np.bincount(which, minlength=n) == k).all():
+        return None
+    colon = colon.reshape(n, k)
     key_len = np.array([len(f) for f in fields])
     # The key of field j must sit right before its colon, opened by a quote that follows
     # '{' (j = 0, at the data start) or ',' — otherwise the declared order does not hold.
@@ -327,20 +328,38 @@ def _fast_table(msgs: _Messages, channel_id: int, spec: sc.ChannelSpec) -> pd.Da
         return None
     # Value j spans colon_j + 1 … the comma before key j+1 (kept as the separator); the last
     # spans to the closing brace, which becomes the line end.
-    value_start = (colon + 1).ravel()
-    value_end = np.concatenate([opening[:, 1:] - 1, (ends - 1)[:, None]], axis=1).ravel()
-    delta = np.zeros(len(buf) + 1, np.int8)
+    value_start = (colon + 1).ravel() - lo
+    value_end = np.concatenate([opening[:, 1:] - 1, (ends - 1)[:, None]], axis=1).ravel() - lo
+    delta = np.zeros(hi - lo + 1, np.int8)
     delta[value_start] = 1
     delta[value_end + 1] = -1
     mask = np.cumsum(delta[:-1], dtype=np.int8).view(np.bool_)
-    saved = buf[ends - 1].copy()
-    buf[ends - 1] = ord("\n")
-    try:
-        text = buf[mask].tobytes()
-    finally:
-        buf[ends - 1] = saved
+    block = buf[lo:hi].copy()
+    block[ends - 1 - lo] = ord("\n")
+    return block[mask].tobytes()
+
+
+def _fast_table(msgs: _Messages, channel_id: int, spec: sc.ChannelSpec) -> pd.DataFrame | None:
+    """Vectorised parse of a fixed-layout channel; None if the layout does not hold."""
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    offsets = msgs.offsets.get(channel_id)
+    n = 0 if offsets is None else len(offsets)
+    if n == 0:
+        return _empty(spec)
+    # Blocks of messages spanning about BLOCK_BYTES of the buffer each.
+    cuts = np.searchsorted(offsets, np.arange(BLOCK_BYTES, int(offsets[-1]) + 1, BLOCK_BYTES))
+    parts = []
+    for idx in np.split(np.arange(n), np.unique(cuts[(cuts > 0) & (cuts < n)])):
+        text = _fast_text(msgs.buffer, offsets[idx], spec.fields)
+        if text is None:
+            return None
+        parts.append(text)
+    text = b"".join(parts)
     if b"\\" in text:
         return None  # JSON string escapes: leave them to the JSON parser
+    fields = spec.fields
     types = {"float64": pa.float64(), "int64": pa.int64(), "string": pa.string()}
     try:
         table = pcsv.read_csv(
