@@ -77,7 +77,9 @@ def test_camera_check_virtual(tmp_path, capsys) -> None:
                            "--plot", str(tmp_path / "trace.png"), "--json"])
     report = json.loads(out)
     assert report["fps"] == pytest.approx(120.0)
-    assert report["frames"] + report["dropped_frames"] == 61
+    # Drops are counted from gaps between timestamps (one at either end is invisible).
+    assert report["frames"] + report["dropped_frames"] == round(report["seconds"] * 120) + 1
+    assert report["frames"] >= 55
     assert report["lost_samples"] == 0
     assert 0 < report["noise_floor_um"] < 5
     assert (tmp_path / "trace.png").stat().st_size > 1000
