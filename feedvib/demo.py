@@ -33,6 +33,9 @@ ADS_PORT = 49040
 """TCP port of the demo's virtual PLC (loopback only); the next two ports are used too."""
 MJPEG_PORT = 8118
 """HTTP port of the demo's virtual camera stream (loopback only)."""
+PLC_RT_PRIORITY = 30
+"""The virtual PLC's task runs under SCHED_FIFO where the process may (like a real PLC's);
+the control loops of record and eval ask for a lower priority."""
 
 
 @dataclass(frozen=True)
@@ -146,7 +149,8 @@ def run_demo(workdir: str | Path = "demo", budget: Budget = FULL, ads_port: int 
     recording = work / "recording.mcap"
     record = ["record", "--ads", rig.ads.net_id, "--rig", str(rig_file), "--program", "moves",
               "--duration", str(b.record_s), "-o", str(recording), "--force"]
-    with VirtualPlc(rig, port=ads_port, mjpeg_port=mjpeg_port) as plc:
+    with VirtualPlc(rig, port=ads_port, mjpeg_port=mjpeg_port,
+                    rt_priority=PLC_RT_PRIORITY) as plc:
         done = stage("record", f"{b.record_s:g} s of random moves over ADS "
                      f"({plc.address}), camera {plc.mjpeg_url}")
         try:
@@ -167,7 +171,7 @@ def run_demo(workdir: str | Path = "demo", budget: Budget = FULL, ads_port: int 
         backup_file = work / "virtual-rig-b.toml"
         backup_file.write_text(to_toml(backup))
         record[record.index(str(rig_file))] = str(backup_file)
-        with VirtualPlc(backup, port=ads_port + 1):
+        with VirtualPlc(backup, port=ads_port + 1, rt_priority=PLC_RT_PRIORITY):
             _feedvib(*record, "--deflection-symbol", rig.ads.symbols.deflection)
     done()
 
@@ -199,7 +203,7 @@ def run_demo(workdir: str | Path = "demo", budget: Budget = FULL, ads_port: int 
     eval_rig = _on_port(rig, ads_port + 2)
     eval_file = work / "virtual-rig-eval.toml"
     eval_file.write_text(to_toml(eval_rig))
-    with VirtualPlc(eval_rig, port=ads_port + 2) as plc:
+    with VirtualPlc(eval_rig, port=ads_port + 2, rt_priority=PLC_RT_PRIORITY) as plc:
         done = stage("eval", f"{b.eval_moves} moves per method over ADS ({plc.address}), "
                      "real time")
         _feedvib("eval", "--ads", rig.ads.net_id, "--rig", str(eval_file),

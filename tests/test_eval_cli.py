@@ -17,6 +17,7 @@ from feedvib.evaluate.session import EvalOptions, run_eval
 from feedvib.recording.reader import load_recording
 from feedvib.rig.plc import VirtualPlc
 
+PLC_RT_PRIORITY = 30
 REF = reference_rig()
 CFG = REF.replace(task=dataclasses.replace(REF.task, horizon_steps=50, max_move_mm=100.0))
 
@@ -109,7 +110,9 @@ def test_eval_over_ads_on_the_virtual_plc(rig_file: Path, tmp_path: Path,
                               deflection_source="MAIN.fDeflection")
     rig = tmp_path / "plc.toml"
     rig.write_text(to_toml(CFG.replace(ads=ads)))
-    with VirtualPlc(CFG.replace(ads=ads), port=49003):
+    # The PLC task real time (SCHED_FIFO where allowed), as on a real PLC: on a busy machine
+    # an in-process server at normal priority answers too late for a 20 ms step.
+    with VirtualPlc(CFG.replace(ads=ads), port=49003, rt_priority=PLC_RT_PRIORITY):
         code, out, err = _run(capsys, "--rig", str(rig), "--methods", "optimal",
                               "--moves", "2", "--json", "--recording",
                               str(tmp_path / "ads.mcap"))

@@ -2,12 +2,13 @@
 
 SB3's ``RecurrentPPO.predict`` is written for batches of environments: every call converts the
 observation and the LSTM states between numpy and torch, builds a distribution object and
-copies the states back (≈ 0.3–0.5 ms per step on this machine, more with its jitter). On the
-axis there is one environment and a hard 20 ms step, so :class:`LstmPolicy` keeps the LSTM
-states as torch tensors, runs the deterministic actor (the Gaussian's mean — exactly what
-``predict(deterministic=True)`` returns before clipping) and the critic under
-``torch.inference_mode`` and only moves two floats out. Same numbers as ``predict``
-(``tests/test_eval_inference.py``), several times faster (``benchmarks/bench_eval.py``).
+copies the states back, and each of its ~30 torch operators costs tens of microseconds of
+dispatch. On the axis there is one environment and a hard 20 ms step, so
+:class:`LstmPolicy` copies the weights once and runs the deterministic actor (the Gaussian's
+mean — exactly what ``predict(deterministic=True)`` returns before clipping) and the critic
+for one observation in numpy, keeping the LSTM states itself. Same actions as ``predict`` to
+float32 rounding (``tests/test_eval_cli.py``), many times faster
+(``benchmarks/bench_eval.py``).
 
 Loading: :func:`load_policy_run` accepts a run folder written by ``feedvib train``
 (``runs/NAME/best_model.zip``, else ``model.zip``) or a model ``.zip`` itself.
@@ -65,6 +66,82 @@ def load_recurrent_model(path: str | Path) -> Any:
     return model
 
 
+class _Unsupported(Exception):
+    """The policy has a layer the numpy path does not know."""
+
+
+def _mlp(module: Any) -> list[tuple[str, Any, Any]]:
+    """An SB3 MLP (``nn.Sequential`` of Linear and activations) as numpy layers."""
+    from torch import nn
+
+    layers: list[tuple[str, Any, Any]] = []
+    children = list(module) if isinstance(module, nn.Sequential) else [module]
+    for layer in children:
+        if isinstance(layer, nn.Linear):
+            bias = layer.bias.detach().numpy().copy() if layer.bias is not None else \
+                np.zeros(layer.out_features, np.float32)
+            layers.append(("linear", layer.weight.detach().numpy().copy(), bias))
+        elif isinstance(layer, nn.Tanh):
+            layers.append(("tanh", None, None))
+        elif isinstance(layer, nn.ReLU):
+            layers.append(("relu", None, None))
+        elif isinstance(layer, (nn.Identity, nn.Flatten)):
+            continue
+        else:
+            raise _Unsupported(type(layer).__name__)
+    return layers
+
+
+def _forward(layers: list[tuple[str, Any, Any]], x: np.ndarray) -> np.ndarray:
+    for kind, weight, bias in layers:
+        if kind == "linear":
+            x = weight @ x + bias
+        elif kind == "tanh":
+            x = np.tanh(x)
+        else:
+            x = np.maximum(x, 0.0)
+    return x
+
+
+class _NumpyLstm:
+    """One single-layer ``nn.LSTM`` step for one env in numpy (PyTorch's gate order i, f, g, o).
+
+    For a 64-unit LSTM a step is one 256×(I+64) matrix-vector product and a few element-wise
+    operations: a few microseconds in numpy, against ~20 µs of dispatch per torch operator.
+    """
+
+    def __init__(self, lstm: Any) -> None:
+        if lstm.num_layers != 1 or lstm.bidirectional or getattr(lstm, "proj_size", 0):
+            raise _Unsupported("multi-layer, bidirectional or projected LSTM")
+        w_ih = lstm.weight_ih_l0.detach().numpy()
+        w_hh = lstm.weight_hh_l0.detach().numpy()
+        self.weight = np.ascontiguousarray(np.hstack([w_ih, w_hh]), dtype=np.float32)
+        self.bias = (lstm.bias_ih_l0.detach().numpy() + lstm.bias_hh_l0.detach().numpy()
+                     ).astype(np.float32) if lstm.bias else np.zeros(4 * lstm.hidden_size,
+                                                                        np.float32)
+        self.hidden = lstm.hidden_size
+        self.inputs = lstm.input_size
+        self._xh = np.zeros(self.inputs + self.hidden, np.float32)
+        self.reset()
+
+    def reset(self) -> None:
+        self.h = np.zeros(self.hidden, np.float32)
+        self.c = np.zeros(self.hidden, np.float32)
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        n = self.hidden
+        self._xh[:self.inputs] = x
+        self._xh[self.inputs:] = self.h
+        z = self.weight @ self._xh + self.bias
+        i = 1.0 / (1.0 + np.exp(-z[:n]))
+        f = 1.0 / (1.0 + np.exp(-z[n:2 * n]))
+        g = np.tanh(z[2 * n:3 * n])
+        o = 1.0 / (1.0 + np.exp(-z[3 * n:]))
+        self.c = f * self.c + i * g
+        self.h = o * np.tanh(self.c)
+        return self.h
+
+
 class LstmPolicy:
     """The deterministic actor and the critic of a RecurrentPPO policy, one env, fast.
 
@@ -73,35 +150,70 @@ class LstmPolicy:
     value are kept for the contract and ignored), ``episode_start`` resets it. After each call
     :attr:`last_value` holds the critic's value of that observation.
 
+    Two back-ends with the same numbers: ``numpy`` (default when the policy is the usual
+    MlpLstmPolicy: flatten extractor, one LSTM layer, Linear/Tanh/ReLU heads) copies the
+    weights once and runs the step in numpy; ``torch`` calls the policy's own modules under
+    ``inference_mode`` with the states kept as tensors (any policy).
+
     :param policy: ``model.policy`` of a loaded RecurrentPPO.
-    :param threads: torch intra-op threads; one avoids thread wake-up jitter for these tiny
-        matrices.
+    :param backend: ``numpy``, ``torch``, or ``auto`` (numpy when supported).
+    :param threads: torch intra-op threads for the torch back-end; one avoids thread wake-up
+        jitter for these tiny matrices.
     """
 
-    def __init__(self, policy: Any, threads: int | None = 1) -> None:
+    def __init__(self, policy: Any, backend: str = "auto", threads: int | None = 1) -> None:
         import torch as th
         from gymnasium import spaces
+        from stable_baselines3.common.torch_layers import FlattenExtractor
 
-        if threads is not None:
-            th.set_num_threads(threads)
         self._th = th
         self.policy = policy
         policy.set_training_mode(False)
         if not isinstance(policy.action_space, spaces.Box):
             raise InputError("the policy's action space is not continuous (Box)")
+        if backend not in ("auto", "numpy", "torch"):
+            raise ValueError(f"backend must be auto, numpy or torch, got {backend!r}")
         self.low = float(np.min(policy.action_space.low))
         self.high = float(np.max(policy.action_space.high))
         self.obs_dim = int(np.prod(policy.observation_space.shape))
         self.last_value = math.nan
+        self.backend = "torch"
+        if backend != "torch":
+            try:
+                if not (isinstance(policy.pi_features_extractor, FlattenExtractor)
+                        and isinstance(policy.vf_features_extractor, FlattenExtractor)):
+                    raise _Unsupported("custom features extractor")
+                self._np_build(policy)
+                self.backend = "numpy"
+            except _Unsupported:
+                if backend == "numpy":
+                    raise
+        if self.backend == "torch" and threads is not None:
+            th.set_num_threads(threads)
         self.reset()
 
+    def _np_build(self, p: Any) -> None:
+        with self._th.no_grad():
+            self._np_pi = _NumpyLstm(p.lstm_actor)
+            self._np_vf = _NumpyLstm(p.lstm_critic) if p.lstm_critic is not None else None
+            self._np_critic = _mlp(p.critic) if p.critic is not None else None
+            self._np_actor_mlp = _mlp(p.mlp_extractor.policy_net)
+            self._np_critic_mlp = _mlp(p.mlp_extractor.value_net)
+            self._np_action = _mlp(p.action_net)
+            self._np_value = _mlp(p.value_net)
+
     @classmethod
-    def load(cls, path: str | Path) -> LstmPolicy:
+    def load(cls, path: str | Path, backend: str = "auto") -> LstmPolicy:
         """From a run folder or model file (see :func:`load_recurrent_model`)."""
-        return cls(load_recurrent_model(path).policy)
+        return cls(load_recurrent_model(path).policy, backend=backend)
 
     def reset(self) -> None:
         """Zero the LSTM states (a new move)."""
+        if self.backend == "numpy":
+            self._np_pi.reset()
+            if self._np_vf is not None:
+                self._np_vf.reset()
+            return
         th = self._th
         p = self.policy
         shape = (p.lstm_actor.num_layers, 1, p.lstm_actor.hidden_size)
@@ -114,6 +226,29 @@ class LstmPolicy:
 
     def step(self, observation: np.ndarray) -> tuple[float, float]:
         """One control step: ``(action in [low, high], value)``; NaN in → NaN out."""
+        if self.backend == "numpy":
+            action, value = self._np_step(observation)
+        else:
+            action, value = self._torch_step(observation)
+        self.last_value = value
+        if math.isfinite(action):
+            action = min(max(action, self.low), self.high)
+        return action, value
+
+    def _np_step(self, observation: np.ndarray) -> tuple[float, float]:
+        x = np.asarray(observation, dtype=np.float32).reshape(-1)
+        latent_pi = self._np_pi.step(x)
+        mean = _forward(self._np_action, _forward(self._np_actor_mlp, latent_pi))
+        if self._np_vf is not None:
+            latent_vf = self._np_vf.step(x)
+        elif self.policy.shared_lstm:
+            latent_vf = latent_pi
+        else:
+            latent_vf = _forward(self._np_critic, x)
+        value = _forward(self._np_value, _forward(self._np_critic_mlp, latent_vf))
+        return float(mean[0]), float(value[0])
+
+    def _torch_step(self, observation: np.ndarray) -> tuple[float, float]:
         th, p = self._th, self.policy
         obs = th.from_numpy(np.ascontiguousarray(observation, dtype=np.float32).reshape(1, -1))
         with th.inference_mode():
@@ -132,11 +267,7 @@ class LstmPolicy:
             else:
                 latent_vf = p.critic(feat[0])
             value = p.value_net(p.mlp_extractor.forward_critic(latent_vf))
-        action = float(mean[0, 0])
-        self.last_value = float(value[0, 0])
-        if math.isfinite(action):
-            action = min(max(action, self.low), self.high)
-        return action, self.last_value
+        return float(mean[0, 0]), float(value[0, 0])
 
     def predict(self, observation: np.ndarray, state: Any = None,
                 episode_start: np.ndarray | None = None, deterministic: bool = True

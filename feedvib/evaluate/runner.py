@@ -270,6 +270,9 @@ class RunnerSettings:
     """Control steps the axis must be at rest and calm before a move starts."""
     late_s: float = 0.002
     """A step starting later than this after its deadline counts as late."""
+    rt_priority: int | None = None
+    """Run the control loop under SCHED_FIFO at this priority (real-time targets; None on a
+    simulated clock)."""
 
 
 class Runner:
@@ -348,7 +351,7 @@ class Runner:
             return callback(state, k)
 
         loop = ControlLoop(self.axis, timed, self.step_s, clock=self.clock,
-                           late_s=self.settings.late_s)
+                           late_s=self.settings.late_s, rt_priority=self.settings.rt_priority)
         return loop.run(steps=steps)
 
     # -- positioning --------------------------------------------------------------------------
@@ -640,4 +643,5 @@ def loop_timing(records: Iterable[MoveRecord]) -> dict[str, float]:
         "late_steps": int(sum(s.late_steps for s in stats)),
         "missed_steps": int(sum(s.missed_steps for s in stats)),
         "steps": int(sum(s.steps for s in stats)),
+        "realtime_priority": bool(stats) and all(s.realtime_priority for s in stats),
     }

@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shlex
 import sys
@@ -344,7 +345,12 @@ def run_on_ads(options: EvalOptions, policies: dict[str, Any], moves: list,
         raise ConfigError("the rig reads the deflection from a camera, which feedvib eval "
                           "does not open; wire a deflection sensor to the PLC and set "
                           "ads.deflection_source = \"MAIN.fDeflection\" in the rig file")
-    axis = PyadsAxis(rig, net_id=options.net_id).open()
+    from feedvib.ads.commands import RT_PRIORITY
+
+    # Real time as `feedvib rig jog` does it: SCHED_FIFO for the loop and the ADS link when
+    # the process may have it (the loop reports whether it got it), else normal priority.
+    settings = dataclasses.replace(settings, rt_priority=RT_PRIORITY)
+    axis = PyadsAxis(rig, net_id=options.net_id, rt_priority=RT_PRIORITY).open()
     with SafeAxis(axis, rig) as safe:
         runner = Runner(safe, rig, StateDeflection(symbol), writer=writer, settings=settings)
         runner.context = {"table": NOMINAL.label}
