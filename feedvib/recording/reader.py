@@ -406,9 +406,12 @@ def _json_table(payloads: list[bytes], spec: sc.ChannelSpec, name: str) -> pd.Da
             return _empty(spec)
         frame = pd.DataFrame.from_records(rows, columns=list(spec.fields))
         for f, t in zip(spec.fields, spec.dtypes, strict=True):
-            if t != "string":
-                frame[f] = pd.to_numeric(frame[f], errors="coerce").astype(t) \
-                    if t == "float64" else frame[f].astype(t)
+            if t == "string":
+                frame[f] = frame[f].astype(object)  # as the fast path gives it
+            elif t == "float64":
+                frame[f] = pd.to_numeric(frame[f], errors="coerce").astype(t)
+            else:
+                frame[f] = frame[f].astype(t)
         return frame
     if spec is sc.EVENTS:
         return pd.DataFrame({"time_s": pd.Series([r.get("time_s") for r in rows], dtype=float),
