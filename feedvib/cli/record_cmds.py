@@ -20,7 +20,8 @@ _PROGRAMS = ("moves", "chirp", "prbs", "manual")
 @click.option("--ip", default=None, help="IP (or host:port) of the PLC; default from the rig.")
 @rig_option
 @click.option("--camera", "camera_source", default=None, metavar="SOURCE",
-              help="Deflection from a camera: device index, video file, MJPEG URL or virtual:...")
+              help="Deflection from a camera: device index, video file, stream URL (MJPEG), "
+                   "or virtual[?options].")
 @click.option("--calibration", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Camera model JSON from `feedvib calibrate` (needed with --camera).")
 @click.option("--deflection-symbol", default=None, metavar="SYM",
