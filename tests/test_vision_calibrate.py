@@ -159,3 +159,14 @@ def test_calibrated_camera_measures_a_vibration_end_to_end(calibrated) -> None:
     fit = fit_sinusoid([s.timestamp_s for s in samples], [s.deflection_mm for s in samples])
     assert fit.amplitude_mm == pytest.approx(2.0, rel=0.02)
     assert fit.freq_hz == pytest.approx(9.0, rel=0.005)
+
+
+def test_legacy_charuco_boards_need_the_legacy_flag() -> None:
+    """Boards printed with OpenCV < 4.6 (even rows) have another layout."""
+    legacy = Board("charuco", 8, 6, 20.0, 15.0, legacy=True)
+    renderer = BoardRenderer(TRUTH, legacy)
+    rng = np.random.default_rng(0)
+    image = renderer.render(*renderer.random_pose(rng, (320.0, 240.0)), rng)
+    found = legacy.detect(image)
+    assert found is not None and len(found[1]) == 35
+    assert Board("charuco", 8, 6, 20.0, 15.0).detect(image) is None

@@ -26,6 +26,8 @@ def _board_options(func: object) -> object:
                      help="ChArUco: side of the markers, mm (default 0.75 × square)."),
         click.option("--dictionary", default="DICT_5X5_100", show_default=True,
                      help="ChArUco: ArUco dictionary."),
+        click.option("--legacy", is_flag=True,
+                     help="ChArUco: a board made with OpenCV before 4.6."),
     ]
     for option in reversed(options):
         func = option(func)
@@ -33,10 +35,11 @@ def _board_options(func: object) -> object:
 
 
 def _board(kind: str, cols: int, rows: int, square_mm: float, marker_mm: float | None,
-           dictionary: str) -> object:
+           dictionary: str, legacy: bool) -> object:
     from feedvib.vision.boards import Board
 
-    return Board(kind, cols, rows, square_mm, marker_mm, dictionary)  # type: ignore[arg-type]
+    return Board(kind, cols, rows, square_mm, marker_mm, dictionary,  # type: ignore[arg-type]
+                 legacy)
 
 
 @click.command()
@@ -64,7 +67,7 @@ def _board(kind: str, cols: int, rows: int, square_mm: float, marker_mm: float |
 @click.option("--force", is_flag=True, help="Overwrite --out.")
 @json_option
 def calibrate(source: str, kind: str, cols: int, rows: int, square_mm: float,
-              marker_mm: float | None, dictionary: str, out_path: Path,
+              marker_mm: float | None, dictionary: str, legacy: bool, out_path: Path,
               preview_path: Path | None, plane_image: Path | None,
               plane_marker_mm: float | None, plane_marker_id: int | None, min_views: int,
               max_views: int, interval_s: float, seconds: float, fit_k3: bool, force: bool,
@@ -76,7 +79,7 @@ def calibrate(source: str, kind: str, cols: int, rows: int, square_mm: float,
     """
     from feedvib.vision.calibrate import run_calibration
 
-    board = _board(kind, cols, rows, square_mm, marker_mm, dictionary)
+    board = _board(kind, cols, rows, square_mm, marker_mm, dictionary, legacy)
     result = run_calibration(source, board, out_path, preview_path=preview_path,  # type: ignore[arg-type]
                              plane_image=plane_image, plane_marker_mm=plane_marker_mm,
                              plane_marker_id=plane_marker_id, min_views=min_views,
@@ -155,15 +158,15 @@ def check(source: str, seconds: float, model_path: Path | None, plot_path: Path 
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
 @json_option
 def render_calibration(out_dir: Path, kind: str, cols: int, rows: int, square_mm: float,
-                       marker_mm: float | None, dictionary: str, views: int, blank_views: int,
-                       seed: int, as_json: bool) -> None:
+                       marker_mm: float | None, dictionary: str, legacy: bool, views: int,
+                       blank_views: int, seed: int, as_json: bool) -> None:
     """Render board images seen by the virtual camera (known intrinsics in truth.yaml).
 
     Example: feedvib camera render-calibration --out calib/ --views 20
     """
     from feedvib.vision.render import render_calibration_set
 
-    board = _board(kind, cols, rows, square_mm, marker_mm, dictionary)
+    board = _board(kind, cols, rows, square_mm, marker_mm, dictionary, legacy)
     info = render_calibration_set(out_dir, board, views=views, seed=seed,  # type: ignore[arg-type]
                                   blank_views=blank_views)
     if as_json:

@@ -14,6 +14,7 @@ Board coordinates are millimetres on the board, X to the right, Y down, Z = 0 on
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -39,6 +40,8 @@ class Board:
     :param square_mm: side of one square, mm.
     :param marker_mm: ChArUco only: side of the markers, mm (default 0.75 × square).
     :param dictionary: ChArUco only: OpenCV predefined ArUco dictionary.
+    :param legacy: ChArUco only: the layout of boards made with OpenCV before 4.6 (it differs
+        for an even number of rows).
     """
 
     kind: BoardKind = "chessboard"
@@ -47,6 +50,7 @@ class Board:
     square_mm: float = 25.0
     marker_mm: float | None = None
     dictionary: str = "DICT_5X5_100"
+    legacy: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in ("chessboard", "charuco"):
@@ -83,11 +87,17 @@ class Board:
         """Distance from the outer top-left corner of the squares to the board origin, mm."""
         return self.square_mm if self.kind == "chessboard" else 0.0
 
-    def charuco_board(self) -> cv2.aruco.CharucoBoard:
-        """The OpenCV ChArUco board object."""
+    @functools.cached_property
+    def _charuco(self) -> tuple[cv2.aruco.CharucoBoard, cv2.aruco.CharucoDetector]:
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        return cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_mm,
-                                      self.marker_side_mm, dictionary)
+        board = cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_mm,
+                                       self.marker_side_mm, dictionary)
+        board.setLegacyPattern(self.legacy)
+        return board, cv2.aruco.CharucoDetector(board)
+
+    def charuco_board(self) -> cv2.aruco.CharucoBoard:
+        """The OpenCV ChArUco board object (made once per board)."""
+        return self._charuco[0]
 
     def object_points(self) -> np.ndarray:
         """Board coordinates (N, 3) float32 of all its corners, mm."""
@@ -103,7 +113,7 @@ class Board:
         if self.kind == "chessboard":
             return f"chessboard {self.cols}x{self.rows} inner corners, {self.square_mm:g} mm"
         return (f"charuco {self.cols}x{self.rows} squares, {self.square_mm:g} mm, markers "
-                f"{self.marker_side_mm:g} mm {self.dictionary}")
+                f"{self.marker_side_mm:g} mm {self.dictionary}{' (legacy)' if self.legacy else ''}")
 
     # --- detection ------------------------------------------------------------------------
 
@@ -131,8 +141,7 @@ class Board:
         return self.object_points(), pts
 
     def _detect_charuco(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        detector = cv2.aruco.CharucoDetector(self.charuco_board())
-        corners, ids, _, _ = detector.detectBoard(gray)
+        corners, ids, _, _ = self._charuco[1].detectBoard(gray)
         if corners is None or ids is None or len(ids) < MIN_CHARUCO_CORNERS:
             return None
         obj, img = self.charuco_board().matchImagePoints(corners, ids)
