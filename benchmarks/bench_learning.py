@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
+import shutil
 import time
 from pathlib import Path
 
@@ -38,21 +38,25 @@ def _finite(x: float) -> float | None:
     return round(x, 3) if math.isfinite(x) else None
 
 
-def run(run_dir: str | None = None) -> dict:
+RUN_DIR = Path(__file__).parent / "results" / "learning_run"
+"""The training run is kept (plots, eval.csv, models) next to the results."""
+
+
+def run() -> dict:
     rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(run_dir) if run_dir else Path(tmp) / "run"
-        config = TrainConfig(run_dir=str(out))
-        start = time.perf_counter()
-        result = train(config, rig=rig, progress=False)
-        train_s = time.perf_counter() - start
-        curve = read_csv(out / "eval.csv")
-        model = FastRecurrentPPO.load(out / "best_model.zip", device="cpu")
-        test = evaluate_policy_batch(model, rig, TEST_MOVES, TEST_SEED)
+    shutil.rmtree(RUN_DIR, ignore_errors=True)
+    config = TrainConfig(run_dir=str(RUN_DIR))
+    start = time.perf_counter()
+    result = train(config, rig=rig, progress=False)
+    train_s = time.perf_counter() - start
+    curve = read_csv(RUN_DIR / "eval.csv")
+    model = FastRecurrentPPO.load(RUN_DIR / "best_model.zip", device="cpu")
+    test = evaluate_policy_batch(model, rig, TEST_MOVES, TEST_SEED)
     zvd = evaluate_policy_batch(make_policy("zvd", reference_rig()), rig, TEST_MOVES, TEST_SEED)
     steps = curve["steps"]
     return {
         "rig": "reference, freq_hz 8-16 (uniform), damping 0.02",
+        "run_dir": str(RUN_DIR),
         "train_steps": result.steps,
         "train_wall_s": round(train_s, 1),
         "train_steps_per_s": round(result.steps_per_s, 1),

@@ -71,7 +71,7 @@ class TrainConfig:
     # --- reward shaping (training only; evaluation uses the task's reward) ------------------
     shaping_position_weight: float = 1.0
     """w_p of the potential Φ, per control step the position error takes at full speed."""
-    shaping_precision_weight: float = 0.0
+    shaping_precision_weight: float = 3.0
     """w_e of the potential Φ, per e-fold of position error above the smallest tolerance."""
     shaping_vibration_weight: float = 3.0
     """w_y of the potential Φ, per e-fold of deflection above the vibration tolerance."""
@@ -88,7 +88,7 @@ class TrainConfig:
     """Steps of random actions before ``sac``/``ddpg`` learn."""
 
     # --- evaluation, checkpoints, logging ---------------------------------------------------
-    eval_every_steps: int = 30_000
+    eval_every_steps: int = 15_000
     """Evaluate (and maybe save the best model) every this many steps."""
     eval_episodes: int = 100
     """Held-out moves per evaluation, run as one batch."""
