@@ -301,3 +301,31 @@ def test_real_time_sim_axis_follows_the_wall_clock_and_trips_its_watchdog() -> N
     state = sim.read_state()
     assert state.plc_cycle - c0 == pytest.approx(1000.0 * (t1 - t0), abs=2.0)
     assert state.error and state.error_id == ERROR_WATCHDOG
+
+
+@settings(max_examples=15, deadline=None)
+@given(start=st.floats(LIMITS.soft_min_mm + 1.0, LIMITS.soft_max_mm - 1.0),
+       steps=st.lists(st.tuples(st.sampled_from([400.0, -400.0, 120.0, -35.0, 0.0, 1e6,
+                                                 math.nan]),
+                                st.booleans(),  # send a heartbeat with it
+                                st.sampled_from([1, 7, 20, 33])),  # cycles to run
+                      min_size=3, max_size=30))
+def test_batched_cycles_equal_cycle_by_cycle(start: float,
+                                            steps: list[tuple[float, bool, int]]) -> None:
+    programs = [PlcProgram(CFG, position_mm=start, seed=5, batch_cycles=b)
+                for b in (False, True)]
+    for program in programs:
+        program.inputs.enable = True
+    for cmd, beat, cycles in steps:
+        outs = []
+        for program in programs:
+            program.inputs.set_velo_mm_s = cmd
+            program.inputs.heartbeat += int(beat)
+            program.run(cycles)
+            out = program.outputs
+            outs.append((out.cycle, out.error, out.error_id, program.true_position_mm,
+                         float(program.plant.velocity_mm_s[0]), out.deflection_mm,
+                         program.true_deflection_mm))
+        slow, fast = outs
+        assert slow[:3] == fast[:3]
+        np.testing.assert_allclose(fast[3:], slow[3:], rtol=0, atol=1e-8)

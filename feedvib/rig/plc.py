@@ -45,7 +45,7 @@ from feedvib.ads.symbols import (
 )
 from feedvib.config import RigConfig
 from feedvib.errors import DeviceError
-from feedvib.rig.plant import BatchPlant, PlantBatchParams
+from feedvib.rig.plant import OUT_DEFLECTION, BatchPlant, PlantBatchParams
 from feedvib.rig.sensors import FrameSensor
 from feedvib.safety import clamp_velocity, stopping_speed_mm_s
 
@@ -84,12 +84,17 @@ class PlcProgram:
     :param params: plant parameters of the single rig (default: the rig's nominal ones).
     :param position_mm: start position (default: middle of the soft limits).
     :param seed: seed of the sensor noise.
+    :param batch_cycles: let :meth:`run` step plain spans of cycles at once (same result).
     """
 
     def __init__(self, config: RigConfig, params: PlantBatchParams | None = None,
-                 position_mm: float | None = None, seed: int = 0) -> None:
+                 position_mm: float | None = None, seed: int = 0,
+                 batch_cycles: bool = True) -> None:
         self.config = config
         self.dt_s = config.timing.plc_cycle_s
+        self._batch_max = config.timing.cycles_per_step if batch_cycles else 1
+        self._batch_plants: dict[int, BatchPlant] = {}
+        self._all_cycles = np.arange(self._batch_max + 1)
         self.plant = BatchPlant.from_config(config, params, cycles_per_step=1)
         if self.plant.batch_size != 1:
             raise DeviceError("the virtual PLC drives exactly one rig (batch size 1)")
@@ -203,9 +208,73 @@ class PlcProgram:
         return hi + 1e-6  # a nanometre more, so that rounding of the distance can not bind
 
     def run(self, n_cycles: int) -> None:
-        """Run ``n_cycles`` PLC cycles with the current inputs."""
-        for _ in range(int(n_cycles)):
-            self.cycle()
+        """Run ``n_cycles`` PLC cycles with the current inputs.
+
+        Spans in which every cycle would take the plain path (enabled, no fault, a finite
+        command within the velocity limit, the watchdog far from tripping, the axis far
+        enough from the soft limits that the clamp can not bind) are stepped as one
+        multi-cycle plant step: the same cycles, computed at once (tested equal to
+        :meth:`cycle` one by one). Everything else runs cycle by cycle.
+        """
+        n = int(n_cycles)
+        while n > 0:
+            k = min(n, self._batch_max)
+            if k > 1 and self._plain_for(k):
+                self._run_plain(k)
+                n -= k
+            else:
+                self.cycle()
+                n -= 1
+
+    def _plain_for(self, k: int) -> bool:
+        """Whether the next ``k`` cycles would all take the plain path of :meth:`cycle`."""
+        inp, limits = self.inputs, self.config.limits
+        if not (inp.enable and self._was_enabled) or self.outputs.error:
+            return False
+        raw, vmax = inp.set_velo_mm_s, limits.velocity_mm_s
+        if not (math.isfinite(raw) and abs(raw) <= vmax):
+            return False
+        velocity = float(self.plant.velocity_mm_s[0])
+        if abs(velocity) > vmax:
+            return False
+        changed = inp.heartbeat != self._last_heartbeat
+        if (k - 1 if changed else self._heartbeat_age + k) > self._watchdog_cycles:
+            return False
+        # The velocity moves monotonically toward (a friction-reduced) command, so the axis
+        # travels at most max(|v|, |command|) per second in the span (+1 mm/s of margin).
+        reach = (max(abs(velocity), abs(raw)) + 1.0) * k * self.dt_s
+        position = float(self.plant.position_mm[0])
+        return (limits.soft_min_mm + self._free_mm + reach <= position
+                <= limits.soft_max_mm - self._free_mm - reach)
+
+    def _run_plain(self, k: int) -> None:
+        """``k`` plain cycles at once (see :meth:`run`)."""
+        inp = self.inputs
+        if inp.heartbeat != self._last_heartbeat:
+            self._last_heartbeat = inp.heartbeat
+            self._heartbeat_age = k - 1  # 0 in the first cycle, then one more per cycle
+        else:
+            self._heartbeat_age += k
+        raw = float(inp.set_velo_mm_s)
+        self._target_mm_s = raw
+        plant = self._batch_plants.get(k)
+        if plant is None:
+            plant = BatchPlant(self.plant.params, self.dt_s, k, self.plant.stroke_mm)
+            self._batch_plants[k] = plant
+        plant.state = self.plant.state
+        samples = plant.step_one(raw, self._all_cycles[: k + 1])
+        self.plant.state = plant.state
+        self.plant.end_stop_hit = plant.end_stop_hit
+        deflection = samples[:, OUT_DEFLECTION]  # at the start of cycle j and at its end j+1
+        for j in range(k):
+            frames = self.sensor.request()
+            if frames.size:
+                values = np.array([[deflection[j + int(f)] for f in frames]])
+                self.sensor.push(values, self.rng)
+            else:
+                self.sensor.push(self._no_frames, self.rng)
+        self.outputs.cycle = (self.outputs.cycle + k) & _UDINT_MASK
+        self._publish()
 
     def _fault(self, error_id: int) -> None:
         out = self.outputs
