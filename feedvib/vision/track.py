@@ -392,10 +392,11 @@ flat black of the border and the flat white of the quiet zone (one cell, ~13 px,
 _EDGE_FLAT_PX = 3
 """Least distance from an edge to its profile's ends, px, for the end samples to be flat."""
 
-_EDGE_PROFILES = 24
-"""Profiles per edge, spread over its middle 70 % (away from the corners)."""
+_EDGE_PROFILES = 56
+"""Profiles per edge, spread over its middle 80 % (away from the corners); about one per pixel
+for the virtual rig's markers. Python overhead, not their number, dominates the cost."""
 
-_EDGE_TS = np.linspace(0.15, 0.85, _EDGE_PROFILES)
+_EDGE_TS = np.linspace(0.1, 0.9, _EDGE_PROFILES)
 _EDGE_SS_INT = np.arange(2 * _EDGE_HALF_PX + 1, dtype=np.intp)
 
 
