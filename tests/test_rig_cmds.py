@@ -234,3 +234,15 @@ def test_every_rig_command_has_an_example(command: str,
     code, out, _ = run_cli(["rig", command, "--help"], capsys)
     assert code == 0
     assert "Example: feedvib rig " + command in out
+
+
+def test_serve_randomize_draws_the_plant_from_the_rig_ranges(tmp_path: Path) -> None:
+    rig = tmp_path / "rig.toml"
+    rig.write_text("[randomize]\nfreq_hz = [6.0, 20.0]\ndamping = [0.01, 0.05]\n")
+    out = subprocess.run([*CLI, "rig", "serve", "--rig", str(rig), "--port", "48946",
+                          "--randomize", "--seed", "4", "--duration", "0.2", "--json"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    (mode,) = json.loads(out.stdout)["plant"]["modes"]
+    assert 6.0 <= mode["freq_hz"] <= 20.0 and mode["freq_hz"] != CFG.modes[0].freq_hz
+    assert 0.01 <= mode["damping"] <= 0.05

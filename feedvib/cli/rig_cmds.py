@@ -53,13 +53,17 @@ def _plc_options(func: object) -> object:
               help="Address to bind (loopback unless you mean otherwise).")
 @click.option("--mjpeg-port", type=int, default=None,
               help="Also serve the virtual camera as MJPEG on this HTTP port.")
-@click.option("--seed", default=0, show_default=True, help="Seed of the sensor noise.")
+@click.option("--seed", default=0, show_default=True,
+              help="Seed of the sensor noise (and of the plant with --randomize).")
+@click.option("--randomize", is_flag=True,
+              help="Draw the plant from the rig's [randomize] ranges instead of nominal.")
 @click.option("--duration", type=float, default=None, help="Stop after this many seconds.")
 @click.option("--rt-priority", type=click.IntRange(1, 99), default=None,
               help="Run the PLC task under SCHED_FIFO at this priority (root/CAP_SYS_NICE).")
 @json_option
 def serve(rig_path: Path | None, port: int, host: str, mjpeg_port: int | None, seed: int,
-          duration: float | None, rt_priority: int | None, as_json: bool) -> None:
+          randomize: bool, duration: float | None, rt_priority: int | None,
+          as_json: bool) -> None:
     """Run the virtual PLC: the simulated rig behind a real ADS server, in real time.
 
     Example: feedvib rig serve --port 48898 --mjpeg-port 8090
@@ -76,7 +80,7 @@ def serve(rig_path: Path | None, port: int, host: str, mjpeg_port: int | None, s
                           f"{info['ads']}; camera: {info['mjpeg'] or 'off'} (Ctrl-C stops)")
 
     serve_plc(load_rig_option(rig_path), port=port, host=host, mjpeg_port=mjpeg_port, seed=seed,
-              duration_s=duration, on_ready=ready, rt_priority=rt_priority)
+              duration_s=duration, on_ready=ready, rt_priority=rt_priority, randomize=randomize)
 
 
 @rig.command()

@@ -405,9 +405,16 @@ class VirtualPlc:
         return self._mjpeg.url if self._mjpeg is not None else None
 
     def info(self) -> dict[str, Any]:
-        """Where to reach this PLC: ADS address, AMS Net ID and port, MJPEG URL (or None)."""
+        """Where to reach this PLC (ADS address, AMS Net ID and port, MJPEG URL or None) and
+        the true plant it simulates (for checking what identification finds)."""
+        p = self.program.plant.params
+        plant = {"tau_v_s": float(p.tau_v_s[0]),
+                 "accel_limit_mm_s2": float(p.accel_limit_mm_s2[0]),
+                 "modes": [{"freq_hz": float(f), "damping": float(z), "gain": float(g)}
+                           for f, z, g in zip(p.freq_hz[0], p.damping[0], p.gain[0],
+                                              strict=True) if g != 0.0]}
         return {"ads": self.address, "net_id": self.config.ads.net_id,
-                "ams_port": self.config.ads.port, "mjpeg": self.mjpeg_url}
+                "ams_port": self.config.ads.port, "mjpeg": self.mjpeg_url, "plant": plant}
 
     def client_config(self) -> RigConfig:
         """The rig config with ``ads.ip`` pointing at this server."""
@@ -589,11 +596,19 @@ def _decode(var: Any, fmt: str, previous: Any) -> Any:
 
 def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.0.0.1",
           mjpeg_port: int | None = None, seed: int = 0, duration_s: float | None = None,
-          on_ready: Any = None, rt_priority: int | None = None) -> None:
+          on_ready: Any = None, rt_priority: int | None = None,
+          randomize: bool = False) -> None:
     """Run the virtual PLC until Ctrl-C, SIGTERM or ``duration_s`` (``feedvib rig serve``).
 
     :param on_ready: called with the started :class:`VirtualPlc` (the CLI prints addresses).
+    :param randomize: draw the plant from the rig's ``[randomize]`` ranges (with ``seed``)
+        instead of its nominal parameters: an axis whose dynamics the tools must find out.
     """
+    params = None
+    if randomize:
+        from feedvib.rig.plant import sample_params
+
+        params = sample_params(config, np.random.default_rng(seed), 1)
     import signal
 
     def _terminate(signum: int, frame: object) -> None:
@@ -601,8 +616,8 @@ def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _terminate)
-    with VirtualPlc(config, port=port, host=host, mjpeg_port=mjpeg_port, seed=seed,
-                    rt_priority=rt_priority) as plc:
+    with VirtualPlc(config, port=port, host=host, params=params, mjpeg_port=mjpeg_port,
+                    seed=seed, rt_priority=rt_priority) as plc:
         if on_ready is not None:
             on_ready(plc)
         try:
