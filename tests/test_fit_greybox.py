@@ -135,4 +135,4 @@ def test_true_parameters_lie_in_the_95_percent_intervals_of_9_of_10_rigs():
             inside[name].append(s.modes[0][name].contains(true[name][0]))
         inside["latency_s"].append(s.sensor.latency_s.contains(d.info["latency_s"]))
     coverage = {name: int(sum(v)) for name, v in inside.items()}
-    assert all(c >= 9 for c in coverage.values()), coverage
+    assert all(c >= 9 for c in coverage.values()), f"rigs with the truth inside: {coverage}"

@@ -476,10 +476,15 @@ def fit_modes(problem: Problem, modes: list[Mode], latency_s: float, offset_mm: 
     return _modes_from(sol.x[:3 * m]), float(sol.x[3 * m]), float(sol.x[3 * m + 1]), sol
 
 
-def drive_jackknife(data: list[FitData], masks: list[np.ndarray], command_delay: int,
-                    estimate: Translator, n_blocks: int = 8) -> np.ndarray:
-    """Jackknife covariance of the drive coordinates: refit without each of ``n_blocks``
-    contiguous blocks (of every recording), starting from ``estimate``."""
+def block_jackknife(data: list[FitData], masks: list[np.ndarray], command_delay: int,
+                    x: np.ndarray, n_modes: int, n_blocks: int = 8) -> np.ndarray:
+    """Delete-one-block jackknife covariance of all coordinates of the staged fit.
+
+    Without each of ``n_blocks`` contiguous blocks (of every recording) the drive and then
+    the modes are refitted, starting from the estimate ``x`` (a few solver steps suffice).
+    """
+    modes = _modes_from(x[4:4 + 3 * n_modes])
+    latency, offset = x[4 + 3 * n_modes], x[5 + 3 * n_modes]
     refits = []
     for b in range(n_blocks):
         kept = []
@@ -489,8 +494,11 @@ def drive_jackknife(data: list[FitData], masks: list[np.ndarray], command_delay:
             drop[b * n // n_blocks:(b + 1) * n // n_blocks] = True
             kept.append(mask & ~drop)
         problem = Problem(data, kept, command_delay=command_delay)
-        tr, _ = fit_translator(problem, estimate, max_nfev=4)
-        refits.append(tr.coords())
+        tr, _ = fit_translator(problem, Translator.from_coords(x[:4]), max_nfev=4)
+        modes_b, latency_b, offset_b, _ = fit_modes(problem, modes, latency, offset,
+                                                    problem.motion(tr), max_nfev=6)
+        refits.append(np.concatenate([tr.coords(), _mode_coords(modes_b),
+                                      [latency_b, offset_b]]))
     return jackknife_cov(np.array(refits))
 
 
@@ -617,8 +625,10 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     names = list(TRANSLATOR_COORDS) + [f"modes[{i}].{c}" for i in range(m) for c in MODE_COORDS] \
         + list(SENSOR_COORDS)
     t4 = time.perf_counter()
-    drive_cov = drive_jackknife(data, masks, delay, tr)
-    cov = add_block_uncertainty(cov, jac, np.arange(4), drive_cov)
+    # The drive's cost is not smooth (regime switches), so the Jacobian alone understates
+    # the spread; the jackknife's covariance is used where it is larger.
+    jk_cov = block_jackknife(data, masks, delay, sol.x, m)
+    cov = add_block_uncertainty(cov, jac, np.arange(len(sol.x)), jk_cov)
     timings["jackknife_s"] = time.perf_counter() - t4
     timings["total_s"] = time.perf_counter() - t_start
     return GreyBoxFit(

@@ -11,10 +11,11 @@ covariance of the score ``gᵢ = Jᵢ rᵢ``::
 which is consistent under serial correlation and unequal variances. Independent residual
 blocks (velocity, deflection, separate recordings) contribute separate terms to ``S``.
 
-The drive's regime (lag or acceleration-limited) is decided at every cycle's start, so its
+The drive's regime (lag or acceleration-limited) is decided at every cycle's start, so the
 cost has small jumps wherever a parameter moves a regime switch by a cycle; there the
-Jacobian understates the estimator's spread, and a delete-one-block jackknife
-(:func:`jackknife_std`) gives the drive's standard errors (the larger of the two is used).
+Jacobian understates the estimator's spread. A delete-one-block jackknife
+(:func:`jackknife_cov`) measures it directly; where it is larger, its excess is added
+(:func:`add_block_uncertainty`).
 """
 
 from __future__ import annotations
