@@ -39,7 +39,7 @@ from feedvib.recording import RecordingWriter, load_recording
 
 WRITER_MESSAGES = 200_000
 READER_MESSAGES = 1_000_000
-NAIVE_BUDGET_S = 20.0
+NAIVE_BUDGET_S = 120.0
 WRITER_TARGET = 200_000
 READER_TARGET = 1_000_000
 
@@ -106,21 +106,26 @@ def _mcap_write(path: Path, stream: list[tuple[int, tuple]]) -> float:
     return time.perf_counter() - start
 
 
-def _naive_read(path: Path) -> tuple[int, float]:
+def _naive_read(path: Path) -> tuple[int, float, float]:
+    """Rows read, seconds, and seconds until the first message (the library reads every
+    chunk's message index before it yields one)."""
     from mcap.reader import make_reader
 
     start = time.perf_counter()
+    first = None
     rows: dict[str, list] = {"/axis/state": [], "/deflection": []}
     n = 0
     with open(path, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if first is None:
+                first = time.perf_counter() - start
             rows.setdefault(channel.topic, []).append(json.loads(message.data))
             n += 1
             if n % 10_000 == 0 and time.perf_counter() - start > NAIVE_BUDGET_S:
                 break
     frames = {topic: pd.DataFrame(r) for topic, r in rows.items()}
     assert sum(len(f) for f in frames.values()) == n
-    return n, time.perf_counter() - start
+    return n, time.perf_counter() - start, first or 0.0
 
 
 _PLC = """
@@ -253,7 +258,7 @@ def run() -> dict:
         t_read = time.perf_counter() - start
         assert len(rec.axis) == len(axis) and len(rec.deflection) == len(frames)
         assert rec.axis["position_mm"].iloc[-1] == axis[-1][2]
-        naive_n, naive_t = _naive_read(big)
+        naive_n, naive_t, naive_first = _naive_read(big)
         result["reader"] = {
             "messages": n_read,
             "file_mb": round(big.stat().st_size / 1e6, 2),
@@ -261,6 +266,7 @@ def run() -> dict:
             "feedvib_s": round(t_read, 3),
             "naive_rows_per_s": round(naive_n / naive_t),
             "naive_rows_read": naive_n,
+            "naive_first_message_s": round(naive_first, 2),
             "speedup": round((n_read / t_read) / (naive_n / naive_t), 1),
             "target_rows_per_s": READER_TARGET,
         }
