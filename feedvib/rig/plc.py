@@ -280,7 +280,7 @@ class PlcProgram:
         out = self.outputs
         if not out.error:  # the first fault wins, like the TwinCAT program
             out.error, out.error_id = True, error_id
-            log.warning("virtual PLC fault %d at cycle %d", error_id, out.cycle)
+            log.info("virtual PLC fault %d at cycle %d", error_id, out.cycle)  # the PC reads it
 
     def _publish(self) -> None:
         out = self.outputs
