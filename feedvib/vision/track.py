@@ -118,7 +118,8 @@ class DeflectionTracker:
         self.search_px = int(search_px)
         self.min_score = float(min_score)
         self.edges = edges
-        self._rays = model.ray_grid() if edges else None
+        self._rays = np.column_stack([g.ravel() for g in model.ray_grid()]).astype(
+            np.float64) if edges else None
         params = cv2.aruco.DetectorParameters()
         # Our own cornerSubPix below refines both paths identically.
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
@@ -398,10 +399,15 @@ for the virtual rig's markers. Python overhead, not their number, dominates the 
 
 _EDGE_TS = np.linspace(0.1, 0.9, _EDGE_PROFILES)
 _EDGE_SS_INT = np.arange(2 * _EDGE_HALF_PX + 1, dtype=np.intp)
+_EDGE_WEIGHTS = np.zeros((2 * _EDGE_HALF_PX + 1, 3))
+_EDGE_WEIGHTS[:2, 0] = 1.0  # the two samples at the low end
+_EDGE_WEIGHTS[-2:, 1] = 1.0  # the two samples at the high end
+_EDGE_WEIGHTS[:, 2] = 1.0  # trapezoid rule over the profile
+_EDGE_WEIGHTS[[0, -1], 2] = 0.5
 
 
 def _edge_corners(gray: np.ndarray, corners: np.ndarray,
-                  rays: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+                  rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Marker corners in normalised undistorted coordinates, from the markers' outer edges.
 
     Each edge is crossed by short pixel columns (for a flat edge) or rows (for a steep one),
@@ -420,7 +426,7 @@ def _edge_corners(gray: np.ndarray, corners: np.ndarray,
     :param gray: contiguous (H, W) uint8 image.
     :param corners: (K, 4, 2) pixel corners of K markers in ArUco order (clockwise), each
         within a pixel or two.
-    :param rays: the camera's normalised undistorted coordinates of every pixel
+    :param rays: (H·W, 2) normalised undistorted coordinates of every pixel, row by row
         (:meth:`CameraModel.ray_grid`).
     :returns: (K, 4, 2) normalised corners and (K,) flags: False for a marker with an edge
         that is too short, leaves the image or does not look like a black-to-white edge (the
@@ -449,22 +455,23 @@ def _edge_corners(gray: np.ndarray, corners: np.ndarray,
         along = np.where(good[:, None], along, 0.0)
     base = (start * stride_q[:, None] + along * stride_p[:, None]).astype(np.intp)
     prof = gray.ravel()[base[..., None] + _EDGE_SS_INT * stride_q[:, None, None]]
-    prof = prof.astype(np.float64)
+    # One product gives, per profile: the sum of its two low-end samples, of its two high-end
+    # samples, and its trapezoid integral.
+    sums = prof @ _EDGE_WEIGHTS  # (E, M, 3)
+    ends = sums[:, :, :2].sum(axis=1) * (1.0 / (2 * _EDGE_PROFILES))  # (E, 2) mean levels
     # White (the quiet zone) at the high-q end? The outward normal is (d_y, −d_x): for a flat
     # edge that is −d_x along q = y; for a steep one d_y along q = x.
     high_white = np.concatenate([-d[:, 0::2, 0].ravel(), d[:, 1::2, 1].ravel()]) > 0
-    low = prof[:, :, :2].sum(axis=(1, 2))
-    high = prof[:, :, -2:].sum(axis=(1, 2))
-    scale = 1.0 / (2 * _EDGE_PROFILES)
-    white = np.where(high_white, high, low) * scale
-    black = np.where(high_white, low, high) * scale
+    hw = high_white.astype(np.float64)
+    white = ends[:, 0] + hw * (ends[:, 1] - ends[:, 0])
+    black = ends[:, 0] + ends[:, 1] - white
     contrast = white - black
     good &= contrast >= 20.0
     contrast = np.where(good, contrast, 1.0)
     # Trapezoid integral of the whiteness over the profile = distance from its far end.
-    total = prof.sum(axis=2) - 0.5 * (prof[:, :, 0] + prof[:, :, -1])
-    integral = (total - 2 * _EDGE_HALF_PX * black[:, None]) / contrast[:, None]
-    offset = np.where(high_white[:, None], 2 * _EDGE_HALF_PX - integral, integral)
+    integral = (sums[:, :, 2] - 2 * _EDGE_HALF_PX * black[:, None]) / contrast[:, None]
+    # Offset of the edge from the profile's first sample.
+    offset = integral + hw[:, None] * (2 * _EDGE_HALF_PX - 2 * integral)
     # The edge must sit near the middle of its profiles, or their ends are not flat black and
     # white and the levels (hence the position) would be biased.
     good &= (np.abs(offset - _EDGE_HALF_PX) <= _EDGE_HALF_PX - _EDGE_FLAT_PX).all(axis=1)
@@ -473,19 +480,18 @@ def _edge_corners(gray: np.ndarray, corners: np.ndarray,
     # alone is exact (far below a thousandth of a pixel) and much cheaper than iterating
     # cv2.undistortPoints on every point.
     q0 = np.clip(np.floor(edge), 0, lim_q[:, None] - 2)
-    frac = edge - q0
+    frac = (edge - q0)[..., None]
     i0 = (q0 * stride_q[:, None] + along * stride_p[:, None]).astype(np.intp)
-    i1 = i0 + stride_q[:, None]
-    ray_x, ray_y = (r.ravel() for r in rays)
-    nx = ray_x[i0] + (ray_x[i1] - ray_x[i0]) * frac
-    ny = ray_y[i0] + (ray_y[i1] - ray_y[i0]) * frac
-    p = np.concatenate([nx[:n_flat], ny[n_flat:]])
-    q = np.concatenate([ny[:n_flat], nx[n_flat:]])
+    r0 = rays[i0]
+    xy = r0 + (rays[i0 + stride_q[:, None]] - r0) * frac  # (E, M, 2) normalised (x, y)
+    pq = np.concatenate([xy[:n_flat], xy[n_flat:, :, ::-1]])  # as (p, q)
     # Least squares q = m·p + b per edge (q is the coordinate that was measured).
-    pm, qm = p.mean(axis=1), q.mean(axis=1)
-    dp = p - pm[:, None]
-    m = (dp * (q - qm[:, None])).sum(axis=1) / (dp * dp).sum(axis=1)
-    b = qm - m * pm
+    total = pq.sum(axis=1)
+    mean = total * (1.0 / pq.shape[1])
+    p, q = pq[..., 0], pq[..., 1]
+    m = ((p * q).sum(axis=1) - total[:, 0] * mean[:, 1]) / (
+        (p * p).sum(axis=1) - total[:, 0] * mean[:, 0])
+    b = mean[:, 1] - m * mean[:, 0]
     # As lines lx·x + ly·y = b: flat (q = y): −m·x + y = b; steep (q = x): x − m·y = b.
     ones = np.ones(n_flat)
     lx = np.concatenate([-m[:n_flat], ones])
