@@ -166,3 +166,13 @@ def test_actions_beyond_the_box_are_clipped_like_predict(fast_run: Path, tmp_pat
     action = session.run(None, {"obs": obs[0], "h": zeros, "c": zeros,
                                 "episode_start": np.ones(1, np.float32)})[0]
     np.testing.assert_array_equal(action, np.ones((1, 1), np.float32))
+
+
+def test_unsupported_opset_and_negative_check_exit_2(fast_run: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "p.onnx")
+    assert "opset 7 is not supported" in _error_line(
+        capsys, ["export-policy", str(fast_run), "-o", out, "--opset", "7"])
+    assert "--check-episodes" in _error_line(
+        capsys, ["export-policy", str(fast_run), "-o", out, "--check-episodes", "-1"])
+    assert not Path(out).exists()

@@ -50,7 +50,7 @@ def tune(rig_path: Path | None, surrogate_path: Path | None, trials: int, steps_
     Several workers (processes or machines) fill one study when given the same --storage
     URL and --study name.
 
-    Example: feedvib tune --trials 20 --steps-per-trial 50000 --storage postgresql://optuna@db/optuna --study axis1 -o runs/tune-axis1
+    Example: feedvib tune --trials 20 --storage postgresql://optuna@db/optuna -o runs/tune
     """
     from feedvib.train.tune import TuneConfig, run_study
 
@@ -76,7 +76,9 @@ def tune(rig_path: Path | None, surrogate_path: Path | None, trials: int, steps_
 @click.option("--opset", default=17, show_default=True, help="ONNX opset.")
 @click.option("--check-episodes", default=2, show_default=True,
               help="Feed-drive episodes to compare onnxruntime with torch over (0: no check).")
-@rig_option
+@click.option("--rig", "rig_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Rig TOML of the check episodes (default: the run's config.json, else the "
+                   "reference rig).")
 @json_option
 def export_policy(run: Path, onnx_path: Path, opset: int, check_episodes: int,
                   rig_path: Path | None, as_json: bool) -> None:

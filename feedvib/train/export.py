@@ -43,6 +43,10 @@ MODEL_FILES: tuple[str, ...] = ("best_model.zip", "model.zip", "final_model.zip"
 #: ONNX opset of the exported graph; onnxruntime ≥ 1.12 runs it (LSTM-14 and friends).
 DEFAULT_OPSET = 17
 
+#: Opsets the graph exports to and runs in onnxruntime with (below 9, Min/Max do not
+#: broadcast the action bounds; above 23 torch's exporter has no symbolics).
+OPSETS = range(9, 24)
+
 INPUT_NAMES = ("obs", "h", "c", "episode_start")
 OUTPUT_NAMES = ("action", "h_out", "c_out")
 
@@ -65,6 +69,13 @@ class ExportResult:
 
     def to_dict(self) -> dict[str, Any]:
         return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}
+
+
+def check_opset(opset: int) -> None:
+    """:raises InputError: when ``opset`` is not one of :data:`OPSETS`."""
+    if opset not in OPSETS:
+        raise InputError(f"opset {opset} is not supported; use {OPSETS.start}–{OPSETS.stop - 1} "
+                         f"(default {DEFAULT_OPSET})")
 
 
 def find_model(run: str | Path) -> Path:
@@ -191,6 +202,7 @@ def export_onnx(policy: RecurrentActorCriticPolicy, onnx_path: str | Path,
     import onnx
     import torch as th
 
+    check_opset(opset)
     module = actor_module(policy)
     obs_dim = int(np.prod(policy.observation_space.shape))
     layers, hidden = policy.lstm_actor.num_layers, policy.lstm_actor.hidden_size
@@ -312,6 +324,9 @@ def export_policy(run: str | Path, onnx_path: str | Path, opset: int = DEFAULT_O
     :raises InputError: no model, not a recurrent policy.
     :raises OutputError: the file cannot be written or does not match torch.
     """
+    check_opset(opset)  # before loading anything
+    if check_episodes < 0:
+        raise InputError(f"--check-episodes must be ≥ 0, got {check_episodes}")
     model_path = find_model(run)
     if config is None:
         config = run_rig(model_path.parent)
