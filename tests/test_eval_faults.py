@@ -69,7 +69,7 @@ def _run_sim(policy: object, tmp_path: Path, on_fault: str, deflection: object |
     with RecordingWriter(tmp_path / "faults.mcap", rig=CFG) as writer, \
             SafeAxis(axis, CFG) as safe:
         runner = Runner(safe, CFG, deflection or StateDeflection(), clock=axis.clock,
-                        writer=writer, settings=RunnerSettings(on_fault="continue"))
+                        writer=writer, settings=RunnerSettings(on_fault=on_fault))
         result = runner.run({"optimal": policy}, MOVES, progress)
     return result, axis, after_move
 
