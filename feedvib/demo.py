@@ -48,7 +48,7 @@ class Budget:
     train_envs: int = 32
     eval_moves: int = 8
     eval_methods: str = "rl,unshaped,zv,zvd,ei,optimal"
-    sim_moves: int = 30
+    sim_moves: int = 20
     detune: str | None = "0.2"
 
 
