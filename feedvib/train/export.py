@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from feedvib.errors import InputError, OutputError
+from feedvib.errors import ConfigError, InputError, OutputError
 
 if TYPE_CHECKING:  # heavy imports stay inside the functions
     import torch as th
@@ -38,7 +38,7 @@ if TYPE_CHECKING:  # heavy imports stay inside the functions
 
 #: Model files looked for in a run folder, in this order: the best model of the periodic
 #: evaluation (what one deploys), then the final model.
-MODEL_FILES: tuple[str, ...] = ("best_model.zip", "model.zip", "final_model.zip")
+MODEL_FILES: tuple[str, ...] = ("best_model.zip", "model.zip")
 
 #: ONNX opset of the exported graph; onnxruntime ≥ 1.12 runs it (LSTM-14 and friends).
 DEFAULT_OPSET = 17
@@ -100,7 +100,6 @@ def find_model(run: str | Path) -> Path:
 def run_rig(run_dir: Path) -> Any:
     """The rig a training run recorded in ``run_dir/config.json`` (None when there is none)."""
     from feedvib.config import rig_from_dict
-    from feedvib.errors import ConfigError
 
     path = Path(run_dir) / "config.json"
     try:
