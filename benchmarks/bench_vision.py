@@ -1,7 +1,9 @@
 """Deflection tracking speed and accuracy on rendered 640×480 frames, one core.
 
-Compares, in the same run, feedvib's ROI tracker against the stock full-frame
-``cv2.aruco.ArucoDetector.detectMarkers`` (and feedvib's own full-frame path). Accuracy is
+Compares, in the same run, feedvib's ROI tracker (default: edge fit; and with plain
+``cornerSubPix`` corners) against the stock full-frame ``cv2.aruco.ArucoDetector.detectMarkers``
+(and feedvib's own full-frame path). Rates are frames per CPU-second with one OpenCV thread,
+which is the one-core figure even on a busy machine; wall-clock rates are reported alongside. Accuracy is
 measured against the renderer's ground truth: the marker centres in pixels and the deflection
 in micrometres, plus the sinusoid fit of the tracked trace.
 
@@ -133,6 +135,7 @@ def run() -> dict:
         "full_frame_tracker_fps": round(full_fps, 1),
         "stock_detectMarkers_fps": round(stock_fps, 1),
         "ratio_roi_vs_stock_full_frame": round(roi_fps / stock_fps, 2),
+        "ratio_roi_cornersubpix_only_vs_stock_full_frame": round(plain_fps / stock_fps, 2),
         "wall_clock_fps": {"roi_tracker": round(roi_wall, 1),
                            "roi_tracker_cornersubpix_only": round(plain_wall, 1),
                            "full_frame_tracker":
