@@ -140,6 +140,9 @@ def test_eval_over_ads_on_the_virtual_plc(rig_file: Path, tmp_path: Path,
     (["--ads", "1.2.3"], "not an AMS Net ID"),
     (["--ads", "127.0.0.1.1.1", "--methods", "zvd", "--detune", "0.1"], "simulated target"),
     (["--sim", "--methods", "zvd", "--surrogate", "missing.json"], "does not exist"),
+    (["--ads", "127.0.0.1.1.1", "--methods", "zvd"], "--deflection-symbol MAIN.fDeflection"),
+    (["--ads", "127.0.0.1.1.1", "--methods", "zvd", "--deflection-symbol", "no good"],
+     "ads.deflection_source"),
 ])
 def test_bad_input_exits_2_with_one_line(args: list[str], message: str,
                                          capsys: pytest.CaptureFixture[str]) -> None:

@@ -34,13 +34,16 @@ from feedvib.cli._common import console, emit_json, json_option, load_rig_option
 @click.option("--recording", type=click.Path(dir_okay=False, path_type=Path),
               help="MCAP log of every move (default REPORT/eval.mcap).")
 @click.option("--force", is_flag=True, help="Overwrite an existing recording.")
+@click.option("--deflection-symbol", metavar="SYM",
+              help="On a PLC: read the deflection from this ADS symbol, e.g. MAIN.fDeflection "
+                   "(default: the rig's ads.deflection_source).")
 @click.option("--on-fault", type=click.Choice(["continue", "abort"]), default="continue",
               show_default=True, help="After a faulted move: go on, or end the run.")
 @json_option
 def eval_cmd(net_id: str | None, sim: bool, rig_path: Path | None, policy: Path | None,
              methods: str, n_moves: int, seed: int, surrogate: Path | None,
              detune: str | None, report_dir: Path | None, recording: Path | None, force: bool,
-             on_fault: str, as_json: bool) -> None:
+             deflection_symbol: str | None, on_fault: str, as_json: bool) -> None:
     """Run the trained policy, the input shapers and the optimal move on the same moves.
 
     Example: feedvib eval --sim --policy runs/demo --moves 50 --detune 0.2 --report report/
@@ -52,7 +55,7 @@ def eval_cmd(net_id: str | None, sim: bool, rig_path: Path | None, policy: Path 
                               rig_given=rig_path is not None, methods=methods, policy=policy,
                               surrogate=surrogate, n_moves=n_moves, seed=seed, detune=detune,
                               report_dir=report_dir, recording=recording, force=force,
-                              on_fault=on_fault)
+                              on_fault=on_fault, deflection_symbol=deflection_symbol)
     result = run_and_report(options, report_dir, console, quiet=as_json)
     if as_json:
         emit_json(result.to_dict())

@@ -204,7 +204,8 @@ def build_policies(options: EvalOptions, model: RigConfig) -> dict[str, Any]:
 def resolve_options(rig: RigConfig, *, sim: bool, net_id: str | None, rig_given: bool,
                     methods: str, policy: Path | None, surrogate: Path | None, n_moves: int,
                     seed: int, detune: str | None, report_dir: Path | None,
-                    recording: Path | None, force: bool, on_fault: str) -> EvalOptions:
+                    recording: Path | None, force: bool, on_fault: str,
+                    deflection_symbol: str | None = None) -> EvalOptions:
     """:class:`EvalOptions` from the command line, checked.
 
     The target: ``--sim`` simulates the rig; ``--ads NETID`` names a PLC; a rig file alone
@@ -217,6 +218,8 @@ def resolve_options(rig: RigConfig, *, sim: bool, net_id: str | None, rig_given:
         raise ConfigError("choose one target: --sim or --ads NETID, not both")
     if net_id:
         validate_net_id(net_id, "--ads")
+    if deflection_symbol is not None:
+        rig = rig.replace(ads=dataclasses.replace(rig.ads, deflection_source=deflection_symbol))
     if not (sim or net_id or rig_given):
         raise ConfigError("name the axis: --sim (simulated rig), --ads NETID (a PLC) or "
                           "--rig FILE (the PLC of the file's [ads] section)")
@@ -343,8 +346,8 @@ def run_on_ads(options: EvalOptions, policies: dict[str, Any], moves: list,
     symbol = uses_ads_deflection(rig.ads.deflection_source, rig.ads.symbols)
     if symbol is None:
         raise ConfigError("the rig reads the deflection from a camera, which feedvib eval "
-                          "does not open; wire a deflection sensor to the PLC and set "
-                          "ads.deflection_source = \"MAIN.fDeflection\" in the rig file")
+                          "does not open; wire a deflection sensor to the PLC and pass "
+                          "--deflection-symbol MAIN.fDeflection (or set ads.deflection_source)")
     from feedvib.ads.commands import RT_PRIORITY
 
     # Real time as `feedvib rig jog` does it: SCHED_FIFO for the loop and the ADS link when
