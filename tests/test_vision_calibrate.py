@@ -127,9 +127,12 @@ def test_plane_scale_from_the_reference_marker() -> None:
     bare = CameraModel(TRUTH.camera_matrix, TRUTH.distortion, 640, 480)
     frame = cam.render(0.0, 0.0, np.random.default_rng(0))
     m = measure_plane(bare, frame, marker_mm=cam.layout.marker_mm, marker_id=0)
-    assert m.mm_per_px == pytest.approx(TRUTH.mm_per_px, rel=0.01)
+    # The edge-fit corners make this exact to a fraction of a per mille (the detector's own
+    # corners, pulled inwards by blur, were 0.3 % off).
+    assert m.mm_per_px == pytest.approx(TRUTH.mm_per_px, rel=0.001)
     # The marker's centre is the plane origin here; the true plane is z = 100 mm.
-    assert m.plane_tvec[2] == pytest.approx(100.0, rel=0.01)
+    assert m.plane_tvec[2] == pytest.approx(100.0, rel=0.001)
+    assert np.abs(m.plane_rvec).max() < 0.01
     with pytest.raises(InputError, match="marker 7 is not"):
         measure_plane(bare, frame, marker_mm=10.0, marker_id=7)
 

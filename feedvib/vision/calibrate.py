@@ -25,6 +25,7 @@ from feedvib.errors import InputError, OutputError
 from feedvib.vision.boards import Board
 from feedvib.vision.camera_model import CameraModel
 from feedvib.vision.sources import FolderSource, open_source, read_image
+from feedvib.vision.track import refine_marker_corners
 
 COVERAGE_GRID = 4
 """The image is split into COVERAGE_GRID × COVERAGE_GRID cells for the coverage check."""
@@ -219,11 +220,16 @@ def measure_plane(model: CameraModel, image: np.ndarray, *, board: Board | None 
         center = obj[:, :2].mean(axis=0)
     elif marker_mm is not None:
         obj, img = _marker_points(image, marker_mm, marker_id, dictionary)
-        ok, rvec, tvec = cv2.solvePnP(obj, img, model.camera_matrix, model.distortion,
-                                      flags=cv2.SOLVEPNP_IPPE)
+        # Edge-fit corners (undistorted already) when the marker's edges are clean: the
+        # detector's corners sit slightly inside a blurred marker and would shrink it.
+        norm = refine_marker_corners(image, img, model)
+        if norm is not None:
+            img, k, dist = norm.astype(np.float64), np.eye(3), None
+        else:
+            k, dist = model.camera_matrix, model.distortion
+        ok, rvec, tvec = cv2.solvePnP(obj, img, k, dist, flags=cv2.SOLVEPNP_IPPE)
         if ok:
-            rvec, tvec = cv2.solvePnPRefineLM(obj, img, model.camera_matrix, model.distortion,
-                                              rvec, tvec)
+            rvec, tvec = cv2.solvePnPRefineLM(obj, img, k, dist, rvec, tvec)
         center = np.zeros(2)
     else:
         raise InputError("measure the plane from a board or a marker: give --plane-marker-mm "

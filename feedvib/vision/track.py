@@ -510,6 +510,25 @@ def _edge_corners(gray: np.ndarray, corners: np.ndarray,
     return out, ok
 
 
+def refine_marker_corners(gray: np.ndarray, corners_px: np.ndarray, model: CameraModel
+                          ) -> np.ndarray | None:
+    """One marker's corners by the edge fit, in normalised undistorted coordinates.
+
+    For one-off measurements (the plane's pose from a marker): sharper than ``cornerSubPix``
+    corners, which blur pulls towards the marker's centre and so make it look smaller.
+
+    :param gray: (H, W) uint8 image of the camera model's size.
+    :param corners_px: (4, 2) corners within a pixel or two, ArUco order.
+    :returns: (4, 2) normalised corners, or ``None`` when the edges are not clean.
+    """
+    if gray.shape != (model.image_height, model.image_width):
+        return None
+    rays = np.column_stack([g.ravel() for g in model.ray_grid()]).astype(np.float64)
+    norm, ok = _edge_corners(np.ascontiguousarray(gray),
+                             np.asarray(corners_px, np.float64).reshape(1, 4, 2), rays)
+    return norm[0] if ok[0] else None
+
+
 @functools.lru_cache(maxsize=32)
 def _edge_layout(k: int, width: int, height: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
