@@ -51,7 +51,9 @@ def _compressor(name: str):  # noqa: ANN202 - returns a callable bytes -> bytes
     if name == "zstd":
         import zstandard
 
-        return zstandard.ZstdCompressor(level=3).compress
+        # Level 1: chunks are small and written every 0.2 s; the writer thread's CPU matters
+        # more than the last 10 % of size.
+        return zstandard.ZstdCompressor(level=1).compress
     if name == "lz4":
         import lz4.frame
 

@@ -73,7 +73,7 @@ def _ns(time_s: float) -> int:
     return max(0, round(time_s * 1e9))
 
 
-def _axis_batch(items: list[tuple]) -> tuple[bytes, np.ndarray] | None:
+def _axis_batch(items: list[tuple]) -> tuple[bytes, np.ndarray, np.ndarray] | None:
     """JSON of a batch of axis samples, formatted by Arrow in C++ (None if any is not finite).
 
     Arrow prints each float64 in its shortest round-trip form (like Python's ``repr``), so
@@ -85,7 +85,8 @@ def _axis_batch(items: list[tuple]) -> tuple[bytes, np.ndarray] | None:
     n = len(items)
     t, cycle, p, v, u = zip(*items, strict=True)
     try:
-        floats = [pa.array(np.asarray(c, np.float64)) for c in (t, p, v, u)]
+        columns = [np.asarray(c, np.float64) for c in (t, p, v, u)]
+        floats = [pa.array(c) for c in columns]
         cycles = pa.array(np.asarray(cycle, np.int64))
     except (TypeError, ValueError):
         return None
@@ -99,7 +100,7 @@ def _axis_batch(items: list[tuple]) -> tuple[bytes, np.ndarray] | None:
     _, offsets_buf, data_buf = joined.buffers()
     offsets = np.frombuffer(offsets_buf, np.int32, count=n + 1, offset=4 * joined.offset)
     payload = data_buf.to_pybytes()[offsets[0]:offsets[-1]]
-    return payload, np.diff(offsets).astype(np.int64)
+    return payload, np.diff(offsets).astype(np.int64), columns[0]
 
 
 class RecordingWriter:
@@ -307,9 +308,9 @@ class RecordingWriter:
                         continue
                     payload = "".join(texts).encode()
                     lengths = np.fromiter((len(t.encode()) for t in texts), np.int64, n)
+                    times_s = np.fromiter((float(item[0]) for item in items), np.float64, n)
                 else:
-                    payload, lengths = encoded
-                times_s = np.fromiter((item[0] for item in items), np.float64, n)
+                    payload, lengths, times_s = encoded
                 log_ns = np.rint(np.maximum(times_s, 0.0) * 1e9).astype(np.uint64)
                 self._sink.add_messages(kind, log_ns, payload, lengths, self._sequence[kind])
                 self._sequence[kind] += n
