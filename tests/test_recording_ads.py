@@ -169,3 +169,47 @@ def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no ADS answer" in err[0]
     assert not (tmp_path / "x.mcap").exists()  # nothing written when nothing was recorded
+
+
+@pytest.mark.slow
+def test_record_command_with_a_camera_stream_and_calibration(tmp_path, capsys):
+    """``feedvib record --ads … --camera URL --calibration FILE``: the camera path of the CLI."""
+    import json
+
+    from feedvib.cli import main
+    from feedvib.vision.camera_model import CameraModel
+
+    calibration = CameraModel.default().save(tmp_path / "camera.json")
+    rig = tmp_path / "rig.toml"
+    from feedvib.config import to_toml
+
+    config = reference_rig()
+    config = config.replace(sensors=dataclasses.replace(config.sensors, camera_fps=CAMERA_FPS))
+    rig.write_text(to_toml(config))
+    path = tmp_path / "cam.mcap"
+    plc = subprocess.Popen([sys.executable, "-c", _PLC, str(tmp_path / "truth.npy"), "48957",
+                            "8105", str(CAMERA_FPS)], stdout=subprocess.PIPE, text=True)
+    try:
+        url = plc.stdout.readline().strip()
+        try:
+            main(["record", "--rig", str(rig), "--ads", "127.0.0.1.1.1", "--ip",
+                  "127.0.0.1:48957", "--camera", url, "--calibration", str(calibration),
+                  "--program", "moves", "--duration", "3", "-o", str(path), "--json"])
+        except SystemExit as exc:
+            assert exc.code == 0
+    finally:
+        plc.send_signal(signal.SIGTERM)
+        plc.wait(timeout=20)
+    result = json.loads(capsys.readouterr().out)
+    rec = load_recording(path, images=True)
+    assert result["frames"] == len(rec.deflection) > 0.5 * 3 * CAMERA_FPS
+    assert set(rec.deflection["source"]) == {"camera"}
+    assert rec.metadata["camera"]["image_width"] == CameraModel.default().image_width
+    # Every 12th frame is also kept as JPEG for Foxglove, decodable by OpenCV.
+    import cv2
+
+    assert len(rec.images) >= len(rec.deflection) // 12
+    image = cv2.imdecode(np.frombuffer(rec.images["data"].iloc[0], np.uint8),
+                         cv2.IMREAD_GRAYSCALE)
+    assert image.shape == (CameraModel.default().image_height,
+                           CameraModel.default().image_width)
