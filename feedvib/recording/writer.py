@@ -1,7 +1,7 @@
 """Write a recording: :class:`RecordingWriter`, the only way feedvib writes MCAP logs.
 
 The control loop calls ``write_axis(...)`` and friends; each call appends one tuple to a
-lock-free ``deque`` and returns (well under a microsecond). A background thread drains the
+lock-free ``deque`` and returns (p99 a few µs on a loaded machine). A background thread drains the
 queue every ``flush_interval_s``, encodes JSON, packs MCAP records and writes one chunk per
 interval, so that a slow disk never delays a command and a recorder killed with SIGKILL loses
 at most the last interval (plus what the OS had not yet been handed, which is nothing: every
