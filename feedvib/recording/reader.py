@@ -330,13 +330,14 @@ def _fast_text(buf: np.ndarray, offsets: np.ndarray, fields: tuple[str, ...]) ->
     # spans to the closing brace, which becomes the line end.
     value_start = (colon + 1).ravel() - lo
     value_end = np.concatenate([opening[:, 1:] - 1, (ends - 1)[:, None]], axis=1).ravel() - lo
-    delta = np.zeros(hi - lo + 1, np.int8)
-    delta[value_start] = 1
-    delta[value_end + 1] = -1
-    mask = np.cumsum(delta[:-1], dtype=np.int8).view(np.bool_)
+    # Gather the value bytes (with their separators): index = segment start + position in it.
+    lengths = (value_end - value_start + 1).astype(np.int32)
+    first = np.cumsum(lengths, dtype=np.int32) - lengths
+    index = np.repeat((value_start - first).astype(np.int32), lengths)
+    index += np.arange(len(index), dtype=np.int32)
     block = buf[lo:hi].copy()
     block[ends - 1 - lo] = ord("\n")
-    return block[mask].tobytes()
+    return block[index].tobytes()
 
 
 def _fast_table(msgs: _Messages, channel_id: int, spec: sc.ChannelSpec) -> pd.DataFrame | None:
