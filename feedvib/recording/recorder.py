@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from feedvib.config import RigConfig, load_rig
-from feedvib.errors import ConfigError, InputError, OutputError
+from feedvib.errors import ConfigError, DeviceError, InputError, OutputError
 from feedvib.recording.programs import Program, make_program
 from feedvib.recording.writer import RecordingWriter
 
@@ -495,7 +495,8 @@ def record_run(options: RecordOptions) -> dict[str, Any]:
 
     :raises ConfigError: contradictory or missing options.
     :raises OutputError: the output exists without ``force`` or cannot be written.
-    :raises DeviceError: the PLC or camera cannot be reached.
+    :raises DeviceError: the PLC or camera cannot be reached, or the camera failed during the
+        recording (the file is still closed cleanly with what was recorded).
     """
     sources = sum([options.sim, options.net_id is not None])
     if sources != 1 and not (options.rig_path is not None and sources == 0):
@@ -538,6 +539,9 @@ def record_run(options: RecordOptions) -> dict[str, Any]:
             result = _record_plc(plc, program, options, writer, camera_model, live)
     result["output"] = str(output)
     result["messages"] = writer.written
+    if result.get("camera_error"):
+        raise DeviceError(f"the camera failed after {result.get('frames', 0)} frames "
+                          f"({result['camera_error']}); {output} holds what was recorded")
     return result
 
 
