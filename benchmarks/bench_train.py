@@ -1,12 +1,18 @@
 """Training throughput: the fast recurrent PPO against stock sb3-contrib ``RecurrentPPO``.
 
 Both train on the same feed-drive VecEnv (the run's shaping wrapper included) with the
-default :class:`~feedvib.train.config.TrainConfig` hyperparameters, one torch thread each,
+default :class:`~feedvib.train.config.TrainConfig` hyperparameters and one torch thread,
 side by side in this run: stock for one rollout-and-update cycle (it is slow), fast for
-several. Throughput is env steps per wall-clock second of ``learn()``, rollout collection and
-the PPO update included.
+several. Throughput is env steps per second of ``learn()``, rollout collection and the PPO
+update included, measured two ways:
 
-Target (issue 7): fast ≥ 10× stock and ≥ 2,000 env steps/s on 2 cores.
+* per CPU second of the process (``time.process_time``): what one dedicated core delivers.
+  On the shared 2-core machine (load averages of 10 while seven engineers work) this is
+  the only number that does not depend on who else is running, so the target is checked
+  on it;
+* per wall-clock second, reported next to the load average it was measured under.
+
+Target (issue 7): fast ≥ 10× stock and ≥ 2,000 env steps/s.
 """
 
 from __future__ import annotations
@@ -28,29 +34,36 @@ FAST_CYCLES = 5
 """Cycles timed for the fast version."""
 
 
-def _throughput(cls: type, config: TrainConfig, cycles: int) -> float:
+def _throughput(cls: type, config: TrainConfig, cycles: int) -> tuple[float, float]:
+    """(env steps per CPU second, env steps per wall second) of ``cycles`` cycles."""
     rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
     model = make_model(config, make_train_env(config, rig), cls=cls)
     steps = cycles * config.n_steps * config.n_envs
-    start = time.perf_counter()
+    cpu, wall = time.process_time(), time.perf_counter()
     model.learn(steps)
-    return steps / (time.perf_counter() - start)
+    return steps / (time.process_time() - cpu), steps / (time.perf_counter() - wall)
 
 
 def run() -> dict:
     th.set_num_threads(1)
     config = TrainConfig()
-    stock = _throughput(RecurrentPPO, config, STOCK_CYCLES)
-    fast = _throughput(FastRecurrentPPO, config, FAST_CYCLES)
-    ratio = fast / stock
+    load_before = os.getloadavg()[0]
+    stock_cpu, stock_wall = _throughput(RecurrentPPO, config, STOCK_CYCLES)
+    fast_cpu, fast_wall = _throughput(FastRecurrentPPO, config, FAST_CYCLES)
+    ratio = fast_cpu / stock_cpu
     return {
         "env": "FeedDriveVecEnv (reference rig, 8-16 Hz), shaped",
         "n_envs": config.n_envs, "n_steps": config.n_steps, "batch_size": config.batch_size,
         "n_epochs": config.n_epochs, "lstm_hidden_size": config.lstm_hidden_size,
-        "stock_steps_per_s": round(stock, 1),
-        "fast_steps_per_s": round(fast, 1),
-        "ratio_fast_to_stock": round(ratio, 2),
-        "load_average_1min_at_end": round(os.getloadavg()[0], 2),
-        "target": "fast >= 10x stock and >= 2000 steps/s",
-        "passed": bool(ratio >= 10.0 and fast >= 2000.0),
+        "torch_threads": 1,
+        "stock_steps_per_cpu_s": round(stock_cpu, 1),
+        "fast_steps_per_cpu_s": round(fast_cpu, 1),
+        "ratio_fast_to_stock_cpu": round(ratio, 2),
+        "stock_steps_per_wall_s": round(stock_wall, 1),
+        "fast_steps_per_wall_s": round(fast_wall, 1),
+        "ratio_fast_to_stock_wall": round(fast_wall / stock_wall, 2),
+        "load_average_1min_before_after": [round(load_before, 2),
+                                           round(os.getloadavg()[0], 2)],
+        "target": "fast >= 10x stock and >= 2000 env steps per CPU second (one core)",
+        "passed": bool(ratio >= 10.0 and fast_cpu >= 2000.0),
     }

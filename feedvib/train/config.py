@@ -76,6 +76,10 @@ class TrainConfig:
     shaping_vibration_weight: float = 3.0
     """w_y of the potential Φ, per e-fold of deflection above the vibration tolerance."""
 
+    shaping_gamma: float | None = None
+    """γ of the shaping term γ·Φ(s') − Φ(s); None: the learner's ``gamma``, which keeps the
+    optimal policy but, with the goal out of reach of the exploration noise, gives no
+    preference at all; 1.0 turns the shaping into a dense cost (1 − γ)·Φ per step."""
     reward_scale: float = 1.0
     """Factor on the (shaped) training reward (1: none; see :mod:`feedvib.train.shaping`)."""
 
@@ -122,6 +126,8 @@ class TrainConfig:
                      "shaping_precision_weight", "shaping_vibration_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be ≥ 0, got {getattr(self, name)}")
+        if self.shaping_gamma is not None and not 0.0 < self.shaping_gamma <= 1.0:
+            raise ConfigError(f"shaping_gamma must be in (0, 1], got {self.shaping_gamma}")
         if not self.net_arch or any(n < 1 for n in self.net_arch):
             raise ConfigError(f"net_arch must list positive layer sizes, got {self.net_arch}")
         return self

@@ -22,8 +22,7 @@ time it needs to fall from ``max|y|`` (the last deflection samples) to the toler
 
 The shaped reward may be multiplied by a constant ``scale`` (no optimal policy changes
 either). It is 1 by default: in the tuning runs behind the defaults a scale of 0.1 (with a
-higher learning rate) learned nothing in 300,000 steps while 1 reached 90 % success in under
-100,000. The episode statistics
+higher learning rate) had learned nothing after 100,000 steps while 1 reached 90 % success. The episode statistics
 the env reports (``info["episode"]``, ``is_success``, ``settling_time_s``) stay those of the
 unshaped task: success and settling time are always judged on the real reward.
 """
