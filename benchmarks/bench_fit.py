@@ -1,6 +1,7 @@
 """``feedvib fit`` on virtual-rig recordings: speed, accuracy, interval coverage, vs a stock fit.
 
-* fit time of the grey-box fit for 60 s of 1 kHz data on one core (target ≤ 10 s);
+* fit time of the grey-box fit for 60 s of 1 kHz data on one core (target ≤ 10 s of CPU
+  time, the process pinned to one core; wall time reported too);
 * accuracy on the reference rig and on a two-mode rig (targets of issue 6: frequency 1 %,
   damping 15 %, drive lag 10 %, latency one camera frame, two modes found, held-out NRMSE
   ≥ 90 %);
@@ -53,7 +54,8 @@ def accuracy(cfg: Any, seed: int) -> dict[str, Any]:
         "tau_error_pct": 100 * abs(s.axis["tau_v_s"].value / cfg.axis.tau_v_s - 1),
         "latency_error_ms": 1000 * abs(s.sensor.latency_s.value - data[0].info["latency_s"]),
         "heldout_nrmse_pct": result.validation["greybox"],
-        "fit_time_s": result.greybox.stats["total_s"], "fit_plus_validation_s": total,
+        "fit_cpu_s": result.greybox.stats["cpu_s"], "fit_wall_s": result.greybox.stats["total_s"],
+        "fit_plus_validation_wall_s": total,
     }
     if len(s.modes) == len(cfg.modes):
         out["freq_error_pct"] = [100 * abs(m["freq_hz"].value / t.freq_hz - 1)
@@ -134,12 +136,16 @@ def run() -> dict[str, Any]:
     finally:
         if affinity:
             os.sched_setaffinity(0, affinity)
-    fit_time = max(reference["fit_time_s"], two_mode["fit_time_s"])
+    # Pinned to one core; the target is judged on the fit's CPU time because the machine is
+    # shared (the wall time under load is reported next to it).
+    fit_time = max(reference["fit_cpu_s"], two_mode["fit_cpu_s"])
     return {
         "target": "60 s @ 1 kHz fit ≤ 10 s on one core; f 1 %, ζ 15 %, τ 10 %, latency ≤ 1 "
                   "frame, modes found, held-out NRMSE ≥ 90 %; ≥ 90 % interval coverage; "
                   "spectral start beats the nominal start",
-        "fit_time_60s_s": fit_time,
+        "fit_cpu_time_60s_s": fit_time,
+        "fit_wall_time_60s_s": max(reference["fit_wall_s"], two_mode["fit_wall_s"]),
+        "load_average_1min": os.getloadavg()[0],
         "reference_rig": reference,
         "two_mode_rig": two_mode,
         "vs_stock_nominal_start": stock,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -154,3 +155,19 @@ def test_missing_and_non_mcap_files_exit_2(tmp_path, capsys):
     bogus.write_text("hello")
     code, _, stderr = run(["fit", str(bogus), "-o", str(tmp_path / "s.json")], capsys)
     assert code == 2 and stderr.startswith("error: ")
+
+
+def test_fits_the_sample_recording_made_by_feedvib_record(tmp_path, capsys):
+    # A real peer: the recorder's own 60 s virtual-rig log (reference rig, axis at 500 Hz).
+    sample = Path(__file__).resolve().parents[1] / "recordings" / "sample-virtual-rig.mcap"
+    out = tmp_path / "s.json"
+    code, stdout, stderr = run(["fit", str(sample), "-o", str(out), "--json"], capsys)
+    assert code == 0, stderr
+    s = load_surrogate(out)
+    rig = reference_rig()
+    assert len(s.modes) == 1
+    assert s.modes[0]["freq_hz"].value == pytest.approx(rig.modes[0].freq_hz, rel=0.01)
+    assert s.modes[0]["damping"].value == pytest.approx(rig.modes[0].damping, rel=0.15)
+    assert s.axis["tau_v_s"].value == pytest.approx(rig.axis.tau_v_s, rel=0.10)
+    assert abs(s.sensor.latency_s.value - rig.sensors.camera_latency_s) < 1.0 / 120.0
+    assert json.loads(stdout)["validation"]["greybox"]["deflection"] >= 90.0

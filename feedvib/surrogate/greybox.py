@@ -516,6 +516,7 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     :raises InputError: no resonance is visible, or fewer than ``n_modes``.
     """
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     timings: dict[str, float] = {}
     masks = train_masks or [np.ones(len(d.time_s), dtype=bool) for d in data]
     if start == "spectral":
@@ -631,6 +632,8 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     cov = add_block_uncertainty(cov, jac, np.arange(len(sol.x)), jk_cov)
     timings["jackknife_s"] = time.perf_counter() - t4
     timings["total_s"] = time.perf_counter() - t_start
+    # CPU time of this process: the one-core cost, independent of other load on the machine.
+    timings["cpu_s"] = time.process_time() - cpu_start
     return GreyBoxFit(
         translator=tr, modes=[modes[i] for i in order], latency_s=float(latency),
         offset_mm=float(offset), coords=sol.x[perm], cov=cov[np.ix_(perm, perm)], names=names,
