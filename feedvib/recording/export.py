@@ -11,7 +11,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
 from feedvib.errors import ConfigError, OutputError
@@ -22,19 +21,8 @@ FORMATS = ("parquet", "csv")
 
 def aligned_table(rec: Recording) -> pd.DataFrame:
     """Axis samples joined with the newest valid deflection at or before each (as-of join)."""
-    axis = rec.axis
-    d = rec.deflection
-    valid = d[d["deflection_mm"].notna() & (d["quality"] > 0)]
-    t_d = valid["time_s"].to_numpy()
-    idx = np.searchsorted(t_d, axis["time_s"].to_numpy(), side="right") - 1
-    ok = idx >= 0
-    out = axis.copy()
-    deflection = np.full(len(axis), np.nan)
-    age = np.full(len(axis), np.nan)
-    deflection[ok] = valid["deflection_mm"].to_numpy()[idx[ok]]
-    age[ok] = axis["time_s"].to_numpy()[ok] - t_d[idx[ok]]
-    out["deflection_mm"] = deflection
-    out["deflection_age_s"] = age
+    out = rec.axis.copy()
+    out["deflection_mm"], out["deflection_age_s"] = rec.deflection_on_axis_time()
     return out
 
 

@@ -96,18 +96,31 @@ class Recording:
                              else np.zeros((0, 0)))
         return out
 
-    def deflection_on_axis_time(self) -> np.ndarray:
-        """The newest valid deflection at each axis sample's time (NaN before the first)."""
+    def deflection_on_axis_time(self) -> tuple[np.ndarray, np.ndarray]:
+        """The newest valid deflection at or before each axis sample, and its age (s); NaN
+        before the first valid measurement."""
         d = self.deflection
         valid = d["deflection_mm"].notna().to_numpy() & (d["quality"].to_numpy() > 0)
-        t_d = d["time_s"].to_numpy()[valid]
-        y = d["deflection_mm"].to_numpy()[valid]
-        t_a = self.axis["time_s"].to_numpy()
-        idx = np.searchsorted(t_d, t_a, side="right") - 1
-        out = np.full(len(t_a), np.nan)
-        ok = idx >= 0
-        out[ok] = y[idx[ok]]
-        return out
+        return newest_at(self.axis["time_s"].to_numpy(), d["time_s"].to_numpy()[valid],
+                         d["deflection_mm"].to_numpy(dtype=float)[valid])
+
+
+def newest_at(query_s: np.ndarray, times_s: np.ndarray, values: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """As-of join: for each query time the newest value at or before it, and its age.
+
+    :param query_s: (N,) times to look up.
+    :param times_s: (M,) sorted sample times.
+    :param values: (M,) sample values.
+    :returns: (N,) values and (N,) ages in s, NaN where no sample precedes the query.
+    """
+    idx = np.searchsorted(times_s, query_s, side="right") - 1
+    ok = idx >= 0
+    value = np.full(len(query_s), np.nan)
+    age = np.full(len(query_s), np.nan)
+    value[ok] = values[idx[ok]]
+    age[ok] = query_s[ok] - times_s[idx[ok]]
+    return value, age
 
 
 # --- file structure ----------------------------------------------------------------------
