@@ -49,6 +49,8 @@ MODE_COORDS = ("log_freq_hz", "log_damping", "gain")
 SENSOR_COORDS = ("latency_s", "offset_mm")
 
 MAX_AUTO_MODES = 3
+#: With ``--modes auto``, a candidate whose fit drives a mode's damping above this is rejected.
+MAX_MODE_DAMPING = 0.5
 
 
 @dataclass(frozen=True)
@@ -568,11 +570,14 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
         n = len(sol.fun)
         rss = float(np.sum(sol.fun**2))
         bic = n * np.log(rss / n) + (3 * m + 2) * np.log(n)
+        # A "mode" pushed to heavy damping is no resonance: it soaks up model error (e.g. a
+        # logger that keeps every second cycle) and does not count as a candidate.
+        resonant = all(md.damping < MAX_MODE_DAMPING for md in modes)
         results[m] = {"modes": modes, "latency": latency, "offset": offset, "rss": rss,
-                      "bic": float(bic), "nfev": int(sol.nfev)}
+                      "bic": float(bic) if resonant else float("inf"), "nfev": int(sol.nfev)}
         if m - 1 in results and results[m]["bic"] >= results[m - 1]["bic"]:
             break  # one more mode did not pay for its parameters; more will not either
-    chosen = min(results, key=lambda m: results[m]["bic"])
+    chosen = min(results, key=lambda m: (results[m]["bic"], m))
     best = results[chosen]
     timings["modes_s"] = time.perf_counter() - t2
 

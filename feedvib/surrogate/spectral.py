@@ -22,8 +22,9 @@ import scipy.signal
 from feedvib.errors import InputError
 from feedvib.surrogate.data import NEEDED, FitData
 
-#: Candidate command transport delays tried by :func:`translator_arx`, PLC cycles.
-MAX_COMMAND_DELAY = 3
+#: Candidate command delays tried by :func:`translator_arx`, in samples: negative when the
+#: logger stamps a command with the sample at the end of the interval it acted over.
+COMMAND_DELAYS = range(-2, 4)
 
 
 @dataclass(frozen=True)
@@ -53,14 +54,14 @@ class ModeGuess:
 def translator_arx(data: list[FitData]) -> TranslatorGuess:
     """Linear least-squares estimate of the drive from command and measured velocity.
 
-    Also picks the command transport delay (0…:data:`MAX_COMMAND_DELAY` cycles) with the
-    smallest ARX residual, to absorb how a logger time-stamps commands.
+    Also picks the command delay (:data:`COMMAND_DELAYS` samples) with the smallest ARX
+    residual, to absorb transport delays and how a logger time-stamps commands.
     """
     dt = data[0].dt_s
     acc = np.concatenate([np.diff(d.velocity_mm_s) / dt for d in data])
     accel0 = float(np.percentile(np.abs(acc), 99.5))
     best = None
-    for delay in range(MAX_COMMAND_DELAY + 1):
+    for delay in COMMAND_DELAYS:
         v, vn, u = _pairs(data, delay)
         keep = np.abs(vn - v) / dt < 0.5 * accel0
         guess, rss = _arx(v[keep], vn[keep], u[keep], dt)
@@ -96,9 +97,11 @@ def _pairs(data: list[FitData], delay: int) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def shift_command(command_mm_s: np.ndarray, delay: int) -> np.ndarray:
-    """The command as the drive sees it ``delay`` cycles later."""
+    """The command as the drive sees it ``delay`` samples later (earlier if negative)."""
     if delay == 0:
         return command_mm_s
+    if delay < 0:
+        return np.concatenate([command_mm_s[-delay:], np.full(-delay, command_mm_s[-1])])
     return np.concatenate([np.full(delay, command_mm_s[0]), command_mm_s[:-delay]])
 
 
