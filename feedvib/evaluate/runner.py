@@ -423,8 +423,8 @@ class Runner:
         """
         horizon = self.task.horizon_steps
         n_hist = self.task.deflection_history
-        move = planned
-        tol = float(position_tolerance_mm(self.task, move.distance_mm))
+        tol = float(position_tolerance_mm(self.task, planned.distance_mm))
+        current = {"move": planned}
         rows: list[tuple[float, float, float, float, int]] = []
         commands: list[float] = []
         actions: list[float] = []
@@ -455,6 +455,16 @@ class Runner:
             if k > 0:  # the env's history is zeros at the reset, then one sample per step
                 history[:-1] = history[1:]
                 history[-1] = held[0]
+            if k == 0:
+                # The move goes the planned distance from where the axis is at its first step
+                # (positioning left it within a fraction of the tolerance of the planned
+                # start), so the distance a policy reads from its first observation is exactly
+                # the one it planned ahead for (plan_ahead) on the axis's own clock.
+                here = state.position_mm
+                current["move"] = Move(planned.index, here, here + planned.distance_mm)
+                self._event(state, "move_start", method=method, move=planned.index,
+                            start_mm=here, target_mm=here + planned.distance_mm)
+            move = current["move"]
             t = (state.plc_cycle - first_cycle[0]) * self.cycle_s
             rows.append((t, state.position_mm, state.velocity_mm_s, held[0], state.plc_cycle))
             error = state.position_mm - move.target_mm
@@ -486,17 +496,9 @@ class Runner:
         fault: str | None = None
         try:
             self.position_to(planned.start_mm)
-            # The move goes the planned distance from where positioning left the axis (within
-            # a fraction of the tolerance of the planned start), so that the distance the
-            # policy reads from its first observation is the one warmed up in plan_ahead.
-            here = self.axis.read_state().position_mm
-            move = Move(planned.index, here, here + planned.distance_mm)
-            tol = float(position_tolerance_mm(self.task, move.distance_mm))
             self.deflection.reset()
             if callable(reset):
                 reset()
-            self._event(self.axis.last_state, "move_start", method=method, move=move.index,
-                        start_mm=move.start_mm, target_mm=move.target_mm)
             stats.append(self._run_loop(callback, horizon + 1))
         except MoveFault as err:
             fault = str(err)
@@ -504,10 +506,12 @@ class Runner:
             fault = str(err)
         except DeviceError as err:
             fault = str(err)
+            move = current["move"]
             self._stop_quietly()
             self._record_fault(method, move, fault)
             raise _LinkLost(self._record(method, move, rows, commands, actions, inference,
                                          fault, stats)) from err
+        move = current["move"]
         if fault is not None:
             self._stop_quietly()
             self._record_fault(method, move, fault)
@@ -579,9 +583,12 @@ class Runner:
     def _run(self, policies: dict[str, Any], moves: list[Move],
              progress: Callable[[str, int, MoveRecord], None] | None,
              result: RunResult) -> RunResult:
+        # Plan every baseline before the axis is enabled: an enabled axis must be commanded
+        # every step (the PLC's watchdog), and the optimal move's LPs take seconds in total.
+        for policy in policies.values():
+            self.plan_ahead(policy, moves)
         for method, policy in policies.items():
             records = result.records.setdefault(method, [])
-            self.plan_ahead(policy, moves)
             self._event(self.axis.last_state, "method_start", method=method,
                         n_moves=len(moves))
             for move in moves:
