@@ -96,7 +96,7 @@ def _plane_image(path: Path) -> tuple[float, int]:
     return layout.marker_mm, layout.reference_id
 
 
-def run_demo(workdir: str | Path = "demo", budget: Budget = FULL, ads_port: int = ADS_PORT,
+def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: int = ADS_PORT,
              mjpeg_port: int = MJPEG_PORT, force: bool = True,
              say: Callable[[str], None] | None = None) -> Path:
     """Run every stage; return the path of the evaluation report (``report.md``).
@@ -235,7 +235,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m feedvib.demo", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="tiny budgets (a smoke test)")
-    parser.add_argument("--workdir", default="demo", help="output folder (replaced)")
+    parser.add_argument("--workdir", default="demo-out", help="output folder (replaced)")
     args = parser.parse_args(argv)
     try:
         run_demo(args.workdir, QUICK if args.quick else FULL)
