@@ -112,3 +112,19 @@ def test_train_config_checks_and_round_trips(tmp_path) -> None:
     assert train_config_from_dict(config.to_dict()) == config
     with pytest.raises(InputError, match="does not exist"):
         load_train_config(tmp_path / "config.json")
+
+
+def test_exploration_schedule_caps_the_policy_noise() -> None:
+    from feedvib.train.callbacks import ExplorationSchedule
+    from feedvib.train.fast_recurrent import FastRecurrentPPO
+
+    schedule = ExplorationSchedule(start=-1.0, final=-3.0, anneal_steps=1000)
+    assert schedule.cap(0) == -1.0 and schedule.cap(500) == -2.0 and schedule.cap(5000) == -3.0
+    env = FeedDriveVecEnv(reference_rig(), 4, seed=0)
+    model = FastRecurrentPPO("MlpLstmPolicy", env, n_steps=150, batch_size=300, n_epochs=1,
+                             seed=0, policy_kwargs=dict(lstm_hidden_size=8, net_arch=[8],
+                                                        log_std_init=-1.0))
+    model.learn(1200, callback=ExplorationSchedule(-1.0, -3.0, anneal_steps=600))
+    # Capped to −3 before the last rollout; one small update may nudge it since.
+    log_std = model.policy.log_std.detach().numpy()
+    assert np.all(log_std < -2.9), log_std

@@ -6,7 +6,8 @@ Each callback does one thing and writes into the run folder:
   entropy loss over steps: the curves of the paper's Figure 4),
 * :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip``,
 * :class:`Checkpoints` → ``checkpoints/step_<N>.zip`` (resumable),
-* :class:`RichProgress` → a progress bar with the latest success rate and settling time.
+* :class:`RichProgress` → a progress bar with the latest success rate and settling time,
+* :class:`ExplorationSchedule` → caps the Gaussian policy's standard deviation over training.
 """
 
 from __future__ import annotations
@@ -172,6 +173,41 @@ class PeriodicEval(BaseCallback):
             self.best_key = key
             self.model.save(self.run_dir / "best_model.zip")
         return result
+
+
+class ExplorationSchedule(BaseCallback):
+    """Caps the policy's log standard deviation, lowering the cap linearly over training.
+
+    Why: the goal needs the attachment calm to 0.05 mm, and a velocity command that jitters
+    by more than a few mm/s from step to step excites more than that. With PPO's own slowly
+    shrinking noise the stochastic training policy then never reaches the goal, the task's
+    reward is −1 everywhere, and the (policy-invariant) shaping alone cannot hold the
+    deterministic policy at the target. Lowering the noise cap lets the training episodes
+    reach the goal, so the real reward takes over. The cap is applied before each rollout,
+    so the rollout's log-probabilities are those of the capped policy.
+
+    :param start: cap at step 0 (log σ, σ in units of the full action range).
+    :param final: cap from ``anneal_steps`` on.
+    :param anneal_steps: env steps over which the cap falls linearly.
+    """
+
+    def __init__(self, start: float, final: float, anneal_steps: int) -> None:
+        super().__init__()
+        self.start, self.final, self.anneal_steps = start, final, anneal_steps
+
+    def cap(self, steps: int) -> float:
+        """The log-σ cap after ``steps`` env steps."""
+        frac = min(1.0, steps / self.anneal_steps)
+        return self.start + (self.final - self.start) * frac
+
+    def _on_rollout_start(self) -> None:
+        import torch as th
+
+        with th.no_grad():
+            self.model.policy.log_std.clamp_(max=self.cap(self.num_timesteps))
+
+    def _on_step(self) -> bool:
+        return True
 
 
 def checkpoint_path(run_dir: Path, steps: int) -> Path:

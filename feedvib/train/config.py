@@ -68,6 +68,12 @@ class TrainConfig:
     log_std_init: float = -1.0
     """Initial log standard deviation of the Gaussian action (−1: σ ≈ 0.37 of full speed)."""
 
+    log_std_final: float | None = -4.0
+    """Cap on log σ reached after ``log_std_anneal_steps`` (falling linearly from
+    ``log_std_init``); None: PPO's own noise. See ``callbacks.ExplorationSchedule``."""
+    log_std_anneal_steps: int = 200_000
+    """Env steps over which the log-σ cap falls to ``log_std_final``."""
+
     # --- reward shaping (training only; evaluation uses the task's reward) ------------------
     shaping_position_weight: float = 1.0
     """w_p of the potential Φ, per control step the position error takes at full speed."""
@@ -76,10 +82,11 @@ class TrainConfig:
     shaping_vibration_weight: float = 3.0
     """w_y of the potential Φ, per e-fold of deflection above the vibration tolerance."""
 
-    shaping_gamma: float | None = None
+    shaping_gamma: float | None = 1.0
     """γ of the shaping term γ·Φ(s') − Φ(s); None: the learner's ``gamma``, which keeps the
     optimal policy but, with the goal out of reach of the exploration noise, gives no
-    preference at all; 1.0 turns the shaping into a dense cost (1 − γ)·Φ per step."""
+    preference at all; 1.0 (default) turns the shaping into a dense cost ≈ (1 − γ)·|Φ| per
+    step, minimal at the settled goal (stable learning in the tuning runs)."""
     reward_scale: float = 1.0
     """Factor on the (shaped) training reward (1: none; see :mod:`feedvib.train.shaping`)."""
 
@@ -111,7 +118,8 @@ class TrainConfig:
             raise ConfigError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs",
                      "lstm_hidden_size", "frame_stack", "buffer_size", "eval_every_steps",
-                     "eval_episodes", "checkpoint_every_steps", "torch_threads"):
+                     "eval_episodes", "checkpoint_every_steps", "torch_threads",
+                     "log_std_anneal_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be ≥ 1, got {getattr(self, name)}")
         if self.learning_starts < 0 or self.plot_moves < 0:

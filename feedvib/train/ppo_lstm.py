@@ -96,6 +96,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
 
     from feedvib.train.callbacks import (
         Checkpoints,
+        ExplorationSchedule,
         PeriodicEval,
         RichProgress,
         TrainingStats,
@@ -134,6 +135,9 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                      evaluator, checkpoints,
                      RichProgress(config.total_steps, evaluator, disable=not progress),
                      *(callbacks or [])]
+    if config.log_std_final is not None and config.algo in ("ppo-lstm", "ppo"):
+        all_callbacks.append(ExplorationSchedule(config.log_std_init, config.log_std_final,
+                                                 config.log_std_anneal_steps))
     start_steps, t0 = model.num_timesteps, time.perf_counter()
     interrupted = False
     try:

@@ -20,6 +20,15 @@ the same). The third prices the vibration: a mode left alone decays exponentiall
 time it needs to fall from ``max|y|`` (the last deflection samples) to the tolerance
 ``y_tol`` grows with the logarithm of their ratio.
 
+Shaping is policy-invariant, which cuts both ways: while the exploration noise keeps the
+training episodes out of the goal (the task's reward is then −1 everywhere), the shaped
+return telescopes to −Φ(s₀) and prefers no policy at all; the deterministic policy drifts
+away from the target again after reaching it. Two remedies: anneal the noise until the
+training episodes reach the goal (:class:`~feedvib.train.callbacks.ExplorationSchedule`),
+and/or shape with γ_shape = 1 (``TrainConfig.shaping_gamma``), which under the learner's
+γ < 1 amounts to a dense cost of about (1 − γ)·|Φ| per step, no longer invariant but
+minimal at the settled goal.
+
 The shaped reward may be multiplied by a constant ``scale`` (no optimal policy changes
 either). It is 1 by default: in the tuning runs behind the defaults a scale of 0.1 (with a
 higher learning rate) had learned nothing after 100,000 steps while 1 reached 90 % success. The episode statistics
