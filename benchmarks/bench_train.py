@@ -12,7 +12,19 @@ update included, measured two ways:
   on it;
 * per wall-clock second, reported next to the load average it was measured under.
 
-Target (issue 7): fast ≥ 10× stock and ≥ 2,000 env steps/s.
+Two sets of hyperparameters, each run by both implementations:
+
+* ``tuned``: the :class:`~feedvib.train.config.TrainConfig` defaults that ``feedvib train``
+  uses (32 envs, n_steps 150 = one episode, minibatches of 1,200 steps, LSTM 64);
+* ``sb3_contrib_defaults``: ``RecurrentPPO``'s own defaults (n_steps 128, minibatches of
+  128, LSTM 256) on 8 envs.
+
+The speed-up depends on them: stock's Python loop costs per time step of every minibatch,
+so small minibatches of long sequences (sb3-contrib's defaults) suffer most, while the tuned
+settings (few large minibatches) leave it less to lose.
+
+Target (issue 7): fast ≥ 10× stock and ≥ 2,000 env steps/s; ``passed`` requires the ratio
+in both settings and the throughput with the tuned one.
 """
 
 from __future__ import annotations
@@ -34,36 +46,57 @@ FAST_CYCLES = 5
 """Cycles timed for the fast version."""
 
 
-def _throughput(cls: type, config: TrainConfig, cycles: int) -> tuple[float, float]:
-    """(env steps per CPU second, env steps per wall second) of ``cycles`` cycles."""
+def _throughput(cls: type, config: TrainConfig, cycles: int, stock_defaults: bool = False
+                ) -> tuple[float, float]:
+    """(env steps per CPU second, env steps per wall second) of ``cycles`` cycles.
+
+    :param stock_defaults: use ``RecurrentPPO``'s default hyperparameters instead of the
+        config's (the env and its shaping stay the config's).
+    """
     rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
-    model = make_model(config, make_train_env(config, rig), cls=cls)
-    steps = cycles * config.n_steps * config.n_envs
+    env = make_train_env(config, rig)
+    model = (cls("MlpLstmPolicy", env, seed=config.seed, device="cpu") if stock_defaults
+             else make_model(config, env, cls=cls))
+    steps = cycles * model.n_steps * config.n_envs
     cpu, wall = time.process_time(), time.perf_counter()
     model.learn(steps)
     return steps / (time.process_time() - cpu), steps / (time.perf_counter() - wall)
 
 
-def run() -> dict:
-    th.set_num_threads(1)
-    config = TrainConfig()
-    load_before = os.getloadavg()[0]
-    stock_cpu, stock_wall = _throughput(RecurrentPPO, config, STOCK_CYCLES)
-    fast_cpu, fast_wall = _throughput(FastRecurrentPPO, config, FAST_CYCLES)
-    ratio = fast_cpu / stock_cpu
+def _compare(config: TrainConfig, stock_defaults: bool) -> dict:
+    stock_cpu, stock_wall = _throughput(RecurrentPPO, config, STOCK_CYCLES, stock_defaults)
+    fast_cpu, fast_wall = _throughput(FastRecurrentPPO, config, FAST_CYCLES, stock_defaults)
     return {
-        "env": "FeedDriveVecEnv (reference rig, 8-16 Hz), shaped",
-        "n_envs": config.n_envs, "n_steps": config.n_steps, "batch_size": config.batch_size,
-        "n_epochs": config.n_epochs, "lstm_hidden_size": config.lstm_hidden_size,
-        "torch_threads": 1,
         "stock_steps_per_cpu_s": round(stock_cpu, 1),
         "fast_steps_per_cpu_s": round(fast_cpu, 1),
-        "ratio_fast_to_stock_cpu": round(ratio, 2),
+        "ratio_fast_to_stock_cpu": round(fast_cpu / stock_cpu, 2),
         "stock_steps_per_wall_s": round(stock_wall, 1),
         "fast_steps_per_wall_s": round(fast_wall, 1),
         "ratio_fast_to_stock_wall": round(fast_wall / stock_wall, 2),
+    }
+
+
+def run() -> dict:
+    th.set_num_threads(1)
+    load_before = os.getloadavg()[0]
+    tuned = TrainConfig()
+    sb3 = TrainConfig(n_envs=8)
+    results = {
+        "env": "FeedDriveVecEnv (reference rig, 8-16 Hz), shaped; one torch thread",
+        "tuned": {"n_envs": tuned.n_envs, "n_steps": tuned.n_steps,
+                  "batch_size": tuned.batch_size, "n_epochs": tuned.n_epochs,
+                  "lstm_hidden_size": tuned.lstm_hidden_size, **_compare(tuned, False)},
+        "sb3_contrib_defaults": {"n_envs": sb3.n_envs, "n_steps": 128, "batch_size": 128,
+                                 "n_epochs": 10, "lstm_hidden_size": 256,
+                                 **_compare(sb3, True)},
+    }
+    ratios = [results[k]["ratio_fast_to_stock_cpu"] for k in ("tuned", "sb3_contrib_defaults")]
+    results.update({
         "load_average_1min_before_after": [round(load_before, 2),
                                            round(os.getloadavg()[0], 2)],
-        "target": "fast >= 10x stock and >= 2000 env steps per CPU second (one core)",
-        "passed": bool(ratio >= 10.0 and fast_cpu >= 2000.0),
-    }
+        "target": "fast >= 10x stock (CPU time, both settings) and >= 2000 env steps per CPU "
+                  "second (tuned)",
+        "passed": bool(min(ratios) >= 10.0
+                       and results["tuned"]["fast_steps_per_cpu_s"] >= 2000.0),
+    })
+    return results
