@@ -66,6 +66,16 @@ def make_observation(position_error_mm: np.ndarray, velocity_mm_s: np.ndarray,
     return obs
 
 
+def make_observation_one(position_error_mm: float, velocity_mm_s: float,
+                         deflection_window_mm: list[float], velocity_limit_mm_s: float
+                         ) -> np.ndarray:
+    """:func:`make_observation` for one rig from plain floats (same values)."""
+    values = [position_error_mm * (1.0 / POSITION_SCALE_MM),
+              velocity_mm_s * (1.0 / velocity_limit_mm_s)]
+    values += [y * (1.0 / DEFLECTION_SCALE_MM) for y in deflection_window_mm]
+    return np.array([min(max(v, -OBS_CLIP), OBS_CLIP) for v in values], dtype=np.float32)
+
+
 def position_error_from_observation(obs: np.ndarray) -> np.ndarray:
     """Position − goal in mm, read back from observations (…, 2+H)."""
     return np.asarray(obs)[..., 0].astype(np.float64) * POSITION_SCALE_MM

@@ -16,7 +16,7 @@ from feedvib.config import RigConfig
 from feedvib.rig.plant import BatchPlant, PlantBatchParams, nominal_params, sample_params
 from feedvib.rig.sensors import FrameSensor, quantize_position
 from feedvib.safety import clamp_velocity, clamp_velocity_one
-from feedvib.task import goal_holds, make_observation
+from feedvib.task import goal_holds, make_observation, make_observation_one
 
 
 @dataclass
@@ -156,28 +156,30 @@ class FeedDriveBatch:
         cfg = self.config
         axis, task = cfg.axis, self.task
         plant = self.plant
-        position, velocity = plant.state[0, 0], plant.state[0, 1]
-        command = clamp_velocity_one(float(action) * self.velocity_limit_mm_s, position, cfg.limits,
-                                     axis.accel_limit_mm_s2, axis.tau_v_s, self.dt_s, velocity)
+        position, velocity = plant.state[0, :2].tolist()
+        command = clamp_velocity_one(float(action) * self.velocity_limit_mm_s, position,
+                                     cfg.limits, axis.accel_limit_mm_s2, axis.tau_v_s,
+                                     self.dt_s, velocity)
         cycles = self.sensor.request()
         samples = plant.step_one(command, cycles)
-        measured = float(self.sensor.push(samples[None, :, 2], rng)[0])
-        history = self.history_mm[0]
-        history[:-1] = history[1:]
-        history[-1] = measured
-        self.steps += 1
+        measured = self.sensor.push_one(samples[:, 2].tolist(), rng)
+        history = self.history_mm[0].tolist()[1:]
+        history.append(measured)
+        self.history_mm[0] = history
+        steps = self.steps[0] = self.steps[0] + 1
         resolution = cfg.sensors.encoder_resolution_mm
         target = float(self.target_mm[0])
-        error = round(float(plant.state[0, 0]) / resolution) * resolution - target
+        position, velocity = plant.state[0, :2].tolist()
+        error = round(position / resolution) * resolution - target
         distance = abs(target - float(self.start_mm[0]))
         tolerance = max(task.position_tol_frac * distance, task.position_tol_min_mm)
-        goal = abs(error) <= tolerance and float(np.abs(history).max()) <= task.vibration_tol_mm
+        goal = abs(error) <= tolerance and max(map(abs, history)) <= task.vibration_tol_mm
         if not goal:
-            self.last_unsettled_step[0] = self.steps[0]
+            self.last_unsettled_step[0] = steps
         reward = 0.0 if goal else -1.0
         self.episode_return[0] += reward
-        truncated = bool(self.steps[0] >= task.horizon_steps)
-        obs = make_observation(error, plant.state[0, 1], history, self.velocity_limit_mm_s)
+        truncated = bool(steps >= task.horizon_steps)
+        obs = make_observation_one(error, velocity, history, self.velocity_limit_mm_s)
         return obs, reward, goal, truncated, command
 
     # --- views ----------------------------------------------------------------------------

@@ -120,8 +120,9 @@ class FeedDriveEnv(gym.Env):
         return obs[0], self._info()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        obs, reward, goal, truncated, command = self.batch.step_one(
-            np.asarray(action, dtype=np.float64).reshape(-1)[0], self.np_random)
+        action = action.item() if isinstance(action, np.ndarray) and action.size == 1 else \
+            np.asarray(action, dtype=np.float64).reshape(-1)[0]
+        obs, reward, goal, truncated, command = self.batch.step_one(action, self.np_random)
         info = self._info(command, goal)
         if truncated:
             info["is_success"] = goal
@@ -130,15 +131,16 @@ class FeedDriveEnv(gym.Env):
 
     def _info(self, command_mm_s: float = 0.0, goal: bool = False) -> dict[str, Any]:
         b = self.batch
+        state = b.plant.state[0].tolist()
         return {
-            "position_mm": float(b.plant.position_mm[0]),
-            "velocity_mm_s": float(b.plant.velocity_mm_s[0]),
-            "deflection_mm": float(b.plant.deflection_mm[0]),
-            "measured_deflection_mm": float(b.history_mm[0, -1]),
+            "position_mm": state[0],
+            "velocity_mm_s": state[1],
+            "deflection_mm": sum(state[2::2]),
+            "measured_deflection_mm": b.history_mm[0, -1].item(),
             "command_mm_s": float(command_mm_s),
             "goal": goal,
-            "start_mm": float(b.start_mm[0]),
-            "target_mm": float(b.target_mm[0]),
+            "start_mm": b.start_mm[0].item(),
+            "target_mm": b.target_mm[0].item(),
         }
 
 

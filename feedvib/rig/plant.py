@@ -38,6 +38,7 @@ from feedvib.config import RigConfig
 from feedvib.errors import ConfigError
 
 _BLAS_LIMITED = False
+_HIT, _NO_HIT = np.array([True]), np.array([False])
 
 
 def limit_blas_threads() -> None:
@@ -318,11 +319,19 @@ class BatchPlant:
             self.params = params
             self._rows = np.arange(params.batch_size)
             self._tables = self._build_tables(params)
+            self._cache_scalars()
             return
         self.params.assign(index, params)
         new = self._build_tables(params)
-        for old_table, new_table in zip(self._tables, new, strict=False):
+        for old_table, new_table in zip(self._tables, new, strict=True):
             old_table[index] = new_table
+        self._cache_scalars()
+
+    def _cache_scalars(self) -> None:
+        # Rig 0's parameters as floats, for step_one (no numpy scalar conversions per step).
+        p = self.params
+        self._scalars = (p.coulomb_mm_s2[0].item(), p.tau_v_s[0].item(),
+                         p.accel_limit_mm_s2[0].item(), self._tables[-1][0].item())
 
     def _build_tables(self, params: PlantBatchParams) -> tuple[np.ndarray, ...]:
         # Augmented transitions E_j = [Φʲ | Γⱼ] (B, K+1, n, n+2) act on [state; input], and
@@ -434,21 +443,19 @@ class BatchPlant:
         """
         trans_sat, out_sat, trans_lag, out_lag, vrow_sat, sat_band = self._tables
         k = self.cycles_per_step
-        p = self.params
+        coulomb, tau, accel_limit, band = self._scalars
         cmd = float(velocity_cmd_mm_s)
         s0 = self.state[0]
-        v0 = float(s0[1])
-        friction = min(float(p.coulomb_mm_s2[0]), abs(cmd) / float(p.tau_v_s[0])) * (
-            (cmd > 0) - (cmd < 0))
+        v0 = s0[1].item()
+        friction = min(coulomb, abs(cmd) / tau) * ((cmd > 0) - (cmd < 0))
         error = cmd - v0
         x_lag = np.concatenate((s0, (cmd, friction)))
-        band = float(sat_band[0])
         if abs(error) <= band:
             k_sat = 0
             s_end = trans_lag[0, k] @ x_lag
             x_mid = x_lag
         else:
-            accel = float(p.accel_limit_mm_s2[0]) * ((error > 0) - (error < 0))
+            accel = accel_limit * ((error > 0) - (error < 0))
             x_sat = np.concatenate((s0, (accel, friction)))
             v_sat = (vrow_sat[0] @ x_sat).tolist()
             k_sat = 0
@@ -459,20 +466,23 @@ class BatchPlant:
 
         samples = None
         if sample_cycles is not None:
-            rows = []
-            for j in np.asarray(sample_cycles).tolist():
-                if j <= k_sat and k_sat > 0:
-                    rows.append(out_sat[0, j] @ x_sat)
-                else:
-                    rows.append(out_lag[0, j - k_sat] @ x_mid)
-            samples = np.array(rows).reshape(-1, 3)
+            if k_sat == 0:
+                samples = out_lag[0, sample_cycles] @ x_lag
+            else:
+                rows = []
+                for j in np.asarray(sample_cycles).tolist():
+                    if j <= k_sat:
+                        rows.append(out_sat[0, j] @ x_sat)
+                    else:
+                        rows.append(out_lag[0, j - k_sat] @ x_mid)
+                samples = np.array(rows).reshape(-1, 3)
 
         lo, hi = self.stroke_mm
-        x_end = float(s_end[0])
+        x_end = s_end[0].item()
         hit = x_end < lo or x_end > hi
         if hit:
             s_end[0] = min(max(x_end, lo), hi)
             s_end[1] = 0.0
-        self.end_stop_hit = np.array([hit])
+        self.end_stop_hit = _HIT if hit else _NO_HIT
         self.state = s_end[None, :]
         return samples

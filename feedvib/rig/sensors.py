@@ -8,6 +8,8 @@ the PLC cycle, the time base of everything else.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from feedvib.config import SensorParams
@@ -53,8 +55,10 @@ class FrameSensor:
             self._last_request = np.zeros(0, dtype=np.intp)
         else:
             self.value[index] = value
-            for _, frame in self._pending:
-                frame[index] = value
+            # Frames in flight: arrays from push(), floats from push_one().
+            self._pending = [(cycle, value if isinstance(frame, float) else
+                              np.where(np.isin(np.arange(self.batch_size), index), value, frame))
+                             for cycle, frame in self._pending]
 
     def request(self) -> np.ndarray:
         """Cycles (0…K, relative to the coming step's start) at which frames are exposed."""
@@ -94,3 +98,29 @@ class FrameSensor:
             self.value = np.where(frame != frame, self.value, frame)  # NaN = dropped
         self.step_index += 1
         return self.value
+
+    def push_one(self, values: list[float], rng: np.random.Generator) -> float:
+        """:meth:`push` for a batch of one sensor in plain floats (same draws, same result).
+
+        :param values: the true deflection at the cycles of the last :meth:`request`.
+        :returns: the value available at the end of the step.
+        """
+        p = self.params
+        start = self.step_index * self.cycles_per_step
+        n_frames = len(values)
+        if n_frames:
+            noise = rng.standard_normal((1, n_frames))[0].tolist()
+            dropped = ((rng.random((1, n_frames))[0] < p.camera_drop_prob).tolist()
+                       if p.camera_drop_prob > 0 else [False] * n_frames)
+            for f, cycle in enumerate(self._last_request.tolist()):
+                frame = math.nan if dropped[f] else values[f] + p.camera_noise_mm * noise[f]
+                self._pending.append((start + cycle, frame))
+        now = start + self.cycles_per_step
+        value = float(self.value[0])
+        while self._pending and self._pending[0][0] + self.latency_cycles <= now:
+            frame = self._pending.pop(0)[1]
+            if frame == frame:  # NaN = dropped
+                value = frame
+        self.value[0] = value
+        self.step_index += 1
+        return value
