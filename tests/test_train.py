@@ -81,7 +81,7 @@ def test_same_seed_same_run(tmp_path: Path) -> None:
         assert np.array_equal(params[0][key].numpy(), params[1][key].numpy()), key
 
 
-@pytest.mark.parametrize("algo", ["ppo", "sac"])
+@pytest.mark.parametrize("algo", ["ppo", "sac", "ddpg"])
 def test_frame_stacked_baselines_train(tmp_path: Path, algo: str) -> None:
     config = TrainConfig(run_dir=str(tmp_path / algo), algo=algo, total_steps=600,
                          learning_starts=150, buffer_size=2000, frame_stack=4,
