@@ -44,7 +44,8 @@ class Budget:
 
     calibration_views: int = 15
     record_s: float = 60.0
-    train_steps: int = 150_000
+    # The training default: its exploration noise anneals over the first 200k steps.
+    train_steps: int = 300_000
     train_envs: int = 32
     eval_moves: int = 8
     eval_methods: str = "rl,unshaped,zv,zvd,ei,optimal"
