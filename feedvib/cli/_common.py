@@ -3,39 +3,22 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 from rich.console import Console
 
 from feedvib.config import RigConfig, load_rig
+from feedvib.jsonsafe import to_jsonable
 
 #: Human output goes to stderr so that ``--json`` output on stdout stays machine-readable.
 console = Console(stderr=True)
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.generic):
-        return _plain(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
 def emit_json(data: Any) -> None:
     """Print ``data`` as JSON on stdout (NaN/inf become null, numpy becomes lists)."""
-    click.echo(json.dumps(_plain(data), indent=2))
+    click.echo(json.dumps(to_jsonable(data), indent=2))
 
 
 def rig_option(func: Any) -> Any:

@@ -25,6 +25,7 @@ import numpy as np
 from feedvib.errors import OutputError
 from feedvib.evaluate.runner import MoveRecord
 from feedvib.evaluate.session import LIMIT, EvalOptions, EvalResult, Table, run_eval
+from feedvib.jsonsafe import to_jsonable
 
 #: (column title, summary key, format) of the tables.
 COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -249,23 +250,6 @@ def plot_robustness(result: EvalResult, path: Path) -> None:
 # --- the folder ------------------------------------------------------------------------------
 
 
-def jsonable(value: Any) -> Any:
-    """Plain JSON values: NaN/inf become null, numpy scalars and arrays become Python."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
 def moves_table(result: EvalResult) -> list[dict[str, Any]]:
     """One row per move, method and table."""
     rows = []
@@ -303,7 +287,7 @@ def write_report(result: EvalResult, directory: str | Path) -> Path:
         if len(result.tables) > 1:
             plot_robustness(result, folder / "robustness.png")
             images["robustness to frequency detuning"] = "robustness.png"
-        (folder / "results.json").write_text(json.dumps(jsonable(result.to_dict()), indent=2))
+        (folder / "results.json").write_text(json.dumps(to_jsonable(result.to_dict()), indent=2))
         rows = moves_table(result)
         with (folder / "moves.csv").open("w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["table"])

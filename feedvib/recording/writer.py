@@ -38,6 +38,7 @@ import numpy as np
 from feedvib import __version__
 from feedvib.config import RigConfig, to_toml
 from feedvib.errors import OutputError
+from feedvib.jsonsafe import to_jsonable
 from feedvib.recording import schema as sc
 from feedvib.recording.mcapfile import McapSink
 
@@ -53,19 +54,6 @@ def _num(value: Any) -> str:
         return "null"
     value = float(value)
     return repr(value) if math.isfinite(value) else "null"
-
-
-def _plain(value: Any) -> Any:
-    """JSON-safe copy: numpy to Python, non-finite floats to None."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if hasattr(value, "tolist"):
-        return _plain(value.tolist())
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    return value
 
 
 def _ns(time_s: float) -> int:
@@ -185,7 +173,7 @@ class RecordingWriter:
             sink.add_metadata(sc.META_RIG, {"name": rig.name, "toml": to_toml(rig),
                                             "json": json.dumps(rig.to_dict())})
         if camera is not None:
-            sink.add_metadata(sc.META_CAMERA, {"json": json.dumps(_plain(camera))})
+            sink.add_metadata(sc.META_CAMERA, {"json": json.dumps(to_jsonable(camera))})
         info = {
             "version": __version__,
             "command_line": list(command_line if command_line is not None else sys.argv),
@@ -270,13 +258,13 @@ class RecordingWriter:
         if kind == _EVENT:
             t, event_kind, data = item
             return json.dumps({"time_s": float(t), "kind": str(event_kind),
-                               "data": _plain(data or {})}, default=str, allow_nan=False)
+                               "data": to_jsonable(data or {})}, default=str, allow_nan=False)
         if kind == _POLICY:
             t, obs, act, value = item
-            act = _plain(act)
-            return json.dumps({"time_s": float(t), "observation": _plain(obs),
+            act = to_jsonable(act)
+            return json.dumps({"time_s": float(t), "observation": to_jsonable(obs),
                                "action": act if isinstance(act, list) else [act],
-                               "value": _plain(None if value is None else float(value))},
+                               "value": to_jsonable(None if value is None else float(value))},
                               allow_nan=False)
         t, data, fmt, frame_id = item
         ns = _ns(float(t))
@@ -332,7 +320,7 @@ class RecordingWriter:
                                round(time.monotonic() - self._started_s, 3),
                                "rejected_messages": self.rejected,
                                "last_rejection": self.last_rejection, **self._summary}
-                    self._sink.add_metadata(sc.META_SUMMARY, {"json": json.dumps(_plain(summary))})
+                    self._sink.add_metadata(sc.META_SUMMARY, {"json": json.dumps(to_jsonable(summary))})
                     self._sink.finish()
                     return
         except OSError as exc:

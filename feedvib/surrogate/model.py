@@ -31,6 +31,7 @@ from typing import Any
 from feedvib import __version__
 from feedvib.config import ModeParams, RandomizeParams, RigConfig, reference_rig
 from feedvib.errors import ConfigError, InputError, OutputError
+from feedvib.jsonsafe import to_jsonable
 
 FORMAT = "feedvib-surrogate"
 FORMAT_VERSION = 1
@@ -203,8 +204,8 @@ class Surrogate:
             "sensor": {"latency_s": self.sensor.latency_s.to_dict(),
                        "noise_mm": self.sensor.noise_mm, "drop_prob": self.sensor.drop_prob,
                        "frame_rate_hz": self.sensor.frame_rate_hz},
-            "fit": _json_safe(self.fit),
-            "sources": _json_safe(list(self.sources)),
+            "fit": to_jsonable(self.fit),
+            "sources": to_jsonable(list(self.sources)),
             "neural": self.neural,
         }
 
@@ -309,20 +310,4 @@ def _float(value: Any, where: str) -> float:
 def _table(value: Any, where: str) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise ConfigError(f"{where} must be an object")
-    return value
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if hasattr(value, "item") and callable(value.item) and getattr(value, "ndim", 1) == 0:
-        value = value.item()
-    if hasattr(value, "tolist"):
-        return _json_safe(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Path):
-        return str(value)
     return value
