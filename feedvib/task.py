@@ -73,7 +73,10 @@ def make_observation_one(position_error_mm: float, velocity_mm_s: float,
     values = [position_error_mm * (1.0 / POSITION_SCALE_MM),
               velocity_mm_s * (1.0 / velocity_limit_mm_s)]
     values += [y * (1.0 / DEFLECTION_SCALE_MM) for y in deflection_window_mm]
-    return np.array([min(max(v, -OBS_CLIP), OBS_CLIP) for v in values], dtype=np.float32)
+    # Clipping is rare: test first, it is cheaper than clipping every value.
+    if not all(-OBS_CLIP <= v <= OBS_CLIP for v in values):
+        values = [min(max(v, -OBS_CLIP), OBS_CLIP) for v in values]
+    return np.array(values, dtype=np.float32)
 
 
 def position_error_from_observation(obs: np.ndarray) -> np.ndarray:

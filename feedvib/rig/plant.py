@@ -330,6 +330,7 @@ class BatchPlant:
     def _cache_scalars(self) -> None:
         # Rig 0's parameters as floats, for step_one (no numpy scalar conversions per step).
         p = self.params
+        self._sample_rows: dict[bytes, np.ndarray] = {}
         self._scalars = (p.coulomb_mm_s2[0].item(), p.tau_v_s[0].item(),
                          p.accel_limit_mm_s2[0].item(), self._tables[-1][0].item())
 
@@ -467,7 +468,13 @@ class BatchPlant:
         samples = None
         if sample_cycles is not None:
             if k_sat == 0:
-                samples = out_lag[0, sample_cycles] @ x_lag
+                # The camera's cycle pattern repeats every few steps: keep its output rows.
+                key = sample_cycles.tobytes()
+                rows_lag = self._sample_rows.get(key)
+                if rows_lag is None:
+                    rows_lag = self._sample_rows[key] = np.ascontiguousarray(
+                        out_lag[0, sample_cycles])
+                samples = rows_lag @ x_lag
             else:
                 rows = []
                 for j in np.asarray(sample_cycles).tolist():
