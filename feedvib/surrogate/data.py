@@ -8,6 +8,13 @@ The fitting core never sees a file format. One recording becomes one :class:`Fit
 * deflection frames at the times they were *logged* (``frame_time_s``); the sensor latency
   (logged minus exposed) is a fit parameter, not something the data carry.
 
+A recording read over ADS once per control step (one axis sample every ``k`` PLC cycles,
+stamped with ``plc_cycle``, with jitter and the occasional missed step) is placed on the same
+PLC-cycle grid by :func:`to_cycle_grid`: the state is *measured* only at the cycles it was read
+(``measured``), the command is known at every cycle (each recorder logs with a sample the
+command that was in force over the interval ending at it, see :func:`to_cycle_grid`), and the
+fit simulates the exact plant cycle by cycle, comparing with the measurements where they exist.
+
 Held frames (a camera repeating its last value after a dropped frame, or a logger writing
 the latest frame every cycle) are removed: only a change of value is a new frame.
 
@@ -62,6 +69,23 @@ class FitData:
     """Where the data came from (file name)."""
     info: dict[str, Any] = field(default_factory=dict)
     """Extra facts about the source (sha256, metadata, true parameters for simulations)."""
+    measured: np.ndarray | None = None
+    """(N,) True at the grid samples where position and velocity were measured (None: all).
+    Elsewhere they are interpolated and only serve as plot/spectral input, never as data."""
+
+    @property
+    def measured_mask(self) -> np.ndarray:
+        """(N,) bool: where the axis state was measured."""
+        if self.measured is None:
+            return np.ones(len(self.time_s), dtype=bool)
+        return np.asarray(self.measured, dtype=bool)
+
+    @property
+    def sample_step_cycles(self) -> int:
+        """Typical spacing of the measured axis samples, in grid samples (1 for 1 kHz logs)."""
+        if self.measured is None:
+            return 1
+        return max(int(np.median(np.diff(np.flatnonzero(self.measured_mask)))), 1)
 
     @property
     def dt_s(self) -> float:
@@ -195,13 +219,84 @@ def from_recording(recording: Any, name: str = "<recording>") -> FitData:
         raise InputError(f"{name}: the deflection signal is constant ({raw[0]:g} mm in all "
                          f"{len(raw)} samples; sensor not tracking?): use {NEEDED}")
     metadata = getattr(recording, "metadata", {}) or {}
+    info = {"metadata": metadata, "recorded_latency_s": recorded_latency}
+    columns = {c: axis[c].to_numpy(dtype=np.float64) for c in columns}
+    cycles = axis["plc_cycle"].to_numpy() if "plc_cycle" in axis.columns else None
+    if cycles is not None and len(cycles) > 2 and np.any(np.diff(cycles) > 1):
+        # One sample per control step (ADS), or decimated: place the samples by PLC cycle.
+        plc_cycle_s = _plc_cycle_s(metadata, columns["time_s"], cycles)
+        grid = to_cycle_grid(cycles, columns["position_mm"], columns["velocity_mm_s"],
+                             columns["command_mm_s"], plc_cycle_s, name)
+        # The command logged with the first sample was in force before it: what a delayed
+        # start of the next command leaves acting.
+        info["command_before_mm_s"] = float(columns["command_mm_s"][0])
+        info["axis_step_cycles"] = int(np.median(np.diff(np.unique(cycles))))
+        info["missed_steps"] = int(np.sum(np.diff(np.unique(cycles))
+                                          > 1.5 * info["axis_step_cycles"]))
+        return FitData(*grid[:4], frame_time_s=frame_t, deflection_mm=frame_y, name=name,
+                       info=info, measured=grid[4])
     return FitData(
-        time_s=axis["time_s"].to_numpy(dtype=np.float64),
-        command_mm_s=axis["command_mm_s"].to_numpy(dtype=np.float64),
-        position_mm=axis["position_mm"].to_numpy(dtype=np.float64),
-        velocity_mm_s=axis["velocity_mm_s"].to_numpy(dtype=np.float64),
-        frame_time_s=frame_t, deflection_mm=frame_y, name=name,
-        info={"metadata": metadata, "recorded_latency_s": recorded_latency})
+        time_s=columns["time_s"], command_mm_s=columns["command_mm_s"],
+        position_mm=columns["position_mm"], velocity_mm_s=columns["velocity_mm_s"],
+        frame_time_s=frame_t, deflection_mm=frame_y, name=name, info=info)
+
+
+def _plc_cycle_s(metadata: dict[str, Any], time_s: np.ndarray, cycles: np.ndarray) -> float:
+    """The PLC cycle: from the file's metadata, else from ``time_s / plc_cycle``."""
+    value = (metadata.get("feedvib") or {}).get("plc_cycle_s") if isinstance(
+        metadata.get("feedvib"), dict) else None
+    if value:
+        return float(value)
+    span = float(cycles[-1] - cycles[0])
+    return float((time_s[-1] - time_s[0]) / span) if span > 0 else 0.001
+
+
+#: Longest gap between axis samples bridged by the command-hold rule, in PLC cycles; the PLC
+#: watchdog (100 ms) halts the axis long before, so a longer gap means the log is broken.
+MAX_GAP_CYCLES = 200
+
+
+def to_cycle_grid(plc_cycle: np.ndarray, position_mm: np.ndarray, velocity_mm_s: np.ndarray,
+                  command_mm_s: np.ndarray, plc_cycle_s: float, name: str = "<recording>"
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Axis samples stamped with PLC cycles on the PLC-cycle grid.
+
+    Both recorders log with a sample the command in force over the interval that *ends* at
+    it: :func:`~feedvib.recording.recorder.record_axis` logs ``AxisState.command_mm_s``, the
+    command sent after the previous read (the new one is sent after this read, and logged
+    with the next sample); :func:`~feedvib.recording.recorder.record_sim` logs with cycle
+    ``c`` the command of the step that cycle ends. So the command over grid cycle
+    ``[c, c+1)`` is the one logged with the first sample after ``c``. This holds across a
+    missed step too (the last command stays in force until the next read). The transport
+    delay from the read to the PLC applying a new command is left to the fit.
+
+    :param plc_cycle: (R,) PLC cycle of every sample (increasing, duplicates dropped).
+    :param plc_cycle_s: the PLC cycle, s.
+    :returns: time, command, position, velocity on the grid (position and velocity linearly
+        interpolated between samples) and the mask of measured samples.
+    :raises InputError: the cycles go backwards or leave a gap no control loop survives.
+    """
+    cycles = np.asarray(plc_cycle, dtype=np.int64)
+    if np.any(np.diff(cycles) < 0):
+        raise InputError(f"{name}: the PLC cycle counter goes backwards (a wrap or a PLC "
+                         f"restart); record again or split the file")
+    cycles, first = np.unique(cycles, return_index=True)
+    gaps = np.diff(cycles)
+    if gaps.size and gaps.max() > MAX_GAP_CYCLES:
+        raise InputError(f"{name}: {int(gaps.max())} PLC cycles pass between two axis samples "
+                         f"(at most {MAX_GAP_CYCLES} can be bridged): the recording is broken "
+                         f"there; record again or repair the file with `feedvib recover`")
+    grid = np.arange(cycles[0], cycles[-1] + 1)
+    index = cycles - cycles[0]
+    measured = np.zeros(len(grid), dtype=bool)
+    measured[index] = True
+    position = np.interp(grid, cycles, np.asarray(position_mm, dtype=np.float64)[first])
+    velocity = np.interp(grid, cycles, np.asarray(velocity_mm_s, dtype=np.float64)[first])
+    logged = np.asarray(command_mm_s, dtype=np.float64)[first]
+    # Command over [c, c+1): the one logged with the first sample at a cycle > c.
+    after = np.searchsorted(cycles, grid, side="right")
+    command = logged[np.minimum(after, len(cycles) - 1)]
+    return grid * plc_cycle_s, command, position, velocity, measured
 
 
 def pd_float(column: Any) -> np.ndarray:

@@ -48,9 +48,20 @@ MODE_COORDS = ("log_freq_hz", "log_damping", "gain")
 #: Names of the sensor coordinates.
 SENSOR_COORDS = ("latency_s", "offset_mm")
 
+#: Command delays (PLC cycles) tried for recordings sampled once per control step.
+SPARSE_COMMAND_DELAYS = range(0, 6)
+
 MAX_AUTO_MODES = 3
-#: With ``--modes auto``, a candidate whose fit drives a mode's damping above this is rejected.
-MAX_MODE_DAMPING = 0.5
+#: With ``--modes auto``, a candidate whose fit drives a mode's damping above this is rejected:
+#: it is no resonance (no vibration-free move can be planned on it), it soaks up model error.
+MAX_MODE_DAMPING = 0.3
+#: With ``--modes auto``, a fitted mode must stay within this relative distance of the
+#: spectral peak it started from (else the data do not support it as that resonance).
+MAX_PEAK_DRIFT = 0.1
+#: With ``--modes auto``, one more mode must remove at least this fraction of the deflection
+#: residual: a BIC gain alone is won by fitting structured noise (sensor timing jitter, a
+#: sample-and-hold) with a tiny, barely damped "mode".
+MIN_RSS_REDUCTION = 0.1
 
 
 @dataclass(frozen=True)
@@ -234,27 +245,36 @@ class Problem:
         lengths = [len(d.time_s) for d in data]
         self.offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(int)
         self.v_meas = np.concatenate([d.velocity_mm_s for d in data])
+        self.measured = np.concatenate([d.measured_mask for d in data])
         self.command = np.concatenate(
-            [spectral.shift_command(d.command_mm_s, command_delay) for d in data])
-        idx, owned = [], []
-        for off, n in zip(self.offsets, lengths, strict=True):
-            starts = off + np.arange(0, n - 1, segment)
-            i = starts[:, None] - warmup + np.arange(warmup + segment + 1)[None, :]
-            idx.append(np.clip(i, off, off + n - 1))
-            o = starts[:, None] + 1 + np.arange(segment)[None, :]
-            owned.append(np.where(o <= off + n - 1, o, -1))
-        self.seg_idx = np.concatenate(idx)
+            [spectral.shift_command(d.command_mm_s, command_delay,
+                                    d.info.get("command_before_mm_s")) for d in data])
+        # Every segment owns the samples (s, s + segment] and is simulated from a measured
+        # sample at least ``warmup`` before s (the recording's first sample at the latest).
+        # With every cycle measured that is s − warmup; with one measurement per control
+        # step it is the last measurement before that.
+        rows = []
+        for off, d, n in zip(self.offsets, data, lengths, strict=True):
+            where = np.flatnonzero(d.measured_mask)
+            for s in range(0, n - 1, segment):
+                k = np.searchsorted(where, s - warmup, side="right") - 1
+                rows.append((off + (where[k] if k >= 0 else where[0]), off + s,
+                             off + min(s + segment, n - 1)))
+        start = np.array([r[0] for r in rows])
+        owned_from = np.array([r[1] for r in rows])
+        owned_to = np.array([r[2] for r in rows])
+        width = int((owned_to - start).max()) + 1
+        self.seg_idx = start[:, None] + np.arange(width)[None, :]
+        self.seg_idx = np.minimum(self.seg_idx, owned_to[:, None])
         self.seg_command = self.command[self.seg_idx[:, :-1]]
-        # Warm-up cycles before a recording's first sample (clipped indices) hold the initial
-        # velocity instead of replaying the first command.
-        clipped = np.zeros_like(self.seg_idx[:, :-1], dtype=bool)
-        clipped[:, :-1] = self.seg_idx[:, 1:-1] == self.seg_idx[:, :-2]
-        self.seg_command = np.where(clipped, self.v_meas[self.seg_idx[:, :-1]], self.seg_command)
-        owned_all = np.concatenate(owned)
-        self.owned_valid = owned_all >= 0
-        self.owned_idx = owned_all[self.owned_valid]
+        owned = (self.seg_idx > owned_from[:, None]) & (self.seg_idx <= owned_to[:, None])
+        # A row's cycles after its last owned sample repeat that sample (clipped indices);
+        # they are never owned, so what they simulate does not matter.
+        owned[:, 1:] &= self.seg_idx[:, 1:] != self.seg_idx[:, :-1]
+        self.owned_valid = owned
+        self.owned_idx = self.seg_idx[owned]
         train = np.concatenate(train_masks)
-        self.v_train = train[self.owned_idx]
+        self.v_train = train[self.owned_idx] & self.measured[self.owned_idx]
         # Frames: logged time, value, and which ones count.
         self.frames = []
         for d, mask in zip(data, train_masks, strict=True):
@@ -270,7 +290,7 @@ class Problem:
     def motion(self, tr: Translator) -> Motion:
         """Simulated motion at every sample (segments from the measured velocity)."""
         v0 = self.v_meas[self.seg_idx[:, 0]]
-        sim = simulate_velocity(tr, v0, self.seg_command, self.dt_s)[:, self.warmup + 1:]
+        sim = simulate_velocity(tr, v0, self.seg_command, self.dt_s)
         full = self.v_meas.copy()
         full[self.owned_idx] = sim[self.owned_valid]
         return motion_of(tr, full, self.command)
@@ -478,6 +498,27 @@ def fit_modes(problem: Problem, modes: list[Mode], latency_s: float, offset_mm: 
     return _modes_from(sol.x[:3 * m]), float(sol.x[3 * m]), float(sol.x[3 * m + 1]), sol
 
 
+def reject_candidate(modes: list[Mode], start: list[Mode], rss: float,
+                     rss_fewer: float | None) -> str | None:
+    """Why a candidate number of modes is not a resonance model (None if it is one).
+
+    :param modes: the fitted modes (same order as ``start``).
+    :param start: the spectral peaks they started from.
+    :param rss: deflection residual sum of squares of the candidate.
+    :param rss_fewer: that of the candidate with one mode fewer (None for the first).
+    """
+    for md, peak in zip(modes, start, strict=True):
+        if md.damping >= MAX_MODE_DAMPING:
+            return f"{md.freq_hz:.3g} Hz mode damping {md.damping:.2f} ≥ {MAX_MODE_DAMPING}"
+        if abs(md.freq_hz - peak.freq_hz) > MAX_PEAK_DRIFT * peak.freq_hz:
+            return (f"{md.freq_hz:.3g} Hz mode left its spectral peak at "
+                    f"{peak.freq_hz:.3g} Hz")
+    if rss_fewer is not None and rss > (1.0 - MIN_RSS_REDUCTION) * rss_fewer:
+        return (f"one more mode removes only {100 * (1 - rss / rss_fewer):.1f} % of the "
+                f"deflection residual (< {100 * MIN_RSS_REDUCTION:.0f} %)")
+    return None
+
+
 def block_jackknife(data: list[FitData], masks: list[np.ndarray], command_delay: int,
                     x: np.ndarray, n_modes: int, n_blocks: int = 8) -> np.ndarray:
     """Delete-one-block jackknife covariance of all coordinates of the staged fit.
@@ -530,6 +571,15 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
         if nominal is None:
             raise ValueError("start='nominal' needs nominal=(translator, modes, latency)")
         guess, delay, arx = nominal[0], 0, None
+    if start == "spectral" and max(d.sample_step_cycles for d in data) > 1:
+        # Sampled once per control step: the delay from a read to the PLC applying the new
+        # command (a few PLC cycles over ADS) is chosen by the drive's simulation error.
+        trials = []
+        for trial in SPARSE_COMMAND_DELAYS:
+            candidate = Problem(data, masks, command_delay=trial)
+            tr_trial, info = fit_translator(candidate, guess, max_nfev=12)
+            trials.append((info["cost"], trial, tr_trial))
+        _, delay, guess = min(trials, key=lambda t: t[0])
     problem = Problem(data, masks, command_delay=delay)
     translator, stage1 = fit_translator(problem, guess)
     timings["drive_s"] = time.perf_counter() - t_start
@@ -570,11 +620,10 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
         n = len(sol.fun)
         rss = float(np.sum(sol.fun**2))
         bic = n * np.log(rss / n) + (3 * m + 2) * np.log(n)
-        # A "mode" pushed to heavy damping is no resonance: it soaks up model error (e.g. a
-        # logger that keeps every second cycle) and does not count as a candidate.
-        resonant = all(md.damping < MAX_MODE_DAMPING for md in modes)
+        rejected = reject_candidate(modes, init, rss, results.get(m - 1, {}).get("rss"))
         results[m] = {"modes": modes, "latency": latency, "offset": offset, "rss": rss,
-                      "bic": float(bic) if resonant else float("inf"), "nfev": int(sol.nfev)}
+                      "bic": float(bic) if rejected is None else float("inf"),
+                      "nfev": int(sol.nfev), "rejected": rejected}
         if m - 1 in results and results[m]["bic"] >= results[m - 1]["bic"]:
             break  # one more mode did not pay for its parameters; more will not either
     chosen = min(results, key=lambda m: (results[m]["bic"], m))
@@ -645,6 +694,8 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
         sigma_velocity_mm_s=sigma_v, sigma_deflection_mm=sigma_y, command_delay_cycles=delay,
         selection={"chosen": chosen, "requested": n_modes,
                    "bic": {str(k): v["bic"] for k, v in results.items()},
+                   "rejected": {str(k): v["rejected"] for k, v in results.items()
+                                if v["rejected"]},
                    "nfev": {str(k): v["nfev"] for k, v in results.items()}},
         initial={"translator": None if arx is None else arx.__dict__,
                  "peaks": [] if start != "spectral" else [p.__dict__ for p in peaks]},
@@ -667,7 +718,7 @@ class Simulation:
     deflection_mm: np.ndarray
     """(F,) simulated deflection at the recording's frames."""
     axis_mask: np.ndarray
-    """(N,) samples inside the evaluation blocks."""
+    """(N,) measured samples inside the evaluation blocks."""
     frame_mask: np.ndarray
     """(F,) frames inside the evaluation blocks."""
 
@@ -683,16 +734,21 @@ def simulate(fit: GreyBoxFit, data: FitData, mask: np.ndarray) -> Simulation:
                       command_delay=fit.command_delay_cycles, skip_s=0.0)
     v = problem.motion(fit.translator).velocity_mm_s.copy()
     runs = blocks(mask)
+    measured = data.measured_mask
     if runs:
-        length = max(stop - start for start, stop in runs)
-        idx = np.clip(np.array([s for s, _ in runs])[:, None] + np.arange(length)[None, :],
-                      0, len(v) - 1)
+        # Each block runs free from the last measured velocity at or before its start.
+        where = np.flatnonzero(measured)
+        first = [int(where[max(np.searchsorted(where, start, side="right") - 1, 0)])
+                 for start, _ in runs]
+        length = max(stop - f for f, (_, stop) in zip(first, runs, strict=True))
+        idx = np.clip(np.array(first)[:, None] + np.arange(length)[None, :], 0, len(v) - 1)
         sim = simulate_velocity(fit.translator, problem.v_meas[idx[:, 0]],
                                 problem.command[idx[:, :-1]], problem.dt_s)
-        for row, (start, stop) in enumerate(runs):
-            v[start:stop] = sim[row, :stop - start]
+        for row, ((start, stop), f) in enumerate(zip(runs, first, strict=True)):
+            v[start:stop] = sim[row, start - f:stop - f]
     motion = motion_of(fit.translator, v, problem.command)
     y = problem.deflection_predictions(fit.modes, fit.latency_s, fit.offset_mm, motion)[0]
     k = np.clip(np.round((data.frame_time_s - data.time_s[0]) / problem.dt_s).astype(int), 0,
                 len(data.time_s) - 1)
-    return Simulation(v, y, mask, mask[k])
+    # Velocity is compared only where it was measured.
+    return Simulation(v, y, mask & measured, mask[k])

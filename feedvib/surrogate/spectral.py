@@ -57,12 +57,24 @@ def translator_arx(data: list[FitData]) -> TranslatorGuess:
     Also picks the command delay (:data:`COMMAND_DELAYS` samples) with the smallest ARX
     residual, to absorb transport delays and how a logger time-stamps commands.
     """
-    dt = data[0].dt_s
-    acc = np.concatenate([np.diff(d.velocity_mm_s) / dt for d in data])
-    accel0 = float(np.percentile(np.abs(acc), 99.5))
+    step = max(d.sample_step_cycles for d in data)
+    if step > 1:
+        # One measurement per control step: ARX over the steps of the usual length, with
+        # the command of the step's first cycle. A transport delay of a few PLC cycles can
+        # not be told apart at this rate; :func:`~feedvib.surrogate.greybox.fit_greybox`
+        # chooses it by simulation error on the PLC-cycle grid.
+        delays: range | tuple[int, ...] = (0,)
+        pairs = lambda delay: _step_pairs(data, step)  # noqa: E731
+    else:
+        delays, pairs = COMMAND_DELAYS, lambda delay: _pairs(data, delay)  # noqa: E731
+    dt = data[0].dt_s * step
+    v_all, vn_all, _ = pairs(0)
+    # The acceleration limit is the plateau of |Δv|/Δt. Over a 20 ms step the drive is rarely
+    # saturated throughout, so there the largest step (not a high percentile) shows it.
+    accel0 = float(np.percentile(np.abs(vn_all - v_all) / dt, 100.0 if step > 1 else 99.5))
     best = None
-    for delay in COMMAND_DELAYS:
-        v, vn, u = _pairs(data, delay)
+    for delay in delays:
+        v, vn, u = pairs(delay)
         keep = np.abs(vn - v) / dt < 0.5 * accel0
         guess, rss = _arx(v[keep], vn[keep], u[keep], dt)
         # Second pass: keep the samples the first estimate places in the lag regime.
@@ -73,15 +85,17 @@ def translator_arx(data: list[FitData]) -> TranslatorGuess:
         if best is None or rss < best[0]:
             best = (rss, delay, guess)
     _, delay, (tau, viscous, coulomb) = best
-    v, vn, u = _pairs(data, delay)
+    v, vn, u = pairs(delay)
     saturated = np.abs(u - v) > 1.1 * accel0 * tau
-    if saturated.sum() >= 5:
+    if step > 1:
+        accel = accel0
+    elif saturated.sum() >= 5:
         # v̇ = ±a − c v − f  ⇒  a = |v̇| + sign(e)(c v + f)
         s = np.sign(u - v)[saturated]
         accel = float(np.median(s * (vn - v)[saturated] / dt + s * viscous * v[saturated]
                                 + coulomb * s * np.sign(u[saturated])))
     else:
-        accel = 10.0 * float(np.abs(acc).max())
+        accel = 10.0 * accel0
     return TranslatorGuess(tau, max(accel, 1.0), max(coulomb, 0.0), viscous, delay,
                            float(saturated.mean()))
 
@@ -96,13 +110,31 @@ def _pairs(data: list[FitData], delay: int) -> tuple[np.ndarray, np.ndarray, np.
     return np.concatenate(v), np.concatenate(vn), np.concatenate(u)
 
 
-def shift_command(command_mm_s: np.ndarray, delay: int) -> np.ndarray:
-    """The command as the drive sees it ``delay`` samples later (earlier if negative)."""
+def _step_pairs(data: list[FitData], step: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(v_j, v_{j+1}, u) of consecutive measurements exactly ``step`` grid samples apart."""
+    v, vn, u = [], [], []
+    for d in data:
+        where = np.flatnonzero(d.measured_mask)
+        pair = np.flatnonzero(np.diff(where) == step)
+        v.append(d.velocity_mm_s[where[pair]])
+        vn.append(d.velocity_mm_s[where[pair + 1]])
+        u.append(d.command_mm_s[where[pair]])
+    return np.concatenate(v), np.concatenate(vn), np.concatenate(u)
+
+
+def shift_command(command_mm_s: np.ndarray, delay: int, before: float | None = None
+                  ) -> np.ndarray:
+    """The command as the drive sees it ``delay`` samples later (earlier if negative).
+
+    :param before: the command in force before the first sample (default: the first one).
+    """
     if delay == 0:
         return command_mm_s
     if delay < 0:
         return np.concatenate([command_mm_s[-delay:], np.full(-delay, command_mm_s[-1])])
-    return np.concatenate([np.full(delay, command_mm_s[0]), command_mm_s[:-delay]])
+    first = command_mm_s[0] if before is None else before
+    return np.concatenate([np.full(delay, first), command_mm_s[:-delay]])
 
 
 def _arx(v: np.ndarray, vn: np.ndarray, u: np.ndarray, dt: float
