@@ -126,3 +126,21 @@ def test_fit_of_a_recording_made_over_real_ads(tmp_path, capsys):
     assert s.modes[0]["damping"].value == pytest.approx(cfg.modes[0].damping, rel=0.15)
     assert s.axis["tau_v_s"].value == pytest.approx(cfg.axis.tau_v_s, rel=0.10)
     assert math.isfinite(s.sensor.latency_s.value)
+
+
+def test_auto_mode_count_rejects_what_is_no_resonance():
+    from feedvib.surrogate.greybox import Mode, reject_candidate
+
+    peak = [Mode(12.0, 0.02, 1.0), Mode(40.0, 0.05, 0.1)]
+    assert reject_candidate([Mode(12.1, 0.02, 1.0)], peak[:1], 1.0, None) is None
+    assert reject_candidate([Mode(12.0, 0.02, 1.0), Mode(41.0, 0.05, 0.2)], peak, 0.5,
+                            1.0) is None
+    # Heavily damped: a smooth filter soaking up model error, not a mode to avoid exciting.
+    assert "damping" in reject_candidate([Mode(12.0, 0.02, 1.0), Mode(72.7, 0.86, -49.5)],
+                                         peak, 0.5, 1.0)
+    # Wandered off the spectral peak it started from: the data do not show it.
+    assert "spectral peak" in reject_candidate([Mode(12.0, 0.02, 1.0), Mode(49.0, 0.05, 0.1)],
+                                               peak, 0.5, 1.0)
+    # A better BIC bought with a tiny, barely damped "mode" that explains 6 % of the residual.
+    assert "residual" in reject_candidate([Mode(7.9, 0.001, 0.004), Mode(40.0, 0.05, 0.1)],
+                                          [Mode(7.9, 0.01, 0.01), peak[1]], 0.94, 1.0)

@@ -66,6 +66,8 @@ def test_fit_command_writes_surrogate_report_and_json(recording, tmp_path, capsy
     assert len(surrogate.sources[0]["sha256"]) == 64
     # The logged latency_s is part of the availability time the fit estimates.
     assert abs(surrogate.sensor.latency_s.value - data.info["latency_s"]) < 1.0 / 120.0
+    # --modes auto (the default) on 20 s of the one-mode rig: exactly one mode.
+    assert len(surrogate.modes) == 1, summary["surrogate"]["fit"]["mode_selection"]
     config = surrogate.to_rig_config()
     assert config.modes[0].freq_hz == pytest.approx(12.0, rel=0.01)
     lo, hi = config.randomize.mode_freq_hz[0]
