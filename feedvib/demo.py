@@ -54,7 +54,7 @@ class Budget:
 
 
 FULL = Budget()
-QUICK = Budget(calibration_views=5, record_s=4.0, train_steps=256, train_envs=4,
+QUICK = Budget(calibration_views=5, record_s=12.0, train_steps=256, train_envs=4,
                eval_moves=1, eval_methods="rl,optimal", sim_moves=1, detune=None)
 
 
@@ -176,23 +176,11 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
             _feedvib(*record, "--deflection-symbol", rig.ads.symbols.deflection)
     done()
 
-    done = stage("fit", "grey-box surrogate with 95 % intervals")
-    # One mode: the virtual rig has one. (With --modes auto a short recording can earn a
-    # spurious, heavily damped second mode by BIC, on which no vibration-free move exists.)
-    fit = ["fit", "-o", str(work / "surrogate.json"), "--report", str(work / "fit-report"),
-           "--modes", "1", "--force"]
-    try:
-        _feedvib(*fit, str(recording))
-    except DemoError:
-        # The fit wants the 1 kHz PLC-cycle grid; a recording read over ADS once per control
-        # step does not have it. The simulated recorder samples the same virtual rig at 1 kHz.
-        say("the fit refused the ADS recording (see above); recording the virtual rig at "
-            "1 kHz in simulation and fitting that")
-        sim_recording = work / "recording-sim.mcap"
-        _feedvib("record", "--sim", "--rig", str(rig_file), "--program", "moves",
-                 "--duration", str(max(b.record_s, 20.0)), "-o", str(sim_recording),
-                 "--force")
-        _feedvib(*fit, str(sim_recording))
+    done = stage("fit", "grey-box surrogate with 95 % intervals, from the ADS recording")
+    # The fit places the ADS samples (one per control step) by their PLC cycle and finds the
+    # number of modes itself: the demo does not tell it that the virtual rig has one.
+    _feedvib("fit", str(recording), "-o", str(work / "surrogate.json"), "--report",
+             str(work / "fit-report"), "--modes", "auto", "--force")
     done()
 
     done = stage("train", f"PPO-LSTM for {b.train_steps} steps on the surrogate")

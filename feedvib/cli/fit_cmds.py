@@ -15,7 +15,8 @@ from feedvib.cli._common import console, emit_json, json_option
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               default=Path("surrogate.json"), show_default=True, help="Surrogate file to write.")
 @click.option("--modes", default="auto", show_default=True,
-              help="Number of vibration modes, or 'auto' (chosen by BIC, up to 3).")
+              help="Number of vibration modes, or 'auto' (up to 3, by BIC; heavily damped "
+                   "or unsupported modes are rejected).")
 @click.option("--holdout", type=float, default=0.2, show_default=True,
               help="Fraction of every recording held out for validation (0 = none).")
 @click.option("--model", type=click.Choice(["greybox", "neural"]), default="greybox",
@@ -28,6 +29,9 @@ from feedvib.cli._common import console, emit_json, json_option
 def fit(recordings: tuple[Path, ...], output: Path, modes: str, holdout: float, model: str,
         report_dir: Path | None, force: bool, seed: int, as_json: bool) -> None:
     """Fit the drive, the vibration modes and the deflection sensor to RECORDINGS.
+
+    Recordings logged every PLC cycle (--sim) and over ADS (one sample per control step,
+    placed by its PLC cycle) are both accepted.
 
     Example: feedvib fit recordings/run.mcap -o surrogate.json --report fit-report
     """

@@ -320,6 +320,9 @@ def holdout_mask(n_samples: int, dt_s: float, holdout: float, block_s: float = 5
     if holdout <= 0:
         return mask
     block = max(int(round(block_s / dt_s)), 1)
+    if n_samples < 4 * block:
+        # A short recording: five blocks, so that one of them is about 20 %, not half.
+        block = max(n_samples // 5, 1)
     n_blocks = max(n_samples // block, 1)
     n_hold = min(max(int(round(holdout * n_blocks)), 1), max(n_blocks - 1, 1))
     # Spread the held-out blocks over the recording, never the very first one (start-up).

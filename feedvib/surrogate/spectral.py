@@ -187,13 +187,16 @@ def frequency_response(data: FitData, velocity_mm_s: np.ndarray | None = None,
 
 def mode_peaks(freq_hz: np.ndarray, response: np.ndarray, coherence: np.ndarray,
                max_modes: int = 3, nyquist_fraction: float = 0.45, fs_hz: float | None = None,
-               min_coherence: float = 0.5) -> list[ModeGuess]:
+               min_coherence: float = 0.3) -> list[ModeGuess]:
     """Resonances of a frequency response, largest participation (gain) first.
 
     :param freq_hz: frequencies of ``response``.
     :param response: complex response acceleration → deflection.
     :param coherence: magnitude-squared coherence input/deflection; peaks where it is below
-        ``min_coherence`` are noise, not modes.
+        ``min_coherence`` are noise, not modes. (Timing jitter of camera stamps lowers the
+        coherence most at a resonance, where the deflection changes fastest: 0.3, not 0.5;
+        a noise peak that passes still has to earn its place in
+        :func:`~feedvib.surrogate.greybox.reject_candidate`.)
     :param max_modes: most peaks returned.
     :param fs_hz: sample rate of the response (default: 2 × the highest frequency).
     """
