@@ -3,6 +3,8 @@
 Stock and fast models share weights and the same rollout buffer contents; short time limits
 put many episode starts into every minibatch so that the stock code takes its step-by-step
 loop. Pendulum stands in for the feed-drive env (the equivalence does not depend on the env).
+Rollout collection must be the stock one bit for bit: compared with ``==`` against stock
+``RecurrentPPO`` on Pendulum and on the feed-drive VecEnv the bench trains on.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from feedvib.config import RandomizeParams, reference_rig
+from feedvib.train.config import TrainConfig
 from feedvib.train.fast_recurrent import (
     FastMlpLstmPolicy,
     FastRecurrentPPO,
@@ -156,6 +160,80 @@ def test_process_sequence_matches_stock_loop_with_mid_sequence_starts(
     outs_fast, grads_fast = run(process_sequence)
     for a, b in zip(outs_fast + grads_fast, outs_stock + grads_stock, strict=True):
         th.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+BUFFER_FIELDS = ("observations", "actions", "rewards", "episode_starts", "values", "log_probs",
+                 "returns", "advantages", "hidden_states_pi", "cell_states_pi",
+                 "hidden_states_vf", "cell_states_vf")
+
+
+def _rollouts(model: RecurrentPPO, n_rollouts: int) -> list[dict[str, np.ndarray]]:
+    """Buffer contents (and the carried-over LSTM states) after each of ``n_rollouts``."""
+    model._setup_learn(n_rollouts * model.n_steps * model.n_envs)
+    callback = model._init_callback(None)
+    out = []
+    for _ in range(n_rollouts):
+        assert model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+        record = {name: getattr(model.rollout_buffer, name).copy() for name in BUFFER_FIELDS}
+        states = model._last_lstm_states
+        for name, tensor in zip(("h_pi", "c_pi", "h_vf", "c_vf"), (*states.pi, *states.vf),
+                                strict=True):
+            record["last_" + name] = tensor.numpy().copy()
+        record["last_obs"] = np.asarray(model._last_obs).copy()
+        out.append(record)
+    return out
+
+
+def _assert_bit_identical(stock: list[dict], fast: list[dict]) -> None:
+    assert len(stock) == len(fast)
+    for a, b in zip(stock, fast, strict=True):
+        assert a.keys() == b.keys()
+        for name in a:
+            assert a[name].dtype == b[name].dtype, name
+            # Bit for bit (NaN-free data, so == is exact identity here).
+            np.testing.assert_array_equal(b[name], a[name], err_msg=name, strict=True)
+
+
+def test_rollouts_bit_identical_to_stock_on_pendulum() -> None:
+    """Two rollouts with truncations (terminal-value bootstrap) and episode starts."""
+    stock = _rollouts(RecurrentPPO("MlpLstmPolicy", _env(), **HYPER), 2)
+    fast = _rollouts(FastRecurrentPPO("MlpLstmPolicy", _env(), **HYPER), 2)
+    _assert_bit_identical(stock, fast)
+    assert stock[0]["episode_starts"].sum() >= 2 * N_ENVS
+
+
+def test_rollouts_bit_identical_to_stock_on_feed_drive() -> None:
+    """The bench's env and hyperparameters (fewer envs): shaped FeedDriveVecEnv, LSTM 64."""
+    from feedvib.train.ppo_lstm import make_model, make_train_env
+
+    config = TrainConfig(n_envs=4, n_steps=150)
+    rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
+    stock = _rollouts(make_model(config, make_train_env(config, rig), cls=RecurrentPPO), 2)
+    fast = _rollouts(make_model(config, make_train_env(config, rig), cls=FastRecurrentPPO), 2)
+    _assert_bit_identical(stock, fast)
+    # One 150-step episode per rollout: every env truncates once, the bootstrap path runs.
+    assert stock[1]["episode_starts"][0].all()
+
+
+class _StockCollectionPPO(FastRecurrentPPO):
+    """The fast model as it was before the fast rollout collection: stock collection."""
+
+    def collect_rollouts(self, *args, **kwargs) -> bool:
+        return RecurrentPPO.collect_rollouts(self, *args, **kwargs)
+
+
+def test_training_bit_identical_to_stock_collection() -> None:
+    """Two learn() cycles (rollouts and updates) give the very same weights as before."""
+    models = []
+    for cls in (_StockCollectionPPO, FastRecurrentPPO):
+        # Built and trained one after the other: the seed also seeds the global RNGs.
+        models.append(cls("MlpLstmPolicy", _env(seed=2), **{**HYPER, "seed": 2}))
+        models[-1].learn(2 * N_STEPS * N_ENVS)
+    for p_old, p_new in zip(models[0].policy.parameters(), models[1].policy.parameters(),
+                            strict=True):
+        assert th.equal(p_old, p_new)
+    np.testing.assert_array_equal(models[0].rollout_buffer.actions,
+                                  models[1].rollout_buffer.actions)
 
 
 def _first_updates(seed: int) -> list[th.Tensor]:

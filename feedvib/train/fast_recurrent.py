@@ -19,23 +19,35 @@ them) and scatters the outputs back. Either way the outputs, final states and gr
 the stock loop's up to float rounding (``tests/test_fast_recurrent.py`` holds them to 1e-5).
 
 :class:`FastRecurrentRolloutBuffer` builds the padded minibatches with one vectorised gather
-instead of one tensor per sequence (same tensors, bit for bit). Rollout collection is the
-stock one: with seq_len 1 the stock forward is already a single LSTM call, and its cost per
-env step shrinks with the number of envs stepped together (``FeedDriveVecEnv``).
+instead of one tensor per sequence (same tensors, bit for bit).
+
+:meth:`FastRecurrentPPO.collect_rollouts` is the stock loop with the per-step overheads
+taken out: one ``no_grad`` block per rollout instead of per step, the observation and the
+episode starts wrapped with ``torch.from_numpy`` (no copy), the LSTM step called as the
+``torch.lstm`` kernel ``nn.LSTM`` itself calls (no module dispatch, no checks), the
+bootstrap values of truncated episodes through the same light path. Every number is
+computed by the same kernels on the same operands in the same order as in the stock loop,
+so rollouts (actions, values, log-probabilities, LSTM states, rewards) are bit for bit the
+stock ones (``tests/test_fast_recurrent.py`` compares them with ``==``).
 """
 
 from __future__ import annotations
 
+from copy import deepcopy
 from typing import ClassVar
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from sb3_contrib import RecurrentPPO
 from sb3_contrib.common.recurrent.buffers import RecurrentRolloutBuffer, create_sequencers
 from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
 from sb3_contrib.common.recurrent.type_aliases import RecurrentRolloutBufferSamples, RNNStates
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from torch import nn
 
 LSTMStates = tuple[th.Tensor, th.Tensor]
@@ -114,6 +126,28 @@ def _process_segments(features_sequence: th.Tensor, lstm_states: LSTMStates, sta
     return th.flatten(output, start_dim=0, end_dim=1), states
 
 
+def lstm_step(features: th.Tensor, lstm_states: LSTMStates, lstm: nn.LSTM,
+              keep: th.Tensor | None = None) -> tuple[th.Tensor, LSTMStates]:
+    """One LSTM time step of a batch of envs, as the stock single-step forward computes it.
+
+    Calls the ``torch.lstm`` kernel directly, with the arguments ``nn.LSTM.forward`` passes it
+    (that forward only adds argument checks and dispatch around the same call).
+
+    :param features: (n_envs, features_dim).
+    :param lstm_states: hidden and cell state, each (n_layers, n_envs, hidden).
+    :param lstm: the LSTM (``batch_first=False``).
+    :param keep: (1, n_envs, 1) 0.0 where an episode starts (the state is reset), else 1.0;
+        None: no starts (the stock code's multiplication by 1.0 changes no bit).
+    :return: the LSTM output (n_envs, hidden) and the new states.
+    """
+    if keep is not None:
+        lstm_states = (keep * lstm_states[0], keep * lstm_states[1])
+    output, h_n, c_n = th.lstm(features.unsqueeze(0), lstm_states, lstm._flat_weights,
+                               lstm.bias, lstm.num_layers, lstm.dropout, lstm.training,
+                               lstm.bidirectional, lstm.batch_first)
+    return output[0], (h_n, c_n)
+
+
 class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
     """``RecurrentActorCriticPolicy`` whose LSTM pass runs whole padded sequences in one call.
 
@@ -125,6 +159,47 @@ class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
     def _process_sequence(features: th.Tensor, lstm_states: LSTMStates,
                           episode_starts: th.Tensor, lstm: nn.LSTM) -> tuple[th.Tensor, LSTMStates]:
         return process_sequence(features, lstm_states, episode_starts, lstm)
+
+    @property
+    def has_fast_step(self) -> bool:
+        """Whether :meth:`step` applies: actor and critic each have their own LSTM (the
+        default); other layouts take the stock ``forward``."""
+        return self.lstm_critic is not None and not self.shared_lstm
+
+    def step(self, obs: th.Tensor, lstm_states: RNNStates, keep: th.Tensor
+             ) -> tuple[th.Tensor, th.Tensor, th.Tensor, RNNStates]:
+        """``forward`` for one time step of every env (rollout collection), lighter.
+
+        Same operations in the same order as ``forward`` with a sequence length of one.
+
+        :param obs: (n_envs, *obs_shape) observations.
+        :param lstm_states: the states before this step.
+        :param keep: (1, n_envs, 1) 1.0 − episode start.
+        :return: actions, values, log-probabilities and the new states.
+        """
+        features = self.extract_features(obs)
+        pi_features, vf_features = ((features, features) if self.share_features_extractor
+                                    else features)
+        latent_pi, states_pi = lstm_step(pi_features, lstm_states.pi, self.lstm_actor, keep)
+        latent_vf, states_vf = lstm_step(vf_features, lstm_states.vf, self.lstm_critic, keep)
+        latent_pi = self.mlp_extractor.forward_actor(latent_pi)
+        latent_vf = self.mlp_extractor.forward_critic(latent_vf)
+        values = self.value_net(latent_vf)
+        distribution = self._get_action_dist_from_latent(latent_pi)
+        actions = distribution.get_actions()
+        log_prob = distribution.log_prob(actions)
+        actions = actions.reshape((-1, *self.action_space.shape))
+        return actions, values, log_prob, RNNStates(states_pi, states_vf)
+
+    def step_values(self, obs: th.Tensor, vf_states: LSTMStates) -> th.Tensor:
+        """``predict_values`` for one time step without episode starts, lighter.
+
+        :param obs: (n, *obs_shape) observations.
+        :param vf_states: the critic's states before this step.
+        """
+        features = BasePolicy.extract_features(self, obs, self.vf_features_extractor)
+        latent_vf, _ = lstm_step(features, vf_states, self.lstm_critic)
+        return self.value_net(self.mlp_extractor.forward_critic(latent_vf))
 
 
 class FastMlpLstmPolicy(FastRecurrentActorCriticPolicy):
@@ -204,3 +279,74 @@ class FastRecurrentPPO(RecurrentPPO):
                 stock.buffer_size, stock.observation_space, stock.action_space,
                 stock.hidden_state_shape, stock.device, gae_lambda=stock.gae_lambda,
                 gamma=stock.gamma, n_envs=stock.n_envs)
+
+    def collect_rollouts(self, env: VecEnv, callback: BaseCallback,
+                         rollout_buffer: RolloutBuffer, n_rollout_steps: int) -> bool:
+        """The stock ``RecurrentPPO.collect_rollouts`` with less overhead per step, same results.
+
+        See the module docstring; falls back to the stock loop for layouts or features the
+        light path does not cover (gSDE, discrete or dict spaces, a shared or no critic LSTM).
+
+        :param env: the training VecEnv.
+        :param callback: called at every step and at the rollout's start and end.
+        :param rollout_buffer: filled with ``n_rollout_steps`` steps of every env.
+        :param n_rollout_steps: steps per env.
+        :return: False if a callback stopped the rollout early.
+        """
+        policy = self.policy
+        if (self.use_sde or not isinstance(policy, FastRecurrentActorCriticPolicy)
+                or not policy.has_fast_step or not isinstance(self.action_space, spaces.Box)
+                or not isinstance(rollout_buffer, RecurrentRolloutBuffer)
+                or isinstance(self._last_obs, dict)):
+            return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
+        assert self._last_obs is not None, "No previous observation was provided"
+        policy.set_training_mode(False)
+        n_steps = 0
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+        lstm_states = deepcopy(self._last_lstm_states)
+        low, high = self.action_space.low, self.action_space.high
+        dones = self._last_episode_starts
+        new_obs = self._last_obs
+        while n_steps < n_rollout_steps:
+            with th.no_grad():
+                # Exactly 1.0 - start for the 0/1 flags (the stock code's 1 - float(start)).
+                keep = th.from_numpy(np.logical_not(self._last_episode_starts)
+                                     .astype(np.float32)).view(1, -1, 1)
+                actions, values, log_probs, lstm_states = policy.step(
+                    obs_as_tensor(self._last_obs, self.device), lstm_states, keep)
+            actions = actions.numpy()
+            clipped_actions = np.clip(actions, low, high)
+            new_obs, rewards, dones, infos = env.step(clipped_actions)
+            self.num_timesteps += env.num_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+            n_steps += 1
+            # Truncated episodes bootstrap with the value of their terminal observation
+            # (stock: one env at a time, so each value is computed as there).
+            for idx in np.flatnonzero(dones):
+                info = infos[idx]
+                if (info.get("terminal_observation") is not None
+                        and info.get("TimeLimit.truncated", False)):
+                    terminal_obs = policy.obs_to_tensor(info["terminal_observation"])[0]
+                    with th.no_grad():
+                        terminal_states = (lstm_states.vf[0][:, idx:idx + 1, :].contiguous(),
+                                           lstm_states.vf[1][:, idx:idx + 1, :].contiguous())
+                        terminal_value = policy.step_values(terminal_obs, terminal_states)[0]
+                    rewards[idx] += self.gamma * terminal_value
+            rollout_buffer.add(self._last_obs, actions, rewards, self._last_episode_starts,
+                               values, log_probs, lstm_states=self._last_lstm_states)
+            self._last_obs = new_obs
+            self._last_episode_starts = dones
+            self._last_lstm_states = lstm_states
+        with th.no_grad():
+            keep = th.from_numpy(np.logical_not(dones).astype(np.float32)).view(1, -1, 1)
+            features = BasePolicy.extract_features(policy, obs_as_tensor(new_obs, self.device),
+                                                   policy.vf_features_extractor)
+            latent_vf, _ = lstm_step(features, lstm_states.vf, policy.lstm_critic, keep)
+            values = policy.value_net(policy.mlp_extractor.forward_critic(latent_vf))
+        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+        callback.on_rollout_end()
+        return True
