@@ -216,7 +216,13 @@ def test_rollouts_bit_identical_to_stock_on_feed_drive() -> None:
 
 
 class _StockCollectionPPO(FastRecurrentPPO):
-    """The fast model as it was before the fast rollout collection: stock collection."""
+    """The fast model as it was before the fast rollout collection: stock collection and
+    the stock (single-tensor) Adam."""
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        for group in self.policy.optimizer.param_groups:
+            group["foreach"] = None
 
     def collect_rollouts(self, *args, **kwargs) -> bool:
         return RecurrentPPO.collect_rollouts(self, *args, **kwargs)

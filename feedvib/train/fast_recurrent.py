@@ -45,7 +45,9 @@ from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
 from sb3_contrib.common.recurrent.type_aliases import RecurrentRolloutBufferSamples, RNNStates
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import DiagGaussianDistribution
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import MlpExtractor
 from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from torch import nn
@@ -148,6 +150,30 @@ def lstm_step(features: th.Tensor, lstm_states: LSTMStates, lstm: nn.LSTM,
     return output[0], (h_n, c_n)
 
 
+def run_sequential(x: th.Tensor, net: nn.Module) -> th.Tensor:
+    """``net(x)`` for the MLPs SB3 builds, without module dispatch.
+
+    ``nn.Linear``, ``nn.Tanh`` and ``nn.ReLU`` become the functional calls their ``forward``
+    makes (same kernels, same results); any other layer is called as a module.
+
+    :param x: the input batch.
+    :param net: an ``nn.Sequential`` (or any module, which is then just called).
+    """
+    if type(net) is not nn.Sequential:
+        return net(x)
+    for layer in net:
+        kind = type(layer)
+        if kind is nn.Linear:
+            x = nn.functional.linear(x, layer.weight, layer.bias)
+        elif kind is nn.Tanh:
+            x = th.tanh(x)
+        elif kind is nn.ReLU and not layer.inplace:
+            x = th.relu(x)
+        else:
+            x = layer(x)
+    return x
+
+
 class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
     """``RecurrentActorCriticPolicy`` whose LSTM pass runs whole padded sequences in one call.
 
@@ -162,9 +188,11 @@ class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
 
     @property
     def has_fast_step(self) -> bool:
-        """Whether :meth:`step` applies: actor and critic each have their own LSTM (the
-        default); other layouts take the stock ``forward``."""
-        return self.lstm_critic is not None and not self.shared_lstm
+        """Whether :meth:`step` applies: actor and critic each have their own LSTM and SB3's
+        own MLP heads (the default); other layouts take the stock ``forward``."""
+        return (self.lstm_critic is not None and not self.shared_lstm
+                and type(self.mlp_extractor) is MlpExtractor
+                and type(self.value_net) is nn.Linear)
 
     def step(self, obs: th.Tensor, lstm_states: RNNStates, keep: th.Tensor
              ) -> tuple[th.Tensor, th.Tensor, th.Tensor, RNNStates]:
@@ -182,10 +210,15 @@ class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
                                     else features)
         latent_pi, states_pi = lstm_step(pi_features, lstm_states.pi, self.lstm_actor, keep)
         latent_vf, states_vf = lstm_step(vf_features, lstm_states.vf, self.lstm_critic, keep)
-        latent_pi = self.mlp_extractor.forward_actor(latent_pi)
-        latent_vf = self.mlp_extractor.forward_critic(latent_vf)
-        values = self.value_net(latent_vf)
-        distribution = self._get_action_dist_from_latent(latent_pi)
+        latent_pi = run_sequential(latent_pi, self.mlp_extractor.policy_net)
+        latent_vf = run_sequential(latent_vf, self.mlp_extractor.value_net)
+        values = nn.functional.linear(latent_vf, self.value_net.weight, self.value_net.bias)
+        if type(self.action_dist) is DiagGaussianDistribution:
+            mean_actions = nn.functional.linear(latent_pi, self.action_net.weight,
+                                                self.action_net.bias)
+            distribution = self.action_dist.proba_distribution(mean_actions, self.log_std)
+        else:
+            distribution = self._get_action_dist_from_latent(latent_pi)
         actions = distribution.get_actions()
         log_prob = distribution.log_prob(actions)
         actions = actions.reshape((-1, *self.action_space.shape))
@@ -199,7 +232,8 @@ class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
         """
         features = BasePolicy.extract_features(self, obs, self.vf_features_extractor)
         latent_vf, _ = lstm_step(features, vf_states, self.lstm_critic)
-        return self.value_net(self.mlp_extractor.forward_critic(latent_vf))
+        latent_vf = run_sequential(latent_vf, self.mlp_extractor.value_net)
+        return nn.functional.linear(latent_vf, self.value_net.weight, self.value_net.bias)
 
 
 class FastMlpLstmPolicy(FastRecurrentActorCriticPolicy):
@@ -273,6 +307,14 @@ class FastRecurrentPPO(RecurrentPPO):
 
     def _setup_model(self) -> None:
         super()._setup_model()
+        optimizer = self.policy.optimizer
+        if type(optimizer) is th.optim.Adam:
+            # The multi-tensor Adam: one call per update for all parameters instead of a Python
+            # loop over them; the same element-wise operations in the same order (the
+            # training test holds the weights bit for bit to the single-tensor version's).
+            for group in optimizer.param_groups:
+                if group.get("foreach") is None and not group.get("fused"):
+                    group["foreach"] = True
         if type(self.rollout_buffer) is RecurrentRolloutBuffer:
             stock = self.rollout_buffer
             self.rollout_buffer = FastRecurrentRolloutBuffer(
@@ -346,7 +388,9 @@ class FastRecurrentPPO(RecurrentPPO):
             features = BasePolicy.extract_features(policy, obs_as_tensor(new_obs, self.device),
                                                    policy.vf_features_extractor)
             latent_vf, _ = lstm_step(features, lstm_states.vf, policy.lstm_critic, keep)
-            values = policy.value_net(policy.mlp_extractor.forward_critic(latent_vf))
+            latent_vf = run_sequential(latent_vf, policy.mlp_extractor.value_net)
+            values = nn.functional.linear(latent_vf, policy.value_net.weight,
+                                          policy.value_net.bias)
         rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
         callback.on_rollout_end()
         return True
