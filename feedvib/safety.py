@@ -71,13 +71,12 @@ def clamp_velocity_one(velocity_cmd_mm_s: float, position_mm: float, limits: Lim
     cmd = float(velocity_cmd_mm_s)
     if not math.isfinite(cmd):
         return 0.0
+    # stopping_speed_mm_s inlined for both directions: this runs every step of a single env.
     a = BRAKING_MARGIN * accel_limit_mm_s2
     t = reaction_s
-
-    def speed(distance_mm: float, toward_mm_s: float) -> float:
-        d = max(distance_mm - max(toward_mm_s, 0.0) * tau_v_s, 0.0)
-        return min(a * (math.sqrt(t * t + 2.0 * d / a) - t), limits.velocity_mm_s)
-
-    up = speed(limits.soft_max_mm - position_mm, velocity_mm_s)
-    down = speed(position_mm - limits.soft_min_mm, -velocity_mm_s)
+    v_max = limits.velocity_mm_s
+    d_up = limits.soft_max_mm - position_mm - max(velocity_mm_s, 0.0) * tau_v_s
+    d_down = position_mm - limits.soft_min_mm - max(-velocity_mm_s, 0.0) * tau_v_s
+    up = min(a * (math.sqrt(t * t + 2.0 * max(d_up, 0.0) / a) - t), v_max)
+    down = min(a * (math.sqrt(t * t + 2.0 * max(d_down, 0.0) / a) - t), v_max)
     return max(min(cmd, up), -down)

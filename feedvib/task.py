@@ -74,7 +74,7 @@ def make_observation_one(position_error_mm: float, velocity_mm_s: float,
               velocity_mm_s * (1.0 / velocity_limit_mm_s)]
     values += [y * (1.0 / DEFLECTION_SCALE_MM) for y in deflection_window_mm]
     # Clipping is rare: test first, it is cheaper than clipping every value.
-    if not all(-OBS_CLIP <= v <= OBS_CLIP for v in values):
+    if max(values) > OBS_CLIP or min(values) < -OBS_CLIP:
         values = [min(max(v, -OBS_CLIP), OBS_CLIP) for v in values]
     return np.array(values, dtype=np.float32)
 

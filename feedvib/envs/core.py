@@ -60,6 +60,8 @@ class FeedDriveBatch:
         self.steps = np.zeros(batch_size, dtype=np.int64)
         self.last_unsettled_step = np.zeros(batch_size, dtype=np.int64)
         self.episode_return = np.zeros(batch_size)
+        self.state_one: list[float] = []
+        """Rig 0's plant state after the last :meth:`step_one`, as floats."""
 
     # --- episodes -------------------------------------------------------------------------
 
@@ -156,31 +158,34 @@ class FeedDriveBatch:
         cfg = self.config
         axis, task = cfg.axis, self.task
         plant = self.plant
-        position, velocity = plant.state[0, :2].tolist()
-        command = clamp_velocity_one(float(action) * self.velocity_limit_mm_s, position,
+        state = plant.state
+        command = clamp_velocity_one(float(action) * self.velocity_limit_mm_s, state.item(0),
                                      cfg.limits, axis.accel_limit_mm_s2, axis.tau_v_s,
-                                     self.dt_s, velocity)
+                                     self.dt_s, state.item(1))
         cycles = self.sensor.request()
-        samples = plant.step_one(command, cycles)
-        measured = self.sensor.push_one(samples[:, 2].tolist(), rng)
-        history = self.history_mm[0].tolist()[1:]
+        end, samples = plant.advance_one(command, cycles)
+        measured = self.sensor.push_one(samples[2::3], rng)
+        history = self.history_mm[0].tolist()
+        del history[0]
         history.append(measured)
         self.history_mm[0] = history
-        steps = self.steps[0] = self.steps[0] + 1
+        steps = self.steps.item(0) + 1
+        self.steps[0] = steps
         resolution = cfg.sensors.encoder_resolution_mm
-        target = float(self.target_mm[0])
-        position, velocity = plant.state[0, :2].tolist()
+        target = self.target_mm.item(0)
+        position, velocity = end[0], end[1]
         error = round(position / resolution) * resolution - target
-        distance = abs(target - float(self.start_mm[0]))
+        distance = abs(target - self.start_mm.item(0))
         tolerance = max(task.position_tol_frac * distance, task.position_tol_min_mm)
         goal = abs(error) <= tolerance and max(map(abs, history)) <= task.vibration_tol_mm
         if not goal:
             self.last_unsettled_step[0] = steps
         reward = 0.0 if goal else -1.0
         self.episode_return[0] += reward
-        truncated = bool(steps >= task.horizon_steps)
-        obs = make_observation_one(error, velocity, history, self.velocity_limit_mm_s)
-        return obs, reward, goal, truncated, command
+        truncated = steps >= task.horizon_steps
+        self.state_one = end
+        return (make_observation_one(error, velocity, history, self.velocity_limit_mm_s),
+                reward, goal, truncated, command)
 
     # --- views ----------------------------------------------------------------------------
 

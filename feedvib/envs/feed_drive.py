@@ -122,14 +122,25 @@ class FeedDriveEnv(gym.Env):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         action = action.item() if isinstance(action, np.ndarray) and action.size == 1 else \
             np.asarray(action, dtype=np.float64).reshape(-1)[0]
-        obs, reward, goal, truncated, command = self.batch.step_one(action, self.np_random)
-        info = self._info(command, goal)
+        b = self.batch
+        obs, reward, goal, truncated, command = b.step_one(action, self.np_random)
+        state = b.state_one
+        info = {
+            "position_mm": state[0],
+            "velocity_mm_s": state[1],
+            "deflection_mm": sum(state[2::2]),
+            "measured_deflection_mm": b.history_mm.item(0, -1),
+            "command_mm_s": command,
+            "goal": goal,
+            "start_mm": b.start_mm.item(0),
+            "target_mm": b.target_mm.item(0),
+        }
         if truncated:
             info["is_success"] = goal
-            info["settling_time_s"] = float(self.batch.settling_time_s()[0])
+            info["settling_time_s"] = float(b.settling_time_s()[0])
         return obs, reward, False, truncated, info
 
-    def _info(self, command_mm_s: float = 0.0, goal: bool = False) -> dict[str, Any]:
+    def _info(self) -> dict[str, Any]:
         b = self.batch
         state = b.plant.state[0].tolist()
         return {
@@ -137,8 +148,8 @@ class FeedDriveEnv(gym.Env):
             "velocity_mm_s": state[1],
             "deflection_mm": sum(state[2::2]),
             "measured_deflection_mm": b.history_mm[0, -1].item(),
-            "command_mm_s": float(command_mm_s),
-            "goal": goal,
+            "command_mm_s": 0.0,
+            "goal": False,
             "start_mm": b.start_mm[0].item(),
             "target_mm": b.target_mm[0].item(),
         }

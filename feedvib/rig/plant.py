@@ -330,7 +330,19 @@ class BatchPlant:
     def _cache_scalars(self) -> None:
         # Rig 0's parameters as floats, for step_one (no numpy scalar conversions per step).
         p = self.params
-        self._sample_rows: dict[bytes, np.ndarray] = {}
+        self._state_one: np.ndarray | None = None
+        self._x_one = np.zeros(self.n_states + 2)
+        # Rig 0's tables for advance_one. Transitions get two zero rows, so that their product
+        # is a [state; input; friction] vector with the input slots to fill in; output rows
+        # are flat (3·(K+1), n+2): all samples of a regime in one product.
+        k, n = self.cycles_per_step, self.n_states
+        trans_sat, out_sat, trans_lag, out_lag, v_rows = (t[0] for t in self._tables[:5])
+        pad = np.zeros((k + 1, 2, n + 2))
+        sat_trans = np.concatenate([trans_sat, pad], axis=1)
+        lag_trans = np.concatenate([trans_lag, pad], axis=1)
+        lag_out = out_lag.reshape(-1, n + 2)
+        self._tables_one = (v_rows, sat_trans, out_sat.reshape(-1, n + 2), lag_trans, lag_out,
+                            np.concatenate([lag_trans[k], lag_out]))
         self._scalars = (p.coulomb_mm_s2[0].item(), p.tau_v_s[0].item(),
                          p.accel_limit_mm_s2[0].item(), self._tables[-1][0].item())
 
@@ -442,54 +454,69 @@ class BatchPlant:
 
         :returns: None, or (S, 3) outputs at the requested cycles.
         """
-        trans_sat, out_sat, trans_lag, out_lag, vrow_sat, sat_band = self._tables
-        k = self.cycles_per_step
+        _, samples = self.advance_one(velocity_cmd_mm_s, sample_cycles)
+        return None if sample_cycles is None else np.array(samples).reshape(-1, 3)
+
+    def advance_one(self, velocity_cmd_mm_s: float, sample_cycles: np.ndarray | None = None
+                    ) -> tuple[list[float], list[float]]:
+        """:meth:`step_one` returning plain floats: the end state and the flat samples.
+
+        :param velocity_cmd_mm_s: the command of rig 0 (already clamped).
+        :param sample_cycles: optional (S,) cycle indices as for :meth:`step`.
+        :returns: the state after the step (n floats) and the outputs at the sample cycles,
+            position, velocity and deflection of each in turn (3·S floats).
+        """
+        n, k = self.n_states, self.cycles_per_step
         coulomb, tau, accel_limit, band = self._scalars
+        v_rows, sat_trans, sat_out, lag_trans, lag_out, lag_step = self._tables_one
         cmd = float(velocity_cmd_mm_s)
-        s0 = self.state[0]
-        v0 = s0[1].item()
+        # x = [state; input; friction] lives in the array self.state views, so the next step
+        # reuses the last product instead of concatenating (in-place writes such as reset()
+        # go through the view; a replaced state array is detected by identity).
+        x = self._x_one
+        if self.state is not self._state_one:
+            x = np.concatenate((self.state[0], (0.0, 0.0)))
+        error = cmd - x.item(1)
         friction = min(coulomb, abs(cmd) / tau) * ((cmd > 0) - (cmd < 0))
-        error = cmd - v0
-        x_lag = np.concatenate((s0, (cmd, friction)))
+        cycles = [] if sample_cycles is None else np.asarray(sample_cycles).tolist()
+        base = n + 2
         if abs(error) <= band:
-            k_sat = 0
-            s_end = trans_lag[0, k] @ x_lag
-            x_mid = x_lag
+            x[n] = cmd
+            x[n + 1] = friction
+            r = lag_step @ x
+            out = r.tolist()
+            samples = [v for j in cycles for v in out[base + 3 * j:base + 3 * j + 3]]
         else:
-            accel = accel_limit * ((error > 0) - (error < 0))
-            x_sat = np.concatenate((s0, (accel, friction)))
-            v_sat = (vrow_sat[0] @ x_sat).tolist()
+            # Saturated cycles first: their count from the saturated velocity trace, then
+            # states and samples up to there from x_sat, the rest from the lag regime.
+            x[n] = accel_limit * ((error > 0) - (error < 0))
+            x[n + 1] = friction
+            v_sat = (v_rows @ x).tolist()
             k_sat = 0
             while k_sat < k and abs(cmd - v_sat[k_sat]) > band:
                 k_sat += 1
-            x_mid = np.concatenate((trans_sat[0, k_sat] @ x_sat, (cmd, friction)))
-            s_end = trans_lag[0, k - k_sat] @ x_mid
-
-        samples = None
-        if sample_cycles is not None:
-            if k_sat == 0:
-                # The camera's cycle pattern repeats every few steps: keep its output rows.
-                key = sample_cycles.tobytes()
-                rows_lag = self._sample_rows.get(key)
-                if rows_lag is None:
-                    rows_lag = self._sample_rows[key] = np.ascontiguousarray(
-                        out_lag[0, sample_cycles])
-                samples = rows_lag @ x_lag
-            else:
-                rows = []
-                for j in np.asarray(sample_cycles).tolist():
-                    if j <= k_sat:
-                        rows.append(out_sat[0, j] @ x_sat)
-                    else:
-                        rows.append(out_lag[0, j - k_sat] @ x_mid)
-                samples = np.array(rows).reshape(-1, 3)
-
+            at_sat = at_lag = []
+            if cycles and min(cycles) <= k_sat:
+                at_sat = (sat_out @ x).tolist()
+            x_mid = sat_trans[k_sat] @ x
+            x_mid[n] = cmd
+            x_mid[n + 1] = friction
+            r = lag_trans[k - k_sat] @ x_mid
+            out = r.tolist()
+            if cycles and max(cycles) > k_sat:
+                # Lag-regime samples: output rows j − k_sat of the lag table.
+                at_lag = (lag_out @ x_mid).tolist()
+            samples = [v for j in cycles
+                       for v in (at_sat[3 * j:3 * j + 3] if j <= k_sat else
+                                 at_lag[3 * (j - k_sat):3 * (j - k_sat) + 3])]
+        state = out[:n]
         lo, hi = self.stroke_mm
-        x_end = s_end[0].item()
+        x_end = state[0]
         hit = x_end < lo or x_end > hi
         if hit:
-            s_end[0] = min(max(x_end, lo), hi)
-            s_end[1] = 0.0
+            r[0] = state[0] = min(max(x_end, lo), hi)
+            r[1] = state[1] = 0.0
         self.end_stop_hit = _HIT if hit else _NO_HIT
-        self.state = s_end[None, :]
-        return samples
+        self._x_one = r[:n + 2]
+        self.state = self._state_one = r[None, :n]
+        return state, samples

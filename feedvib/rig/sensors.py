@@ -14,6 +14,8 @@ import numpy as np
 
 from feedvib.config import SensorParams
 
+_MAX_CACHED_REQUESTS = 4096
+
 
 def quantize_position(position_mm: np.ndarray, resolution_mm: float) -> np.ndarray:
     """Encoder reading: the position rounded to the encoder's resolution."""
@@ -43,6 +45,7 @@ class FrameSensor:
         self.latency_cycles = int(round(params.camera_latency_s / dt_s))
         self.frame_period_s = 1.0 / params.camera_fps
         self.value = np.zeros(batch_size)
+        self._requests: dict[tuple[int, int], tuple[int, np.ndarray, list[int]]] = {}
         self.reset()
 
     def reset(self, index: np.ndarray | None = None, value: float = 0.0) -> None:
@@ -53,6 +56,7 @@ class FrameSensor:
             self._pending: list[tuple[int, np.ndarray]] = []
             self._next_frame = 0
             self._last_request = np.zeros(0, dtype=np.intp)
+            self._last_request_list: list[int] = []
         else:
             self.value[index] = value
             # Frames in flight: arrays from push(), floats from push_one().
@@ -62,10 +66,23 @@ class FrameSensor:
 
     def request(self) -> np.ndarray:
         """Cycles (0…K, relative to the coming step's start) at which frames are exposed."""
+        # The answer depends only on the clock; episodes restart it, so remember it (bounded:
+        # a VecEnv's clock never restarts).
+        clock = (self.step_index, self._next_frame)
+        known = self._requests.get(clock)
+        if known is None:
+            known = self._frames_in_step(*clock)
+            if len(self._requests) < _MAX_CACHED_REQUESTS:
+                self._requests[clock] = known
+        self._next_frame, self._last_request, self._last_request_list = known
+        return self._last_request
+
+    def _frames_in_step(self, step_index: int, next_frame: int
+                        ) -> tuple[int, np.ndarray, list[int]]:
         k = self.cycles_per_step
-        start = self.step_index * k
+        start = step_index * k
         cycles = []
-        n = self._next_frame
+        n = next_frame
         while True:
             cycle = int(round(n * self.frame_period_s / self.dt_s))
             if cycle > start + k:
@@ -73,9 +90,7 @@ class FrameSensor:
             if cycle > start or (start == 0 and cycle == 0):
                 cycles.append(cycle - start)
             n += 1
-        self._next_frame = n
-        self._last_request = np.asarray(cycles, dtype=np.intp)
-        return self._last_request
+        return n, np.asarray(cycles, dtype=np.intp), cycles
 
     def push(self, values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Take the true deflection (B, F) at the cycles from the last :meth:`request`.
@@ -109,16 +124,19 @@ class FrameSensor:
         start = self.step_index * self.cycles_per_step
         n_frames = len(values)
         if n_frames:
-            noise = rng.standard_normal((1, n_frames))[0].tolist()
-            dropped = ((rng.random((1, n_frames))[0] < p.camera_drop_prob).tolist()
-                       if p.camera_drop_prob > 0 else [False] * n_frames)
-            for f, cycle in enumerate(self._last_request.tolist()):
-                frame = math.nan if dropped[f] else values[f] + p.camera_noise_mm * noise[f]
-                self._pending.append((start + cycle, frame))
-        now = start + self.cycles_per_step
-        value = float(self.value[0])
-        while self._pending and self._pending[0][0] + self.latency_cycles <= now:
-            frame = self._pending.pop(0)[1]
+            # The same draws as push(): all noise first, then the drop numbers.
+            noise = rng.standard_normal(n_frames).tolist()
+            drop_prob, noise_mm = p.camera_drop_prob, p.camera_noise_mm
+            drawn = rng.random(n_frames).tolist() if drop_prob > 0 else [1.0] * n_frames
+            pending = self._pending
+            for cycle, y, e, u in zip(self._last_request_list, values, noise, drawn,
+                                      strict=True):
+                pending.append((start + cycle, math.nan if u < drop_prob else y + noise_mm * e))
+        now = start + self.cycles_per_step - self.latency_cycles
+        value = self.value.item(0)
+        pending = self._pending
+        while pending and pending[0][0] <= now:
+            frame = pending.pop(0)[1]
             if frame == frame:  # NaN = dropped
                 value = frame
         self.value[0] = value
