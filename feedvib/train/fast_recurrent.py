@@ -33,6 +33,7 @@ stock ones (``tests/test_fast_recurrent.py`` compares them with ``==``).
 
 from __future__ import annotations
 
+import math
 from copy import deepcopy
 from typing import ClassVar
 
@@ -150,6 +151,31 @@ def lstm_step(features: th.Tensor, lstm_states: LSTMStates, lstm: nn.LSTM,
     return output[0], (h_n, c_n)
 
 
+def diag_gaussian_sample(mean_actions: th.Tensor, log_std: th.Tensor
+                         ) -> tuple[th.Tensor, th.Tensor] | None:
+    """Sample SB3's ``DiagGaussianDistribution`` and its log-probability, without building it.
+
+    The operations of ``proba_distribution(mean, log_std).get_actions()`` and ``.log_prob``
+    (``torch.distributions.Normal``'s ``rsample`` and ``log_prob``, summed over the action
+    dimensions) in the same order, drawing the same normal numbers from the global torch RNG.
+
+    :param mean_actions: (n, action_dim) means.
+    :param log_std: (action_dim,) log standard deviations.
+    :return: actions (n, action_dim) and log-probabilities (n,); None where ``Normal``
+        would reject its parameters (NaN means, zero σ), so that the caller takes the stock
+        path and raises its error.
+    """
+    action_std = th.ones_like(mean_actions) * log_std.exp()
+    if bool(th.isnan(mean_actions).any()) or not bool((action_std > 0.0).all()):
+        return None
+    eps = th.empty(mean_actions.shape, dtype=mean_actions.dtype,
+                   device=mean_actions.device).normal_()
+    actions = mean_actions + eps * action_std
+    log_prob = (-((actions - mean_actions) ** 2) / (2 * action_std**2) - action_std.log()
+                - math.log(math.sqrt(2 * math.pi)))
+    return actions, log_prob.sum(dim=1)
+
+
 def run_sequential(x: th.Tensor, net: nn.Module) -> th.Tensor:
     """``net(x)`` for the MLPs SB3 builds, without module dispatch.
 
@@ -213,14 +239,17 @@ class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
         latent_pi = run_sequential(latent_pi, self.mlp_extractor.policy_net)
         latent_vf = run_sequential(latent_vf, self.mlp_extractor.value_net)
         values = nn.functional.linear(latent_vf, self.value_net.weight, self.value_net.bias)
+        sampled = None
         if type(self.action_dist) is DiagGaussianDistribution:
             mean_actions = nn.functional.linear(latent_pi, self.action_net.weight,
                                                 self.action_net.bias)
-            distribution = self.action_dist.proba_distribution(mean_actions, self.log_std)
-        else:
+            sampled = diag_gaussian_sample(mean_actions, self.log_std)
+        if sampled is None:
             distribution = self._get_action_dist_from_latent(latent_pi)
-        actions = distribution.get_actions()
-        log_prob = distribution.log_prob(actions)
+            actions = distribution.get_actions()
+            log_prob = distribution.log_prob(actions)
+        else:
+            actions, log_prob = sampled
         actions = actions.reshape((-1, *self.action_space.shape))
         return actions, values, log_prob, RNNStates(states_pi, states_vf)
 
