@@ -144,3 +144,40 @@ def test_auto_mode_count_rejects_what_is_no_resonance():
     # A better BIC bought with a tiny, barely damped "mode" that explains 6 % of the residual.
     assert "residual" in reject_candidate([Mode(7.9, 0.001, 0.004), Mode(40.0, 0.05, 0.1)],
                                           [Mode(7.9, 0.01, 0.01), peak[1]], 0.94, 1.0)
+
+
+def test_uniform_20_ms_log_is_fitted_on_the_plc_cycle_grid(tmp_path):
+    """``feedvib record --sim --axis-rate 50``: one sample per control step, no jitter. Fitted
+    on its own 20 ms grid (regime and command decided per step) this gave a lag far off with
+    spurious, heavily damped modes; on the PLC-cycle grid the fit is exact."""
+    path = tmp_path / "sim50.mcap"
+    assert run(["record", "--sim", "--program", "moves", "--duration", "15", "--seed", "4",
+                "--axis-rate", "50", "-o", str(path)]) == 0
+    data = from_recording(load_recording(path), path.name)
+    assert data.sample_step_cycles == STEP_CYCLES
+    result = fit_data([data], modes="auto", holdout=0.2)
+    cfg, s = reference_rig(), result.surrogate
+    assert len(s.modes) == 1, result.greybox.selection
+    assert s.axis["tau_v_s"].contains(cfg.axis.tau_v_s)
+    assert s.axis["tau_v_s"].value == pytest.approx(cfg.axis.tau_v_s, rel=0.01)
+    assert s.axis["accel_limit_mm_s2"].value == pytest.approx(cfg.axis.accel_limit_mm_s2,
+                                                              rel=0.01)
+    assert s.modes[0]["freq_hz"].value == pytest.approx(cfg.modes[0].freq_hz, rel=0.005)
+    assert s.modes[0]["damping"].value == pytest.approx(cfg.modes[0].damping, rel=0.05)
+    assert abs(s.sensor.latency_s.value - cfg.sensors.camera_latency_s) < 0.001
+
+
+def test_split_noise_recovers_sensor_noise_and_stamp_jitter():
+    from feedvib.surrogate.greybox import split_noise
+
+    rng = np.random.default_rng(0)
+    t = np.arange(20_000) * 0.02
+    rate = 200.0 * np.exp(-0.5 * (t % 10.0)) * np.cos(2 * np.pi * 12.0 * t)  # ring-downs
+    noise_mm, jitter_s = 0.005, 0.0024
+    residual = rng.normal(0.0, noise_mm, t.size) + rate * rng.normal(0.0, jitter_s, t.size)
+    got_noise, got_jitter = split_noise(residual, rate)
+    assert got_noise == pytest.approx(noise_mm, rel=0.1)
+    assert got_jitter == pytest.approx(jitter_s, rel=0.05)
+    # No jitter: all of it is noise.
+    got_noise, got_jitter = split_noise(rng.normal(0.0, noise_mm, t.size), rate)
+    assert got_noise == pytest.approx(noise_mm, rel=0.05) and got_jitter < 1e-4

@@ -127,7 +127,7 @@ def to_surrogate(fit: GreyBoxFit, data: list[FitData], validation: dict[str, Any
     modes = tuple({name: est[f"modes[{i}].{name}"] for name in MODE_PARAMETERS}
                   for i in range(len(fit.modes)))
     sensor = SensorEstimate(
-        latency_s=est["latency_s"], noise_mm=fit.sigma_deflection_mm,
+        latency_s=est["latency_s"], noise_mm=fit.sensor_noise_mm,
         drop_prob=float(np.mean([d.drop_fraction for d in data])),
         frame_rate_hz=float(1.0 / np.mean([d.frame_period_s for d in data])))
     quality = {
@@ -136,6 +136,7 @@ def to_surrogate(fit: GreyBoxFit, data: list[FitData], validation: dict[str, Any
         "mode_selection": fit.selection,
         "residual_std": {"velocity_mm_s": fit.sigma_velocity_mm_s,
                          "deflection_mm": fit.sigma_deflection_mm},
+        "deflection_timing_jitter_s": fit.timing_jitter_s,
         "deflection_offset_mm": est["offset_mm"].to_dict(),
         "command_delay_cycles": fit.command_delay_cycles,
         "fit_time_s": fit_time_s,

@@ -351,7 +351,12 @@ class GreyBoxFit:
     sigma_velocity_mm_s: float
     """Residual standard deviation of the velocity fit."""
     sigma_deflection_mm: float
-    """Residual standard deviation of the deflection fit (the sensor noise estimate)."""
+    """Residual standard deviation of the deflection fit."""
+    sensor_noise_mm: float
+    """The part of the deflection residual that does not grow with the deflection rate: the
+    sensor's own noise (see :func:`split_noise`)."""
+    timing_jitter_s: float
+    """Standard deviation of the frames' time stamps about latency + log time, s."""
     command_delay_cycles: int
     selection: dict[str, Any] = field(default_factory=dict)
     """Number-of-modes selection: BIC per candidate and the choice."""
@@ -672,7 +677,10 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     tr, modes, latency, offset = unpack(sol.x)
     full = problem.motion(tr)
     sigma_v = float(np.std(problem.velocity_residual(full)))
-    sigma_y = float(np.std(deflection_terms(problem, sol.x[4:], full, jac=False)[0]))
+    r_y, j_y = deflection_terms(problem, sol.x[4:], full)
+    sigma_y = float(np.std(r_y))
+    # The latency column is minus the modelled deflection rate at each frame.
+    noise_y, jitter_s = split_noise(r_y, -j_y[:, 3 * m])
     # Report modes lowest frequency first (the coordinates follow the same order).
     order = np.argsort([md.freq_hz for md in modes])
     perm = np.concatenate([np.arange(4)] + [4 + 3 * i + np.arange(3) for i in order]
@@ -691,7 +699,8 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     return GreyBoxFit(
         translator=tr, modes=[modes[i] for i in order], latency_s=float(latency),
         offset_mm=float(offset), coords=sol.x[perm], cov=cov[np.ix_(perm, perm)], names=names,
-        sigma_velocity_mm_s=sigma_v, sigma_deflection_mm=sigma_y, command_delay_cycles=delay,
+        sigma_velocity_mm_s=sigma_v, sigma_deflection_mm=sigma_y, sensor_noise_mm=noise_y,
+        timing_jitter_s=jitter_s, command_delay_cycles=delay,
         selection={"chosen": chosen, "requested": n_modes,
                    "bic": {str(k): v["bic"] for k, v in results.items()},
                    "rejected": {str(k): v["rejected"] for k, v in results.items()
@@ -700,6 +709,37 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
         initial={"translator": None if arx is None else arx.__dict__,
                  "peaks": [] if start != "spectral" else [p.__dict__ for p in peaks]},
         stats={"nfev_drive": stage1["nfev"], "nfev_joint": int(sol.nfev), **timings})
+
+
+def split_noise(residual_mm: np.ndarray, rate_mm_s: np.ndarray, calm_fraction: float = 0.2
+                ) -> tuple[float, float]:
+    """Split a deflection residual into sensor noise and time-stamp jitter.
+
+    A frame stamped ``δ`` off its true time is off by ``ẏ·δ``; so with noise ``σ_n`` and stamp
+    jitter ``σ_t`` (both independent of the signal), ``E[r²] = σ_n² + σ_t² ẏ²``. ``σ_n`` is
+    the robust spread (1.4826 × MAD: tracking glitches are drops, not noise) of the residual
+    at the calmest ``calm_fraction`` of the frames (smallest ``|ẏ|``), ``σ_t`` the slope of the
+    rest of ``r²`` against ``ẏ²``. A sensor symbol read once per control step, for example,
+    shows a frame 0…1 frame period old: σ_t ≈ period/√12, which is not noise (at rest the
+    reading is as good as the sensor), and the goal test of the env would never pass with it.
+
+    :param residual_mm: (F,) deflection residual at the frames.
+    :param rate_mm_s: (F,) modelled deflection rate at the frames.
+    :returns: ``σ_n`` (mm) and ``σ_t`` (s), each ≥ 0.
+    """
+    residual_mm, rate_mm_s = np.asarray(residual_mm), np.abs(np.asarray(rate_mm_s))
+    if len(residual_mm) < 20:
+        return float(np.std(residual_mm)), 0.0
+    calm = rate_mm_s <= np.quantile(rate_mm_s, calm_fraction)
+    r = residual_mm[calm]
+    spread2 = float(1.4826 * np.median(np.abs(r - np.median(r)))) ** 2
+    x = rate_mm_s**2
+    noise2, slope = spread2, 0.0
+    for _ in range(3):  # the calm frames still carry a little jitter: take it out
+        slope = max(float(np.sum(x * (residual_mm**2 - noise2))
+                          / max(float(np.sum(x * x)), 1e-300)), 0.0)
+        noise2 = max(spread2 - slope * float(np.mean(x[calm])), 0.0)
+    return float(np.sqrt(noise2)), float(np.sqrt(slope))
 
 
 def blocks(mask: np.ndarray) -> list[tuple[int, int]]:
