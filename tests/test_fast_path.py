@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from feedvib.config import reference_rig
 from feedvib.envs import FeedDriveEnv
-from feedvib.rig.plant import BatchPlant, sample_params
+from feedvib.rig.plant import OUT_DEFLECTION, BatchPlant, sample_params
 from feedvib.rig.sensors import FrameSensor
 from feedvib.task import make_observation, make_observation_one
 
@@ -44,8 +44,13 @@ def test_plant_step_one_equals_step_saturated_or_not(seed: int) -> None:
         # Any cycles in any order, sometimes none (the camera gives ascending ones).
         cycles = rng.choice(k + 1, size=rng.integers(0, 5), replace=False).astype(np.intp)
         regimes.add(bool(abs(cmd - batch.velocity_mm_s[0]) > batch._tables[-1][0]))
-        got = scalar.step_one(cmd, cycles)
         want = batch.step(np.array([cmd]), cycles)[0]
+        if i % 2:
+            got = scalar.step_one(cmd, cycles)
+        else:  # the env's way: deflection samples only, plain floats
+            state, deflection = scalar.advance_one(cmd, cycles, OUT_DEFLECTION)
+            assert state == scalar.state[0].tolist()
+            got, want = np.array(deflection), want[:, OUT_DEFLECTION]
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
         np.testing.assert_allclose(scalar.state, batch.state, rtol=0, atol=1e-9)
     assert regimes == {True, False}

@@ -13,7 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from feedvib.config import RigConfig
-from feedvib.rig.plant import BatchPlant, PlantBatchParams, nominal_params, sample_params
+from feedvib.rig.plant import (
+    OUT_DEFLECTION,
+    BatchPlant,
+    PlantBatchParams,
+    nominal_params,
+    sample_params,
+)
 from feedvib.rig.sensors import FrameSensor, quantize_position
 from feedvib.safety import clamp_velocity, clamp_velocity_one
 from feedvib.task import goal_holds, make_observation, make_observation_one
@@ -163,8 +169,8 @@ class FeedDriveBatch:
                                      cfg.limits, axis.accel_limit_mm_s2, axis.tau_v_s,
                                      self.dt_s, state.item(1))
         cycles = self.sensor.request()
-        end, samples = plant.advance_one(command, cycles)
-        measured = self.sensor.push_one(samples[2::3], rng)
+        end, deflection = plant.advance_one(command, cycles, OUT_DEFLECTION)
+        measured = self.sensor.push_one(deflection, rng)
         history = self.history_mm[0].tolist()
         del history[0]
         history.append(measured)

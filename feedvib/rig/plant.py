@@ -336,13 +336,15 @@ class BatchPlant:
         # is a [state; input; friction] vector with the input slots to fill in; output rows
         # are flat (3·(K+1), n+2): all samples of a regime in one product.
         k, n = self.cycles_per_step, self.n_states
-        trans_sat, out_sat, trans_lag, out_lag, v_rows = (t[0] for t in self._tables[:5])
+        trans_sat, out_sat, trans_lag, out_lag = (t[0] for t in self._tables[:4])
         pad = np.zeros((k + 1, 2, n + 2))
         sat_trans = np.concatenate([trans_sat, pad], axis=1)
-        lag_trans = np.concatenate([trans_lag, pad], axis=1)
-        lag_out = out_lag.reshape(-1, n + 2)
-        self._tables_one = (v_rows, sat_trans, out_sat.reshape(-1, n + 2), lag_trans, lag_out,
-                            np.concatenate([lag_trans[k], lag_out]))
+        flat = lambda out: out.transpose(1, 0, 2).reshape(-1, n + 2)  # noqa: E731
+        # lag_stacks[m] = [Φᵐ|Γₘ; 0; 0; all lag output rows]: state and samples together.
+        lag_stacks = np.concatenate(
+            [trans_lag, pad, np.broadcast_to(flat(out_lag), (k + 1, 3 * (k + 1), n + 2))],
+            axis=1)
+        self._tables_one = (sat_trans, np.ascontiguousarray(flat(out_sat)), lag_stacks)
         self._scalars = (p.coulomb_mm_s2[0].item(), p.tau_v_s[0].item(),
                          p.accel_limit_mm_s2[0].item(), self._tables[-1][0].item())
 
@@ -457,18 +459,20 @@ class BatchPlant:
         _, samples = self.advance_one(velocity_cmd_mm_s, sample_cycles)
         return None if sample_cycles is None else np.array(samples).reshape(-1, 3)
 
-    def advance_one(self, velocity_cmd_mm_s: float, sample_cycles: np.ndarray | None = None
-                    ) -> tuple[list[float], list[float]]:
-        """:meth:`step_one` returning plain floats: the end state and the flat samples.
+    def advance_one(self, velocity_cmd_mm_s: float, sample_cycles: np.ndarray | None = None,
+                    output: int | None = None) -> tuple[list[float], list[float]]:
+        """:meth:`step_one` returning plain floats: the end state and the samples.
 
         :param velocity_cmd_mm_s: the command of rig 0 (already clamped).
         :param sample_cycles: optional (S,) cycle indices as for :meth:`step`.
-        :returns: the state after the step (n floats) and the outputs at the sample cycles,
-            position, velocity and deflection of each in turn (3·S floats).
+        :param output: one of ``OUT_POSITION``, ``OUT_VELOCITY``, ``OUT_DEFLECTION`` to sample
+            only that output; None samples all three.
+        :returns: the state after the step (n floats) and the samples: S floats of ``output``,
+            or (without it) position, velocity and deflection of each cycle in turn (3·S).
         """
         n, k = self.n_states, self.cycles_per_step
         coulomb, tau, accel_limit, band = self._scalars
-        v_rows, sat_trans, sat_out, lag_trans, lag_out, lag_step = self._tables_one
+        sat_trans, sat_out, lag_stacks = self._tables_one
         cmd = float(velocity_cmd_mm_s)
         # x = [state; input; friction] lives in the array self.state views, so the next step
         # reuses the last product instead of concatenating (in-place writes such as reset()
@@ -479,36 +483,36 @@ class BatchPlant:
         error = cmd - x.item(1)
         friction = min(coulomb, abs(cmd) / tau) * ((cmd > 0) - (cmd < 0))
         cycles = [] if sample_cycles is None else np.asarray(sample_cycles).tolist()
-        base = n + 2
+        # Flat output rows are output-major: output o at cycle j is row o·(K+1) + j.
+        span = k + 1
+        offsets = (0, span, 2 * span) if output is None else (output * span,)
         if abs(error) <= band:
             x[n] = cmd
             x[n + 1] = friction
-            r = lag_step @ x
+            r = lag_stacks[k] @ x
             out = r.tolist()
-            samples = [v for j in cycles for v in out[base + 3 * j:base + 3 * j + 3]]
+            base = n + 2
+            samples = [out[base + o + j] for j in cycles for o in offsets]
         else:
             # Saturated cycles first: their count from the saturated velocity trace, then
             # states and samples up to there from x_sat, the rest from the lag regime.
             x[n] = accel_limit * ((error > 0) - (error < 0))
             x[n + 1] = friction
-            v_sat = (v_rows @ x).tolist()
+            # The saturated outputs include the velocity trace (rows K+1…2K+1, the same
+            # numbers as the batch path's velocity rows: C selects them exactly).
+            at_sat = (sat_out @ x).tolist()
             k_sat = 0
-            while k_sat < k and abs(cmd - v_sat[k_sat]) > band:
+            while k_sat < k and abs(cmd - at_sat[span + k_sat]) > band:
                 k_sat += 1
-            at_sat = at_lag = []
-            if cycles and min(cycles) <= k_sat:
-                at_sat = (sat_out @ x).tolist()
             x_mid = sat_trans[k_sat] @ x
             x_mid[n] = cmd
             x_mid[n + 1] = friction
-            r = lag_trans[k - k_sat] @ x_mid
+            # Lag-regime state and samples (output rows j − k_sat) in one product.
+            r = lag_stacks[k - k_sat] @ x_mid
             out = r.tolist()
-            if cycles and max(cycles) > k_sat:
-                # Lag-regime samples: output rows j − k_sat of the lag table.
-                at_lag = (lag_out @ x_mid).tolist()
-            samples = [v for j in cycles
-                       for v in (at_sat[3 * j:3 * j + 3] if j <= k_sat else
-                                 at_lag[3 * (j - k_sat):3 * (j - k_sat) + 3])]
+            base = n + 2 - k_sat
+            samples = [at_sat[o + j] if j <= k_sat else out[base + o + j]
+                       for j in cycles for o in offsets]
         state = out[:n]
         lo, hi = self.stroke_mm
         x_end = state[0]
