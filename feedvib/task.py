@@ -72,7 +72,7 @@ def make_observation_one(position_error_mm: float, velocity_mm_s: float,
     """:func:`make_observation` for one rig from plain floats (same values)."""
     values = [position_error_mm * (1.0 / POSITION_SCALE_MM),
               velocity_mm_s * (1.0 / velocity_limit_mm_s)]
-    values += [y * (1.0 / DEFLECTION_SCALE_MM) for y in deflection_window_mm]
+    values += map((1.0 / DEFLECTION_SCALE_MM).__mul__, deflection_window_mm)
     # Clipping is rare: test first, it is cheaper than clipping every value.
     if max(values) > OBS_CLIP or min(values) < -OBS_CLIP:
         values = [min(max(v, -OBS_CLIP), OBS_CLIP) for v in values]

@@ -67,6 +67,13 @@ class FeedDriveBatch:
         self.last_unsettled_step = np.zeros(batch_size, dtype=np.int64)
         self.episode_return = np.zeros(batch_size)
         self.state_one: list[float] = []
+        axis, task = config.axis, config.task
+        # What step_one reads every step, looked up once.
+        self._constants_one = (
+            config.limits, axis.accel_limit_mm_s2, axis.tau_v_s, self.dt_s,
+            self.velocity_limit_mm_s, config.sensors.encoder_resolution_mm,
+            task.position_tol_frac, task.position_tol_min_mm, task.vibration_tol_mm,
+            task.horizon_steps)
         """Rig 0's plant state after the last :meth:`step_one`, as floats."""
 
     # --- episodes -------------------------------------------------------------------------
@@ -161,13 +168,12 @@ class FeedDriveBatch:
 
         :returns: observation (obs_dim,), reward, goal, truncated, applied command (mm/s).
         """
-        cfg = self.config
-        axis, task = cfg.axis, self.task
         plant = self.plant
         state = plant.state
-        command = clamp_velocity_one(float(action) * self.velocity_limit_mm_s, state.item(0),
-                                     cfg.limits, axis.accel_limit_mm_s2, axis.tau_v_s,
-                                     self.dt_s, state.item(1))
+        (limits, accel_limit, tau, dt, v_limit, resolution, tol_frac, tol_min, vibration_tol,
+         horizon) = self._constants_one
+        command = clamp_velocity_one(float(action) * v_limit, state.item(0), limits,
+                                     accel_limit, tau, dt, state.item(1))
         cycles = self.sensor.request()
         end, deflection = plant.advance_one(command, cycles, OUT_DEFLECTION)
         measured = self.sensor.push_one(deflection, rng)
@@ -177,20 +183,18 @@ class FeedDriveBatch:
         self.history_mm[0] = history
         steps = self.steps.item(0) + 1
         self.steps[0] = steps
-        resolution = cfg.sensors.encoder_resolution_mm
         target = self.target_mm.item(0)
         position, velocity = end[0], end[1]
         error = round(position / resolution) * resolution - target
-        distance = abs(target - self.start_mm.item(0))
-        tolerance = max(task.position_tol_frac * distance, task.position_tol_min_mm)
-        goal = abs(error) <= tolerance and max(map(abs, history)) <= task.vibration_tol_mm
+        tolerance = max(tol_frac * abs(target - self.start_mm.item(0)), tol_min)
+        goal = abs(error) <= tolerance and max(map(abs, history)) <= vibration_tol
         if not goal:
             self.last_unsettled_step[0] = steps
         reward = 0.0 if goal else -1.0
         self.episode_return[0] += reward
-        truncated = steps >= task.horizon_steps
+        truncated = steps >= horizon
         self.state_one = end
-        return (make_observation_one(error, velocity, history, self.velocity_limit_mm_s),
+        return (make_observation_one(error, velocity, history, v_limit),
                 reward, goal, truncated, command)
 
     # --- views ----------------------------------------------------------------------------
