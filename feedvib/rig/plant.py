@@ -332,21 +332,31 @@ class BatchPlant:
         p = self.params
         self._state_one: np.ndarray | None = None
         self._x_one = np.zeros(self.n_states + 2)
-        # Rig 0's tables for advance_one. Transitions get two zero rows, so that their product
-        # is a [state; input; friction] vector with the input slots to fill in; output rows
-        # are flat (3·(K+1), n+2): all samples of a regime in one product.
+        self._tables_one: tuple[np.ndarray, np.ndarray] | None = None  # built when used
+        self._scalars = (p.coulomb_mm_s2[0].item(), p.tau_v_s[0].item(),
+                         p.accel_limit_mm_s2[0].item(), self._tables[-1][0].item())
+
+    def _build_tables_one(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rig 0's tables for :meth:`advance_one`, each one product per regime.
+
+        Transitions get two zero rows, so that their product is a ``[state; input; friction]``
+        vector with the input slots still to fill in. Output rows are flat and output-major
+        (row o·(K+1) + j is output o at cycle j), so one product gives every sample.
+
+        :returns: the saturated stack ``[E_0; 0; 0; E_1; 0; 0; …; E_K; 0; 0; outputs]``
+            ((K+1)(n+2) + 3(K+1), n+2) and the lag stacks ``[E_m; 0; 0; outputs]`` for
+            m = 0…K ((K+1), n+2 + 3(K+1), n+2).
+        """
         k, n = self.cycles_per_step, self.n_states
         trans_sat, out_sat, trans_lag, out_lag = (t[0] for t in self._tables[:4])
         pad = np.zeros((k + 1, 2, n + 2))
-        sat_trans = np.concatenate([trans_sat, pad], axis=1)
+        sat_trans = np.concatenate([trans_sat, pad], axis=1).reshape(-1, n + 2)
         flat = lambda out: out.transpose(1, 0, 2).reshape(-1, n + 2)  # noqa: E731
-        # lag_stacks[m] = [Φᵐ|Γₘ; 0; 0; all lag output rows]: state and samples together.
         lag_stacks = np.concatenate(
             [trans_lag, pad, np.broadcast_to(flat(out_lag), (k + 1, 3 * (k + 1), n + 2))],
             axis=1)
-        self._tables_one = (sat_trans, np.ascontiguousarray(flat(out_sat)), lag_stacks)
-        self._scalars = (p.coulomb_mm_s2[0].item(), p.tau_v_s[0].item(),
-                         p.accel_limit_mm_s2[0].item(), self._tables[-1][0].item())
+        self._tables_one = np.concatenate([sat_trans, flat(out_sat)]), lag_stacks
+        return self._tables_one
 
     def _build_tables(self, params: PlantBatchParams) -> tuple[np.ndarray, ...]:
         # Augmented transitions E_j = [Φʲ | Γⱼ] (B, K+1, n, n+2) act on [state; input], and
@@ -472,7 +482,7 @@ class BatchPlant:
         """
         n, k = self.n_states, self.cycles_per_step
         coulomb, tau, accel_limit, band = self._scalars
-        sat_trans, sat_out, lag_stacks = self._tables_one
+        sat_stack, lag_stacks = self._tables_one or self._build_tables_one()
         cmd = float(velocity_cmd_mm_s)
         # x = [state; input; friction] lives in the array self.state views, so the next step
         # reuses the last product instead of concatenating (in-place writes such as reset()
@@ -500,11 +510,13 @@ class BatchPlant:
             x[n + 1] = friction
             # The saturated outputs include the velocity trace (rows K+1…2K+1, the same
             # numbers as the batch path's velocity rows: C selects them exactly).
-            at_sat = (sat_out @ x).tolist()
+            # All saturated states and outputs in one product: states first, n + 2 rows each.
+            all_sat = sat_stack @ x
+            at_sat = all_sat[span * (n + 2):].tolist()
             k_sat = 0
             while k_sat < k and abs(cmd - at_sat[span + k_sat]) > band:
                 k_sat += 1
-            x_mid = sat_trans[k_sat] @ x
+            x_mid = all_sat[k_sat * (n + 2):(k_sat + 1) * (n + 2)]
             x_mid[n] = cmd
             x_mid[n + 1] = friction
             # Lag-regime state and samples (output rows j − k_sat) in one product.
