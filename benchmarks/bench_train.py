@@ -25,6 +25,12 @@ settings (few large minibatches) leave it less to lose.
 
 Target (issue 7): fast ≥ 10× stock and ≥ 2,000 env steps/s; ``passed`` requires the ratio
 in both settings and the throughput with the tuned one.
+
+``rollout_collection`` times rollout collection alone (tuned settings, one model, CPU
+seconds per rollout of 32 × 150 steps, best of alternating repeats): sb3-contrib's
+``RecurrentPPO.collect_rollouts`` loop against :class:`FastRecurrentPPO`'s, which collects
+the very same rollouts (``tests/test_fast_recurrent.py``), and the share of a fast
+learn() cycle it takes.
 """
 
 from __future__ import annotations
@@ -76,6 +82,32 @@ def _compare(config: TrainConfig, stock_defaults: bool) -> dict:
     }
 
 
+def _rollout_collection(config: TrainConfig, repeats: int = 4) -> dict:
+    """CPU seconds per rollout of the stock and the fast collection loop on one model."""
+    rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
+    model = make_model(config, make_train_env(config, rig), cls=FastRecurrentPPO)
+    model._setup_learn(10 * repeats * model.n_steps * config.n_envs)
+    callback = model._init_callback(None)
+    loops = {"stock": RecurrentPPO.collect_rollouts, "fast": FastRecurrentPPO.collect_rollouts}
+    cpu_s: dict[str, list[float]] = {name: [] for name in loops}
+    train_cpu_s = []
+    for _ in range(repeats):
+        # Alternating, so that both loops see the same machine load.
+        for name, loop in loops.items():
+            start = time.process_time()
+            loop(model, model.env, callback, model.rollout_buffer, model.n_steps)
+            cpu_s[name].append(time.process_time() - start)
+        start = time.process_time()
+        model.train()
+        train_cpu_s.append(time.process_time() - start)
+    stock, fast, update = min(cpu_s["stock"]), min(cpu_s["fast"]), min(train_cpu_s)
+    return {"stock_loop_cpu_s_per_rollout": round(stock, 4),
+            "fast_loop_cpu_s_per_rollout": round(fast, 4),
+            "ratio_stock_to_fast_loop": round(stock / fast, 2),
+            "update_cpu_s_per_rollout": round(update, 4),
+            "fast_collection_share_of_cycle": round(fast / (fast + update), 3)}
+
+
 def run() -> dict:
     th.set_num_threads(1)
     load_before = os.getloadavg()[0]
@@ -90,6 +122,7 @@ def run() -> dict:
                                  "n_epochs": 10, "lstm_hidden_size": 256,
                                  **_compare(sb3, True)},
     }
+    results["rollout_collection"] = _rollout_collection(tuned)
     ratios = [results[k]["ratio_fast_to_stock_cpu"] for k in ("tuned", "sb3_contrib_defaults")]
     results.update({
         "load_average_1min_before_after": [round(load_before, 2),

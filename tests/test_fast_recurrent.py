@@ -242,6 +242,21 @@ def test_training_bit_identical_to_stock_collection() -> None:
                                   models[1].rollout_buffer.actions)
 
 
+def test_training_on_feed_drive_bit_identical_to_stock_collection() -> None:
+    """The bench's env and hyperparameters (fewer envs, two epochs): same weights, bit for bit."""
+    from feedvib.train.ppo_lstm import make_model, make_train_env
+
+    config = TrainConfig(n_envs=4, n_steps=150, batch_size=300, n_epochs=2)
+    rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
+    weights = []
+    for cls in (_StockCollectionPPO, FastRecurrentPPO):
+        model = make_model(config, make_train_env(config, rig), cls=cls)
+        model.learn(2 * config.n_steps * config.n_envs)
+        weights.append([p.detach().clone() for p in model.policy.parameters()])
+    for p_old, p_new in zip(*weights, strict=True):
+        assert th.equal(p_old, p_new)
+
+
 def _first_updates(seed: int) -> list[th.Tensor]:
     model = FastRecurrentPPO("MlpLstmPolicy", _env(seed=seed), **{**HYPER, "seed": seed})
     model.learn(2 * N_STEPS * N_ENVS)
