@@ -5,8 +5,9 @@ run in-process, against the virtual rig — a virtual PLC speaking real ADS on l
 the virtual camera served as MJPEG over HTTP::
 
     1 calibrate   render board views with the virtual camera, calibrate them (+ mm per px)
-    2 record      random moves over ADS, deflection tracked on the MJPEG camera stream
-    3 fit         grey-box surrogate with confidence intervals from the recording
+    2 record      random moves over ADS, deflection tracked on the MJPEG camera stream, then
+                  random moves over ADS with the PLC's deflection sensor (the fit input)
+    3 fit         grey-box surrogate with confidence intervals from the ADS recording
     4 train       PPO-LSTM on the surrogate, randomised over its uncertainty (a few minutes)
     5 eval        the policy vs. unshaped, ZV, ZVD, EI and the optimal move, over ADS
     6 robustness  the same on the simulated rig with the true frequency ±20 % off the model
@@ -33,6 +34,9 @@ ADS_PORT = 49040
 """TCP port of the demo's virtual PLC (loopback only); the next two ports are used too."""
 MJPEG_PORT = 8118
 """HTTP port of the demo's virtual camera stream (loopback only)."""
+CAMERA_RECORD_S = 15.0  # at most; a third of the fit recording
+"""Length of the camera recording over ADS, s (it shows the camera path; the fit uses the
+recording of the PLC's sensor)."""
 PLC_RT_PRIORITY = 30
 """The virtual PLC's task runs under SCHED_FIFO where the process may (like a real PLC's);
 the control loops of record and eval ask for a lower priority."""
@@ -147,33 +151,35 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
     from feedvib.rig.plc import VirtualPlc
 
     # One virtual PLC per ADS stage: it burns a core in real time, which training needs.
-    recording = work / "recording.mcap"
+    camera_s = min(b.record_s / 3.0, CAMERA_RECORD_S)
     record = ["record", "--ads", rig.ads.net_id, "--rig", str(rig_file), "--program", "moves",
-              "--duration", str(b.record_s), "-o", str(recording), "--force"]
+              "--duration", str(camera_s), "-o", str(work / "recording-camera.mcap"), "--force"]
     with VirtualPlc(rig, port=ads_port, mjpeg_port=mjpeg_port,
                     rt_priority=PLC_RT_PRIORITY) as plc:
-        done = stage("record", f"{b.record_s:g} s of random moves over ADS "
-                     f"({plc.address}), camera {plc.mjpeg_url}")
+        done = stage("record", f"{camera_s:g} s over ADS ({plc.address}) with the camera "
+                     f"{plc.mjpeg_url}, then {b.record_s:g} s with the PLC's deflection "
+                     f"sensor for the fit")
         try:
             _feedvib(*record, "--camera", str(plc.mjpeg_url),
                      "--calibration", str(work / "camera.yaml"))
         except DemoError:
-            camera_failed = True
-        else:
-            camera_failed = False
-    if camera_failed:
-        # Rendering, JPEG coding and tracking 120 frames/s share the CPU with the real-time
-        # ADS loop; on a machine too busy for both, the link times out. The PLC's own
-        # camera-like deflection sensor (same fps, latency, noise) measures the same rig.
-        say("the camera recording failed (see above); recording the PLC's deflection "
-            "sensor instead")
-        # A fresh server on the next port: pyads keeps one connection per address per process.
-        backup = _on_port(rig, ads_port + 1)
-        backup_file = work / "virtual-rig-b.toml"
-        backup_file.write_text(to_toml(backup))
-        record[record.index(str(rig_file))] = str(backup_file)
-        with VirtualPlc(backup, port=ads_port + 1, rt_priority=PLC_RT_PRIORITY):
-            _feedvib(*record, "--deflection-symbol", rig.ads.symbols.deflection)
+            # Rendering, JPEG coding and tracking 120 frames/s share the CPU with the
+            # real-time ADS loop; on a machine too busy for both, the link times out.
+            say("the camera recording failed (see above); continuing with the PLC's sensor")
+    # The fit input: the deflection sensor the policy is evaluated with (the rig file's
+    # deflection source), read in the axis' sum-read. The virtual camera's frames carry
+    # stamps that jitter by several ms when the machine is loaded (rendering runs late),
+    # which the fit measures (deflection_timing_jitter_s) but which biases the mode gain low
+    # (a 60 s run: 10 ms, gain 0.69 for 1.0). A fresh server on the next port: pyads keeps
+    # one connection per address per process.
+    recording = work / "recording.mcap"
+    sensor_rig = _on_port(rig, ads_port + 1)
+    sensor_file = work / "virtual-rig-b.toml"
+    sensor_file.write_text(to_toml(sensor_rig))
+    with VirtualPlc(sensor_rig, port=ads_port + 1, rt_priority=PLC_RT_PRIORITY):
+        _feedvib("record", "--ads", rig.ads.net_id, "--rig", str(sensor_file), "--program",
+                 "moves", "--duration", str(b.record_s), "-o", str(recording), "--force",
+                 "--deflection-symbol", rig.ads.symbols.deflection)
     done()
 
     done = stage("fit", "grey-box surrogate with 95 % intervals, from the ADS recording")
