@@ -90,7 +90,9 @@ class FrameSensor:
             if cycle > start or (start == 0 and cycle == 0):
                 cycles.append(cycle - start)
             n += 1
-        return n, np.asarray(cycles, dtype=np.intp), cycles
+        frames = np.asarray(cycles, dtype=np.intp)
+        frames.flags.writeable = False  # shared by every step served from the cache
+        return n, frames, cycles
 
     def push(self, values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Take the true deflection (B, F) at the cycles from the last :meth:`request`.
