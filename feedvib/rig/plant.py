@@ -504,13 +504,12 @@ class BatchPlant:
             base = n + 2
             samples = [out[base + o + j] for j in cycles for o in offsets]
         else:
-            # Saturated cycles first: their count from the saturated velocity trace, then
-            # states and samples up to there from x_sat, the rest from the lag regime.
+            # Saturated cycles first, then lag cycles. One product gives every saturated
+            # state (n + 2 rows each) and output; the outputs include the velocity trace
+            # that counts the saturated cycles (the same numbers as the batch path's
+            # velocity rows: C selects them exactly).
             x[n] = accel_limit * ((error > 0) - (error < 0))
             x[n + 1] = friction
-            # The saturated outputs include the velocity trace (rows K+1…2K+1, the same
-            # numbers as the batch path's velocity rows: C selects them exactly).
-            # All saturated states and outputs in one product: states first, n + 2 rows each.
             all_sat = sat_stack @ x
             at_sat = all_sat[span * (n + 2):].tolist()
             k_sat = 0
