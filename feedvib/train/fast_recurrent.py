@@ -22,13 +22,17 @@ the stock loop's up to float rounding (``tests/test_fast_recurrent.py`` holds th
 instead of one tensor per sequence (same tensors, bit for bit).
 
 :meth:`FastRecurrentPPO.collect_rollouts` is the stock loop with the per-step overheads
-taken out: one ``no_grad`` block per rollout instead of per step, the observation and the
-episode starts wrapped with ``torch.from_numpy`` (no copy), the LSTM step called as the
-``torch.lstm`` kernel ``nn.LSTM`` itself calls (no module dispatch, no checks), the
-bootstrap values of truncated episodes through the same light path. Every number is
-computed by the same kernels on the same operands in the same order as in the stock loop,
-so rollouts (actions, values, log-probabilities, LSTM states, rewards) are bit for bit the
-stock ones (``tests/test_fast_recurrent.py`` compares them with ``==``).
+taken out (:meth:`FastRecurrentActorCriticPolicy.step`): the LSTM step called as the
+``torch.lstm`` kernel that ``nn.LSTM`` itself calls (no module dispatch, no checks, no test
+for starts inside a one-step sequence), the MLP heads as their functional calls, the
+Gaussian action drawn and scored without building a ``torch.distributions.Normal``, the
+episode-start mask made in numpy; the bootstrap values of truncated episodes take the same
+light path. Every number comes from the same kernels on the same operands in the same
+order as in the stock loop, and the same RNG draws, so rollouts (actions, values,
+log-probabilities, LSTM states, rewards) are bit for bit the stock ones
+(``tests/test_fast_recurrent.py`` compares them with ``==``). The optimiser is Adam's
+multi-tensor (``foreach``) variant, whose updates equal the single-tensor loop's bit for bit
+on CPU (tested) and save its Python loop over the parameters.
 """
 
 from __future__ import annotations
@@ -217,6 +221,7 @@ class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
         """Whether :meth:`step` applies: actor and critic each have their own LSTM and SB3's
         own MLP heads (the default); other layouts take the stock ``forward``."""
         return (self.lstm_critic is not None and not self.shared_lstm
+                and not self.lstm_actor.batch_first and not self.lstm_critic.batch_first
                 and type(self.mlp_extractor) is MlpExtractor
                 and type(self.value_net) is nn.Linear)
 
@@ -356,7 +361,8 @@ class FastRecurrentPPO(RecurrentPPO):
         """The stock ``RecurrentPPO.collect_rollouts`` with less overhead per step, same results.
 
         See the module docstring; falls back to the stock loop for layouts or features the
-        light path does not cover (gSDE, discrete or dict spaces, a shared or no critic LSTM).
+        light path does not cover (gSDE, a GPU, discrete or dict spaces, a shared or no
+        critic LSTM).
 
         :param env: the training VecEnv.
         :param callback: called at every step and at the rollout's start and end.
@@ -365,7 +371,8 @@ class FastRecurrentPPO(RecurrentPPO):
         :return: False if a callback stopped the rollout early.
         """
         policy = self.policy
-        if (self.use_sde or not isinstance(policy, FastRecurrentActorCriticPolicy)
+        if (self.use_sde or self.device.type != "cpu"
+                or not isinstance(policy, FastRecurrentActorCriticPolicy)
                 or not policy.has_fast_step or not isinstance(self.action_space, spaces.Box)
                 or not isinstance(rollout_buffer, RecurrentRolloutBuffer)
                 or isinstance(self._last_obs, dict)):
