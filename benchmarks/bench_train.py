@@ -3,7 +3,7 @@
 Both train on the same feed-drive VecEnv (the run's shaping wrapper included) with the
 default :class:`~feedvib.train.config.TrainConfig` hyperparameters and one torch thread,
 side by side in this run: stock for one rollout-and-update cycle (it is slow), fast for
-several. Throughput is env steps per second of ``learn()``, rollout collection and the PPO
+several, each run ``REPEATS`` times alternately, the best run counting. Throughput is env steps per second of ``learn()``, rollout collection and the PPO
 update included, measured two ways:
 
 * per CPU second of the process (``time.process_time``): what one dedicated core delivers.
@@ -50,6 +50,8 @@ STOCK_CYCLES = 1
 """Rollout-and-update cycles timed for stock RecurrentPPO."""
 FAST_CYCLES = 5
 """Cycles timed for the fast version."""
+REPEATS = 2
+"""Alternating timed runs of each implementation; the best one counts."""
 
 
 def _throughput(cls: type, config: TrainConfig, cycles: int, stock_defaults: bool = False
@@ -70,9 +72,19 @@ def _throughput(cls: type, config: TrainConfig, cycles: int, stock_defaults: boo
 
 
 def _compare(config: TrainConfig, stock_defaults: bool) -> dict:
-    stock_cpu, stock_wall = _throughput(RecurrentPPO, config, STOCK_CYCLES, stock_defaults)
-    fast_cpu, fast_wall = _throughput(FastRecurrentPPO, config, FAST_CYCLES, stock_defaults)
+    # Best of REPEATS alternating runs each: on the shared machine even CPU time varies by
+    # tens of percent with the load; the best run is the least disturbed one, and
+    # alternating gives both implementations the same chances.
+    stock_runs, fast_runs = [], []
+    for _ in range(REPEATS):
+        stock_runs.append(_throughput(RecurrentPPO, config, STOCK_CYCLES, stock_defaults))
+        fast_runs.append(_throughput(FastRecurrentPPO, config, FAST_CYCLES, stock_defaults))
+    stock_cpu, stock_wall = max(stock_runs)
+    fast_cpu, fast_wall = max(fast_runs)
     return {
+        "repeats": REPEATS,
+        "fast_steps_per_cpu_s_all_runs": [round(run[0], 1) for run in fast_runs],
+        "stock_steps_per_cpu_s_all_runs": [round(run[0], 1) for run in stock_runs],
         "stock_steps_per_cpu_s": round(stock_cpu, 1),
         "fast_steps_per_cpu_s": round(fast_cpu, 1),
         "ratio_fast_to_stock_cpu": round(fast_cpu / stock_cpu, 2),
