@@ -36,6 +36,12 @@ from mcap.records import (
     SummaryOffset,
 )
 
+# MCAP record opcodes (the spec's numbering), shared by the reader and the recovery scan.
+OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_STATISTICS = 0x07, 0x08, 0x0B
+OP_METADATA, OP_METADATA_INDEX, OP_DATA_END = 0x0C, 0x0D, 0x0F
+
+
 MAGIC = b"\x89MCAP0\r\n"
 #: opcode, record length, channel id, sequence, log time, publish time (then the data).
 MESSAGE_HEADER = struct.Struct("<BQHIQQ")

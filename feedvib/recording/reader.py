@@ -34,15 +34,18 @@ from feedvib.recording import schema as sc
 from feedvib.recording.mcapfile import (
     FOOTER_LENGTH,
     MAGIC,
+    OP_CHANNEL,
+    OP_CHUNK_INDEX,
+    OP_FOOTER,
+    OP_MESSAGE,
+    OP_METADATA_INDEX,
+    OP_SCHEMA,
+    OP_STATISTICS,
     Truncated,
     decompress_chunk,
     iter_records,
     read_record,
 )
-
-_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x03, 0x04, 0x05, 0x06
-_OP_MESSAGE_INDEX, _OP_CHUNK_INDEX, _OP_METADATA = 0x07, 0x08, 0x0C
-_OP_METADATA_INDEX, _OP_STATISTICS, _OP_FOOTER = 0x0D, 0x0B, 0x02
 
 
 def recover_hint(name: str) -> str:
@@ -157,7 +160,7 @@ def closed_cleanly(data: bytes) -> bool:
     """Whether the data ends with a footer and the closing magic (a finished MCAP file)."""
     if len(data) < 2 * len(MAGIC) + FOOTER_LENGTH or not data.endswith(MAGIC):
         return False
-    return data[-len(MAGIC) - FOOTER_LENGTH] == _OP_FOOTER
+    return data[-len(MAGIC) - FOOTER_LENGTH] == OP_FOOTER
 
 
 @dataclass
@@ -183,17 +186,17 @@ def _read_summary(data: bytes, name: str) -> _Summary | None:
     metadata_indexes = []
     try:
         for opcode, a, b in iter_records(data, summary_start, footer_at):
-            if opcode == _OP_SCHEMA:
+            if opcode == OP_SCHEMA:
                 s = read_record(Schema, data, a, b)
                 out.schemas[s.id] = s
-            elif opcode == _OP_CHANNEL:
+            elif opcode == OP_CHANNEL:
                 c = read_record(Channel, data, a, b)
                 out.channels[c.id] = c
-            elif opcode == _OP_CHUNK_INDEX:
+            elif opcode == OP_CHUNK_INDEX:
                 out.chunk_indexes.append(read_record(ChunkIndex, data, a, b))
-            elif opcode == _OP_METADATA_INDEX:
+            elif opcode == OP_METADATA_INDEX:
                 metadata_indexes.append(read_record(MetadataIndex, data, a, b))
-            elif opcode == _OP_STATISTICS:
+            elif opcode == OP_STATISTICS:
                 out.statistics = read_record(Statistics, data, a, b)
         for index in metadata_indexes:
             record = read_record(Metadata, data, index.offset + 9, index.offset + index.length)
@@ -225,7 +228,7 @@ def _scan_chunk(records: bytes) -> dict[int, list[int]]:
     """Offsets of each channel's messages, by walking the chunk (no message index)."""
     out: dict[int, list[int]] = {}
     for opcode, a, _b in iter_records(records, 0, len(records)):
-        if opcode == _OP_MESSAGE:
+        if opcode == OP_MESSAGE:
             (channel_id,) = struct.unpack_from("<H", records, a)
             out.setdefault(channel_id, []).append(a - 9)
     return out

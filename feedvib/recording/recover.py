@@ -21,15 +21,19 @@ import numpy as np
 from feedvib.errors import InputError, OutputError
 from feedvib.recording.mcapfile import (
     MESSAGE_HEADER,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_DATA_END,
+    OP_FOOTER,
+    OP_MESSAGE,
+    OP_METADATA,
+    OP_SCHEMA,
     McapSink,
     Truncated,
     decompress_chunk,
     iter_records,
     read_record,
 )
-
-_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x03, 0x04, 0x05, 0x06
-_OP_METADATA, _OP_DATA_END, _OP_FOOTER = 0x0C, 0x0F, 0x02
 
 
 @dataclass
@@ -64,7 +68,7 @@ class ScanResult:
         """Yield ``(channel_id, sequence, log_time_ns, data)`` in file order."""
         for piece in self.pieces:
             for opcode, a, b in iter_records(piece, 0, len(piece)):
-                if opcode == _OP_MESSAGE:
+                if opcode == OP_MESSAGE:
                     _, _, channel_id, seq, log_ns, _ = MESSAGE_HEADER.unpack_from(piece, a - 9)
                     yield channel_id, seq, log_ns, piece[a + 22:b]
 
@@ -74,13 +78,13 @@ def _add_piece(result: ScanResult, records: bytes, base: int) -> None:
 
     found: dict[int, list[int]] = {}
     for opcode, a, b in iter_records(records, 0, len(records)):
-        if opcode == _OP_MESSAGE:
+        if opcode == OP_MESSAGE:
             (channel_id,) = struct.unpack_from("<H", records, a)
             found.setdefault(channel_id, []).append(a - 9)
-        elif opcode == _OP_SCHEMA:
+        elif opcode == OP_SCHEMA:
             s = read_record(Schema, records, a, b)
             result.schemas[s.id] = s
-        elif opcode == _OP_CHANNEL:
+        elif opcode == OP_CHANNEL:
             c = read_record(Channel, records, a, b)
             result.channels[c.id] = c
     for channel_id, offs in found.items():
@@ -104,16 +108,16 @@ def scan(data: bytes, name: str) -> ScanResult:
     try:
         for opcode, a, b in iter_records(data, 8, len(data)):
             pos = a - 9
-            if opcode == _OP_SCHEMA:
+            if opcode == OP_SCHEMA:
                 s = read_record(Schema, data, a, b)
                 result.schemas[s.id] = s
-            elif opcode == _OP_CHANNEL:
+            elif opcode == OP_CHANNEL:
                 c = read_record(Channel, data, a, b)
                 result.channels[c.id] = c
-            elif opcode == _OP_METADATA:
+            elif opcode == OP_METADATA:
                 m = read_record(Metadata, data, a, b)
                 result.metadata[m.name] = m.metadata
-            elif opcode == _OP_CHUNK:
+            elif opcode == OP_CHUNK:
                 try:
                     records, _, _ = decompress_chunk(data, a, b, validate_crc=True)
                     _add_piece(result, records, base)
@@ -122,14 +126,14 @@ def scan(data: bytes, name: str) -> ScanResult:
                     break
                 base += len(records)
                 result.complete_chunks += 1
-            elif opcode == _OP_MESSAGE:
+            elif opcode == OP_MESSAGE:
                 records = bytes(data[pos:b])
                 _add_piece(result, records, base)
                 base += len(records)
-            elif opcode == _OP_DATA_END:
+            elif opcode == OP_DATA_END:
                 result.data_end_reached = True
                 break
-            elif opcode == _OP_FOOTER:
+            elif opcode == OP_FOOTER:
                 break
     except Truncated as exc:
         result.stopped_at_byte = int(exc.args[0])
