@@ -236,6 +236,7 @@ class PyadsAxis(AxisBase):
         return self
 
     def _connect(self, pyads: Any) -> None:
+        self._lost_because = None
         conn = pyads.Connection(self.net_id, self.ams_port, self.ip)
         self._conn = conn
         with realtime(self.rt_priority):
@@ -285,6 +286,10 @@ class PyadsAxis(AxisBase):
 
     def _require(self) -> Any:
         if self._conn is None:
+            lost = getattr(self, "_lost_because", None)
+            if lost is not None:  # say why, not just that the link is gone
+                raise DeviceError(f"the ADS link to {self.address} was lost earlier ({lost}); "
+                                  f"the PLC watchdog stops the axis")
             raise DeviceError(f"not connected to {self.address}; open the axis first")
         return self._conn
 
@@ -364,8 +369,9 @@ class PyadsAxis(AxisBase):
     def _lost(self, err: BaseException) -> DeviceError:
         self._drop()
         self._enabled = False
-        return DeviceError(f"lost the ADS link to {self.address} ({_ads_text(err)}); the PLC "
-                           f"watchdog stops the axis")
+        self._lost_because = _ads_text(err)
+        return DeviceError(f"lost the ADS link to {self.address} ({self._lost_because}); the "
+                           f"PLC watchdog stops the axis")
 
 
 def _ads_text(err: BaseException) -> str:
