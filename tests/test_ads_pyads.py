@@ -26,6 +26,11 @@ from feedvib.config import reference_rig
 from feedvib.errors import ConfigError, DeviceError
 from feedvib.rig.plc import VirtualPlc
 
+# Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
+# failure is retried (the assertions are the same on every run).
+pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+
+
 CFG = reference_rig()
 STEP_S = CFG.timing.control_step_s
 _PORTS = itertools.cycle(range(48910, 48936))

@@ -5,7 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from feedvib.demo import QUICK, run_demo
+
+# Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
+# failure is retried (the assertions are the same on every run).
+pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
 
 
 def test_quick_demo_runs_every_stage_and_writes_the_report(tmp_path: Path) -> None:

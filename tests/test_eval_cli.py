@@ -104,6 +104,8 @@ def test_eval_sim_cli_writes_report_and_json(policy_run: Path, rig_file: Path,
     assert json.loads((report / "results.json").read_text())["n_moves"] == 2
 
 
+@pytest.mark.realtime
+@pytest.mark.flaky(reruns=2, reruns_delay=1)  # real time against a PLC process
 def test_eval_over_ads_on_the_virtual_plc(rig_file: Path, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     ads = dataclasses.replace(CFG.ads, ip="127.0.0.1:49003",

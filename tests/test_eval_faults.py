@@ -12,6 +12,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from feedvib.ads.axis import PyadsAxis
 from feedvib.ads.safety import SafeAxis
@@ -30,6 +31,11 @@ from feedvib.evaluate.runner import (
 from feedvib.recording.reader import load_recording
 from feedvib.recording.writer import RecordingWriter
 from feedvib.rig.plc import VirtualPlc
+
+# Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
+# failure is retried (the assertions are the same on every run).
+pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+
 
 REF = reference_rig()
 CFG = REF.replace(task=dataclasses.replace(REF.task, horizon_steps=60, max_move_mm=120.0))

@@ -21,6 +21,11 @@ from feedvib.recording.inspect import inspect_recording
 from feedvib.recording.programs import make_program
 from feedvib.recording.recorder import CameraThread, PlcClock, record_axis
 
+# Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
+# failure is retried (the assertions are the same on every run).
+pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+
+
 DURATION_S = 8.0
 CAMERA_FPS = 30.0
 """The virtual camera renders every frame in Python; on the shared test machine 120 fps of

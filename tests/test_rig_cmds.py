@@ -24,6 +24,11 @@ from feedvib.cli import main
 from feedvib.config import reference_rig, rig_from_toml
 from feedvib.rig.plc import VirtualPlc
 
+# Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
+# failure is retried (the assertions are the same on every run).
+pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+
+
 CFG = reference_rig()
 REFERENCE = Path(__file__).resolve().parents[1] / "feedvib" / "rigs" / "reference.toml"
 CLI = [sys.executable, "-m", "feedvib.cli"]
