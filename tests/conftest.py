@@ -3,6 +3,25 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+
+import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("FEEDVIB_BLAS_THREADS", "1")
+
+
+@pytest.fixture
+def cli_error_line(capsys: pytest.CaptureFixture[str]) -> Callable[[list[str]], str]:
+    """Run ``feedvib ARGV`` in-process; assert exit 2 with one ``error:`` line and return it."""
+    from feedvib.cli import main
+
+    def run(argv: list[str]) -> str:
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err, err
+        return err
+
+    return run

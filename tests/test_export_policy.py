@@ -127,30 +127,20 @@ def test_episode_start_resets_the_state(fast_run: Path, tmp_path: Path) -> None:
     assert np.all(np.abs(reset[0]) <= 1.0)  # actions are clipped to the action box
 
 
-def _error_line(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "\n" not in err, err
-    return err
-
-
-def test_bad_runs_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]
-                                       ) -> None:
+def test_bad_runs_exit_2_with_one_line(tmp_path: Path, cli_error_line) -> None:
     out = str(tmp_path / "p.onnx")
-    assert "does not exist" in _error_line(capsys, ["export-policy", str(tmp_path / "nope"),
+    assert "does not exist" in cli_error_line(["export-policy", str(tmp_path / "nope"),
                                                     "-o", out])
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert "no model" in _error_line(capsys, ["export-policy", str(empty), "-o", out])
+    assert "no model" in cli_error_line(["export-policy", str(empty), "-o", out])
     junk = tmp_path / "junk.zip"
     junk.write_text("not a zip")
-    assert "not an SB3 model" in _error_line(capsys, ["export-policy", str(junk), "-o", out])
+    assert "not an SB3 model" in cli_error_line(["export-policy", str(junk), "-o", out])
     ppo = PPO("MlpPolicy", FeedDriveVecEnv(n_envs=1, seed=0), n_steps=16, batch_size=16,
               device="cpu")
     ppo.save(tmp_path / "ppo.zip")
-    assert "not a recurrent" in _error_line(capsys, ["export-policy", str(tmp_path / "ppo.zip"),
+    assert "not a recurrent" in cli_error_line(["export-policy", str(tmp_path / "ppo.zip"),
                                                      "-o", out])
 
 
@@ -169,10 +159,10 @@ def test_actions_beyond_the_box_are_clipped_like_predict(fast_run: Path, tmp_pat
 
 
 def test_unsupported_opset_and_negative_check_exit_2(fast_run: Path, tmp_path: Path,
-                                                     capsys: pytest.CaptureFixture[str]) -> None:
+                                                     cli_error_line) -> None:
     out = str(tmp_path / "p.onnx")
-    assert "opset 7 is not supported" in _error_line(
-        capsys, ["export-policy", str(fast_run), "-o", out, "--opset", "7"])
-    assert "--check-episodes" in _error_line(
-        capsys, ["export-policy", str(fast_run), "-o", out, "--check-episodes", "-1"])
+    assert "opset 7 is not supported" in cli_error_line(
+        ["export-policy", str(fast_run), "-o", out, "--opset", "7"])
+    assert "--check-episodes" in cli_error_line(
+        ["export-policy", str(fast_run), "-o", out, "--check-episodes", "-1"])
     assert not Path(out).exists()

@@ -115,28 +115,18 @@ def test_sampled_settings_are_valid_train_configs(seed: int, n_envs: int) -> Non
     assert 3e-5 <= config.learning_rate <= 3e-3
 
 
-def _error_line(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "\n" not in err, err
-    return err
-
-
-def test_bad_input_exits_2_with_one_line(tmp_path: Path,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_input_exits_2_with_one_line(tmp_path: Path, cli_error_line) -> None:
     out = ["-o", str(tmp_path / "t")]
-    assert "--trials" in _error_line(capsys, ["tune", "--trials", "0", *out])
-    assert "--steps-per-trial" in _error_line(capsys, ["tune", "--steps-per-trial", "0", *out])
-    assert "not a file" in _error_line(capsys, ["tune", "--rig", str(tmp_path / "no.toml"),
+    assert "--trials" in cli_error_line(["tune", "--trials", "0", *out])
+    assert "--steps-per-trial" in cli_error_line(["tune", "--steps-per-trial", "0", *out])
+    assert "not a file" in cli_error_line(["tune", "--rig", str(tmp_path / "no.toml"),
                                                 *out])
-    assert "neither a database URL" in _error_line(capsys, ["tune", "--storage", "nonsense",
+    assert "neither a database URL" in cli_error_line(["tune", "--storage", "nonsense",
                                                             *out])
-    assert "unsupported database" in _error_line(capsys, ["tune", "--storage",
+    assert "unsupported database" in cli_error_line(["tune", "--storage",
                                                           "redis://localhost/0", *out])
     # Nothing listens on port 1 of the loopback: the connection is refused at once.
-    err = _error_line(capsys, ["tune", "--storage",
+    err = cli_error_line(["tune", "--storage",
                                "postgresql://feedvib:secret@127.0.0.1:1/optuna", *out])
     assert "cannot reach the study storage" in err
     assert "secret" not in err  # the password is not printed
