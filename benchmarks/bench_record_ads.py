@@ -1,0 +1,121 @@
+"""Recording over ADS with the camera, 60 s: the must-show of issue 5 that needs a live PLC.
+
+The virtual PLC runs in its own process (real ADS on loopback, 1 ms task) streaming the virtual
+camera as MJPEG at the reference rig's 120 fps; the recorder runs the ``moves`` program at the
+20 ms control rate and tracks the stream. Targets: zero dropped axis samples, frames at ≥ 90 %
+of the camera rate, camera-to-truth time alignment within one frame (the simulator's true
+deflection, polled in the PLC process, is the reference). No stock alternative exists for this
+one; the numbers are absolute, with the load average recorded beside them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from feedvib.config import reference_rig
+from feedvib.recording import RecordingWriter, load_recording
+
+_PLC = """
+import signal, sys, threading, time
+import numpy as np
+from feedvib.config import reference_rig
+from feedvib.rig.plc import VirtualPlc
+
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *args: stop.set())
+samples = []
+with VirtualPlc(reference_rig(), port=int(sys.argv[2]), mjpeg_port=int(sys.argv[3]),
+                rt_priority=20) as plc:
+    print(plc.mjpeg_url, flush=True)
+    while not stop.is_set():
+        _, outputs, _, deflection = plc.snapshot()
+        samples.append((outputs.cycle, deflection))
+        time.sleep(0.002)
+np.save(sys.argv[1], np.array(samples))
+"""
+
+
+def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
+    import dataclasses
+    import signal
+    import subprocess
+    import sys
+
+    from feedvib.ads import PyadsAxis
+    from feedvib.recording.inspect import inspect_recording
+    from feedvib.recording.programs import make_program
+    from feedvib.recording.recorder import CameraThread, PlcClock, record_axis
+    from feedvib.vision.camera_model import CameraModel
+    from feedvib.vision.sources import VideoCaptureSource
+    from feedvib.vision.track import DeflectionTracker
+
+    config = reference_rig()
+    path, truth_file = tmp_path / "ads.mcap", tmp_path / "truth.npy"
+    plc = subprocess.Popen([sys.executable, "-c", _PLC, str(truth_file), "48990", "8109"],
+                           stdout=subprocess.PIPE, text=True)
+    try:
+        url = plc.stdout.readline().strip()
+        client = config.replace(ads=dataclasses.replace(config.ads, ip="127.0.0.1:48990"))
+        model = CameraModel.default()
+        with RecordingWriter(path, client, camera=model.to_dict()) as writer:
+            camera = CameraThread(VideoCaptureSource(url), DeflectionTracker(model),
+                                  PlcClock(0.001), writer, latency_s=0.0,
+                                  period_s=1.0 / config.sensors.camera_fps)
+            result = record_axis(PyadsAxis(client, rt_priority=20, timeout_s=0.08).open(),
+                                 client, make_program("moves", client,
+                                                      np.random.default_rng(0)),
+                                 duration_s, writer, camera=camera, rt_priority=20)
+    finally:
+        plc.send_signal(signal.SIGTERM)
+        plc.wait(timeout=30)
+    report = inspect_recording(path)
+    rec = load_recording(path)
+    cycles, y_true = np.load(truth_file).T
+    order = np.argsort(cycles, kind="stable")
+    t_true, y_true = cycles[order] / 1000, y_true[order]
+    frames = rec.deflection[rec.deflection["quality"] > 0]
+    t_cam, y_cam = frames["time_s"].to_numpy(), frames["deflection_mm"].to_numpy()
+    inside = (t_cam > t_true[0] + 0.1) & (t_cam < t_true[-1] - 0.1)
+    shifts = np.arange(-0.05, 0.05, 0.0005)
+    errors = [np.mean((y_cam[inside] - np.interp(t_cam[inside] - s, t_true, y_true)) ** 2)
+              for s in shifts]
+    lag = float(shifts[int(np.argmin(errors))])
+    matched = np.interp(t_cam[inside] - lag, t_true, y_true)
+    fps = config.sensors.camera_fps
+    out = {
+        "duration_s": duration_s,
+        "axis_samples": len(rec.axis),
+        "loop_missed_steps": result["loop"]["missed_steps"],
+        "loop_late_steps": result["loop"]["late_steps"],
+        "loop_jitter_p99_ms": round(result["loop"]["jitter_p99_ms"], 3),
+        "dropped_axis_samples": report["channels"]["/axis/state"]["dropped_samples"],
+        "camera_rate_hz": round(report["channels"]["/deflection"]["rate_hz"], 2),
+        "camera_target_hz": fps,
+        "failed_frames": result["failed_frames"],
+        "camera_latency_median_ms": round(1000 * result["camera_latency_median_s"], 2),
+        "alignment_lag_ms": round(1000 * lag, 2),
+        "alignment_correlation": round(float(np.corrcoef(y_cam[inside], matched)[0, 1]), 3),
+        "one_frame_ms": round(1000 / fps, 2),
+    }
+    out["passed"] = bool(out["dropped_axis_samples"] == 0 and out["loop_missed_steps"] == 0
+                         and out["camera_rate_hz"] >= 0.9 * fps and abs(lag) < 1 / fps)
+    return out
+
+
+
+def run() -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        result = _ads_camera(Path(tmp))
+    result["load_average_1min"] = round(os.getloadavg()[0], 2)
+    result["target"] = ("60 s over ADS with the camera: 0 dropped axis samples, ≥ 90 % of the "
+                        "camera rate, alignment within one frame")
+    return result
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(), indent=2))
