@@ -23,6 +23,7 @@ from feedvib.recording import RecordingWriter, load_recording
 _PLC = """
 import signal, sys, threading, time
 import numpy as np
+from feedvib.ads.realtime import realtime_process
 from feedvib.config import reference_rig
 from feedvib.rig.plc import VirtualPlc
 
@@ -30,7 +31,9 @@ stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *args: stop.set())
 samples = []
 with VirtualPlc(reference_rig(), port=int(sys.argv[2]), mjpeg_port=int(sys.argv[3]),
-                rt_priority=20) as plc:
+                rt_priority=20) as plc, realtime_process(19):
+    # The truth poller takes the PLC's lock: real time too, or a preempted poller would
+    # hold the lock (and the interpreter lock) against the PLC task.
     print(plc.mjpeg_url, flush=True)
     while not stop.is_set():
         _, outputs, _, deflection = plc.snapshot()
@@ -56,11 +59,11 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
 
     config = reference_rig()
     path, truth_file = tmp_path / "ads.mcap", tmp_path / "truth.npy"
-    plc = subprocess.Popen([sys.executable, "-c", _PLC, str(truth_file), "48990", "8109"],
+    plc = subprocess.Popen([sys.executable, "-c", _PLC, str(truth_file), "49110", "8130"],
                            stdout=subprocess.PIPE, text=True)
     try:
         url = plc.stdout.readline().strip()
-        client = config.replace(ads=dataclasses.replace(config.ads, ip="127.0.0.1:48990"))
+        client = config.replace(ads=dataclasses.replace(config.ads, ip="127.0.0.1:49110"))
         model = CameraModel.default()
         with RecordingWriter(path, client, camera=model.to_dict()) as writer:
             camera = CameraThread(VideoCaptureSource(url), DeflectionTracker(model),

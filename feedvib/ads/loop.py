@@ -25,12 +25,16 @@ from typing import Any, Protocol
 import numpy as np
 
 from feedvib.ads.axis import AxisIO, AxisState
-from feedvib.ads.realtime import enter_realtime
+from feedvib.ads.realtime import realtime_process
 from feedvib.ads.symbols import describe_error
 from feedvib.errors import ConfigError, SafetyError
 
 Callback = Callable[[AxisState, int], Any]
 """``callback(state, step_index) -> velocity command (mm/s)``."""
+
+TIMELINE_COLUMNS = ("deadline_s", "start_s", "read_done_s", "callback_done_s", "end_s")
+"""Columns of :attr:`ControlLoop.timeline`: the deadline of a step, when it started, when its
+sum-read returned, when the callback returned and when the command was sent."""
 
 
 class Clock(Protocol):
@@ -89,8 +93,8 @@ class LoopStats:
         return asdict(self)
 
 
-def _percentiles(values_s: list[float]) -> tuple[float, float, float]:
-    if not values_s:
+def _percentiles(values_s: np.ndarray) -> tuple[float, float, float]:
+    if not len(values_s):
         return (math.nan, math.nan, math.nan)
     ms = 1000.0 * np.asarray(values_s)
     p50, p99 = np.percentile(ms, [50, 99])
@@ -111,6 +115,10 @@ class ControlLoop:
     :param rt_priority: run under the real-time ``SCHED_FIFO`` policy at this priority (1–99)
         while the loop runs, so a busy machine does not delay its steps; needs root or
         ``CAP_SYS_NICE`` (else the loop runs at normal priority and says so in its stats).
+        The process's other Python threads run real time just below it meanwhile, and the
+        garbage collector skips the objects made before the run
+        (:func:`~feedvib.ads.realtime.realtime_process`: a normal thread holding the
+        interpreter lock while preempted would stall the loop).
     """
 
     def __init__(self, axis: AxisIO, callback: Callback, step_s: float,
@@ -131,6 +139,9 @@ class ControlLoop:
         self.next_deadline_s: float | None = None
         """Clock time at which the step after the last one run would start: the last
         command is in force until then (wait for it before stopping)."""
+        self.timeline: np.ndarray = np.zeros((0, len(TIMELINE_COLUMNS)))
+        """Per step of the last run, clock times (s) in the columns of
+        :data:`TIMELINE_COLUMNS`: which phase of a late step was late."""
 
     def run(self, duration_s: float | None = None, steps: int | None = None) -> LoopStats:
         """Run for ``steps`` steps or ``duration_s`` seconds (one of them).
@@ -146,56 +157,56 @@ class ControlLoop:
             raise ConfigError(f"the loop needs steps ≥ 0, got {steps}")
         in_main = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGTERM, _interrupt) if in_main else None
-        restore = enter_realtime(self.rt_priority)
         try:
-            return self._run(steps, realtime=restore is not None)
+            with realtime_process(self.rt_priority) as realtime:
+                return self._run(steps, realtime=realtime)
         finally:
-            if restore is not None:
-                restore()
             if in_main:
                 signal.signal(signal.SIGTERM, previous)
 
     def _run(self, steps: int, realtime: bool) -> LoopStats:
         clock, step_s = self.clock, self.step_s
-        jitter: list[float] = []
-        io: list[float] = []
-        compute: list[float] = []
+        timeline = np.zeros((steps, len(TIMELINE_COLUMNS)))
+        self.timeline = timeline
         missed = late = 0
         t0 = clock.now()
         k = 0  # deadline index
         done = 0
-        while done < steps:
-            deadline = t0 + k * step_s
-            now = clock.now()
-            if now > deadline + step_s:
-                # Overran a whole step: skip the deadlines that have passed.
-                behind = int((now - t0) / step_s) - k
-                missed += behind
-                k += behind
-                continue
-            clock.sleep_until(deadline)
-            start = clock.now()
-            lag = start - deadline
-            jitter.append(lag)
-            if lag > self.late_s:
-                late += 1
-            state = self.axis.read_state()
-            self.last_state = state
-            if state.error and self.stop_on_fault:
-                raise SafetyError(f"the PLC reports fault {state.error_id} "
-                                  f"({describe_error(state.error_id)}) at cycle "
-                                  f"{state.plc_cycle}; the axis is halted")
-            t_read = clock.now()
-            command = self.callback(state, done)
-            t_cb = clock.now()
-            self.axis.command(command)
-            t_end = clock.now()
-            io.append((t_read - start) + (t_end - t_cb))
-            compute.append(t_cb - t_read)
-            done += 1
-            k += 1
+        try:
+            while done < steps:
+                deadline = t0 + k * step_s
+                now = clock.now()
+                if now > deadline + step_s:
+                    # Overran a whole step: skip the deadlines that have passed.
+                    behind = int((now - t0) / step_s) - k
+                    missed += behind
+                    k += behind
+                    continue
+                clock.sleep_until(deadline)
+                start = clock.now()
+                if start - deadline > self.late_s:
+                    late += 1
+                state = self.axis.read_state()
+                self.last_state = state
+                if state.error and self.stop_on_fault:
+                    raise SafetyError(f"the PLC reports fault {state.error_id} "
+                                      f"({describe_error(state.error_id)}) at cycle "
+                                      f"{state.plc_cycle}; the axis is halted")
+                t_read = clock.now()
+                command = self.callback(state, done)
+                t_cb = clock.now()
+                self.axis.command(command)
+                timeline[done] = (deadline, start, t_read, t_cb, clock.now())
+                done += 1
+                k += 1
+        finally:
+            self.timeline = timeline[:done]  # the steps that ran, also when one raised
         duration = clock.now() - t0
         self.next_deadline_s = t0 + k * step_s
+        timeline = self.timeline
+        jitter = timeline[:, 1] - timeline[:, 0]
+        io = (timeline[:, 2] - timeline[:, 1]) + (timeline[:, 4] - timeline[:, 3])
+        compute = timeline[:, 3] - timeline[:, 2]
         j50, j99, jmax = _percentiles(jitter)
         i50, i99, _ = _percentiles(io)
         _, c99, _ = _percentiles(compute)

@@ -5,21 +5,74 @@ because the scheduler runs other work first. Under ``SCHED_FIFO`` a thread that 
 at once. It needs root or ``CAP_SYS_NICE``; without it everything runs at normal priority and
 the caller is told so (the loop's stats say ``realtime_priority``).
 
-Only threads that sleep most of the time belong here: the loop itself, the ADS library's
-receive thread (born real time by opening the connection inside :func:`realtime`), the virtual
-PLC's task and its ADS connections.
+A real-time *thread* is not enough in Python: every thread of the process shares one
+interpreter lock (GIL). A normal-priority thread that holds the GIL (tracking a camera frame,
+encoding a recording, collecting garbage) and is then preempted by another process keeps the
+real-time loop waiting for as long as the scheduler leaves it off the CPU — tens of ms on a
+loaded machine (priority inversion; measured: loop steps 10–30 ms late, ADS round trips up to
+40 ms with a 2-core machine at load 4). :func:`realtime_process` therefore puts *every*
+Python thread of the process under SCHED_FIFO while a loop runs (the others one priority
+below the loop, so they never delay it for longer than the interpreter's switch interval, which
+it shortens to 0.5 ms), and freezes the garbage collector's view of the objects built during
+setup (:func:`gc.freeze`), so a collection during the loop scans only what the loop made: a
+full collection of a process that has imported torch takes ~200 ms, after the freeze µs.
+
+Threads started inside the block inherit the policy of the thread that starts them (the ADS
+library's receive thread, the virtual PLC's connection threads).
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
+import sys
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 from feedvib.errors import ConfigError
 
 log = logging.getLogger(__name__)
+
+SWITCH_INTERVAL_S = 0.0005
+"""Interpreter switch interval while a real-time block runs, s (Python's default is 5 ms): a
+thread waiting for the GIL gets it within this long of asking."""
+
+_depth = 0
+_depth_lock = threading.Lock()
+
+
+def _check(priority: int) -> None:
+    if not 1 <= priority <= 99:
+        raise ConfigError(f"real-time priority must be in 1..99, got {priority}")
+
+
+def set_thread_realtime(native_id: int, priority: int | None) -> Callable[[], None] | None:
+    """Put the thread with kernel id ``native_id`` (``Thread.native_id``) under SCHED_FIFO.
+
+    :returns: a function that restores its previous policy, or None when ``priority`` is None,
+        the OS refused (logged) or the thread is gone.
+    """
+    if priority is None:
+        return None
+    _check(priority)
+    if not hasattr(os, "sched_setscheduler"):
+        return None
+    try:
+        policy, param = os.sched_getscheduler(native_id), os.sched_getparam(native_id)
+        os.sched_setscheduler(native_id, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as err:  # EPERM without root; ESRCH when the thread has just ended
+        log.info("no real-time priority for thread %d (%s)", native_id, err)
+        return None
+
+    def restore() -> None:
+        try:
+            os.sched_setscheduler(native_id, policy, param)
+        except OSError:  # the thread ended meanwhile
+            pass
+
+    return restore
 
 
 def enter_realtime(priority: int | None) -> Callable[[], None] | None:
@@ -30,17 +83,8 @@ def enter_realtime(priority: int | None) -> Callable[[], None] | None:
     """
     if priority is None:
         return None
-    if not 1 <= priority <= 99:
-        raise ConfigError(f"real-time priority must be in 1..99, got {priority}")
-    if not hasattr(os, "sched_setscheduler"):
-        return None
-    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except OSError as err:
-        log.info("no real-time priority (%s); running at normal priority", err)
-        return None
-    return lambda: os.sched_setscheduler(0, policy, param)
+    _check(priority)
+    return set_thread_realtime(0, priority)
 
 
 @contextmanager
@@ -52,3 +96,82 @@ def realtime(priority: int | None) -> Iterator[bool]:
     finally:
         if restore is not None:
             restore()
+
+
+def _realtime_at(native_id: int) -> int:
+    """The SCHED_FIFO/RR priority of a thread, 0 for a normal one (or one that is gone)."""
+    try:
+        if os.sched_getscheduler(native_id) in (os.SCHED_FIFO, os.SCHED_RR):
+            return os.sched_getparam(native_id).sched_priority
+    except OSError:
+        pass
+    return 0
+
+
+def thread_policies(pid: int | None = None) -> dict[str, tuple[str, int]]:
+    """``thread name → (policy, real-time priority)`` of every thread of a process (Linux).
+
+    To check that the real-time policy reached the threads it should (tests, diagnosis).
+    """
+    pid = os.getpid() if pid is None else pid
+    names = {os.SCHED_OTHER: "other", os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr"}
+    out: dict[str, tuple[str, int]] = {}
+    for tid in sorted(os.listdir(f"/proc/{pid}/task"), key=int):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                name = f.read().strip()
+            policy = os.sched_getscheduler(int(tid))
+            prio = os.sched_getparam(int(tid)).sched_priority
+        except OSError:
+            continue
+        out[f"{name}/{tid}"] = (names.get(policy, str(policy)), prio)
+    return out
+
+
+@contextmanager
+def realtime_process(priority: int | None, others: int | None = None) -> Iterator[bool]:
+    """Run the block as a real-time process: see the module docstring.
+
+    The calling thread gets SCHED_FIFO at ``priority``; every other live Python thread gets
+    ``others`` (default ``priority − 1``); the switch interval drops to
+    :data:`SWITCH_INTERVAL_S`; the objects that exist are frozen out of garbage collection
+    (:func:`gc.freeze`, undone at the end). Nested blocks leave it to the outermost one, so a
+    loop may use it per run inside a caller that holds it for a whole session.
+
+    :param priority: SCHED_FIFO priority of the calling thread (None: no real-time policy,
+        only the switch interval and the frozen collector).
+    :param others: priority of the other threads.
+    :yields: whether the calling thread runs under SCHED_FIFO.
+    """
+    global _depth
+    with _depth_lock:
+        outer = _depth == 0
+        _depth += 1
+    restores: list[Callable[[], None]] = []
+    switch_s = sys.getswitchinterval()
+    try:
+        if outer:
+            gc.freeze()
+            sys.setswitchinterval(min(switch_s, SWITCH_INTERVAL_S))
+        mine = enter_realtime(priority)
+        if mine is not None:
+            restores.append(mine)
+            if outer:
+                low = max(1, priority - 1) if others is None else others  # type: ignore[operator]
+                me = threading.get_ident()
+                for thread in threading.enumerate():
+                    if thread.ident == me or thread.native_id is None \
+                            or _realtime_at(thread.native_id) >= low:
+                        continue  # e.g. an in-process virtual PLC's task, already higher
+                    restore = set_thread_realtime(thread.native_id, low)
+                    if restore is not None:
+                        restores.append(restore)
+        yield mine is not None
+    finally:
+        for restore in reversed(restores):
+            restore()
+        with _depth_lock:
+            _depth -= 1
+        if outer:
+            sys.setswitchinterval(switch_s)
+            gc.unfreeze()

@@ -18,7 +18,6 @@ on its own thread; the control loop only appends to a queue.
 from __future__ import annotations
 
 import math
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -36,9 +35,6 @@ from feedvib.recording.writer import RecordingWriter
 RT_PRIORITY = 20
 """SCHED_FIFO priority of the control loop and its ADS link when allowed (as ``feedvib rig
 jog`` runs): the recorder's own threads then never delay a command."""
-
-SWITCH_INTERVAL_S = 0.0005
-"""Interpreter switch interval while a recording loop runs, s (Python's default is 5 ms)."""
 
 VELOCITY_RESOLUTION_MM_S = 0.001
 """Resolution of the simulated drive's velocity reading, mm/s (like a real drive's estimate)."""
@@ -386,21 +382,18 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
             return wanted
 
         timed = TimedAxis()
-        # The camera and writer threads share the interpreter lock with the loop; a short
-        # switch interval hands it back to the loop within ~1 ms instead of 5 ms, which
-        # keeps each ADS round trip well inside its timeout (one control step).
-        switch_s = sys.getswitchinterval()
-        sys.setswitchinterval(min(switch_s, SWITCH_INTERVAL_S))
         timed.read_state()
         t0 = cycle_time_s(safe.last_state.plc_cycle, dt)
         writer.write_event(t0, "recording_start", {"source": "axis", **program.describe()})
         if camera is not None:
+            # Started before the loop, so that the loop runs it (and the writer) real time
+            # just below itself: a camera or writer thread holding the interpreter lock while
+            # preempted by another process would stall the loop (see feedvib.ads.realtime).
             camera.start()
         try:
             stats = ControlLoop(timed, step, config.timing.control_step_s, clock=clock,
                                 rt_priority=rt_priority).run(duration_s=duration_s)
         finally:
-            sys.setswitchinterval(switch_s)
             if camera is not None:
                 camera.stop()
             safe.command(0.0)

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from feedvib.ads.realtime import enter_realtime
+from feedvib.ads.realtime import enter_realtime, realtime, realtime_process
 from feedvib.ads.symbols import (
     CONTRACT,
     ERROR_BAD_COMMAND,
@@ -573,8 +573,14 @@ class VirtualPlc:
                 deflection = self.program.true_deflection_mm
             return camera.render(position, deflection, self._camera_rng)
 
-        self._mjpeg = MjpegServer(render, self.config.sensors.camera_fps, self.host,
-                                  int(self.mjpeg_port)).start()
+        server = MjpegServer(render, self.config.sensors.camera_fps, self.host,
+                             int(self.mjpeg_port))
+        # The camera's threads (render, HTTP, one per viewer, all born here) run real time
+        # one step below the task: a normal-priority thread holding the interpreter lock
+        # while preempted would stall the task and the ADS answers (feedvib.ads.realtime).
+        below = None if self.rt_priority is None else max(1, self.rt_priority - 1)
+        with realtime(below):
+            self._mjpeg = server.start()
 
     # -- for tests and tools ------------------------------------------------------------------------
 
@@ -617,7 +623,9 @@ def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _terminate)
     with VirtualPlc(config, port=port, host=host, params=params, mjpeg_port=mjpeg_port,
-                    seed=seed, rt_priority=rt_priority) as plc:
+                    seed=seed, rt_priority=rt_priority) as plc, realtime_process(None):
+        # (Short switch interval, and the objects of the start-up frozen out of garbage
+        # collection, so a collection never holds the interpreter lock for long.)
         if on_ready is not None:
             on_ready(plc)
         try:
