@@ -46,6 +46,7 @@ import numpy as np
 
 from feedvib.ads.axis import AxisState
 from feedvib.ads.loop import Clock, ControlLoop, LoopStats, WallClock
+from feedvib.ads.realtime import realtime_process
 from feedvib.ads.safety import SafeAxis
 from feedvib.config import RigConfig
 from feedvib.errors import ConfigError, DeviceError, SafetyError
@@ -575,7 +576,11 @@ class Runner:
         """
         result = result or RunResult()
         try:
-            return self._run(policies, list(moves), progress, result)
+            # One real-time block for the whole session, not one per ControlLoop run: between
+            # runs (positioning chunks, the move) a normal-priority main thread or a full
+            # garbage collection (~200 ms with torch loaded) would stall the enabled axis.
+            with realtime_process(self.settings.rt_priority):
+                return self._run(policies, list(moves), progress, result)
         finally:
             last = self.axis.last_state
             result.cycles = last.plc_cycle if last is not None else 0
