@@ -54,7 +54,7 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     from feedvib.recording.programs import make_program
     from feedvib.recording.recorder import CameraThread, PlcClock, record_axis
     from feedvib.vision.camera_model import CameraModel
-    from feedvib.vision.sources import VideoCaptureSource
+    from feedvib.vision.sources import open_source
     from feedvib.vision.track import DeflectionTracker
 
     config = reference_rig()
@@ -66,7 +66,7 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
         client = config.replace(ads=dataclasses.replace(config.ads, ip="127.0.0.1:49110"))
         model = CameraModel.default()
         with RecordingWriter(path, client, camera=model.to_dict()) as writer:
-            camera = CameraThread(VideoCaptureSource(url), DeflectionTracker(model),
+            camera = CameraThread(open_source(url), DeflectionTracker(model),
                                   PlcClock(0.001), writer, latency_s=0.0,
                                   period_s=1.0 / config.sensors.camera_fps)
             result = record_axis(PyadsAxis(client, rt_priority=20, timeout_s=0.08).open(),

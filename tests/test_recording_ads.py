@@ -30,12 +30,13 @@ DURATION_S = 8.0
 CAMERA_FPS = 30.0
 """The virtual camera renders every frame in Python; on the shared test machine 120 fps of
 rendering would take the CPU from the PLC's own task, so the test's camera runs at 30 fps
-(the 60 s run at the reference rig's 120 fps is in ``benchmarks/bench_recording.py``)."""
+(the 60 s run at the reference rig's 120 fps is in ``benchmarks/bench_record_ads.py``)."""
 
 
 _PLC = textwrap.dedent("""
     import dataclasses, signal, sys, threading, time
     import numpy as np
+    from feedvib.ads.realtime import realtime_process
     from feedvib.config import reference_rig
     from feedvib.rig.plc import VirtualPlc
 
@@ -46,7 +47,8 @@ _PLC = textwrap.dedent("""
     config = config.replace(sensors=dataclasses.replace(config.sensors,
                                                         camera_fps=float(sys.argv[4])))
     with VirtualPlc(config, port=int(sys.argv[2]), mjpeg_port=int(sys.argv[3]),
-                    rt_priority=20) as plc:
+                    rt_priority=20) as plc, realtime_process(19):
+        # (The truth poller takes the PLC's lock: real time too, see feedvib.ads.realtime.)
         print(plc.mjpeg_url, flush=True)
         while not stop.is_set():
             # Ground truth: the simulator's true deflection with its PLC cycle.
@@ -68,12 +70,12 @@ def _lag_s(t_cam: np.ndarray, y_cam: np.ndarray, t_true: np.ndarray, y_true: np.
 @pytest.mark.slow
 def test_ads_recording_with_the_virtual_camera(tmp_path):
     from feedvib.vision.camera_model import CameraModel
-    from feedvib.vision.sources import VideoCaptureSource
+    from feedvib.vision.sources import MjpegSource, open_source
     from feedvib.vision.track import DeflectionTracker
 
     config = reference_rig()
-    # The stream's own latency (render, JPEG, HTTP, decode) is what the alignment must stay
-    # within one frame of, so the frames are stamped at arrival (latency 0).
+    # The virtual PLC's camera stamps every frame with the PLC cycle it shows (X-PLC-Cycle),
+    # so the stream's own latency (render, JPEG, HTTP, decode) does not enter the stamps.
     config = config.replace(sensors=dataclasses.replace(config.sensors, camera_fps=CAMERA_FPS,
                                                         camera_latency_s=0.0))
     path = tmp_path / "ads.mcap"
@@ -87,7 +89,8 @@ def test_ads_recording_with_the_virtual_camera(tmp_path):
         assert url.startswith("http://"), url
         client = config.replace(ads=dataclasses.replace(config.ads, ip="127.0.0.1:48952"))
         model = CameraModel.default()
-        source = VideoCaptureSource(url)
+        source = open_source(url)
+        assert isinstance(source, MjpegSource)
         with RecordingWriter(path, client, camera=model.to_dict()) as writer:
             camera = CameraThread(source, DeflectionTracker(model), PlcClock(0.001), writer,
                                   latency_s=config.sensors.camera_latency_s,
@@ -135,12 +138,15 @@ def test_ads_recording_with_the_virtual_camera(tmp_path):
     assert np.abs(y_true).max() > 0.5  # the moves made the structure ring
     lag = _lag_s(t_cam[inside], y_cam[inside], t_true, y_true)
     assert abs(lag) < 1.0 / config.sensors.camera_fps, lag
-    # The shift is that of a real match (the signals correlate), but not a tight one: on a
-    # loaded machine the virtual camera renders at irregular instants (tens of ms late at
-    # times, at ~200 mm/s of deflection rate), which no time stamping at the receiver can
-    # undo; bench_recording reports the correlation of the 60 s run.
+    # Frames stamped with the cycle they show are on the PLC clock to the cycle, however
+    # irregularly a loaded machine renders and delivers them: within one PLC cycle (plus the
+    # 0.5 ms search grid), and the camera then reads the truth at its noise floor.
+    assert abs(lag) <= 0.0015, lag
+    assert np.all(np.abs(t_cam * 1000 - np.round(t_cam * 1000)) < 1e-6)  # whole cycles
     matched = np.interp(t_cam[inside] - lag, t_true, y_true)
-    assert np.corrcoef(y_cam[inside], matched)[0, 1] > 0.15, (lag, result)
+    assert np.corrcoef(y_cam[inside], matched)[0, 1] > 0.99, (lag, result)
+    slope = np.polyfit(matched, y_cam[inside], 1)[0]
+    assert slope == pytest.approx(1.0, abs=0.02)  # no gain lost to stamp jitter
 
 
 def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys):

@@ -17,6 +17,7 @@ from feedvib.errors import ConfigError, DeviceError, InputError
 from feedvib.rig.camera import VirtualCamera
 from feedvib.vision.sources import (
     FolderSource,
+    MjpegSource,
     VideoCaptureSource,
     VirtualSource,
     open_source,
@@ -128,8 +129,11 @@ def test_mjpeg_stream_over_http_is_tracked(mjpeg_server: str) -> None:
     tracker = DeflectionTracker(cam.model, cam.layout, zero_mm=cam.layout.rest_offset_mm)
     values = []
     with open_source(mjpeg_server) as source:
-        assert isinstance(source, VideoCaptureSource) and source.live
+        # Read by feedvib's own MJPEG client (which keeps the part headers; this server
+        # sends no stamps, so frames are timed by their arrival).
+        assert isinstance(source, MjpegSource) and source.live
         for (t, frame), k in zip(source, range(20), strict=False):
+            assert source.last_stamp.seq is None and source.last_stamp.camera_time_s is None
             assert frame.shape == (480, 640)
             values.append(tracker.update(frame, t).deflection_mm - 0.5 * np.sin(k / 3))
     assert len(values) == 20

@@ -202,34 +202,51 @@ class PlcClock:
 class FrameClock:
     """Exposure times of a live camera's frames from their (jittery) arrival times.
 
-    A camera exposes frames on a steady clock, but they arrive late by a varying amount
-    (encoding, network, driver buffering, bursts). With frame ``k`` exposed at ``t₀ + k·P``,
-    ``arrival − k·P`` is ``t₀`` plus that delay; its minimum over the recent frames is the
-    least-delayed one, the best estimate of ``t₀`` (a lower envelope, which also follows slow
-    drift between the camera's and the PC's clocks). Skipped frames advance ``k`` by the
-    number of periods in the gap.
+    A camera exposes frames on its own steady clock, but they arrive late by a varying amount
+    (encoding, network, driver buffering, the scheduling of the reading thread). With frame
+    ``k`` exposed at camera time ``c_k``, ``arrival − c_k`` is the clock offset plus that
+    delay; its minimum over the recent frames is the least-delayed one, the best estimate of
+    the offset (a lower envelope, which also follows slow drift between the camera's clock and
+    the PC's). The camera time ``c_k`` is, best first: the frame's own capture stamp
+    (``X-Timestamp``), its sequence number times the period (``X-Frame-Seq``), or counted
+    from the arrival gaps (a gap of ~n periods is n frames; wrong when arrivals bunch up by
+    more than half a period).
 
     :param period_s: the camera's frame period, s.
     :param window: frames over which the envelope is taken.
     """
 
-    def __init__(self, period_s: float, window: int = 60) -> None:
+    def __init__(self, period_s: float, window: int = 240) -> None:
         from collections import deque
 
         self.period_s = float(period_s)
         self._offsets: deque[float] = deque(maxlen=window)
         self._k = -1
+        self._seq0: int | None = None
         self._last_s: float | None = None
 
-    def stamp(self, arrival_s: float) -> float:
-        """The estimated exposure time (same clock as ``arrival_s``) of the next frame."""
-        if self._last_s is None:
-            self._k = 0
+    def stamp(self, arrival_s: float, camera_time_s: float | None = None,
+              seq: int | None = None) -> float:
+        """The estimated exposure time (on the clock of ``arrival_s``) of the next frame.
+
+        :param arrival_s: when the frame arrived.
+        :param camera_time_s: its capture time on the camera's clock, if the camera says.
+        :param seq: its sequence number, if the camera says.
+        """
+        if camera_time_s is not None:
+            c = camera_time_s
+        elif seq is not None:
+            self._seq0 = seq if self._seq0 is None else self._seq0
+            c = (seq - self._seq0) * self.period_s
         else:
-            self._k += max(1, round((arrival_s - self._last_s) / self.period_s))
+            if self._last_s is None:
+                self._k = 0
+            else:
+                self._k += max(1, round((arrival_s - self._last_s) / self.period_s))
+            c = self._k * self.period_s
         self._last_s = arrival_s
-        self._offsets.append(arrival_s - self._k * self.period_s)
-        return self._k * self.period_s + min(self._offsets)
+        self._offsets.append(arrival_s - c)
+        return c + min(self._offsets)
 
 
 _QUALITY = {"tracked": 1.0, "detected": 0.8, "lost": 0.0}
@@ -239,10 +256,18 @@ _QUALITY = {"tracked": 1.0, "detected": 0.8, "lost": 0.0}
 class CameraThread:
     """Read frames, track the deflection, log each sample on the PLC time base.
 
-    A frame's exposure time is its arrival on the monotonic clock, de-jittered on the camera's
-    frame clock (:class:`FrameClock`, with ``period_s``), minus the camera's nominal latency
-    (``latency_s``), then mapped onto PLC time by :class:`PlcClock`; the logged ``latency_s``
-    is the time from that exposure estimate until the tracked value was available.
+    A frame's PLC time is, best first:
+
+    1. the PLC cycle the frame carries (a camera triggered by the PLC, like the virtual PLC's:
+       ``FrameStamp.plc_cycle``) — exact, whatever the delays;
+    2. its arrival on the monotonic clock de-jittered on the camera's frame clock
+       (:class:`FrameClock` with ``period_s``, from the frame's camera stamp or sequence
+       number when the source has them, else from the arrival gaps), minus the camera's
+       nominal latency (``latency_s``), mapped onto PLC time by :class:`PlcClock`;
+    3. without ``period_s``: its arrival, minus ``latency_s``, mapped the same way.
+
+    The logged ``latency_s`` is the time from the exposure until the tracked value was
+    available.
 
     :param source: a frame source yielding ``(timestamp_s, frame)``.
     :param tracker: ``tracker.update(frame, t) -> DeflectionSample``.
@@ -287,11 +312,24 @@ class CameraThread:
                 arrived_s = time.monotonic()
                 if self._stop.is_set():
                     break
-                exposed_s = (self.frame_clock.stamp(arrived_s) if self.frame_clock
-                             else arrived_s) - self.latency_s
+                stamp = getattr(self.source, "last_stamp", None)
+                if stamp is not None:
+                    arrived_s = stamp.arrival_s  # before decoding, the least delayed instant
                 sample = self.tracker.update(frame, stamp_s)
                 done_s = time.monotonic()
-                t_plc = self.clock.to_plc_s(exposed_s)
+                if stamp is not None and stamp.plc_cycle is not None:
+                    t_plc: float | None = cycle_time_s(stamp.plc_cycle, self.clock.plc_cycle_s)
+                    offset = self.clock.offset_s
+                    exposed_s = t_plc - offset if offset is not None else arrived_s
+                else:
+                    if self.frame_clock is None:
+                        exposed_s = arrived_s - self.latency_s
+                    elif stamp is not None:
+                        exposed_s = self.frame_clock.stamp(
+                            arrived_s, stamp.camera_time_s, stamp.seq) - self.latency_s
+                    else:
+                        exposed_s = self.frame_clock.stamp(arrived_s) - self.latency_s
+                    t_plc = self.clock.to_plc_s(exposed_s)
                 if t_plc is None:
                     continue  # no PLC time yet: nothing to align the frame with
                 value = float(getattr(sample, "deflection_mm", math.nan))

@@ -5,6 +5,18 @@ same network-camera path as an IP camera on a real rig.
 rate; ``GET /frame.jpg`` is a single frame. One producer thread renders and encodes each frame
 once, whatever the number of viewers, and only while someone watches. Binds 127.0.0.1 unless
 told otherwise.
+
+Every part carries its frame's stamps in headers, as IP cameras do (``X-Timestamp`` is
+mjpg-streamer's header), so a viewer need not stamp frames when they arrive, late by however
+long encoding, the network and its own scheduling took:
+
+=================  ============================================================================
+``X-Frame-Seq``    frame counter of the camera (a viewer that falls behind sees the gaps)
+``X-Timestamp``    capture time, s, on the camera's clock (when the renderer gives one)
+``X-PLC-Cycle``    PLC cycle of the exposure, for a camera triggered by the PLC (the virtual
+                   camera of :class:`~feedvib.rig.plc.VirtualPlc`): the frame is on the PLC
+                   time base itself
+=================  ============================================================================
 """
 
 from __future__ import annotations
@@ -13,6 +25,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
@@ -24,17 +37,30 @@ log = logging.getLogger(__name__)
 _BOUNDARY = "feedvibframe"
 
 
+@dataclass(frozen=True)
+class StampedFrame:
+    """A rendered frame with the stamps its part headers carry."""
+
+    image: np.ndarray
+    """uint8 (H, W) or (H, W, 3)."""
+    time_s: float | None = None
+    """Capture (mid-exposure) time on the camera's clock, s: ``X-Timestamp``."""
+    plc_cycle: int | None = None
+    """PLC cycle of the exposure (camera triggered by the PLC): ``X-PLC-Cycle``."""
+
+
 class MjpegServer:
     """An HTTP server streaming frames from ``render()``.
 
-    :param render: returns the next frame, uint8 (H, W) or (H, W, 3).
+    :param render: returns the next frame, uint8 (H, W) or (H, W, 3), or a
+        :class:`StampedFrame` whose stamps go into the part headers.
     :param fps: frame rate, frames per second.
     :param host: address to bind (loopback by default).
     :param port: TCP port.
     :param quality: JPEG quality 1–100.
     """
 
-    def __init__(self, render: Callable[[], np.ndarray], fps: float, host: str = "127.0.0.1",
+    def __init__(self, render: Callable[[], np.ndarray | StampedFrame], fps: float, host: str = "127.0.0.1",
                  port: int = 8090, quality: int = 90) -> None:
         if not fps > 0:
             raise ConfigError(f"MJPEG frame rate must be positive, got {fps}")
@@ -45,6 +71,7 @@ class MjpegServer:
         self.host, self.port, self.quality = host, int(port), int(quality)
         self.frames_encoded = 0
         self._jpeg: bytes | None = None
+        self._headers = ""
         self._seq = 0
         self._cond = threading.Condition()
         self._viewers = 0
@@ -118,14 +145,22 @@ class MjpegServer:
             if not self._running:
                 break
             try:
-                jpeg = self._encode(self.render())
+                frame = self.render()
+                stamped = frame if isinstance(frame, StampedFrame) else StampedFrame(frame)
+                jpeg = self._encode(stamped.image)
             except Exception:  # noqa: BLE001 - a broken renderer must not kill the server
                 log.exception("camera frame failed")
                 time.sleep(self.period_s)
                 continue
+            headers = ""
+            if stamped.time_s is not None:
+                headers += f"X-Timestamp: {stamped.time_s:.6f}\r\n"
+            if stamped.plc_cycle is not None:
+                headers += f"X-PLC-Cycle: {int(stamped.plc_cycle)}\r\n"
             with self._cond:
                 self._jpeg = jpeg
                 self._seq += 1
+                self._headers = f"X-Frame-Seq: {self._seq}\r\n{headers}"
                 self.frames_encoded += 1
                 self._cond.notify_all()
             next_t += self.period_s
@@ -137,6 +172,10 @@ class MjpegServer:
 
     def next_frame(self, after_seq: int, timeout_s: float = 2.0) -> tuple[int, bytes] | None:
         """Wait for a frame newer than ``after_seq``; None on timeout or shutdown."""
+        got = self._next(after_seq, timeout_s)
+        return None if got is None else got[:2]
+
+    def _next(self, after_seq: int, timeout_s: float) -> tuple[int, bytes, str] | None:
         deadline = time.monotonic() + timeout_s
         with self._cond:
             self._viewers += 1
@@ -149,7 +188,7 @@ class MjpegServer:
                     self._cond.wait(remaining)
                 if not self._running or self._jpeg is None:
                     return None
-                return self._seq, self._jpeg
+                return self._seq, self._jpeg, self._headers
             finally:
                 self._viewers -= 1
 
@@ -185,13 +224,13 @@ def _make_handler(server: MjpegServer) -> type[BaseHTTPRequestHandler]:
                 seq = -1
                 try:
                     while server.is_running():
-                        got = server.next_frame(seq)
+                        got = server._next(seq, 2.0)
                         if got is None:
                             continue
-                        seq, jpeg = got
+                        seq, jpeg, stamps = got
                         self.wfile.write(
                             f"--{_BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
-                            f"Content-Length: {len(jpeg)}\r\n\r\n".encode("ascii"))
+                            f"Content-Length: {len(jpeg)}\r\n{stamps}\r\n".encode("ascii"))
                         self.wfile.write(jpeg)
                         self.wfile.write(b"\r\n")
                         self.wfile.flush()

@@ -11,7 +11,8 @@ Two layers, physics separate from I/O:
   runs it in-process.
 - :class:`VirtualPlc` — an ADS server on loopback (built on ``pyads.testserver``) that exposes
   the program's variables under the rig's symbol names and runs the task in real time, plus,
-  optionally, the virtual camera as an MJPEG stream (:mod:`feedvib.rig.mjpeg`).
+  optionally, the virtual camera as an MJPEG stream (:mod:`feedvib.rig.mjpeg`), triggered by
+  the PLC: every frame carries the PLC cycle it shows (``X-PLC-Cycle`` part header).
 
 Fault semantics (same as the TwinCAT program): a fault (watchdog, soft limit, bad command;
 and, on the virtual rig only, the hard end stop) latches ``bError``/``nErrorId`` and halts the
@@ -563,15 +564,21 @@ class VirtualPlc:
 
     def _start_camera(self) -> None:
         from feedvib.rig.camera import VirtualCamera
-        from feedvib.rig.mjpeg import MjpegServer
+        from feedvib.rig.mjpeg import MjpegServer, StampedFrame
 
         camera = VirtualCamera()
+        dt = self.program.dt_s
 
-        def render() -> np.ndarray:
+        def render() -> StampedFrame:
+            # The camera is triggered by the PLC: each frame shows the state at the end of
+            # one PLC cycle and carries that cycle (X-PLC-Cycle), so a viewer puts it on the
+            # PLC time base exactly, however late the frame reaches it.
             with self.lock:
+                cycle = self.program.outputs.cycle
                 position = self.program.true_position_mm
                 deflection = self.program.true_deflection_mm
-            return camera.render(position, deflection, self._camera_rng)
+            image = camera.render(position, deflection, self._camera_rng)
+            return StampedFrame(image, time_s=cycle * dt, plc_cycle=cycle)
 
         server = MjpegServer(render, self.config.sensors.camera_fps, self.host,
                              int(self.mjpeg_port))

@@ -6,7 +6,8 @@ Every source iterates as ``(timestamp_s, frame)`` with ``frame`` an (H, W) uint8
 ========================================  ===============================================
 ``0``, ``1``, ...                          camera device index (OpenCV ``VideoCapture``)
 ``clip.mp4``                               video file; timestamps from the file's frame rate
-``http://127.0.0.1:8080/stream.mjpg``      stream URL (MJPEG over HTTP, RTSP, ...)
+``http://127.0.0.1:8080/stream.mjpg``      MJPEG over HTTP, with the frames' own stamps
+``rtsp://...``, other URLs                 stream URL (OpenCV/FFmpeg)
 ``images/``                                folder of images, sorted by name
 ``virtual``                                the virtual rig camera, structure at rest
 ``virtual?amp_mm=0.5&freq_hz=12``          the virtual camera with a sinusoidal deflection
@@ -16,18 +17,26 @@ Options of ``virtual``: ``amp_mm``, ``freq_hz``, ``noise_gray``, ``blur_px``, ``
 ``seed``, ``mount`` (``carriage``/``fixed``), ``realtime`` (``1`` paces frames at the camera's
 rate). Frame rate, latency and drops come from the rig's ``[sensors]``.
 
+A live source stamps a frame when it arrives, which is late by a varying delay (encoding,
+network, scheduling of the reading thread). :class:`MjpegSource` also reads the stamps an
+MJPEG camera puts in each part's headers (``X-Frame-Seq``, ``X-Timestamp``, ``X-PLC-Cycle``,
+see :mod:`feedvib.rig.mjpeg`) and offers them as :attr:`FrameSource.last_stamp`
+(:class:`FrameStamp`), from which a recorder recovers the exposure times.
+
 A source that cannot be used raises :class:`~feedvib.errors.InputError` (files, folders) or
 :class:`~feedvib.errors.DeviceError` (cameras, streams) with a message saying what to do.
 """
 
 from __future__ import annotations
 
+import http.client
 import math
 import os
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import parse_qs
+from urllib.parse import parse_qs, urlsplit
 
 import cv2
 import numpy as np
@@ -60,12 +69,29 @@ def _to_gray(frame: np.ndarray) -> np.ndarray:
     return frame
 
 
+@dataclass(frozen=True)
+class FrameStamp:
+    """What is known about when the last frame was taken and when it arrived."""
+
+    arrival_s: float
+    """When the frame had arrived, on the monotonic clock (``time.monotonic``)."""
+    seq: int | None = None
+    """The camera's frame counter (gaps are frames not received)."""
+    camera_time_s: float | None = None
+    """Capture time on the camera's own clock, s."""
+    plc_cycle: int | None = None
+    """PLC cycle of the exposure (a camera triggered by the PLC)."""
+
+
 class FrameSource:
     """Base of all sources: iterate for ``(timestamp_s, frame)``; use as a context manager.
 
     :param name: what the source reads, for messages.
     :param fps: nominal frame rate, or ``None`` when unknown.
     """
+
+    last_stamp: FrameStamp | None = None
+    """Stamps of the frame last yielded, for sources that have more than its timestamp."""
 
     def __init__(self, name: str, fps: float | None) -> None:
         self.name = name
@@ -147,6 +173,120 @@ class VideoCaptureSource(FrameSource):
 
     def close(self) -> None:
         self._cap.release()
+
+
+class MjpegSource(FrameSource):
+    """An MJPEG stream over HTTP (``multipart/x-mixed-replace``), read and decoded here.
+
+    Unlike OpenCV's capture this keeps each part's headers: a frame's timestamp is its
+    ``X-Timestamp`` (capture time on the camera's clock) when the camera sends one, else its
+    arrival on the monotonic clock since the first frame; :attr:`last_stamp` has every stamp.
+    Decoding (``cv2.imdecode``) runs without the interpreter lock.
+
+    :param url: ``http://host:port/path``.
+    :param timeout_s: connect and read timeout, s.
+    :raises DeviceError: no answer, an HTTP error, or not a multipart stream.
+    """
+
+    def __init__(self, url: str, timeout_s: float = 5.0) -> None:
+        parts = urlsplit(url)
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise DeviceError(f"{url} is not an http:// stream URL")
+        cls = http.client.HTTPSConnection if parts.scheme == "https" else \
+            http.client.HTTPConnection
+        self._conn = cls(parts.hostname, parts.port, timeout=timeout_s)
+        path = parts.path or "/"
+        if parts.query:
+            path += "?" + parts.query
+        try:
+            self._conn.request("GET", path)
+            response = self._conn.getresponse()
+        except OSError as err:
+            self._conn.close()
+            raise DeviceError(f"stream {url} will not open ({err}); check the URL and that "
+                              f"the server is running") from None
+        kind = response.getheader("Content-Type", "")
+        if response.status != 200 or not kind.startswith("multipart/"):
+            self._conn.close()
+            raise DeviceError(f"stream {url} answered {response.status} with {kind!r}, not "
+                              f"an MJPEG (multipart) stream")
+        boundary = kind.partition("boundary=")[2].strip().strip('"')
+        if not boundary:
+            self._conn.close()
+            raise DeviceError(f"stream {url} sends no multipart boundary")
+        self._response = response
+        self._boundary = b"--" + boundary.removeprefix("--").encode("latin-1")
+        self.live = True
+        super().__init__(url, None)
+
+    def _part(self) -> tuple[dict[str, str], bytes] | None:
+        """The next part's headers (lower-case names) and body; None at the end."""
+        fp = self._response
+        line = fp.readline()
+        while line and line.strip() != self._boundary:  # CRLFs between parts, preamble
+            if line.strip() == self._boundary + b"--":
+                return None
+            line = fp.readline()
+        if not line:
+            return None
+        headers: dict[str, str] = {}
+        while True:
+            line = fp.readline()
+            if not line:
+                return None
+            text = line.decode("latin-1").strip()
+            if not text:
+                break
+            name, _, value = text.partition(":")
+            headers[name.strip().lower()] = value.strip()
+        length = headers.get("content-length")
+        if length is None:
+            raise DeviceError(f"{self.name}: a part without Content-Length (not supported)")
+        body = fp.read(int(length))
+        return (headers, body) if len(body) == int(length) else None
+
+    def __iter__(self) -> Iterator[tuple[float, np.ndarray]]:
+        start = None
+        while True:
+            try:
+                part = self._part()
+            except (OSError, http.client.HTTPException, ValueError) as err:
+                raise DeviceError(f"{self.name}: the stream broke off ({err})") from None
+            if part is None:
+                return
+            headers, body = part
+            arrival = time.monotonic()
+            image = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_GRAYSCALE)
+            if image is None:
+                continue  # a corrupt part: skip it as a camera drops a frame
+            stamp = FrameStamp(arrival, _int(headers.get("x-frame-seq")),
+                               _float(headers.get("x-timestamp")),
+                               _int(headers.get("x-plc-cycle")))
+            self.last_stamp = stamp
+            if stamp.camera_time_s is not None:
+                t = stamp.camera_time_s
+            else:
+                start = arrival if start is None else start
+                t = arrival - start
+            yield t, image
+
+    def close(self) -> None:
+        self._conn.close()
+
+
+def _int(text: str | None) -> int | None:
+    try:
+        return None if text is None else int(text)
+    except ValueError:
+        return None
+
+
+def _float(text: str | None) -> float | None:
+    try:
+        value = None if text is None else float(text)
+    except ValueError:
+        return None
+    return value if value is not None and math.isfinite(value) else None
 
 
 class FolderSource(FrameSource):
@@ -268,6 +408,13 @@ def open_source(spec: str, *, sensors: SensorParams | None = None, fps: float | 
         return _open_virtual(spec, sensors, motion, duration_s)
     if spec.isdigit():
         return VideoCaptureSource(int(spec))
+    if spec.startswith(("http://", "https://")):
+        try:
+            return MjpegSource(spec)
+        except DeviceError:
+            # Not multipart (an HTTP video, an MJPEG server that needs FFmpeg's tolerance):
+            # OpenCV's capture reads it, without the part stamps.
+            return VideoCaptureSource(spec)
     if "://" in spec:
         return VideoCaptureSource(spec)
     path = Path(spec)

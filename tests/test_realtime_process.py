@@ -1,0 +1,102 @@
+"""The real-time block of a control loop's process: which threads get SCHED_FIFO, the frozen
+garbage collector, the switch interval, and that everything is put back."""
+
+from __future__ import annotations
+
+import gc
+import os
+import sys
+import threading
+
+import numpy as np
+
+from feedvib.ads.realtime import SWITCH_INTERVAL_S, realtime_process, thread_policies
+from feedvib.ads.sim_axis import SimAxis
+from feedvib.config import reference_rig
+
+
+def _may_realtime() -> bool:
+    """Whether this process may use SCHED_FIFO (root or CAP_SYS_NICE)."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, policy, param)
+    return True
+
+
+def _policy(thread: threading.Thread) -> tuple[str, int]:
+    return next(v for k, v in thread_policies().items()
+                if k.endswith(f"/{thread.native_id}"))
+
+
+def test_every_python_thread_runs_real_time_below_the_loop_and_is_restored() -> None:
+    release = threading.Event()
+    worker = threading.Thread(target=release.wait, name="worker", daemon=True)
+    worker.start()
+    switch_before = sys.getswitchinterval()
+    allowed = _may_realtime()
+    try:
+        assert _policy(worker) == ("other", 0)
+        with realtime_process(20) as on:
+            assert on is allowed
+            me = _policy(threading.current_thread())
+            if allowed:
+                assert me == ("fifo", 20)
+                assert _policy(worker) == ("fifo", 19)  # below the loop, never beside it
+            else:
+                assert me == ("other", 0) and _policy(worker) == ("other", 0)
+            assert sys.getswitchinterval() == SWITCH_INTERVAL_S
+            frozen = gc.get_freeze_count()
+            assert frozen > 1000  # the objects of the setup: out of every collection
+            with realtime_process(20):  # nested (a loop run inside a session): no change
+                assert gc.get_freeze_count() == frozen
+            assert gc.get_freeze_count() == frozen and sys.getswitchinterval() == \
+                SWITCH_INTERVAL_S
+        assert _policy(worker) == ("other", 0)
+        assert _policy(threading.current_thread()) == ("other", 0)
+        assert gc.get_freeze_count() == 0
+        assert sys.getswitchinterval() == switch_before
+    finally:
+        release.set()
+        worker.join()
+
+
+def test_a_thread_already_higher_keeps_its_priority() -> None:
+    if not _may_realtime():  # without the right to SCHED_FIFO there is no priority to keep
+        with realtime_process(20) as on:
+            assert on is False
+        return
+    ready, release = threading.Event(), threading.Event()
+
+    def high() -> None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(30))  # a virtual PLC's task
+        ready.set()
+        release.wait()
+
+    worker = threading.Thread(target=high, daemon=True)
+    worker.start()
+    ready.wait()
+    try:
+        with realtime_process(20):
+            assert _policy(worker) == ("fifo", 30)
+        assert _policy(worker) == ("fifo", 30)
+    finally:
+        release.set()
+        worker.join()
+
+
+def test_loop_timeline_says_which_phase_of_each_step_took_how_long() -> None:
+    from feedvib.ads.loop import TIMELINE_COLUMNS, ControlLoop
+
+    axis = SimAxis(reference_rig())
+    loop = ControlLoop(axis, lambda state, k: 10.0, 0.02, clock=axis.clock)
+    stats = loop.run(steps=25)
+    tl = loop.timeline
+    assert tl.shape == (25, len(TIMELINE_COLUMNS)) == (stats.steps, 5)
+    # Simulated time: every step starts at its deadline, 20 ms apart, and the phases are in
+    # order within the step.
+    assert np.allclose(tl[:, 0], 0.02 * np.arange(25))
+    assert np.all(np.diff(tl, axis=1) >= 0)
+    assert stats.late_steps == 0 and stats.jitter_max_ms == 0.0
