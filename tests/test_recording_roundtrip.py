@@ -221,10 +221,9 @@ def test_an_unencodable_value_is_counted_not_fatal():
     assert data["array"] == [0, 1, 2] and data["nan"] is None
 
 
-def test_fast_path_is_taken_and_agrees_with_json_path_across_blocks(monkeypatch):
+def test_fast_path_is_taken_and_agrees_with_json_path_across_blocks():
     from feedvib.recording import reader
 
-    monkeypatch.setattr(reader, "BLOCK_BYTES", 5000)  # many blocks in a small file
     axis = _samples(3000, seed=11)
     frames = [(i / 120, (-1) ** i * 1e-3 * i, "camera", 1.0, 0.008) for i in range(300)]
     buf = io.BytesIO()
@@ -233,7 +232,7 @@ def test_fast_path_is_taken_and_agrees_with_json_path_across_blocks(monkeypatch)
     summary = reader._read_summary(data, "x")
     msgs = reader._collect(data, summary, "x")
     for channel_id, spec in ((1, sc.AXIS), (2, sc.DEFLECTION)):
-        fast = reader._fast_table(msgs, channel_id, spec)
+        fast = reader._fast_table(msgs, channel_id, spec, block_bytes=5000)  # many blocks
         assert fast is not None
         slow = reader._json_table(msgs.payloads(channel_id), spec, "x")
         assert fast.equals(slow), spec.topic

@@ -74,11 +74,11 @@ class McapSink:
 
     :param stream: writable binary stream (a file opened ``wb`` or a ``BytesIO``); not closed.
     :param chunk_bytes: a chunk is closed once its uncompressed size exceeds this.
-    :param compression: ``zstd``, ``lz4`` or ``none``.
+    :param compression: ``lz4``, ``zstd`` or ``none``.
     """
 
     def __init__(self, stream: IO[bytes], chunk_bytes: int = 512 * 1024,
-                 compression: str = "zstd") -> None:
+                 compression: str = "lz4") -> None:
         self.stream = stream
         self.chunk_bytes = int(chunk_bytes)
         self.compression = "" if compression == "none" else compression

@@ -4,9 +4,9 @@ Reading goes straight from the file's summary section to its chunks: every chunk
 decompressed into one buffer, and each channel's messages are located through the chunks'
 message indexes (numpy views, no per-message Python). Channels whose field order the writer
 declared (``/axis/state``, ``/deflection``; see :mod:`feedvib.recording.schema`) are then
-turned into CSV by one vectorised mask over that buffer — the key of every field is checked
-at its expected place, so a file that breaks the declared layout is noticed — and parsed by
-Arrow's CSV reader. Every other channel, and any file without the declaration or the indexes,
+parsed block by block with numpy and Arrow (:mod:`feedvib.recording.flatjson`): every key is
+checked at the place the layout puts it, so a file that breaks the declared layout is
+noticed, and the values are parsed where they lie in the buffer. Every other channel, and any file without the declaration or the indexes,
 goes through ``json.loads`` per message: slower, never wrong.
 
 Example::
@@ -17,7 +17,6 @@ Example::
 
 from __future__ import annotations
 
-import io
 import json
 import struct
 from collections.abc import Iterable
@@ -30,6 +29,7 @@ import pandas as pd
 
 from feedvib.config import RigConfig, rig_from_toml
 from feedvib.errors import InputError
+from feedvib.recording import flatjson
 from feedvib.recording import schema as sc
 from feedvib.recording.mcapfile import (
     FOOTER_LENGTH,
@@ -240,7 +240,6 @@ class _Messages:
     def __init__(self, buffer: np.ndarray, offsets: dict[int, np.ndarray]) -> None:
         self.buffer = buffer
         self.offsets = offsets
-        self._colons: np.ndarray | None = None
 
     def lengths(self, offsets: np.ndarray) -> np.ndarray:
         """Record lengths (the u64 after each opcode)."""
@@ -257,10 +256,6 @@ class _Messages:
         raw = self.buffer
         return [raw[a + 31:b].tobytes() for a, b in zip(offsets.tolist(), ends.tolist(), strict=True)]
 
-    def colons(self) -> np.ndarray:
-        if self._colons is None:
-            self._colons = np.flatnonzero(self.buffer == ord(":"))
-        return self._colons
 
 
 def _collect(data: bytes, summary: _Summary | None, name: str) -> _Messages:
@@ -311,98 +306,13 @@ def messages_from_pieces(pieces: list[bytes], per_channel: dict[int, list[np.nda
     return _Messages(buffer, offsets)
 
 
-BLOCK_BYTES = 4 << 20
-"""The fast path works through the message buffer in blocks of about this size: every
-vectorised pass then stays in the CPU cache."""
-
-
-def _fast_text(buf: np.ndarray, offsets: np.ndarray, fields: tuple[str, ...]) -> bytes | None:
-    """CSV text (one line per message) of fixed-layout messages at ``offsets`` in ``buf``;
-    None if any message breaks the declared layout."""
-    n, k = len(offsets), len(fields)
-    starts = offsets + 31  # data start: opcode 1, length 8, channel 2, sequence 4, 2 × time 8
-    ends = offsets + 9 + buf[offsets[:, None] + np.arange(1, 9)].view("<u8").ravel().astype(
-        np.int64)  # exclusive
-    lo, hi = int(starts[0]), int(ends[-1])
-    colons = np.flatnonzero(buf[lo:hi] == ord(":")) + lo
-    which = np.searchsorted(starts, colons, side="right") - 1
-    inside = colons < ends[which]  # which ≥ 0: no colon lies before the first start
-    if np.count_nonzero(inside) != n * k:
-        return None
-    colon = colons[inside]
-    which = which[inside]
-    if not (np.bincount(which, minlength=n) == k).all():
-        return None
-    colon = colon.reshape(n, k)
-    key_len = np.array([len(f) for f in fields])
-    # The key of field j must sit right before its colon, opened by a quote that follows
-    # '{' (j = 0, at the data start) or ',' — otherwise the declared order does not hold.
-    opening = colon - key_len - 2
-    if not ((buf[colon - 1] == ord('"')).all() and (buf[opening] == ord('"')).all()
-            and (opening[:, 0] == starts + 1).all() and (buf[starts] == ord("{")).all()
-            and (buf[opening[:, 1:] - 1] == ord(",")).all() and (buf[ends - 1] == ord("}")).all()):
-        return None
-    # Value j spans colon_j + 1 … the comma before key j+1 (kept as the separator); the last
-    # spans to the closing brace, which becomes the line end.
-    value_start = (colon + 1).ravel() - lo
-    value_end = np.concatenate([opening[:, 1:] - 1, (ends - 1)[:, None]], axis=1).ravel() - lo
-    # Gather the value bytes (with their separators): index = segment start + position in it.
-    lengths = (value_end - value_start + 1).astype(np.int32)
-    first = np.cumsum(lengths, dtype=np.int32) - lengths
-    index = np.repeat((value_start - first).astype(np.int32), lengths)
-    index += np.arange(len(index), dtype=np.int32)
-    block = buf[lo:hi].copy()
-    block[ends - 1 - lo] = ord("\n")
-    return block[index].tobytes()
-
-
-def _fast_table(msgs: _Messages, channel_id: int, spec: sc.ChannelSpec) -> pd.DataFrame | None:
+def _fast_table(msgs: _Messages, channel_id: int, spec: sc.ChannelSpec,
+                block_bytes: int = flatjson.BLOCK_BYTES) -> pd.DataFrame | None:
     """Vectorised parse of a fixed-layout channel; None if the layout does not hold."""
-    import pyarrow as pa
-    import pyarrow.csv as pcsv
-
     offsets = msgs.offsets.get(channel_id)
-    n = 0 if offsets is None else len(offsets)
-    if n == 0:
+    if offsets is None or len(offsets) == 0:
         return _empty(spec)
-    # Blocks of messages spanning about BLOCK_BYTES of the buffer each.
-    cuts = np.searchsorted(offsets, np.arange(BLOCK_BYTES, int(offsets[-1]) + 1, BLOCK_BYTES))
-    parts = []
-    for idx in np.split(np.arange(n), np.unique(cuts[(cuts > 0) & (cuts < n)])):
-        text = _fast_text(msgs.buffer, offsets[idx], spec.fields)
-        if text is None:
-            return None
-        parts.append(text)
-    text = b"".join(parts)
-    if b"\\" in text:
-        return None  # JSON string escapes: leave them to the JSON parser
-    fields = spec.fields
-    types = {"float64": pa.float64(), "int64": pa.int64(), "string": pa.string()}
-    try:
-        table = pcsv.read_csv(
-            io.BytesIO(text),
-            read_options=pcsv.ReadOptions(column_names=list(fields), block_size=1 << 22),
-            parse_options=pcsv.ParseOptions(delimiter=",", quote_char='"', escape_char=False,
-                                            double_quote=False, newlines_in_values=False),
-            convert_options=pcsv.ConvertOptions(
-                column_types={f: types[t] for f, t in zip(fields, spec.dtypes, strict=True)},
-                null_values=["null"], strings_can_be_null=False,
-                quoted_strings_can_be_null=False))
-    except pa.ArrowInvalid:
-        return None
-    if table.num_rows != n:
-        return None
-    frame = table.to_pandas()
-    return _typed(frame, spec)
-
-
-def _typed(frame: pd.DataFrame, spec: sc.ChannelSpec) -> pd.DataFrame:
-    for name, dtype in zip(spec.fields, spec.dtypes, strict=True):
-        if dtype == "string":
-            frame[name] = frame[name].astype(object)
-        elif frame[name].dtype != dtype:
-            frame[name] = frame[name].astype(dtype)
-    return frame
+    return flatjson.decode_messages(msgs.buffer, offsets, spec, block_bytes)
 
 
 def _empty(spec: sc.ChannelSpec, columns: Iterable[str] | None = None) -> pd.DataFrame:

@@ -102,7 +102,8 @@ class RecordingWriter:
     :param time_base: ``plc_cycle`` (time_s = cycle × PLC cycle) or ``monotonic``.
     :param flush_interval_s: at most this much data is in memory only (SIGKILL loses ≤ it).
     :param chunk_bytes: a chunk is also closed once this large (uncompressed).
-    :param compression: ``zstd``, ``lz4`` or ``none``.
+    :param compression: ``lz4`` (default: the fastest to write and to read back), ``zstd``
+        (about 40 % smaller files, 3× slower to decompress) or ``none``.
     :param fsync_interval_s: ``fsync`` the file this often (0 = never).
     :raises OutputError: the file exists without ``force`` or cannot be created.
     """
@@ -111,7 +112,7 @@ class RecordingWriter:
                  camera: dict[str, Any] | None = None, force: bool = False, *,
                  command_line: Sequence[str] | None = None, time_base: str = "plc_cycle",
                  flush_interval_s: float = 0.2, chunk_bytes: int = 512 * 1024,
-                 compression: str = "zstd", fsync_interval_s: float = 1.0) -> None:
+                 compression: str = "lz4", fsync_interval_s: float = 1.0) -> None:
         if time_base not in ("plc_cycle", "monotonic"):
             raise ValueError(f"time_base must be plc_cycle or monotonic, got {time_base!r}")
         self.flush_interval_s = float(flush_interval_s)
