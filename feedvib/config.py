@@ -280,6 +280,8 @@ class SymbolNames:
     deflection: str = "MAIN.fDeflection"
     error: str = "MAIN.bError"
     error_id: str = "MAIN.nErrorId"
+    samples: str = "MAIN.aSamples"
+    """Optional ring buffer of the last control-rate samples (see feedvib.ads.symbols)."""
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
