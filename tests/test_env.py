@@ -132,7 +132,7 @@ def test_batch_matches_single_rigs_without_sensor_noise():
 def test_vec_env_auto_resets_and_reports_episodes():
     venv = FeedDriveVecEnv(randomized_rig(), n_envs=8, seed=0)
     obs = venv.reset()
-    assert obs.shape == (8, 7) and obs.dtype == np.float32
+    assert obs.shape == (8, 9) and obs.dtype == np.float32
     horizon = venv.config.task.horizon_steps
     for _step in range(horizon):
         obs, rewards, dones, infos = venv.step(np.zeros((8, 1), dtype=np.float32))
@@ -141,9 +141,14 @@ def test_vec_env_auto_resets_and_reports_episodes():
         assert info["episode"]["l"] == horizon
         assert info["episode"]["r"] == -horizon
         assert info["is_success"] is False
-        assert info["terminal_observation"].shape == (7,)
-    # New episodes start at rest: velocity 0, no deflection.
-    np.testing.assert_array_equal(obs[:, 1:], 0.0)
+        assert info["terminal_observation"].shape == (9,)
+    # New episodes start at rest: velocity 0, no deflection, no command yet; the fine error
+    # is the coarse one over the move's tolerance (clipped).
+    np.testing.assert_array_equal(obs[:, 1:7], 0.0)
+    np.testing.assert_array_equal(obs[:, 8], 0.0)
+    distance = venv.batch.target_mm - venv.batch.start_mm
+    tol = np.maximum(0.01 * np.abs(distance), 0.1)
+    np.testing.assert_allclose(obs[:, 7], np.clip(obs[:, 0] * 100.0 / tol, -10, 10), rtol=1e-5)
 
 
 def test_vec_env_is_reproducible_per_seed():

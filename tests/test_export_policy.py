@@ -20,7 +20,9 @@ from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO
 
 from feedvib.cli import main
+from feedvib.config import reference_rig
 from feedvib.envs import FeedDriveVecEnv
+from feedvib.task import observation_size
 from feedvib.train.export import (
     compare_with_torch,
     export_onnx,
@@ -28,6 +30,8 @@ from feedvib.train.export import (
     load_recurrent_policy,
 )
 from feedvib.train.fast_recurrent import FastRecurrentPPO
+
+OBS_DIM = observation_size(reference_rig().task)
 
 TINY = dict(n_steps=32, batch_size=64, n_epochs=1, seed=3, device="cpu")
 
@@ -76,7 +80,7 @@ def test_cli_export_matches_torch_over_real_episodes(fast_run: Path, tmp_path: P
     assert [i.name for i in session.get_inputs()] == ["obs", "h", "c", "episode_start"]
     assert [o.name for o in session.get_outputs()] == ["action", "h_out", "c_out"]
     meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
-    assert meta["lstm_hidden"] == "16" and meta["obs_dim"] == "7"
+    assert meta["lstm_hidden"] == "16" and meta["obs_dim"] == str(OBS_DIM)
 
     # Independently of the command's own check: drive the ONNX graph over a fresh episode.
     policy = load_recurrent_policy(fast_run / "model.zip")
@@ -111,7 +115,7 @@ def test_episode_start_resets_the_state(fast_run: Path, tmp_path: Path) -> None:
     out = export_onnx(policy, tmp_path / "p.onnx")
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
-    obs = rng.normal(size=(2, 7)).astype(np.float32)
+    obs = rng.normal(size=(2, OBS_DIM)).astype(np.float32)
     h = rng.normal(size=(1, 2, 16)).astype(np.float32)
     c = rng.normal(size=(1, 2, 16)).astype(np.float32)
     zeros = np.zeros_like(h)

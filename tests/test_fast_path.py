@@ -122,12 +122,18 @@ def test_cached_camera_requests_equal_the_computed_ones() -> None:
 
 @settings(max_examples=200, deadline=None)
 @given(error=st.floats(-2000.0, 2000.0), velocity=st.floats(-500.0, 500.0),
-       window=st.lists(st.floats(-20.0, 20.0), min_size=5, max_size=5))
+       window=st.lists(st.floats(-20.0, 20.0), min_size=5, max_size=5),
+       tolerance=st.floats(0.1, 10.0), command=st.floats(-400.0, 400.0))
 def test_scalar_observation_equals_the_array_observation(error: float, velocity: float,
-                                                         window: list[float]) -> None:
+                                                         window: list[float], tolerance: float,
+                                                         command: float) -> None:
     want = make_observation(np.array([error]), np.array([velocity]), np.array([window]),
-                            400.0)[0]
-    np.testing.assert_array_equal(make_observation_one(error, velocity, window, 400.0), want)
+                            400.0, np.array([tolerance]), np.array([command]))[0]
+    got = make_observation_one(error, velocity, window, 400.0, tolerance, command)
+    np.testing.assert_array_equal(got, want)
+    # The fine channel is the error over the tolerance, the last one the command's fraction.
+    assert got[7] == np.float32(np.clip(error / tolerance, -10.0, 10.0))
+    assert got[8] == np.float32(command / 400.0)
 
 
 def test_env_info_matches_the_batch_state() -> None:

@@ -20,7 +20,9 @@ from feedvib.task import make_observation, position_tolerance_mm
 
 def _obs(errors_mm: list[float]) -> np.ndarray:
     n = len(errors_mm)
-    return make_observation(np.array(errors_mm), np.zeros(n), np.zeros((n, 5)), 400.0)
+    errors = np.array(errors_mm)
+    return make_observation(errors, np.zeros(n), np.zeros((n, 5)), 400.0,
+                            position_tolerance_mm(reference_rig().task, errors), np.zeros(n))
 
 
 def test_predict_contract_batched_and_stateful():

@@ -19,6 +19,7 @@ import pytest
 
 from feedvib.cli import main
 from feedvib.config import RandomizeParams, reference_rig
+from feedvib.task import observation_size
 from feedvib.train.callbacks import latest_checkpoint, read_csv
 from feedvib.train.config import TrainConfig, load_train_config
 from feedvib.train.ppo_lstm import train, train_from_options
@@ -59,7 +60,8 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     assert np.all(stats["mean_abs_command_mm_s"] <= 400.0)
 
     model = FastRecurrentPPO.load(run / "model.zip", device="cpu")
-    action, state = model.predict(np.zeros((2, 7), np.float32), deterministic=True)
+    action, state = model.predict(np.zeros((2, observation_size(reference_rig().task)), np.float32),
+                                  deterministic=True)
     assert action.shape == (2, 1) and state[0].shape == (1, 2, 16)
 
     # Resume with more steps: continues from the checkpoint, appends to eval.csv.

@@ -20,7 +20,7 @@ from feedvib.train.shaping import PotentialShaping, potential
 
 def test_potential_closed_form() -> None:
     rig = reference_rig()
-    obs = np.zeros((3, 7), np.float32)
+    obs = np.zeros((3, 9), np.float32)
     obs[1, 0] = -0.4  # 40 mm to go: 5 steps of 20 ms at 400 mm/s
     obs[2, 4] = -rig.task.vibration_tol_mm  # deflection = the tolerance: ln 2
     phi = potential(obs, rig, position_weight=2.0, vibration_weight=3.0)
@@ -128,3 +128,57 @@ def test_exploration_schedule_caps_the_policy_noise() -> None:
     # Capped to −3 before the last rollout; one small update may nudge it since.
     log_std = model.policy.log_std.detach().numpy()
     assert np.all(log_std < -2.9), log_std
+
+
+def test_shaping_fades_to_the_task_reward() -> None:
+    """With weight w the shaping term is w times the full one; at 0 the reward is the task's
+    (times the scale). The schedule finds the wrapper under a frame stack and sets w."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import VecFrameStack
+
+    from feedvib.train.callbacks import ShapingSchedule
+
+    rig = reference_rig()
+    full = PotentialShaping(FeedDriveVecEnv(rig, 3, seed=2), rig, 1.0, 1.0, 3.0, 0.5, 3.0)
+    faded = PotentialShaping(FeedDriveVecEnv(rig, 3, seed=2), rig, 1.0, 1.0, 3.0, 0.5, 3.0)
+    raw = FeedDriveVecEnv(rig, 3, seed=2)
+    full.reset(), faded.reset(), raw.reset()
+    actions = np.random.default_rng(1).uniform(-1, 1, (20, 3, 1)).astype(np.float32)
+    for k, action in enumerate(actions):
+        faded.weight = 0.25 if k < 10 else 0.0
+        r_full, r_faded, r_raw = full.step(action)[1], faded.step(action)[1], raw.step(action)[1]
+        expected = 0.5 * r_raw + faded.weight * (r_full - 0.5 * r_raw)
+        np.testing.assert_allclose(r_faded, expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(r_faded, 0.5 * r_raw)
+
+    schedule = ShapingSchedule(start_steps=100, fade_steps=200)
+    assert [schedule.weight(s) for s in (0, 100, 200, 300, 900)] == [1.0, 1.0, 0.5, 0.0, 0.0]
+    stacked = PotentialShaping(FeedDriveVecEnv(rig, 2, seed=0), rig, 1.0, 1.0, 3.0)
+    model = PPO("MlpPolicy", VecFrameStack(stacked, 2), n_steps=8, batch_size=8)
+    model.set_logger(configure(None, []))
+    schedule.init_callback(model)
+    model.num_timesteps = 250
+    schedule.on_rollout_start()
+    assert stacked.weight == 0.25
+
+
+def test_frequency_margin_widens_every_mode_range() -> None:
+    from feedvib.train.ppo_lstm import resolve_rig, with_freq_margin
+
+    rig = reference_rig()  # one 12 Hz mode, not randomised
+    assert with_freq_margin(rig, 0.0) is rig
+    assert with_freq_margin(rig, 0.25).randomize.freq_hz == pytest.approx((9.0, 15.0))
+    wide = rig.replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
+    assert with_freq_margin(wide, 0.25).randomize.freq_hz == (8.0, 16.0)  # already covers it
+    fitted = rig.replace(randomize=RandomizeParams(mode_freq_hz=((11.99, 12.01),)))
+    widened = with_freq_margin(fitted, 0.2).randomize
+    assert widened.mode_freq_hz[0] == pytest.approx((9.6, 14.4))
+    draws = FeedDriveVecEnv(with_freq_margin(fitted, 0.2), 256, seed=0)
+    draws.reset()
+    freq = draws.batch.plant.params.freq_hz[:, 0]
+    assert 9.6 <= freq.min() < 10.0 and 14.0 < freq.max() <= 14.4
+    assert resolve_rig(TrainConfig(mode_freq_margin=0.1)).randomize.freq_hz == \
+        pytest.approx((10.8, 13.2))
+    with pytest.raises(ConfigError, match="mode_freq_margin"):
+        TrainConfig(mode_freq_margin=1.5).validate()

@@ -22,7 +22,12 @@ from feedvib.rig.plant import (
 )
 from feedvib.rig.sensors import FrameSensor, quantize_position
 from feedvib.safety import clamp_velocity, clamp_velocity_one
-from feedvib.task import goal_holds, make_observation, make_observation_one
+from feedvib.task import (
+    goal_holds,
+    make_observation,
+    make_observation_one,
+    position_tolerance_mm,
+)
 
 
 @dataclass
@@ -63,6 +68,10 @@ class FeedDriveBatch:
         self.start_mm = np.zeros(batch_size)
         self.target_mm = np.zeros(batch_size)
         self.history_mm = np.zeros((batch_size, config.task.deflection_history))
+        self.tolerance_mm = np.ones(batch_size)
+        """Position tolerance of every rig's move (the goal's, and the fine error's scale)."""
+        self.last_command_mm_s = np.zeros(batch_size)
+        """Command applied during every rig's last step (0 after a reset); observed."""
         self.steps = np.zeros(batch_size, dtype=np.int64)
         self.last_unsettled_step = np.zeros(batch_size, dtype=np.int64)
         self.episode_return = np.zeros(batch_size)
@@ -128,6 +137,9 @@ class FeedDriveBatch:
         else:
             self.sensor.reset(idx)
         self.history_mm[idx] = 0.0
+        self.tolerance_mm[idx] = position_tolerance_mm(
+            self.task, self.target_mm[idx] - self.start_mm[idx])
+        self.last_command_mm_s[idx] = 0.0
         self.steps[idx] = 0
         self.last_unsettled_step[idx] = 0
         self.episode_return[idx] = 0.0
@@ -154,6 +166,7 @@ class FeedDriveBatch:
         self.history_mm[:, :-1] = self.history_mm[:, 1:]
         self.history_mm[:, -1] = measured
         self.steps += 1
+        self.last_command_mm_s[:] = command
         error = self.measured_position_mm - self.target_mm
         goal = goal_holds(self.task, error, self.history_mm, self.target_mm - self.start_mm)
         self.last_unsettled_step = np.where(goal, self.last_unsettled_step, self.steps)
@@ -186,7 +199,7 @@ class FeedDriveBatch:
         target = self.target_mm.item(0)
         position, velocity = end[0], end[1]
         error = round(position / resolution) * resolution - target
-        tolerance = max(tol_frac * abs(target - self.start_mm.item(0)), tol_min)
+        tolerance = self.tolerance_mm.item(0)
         goal = abs(error) <= tolerance and max(map(abs, history)) <= vibration_tol
         if not goal:
             self.last_unsettled_step[0] = steps
@@ -194,7 +207,8 @@ class FeedDriveBatch:
         self.episode_return[0] += reward
         truncated = steps >= horizon
         self.state_one = end
-        return (make_observation_one(error, velocity, history, v_limit),
+        self.last_command_mm_s[0] = command
+        return (make_observation_one(error, velocity, history, v_limit, tolerance, command),
                 reward, goal, truncated, command)
 
     # --- views ----------------------------------------------------------------------------
@@ -211,7 +225,8 @@ class FeedDriveBatch:
 
     def _observation(self, error_mm: np.ndarray) -> np.ndarray:
         return make_observation(error_mm, self.plant.velocity_mm_s, self.history_mm,
-                                self.velocity_limit_mm_s)
+                                self.velocity_limit_mm_s, self.tolerance_mm,
+                                self.last_command_mm_s)
 
     def settling_time_s(self) -> np.ndarray:
         """Time until the goal held for good, for episodes whose goal holds now (else NaN)."""

@@ -46,13 +46,18 @@ class FeedDriveEnv(gym.Env):
 
     ## Observation Space
 
-    ``Box(-10, 10, (7,), float32)`` (7 = 2 + ``task.deflection_history``):
+    ``Box(-10, 10, (9,), float32)`` (9 = 4 + ``task.deflection_history``), clipped to ±10:
 
-    | index | observation                                  | scale     |
-    |-------|----------------------------------------------|-----------|
-    | 0     | encoder position − target                    | ÷ 100 mm  |
-    | 1     | drive velocity                               | ÷ limit   |
-    | 2–6   | last 5 deflection samples, oldest first      | ÷ 1 mm    |
+    | index | observation                                  | scale                     |
+    |-------|----------------------------------------------|---------------------------|
+    | 0     | encoder position − target                    | ÷ 100 mm                  |
+    | 1     | drive velocity                               | ÷ limit                   |
+    | 2–6   | last 5 deflection samples, oldest first      | ÷ 1 mm                    |
+    | 7     | encoder position − target (fine)             | ÷ the move's position tol |
+    | 8     | last applied velocity command (0 at reset)   | ÷ limit                   |
+
+    Index 7 resolves the last millimetres that index 0 can not (1.0 = the goal's edge); index
+    8 is the command after the safety envelope, i.e. what the drive was told last.
 
     Deflection samples are the camera's: 120 fps, one frame of latency, 5 µm noise, dropped
     frames hold the last value; one sample per control step (20 ms).

@@ -413,7 +413,8 @@ class Runner:
             return
         zeros = np.zeros(self.task.deflection_history)
         for move in moves:
-            obs = make_observation(-move.distance_mm, 0.0, zeros, self.velocity_limit)
+            tol = float(position_tolerance_mm(self.task, move.distance_mm))
+            obs = make_observation(-move.distance_mm, 0.0, zeros, self.velocity_limit, tol, 0.0)
             plan(-position_error_from_observation(obs))
 
     def run_move(self, method: str, policy: Any, planned: Move) -> MoveRecord:
@@ -475,7 +476,9 @@ class Runner:
             if k == horizon:  # the closing sample: the move is over, hold still
                 self._log_step(state, 0.0, reading)
                 return 0.0
-            obs = make_observation(error, state.velocity_mm_s, history, self.velocity_limit)
+            # The last command is the one applied during the previous step, as in the env.
+            obs = make_observation(error, state.velocity_mm_s, history, self.velocity_limit,
+                                   tol, commands[-1] if commands else 0.0)
             started = time.perf_counter()
             action, recurrent["state"] = policy.predict(
                 obs[None], state=recurrent["state"], episode_start=np.array([k == 0]),

@@ -7,7 +7,8 @@ Each callback does one thing and writes into the run folder:
 * :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip``,
 * :class:`Checkpoints` → ``checkpoints/step_<N>.zip`` (resumable),
 * :class:`RichProgress` → a progress bar with the latest success rate and settling time,
-* :class:`ExplorationSchedule` → caps the Gaussian policy's standard deviation over training.
+* :class:`ExplorationSchedule` → caps the Gaussian policy's standard deviation over training,
+* :class:`ShapingSchedule` → fades the reward shaping out, leaving the task's own reward.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from feedvib.config import RigConfig
-from feedvib.task import DEFLECTION_SCALE_MM
+from feedvib.task import DEFLECTION_SCALE_MM, LATEST_DEFLECTION_INDEX
 from feedvib.train.evaluation import EvalResult, evaluate_policy_batch
 
 EVAL_FIELDS = ("steps", "success_rate", "mean_settling_s", "median_settling_s", "mean_return",
@@ -56,8 +57,8 @@ def read_csv(path: Path) -> dict[str, np.ndarray]:
 class TrainingStats(BaseCallback):
     """Aggregates what the agent does over windows of ``every_steps`` env steps.
 
-    Deflection is the latest measured sample (the last entry of the observation, also of a
-    frame-stacked one); the command is the clipped action times the velocity limit; the
+    Deflection is the latest measured sample (:data:`~feedvib.task.LATEST_DEFLECTION_INDEX`
+    of the observation, also of a frame-stacked one's last frame); the command is the clipped action times the velocity limit; the
     entropy loss is the learner's latest ``train/entropy_loss`` (NaN for algorithms that do
     not log one).
 
@@ -85,7 +86,7 @@ class TrainingStats(BaseCallback):
 
     def _on_step(self) -> bool:
         obs = np.asarray(self.locals["new_obs"])
-        deflection = np.abs(obs[..., -1]) * DEFLECTION_SCALE_MM
+        deflection = np.abs(obs[..., LATEST_DEFLECTION_INDEX]) * DEFLECTION_SCALE_MM
         self._abs_deflection.append(float(deflection.mean()))
         self._max_deflection = max(self._max_deflection, float(deflection.max()))
         actions = np.clip(np.asarray(self.locals["actions"], dtype=np.float64), -1.0, 1.0)
@@ -205,6 +206,41 @@ class ExplorationSchedule(BaseCallback):
 
         with th.no_grad():
             self.model.policy.log_std.clamp_(max=self.cap(self.num_timesteps))
+
+    def _on_step(self) -> bool:
+        return True
+
+
+class ShapingSchedule(BaseCallback):
+    """Fades the potential shaping of the training env out: weight 1 → 0, linearly.
+
+    Why: the shaping (:mod:`feedvib.train.shaping`) makes the goal findable but its dense
+    cost rewards gentle, creeping approaches; with the weight at 0 the learner optimises the
+    task's own return, the steps spent outside the goal. The weight is set before each
+    rollout, so a rollout is scored with one reward throughout.
+
+    :param start_steps: env steps at which the fade begins (weight 1 before).
+    :param fade_steps: env steps over which the weight falls to 0.
+    """
+
+    def __init__(self, start_steps: int, fade_steps: int) -> None:
+        super().__init__()
+        self.start_steps, self.fade_steps = start_steps, max(1, fade_steps)
+
+    def weight(self, steps: int) -> float:
+        """The shaping weight after ``steps`` env steps."""
+        return float(min(1.0, max(0.0, 1.0 - (steps - self.start_steps) / self.fade_steps)))
+
+    def _on_rollout_start(self) -> None:
+        from feedvib.train.shaping import PotentialShaping
+
+        env = self.training_env
+        # The shaping sits under the frame stacking of the baselines, if any.
+        while env is not None and not isinstance(env, PotentialShaping):
+            env = getattr(env, "venv", None)
+        if env is not None:
+            env.weight = self.weight(self.model.num_timesteps)
+            self.logger.record("train/shaping_weight", env.weight)
 
     def _on_step(self) -> bool:
         return True

@@ -74,6 +74,13 @@ class TrainConfig:
     log_std_anneal_steps: int = 200_000
     """Env steps over which the log-σ cap falls to ``log_std_final``."""
 
+    mode_freq_margin: float = 0.0
+    """Randomise every mode's frequency over at least ±this fraction of its nominal value
+    (on top of the rig's or the surrogate's ranges): a fit's intervals say how well the
+    recording pinned the frequency down, not how far the structure drifts (payload, tool,
+    temperature), and a policy only copes with frequencies it trained on. 0: the ranges as
+    given."""
+
     # --- reward shaping (training only; evaluation uses the task's reward) ------------------
     shaping_position_weight: float = 1.0
     """w_p of the potential Φ, per control step the position error takes at full speed."""
@@ -87,6 +94,11 @@ class TrainConfig:
     optimal policy but, with the goal out of reach of the exploration noise, gives no
     preference at all; 1.0 (default) turns the shaping into a dense cost ≈ (1 − γ)·|Φ| per
     step, minimal at the settled goal (stable learning in the tuning runs)."""
+    shaping_fade_start_steps: int | None = None
+    """Env steps after which the shaping fades out (linearly to 0 over
+    ``shaping_fade_steps``), leaving the task's own reward; None: shaped throughout."""
+    shaping_fade_steps: int = 100_000
+    """Env steps over which the shaping's weight falls from 1 to 0."""
     reward_scale: float = 1.0
     """Factor on the (shaped) training reward (1: none; see :mod:`feedvib.train.shaping`)."""
 
@@ -119,7 +131,7 @@ class TrainConfig:
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs",
                      "lstm_hidden_size", "frame_stack", "buffer_size", "eval_every_steps",
                      "eval_episodes", "checkpoint_every_steps", "torch_threads",
-                     "log_std_anneal_steps"):
+                     "log_std_anneal_steps", "shaping_fade_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be ≥ 1, got {getattr(self, name)}")
         if self.learning_starts < 0 or self.plot_moves < 0:
@@ -130,12 +142,17 @@ class TrainConfig:
         for name in ("learning_rate", "clip_range", "max_grad_norm", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 <= self.mode_freq_margin < 1.0:
+            raise ConfigError(f"mode_freq_margin must be in [0, 1), got {self.mode_freq_margin}")
         for name in ("ent_coef", "vf_coef", "shaping_position_weight",
                      "shaping_precision_weight", "shaping_vibration_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be ≥ 0, got {getattr(self, name)}")
         if self.shaping_gamma is not None and not 0.0 < self.shaping_gamma <= 1.0:
             raise ConfigError(f"shaping_gamma must be in (0, 1], got {self.shaping_gamma}")
+        if self.shaping_fade_start_steps is not None and self.shaping_fade_start_steps < 0:
+            raise ConfigError(f"shaping_fade_start_steps must be ≥ 0, got "
+                              f"{self.shaping_fade_start_steps}")
         if not self.net_arch or any(n < 1 for n in self.net_arch):
             raise ConfigError(f"net_arch must list positive layer sizes, got {self.net_arch}")
         return self

@@ -19,6 +19,7 @@ Read top to bottom, a run is:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -71,10 +72,35 @@ def resolve_rig(config: TrainConfig, rig: RigConfig | None = None) -> RigConfig:
 
     base = rig if rig is not None else config.rig_path
     try:
-        return resolve_config(base, config.surrogate_path)
+        resolved = resolve_config(base, config.surrogate_path)
     except ImportError:
         raise InputError("training on a surrogate needs feedvib.surrogate, which is not "
                          "installed; train on a rig file with --rig instead") from None
+    return with_freq_margin(resolved, config.mode_freq_margin)
+
+
+def with_freq_margin(rig: RigConfig, margin: float) -> RigConfig:
+    """``rig`` with every mode's frequency range covering at least ±``margin`` of nominal.
+
+    Each range becomes the union of the rig's own and ``f·(1 ± margin)``; ``margin`` 0 returns
+    ``rig`` unchanged.
+    """
+    if margin <= 0:
+        return rig
+    rnd = rig.randomize
+
+    def widen(current: tuple[float, float] | None, freq_hz: float) -> tuple[float, float]:
+        lo, hi = (freq_hz, freq_hz) if current is None else current
+        return (min(lo, freq_hz * (1.0 - margin)), max(hi, freq_hz * (1.0 + margin)))
+
+    if rnd.mode_freq_hz is not None:
+        ranges = tuple(widen(r, m.freq_hz) for r, m in zip(rnd.mode_freq_hz, rig.modes,
+                                                            strict=True))
+        rnd = dataclasses.replace(rnd, mode_freq_hz=ranges, freq_hz=ranges[0])
+    else:
+        # freq_hz draws the first mode; the others keep their ratio to it.
+        rnd = dataclasses.replace(rnd, freq_hz=widen(rnd.freq_hz, rig.modes[0].freq_hz))
+    return rig.replace(randomize=rnd)
 
 
 def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = False,
@@ -99,6 +125,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
         ExplorationSchedule,
         PeriodicEval,
         RichProgress,
+        ShapingSchedule,
         TrainingStats,
         checkpoint_path,
     )
@@ -138,6 +165,9 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     if config.log_std_final is not None and config.algo in ("ppo-lstm", "ppo"):
         all_callbacks.append(ExplorationSchedule(config.log_std_init, config.log_std_final,
                                                  config.log_std_anneal_steps))
+    if config.shaping_fade_start_steps is not None:
+        all_callbacks.append(ShapingSchedule(config.shaping_fade_start_steps,
+                                             config.shaping_fade_steps))
     start_steps, t0 = model.num_timesteps, time.perf_counter()
     interrupted = False
     try:

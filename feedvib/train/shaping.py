@@ -29,6 +29,14 @@ and/or shape with γ_shape = 1 (``TrainConfig.shaping_gamma``), which under the 
 γ < 1 amounts to a dense cost of about (1 − γ)·|Φ| per step, no longer invariant but
 minimal at the settled goal.
 
+Neither remedy makes the final policy fast. The dense cost of γ_shape = 1 prices the
+vibration and the error at every step, so it rewards braking gently and creeping into the
+tolerance — on the demo's rig 1.8× the optimal move's settling time. The shaping is a
+crutch for finding the goal at all; once the training episodes reach it, fading Φ out
+(:attr:`PotentialShaping.weight` falling to 0, ``TrainConfig.shaping_fade_start_steps``,
+:class:`~feedvib.train.callbacks.ShapingSchedule`) leaves the task's own objective, the
+number of steps outside the goal.
+
 The shaped reward may be multiplied by a constant ``scale`` (no optimal policy changes
 either). It is 1 by default: in the tuning runs behind the defaults a scale of 0.1 (with a
 higher learning rate) had learned nothing after 100,000 steps while 1 reached 90 % success. The episode statistics
@@ -69,9 +77,12 @@ def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
 
 
 class PotentialShaping(VecEnvWrapper):
-    """Rewards ``scale·(r + γ·Φ(s') − Φ(s))`` for a feed-drive VecEnv.
+    """Rewards ``scale·(r + weight·(γ·Φ(s') − Φ(s)))`` for a feed-drive VecEnv.
 
     At an episode's end ``s'`` is the terminal observation, not the next episode's first.
+    :attr:`weight` (1 at the start) may be changed between steps, e.g. faded to 0 by
+    :class:`~feedvib.train.callbacks.ShapingSchedule`; both potentials of a step are then
+    weighted alike, so the term stays a difference of one potential.
 
     :param venv: a VecEnv with feed-drive observations (not frame-stacked).
     :param gamma: the learner's discount factor.
@@ -92,6 +103,8 @@ class PotentialShaping(VecEnvWrapper):
         self.gamma = gamma
         self.position_weight = position_weight
         self.vibration_weight = vibration_weight
+        self.weight = 1.0
+        """Factor on the shaping term (0: the task's own reward, times ``scale``)."""
         self._last_potential = np.zeros(venv.num_envs)
 
     def _phi(self, obs: np.ndarray) -> np.ndarray:
@@ -111,7 +124,8 @@ class PotentialShaping(VecEnvWrapper):
             if terminal is not None:
                 next_obs[i] = terminal
         next_potential = self._phi(next_obs)
-        shaped = self.scale * (rewards + self.gamma * next_potential - self._last_potential)
+        shaped = self.scale * (rewards + self.weight * (self.gamma * next_potential
+                                                         - self._last_potential))
         # After a reset the next step starts from the new episode's first observation.
         self._last_potential = np.where(dones, self._phi(obs), next_potential)
         return obs, shaped.astype(np.float32), dones, infos
