@@ -47,6 +47,23 @@ def test_main_declares_every_contract_symbol_with_its_type() -> None:
         assert decl[name][0] == spec.plc_type, name
 
 
+def test_main_declares_the_optional_sample_buffer_as_the_client_reads_it() -> None:
+    decl_text, body = _pou("MAIN")
+    program, name = CFG.ads.symbols.samples.split(".")
+    assert program == "MAIN"
+    declared = re.search(rf"^\s*{name}\s*:\s*(ARRAY\s*\[[^]]+\]\s*OF\s*\w+)\s*;",
+                         re.sub(r"\(\*.*?\*\)", "", decl_text, flags=re.S), flags=re.M)
+    assert declared is not None
+    assert declared.group(1).replace(" ", "") == symbols.SAMPLES_PLC_TYPE.replace(" ", "")
+    assert int(_declarations(decl_text)["SAMPLE_SLOTS"][1]) == symbols.SAMPLE_SLOTS
+    # One slot per cycle, its columns in the client's order.
+    written = re.findall(rf"{name}\[nSlot(?: \+ (\d))?\] := (\w+)", body)
+    order = {int(i or 0): value for i, value in written}
+    assert [order[i] for i in range(4)] == ["UDINT_TO_LREAL", "fActPos", "fActVelo",
+                                            "fDeflection"]
+    assert len(symbols.SAMPLE_COLUMNS) == 4
+
+
 def test_error_ids_match_the_client() -> None:
     decl = _declarations(_pou("MAIN")[0])
     assert int(decl["ERR_NONE"][1]) == symbols.ERROR_NONE

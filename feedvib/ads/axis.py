@@ -2,7 +2,9 @@
 
 Everything that moves an axis (jog, recording, evaluation) talks to an :class:`AxisIO`:
 
-- :meth:`~AxisIO.read_state` — one sum-read of every PLC→PC symbol, as an :class:`AxisState`;
+- :meth:`~AxisIO.read_state` — one sum-read of every PLC→PC symbol, as an :class:`AxisState`
+  (with the PLC's optional sample buffer, ``ads.symbols.samples``, when it has one:
+  :attr:`AxisState.samples`, see :mod:`feedvib.ads.symbols`);
 - :meth:`~AxisIO.command` — write the velocity command and a new heartbeat (one sum-write);
 - :meth:`~AxisIO.enable` / :meth:`~AxisIO.stop` — power the drive / command zero and disable;
 - context-manager use, which always stops on exit.
@@ -26,8 +28,17 @@ import time
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
+
 from feedvib.ads.realtime import realtime
-from feedvib.ads.symbols import SPECS, read_fields, uses_ads_deflection
+from feedvib.ads.symbols import (
+    SAMPLE_COLUMNS,
+    SAMPLE_SLOTS,
+    SAMPLES_PLC_TYPE,
+    SPECS,
+    read_fields,
+    uses_ads_deflection,
+)
 from feedvib.config import RigConfig, validate_net_id
 from feedvib.errors import ConfigError, DeviceError
 
@@ -54,6 +65,10 @@ class AxisState:
     """Velocity last commanded by this PC (after the envelope), mm/s."""
     enabled: bool
     """Whether this PC has enabled the drive."""
+    samples: np.ndarray | None = None
+    """The PLC's sample buffer read with this state (rows (cycle, position, velocity,
+    deflection) of its last :data:`~feedvib.ads.symbols.SAMPLE_SLOTS` cycles, oldest first),
+    or None when the PLC has none."""
 
 
 @runtime_checkable
@@ -176,6 +191,9 @@ class PyadsAxis(AxisBase):
         if deflection is not None:
             self._names["deflection"] = deflection
         self._read_names = [self._names[f] for f in self._read_fields]
+        self._samples_name = symbols.samples
+        self.has_sample_buffer = False
+        """Whether the PLC offers the optional sample buffer (found by :meth:`open`)."""
         self._conn: Any = None
         self._heartbeat = 0
         self._enabled = False
@@ -218,6 +236,7 @@ class PyadsAxis(AxisBase):
                 delay_s = min(2 * delay_s, 0.5)
         try:
             self._check_symbols(pyads)
+            self.has_sample_buffer = self._find_sample_buffer(pyads)
             self._last = self._raw_read()
             # Reading the PC→PLC symbols once caches their symbol info (pyads shares one
             # cache for reads and writes), so that every command is a single sum-write; and
@@ -282,6 +301,22 @@ class PyadsAxis(AxisBase):
                     f"{self.address}: symbol {name!r} (ads.symbols.{fld}) is {plc_type} on the "
                     f"PLC, the contract needs {want}")
 
+    def _find_sample_buffer(self, pyads: Any) -> bool:
+        """Whether the PLC has the optional sample buffer, of the contract's type."""
+        name = self._samples_name
+        try:
+            symbol = self._conn.get_symbol(name)
+            plc_type = str(symbol.symbol_type).upper().replace(" ", "")
+        except pyads.ADSError as err:
+            if getattr(err, "err_code", None) in (0x710, 0x701):
+                return False  # optional: a PLC without it logs each step's own sample
+            raise
+        if plc_type != SAMPLES_PLC_TYPE.replace(" ", ""):
+            raise ConfigError(
+                f"{self.address}: symbol {name!r} (ads.symbols.samples) is {plc_type} on the "
+                f"PLC, the contract needs {SAMPLES_PLC_TYPE}; fix it or rename the symbol")
+        return True
+
     # -- AxisIO -------------------------------------------------------------------------------
 
     def _require(self) -> Any:
@@ -295,7 +330,9 @@ class PyadsAxis(AxisBase):
 
     def _raw_read(self) -> AxisState:
         conn = self._require()
-        values = conn.read_list_by_name(self._read_names)
+        names = self._read_names + [self._samples_name] if self.has_sample_buffer else \
+            self._read_names
+        values = conn.read_list_by_name(names)
         out: dict[str, Any] = {}
         for fld, name in zip(self._read_fields, self._read_names, strict=True):
             value = values.get(name)
@@ -306,7 +343,14 @@ class PyadsAxis(AxisBase):
             position_mm=float(out["act_pos"]), velocity_mm_s=float(out["act_velo"]),
             plc_cycle=int(out["cycle"]), deflection_mm=float(out.get("deflection", math.nan)),
             error=bool(out["error"]), error_id=int(out["error_id"]),
-            command_mm_s=self._command_mm_s, enabled=self._enabled)
+            command_mm_s=self._command_mm_s, enabled=self._enabled,
+            samples=self._samples(values.get(self._samples_name))
+            if self.has_sample_buffer else None)
+
+    def _samples(self, raw: Any) -> np.ndarray:
+        if not isinstance(raw, list | tuple) or len(raw) != SAMPLE_SLOTS * len(SAMPLE_COLUMNS):
+            raise DeviceError(f"{self.address}: reading {self._samples_name!r} failed: {raw}")
+        return sample_rows(np.asarray(raw, dtype=np.float64))
 
     def read_state(self) -> AxisState:
         """One sum-read (a single ADS round trip) of every PLC→PC symbol.
@@ -372,6 +416,14 @@ class PyadsAxis(AxisBase):
         self._lost_because = _ads_text(err)
         return DeviceError(f"lost the ADS link to {self.address} ({self._lost_because}); the "
                            f"PLC watchdog stops the axis")
+
+
+def sample_rows(flat: np.ndarray) -> np.ndarray:
+    """The sample buffer as read (flat LREALs, ring order) → rows oldest first, unfilled
+    slots dropped."""
+    rows = flat.reshape(SAMPLE_SLOTS, len(SAMPLE_COLUMNS))
+    rows = rows[np.isfinite(rows[:, 0])]
+    return rows[np.argsort(rows[:, 0], kind="stable")]
 
 
 def _ads_text(err: BaseException) -> str:

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 
-from feedvib.ads.axis import AxisBase, AxisState
+from feedvib.ads.axis import AxisBase, AxisState, sample_rows
 from feedvib.ads.symbols import uses_ads_deflection
 from feedvib.config import RigConfig
 from feedvib.errors import ConfigError
@@ -105,7 +105,8 @@ class SimAxis(AxisBase):
             position_mm=out.position_mm, velocity_mm_s=out.velocity_mm_s, plc_cycle=out.cycle,
             deflection_mm=out.deflection_mm if self.deflection else math.nan,
             error=out.error, error_id=out.error_id, command_mm_s=self._command_mm_s,
-            enabled=self.program.inputs.enable)
+            enabled=self.program.inputs.enable,
+            samples=sample_rows(self.program.samples.ravel()))
 
     def command(self, velocity_mm_s: float) -> None:
         """Set the velocity command and bump the heartbeat (taken by the next PLC cycle)."""

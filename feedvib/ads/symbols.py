@@ -45,6 +45,23 @@ CONTRACT: tuple[SymbolSpec, ...] = (
 
 SPECS: dict[str, SymbolSpec] = {spec.field: spec for spec in CONTRACT}
 
+# --- the optional sample buffer ----------------------------------------------------------------
+#
+# ``MAIN.aSamples : ARRAY [0..SAMPLE_SLOTS * 4 - 1] OF LREAL`` (``ads.symbols.samples``,
+# PLC→PC, optional): the PLC's last SAMPLE_SLOTS cycles, slot ``nCycle MOD SAMPLE_SLOTS``
+# holding ``(nCycle, fActPos, fActVelo, fDeflection)`` of that cycle. Read in the same
+# sum-read as the rest, it lets a PC that missed a control step (a stalled or preempted PC)
+# recover the samples of the steps it missed: SAMPLE_SLOTS cycles are 128 ms at 1 ms, more
+# than the PLC's 100 ms watchdog, so a PC still in control never loses one. A PLC without the
+# symbol works as before (the step's own sample only).
+
+SAMPLE_SLOTS = 128
+"""Cycles the sample buffer holds."""
+SAMPLE_COLUMNS = ("cycle", "position_mm", "velocity_mm_s", "deflection_mm")
+"""What each slot holds, in this order (all LREAL; the cycle is exact below 2**53)."""
+SAMPLES_PLC_TYPE = f"ARRAY [0..{SAMPLE_SLOTS * len(SAMPLE_COLUMNS) - 1}] OF LREAL"
+"""IEC type the PLC declares for the buffer."""
+
 # nErrorId values. Small numbers are feedvib's own; a drive/NC fault passes the NC error id
 # through (TwinCAT NC ids start at 0x4000), so the two never collide.
 ERROR_NONE = 0

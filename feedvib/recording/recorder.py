@@ -9,7 +9,9 @@ Two ways to get the data, one file format:
 - :func:`record_axis` — any :class:`~feedvib.ads.axis.AxisIO` (the PLC over ADS, or a
   ``SimAxis``) in a real-time :class:`~feedvib.ads.loop.ControlLoop`, one axis sample per
   control step; deflection from an ADS symbol (same sum-read) or from a camera tracked on
-  its own thread (:class:`CameraThread`), mapped onto the PLC time base.
+  its own thread (:class:`CameraThread`), mapped onto the PLC time base. A step the loop
+  missed (a stalled PC) is filled in from the PLC's sample buffer when it has one
+  (``ads.symbols.samples``), so no axis sample is lost.
 
 In both, the writer (:class:`~feedvib.recording.writer.RecordingWriter`) encodes and writes
 on its own thread; the control loop only appends to a queue.
@@ -373,8 +375,9 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
     from feedvib.ads.safety import SafeAxis
 
     dt = config.timing.plc_cycle_s
+    per_step = config.timing.cycles_per_step
     plc_clock = camera.clock if camera is not None else PlcClock(dt)
-    counts = {"axis": 0, "deflection": 0}
+    counts = {"axis": 0, "deflection": 0, "backfilled": 0}
     last_cycle = [None]
     steps_with_gap = [0]
     next_report = [0.0]
@@ -393,8 +396,34 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
             def command(self, value: float) -> None:
                 safe.command(value)
 
+        def backfill(state: Any) -> None:
+            """Log the samples of the steps the loop missed, from the PLC's sample buffer:
+            on the control-rate grid continued from the last logged cycle, with the command
+            that was in force (the last one sent)."""
+            rows = state.samples
+            if rows is None or last_cycle[0] is None or not len(rows):
+                return
+            wanted = np.arange(last_cycle[0] + per_step, state.plc_cycle - per_step // 2,
+                               per_step)
+            at = np.searchsorted(rows[:, 0], wanted)
+            for cycle, i in zip(wanted.tolist(), at.tolist(), strict=True):
+                if i >= len(rows) or rows[i, 0] != cycle:
+                    continue  # older than the buffer: dropped after all
+                _, position, velocity, deflection = rows[i].tolist()
+                t_missed = cycle_time_s(cycle, dt)
+                writer.write_axis(t_missed, cycle, position, velocity, state.command_mm_s)
+                counts["axis"] += 1
+                counts["backfilled"] += 1
+                if deflection_symbol is not None:
+                    writer.write_deflection(t_missed, deflection, deflection_symbol,
+                                            1.0 if math.isfinite(deflection) else 0.0, 0.0)
+                    counts["deflection"] += 1
+
         def step(state: Any, index: int) -> float:
             t = cycle_time_s(state.plc_cycle, dt)
+            if last_cycle[0] is not None and state.plc_cycle - last_cycle[0] > 1.5 * per_step:
+                steps_with_gap[0] += 1
+                backfill(state)
             wanted, events = program.step(t, state.position_mm)
             for kind, data in events:
                 writer.write_event(t, kind, data)
@@ -405,9 +434,6 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
                 writer.write_deflection(t, state.deflection_mm, deflection_symbol,
                                         1.0 if math.isfinite(state.deflection_mm) else 0.0, 0.0)
                 counts["deflection"] += 1
-            if last_cycle[0] is not None and state.plc_cycle - last_cycle[0] > \
-                    1.5 * config.timing.cycles_per_step:
-                steps_with_gap[0] += 1
             last_cycle[0] = state.plc_cycle
             if progress is not None and time.monotonic() >= next_report[0]:
                 next_report[0] = time.monotonic() + 0.25

@@ -43,10 +43,19 @@ from feedvib.ads.symbols import (
     ERROR_NONE,
     ERROR_SOFT_LIMIT,
     ERROR_WATCHDOG,
+    SAMPLE_COLUMNS,
+    SAMPLE_SLOTS,
+    SAMPLES_PLC_TYPE,
 )
 from feedvib.config import RigConfig
 from feedvib.errors import DeviceError
-from feedvib.rig.plant import OUT_DEFLECTION, BatchPlant, PlantBatchParams
+from feedvib.rig.plant import (
+    OUT_DEFLECTION,
+    OUT_POSITION,
+    OUT_VELOCITY,
+    BatchPlant,
+    PlantBatchParams,
+)
 from feedvib.rig.sensors import FrameSensor
 from feedvib.safety import clamp_velocity, stopping_speed_mm_s
 
@@ -107,6 +116,9 @@ class PlcProgram:
         self.rng = np.random.default_rng(seed)
         self.inputs = PlcInputs()
         self.outputs = PlcOutputs()
+        self.samples = np.full((SAMPLE_SLOTS, len(SAMPLE_COLUMNS)), np.nan)
+        """The sample ring buffer (``MAIN.aSamples``): row ``cycle % SAMPLE_SLOTS`` holds
+        (cycle, position, velocity, deflection) as published in that cycle; NaN before."""
         self._last_heartbeat = 0
         self._heartbeat_age = 0
         """PLC cycles since the heartbeat last changed (counted, not summed: no drift)."""
@@ -184,6 +196,8 @@ class PlcProgram:
             self._fault(ERROR_END_STOP)
         out.cycle = (out.cycle + 1) & _UDINT_MASK
         self._publish()
+        self.samples[out.cycle % SAMPLE_SLOTS] = (out.cycle, out.position_mm, out.velocity_mm_s,
+                                                  out.deflection_mm)
 
     def _free_distance_mm(self) -> float:
         """Distance from a soft limit beyond which the clamp never binds.
@@ -267,6 +281,7 @@ class PlcProgram:
         self.plant.state = plant.state
         self.plant.end_stop_hit = plant.end_stop_hit
         deflection = samples[:, OUT_DEFLECTION]  # at the start of cycle j and at its end j+1
+        sensed = np.empty(k)
         for j in range(k):
             frames = self.sensor.request()
             if frames.size:
@@ -274,8 +289,17 @@ class PlcProgram:
                 self.sensor.push(values, self.rng)
             else:
                 self.sensor.push(self._no_frames, self.rng)
+            sensed[j] = self.sensor.value[0]
+        first = self.outputs.cycle + 1
         self.outputs.cycle = (self.outputs.cycle + k) & _UDINT_MASK
         self._publish()
+        # The buffer as cycle() would have filled it, one row per cycle of the span.
+        resolution = self.config.sensors.encoder_resolution_mm
+        cycles = (first + np.arange(k)) & _UDINT_MASK
+        rows = np.column_stack([
+            cycles, np.round(samples[1:, OUT_POSITION] / resolution) * resolution,
+            samples[1:, OUT_VELOCITY], sensed])
+        self.samples[cycles % SAMPLE_SLOTS] = rows
 
     def _fault(self, error_id: int) -> None:
         out = self.outputs
@@ -368,13 +392,17 @@ class VirtualPlc:
     :param mjpeg_port: also serve the virtual camera as MJPEG on this port (None: no camera).
     :param rt_priority: run the PLC task and the ADS connections under SCHED_FIFO at this
         priority, as a real PLC runs real time (needs root or CAP_SYS_NICE; else normal).
+    :param sample_buffer: serve the optional sample ring buffer (``ads.symbols.samples``);
+        False serves a PLC without it (the client then logs only each step's own sample).
     """
 
     def __init__(self, config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT,
                  host: str = "127.0.0.1", params: PlantBatchParams | None = None,
                  position_mm: float | None = None, seed: int = 0,
-                 mjpeg_port: int | None = None, rt_priority: int | None = None) -> None:
+                 mjpeg_port: int | None = None, rt_priority: int | None = None,
+                 sample_buffer: bool = True) -> None:
         self.config = config
+        self.sample_buffer = bool(sample_buffer)
         self.rt_priority = rt_priority
         self.host, self.port = host, int(port)
         self.program = PlcProgram(config, params, position_mm, seed)
@@ -505,6 +533,11 @@ class VirtualPlc:
             var = cls(name, initial, getattr(constants, ads_type_name), plc_type)
             handler.add_variable(var)
             self._vars[fld] = var
+        if self.sample_buffer:
+            var = PLCVariable(symbols.samples, self.program.samples.tobytes(),
+                              constants.ADST_REAL64, SAMPLES_PLC_TYPE)
+            handler.add_variable(var)
+            self._vars["samples"] = var
         self._write_outputs()
 
     def _written_inputs(self) -> PlcInputs:
@@ -527,6 +560,8 @@ class VirtualPlc:
             v["deflection_source"].value = v["deflection"].value
         v["error"].value = struct.pack("<?", out.error)
         v["error_id"].value = struct.pack("<I", out.error_id)
+        if "samples" in v:
+            v["samples"].value = self.program.samples.tobytes()
 
     # -- the real-time task -----------------------------------------------------------------------
 

@@ -1,0 +1,98 @@
+"""Zero dropped axis samples despite missed control steps: the PLC's sample buffer
+(``ads.symbols.samples``), read in the same sum-read over real ADS on loopback, fills in what a
+stalled PC missed; a PLC without the buffer still works and shows the gap. (Ports 49160–49169.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from feedvib.ads import PyadsAxis
+from feedvib.ads.symbols import SAMPLE_SLOTS
+from feedvib.config import reference_rig
+from feedvib.recording import RecordingWriter, load_recording
+from feedvib.recording.inspect import inspect_recording
+from feedvib.recording.programs import Program
+from feedvib.recording.recorder import record_axis
+from feedvib.rig.plc import VirtualPlc
+
+pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+
+CFG = reference_rig()
+SPEED_MM_S = 50.0
+STALL_S = 0.07
+"""One stall of the PC inside a step: 70 ms, the next 3 deadlines pass (less than the PLC's
+100 ms watchdog and its 128 ms buffer)."""
+
+
+@dataclasses.dataclass
+class StallingCruise(Program):
+    """Constant speed; the PC stalls once (as a preempted or paused PC does)."""
+
+    start_s: float = 0.0
+    stall_at_s: float = 0.5
+    stalled: bool = False
+    name: str = "cruise"
+
+    def step(self, time_s: float, position_mm: float) -> tuple[float, list[Any]]:
+        if not self.stalled and time_s >= self.start_s + self.stall_at_s:
+            self.stalled = True
+            time.sleep(STALL_S)
+        return SPEED_MM_S, []
+
+
+def _record(tmp_path: Any, port: int, sample_buffer: bool) -> tuple[dict, Any, dict]:
+    path = tmp_path / f"rec-{port}.mcap"
+    with VirtualPlc(CFG, port=port, position_mm=150.0, sample_buffer=sample_buffer,
+                    rt_priority=30) as plc:
+        client = plc.client_config()
+        axis = PyadsAxis(client, timeout_s=0.2, rt_priority=20).open()
+        assert axis.has_sample_buffer is sample_buffer
+        program = StallingCruise(client, np.random.default_rng(0))
+        program.start_s = axis.read_state().plc_cycle * CFG.timing.plc_cycle_s
+        with RecordingWriter(path, client) as writer:
+            result = record_axis(axis, client, program, 1.5, writer,
+                                 deflection_symbol="MAIN.fDeflection", rt_priority=20)
+    return result, load_recording(path), inspect_recording(path)
+
+
+def test_missed_steps_are_filled_in_from_the_plc_sample_buffer(tmp_path) -> None:
+    result, rec, report = _record(tmp_path, 49160, sample_buffer=True)
+    loop = result["loop"]
+    assert loop["missed_steps"] >= 2  # the stall really cost steps
+    # ...and none of their samples: the buffer filled them in, on the 20 ms grid.
+    assert report["channels"]["/axis/state"]["dropped_samples"] == 0
+    assert result["backfilled"] >= loop["missed_steps"] >= 2
+    assert len(rec.axis) == loop["steps"] + result["backfilled"]
+    cycles = rec.axis["plc_cycle"].to_numpy()
+    assert np.all(np.diff(cycles) > 0)
+    assert np.diff(cycles).max() <= 1.5 * CFG.timing.cycles_per_step
+    # At constant speed the filled-in samples lie on the line through their neighbours
+    # (encoder resolution 1 µm): real PLC samples of those cycles, not copies.
+    t = rec.axis["time_s"].to_numpy()
+    x = rec.axis["position_mm"].to_numpy()
+    v = rec.axis["velocity_mm_s"].to_numpy()
+    cruising = v > 0.99 * SPEED_MM_S
+    assert cruising.sum() > 40
+    fit = np.polyfit(t[cruising], x[cruising], 1)
+    assert fit[0] == pytest.approx(SPEED_MM_S, rel=0.01)
+    assert np.abs(x[cruising] - np.polyval(fit, t[cruising])).max() < 0.01
+    # The deflection sensor (same sum-read) is filled in alike.
+    assert len(rec.deflection) == len(rec.axis)
+    assert rec.deflection["time_s"].tolist() == rec.axis["time_s"].tolist()
+    assert SAMPLE_SLOTS * CFG.timing.plc_cycle_s > CFG.limits.watchdog_s
+
+
+def test_a_plc_without_the_buffer_still_records_and_shows_the_gap(tmp_path) -> None:
+    result, rec, report = _record(tmp_path, 49161, sample_buffer=False)
+    loop = result["loop"]
+    assert loop["missed_steps"] >= 2
+    assert result["backfilled"] == 0
+    assert len(rec.axis) == loop["steps"]
+    dropped = report["channels"]["/axis/state"]["dropped_samples"]
+    assert loop["missed_steps"] <= dropped <= loop["missed_steps"] + 1
