@@ -12,8 +12,9 @@ timing does not depend on how well it was trained, so the bench builds it untrai
 
 The loop part runs :class:`~feedvib.evaluate.runner.Runner` — the code ``feedvib eval --ads``
 runs — with the fast policy against the virtual PLC in its own process (``feedvib rig serve``,
-as a real PLC is another machine), real time at 50 Hz. ``FEEDVIB_BENCH_EVAL_MOVES`` sets the
-number of moves (default 30; the issue's 200 moves take ~11 minutes).
+as a real PLC is another machine), real time at 50 Hz, over the issue's 200 moves (~11
+minutes; ``FEEDVIB_BENCH_EVAL_MOVES`` sets another number). Faults are listed with their
+messages, and the worst steps with the phase (start, read, callback, command) that was late.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import numpy as np
 
 from feedvib.config import reference_rig, to_toml
 
-PORT = 49030
+PORT = 49120
 PLC_RT_PRIORITY = 30
 INFERENCE_STEPS = 3000
 
@@ -96,8 +97,9 @@ def inference(model: Any) -> dict[str, Any]:
 
 def loop(model: Any, n_moves: int) -> dict[str, Any]:
     """The RL policy over ``n_moves`` moves on the virtual PLC, real time at 50 Hz."""
-    from feedvib.ads.axis import PyadsAxis
+    from feedvib.ads.axis import PyadsAxis, session_timeout_s
     from feedvib.ads.commands import RT_PRIORITY
+    from feedvib.ads.realtime import cpu_counters, steal_percent
     from feedvib.ads.safety import SafeAxis
     from feedvib.evaluate.inference import LstmPolicy
     from feedvib.evaluate.runner import (
@@ -120,26 +122,33 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
             stdout=subprocess.PIPE, text=True)
         try:
             json.loads(server.stdout.readline())  # it prints one line once it listens
-            axis = PyadsAxis(rig, rt_priority=RT_PRIORITY).open()
+            # The ADS timeout `feedvib eval --ads` uses (run_on_ads).
+            axis = PyadsAxis(rig, rt_priority=RT_PRIORITY, timeout_s=session_timeout_s(rig)).open()
             started = time.perf_counter()
+            cpu_before = cpu_counters()
             with SafeAxis(axis, rig) as safe:
                 runner = Runner(safe, rig, StateDeflection(),
                                 settings=RunnerSettings(rt_priority=RT_PRIORITY))
                 result = runner.run({"rl": LstmPolicy(model.policy)},
                                     plan_moves(rig, n_moves, seed=0))
             wall = time.perf_counter() - started
+            steal = steal_percent(cpu_before, cpu_counters())
         finally:
             server.kill()
             server.wait(timeout=5)
     records = result.records["rl"]
     timing = loop_timing(records)
     return {"moves": len(records), "faults": sum(r.fault is not None for r in records),
+            "fault_messages": [f"move {r.move.index}: {r.fault}" for r in records
+                               if r.fault is not None],
             "aborted": result.aborted, "wall_s": round(wall, 1),
+            "load_average_1min": round(os.getloadavg()[0], 2),
+            "cpu_steal_pct": None if steal is None else round(steal, 1),
             **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in timing.items()}}
 
 
 def run() -> dict[str, Any]:
-    n_moves = int(os.environ.get("FEEDVIB_BENCH_EVAL_MOVES", "30"))
+    n_moves = int(os.environ.get("FEEDVIB_BENCH_EVAL_MOVES", "200"))
     model = _model()
     infer = inference(model)
     timing = loop(model, n_moves)

@@ -5,7 +5,9 @@ camera as MJPEG at the reference rig's 120 fps; the recorder runs the ``moves`` 
 20 ms control rate and tracks the stream. Targets: zero dropped axis samples, frames at ≥ 90 %
 of the camera rate, camera-to-truth time alignment within one frame (the simulator's true
 deflection, polled in the PLC process, is the reference). No stock alternative exists for this
-one; the numbers are absolute, with the load average recorded beside them.
+one; the numbers are absolute, with the load average and the share of CPU time the hypervisor
+stole during the run recorded beside them (a stolen CPU delays even SCHED_FIFO threads).
+Missed loop steps are reported; their samples come from the PLC's sample buffer.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     import sys
 
     from feedvib.ads import PyadsAxis
+    from feedvib.ads.realtime import cpu_counters, steal_percent
     from feedvib.recording.inspect import inspect_recording
     from feedvib.recording.programs import make_program
     from feedvib.recording.recorder import CameraThread, PlcClock, record_axis
@@ -59,6 +62,7 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
 
     config = reference_rig()
     path, truth_file = tmp_path / "ads.mcap", tmp_path / "truth.npy"
+    cpu_before = cpu_counters()
     plc = subprocess.Popen([sys.executable, "-c", _PLC, str(truth_file), "49110", "8130"],
                            stdout=subprocess.PIPE, text=True)
     try:
@@ -76,6 +80,7 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     finally:
         plc.send_signal(signal.SIGTERM)
         plc.wait(timeout=30)
+    steal = steal_percent(cpu_before, cpu_counters())
     report = inspect_recording(path)
     rec = load_recording(path)
     cycles, y_true = np.load(truth_file).T
@@ -97,6 +102,8 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
         "loop_late_steps": result["loop"]["late_steps"],
         "loop_jitter_p99_ms": round(result["loop"]["jitter_p99_ms"], 3),
         "dropped_axis_samples": report["channels"]["/axis/state"]["dropped_samples"],
+        "backfilled_axis_samples": result["backfilled"],
+        "cpu_steal_pct": None if steal is None else round(steal, 1),
         "camera_rate_hz": round(report["channels"]["/deflection"]["rate_hz"], 2),
         "camera_target_hz": fps,
         "failed_frames": result["failed_frames"],
@@ -105,7 +112,9 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
         "alignment_correlation": round(float(np.corrcoef(y_cam[inside], matched)[0, 1]), 3),
         "one_frame_ms": round(1000 / fps, 2),
     }
-    out["passed"] = bool(out["dropped_axis_samples"] == 0 and out["loop_missed_steps"] == 0
+    # Missed loop steps are reported; what must be zero is the samples lost (a missed step's
+    # samples come from the PLC's sample buffer).
+    out["passed"] = bool(out["dropped_axis_samples"] == 0
                          and out["camera_rate_hz"] >= 0.9 * fps and abs(lag) < 1 / fps)
     return out
 

@@ -418,6 +418,18 @@ class PyadsAxis(AxisBase):
                            f"PLC watchdog stops the axis")
 
 
+def session_timeout_s(config: RigConfig) -> float:
+    """ADS timeout for a long real-time session (recording, evaluation), s.
+
+    Half the PLC's watchdog (50 ms on the reference rig) and at least one control step: a
+    round trip stalled by a loaded or virtualised PC (measured: up to 45 ms while the
+    hypervisor took 30–40 % of the CPUs away) is then a late step rather than a lost link and
+    a failed move, while a PLC that really is gone is still reported before its own watchdog
+    has stopped the axis.
+    """
+    return max(config.timing.control_step_s, 0.5 * config.limits.watchdog_s)
+
+
 def sample_rows(flat: np.ndarray) -> np.ndarray:
     """The sample buffer as read (flat LREALs, ring order) → rows oldest first, unfilled
     slots dropped."""

@@ -175,3 +175,26 @@ def realtime_process(priority: int | None, others: int | None = None) -> Iterato
         if outer:
             sys.setswitchinterval(switch_s)
             gc.unfreeze()
+
+
+def cpu_counters() -> tuple[int, int] | None:
+    """(all CPU time, CPU time stolen by the hypervisor) since boot, in clock ticks (Linux).
+
+    On a virtual machine the host may take the virtual CPUs away (``steal``); no priority
+    inside the guest helps then, so the real-time benches report the stolen share beside
+    their late steps. None where ``/proc/stat`` does not exist.
+    """
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    ticks = [int(x) for x in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    return sum(ticks), ticks[7]
+
+
+def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """Share of CPU time stolen between two :func:`cpu_counters` readings, %."""
+    if before is None or after is None or after[0] <= before[0]:
+        return None
+    return 100.0 * (after[1] - before[1]) / (after[0] - before[0])

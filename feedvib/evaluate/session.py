@@ -338,7 +338,7 @@ def run_on_ads(options: EvalOptions, policies: dict[str, Any], moves: list,
                settings: RunnerSettings, writer: Any,
                progress: Callable[[str, int, MoveRecord], None] | None) -> RunResult:
     """The moves on a PLC over ADS, in real time."""
-    from feedvib.ads.axis import PyadsAxis
+    from feedvib.ads.axis import PyadsAxis, session_timeout_s
     from feedvib.ads.safety import SafeAxis
     from feedvib.ads.symbols import uses_ads_deflection
 
@@ -353,7 +353,8 @@ def run_on_ads(options: EvalOptions, policies: dict[str, Any], moves: list,
     # Real time as `feedvib rig jog` does it: SCHED_FIFO for the loop and the ADS link when
     # the process may have it (the loop reports whether it got it), else normal priority.
     settings = dataclasses.replace(settings, rt_priority=RT_PRIORITY)
-    axis = PyadsAxis(rig, net_id=options.net_id, rt_priority=RT_PRIORITY).open()
+    axis = PyadsAxis(rig, net_id=options.net_id, rt_priority=RT_PRIORITY,
+                     timeout_s=session_timeout_s(rig)).open()
     with SafeAxis(axis, rig) as safe:
         runner = Runner(safe, rig, StateDeflection(symbol), writer=writer, settings=settings)
         runner.context = {"table": NOMINAL.label}

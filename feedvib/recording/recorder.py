@@ -618,15 +618,15 @@ def _load_camera_model(path: Path) -> Any:
 
 def _open_plc(config: RigConfig, options: RecordOptions) -> tuple[Any, RigConfig]:
     """Connect to the PLC named by the options; the rig as used (deflection symbol set)."""
-    from feedvib.ads.axis import PyadsAxis
+    from feedvib.ads.axis import PyadsAxis, session_timeout_s
 
     if options.camera_source is None and options.deflection_symbol is None:
         raise ConfigError("a PLC recording needs a deflection source: --camera SOURCE "
                           "--calibration FILE, or --deflection-symbol SYM")
     if options.deflection_symbol is not None:
         config = config.replace(ads=_with_deflection(config, options.deflection_symbol))
-    axis = PyadsAxis(config, net_id=options.net_id, ip=options.ip,
-                     rt_priority=RT_PRIORITY).open()
+    axis = PyadsAxis(config, net_id=options.net_id, ip=options.ip, rt_priority=RT_PRIORITY,
+                     timeout_s=session_timeout_s(config)).open()
     return axis, config
 
 
