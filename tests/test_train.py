@@ -148,6 +148,10 @@ def test_bad_input_exits_2_with_one_line(tmp_path: Path,
     rig = tmp_path / "rig.toml"
     rig.write_text("[axis]\ntau_v_s = -1.0\n")
     assert "tau_v_s" in _cli(capsys, "--rig", str(rig), "-o", out)
+    assert "gamma must be a number" in _cli(capsys, "--set", "gamma=abc", "-o", out)
+    assert "unknown training setting 'lr'" in _cli(capsys, "--set", "lr=0.1", "-o", out)
+    assert "KEY=VALUE" in _cli(capsys, "--set", "gamma", "-o", out)
+    assert "mode_freq_margin" in _cli(capsys, "--set", "mode_freq_margin=2", "-o", out)
     assert not (tmp_path / "run").exists()
 
 
@@ -160,6 +164,20 @@ def test_existing_run_is_not_overwritten(tmp_path: Path,
     assert "--resume" in _cli(capsys, "-o", str(run), "--steps", "100")
     # Resuming a run without checkpoints says so.
     assert "checkpoint" in _cli(capsys, "-o", str(run), "--resume")
+
+
+def test_cli_settings_reach_the_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--set`` fields land in config.json; the frequency margin widens the trained rig."""
+    run = tmp_path / "run"
+    sets = [f"{k}={json.dumps(v)}" for k, v in {**TINY, "plot_moves": 0,
+                                                   "mode_freq_margin": 0.3,
+                                                   "shaping_fade_start_steps": 300}.items()]
+    main(["train", "-o", str(run), "--steps", "600", "--json",
+          *[arg for item in sets for arg in ("--set", item)]])
+    assert json.loads(capsys.readouterr().out)["steps"] == 600
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["train"]["mode_freq_margin"] == 0.3 and saved["train"]["lstm_hidden_size"] == 16
+    np.testing.assert_allclose(saved["rig"]["randomize"]["freq_hz"], [8.4, 15.6])
 
 
 def test_trains_on_a_surrogate_with_its_uncertainty(tmp_path: Path) -> None:

@@ -23,18 +23,23 @@ from feedvib.train.config import ALGOS
 @click.option("--algo", type=click.Choice(ALGOS), default="ppo-lstm", show_default=True,
               help="ppo-lstm (recurrent) or a frame-stacked SB3 baseline.")
 @click.option("--n-envs", type=int, default=None, help="Rigs simulated in parallel [32].")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+              help="Any other training setting (a TrainConfig field), e.g. --set gamma=0.99.")
 @json_option
 def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None, seed: int,
-          run_dir: Path, resume: bool, algo: str, n_envs: int | None, as_json: bool) -> None:
+          run_dir: Path, resume: bool, algo: str, n_envs: int | None,
+          settings: tuple[str, ...], as_json: bool) -> None:
     """Train a PPO-LSTM policy (or a baseline) for vibration-free moves.
 
     Example: feedvib train --rig rigs/my-axis.toml --steps 300000 -o runs/my-axis
     """
+    from feedvib.train.config import parse_settings
     from feedvib.train.ppo_lstm import train_from_options
 
-    result = train_from_options(run_dir, rig_path=rig_path, surrogate_path=surrogate_path, steps=steps,
-                       seed=seed, resume=resume, algo=algo, n_envs=n_envs,
-                       progress=not as_json)
+    result = train_from_options(run_dir, rig_path=rig_path, surrogate_path=surrogate_path,
+                                steps=steps, seed=seed, resume=resume, algo=algo,
+                                n_envs=n_envs, progress=not as_json,
+                                settings=parse_settings(settings))
     if as_json:
         emit_json(result.to_dict())
     else:

@@ -168,7 +168,34 @@ def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(f"unknown training setting {unknown[0]!r}")
-    return TrainConfig(**data).validate()
+    defaults = TrainConfig()
+    for key, value in data.items():
+        default = getattr(defaults, key)
+        number = isinstance(default, (int, float)) and not isinstance(default, bool)
+        if number and value is not None and (not isinstance(value, (int, float))
+                                             or isinstance(value, bool)):
+            raise ConfigError(f"training setting {key} must be a number, got {value!r}")
+    try:
+        return TrainConfig(**data).validate()
+    except TypeError as exc:  # e.g. a string where a number belongs
+        raise ConfigError(f"a training setting has the wrong type ({exc})") from None
+
+
+def parse_settings(pairs: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """``["KEY=VALUE", …]`` → a dict of settings; VALUE is JSON (a bare word stays a string).
+
+    :raises ConfigError: an item without ``=``.
+    """
+    settings: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set wants KEY=VALUE, got {pair!r}")
+        try:
+            settings[key.strip()] = json.loads(text)
+        except ValueError:
+            settings[key.strip()] = text
+    return settings
 
 
 def load_train_config(path: str | Path) -> TrainConfig:

@@ -29,7 +29,7 @@ from typing import Any
 
 from feedvib.config import RigConfig, rig_from_dict
 from feedvib.errors import ConfigError, InputError, OutputError
-from feedvib.train.config import TrainConfig, load_train_config
+from feedvib.train.config import TrainConfig, load_train_config, train_config_from_dict
 
 
 @dataclass(frozen=True)
@@ -209,27 +209,33 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
 def train_from_options(run_dir: Path, rig_path: Path | None = None,
                        surrogate_path: Path | None = None, steps: int | None = None,
                        seed: int = 0, resume: bool = False, algo: str = "ppo-lstm",
-                       n_envs: int | None = None, progress: bool = True) -> TrainResult:
+                       n_envs: int | None = None, progress: bool = True,
+                       settings: dict[str, Any] | None = None) -> TrainResult:
     """``feedvib train``'s options → :func:`train` (defaults of :class:`TrainConfig`).
 
     With ``resume`` the settings saved in the run folder apply; ``steps`` may extend them.
 
-    :raises ConfigError: zero or negative ``steps`` or ``n_envs``.
+    :param settings: further :class:`TrainConfig` fields by name (``--set KEY=VALUE``).
+    :raises ConfigError: zero or negative ``steps`` or ``n_envs``, an unknown setting, or
+        ``settings`` together with ``resume``.
     """
     if steps is not None and steps < 1:
         raise ConfigError(f"--steps must be at least 1, got {steps}")
     if n_envs is not None and n_envs < 1:
         raise ConfigError(f"--n-envs must be at least 1, got {n_envs}")
+    if resume and settings:
+        raise ConfigError("--set does not apply to --resume: a resumed run keeps its settings")
     if resume:
         saved = load_train_config(Path(run_dir) / "config.json")
         saved.run_dir = str(run_dir)
         if steps is not None:
             saved.total_steps = steps
         return train(saved, resume=True, progress=progress)
-    config = TrainConfig(run_dir=str(run_dir),
-                         rig_path=None if rig_path is None else str(rig_path),
-                         surrogate_path=None if surrogate_path is None else str(surrogate_path),
-                         algo=algo, seed=seed)
+    fields = dict(settings or {})
+    fields.update(run_dir=str(run_dir), rig_path=None if rig_path is None else str(rig_path),
+                  surrogate_path=None if surrogate_path is None else str(surrogate_path),
+                  algo=algo, seed=seed)
+    config = train_config_from_dict(fields)
     if steps is not None:
         config.total_steps = steps
     if n_envs is not None:
