@@ -206,13 +206,20 @@ class McapSink:
         header["publish_time"] = log_times_ns
         record_start = np.zeros(n, np.int64)
         np.cumsum(lengths[:-1] + 31, out=record_start[1:])
-        total = int(record_start[-1] + 31 + lengths[-1])
-        out = np.empty(total, np.uint8)
-        is_data = np.ones(total, np.bool_)
-        header_at = (record_start[:, None] + np.arange(31)).ravel()
-        is_data[header_at] = False
-        out[header_at] = header.view(np.uint8)
-        out[is_data] = np.frombuffer(payload, np.uint8)
+        # Header i then data i, for every i, in one pass of Arrow's binary join (C++).
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        heads = pa.FixedSizeBinaryArray.from_buffers(
+            pa.binary(31), n, [None, pa.py_buffer(header)]).cast(pa.binary())
+        data_offsets = np.zeros(n + 1, np.int32)
+        np.cumsum(lengths, out=data_offsets[1:])
+        datas = pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(data_offsets),
+                                                       pa.py_buffer(payload)])
+        joined = pc.binary_join_element_wise(heads, datas, b"")
+        _, offsets_buf, data_buf = joined.buffers()
+        bounds = np.frombuffer(offsets_buf, np.int32, count=n + 1, offset=4 * joined.offset)
+        out = memoryview(data_buf)[int(bounds[0]):int(bounds[-1])]
         base = len(self._chunk)
         index = self._index.get(channel_id)
         if index is None:
@@ -221,7 +228,7 @@ class McapSink:
         pairs[:, 0] = log_times_ns
         pairs[:, 1] = record_start + base
         index.frombytes(pairs.tobytes())
-        self._chunk += out.tobytes()
+        self._chunk += out
         self._chunk_start_ns = min(self._chunk_start_ns, int(log_times_ns.min()))
         self._chunk_end_ns = max(self._chunk_end_ns, int(log_times_ns.max()))
         if len(self._chunk) > self.chunk_bytes:

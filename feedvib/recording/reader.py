@@ -235,11 +235,25 @@ def _scan_chunk(records: bytes) -> dict[int, list[int]]:
 
 
 class _Messages:
-    """All messages of a file: one buffer of every chunk's records plus per-channel offsets."""
+    """All messages of a file: every chunk's records (``pieces``, in file order) plus, per
+    channel, the offsets of its message records counted through the pieces as if joined."""
 
-    def __init__(self, buffer: np.ndarray, offsets: dict[int, np.ndarray]) -> None:
-        self.buffer = buffer
+    def __init__(self, pieces: list[bytes], offsets: dict[int, np.ndarray]) -> None:
+        self.pieces = pieces
         self.offsets = offsets
+        self._buffer: np.ndarray | None = None
+
+    @property
+    def buffer(self) -> np.ndarray:
+        """The pieces joined into one uint8 array (built on first use)."""
+        if self._buffer is None:
+            buffer = np.empty(sum(len(p) for p in self.pieces), np.uint8)
+            pos = 0
+            for piece in self.pieces:
+                buffer[pos:pos + len(piece)] = np.frombuffer(piece, np.uint8)
+                pos += len(piece)
+            self._buffer = buffer
+        return self._buffer
 
     def lengths(self, offsets: np.ndarray) -> np.ndarray:
         """Record lengths (the u64 after each opcode)."""
@@ -291,19 +305,14 @@ def _collect(data: bytes, summary: _Summary | None, name: str) -> _Messages:
 
 def messages_from_pieces(pieces: list[bytes], per_channel: dict[int, list[np.ndarray]]
                          ) -> _Messages:
-    """Join record buffers into one and sort each channel's (global) offsets into file order."""
-    buffer = np.empty(sum(len(p) for p in pieces), np.uint8)
-    pos = 0
-    for piece in pieces:
-        buffer[pos:pos + len(piece)] = np.frombuffer(piece, np.uint8)
-        pos += len(piece)
+    """The messages of record buffers, with each channel's (global) offsets in file order."""
     offsets = {}
     for channel_id, parts in per_channel.items():
         o = np.concatenate(parts)
         if len(o) > 1 and not (np.diff(o) > 0).all():
             o = np.sort(o, kind="stable")  # file order is write order
         offsets[channel_id] = o
-    return _Messages(buffer, offsets)
+    return _Messages(pieces, offsets)
 
 
 def _fast_table(msgs: _Messages, channel_id: int, spec: sc.ChannelSpec,
@@ -312,7 +321,7 @@ def _fast_table(msgs: _Messages, channel_id: int, spec: sc.ChannelSpec,
     offsets = msgs.offsets.get(channel_id)
     if offsets is None or len(offsets) == 0:
         return _empty(spec)
-    return flatjson.decode_messages(msgs.buffer, offsets, spec, block_bytes)
+    return flatjson.decode_messages(msgs.pieces, offsets, spec, block_bytes)
 
 
 def _empty(spec: sc.ChannelSpec, columns: Iterable[str] | None = None) -> pd.DataFrame:
@@ -333,12 +342,16 @@ def _json_table(payloads: list[bytes], spec: sc.ChannelSpec, name: str) -> pd.Da
             return _empty(spec)
         frame = pd.DataFrame.from_records(rows, columns=list(spec.fields))
         for f, t in zip(spec.fields, spec.dtypes, strict=True):
-            if t == "string":
-                frame[f] = frame[f].astype(object)  # as the fast path gives it
-            elif t == "float64":
-                frame[f] = pd.to_numeric(frame[f], errors="coerce").astype(t)
-            else:
-                frame[f] = frame[f].astype(t)
+            try:
+                if t == "string":
+                    frame[f] = frame[f].astype(object)  # as the fast path gives it
+                elif t == "float64":
+                    frame[f] = pd.to_numeric(frame[f], errors="coerce").astype(t)
+                else:
+                    frame[f] = frame[f].astype(t)
+            except (TypeError, ValueError) as exc:
+                raise InputError(f"{name}: {spec.topic} field {f!r} is not all {t} ({exc}); "
+                                 f"it is not a feedvib recording") from None
         return frame
     if spec is sc.EVENTS:
         return pd.DataFrame({"time_s": pd.Series([r.get("time_s") for r in rows], dtype=float),

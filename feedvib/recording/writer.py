@@ -2,8 +2,9 @@
 
 The control loop calls ``write_axis(...)`` and friends; each call appends one tuple to a
 lock-free ``deque`` and returns (p99 a few µs on a loaded machine). A background thread drains the
-queue every ``flush_interval_s``, encodes JSON, packs MCAP records and writes one chunk per
-interval, so that a slow disk never delays a command and a recorder killed with SIGKILL loses
+queues every ``POLL_S`` (20 ms), encodes whole batches of JSON at once
+(:func:`~feedvib.recording.flatjson.encode_messages`), packs MCAP records, and writes one chunk
+per ``flush_interval_s``, so that a slow disk never delays a command and a recorder killed with SIGKILL loses
 at most the last interval (plus what the OS had not yet been handed, which is nothing: every
 chunk is ``flush()``-ed; ``fsync`` runs every ``fsync_interval_s`` against power loss).
 
@@ -39,6 +40,7 @@ from feedvib import __version__
 from feedvib.config import RigConfig, to_toml
 from feedvib.errors import OutputError
 from feedvib.jsonsafe import to_jsonable
+from feedvib.recording import flatjson
 from feedvib.recording import schema as sc
 from feedvib.recording.mcapfile import McapSink
 
@@ -61,36 +63,6 @@ def _ns(time_s: float) -> int:
     return max(0, round(time_s * 1e9))
 
 
-def _axis_batch(items: list[tuple]) -> tuple[bytes, np.ndarray, np.ndarray] | None:
-    """JSON of a batch of axis samples, formatted by Arrow in C++ (None if any is not finite).
-
-    Arrow prints each float64 in its shortest round-trip form (like Python's ``repr``), so
-    the file holds exactly the values given; per-sample Python is only the transpose.
-    """
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
-    n = len(items)
-    t, cycle, p, v, u = zip(*items, strict=True)
-    try:
-        columns = [np.asarray(c, np.float64) for c in (t, p, v, u)]
-        floats = [pa.array(c) for c in columns]
-        cycles = pa.array(np.asarray(cycle, np.int64))
-    except (TypeError, ValueError):
-        return None
-    total = pc.add(pc.add(floats[0], floats[1]), pc.add(floats[2], floats[3]))
-    if not pc.all(pc.is_finite(total)).as_py():
-        return None  # nan/inf/overflow: the checked per-message path writes null
-    text = [a.cast(pa.string()) for a in floats]
-    joined = pc.binary_join_element_wise(
-        '{"time_s":', text[0], ',"plc_cycle":', cycles.cast(pa.string()), ',"position_mm":',
-        text[1], ',"velocity_mm_s":', text[2], ',"command_mm_s":', text[3], "}", "")
-    _, offsets_buf, data_buf = joined.buffers()
-    offsets = np.frombuffer(offsets_buf, np.int32, count=n + 1, offset=4 * joined.offset)
-    payload = data_buf.to_pybytes()[offsets[0]:offsets[-1]]
-    return payload, np.diff(offsets).astype(np.int64), columns[0]
-
-
 class RecordingWriter:
     """An MCAP recording being written; a context manager.
 
@@ -107,6 +79,9 @@ class RecordingWriter:
     :param fsync_interval_s: ``fsync`` the file this often (0 = never).
     :raises OutputError: the file exists without ``force`` or cannot be created.
     """
+
+    POLL_S = 0.02
+    """The writer thread encodes the queues this often (chunks are written less often)."""
 
     def __init__(self, path: str | Path | IO[bytes], rig: RigConfig | None = None,
                  camera: dict[str, Any] | None = None, force: bool = False, *,
@@ -130,13 +105,17 @@ class RecordingWriter:
         # caller never takes a lock; the writer thread pops what is there.
         self._queues: list[deque[tuple]] = [deque() for _ in range(len(sc.CHANNELS) + 1)]
         self._sequence = [0] * (len(sc.CHANNELS) + 1)
+        # The caller's methods append through bound methods and test one flag (set on a
+        # writer error and at close): every attribute lookup counts at 1 kHz × channels.
+        self._append = [queue.append for queue in self._queues]
+        self._append_axis = self._append[_AXIS]
+        self._refuse = False
         self._error: OutputError | None = None
         self._closed = False
         self._summary: dict[str, Any] = {}
         self.rejected = 0
         """Messages dropped because a value could not be encoded (e.g. a string position)."""
         self.last_rejection: str | None = None
-        self._wake = threading.Event()
         self._stop = threading.Event()
         self._started_s = time.monotonic()
         try:
@@ -197,36 +176,36 @@ class RecordingWriter:
     def write_axis(self, time_s: float, plc_cycle: int, position_mm: float,
                    velocity_mm_s: float, command_mm_s: float) -> None:
         """Queue one ``/axis/state`` sample."""
-        if self._error is not None or self._closed:
+        if self._refuse:
             self._check()
-        self._queues[_AXIS].append((time_s, plc_cycle, position_mm, velocity_mm_s, command_mm_s))
+        self._append_axis((time_s, plc_cycle, position_mm, velocity_mm_s, command_mm_s))
 
     def write_deflection(self, time_s: float, deflection_mm: float | None, source: str,
                          quality: float = 1.0, latency_s: float | None = None) -> None:
         """Queue one ``/deflection`` measurement (``deflection_mm`` None/NaN = failed)."""
-        if self._error is not None or self._closed:
+        if self._refuse:
             self._check()
-        self._queues[_DEFLECTION].append((time_s, deflection_mm, source, quality, latency_s))
+        self._append[_DEFLECTION]((time_s, deflection_mm, source, quality, latency_s))
 
     def write_event(self, time_s: float, kind: str, data: dict[str, Any] | None = None) -> None:
         """Queue one ``/events`` message, e.g. ``("move_start", {"target_mm": 250.0})``."""
-        if self._error is not None or self._closed:
+        if self._refuse:
             self._check()
-        self._queues[_EVENT].append((time_s, kind, data))
+        self._append[_EVENT]((time_s, kind, data))
 
     def write_policy(self, time_s: float, observation: Sequence[float],
                      action: Sequence[float] | float, value: float | None = None) -> None:
         """Queue one ``/policy`` decision."""
-        if self._error is not None or self._closed:
+        if self._refuse:
             self._check()
-        self._queues[_POLICY].append((time_s, observation, action, value))
+        self._append[_POLICY]((time_s, observation, action, value))
 
     def write_image(self, time_s: float, data: bytes, format: str = "jpeg",
                     frame_id: str = "camera") -> None:
         """Queue one ``/camera/image`` (already compressed, e.g. JPEG bytes)."""
-        if self._error is not None or self._closed:
+        if self._refuse:
             self._check()
-        self._queues[_IMAGE].append((time_s, bytes(data), format, frame_id))
+        self._append[_IMAGE]((time_s, bytes(data), format, frame_id))
 
     def add_summary(self, **values: Any) -> None:
         """Values stored in the ``recording`` metadata record at close (e.g. latencies)."""
@@ -278,10 +257,11 @@ class RecordingWriter:
         """Encode and append everything queued, channel by channel, in batches."""
         for kind in range(1, len(self._queues)):
             queue = self._queues[kind]
+            spec = sc.CHANNELS[kind - 1]
             while queue:
                 n = min(len(queue), batch)
                 items = [queue.popleft() for _ in range(n)]
-                encoded = _axis_batch(items) if kind == _AXIS else None
+                encoded = flatjson.encode_messages(items, spec) if spec.fields else None
                 if encoded is None:
                     texts, kept = [], []
                     for item in items:
@@ -291,7 +271,7 @@ class RecordingWriter:
                         except (TypeError, ValueError, OverflowError) as exc:
                             # One unencodable value must not end the recording: count it.
                             self.rejected += 1
-                            self.last_rejection = f"{sc.CHANNELS[kind - 1].topic}: {exc}"
+                            self.last_rejection = f"{spec.topic}: {exc}"
                     items, n = kept, len(kept)
                     if n == 0:
                         continue
@@ -305,14 +285,20 @@ class RecordingWriter:
                 self._sequence[kind] += n
 
     def _run(self) -> None:
-        last_sync = time.monotonic()
+        # Encode what is queued every POLL_S (the queue stays short and encoding overlaps
+        # the caller), but write the chunk and flush only every flush_interval_s.
+        poll_s = min(self.POLL_S, self.flush_interval_s)
+        last_flush = last_sync = time.monotonic()
         try:
             while True:
-                stopping = self._stop.wait(self.flush_interval_s)
+                stopping = self._stop.wait(poll_s)
                 self._drain()
-                self._sink.flush()
+                now = time.monotonic()
+                if stopping or now - last_flush >= self.flush_interval_s:
+                    self._sink.flush()
+                    last_flush = now
                 if self._own_stream and self.fsync_interval_s > 0 and \
-                        time.monotonic() - last_sync >= self.fsync_interval_s:
+                        now - last_sync >= self.fsync_interval_s:
                     os.fsync(self._stream.fileno())
                     last_sync = time.monotonic()
                 if stopping:
@@ -326,9 +312,11 @@ class RecordingWriter:
                     return
         except OSError as exc:
             self._error = self._os_error(exc)
+            self._refuse = True
         except Exception as exc:  # noqa: BLE001 - a dead writer must say so, not go quiet
             self._error = OutputError(f"the recording writer failed ({exc!r}); the chunks "
                                       f"written so far are kept: run `feedvib recover`")
+            self._refuse = True
         if self._error is not None:
             for queue in self._queues:  # nothing more can be written; do not grow unbounded
                 queue.clear()
@@ -354,6 +342,7 @@ class RecordingWriter:
         if self._closed:
             return
         self._closed = True
+        self._refuse = True
         self._stop.set()
         self._thread.join()
         self._close_stream()
