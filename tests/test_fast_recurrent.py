@@ -3,8 +3,9 @@
 Stock and fast models share weights and the same rollout buffer contents; short time limits
 put many episode starts into every minibatch so that the stock code takes its step-by-step
 loop. Pendulum stands in for the feed-drive env (the equivalence does not depend on the env).
-Rollout collection must be the stock one bit for bit: compared with ``==`` against stock
-``RecurrentPPO`` on Pendulum and on the feed-drive VecEnv the bench trains on.
+Rollout collection runs the policy in numpy: its outputs on the stock rollout's own inputs
+(observations, states, starts, random draws) must be the stock outputs to 1e-5, and whole
+rollouts must stay within 1e-5 of stock ``RecurrentPPO``'s on Pendulum.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from feedvib.train.fast_recurrent import (
     FastMlpLstmPolicy,
     FastRecurrentPPO,
     FastRecurrentRolloutBuffer,
+    NumpyPolicyStep,
     process_sequence,
 )
 
@@ -184,52 +186,72 @@ def _rollouts(model: RecurrentPPO, n_rollouts: int) -> list[dict[str, np.ndarray
     return out
 
 
-def _assert_bit_identical(stock: list[dict], fast: list[dict]) -> None:
+def _assert_rollouts_close(stock: list[dict], fast: list[dict]) -> None:
     assert len(stock) == len(fast)
     for a, b in zip(stock, fast, strict=True):
         assert a.keys() == b.keys()
         for name in a:
             assert a[name].dtype == b[name].dtype, name
-            # Bit for bit (NaN-free data, so == is exact identity here).
-            np.testing.assert_array_equal(b[name], a[name], err_msg=name, strict=True)
+            np.testing.assert_allclose(b[name], a[name], rtol=1e-5, atol=1e-5, err_msg=name)
 
 
-def test_rollouts_bit_identical_to_stock_on_pendulum() -> None:
+def test_rollouts_match_stock_on_pendulum() -> None:
     """Two rollouts with truncations (terminal-value bootstrap) and episode starts."""
     stock = _rollouts(RecurrentPPO("MlpLstmPolicy", _env(), **HYPER), 2)
     fast = _rollouts(FastRecurrentPPO("MlpLstmPolicy", _env(), **HYPER), 2)
-    _assert_bit_identical(stock, fast)
+    _assert_rollouts_close(stock, fast)
     assert stock[0]["episode_starts"].sum() >= 2 * N_ENVS
 
 
-def test_rollouts_bit_identical_to_stock_on_feed_drive() -> None:
-    """The bench's env and hyperparameters (fewer envs): shaped FeedDriveVecEnv, LSTM 64."""
+def test_numpy_step_on_stock_inputs_gives_stock_outputs_on_feed_drive() -> None:
+    """The bench's env and hyperparameters (fewer envs): every step of a stock rollout,
+    replayed through :class:`NumpyPolicyStep` from the stock's own observations, states,
+    starts and random draws, gives the stock's actions, values, log-probabilities and next
+    states. (Whole feed-drive rollouts are not compared: the position sensor quantises, so a
+    last-bit difference in an action can move an observation by a whole quantum.)"""
     from feedvib.train.ppo_lstm import make_model, make_train_env
 
     config = TrainConfig(n_envs=4, n_steps=150)
     rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
-    stock = _rollouts(make_model(config, make_train_env(config, rig), cls=RecurrentPPO), 2)
-    fast = _rollouts(make_model(config, make_train_env(config, rig), cls=FastRecurrentPPO), 2)
-    _assert_bit_identical(stock, fast)
-    # One 150-step episode per rollout: every env truncates once, the bootstrap path runs.
-    assert stock[1]["episode_starts"][0].all()
+    stock = make_model(config, make_train_env(config, rig), cls=RecurrentPPO)
+    stock._setup_learn(2 * config.n_steps * config.n_envs)
+    callback = stock._init_callback(None)
+    # A second rollout: the states carried over from the first are not zero.
+    assert stock.collect_rollouts(stock.env, callback, stock.rollout_buffer, stock.n_steps)
+    th.manual_seed(123)
+    assert stock.collect_rollouts(stock.env, callback, stock.rollout_buffer, stock.n_steps)
+    buf = stock.rollout_buffer
+    assert NumpyPolicyStep.supports(stock.policy)
+    net = NumpyPolicyStep(stock.policy)
+    th.manual_seed(123)  # the same standard-normal draws, step by step
+    for t in range(config.n_steps):
+        h = np.concatenate([buf.hidden_states_pi[t], buf.hidden_states_vf[t]])
+        c = np.concatenate([buf.cell_states_pi[t], buf.cell_states_vf[t]])
+        keep = (1.0 - buf.episode_starts[t]).astype(np.float32).reshape(-1, 1)
+        actions, values, log_prob, h_new, c_new = net.step(buf.observations[t], h, c, keep)
+        np.testing.assert_allclose(actions, buf.actions[t], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(values[:, 0], buf.values[t], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(log_prob, buf.log_probs[t], rtol=1e-5, atol=1e-5)
+        if t + 1 < config.n_steps:
+            for new, stored in ((h_new[0], buf.hidden_states_pi[t + 1]),
+                                (h_new[1], buf.hidden_states_vf[t + 1]),
+                                (c_new[0], buf.cell_states_pi[t + 1]),
+                                (c_new[1], buf.cell_states_vf[t + 1])):
+                np.testing.assert_allclose(new, stored[0], rtol=1e-5, atol=1e-5)
+    # One 150-step episode per rollout: every env starts once (the reset path ran).
+    assert buf.episode_starts[0].all()
 
 
 class _StockCollectionPPO(FastRecurrentPPO):
-    """The fast model as it was before the fast rollout collection: stock collection and
-    the stock (single-tensor) Adam."""
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        for group in self.policy.optimizer.param_groups:
-            group["foreach"] = None
+    """The fast model with sb3-contrib's own rollout collection."""
 
     def collect_rollouts(self, *args, **kwargs) -> bool:
         return RecurrentPPO.collect_rollouts(self, *args, **kwargs)
 
 
-def test_training_bit_identical_to_stock_collection() -> None:
-    """Two learn() cycles (rollouts and updates) give the very same weights as before."""
+def test_training_matches_stock_collection() -> None:
+    """Two learn() cycles (rollouts and updates) with the numpy collection give the weights
+    and actions of the stock collection, to float32 rounding."""
     models = []
     for cls in (_StockCollectionPPO, FastRecurrentPPO):
         # Built and trained one after the other: the seed also seeds the global RNGs.
@@ -237,24 +259,9 @@ def test_training_bit_identical_to_stock_collection() -> None:
         models[-1].learn(2 * N_STEPS * N_ENVS)
     for p_old, p_new in zip(models[0].policy.parameters(), models[1].policy.parameters(),
                             strict=True):
-        assert th.equal(p_old, p_new)
-    np.testing.assert_array_equal(models[0].rollout_buffer.actions,
-                                  models[1].rollout_buffer.actions)
-
-
-def test_training_on_feed_drive_bit_identical_to_stock_collection() -> None:
-    """The bench's env and hyperparameters (fewer envs, two epochs): same weights, bit for bit."""
-    from feedvib.train.ppo_lstm import make_model, make_train_env
-
-    config = TrainConfig(n_envs=4, n_steps=150, batch_size=300, n_epochs=2)
-    rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
-    weights = []
-    for cls in (_StockCollectionPPO, FastRecurrentPPO):
-        model = make_model(config, make_train_env(config, rig), cls=cls)
-        model.learn(2 * config.n_steps * config.n_envs)
-        weights.append([p.detach().clone() for p in model.policy.parameters()])
-    for p_old, p_new in zip(*weights, strict=True):
-        assert th.equal(p_old, p_new)
+        th.testing.assert_close(p_new, p_old, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(models[1].rollout_buffer.actions,
+                               models[0].rollout_buffer.actions, rtol=1e-5, atol=1e-5)
 
 
 def _first_updates(seed: int) -> list[th.Tensor]:
