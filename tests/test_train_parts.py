@@ -182,3 +182,22 @@ def test_frequency_margin_widens_every_mode_range() -> None:
         pytest.approx((10.8, 13.2))
     with pytest.raises(ConfigError, match="mode_freq_margin"):
         TrainConfig(mode_freq_margin=1.5).validate()
+
+
+def test_time_like_potential_closed_form() -> None:
+    """form="max": −max(travel, calming) − w_e·ln⁺(|e|/tol); under a step inside the goal."""
+    from feedvib.task import make_observation, position_tolerance_mm
+
+    rig = reference_rig()
+    errors = np.array([-0.5, -80.0, -8.0, -1.0])  # mm; moves of 100 mm: tolerance 1 mm
+    window = np.zeros((4, 5))
+    window[:, 2] = [0.04, 0.2, 0.05 * math.e ** 2, 0.05 * math.e]  # mm
+    tol = position_tolerance_mm(rig.task, np.full(4, 100.0))
+    obs = make_observation(errors, np.zeros(4), window, 400.0, tol, np.zeros(4))
+    phi = potential(obs, rig, position_weight=1.0, vibration_weight=3.0, precision_weight=2.0,
+                    form="max")
+    expected = [-0.5 / 8.0,  # in the goal: only the travel of 0.5 mm at 8 mm per step
+                -(max(10.0, 3 * math.log(4.0)) + 2 * math.log(10.0)),  # travel wins; |e|/tol clipped at 10
+                -(max(1.0, 6.0) + 2 * math.log(8.0)),  # calming (two e-folds) wins
+                -(max(0.125, 3.0) + 0.0)]  # at the tolerance's edge: ln⁺ 1 = 0
+    np.testing.assert_allclose(phi, expected, rtol=1e-5)

@@ -94,6 +94,9 @@ class TrainConfig:
     optimal policy but, with the goal out of reach of the exploration noise, gives no
     preference at all; 1.0 (default) turns the shaping into a dense cost ≈ (1 − γ)·|Φ| per
     step, minimal at the settled goal (stable learning in the tuning runs)."""
+    shaping_form: str = "sum"
+    """``sum`` of the potential's terms, or ``max`` (the time-like form, see
+    :mod:`feedvib.train.shaping`)."""
     shaping_fade_start_steps: int | None = None
     """Env steps after which the shaping fades out (linearly to 0 over
     ``shaping_fade_steps``), leaving the task's own reward; None: shaped throughout."""
@@ -142,6 +145,8 @@ class TrainConfig:
         for name in ("learning_rate", "clip_range", "max_grad_norm", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.shaping_form not in ("sum", "max"):
+            raise ConfigError(f"shaping_form must be sum or max, got {self.shaping_form!r}")
         if not 0.0 <= self.mode_freq_margin < 1.0:
             raise ConfigError(f"mode_freq_margin must be in [0, 1), got {self.mode_freq_margin}")
         for name in ("ent_coef", "vf_coef", "shaping_position_weight",

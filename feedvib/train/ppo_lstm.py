@@ -259,7 +259,7 @@ def make_train_env(config: TrainConfig, rig: RigConfig) -> Any:
         shaping_gamma = config.gamma if config.shaping_gamma is None else config.shaping_gamma
         env = PotentialShaping(env, rig, shaping_gamma, config.shaping_position_weight,
                                config.shaping_vibration_weight, config.reward_scale,
-                               config.shaping_precision_weight)
+                               config.shaping_precision_weight, config.shaping_form)
     if config.algo != "ppo-lstm":
         env = VecFrameStack(env, config.frame_stack)
     return env

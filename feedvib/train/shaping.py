@@ -29,6 +29,20 @@ and/or shape with γ_shape = 1 (``TrainConfig.shaping_gamma``), which under the 
 γ < 1 amounts to a dense cost of about (1 − γ)·|Φ| per step, no longer invariant but
 minimal at the settled goal.
 
+The time-like form (``form="max"``, ``TrainConfig.shaping_form``) estimates the steps to
+settle as the longer of travelling and calming down, plus the last tolerances:
+
+    Φ(s) = −max(w_p·|e|/(v_max·Δt), w_y·ln⁺(max|y|/y_tol)) − w_e·ln⁺(|e|/tol)
+
+with ln⁺ x = ln max(1, x) and ``tol`` the move's own position tolerance (the observation's
+fine channel): inside the goal Φ is the fraction of a step it takes to travel the rest. Under γ_shape = 1 the sum form's
+dense cost also prices the deflection while the axis is still travelling — the ringing of a
+brisk start, which a good stop cancels anyway — and the error below the move's tolerance;
+the max form prices neither. This matters because the training episodes practically never
+reach the goal (−148…−150 per 150 steps): exploration noise of σ ≥ e⁻⁴ of full speed
+(7 mm/s) alone rings the attachment past the 0.05 mm tolerance, so the task's reward is −1
+throughout and the learner optimises the shaped part only: Σγᵗ|Φ(sₜ)|.
+
 Neither remedy makes the final policy fast. The dense cost of γ_shape = 1 prices the
 vibration and the error at every step, so it rewards braking gently and creeping into the
 tolerance — on the demo's rig 1.8× the optimal move's settling time. The shaping is a
@@ -51,19 +65,25 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from feedvib.config import RigConfig
-from feedvib.task import DEFLECTION_SCALE_MM, POSITION_SCALE_MM
+from feedvib.task import DEFLECTION_SCALE_MM, FINE_ERROR_INDEX, POSITION_SCALE_MM
+
+FORMS = ("sum", "max")
+"""How :func:`potential` combines its terms (see the module docstring)."""
 
 
 def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
-              vibration_weight: float, precision_weight: float = 0.0) -> np.ndarray:
-    """Φ of feed-drive observations (…, 2 + history), see the module docstring.
+              vibration_weight: float, precision_weight: float = 0.0,
+              form: str = "sum") -> np.ndarray:
+    """Φ of feed-drive observations (…, 4 + history), see the module docstring.
 
     :param obs: observations as :func:`feedvib.task.make_observation` builds them (scaled
-        position error at index 0, deflection samples at 2 … 2 + history).
+        position error at index 0, deflection samples at 2 … 2 + history, the error over the
+        move's tolerance at :data:`~feedvib.task.FINE_ERROR_INDEX`).
     :param config: the rig (velocity limit, control step, task tolerances).
     :param position_weight: w_p.
     :param vibration_weight: w_y.
     :param precision_weight: w_e.
+    :param form: ``"sum"`` or ``"max"`` (the time-like form).
     """
     task = config.task
     obs = np.asarray(obs, dtype=np.float64)
@@ -71,6 +91,16 @@ def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
     vibration_mm = np.max(np.abs(obs[..., 2:2 + task.deflection_history]),
                           axis=-1) * DEFLECTION_SCALE_MM
     steps_to_go = error_mm / (config.limits.velocity_mm_s * config.timing.control_step_s)
+    if form == "max":
+        # Steps to settle ≈ the longer of travelling and calming down, plus the last
+        # tolerances; inside the goal only the travel's fraction of a step is left
+        # (ln⁺ x = ln max(1, x)).
+        travel = position_weight * steps_to_go
+        calming = vibration_weight * np.log(np.maximum(vibration_mm / task.vibration_tol_mm,
+                                                       1.0))
+        within = np.abs(obs[..., FINE_ERROR_INDEX])  # |e| / the move's tolerance, ≤ OBS_CLIP
+        return -(np.maximum(travel, calming)
+                 + precision_weight * np.log(np.maximum(within, 1.0)))
     return -(position_weight * steps_to_go
              + precision_weight * np.log1p(error_mm / task.position_tol_min_mm)
              + vibration_weight * np.log1p(vibration_mm / task.vibration_tol_mm))
@@ -91,12 +121,14 @@ class PotentialShaping(VecEnvWrapper):
     :param config: the rig (velocity limit, control step, task tolerances).
     :param scale: factor applied to the shaped reward.
     :param precision_weight: w_e of :func:`potential`.
+    :param form: how :func:`potential` combines its terms (:data:`FORMS`).
     """
 
     def __init__(self, venv: VecEnv, config: RigConfig, gamma: float, position_weight: float,
                  vibration_weight: float, scale: float = 1.0,
-                 precision_weight: float = 0.0) -> None:
+                 precision_weight: float = 0.0, form: str = "sum") -> None:
         super().__init__(venv)
+        self.form = form
         self.precision_weight = precision_weight
         self.scale = scale
         self.config = config
@@ -109,7 +141,7 @@ class PotentialShaping(VecEnvWrapper):
 
     def _phi(self, obs: np.ndarray) -> np.ndarray:
         return potential(obs, self.config, self.position_weight, self.vibration_weight,
-                         self.precision_weight)
+                         self.precision_weight, self.form)
 
     def reset(self) -> np.ndarray:
         obs = self.venv.reset()
