@@ -1,25 +1,27 @@
-"""Fixed-layout JSON messages of the flat channels, many at a time (the reader's fast path).
+"""Fixed-layout JSON messages of the flat channels, many at a time: the writer's batch
+encoder and the reader's fast path.
 
 The writer emits every ``/axis/state`` and ``/deflection`` message as one flat JSON object
 whose keys come in the declared order (:attr:`~feedvib.recording.schema.ChannelSpec.fields`),
-with no whitespace: ``{"time_s":0.001,"plc_cycle":1,…}``. :func:`decode_messages` parses a
-whole channel out of the decompressed chunk records with a handful of numpy passes per block
-and no Python per message:
+with no whitespace: ``{"time_s":0.001,"plc_cycle":1,…}``. :func:`encode_messages` formats a
+batch of them with Arrow (shortest round-trip floats, like ``repr``). :func:`decode_messages`
+parses a whole channel out of the decompressed chunk records, block by block, with a few
+dozen numpy passes per block and no Python per message:
 
-1. the commas of a block are found once; a message's ``k - 1`` separators are the first
-   ``k - 1`` commas after its opening brace, and the next comma must lie past its closing
-   brace (so no value holds a comma);
-2. every key, with its quotes, colon and the preceding ``{`` / ``,``, is compared in full
-   at the place the layout puts it (8-byte words read from unaligned views, one fancy
-   index per word of the key);
-3. each value becomes an entry of an Arrow ``string_view`` array that points into the block
-   (no copy of the text), which Arrow's cast parses into float64/int64 — the shortest
-   round-trip text the writer printed gives back the same double, as ``json.loads`` does.
+1. the channel's records are copied into the block and their binary headers blanked; the
+   separators of the messages are then exactly the commas of the block, ``k - 1`` per
+   message (checked: the count, and each message's first and last inside it);
+2. every key, with its quotes and colon, is compared in full at the place the layout puts
+   it (16-byte windows read at once from an unaligned view);
+3. per field, one Arrow string array spans the whole block — odd entries the values, even
+   entries (null) whatever lies between — so Arrow's cast parses the values where they lie
+   into float64/int64; the shortest round-trip text gives back the same double, as
+   ``json.loads`` does.
 
-Numbers must look like JSON numbers at both ends (``-`` or a digit first, a digit last),
-``null`` is a missing float, strings must be quoted without escapes. Whenever any check
-fails the function returns None and the caller parses the messages with ``json.loads``:
-slower, never different.
+Numbers must look like JSON numbers at both ends (``-`` or a digit first, a digit last; Arrow
+alone would also take ``.5``, ``+1``, ``5.``, ``inf``), ``null`` is a missing float, strings
+must be quoted, valid UTF-8 and without escapes. Whenever a check fails the function returns
+None and the caller parses the messages with ``json.loads``: slower, never different.
 """
 
 from __future__ import annotations
@@ -47,9 +49,7 @@ _NUMBER_FIRST = np.zeros(256, np.bool_)
 _NUMBER_FIRST[list(b"-0123456789")] = True
 _DIGIT = np.zeros(256, np.bool_)
 _DIGIT[list(b"0123456789")] = True
-_NULL = np.uint64(int.from_bytes(b"null", "little"))
 _SPACES = np.uint64(int.from_bytes(b" " * 8, "little"))
-_U32 = np.uint64(32)
 
 
 def _windows(block: np.ndarray, at: np.ndarray) -> np.ndarray:
@@ -76,7 +76,6 @@ class _Layout:
                     want[j, w] = int.from_bytes(part, "little")
                     mask[j, w] = _MASKS[len(part)]
             self.pieces.append((off, want, mask))
-        self.string = np.array([t == "string" for t in spec.dtypes])[:, None]
         self.pad_bytes = 16 * len(self.pieces) + 32
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import struct
 from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -281,10 +282,17 @@ def _collect(data: bytes, summary: _Summary | None, name: str) -> _Messages:
         chunk_indexes = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
     else:
         chunk_indexes = []
+    def unpack(ci: Any) -> bytes:
+        a = ci.chunk_start_offset + 9
+        return decompress_chunk(data, a, ci.chunk_start_offset + ci.chunk_length)[0]
+
     try:
-        for ci in chunk_indexes:
-            a = ci.chunk_start_offset + 9
-            records, _, _ = decompress_chunk(data, a, ci.chunk_start_offset + ci.chunk_length)
+        if flatjson.WORKERS > 1 and len(chunk_indexes) > 1:  # lz4 and zstd release the GIL
+            with ThreadPoolExecutor(flatjson.WORKERS) as pool:
+                chunks = list(pool.map(unpack, chunk_indexes))
+        else:
+            chunks = [unpack(ci) for ci in chunk_indexes]
+        for ci, records in zip(chunk_indexes, chunks, strict=True):
             if ci.message_index_offsets:
                 for channel_id, offset in ci.message_index_offsets.items():
                     (rec_len,) = struct.unpack_from("<I", data, offset + 11)

@@ -46,6 +46,9 @@ from feedvib.recording.mcapfile import McapSink
 
 # Message kinds on the queue; the channel ids are the positions in schema.CHANNELS (1-based).
 _AXIS, _DEFLECTION, _EVENT, _POLICY, _IMAGE = 1, 2, 3, 4, 5
+#: Messages encoded at once. Large: each batch costs a few dozen numpy/Arrow calls, and each
+#: call gives up the GIL and waits to get it back from the caller's thread.
+BATCH = 1 << 15
 
 _DEFLECTION_FMT = '{"time_s":%s,"deflection_mm":%s,"source":%s,"quality":%s,"latency_s":%s}'
 
@@ -253,7 +256,7 @@ class RecordingWriter:
                            "frame_id": frame_id, "format": fmt,
                            "data": base64.b64encode(data).decode()})
 
-    def _drain(self, batch: int = 4096) -> None:
+    def _drain(self, batch: int = BATCH) -> None:
         """Encode and append everything queued, channel by channel, in batches."""
         for kind in range(1, len(self._queues)):
             queue = self._queues[kind]
