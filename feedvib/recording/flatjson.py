@@ -29,6 +29,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
@@ -222,12 +223,19 @@ def decode_messages(pieces: Sequence[bytes], offsets: np.ndarray, spec: ChannelS
     breaks = np.flatnonzero((local[1:] != ends[:-1]) | (piece[1:] != piece[:-1])) + 1
     columns = [np.empty(n, object if t == "string" else t) for t in spec.dtypes]
 
+    scratch = threading.local()
+
     def parse(a: int, b: int) -> bool:
         base = int(record_end[a - 1]) if a else 0
         size = int(record_end[b - 1]) - base
         if size >= 1 << 31:
             return False
-        block = np.empty(size + layout.pad_bytes, np.uint8)
+        # One buffer per thread, reused: a fresh one per block costs page faults.
+        spare = getattr(scratch, "block", None)
+        if spare is None or len(spare) < size + layout.pad_bytes:
+            spare = scratch.block = np.empty(max(size + layout.pad_bytes, 2 * block_bytes),
+                                             np.uint8)
+        block = spare[:size + layout.pad_bytes]
         block[size:] = 0
         runs = [a, *breaks[np.searchsorted(breaks, a, "right"):
                             np.searchsorted(breaks, b, "left")].tolist(), b]

@@ -2,9 +2,9 @@
 
 The control loop calls ``write_axis(...)`` and friends; each call appends one tuple to a
 lock-free ``deque`` and returns (p99 a few µs on a loaded machine). A background thread drains the
-queues every ``POLL_S`` (20 ms), encodes whole batches of JSON at once
-(:func:`~feedvib.recording.flatjson.encode_messages`), packs MCAP records, and writes one chunk
-per ``flush_interval_s``, so that a slow disk never delays a command and a recorder killed with SIGKILL loses
+queues every ``flush_interval_s`` (and early, once thousands of messages wait), encodes whole
+batches of JSON at once (:func:`~feedvib.recording.flatjson.encode_messages`), packs MCAP
+records and writes one chunk per interval, so that a slow disk never delays a command and a recorder killed with SIGKILL loses
 at most the last interval (plus what the OS had not yet been handed, which is nothing: every
 chunk is ``flush()``-ed; ``fsync`` runs every ``fsync_interval_s`` against power loss).
 
@@ -84,7 +84,9 @@ class RecordingWriter:
     """
 
     POLL_S = 0.02
-    """The writer thread encodes the queues this often (chunks are written less often)."""
+    """The writer thread looks at the queues this often."""
+    DRAIN_AT = 4096
+    """…and encodes them before the flush interval is up once this many messages wait."""
 
     def __init__(self, path: str | Path | IO[bytes], rig: RigConfig | None = None,
                  camera: dict[str, Any] | None = None, force: bool = False, *,
@@ -288,18 +290,21 @@ class RecordingWriter:
                 self._sequence[kind] += n
 
     def _run(self) -> None:
-        # Encode what is queued every POLL_S (the queue stays short and encoding overlaps
-        # the caller), but write the chunk and flush only every flush_interval_s.
+        # Every flush_interval_s: encode what is queued, write the chunk, flush. In between,
+        # look every POLL_S and encode early once DRAIN_AT messages wait, so that at high
+        # rates encoding overlaps the caller; at control-loop rates the thread stays quiet.
         poll_s = min(self.POLL_S, self.flush_interval_s)
         last_flush = last_sync = time.monotonic()
         try:
             while True:
                 stopping = self._stop.wait(poll_s)
-                self._drain()
                 now = time.monotonic()
                 if stopping or now - last_flush >= self.flush_interval_s:
+                    self._drain()
                     self._sink.flush()
                     last_flush = now
+                elif self.backlog >= self.DRAIN_AT:
+                    self._drain()
                 if self._own_stream and self.fsync_interval_s > 0 and \
                         now - last_sync >= self.fsync_interval_s:
                     os.fsync(self._stream.fileno())
