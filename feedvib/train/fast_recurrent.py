@@ -426,15 +426,15 @@ class TimeMajorBatch(NamedTuple):
     Rows of the padded fields are time-major (row ``t × n_seq + s`` is step ``t`` of
     sequence ``s``), so the LSTM reads them and the heads read its output without a
     transpose; padding rows are zero. The loss targets hold only the valid steps, in the
-    order ``mask`` selects them from the padded rows.
+    order ``valid`` selects them from the padded rows.
     """
 
     observations: th.Tensor
     """(max_len × n_seq, *obs_shape) padded observations."""
     actions: th.Tensor
     """(max_len × n_seq, action_dim) padded actions."""
-    mask: th.Tensor
-    """(max_len × n_seq,) bool: the valid (not padded) rows."""
+    valid: th.Tensor
+    """(n_valid,) int64: indices of the valid (not padded) rows, ascending."""
     old_values: th.Tensor
     """(n_valid,) values at collection."""
     old_log_prob: th.Tensor
@@ -484,14 +484,15 @@ class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
                                    self.mlp_extractor.policy_net)
         latent_vf = run_sequential(out_vf.view(-1, out_vf.shape[-1]),
                                    self.mlp_extractor.value_net)
-        mask = batch.mask
+        valid = batch.valid
         values = nn.functional.linear(latent_vf, self.value_net.weight,
-                                      self.value_net.bias).flatten()[mask]
+                                      self.value_net.bias).flatten().index_select(0, valid)
         mean_actions = nn.functional.linear(latent_pi, self.action_net.weight,
                                             self.action_net.bias)
         action_std = th.ones_like(mean_actions) * self.log_std.exp()
         log_prob = (-((batch.actions - mean_actions) ** 2) / (2 * action_std**2)
-                    - action_std.log() - math.log(math.sqrt(2 * math.pi))).sum(dim=1)[mask]
+                    - action_std.log() - math.log(math.sqrt(2 * math.pi))).sum(dim=1)
+        log_prob = log_prob.index_select(0, valid)
         entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.log_std.exp().log()).sum()
         return values, log_prob, entropy
 
@@ -570,7 +571,7 @@ class FastRecurrentRolloutBuffer(RecurrentRolloutBuffer):
         return TimeMajorBatch(
             observations=rows_t[:, :obs_dim].reshape((-1, *self.obs_shape)),
             actions=rows_t[:, obs_dim:],
-            mask=th.from_numpy(flat_valid),
+            valid=th.from_numpy(np.flatnonzero(flat_valid)),
             old_values=targets[:, 0], old_log_prob=targets[:, 1],
             advantages=targets[:, 2], returns=targets[:, 3],
             lstm_states=RNNStates((states(self.hidden_states_pi), states(self.cell_states_pi)),
