@@ -26,6 +26,11 @@ def _may_realtime() -> bool:
     return True
 
 
+def _locked_kb() -> int:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmLck:"))
+
+
 def _policy(thread: threading.Thread) -> tuple[str, int]:
     return next(v for k, v in thread_policies().items()
                 if k.endswith(f"/{thread.native_id}"))
@@ -45,6 +50,7 @@ def test_every_python_thread_runs_real_time_below_the_loop_and_is_restored() -> 
             if allowed:
                 assert me == ("fifo", 20)
                 assert _policy(worker) == ("fifo", 19)  # below the loop, never beside it
+                assert _locked_kb() > 0  # pages stay in RAM: no page-in stalls
             else:
                 assert me == ("other", 0) and _policy(worker) == ("other", 0)
             assert sys.getswitchinterval() == SWITCH_INTERVAL_S
@@ -100,3 +106,28 @@ def test_loop_timeline_says_which_phase_of_each_step_took_how_long() -> None:
     assert np.allclose(tl[:, 0], 0.02 * np.arange(25))
     assert np.all(np.diff(tl, axis=1) >= 0)
     assert stats.late_steps == 0 and stats.jitter_max_ms == 0.0
+
+
+def test_session_timeout_is_half_the_watchdog_and_at_least_a_step() -> None:
+    import dataclasses
+
+    from feedvib.ads.axis import session_timeout_s
+
+    cfg = reference_rig()
+    assert session_timeout_s(cfg) == 0.5 * cfg.limits.watchdog_s == 0.05
+    slow = cfg.replace(timing=dataclasses.replace(cfg.timing, control_step_s=0.1))
+    assert session_timeout_s(slow) == 0.1  # never shorter than one control step
+
+
+def test_cpu_steal_share_between_two_readings() -> None:
+    from feedvib.ads.realtime import cpu_counters, steal_percent
+
+    before = cpu_counters()
+    sum(i * i for i in range(200_000))  # some CPU time passes
+    after = cpu_counters()
+    assert before is not None and after is not None  # Linux
+    assert after[0] > before[0] and after[1] >= before[1]
+    share = steal_percent(before, after)
+    assert share is not None and 0.0 <= share <= 100.0
+    assert steal_percent(after, after) is None  # no time between: no share
+    assert steal_percent((100, 10), (200, 40)) == 30.0

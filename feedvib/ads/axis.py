@@ -217,11 +217,26 @@ class PyadsAxis(AxisBase):
         _linux_setup(pyads, self.config.ads.local_net_id)
         deadline = time.monotonic() + self.config.ads.connect_timeout_s
         delay_s = 0.05
+        connected = False
         while True:
             try:
                 self._connect(pyads)
-                break
-            except (pyads.ADSError, RuntimeError, OSError) as err:
+                connected = True
+                self._check_symbols(pyads)
+                self.has_sample_buffer = self._find_sample_buffer(pyads)
+                self._last = self._raw_read()
+                # Reading the PC→PLC symbols once caches their symbol info (pyads shares one
+                # cache for reads and writes), so that every command is a single sum-write;
+                # and our heartbeat continues the PLC's value, so the first step counts as a
+                # change.
+                names = self._names
+                written = self._conn.read_list_by_name([names["set_velo"], names["heartbeat"],
+                                                        names["enable"]])
+                self._heartbeat = int(written[names["heartbeat"]])
+                return self
+            except (pyads.ADSError, RuntimeError, OSError, DeviceError) as err:
+                # Transient: the PLC is not up yet, or a round trip of the checks timed out on
+                # a stalled PC (a reconnect after a lost link must not give up at once).
                 self._drop()
                 if getattr(err, "err_code", None) == _ROUTERERR_PORTALREADYINUSE:
                     raise DeviceError(
@@ -229,30 +244,17 @@ class PyadsAxis(AxisBase):
                         f"through another address than {self.ip}; close that connection "
                         f"first") from None
                 if time.monotonic() + delay_s > deadline:
+                    if connected:
+                        raise DeviceError(f"{self.address} stopped answering while connecting "
+                                          f"({_ads_text(err)})") from None
                     raise DeviceError(
                         f"no ADS answer from {self.address} ({_ads_text(err)}); check that the "
                         f"PLC runs, the address and the route") from None
                 time.sleep(delay_s)
                 delay_s = min(2 * delay_s, 0.5)
-        try:
-            self._check_symbols(pyads)
-            self.has_sample_buffer = self._find_sample_buffer(pyads)
-            self._last = self._raw_read()
-            # Reading the PC→PLC symbols once caches their symbol info (pyads shares one
-            # cache for reads and writes), so that every command is a single sum-write; and
-            # our heartbeat continues the PLC's value, so the first step counts as a change.
-            names = self._names
-            written = self._conn.read_list_by_name([names["set_velo"], names["heartbeat"],
-                                                    names["enable"]])
-            self._heartbeat = int(written[names["heartbeat"]])
-        except pyads.ADSError as err:
-            self._drop()
-            raise DeviceError(f"{self.address} stopped answering while connecting "
-                              f"({_ads_text(err)})") from None
-        except BaseException:
-            self._drop()  # never leave a half-open link (and its route) behind
-            raise
-        return self
+            except BaseException:
+                self._drop()  # never leave a half-open link (and its route) behind
+                raise
 
     def _connect(self, pyads: Any) -> None:
         self._lost_because = None

@@ -19,6 +19,10 @@ full collection of a process that has imported torch takes ~200 ms, after the fr
 
 Threads started inside the block inherit the policy of the thread that starts them (the ADS
 library's receive thread, the virtual PLC's connection threads).
+
+A real-time process also locks its memory (:func:`lock_memory`): a page the kernel has
+reclaimed (this machine runs DAMON's proactive page-out) costs a disk read the next time the
+loop touches it, a stall no priority prevents.
 """
 
 from __future__ import annotations
@@ -41,6 +45,31 @@ thread waiting for the GIL gets it within this long of asking."""
 
 _depth = 0
 _depth_lock = threading.Lock()
+_memory_locked = False
+
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
+
+
+def lock_memory() -> bool:
+    """Keep this process's pages in RAM from now on (``mlockall``, Linux; once per process).
+
+    ``MCL_ONFAULT`` locks the pages the process has and touches, without reading in every
+    mapped library (torch maps more than a gigabyte it never uses). Needs root or
+    ``CAP_IPC_LOCK`` (else logged and False).
+
+    :returns: whether the memory is locked.
+    """
+    global _memory_locked
+    if _memory_locked or not sys.platform.startswith("linux"):
+        return _memory_locked
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0:
+        log.info("memory not locked (%s)", os.strerror(ctypes.get_errno()))
+        return False
+    _memory_locked = True
+    return True
 
 
 def _check(priority: int) -> None:
@@ -135,7 +164,8 @@ def realtime_process(priority: int | None, others: int | None = None) -> Iterato
     The calling thread gets SCHED_FIFO at ``priority``; every other live Python thread gets
     ``others`` (default ``priority − 1``); the switch interval drops to
     :data:`SWITCH_INTERVAL_S`; the objects that exist are frozen out of garbage collection
-    (:func:`gc.freeze`, undone at the end). Nested blocks leave it to the outermost one, so a
+    (:func:`gc.freeze`, undone at the end); with SCHED_FIFO granted, the process's memory is
+    locked (:func:`lock_memory`, for the rest of its life). Nested blocks leave it to the outermost one, so a
     loop may use it per run inside a caller that holds it for a whole session.
 
     :param priority: SCHED_FIFO priority of the calling thread (None: no real-time policy,
@@ -156,6 +186,7 @@ def realtime_process(priority: int | None, others: int | None = None) -> Iterato
         mine = enter_realtime(priority)
         if mine is not None:
             restores.append(mine)
+            lock_memory()
             if outer:
                 low = max(1, priority - 1) if others is None else others  # type: ignore[operator]
                 me = threading.get_ident()

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from feedvib.ads.realtime import enter_realtime, realtime, realtime_process
+from feedvib.ads.realtime import enter_realtime, lock_memory, realtime, realtime_process
 from feedvib.ads.symbols import (
     CONTRACT,
     ERROR_BAD_COMMAND,
@@ -453,6 +453,8 @@ class VirtualPlc:
         """Create every variable, bind, and start the PLC task (and the camera stream)."""
         from pyads.testserver import AdsTestServer
 
+        if self.rt_priority is not None:
+            lock_memory()  # a real-time task must not wait for a page to come back from disk
         handler = _guarded_handler(self.lock)
         self._create_variables(handler)  # all of them before any client connects
         server = None
