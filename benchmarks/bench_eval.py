@@ -14,7 +14,8 @@ The loop part runs :class:`~feedvib.evaluate.runner.Runner` — the code ``feedv
 runs — with the fast policy against the virtual PLC in its own process (``feedvib rig serve``,
 as a real PLC is another machine), real time at 50 Hz, over the issue's 200 moves (~11
 minutes; ``FEEDVIB_BENCH_EVAL_MOVES`` sets another number). Faults are listed with their
-messages, and the worst steps with the phase (start, read, callback, command) that was late.
+messages; every late step (positioning included) is set against the CPU time the hypervisor
+stole around it (:class:`~feedvib.ads.realtime.StealSampler`).
 """
 
 from __future__ import annotations
@@ -97,9 +98,22 @@ def inference(model: Any) -> dict[str, Any]:
 
 def loop(model: Any, n_moves: int) -> dict[str, Any]:
     """The RL policy over ``n_moves`` moves on the virtual PLC, real time at 50 Hz."""
+    import feedvib.evaluate.runner as runner_module
     from feedvib.ads.axis import PyadsAxis, session_timeout_s
     from feedvib.ads.commands import RT_PRIORITY
-    from feedvib.ads.realtime import cpu_counters, steal_percent
+    from feedvib.ads.loop import ControlLoop
+    from feedvib.ads.realtime import StealSampler, cpu_counters, steal_percent
+
+    timelines: list[np.ndarray] = []
+
+    class TimedLoop(ControlLoop):
+        """The runner's loop, keeping each run's per-step timeline for the attribution."""
+
+        def run(self, *args: Any, **kwargs: Any) -> Any:
+            try:
+                return super().run(*args, **kwargs)
+            finally:
+                timelines.append(self.timeline)
     from feedvib.ads.safety import SafeAxis
     from feedvib.evaluate.inference import LstmPolicy
     from feedvib.evaluate.runner import (
@@ -126,11 +140,15 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
             axis = PyadsAxis(rig, rt_priority=RT_PRIORITY, timeout_s=session_timeout_s(rig)).open()
             started = time.perf_counter()
             cpu_before = cpu_counters()
-            with SafeAxis(axis, rig) as safe:
-                runner = Runner(safe, rig, StateDeflection(),
-                                settings=RunnerSettings(rt_priority=RT_PRIORITY))
-                result = runner.run({"rl": LstmPolicy(model.policy)},
-                                    plan_moves(rig, n_moves, seed=0))
+            runner_module.ControlLoop = TimedLoop
+            try:
+                with SafeAxis(axis, rig) as safe, StealSampler() as steal_log:
+                    runner = Runner(safe, rig, StateDeflection(),
+                                    settings=RunnerSettings(rt_priority=RT_PRIORITY))
+                    result = runner.run({"rl": LstmPolicy(model.policy)},
+                                        plan_moves(rig, n_moves, seed=0))
+            finally:
+                runner_module.ControlLoop = ControlLoop
             wall = time.perf_counter() - started
             steal = steal_percent(cpu_before, cpu_counters())
         finally:
@@ -138,12 +156,23 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
             server.wait(timeout=5)
     records = result.records["rl"]
     timing = loop_timing(records)
+    # Every step of every loop run (positioning too): which late steps had CPU time stolen by
+    # the hypervisor around them (no priority inside the machine helps against that).
+    steps = np.concatenate(timelines) if timelines else np.zeros((0, 5))
+    lag = steps[:, 1] - steps[:, 0]
+    late = steps[lag > 0.002]
+    stolen = [steal_log.stolen_s(row[0] - 0.01, row[1]) for row in late]
     return {"moves": len(records), "faults": sum(r.fault is not None for r in records),
             "fault_messages": [f"move {r.move.index}: {r.fault}" for r in records
                                if r.fault is not None],
             "aborted": result.aborted, "wall_s": round(wall, 1),
             "load_average_1min": round(os.getloadavg()[0], 2),
             "cpu_steal_pct": None if steal is None else round(steal, 1),
+            "all_runs_steps": len(steps), "all_runs_late_steps": len(late),
+            "all_runs_late_steps_with_cpu_stolen": int(sum(x > 0 for x in stolen)),
+            "all_runs_io_max_ms": round(1000 * float(np.max(
+                (steps[:, 2] - steps[:, 1]) + (steps[:, 4] - steps[:, 3]))), 2)
+            if len(steps) else None,
             **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in timing.items()}}
 
 

@@ -51,8 +51,20 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     import subprocess
     import sys
 
+    import feedvib.ads.loop as loop_module
     from feedvib.ads import PyadsAxis
-    from feedvib.ads.realtime import cpu_counters, steal_percent
+    from feedvib.ads.realtime import StealSampler, cpu_counters, steal_percent
+
+    timelines: list[np.ndarray] = []
+
+    class TimedLoop(loop_module.ControlLoop):
+        """The recorder's loop, keeping its per-step timeline for the steal attribution."""
+
+        def run(self, *args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+            try:
+                return super().run(*args, **kwargs)
+            finally:
+                timelines.append(self.timeline)
     from feedvib.recording.inspect import inspect_recording
     from feedvib.recording.programs import make_program
     from feedvib.recording.recorder import CameraThread, PlcClock, record_axis
@@ -63,13 +75,15 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     config = reference_rig()
     path, truth_file = tmp_path / "ads.mcap", tmp_path / "truth.npy"
     cpu_before = cpu_counters()
+    stock_loop, loop_module.ControlLoop = loop_module.ControlLoop, TimedLoop
     plc = subprocess.Popen([sys.executable, "-c", _PLC, str(truth_file), "49110", "8130"],
                            stdout=subprocess.PIPE, text=True)
     try:
         url = plc.stdout.readline().strip()
         client = config.replace(ads=dataclasses.replace(config.ads, ip="127.0.0.1:49110"))
         model = CameraModel.default()
-        with RecordingWriter(path, client, camera=model.to_dict()) as writer:
+        with RecordingWriter(path, client, camera=model.to_dict()) as writer, \
+                StealSampler() as steal_log:
             camera = CameraThread(open_source(url), DeflectionTracker(model),
                                   PlcClock(0.001), writer, latency_s=0.0,
                                   period_s=1.0 / config.sensors.camera_fps)
@@ -78,9 +92,12 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
                                                       np.random.default_rng(0)),
                                  duration_s, writer, camera=camera, rt_priority=20)
     finally:
+        loop_module.ControlLoop = stock_loop
         plc.send_signal(signal.SIGTERM)
         plc.wait(timeout=30)
     steal = steal_percent(cpu_before, cpu_counters())
+    steps = np.concatenate(timelines)
+    late = steps[steps[:, 1] - steps[:, 0] > 0.002]
     report = inspect_recording(path)
     rec = load_recording(path)
     cycles, y_true = np.load(truth_file).T
@@ -104,6 +121,8 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
         "dropped_axis_samples": report["channels"]["/axis/state"]["dropped_samples"],
         "backfilled_axis_samples": result["backfilled"],
         "cpu_steal_pct": None if steal is None else round(steal, 1),
+        "late_steps_with_cpu_stolen": int(sum(
+            steal_log.stolen_s(row[0] - 0.01, row[1]) > 0 for row in late)),
         "camera_rate_hz": round(report["channels"]["/deflection"]["rate_hz"], 2),
         "camera_target_hz": fps,
         "failed_frames": result["failed_frames"],

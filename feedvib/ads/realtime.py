@@ -229,3 +229,50 @@ def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None)
     if before is None or after is None or after[0] <= before[0]:
         return None
     return 100.0 * (after[1] - before[1]) / (after[0] - before[0])
+
+
+class StealSampler:
+    """Samples the hypervisor's stolen CPU time every ``period_s`` on a thread, so that late
+    control steps can be set against the moments the machine itself was not running.
+
+    ``/proc/stat`` counts in clock ticks (10 ms), so a stall shows as steal in the samples
+    around it. Use as a context manager; :meth:`stolen_s` gives the steal in a time window.
+
+    :param period_s: sampling period, s.
+    """
+
+    def __init__(self, period_s: float = 0.01) -> None:
+        import time
+
+        self._clock = time.perf_counter
+        self.period_s = period_s
+        self.samples: list[tuple[float, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="steal-sampler", daemon=True)
+        self._tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            counters = cpu_counters()
+            if counters is not None:
+                self.samples.append((self._clock(), counters[1]))
+
+    def __enter__(self) -> StealSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+    def stolen_s(self, t0_s: float, t1_s: float) -> float:
+        """CPU time stolen (over all CPUs) between the samples around ``[t0_s, t1_s]``
+        (``time.perf_counter`` times), s."""
+        import bisect
+
+        times = [t for t, _ in self.samples]
+        i = max(0, bisect.bisect_left(times, t0_s) - 1)
+        j = min(len(times) - 1, bisect.bisect_right(times, t1_s))
+        if j <= i:
+            return 0.0
+        return (self.samples[j][1] - self.samples[i][1]) * self._tick_s
