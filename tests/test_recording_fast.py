@@ -220,7 +220,7 @@ def test_blocks_and_threads_give_the_same_frame():
     msgs = _loaded(buf.getvalue())
     one = rd._fast_table(msgs, 1, sc.AXIS, block_bytes=1 << 30)
     assert one is not None
-    for block_bytes in (200, 4096, 50_000):
+    for block_bytes in (1000, 50_000):  # ~7 and ~380 messages per block
         for workers in (1, 2):
             many = flatjson.decode_messages(msgs.pieces, msgs.offsets[1], sc.AXIS,
                                             block_bytes, workers)

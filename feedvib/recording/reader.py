@@ -1,13 +1,13 @@
 """Load a recording into pandas DataFrames: :func:`load_recording`, the fitting stage's input.
 
-Reading goes straight from the file's summary section to its chunks: every chunk is
-decompressed into one buffer, and each channel's messages are located through the chunks'
+Reading goes straight from the file's summary section to its chunks: the chunks are
+decompressed (two threads), and each channel's messages are located through the chunks'
 message indexes (numpy views, no per-message Python). Channels whose field order the writer
 declared (``/axis/state``, ``/deflection``; see :mod:`feedvib.recording.schema`) are then
 parsed block by block with numpy and Arrow (:mod:`feedvib.recording.flatjson`): every key is
 checked at the place the layout puts it, so a file that breaks the declared layout is
-noticed, and the values are parsed where they lie in the buffer. Every other channel, and any file without the declaration or the indexes,
-goes through ``json.loads`` per message: slower, never wrong.
+noticed, and the values are parsed where they lie. Every other channel, and any file without
+the declaration, goes through ``json.loads`` per message: slower, never different.
 
 Example::
 
@@ -269,7 +269,8 @@ class _Messages:
             return []
         ends = offsets + 9 + self.lengths(offsets)
         raw = self.buffer
-        return [raw[a + 31:b].tobytes() for a, b in zip(offsets.tolist(), ends.tolist(), strict=True)]
+        return [raw[a + 31:b].tobytes()
+                for a, b in zip(offsets.tolist(), ends.tolist(), strict=True)]
 
 
 

@@ -1,12 +1,13 @@
 """Write a recording: :class:`RecordingWriter`, the only way feedvib writes MCAP logs.
 
 The control loop calls ``write_axis(...)`` and friends; each call appends one tuple to a
-lock-free ``deque`` and returns (p99 a few µs on a loaded machine). A background thread drains the
-queues every ``flush_interval_s`` (and early, once thousands of messages wait), encodes whole
-batches of JSON at once (:func:`~feedvib.recording.flatjson.encode_messages`), packs MCAP
-records and writes one chunk per interval, so that a slow disk never delays a command and a recorder killed with SIGKILL loses
-at most the last interval (plus what the OS had not yet been handed, which is nothing: every
-chunk is ``flush()``-ed; ``fsync`` runs every ``fsync_interval_s`` against power loss).
+lock-free ``deque`` and returns (p99 a few µs on a loaded machine). A background thread drains
+the queues every ``flush_interval_s`` (and early, once thousands of messages wait), encodes
+whole batches of JSON at once (:func:`~feedvib.recording.flatjson.encode_messages`), packs
+MCAP records and writes one chunk per interval, so that a slow disk never delays a command and
+a recorder killed with SIGKILL loses at most the last interval (plus what the OS had not yet
+been handed, which is nothing: every chunk is ``flush()``-ed; ``fsync`` runs every
+``fsync_interval_s`` against power loss).
 
 Errors of the disk (full, removed) surface as :class:`~feedvib.errors.OutputError` on the next
 ``write_*`` call and on :meth:`RecordingWriter.close`; every chunk written before stays in the
@@ -315,7 +316,8 @@ class RecordingWriter:
                                round(time.monotonic() - self._started_s, 3),
                                "rejected_messages": self.rejected,
                                "last_rejection": self.last_rejection, **self._summary}
-                    self._sink.add_metadata(sc.META_SUMMARY, {"json": json.dumps(to_jsonable(summary))})
+                    self._sink.add_metadata(sc.META_SUMMARY,
+                                            {"json": json.dumps(to_jsonable(summary))})
                     self._sink.finish()
                     return
         except OSError as exc:
