@@ -131,3 +131,22 @@ def test_cpu_steal_share_between_two_readings() -> None:
     assert share is not None and 0.0 <= share <= 100.0
     assert steal_percent(after, after) is None  # no time between: no share
     assert steal_percent((100, 10), (200, 40)) == 30.0
+
+
+def test_steal_sampler_counts_stolen_time_in_windows() -> None:
+    import time
+
+    from feedvib.ads.realtime import StealSampler, cpu_counters
+
+    before = cpu_counters()
+    with StealSampler(period_s=0.005) as sampler:
+        time.sleep(0.1)
+    after = cpu_counters()
+    assert len(sampler.samples) >= 5
+    times = [t for t, _ in sampler.samples]
+    assert times == sorted(times)
+    total = sampler.stolen_s(times[0], times[-1])
+    tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
+    # What the samples saw is what the two readings around them saw, at most.
+    assert 0.0 <= total <= (after[1] - before[1]) * tick_s + 1e-12
+    assert sampler.stolen_s(times[-1] + 1.0, times[-1] + 2.0) == 0.0  # after the samples
