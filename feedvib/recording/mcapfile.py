@@ -168,7 +168,8 @@ class McapSink:
         if len(chunk) > self.chunk_bytes:
             self.end_chunk()
 
-    def add_messages(self, channel_id: int, log_times_ns: np.ndarray, payload: bytes,
+    def add_messages(self, channel_id: int, log_times_ns: np.ndarray,
+                     payload: bytes | memoryview,
                      lengths: np.ndarray, first_sequence: int) -> None:
         """Append a batch of one channel's messages to the open chunk (vectorised packing).
 
@@ -181,6 +182,7 @@ class McapSink:
         if n == 0:
             return
         lengths = np.asarray(lengths, np.int64)
+        payload = memoryview(payload)  # slices below without copies
         room = self.chunk_bytes - len(self._chunk)
         fits = int(np.searchsorted(np.cumsum(lengths + 31), room, side="right")) + 1
         while fits < n:
@@ -238,7 +240,7 @@ class McapSink:
         """Compress and write the open chunk and its message indexes (nothing if empty)."""
         if not self._index:
             return
-        raw = bytes(self._chunk)
+        raw = self._chunk  # compressed, checksummed and written as it is (no copy)
         data = self._compress(raw) if self._compress else raw
         compression = self.compression.encode()
         body_len = 8 + 8 + 8 + 4 + 4 + len(compression) + 8 + len(data)
