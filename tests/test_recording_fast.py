@@ -139,6 +139,9 @@ def test_stock_writer_file_with_the_declared_layout_takes_the_fast_path(compress
     # 300 messages: their sequence numbers and times put commas (0x2C) into record headers.
     rows = [_axis_row(i) for i in range(300)]
     data = _stock_file([_compact(r) for r in rows], compression=compression, chunk_size=2000)
+    msgs = _loaded(data)
+    heads = msgs.buffer[msgs.offsets[1][:, None] + np.arange(flatjson.MESSAGE_HEAD_BYTES)]
+    assert (heads == ord(",")).any(axis=1).sum() >= 2
     fast, slow = _both_paths(data, 1, sc.AXIS)
     assert fast is not None
     _same(fast, slow)
