@@ -256,11 +256,12 @@ def decode_messages(pieces: Sequence[bytes], offsets: np.ndarray, spec: ChannelS
         ok = all(parse(a, b) for a, b in spans)
     if not ok:
         return None
-    frame = pd.DataFrame(dict(zip(spec.fields, columns, strict=True)), copy=False)
-    for name, dtype in zip(spec.fields, spec.dtypes, strict=True):
-        if dtype == "string":  # pandas would infer its own string dtype; objects, as json gives
-            frame[name] = frame[name].astype(object)
-    return frame
+    # Strings stay Python objects, as the json path gives them (pandas would infer its own
+    # string dtype from an object array).
+    return pd.DataFrame({name: pd.Series(column, dtype=object, copy=False) if t == "string"
+                         else column for name, column, t in zip(spec.fields, columns,
+                                                                spec.dtypes, strict=True)},
+                        copy=False)
 
 
 # --- writing -------------------------------------------------------------------------------
