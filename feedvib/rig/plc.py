@@ -605,15 +605,22 @@ class VirtualPlc:
 
         camera = VirtualCamera()
         dt = self.program.dt_s
+        last = [-1]
 
         def render() -> StampedFrame:
             # The camera is triggered by the PLC: each frame shows the state at the end of
             # one PLC cycle and carries that cycle (X-PLC-Cycle), so a viewer puts it on the
-            # PLC time base exactly, however late the frame reaches it.
-            with self.lock:
-                cycle = self.program.outputs.cycle
-                position = self.program.true_position_mm
-                deflection = self.program.true_deflection_mm
+            # PLC time base exactly, however late the frame reaches it. One frame per cycle
+            # at most: a task that is behind (a stalled machine) does not get two.
+            while True:
+                with self.lock:
+                    cycle = self.program.outputs.cycle
+                    position = self.program.true_position_mm
+                    deflection = self.program.true_deflection_mm
+                if cycle != last[0] or not self._running:
+                    break
+                time.sleep(0.2 * dt)
+            last[0] = cycle
             image = camera.render(position, deflection, self._camera_rng)
             return StampedFrame(image, time_s=cycle * dt, plc_cycle=cycle)
 
