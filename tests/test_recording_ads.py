@@ -108,16 +108,14 @@ def test_ads_recording_with_the_virtual_camera(tmp_path):
 
     rec = load_recording(path)
     report = inspect_recording(path)
-    # Axis: the recorder logs every step the loop ran, and the log shows exactly the steps
-    # the loop missed (zero on an unloaded machine; see benchmarks/bench_recording.py for the
-    # 60 s run at the reference rig's rates).
     loop = result["loop"]
-    assert len(rec.axis) == loop["steps"] == result["axis"]
+    # One sample per step the loop ran, plus those of missed or very late steps, filled in
+    # from the PLC's sample buffer: none dropped.
+    assert len(rec.axis) == result["axis"] == loop["steps"] + result["backfilled"]
     step = config.timing.cycles_per_step
     gaps = np.diff(rec.axis["plc_cycle"].to_numpy())
     assert np.median(gaps) == step
-    assert report["channels"]["/axis/state"]["dropped_samples"] <= loop["missed_steps"] + \
-        result["steps_with_cycle_gap"]
+    assert report["channels"]["/axis/state"]["dropped_samples"] == 0
     assert loop["steps"] == round(DURATION_S / config.timing.control_step_s)
     # Camera: frames logged at (about) the camera's rate, tracked.
     frames = rec.deflection
@@ -166,8 +164,9 @@ def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys):
             assert exc.code == 0
     result = json.loads(capsys.readouterr().out)
     rec = load_recording(path)
-    assert len(rec.axis) == result["axis"] == 100
-    assert len(rec.deflection) == 100
+    # 100 steps, plus the samples of missed steps from the PLC's buffer (none unless loaded).
+    assert len(rec.axis) == result["axis"] == 100 + result["backfilled"]
+    assert len(rec.deflection) == len(rec.axis)
     assert set(rec.deflection["source"]) == {"MAIN.fDeflection"}
     # Axis and deflection come from the same sum-read: same PLC cycles.
     assert rec.deflection["time_s"].tolist() == rec.axis["time_s"].tolist()

@@ -421,8 +421,10 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
 
         def step(state: Any, index: int) -> float:
             t = cycle_time_s(state.plc_cycle, dt)
-            if last_cycle[0] is not None and state.plc_cycle - last_cycle[0] > 1.5 * per_step:
+            gap = None if last_cycle[0] is None else state.plc_cycle - last_cycle[0]
+            if gap is not None and gap > 1.5 * per_step:
                 steps_with_gap[0] += 1
+            if gap is not None and gap >= 2 * per_step:  # a control-rate sample is missing
                 backfill(state)
             wanted, events = program.step(t, state.position_mm)
             for kind, data in events:
