@@ -82,10 +82,13 @@ class TrainConfig:
     given."""
 
     # --- reward shaping (training only; evaluation uses the task's reward) ------------------
-    shaping_position_weight: float = 1.0
-    """w_p of the potential Φ, per control step the position error takes at full speed."""
+    shaping_position_weight: float = 3.0
+    """w_p of the potential Φ, per control step the position error takes at full speed (3:
+    on the demo's rig the policy then cruises near the velocity limit; at 1 it glided at
+    ~250 mm/s, 1.8× the optimal move's settling time)."""
     shaping_precision_weight: float = 3.0
-    """w_e of the potential Φ, per e-fold of position error above the smallest tolerance."""
+    """w_e of the potential Φ, per e-fold of position error above the smallest tolerance
+    (``max`` form: above the move's tolerance)."""
     shaping_vibration_weight: float = 3.0
     """w_y of the potential Φ, per e-fold of deflection above the vibration tolerance."""
 
@@ -94,9 +97,10 @@ class TrainConfig:
     optimal policy but, with the goal out of reach of the exploration noise, gives no
     preference at all; 1.0 (default) turns the shaping into a dense cost ≈ (1 − γ)·|Φ| per
     step, minimal at the settled goal (stable learning in the tuning runs)."""
-    shaping_form: str = "sum"
-    """``sum`` of the potential's terms, or ``max`` (the time-like form, see
-    :mod:`feedvib.train.shaping`)."""
+    shaping_form: str = "max"
+    """``max`` (default): the time-like potential, the longer of travelling and calming down;
+    ``sum``: session 1's sum of the terms, which also prices the ringing while travelling
+    (see :mod:`feedvib.train.shaping`)."""
     shaping_fade_start_steps: int | None = None
     """Env steps after which the shaping fades out (linearly to 0 over
     ``shaping_fade_steps``), leaving the task's own reward; None: shaped throughout."""
