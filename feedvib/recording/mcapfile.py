@@ -385,7 +385,7 @@ def decompress_chunk(data: bytes | memoryview, body_start: int, body_end: int,
     pos += 8
     if pos + dlen > body_end:
         raise ValueError("chunk data runs past its record")
-    payload = data[pos:pos + dlen]
+    payload = memoryview(data)[pos:pos + dlen]  # no copy of the compressed bytes
     if compression == "zstd":
         import zstandard
 
