@@ -172,6 +172,8 @@ def test_one_update_matches_stock_on_feed_drive() -> None:
     for (name, p_s), p_f in zip(stock.policy.named_parameters(), fast.policy.parameters(),
                                 strict=True):
         th.testing.assert_close(p_f, p_s, rtol=1e-5, atol=1e-5, msg=name)
+    # Backward accumulated into the flat gradient views (no per-update rebuild).
+    assert fast._flat_adam is not None and fast._flat_adam.bound()
     for key in ("train/value_loss", "train/policy_gradient_loss", "train/clip_fraction"):
         assert fast.logger.name_to_value[key] == pytest.approx(
             stock.logger.name_to_value[key], rel=1e-4, abs=1e-6), key

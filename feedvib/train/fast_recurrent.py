@@ -382,8 +382,9 @@ class FlatAdam:
         states = [optimizer.state.get(p, {}) for p in params]
         if not any(states):
             return True
-        return all(set(s) == {"step", "exp_avg", "exp_avg_sq"} for s in states) and len(
-            {float(s["step"]) for s in states}) == 1
+        return (all(set(s) == {"step", "exp_avg", "exp_avg_sq"}
+                    and isinstance(s["step"], th.Tensor) for s in states)
+                and len({float(s["step"]) for s in states}) == 1)
 
     def bound(self) -> bool:
         """Whether the parameters, gradients and state are still this object's views."""
@@ -449,6 +450,7 @@ class TimeMajorBatch(NamedTuple):
     """(1, n_seq, 1) 1 − episode start of each sequence's first step (the buffer cuts
     sequences at every start, so there are none later in a sequence)."""
 
+
 class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
     """``RecurrentActorCriticPolicy`` whose LSTM pass runs whole padded sequences in one call.
 
@@ -495,6 +497,7 @@ class FastRecurrentActorCriticPolicy(RecurrentActorCriticPolicy):
         log_prob = log_prob.index_select(0, valid)
         entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.log_std.exp().log()).sum()
         return values, log_prob, entropy
+
 
 class FastMlpLstmPolicy(FastRecurrentActorCriticPolicy):
     """The fast counterpart of sb3-contrib's ``MlpLstmPolicy``."""
@@ -580,7 +583,6 @@ class FastRecurrentRolloutBuffer(RecurrentRolloutBuffer):
 
     def _get_samples(self, batch_inds: np.ndarray, env_change: np.ndarray,
                      env: VecNormalize | None = None) -> RecurrentRolloutBufferSamples:
-
         seq_starts, _, _ = create_sequencers(self.episode_starts[batch_inds],
                                              env_change[batch_inds], self.device)
         self.seq_start_indices = seq_starts
