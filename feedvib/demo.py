@@ -8,7 +8,8 @@ the virtual camera served as MJPEG over HTTP::
     2 record      random moves over ADS, deflection tracked on the MJPEG camera stream, then
                   random moves over ADS with the PLC's deflection sensor (the fit input)
     3 fit         grey-box surrogate with confidence intervals from the ADS recording
-    4 train       PPO-LSTM on the surrogate, randomised over its uncertainty (a few minutes)
+    4 train       PPO-LSTM on the surrogate, randomised over its uncertainty and ±25 % of
+                  the mode's frequency (600,000 steps, a few minutes)
     5 eval        the policy vs. unshaped, ZV, ZVD, EI and the optimal move, over ADS
     6 robustness  the same on the simulated rig with the true frequency ±20 % off the model
 
@@ -48,9 +49,13 @@ class Budget:
 
     calibration_views: int = 15
     record_s: float = 60.0
-    # The training default: its exploration noise anneals over the first 200k steps.
-    train_steps: int = 300_000
+    train_steps: int = 600_000
     train_envs: int = 32
+    train_settings: tuple[str, ...] = ("shaping_form=max", "shaping_position_weight=3",
+                                       "log_std_anneal_steps=400000", "mode_freq_margin=0.25")
+    """``feedvib train --set`` items: the time-like shaping with a stronger pull to the
+    target, exploration noise annealed over two thirds of the run, and the mode's frequency
+    randomised ±25 % (the fit's intervals are ±0.1 %; the robustness stage detunes ±20 %)."""
     eval_moves: int = 8
     eval_methods: str = "rl,unshaped,zv,zvd,ei,optimal"
     sim_moves: int = 20
@@ -59,6 +64,7 @@ class Budget:
 
 FULL = Budget()
 QUICK = Budget(calibration_views=5, record_s=12.0, train_steps=256, train_envs=4,
+               train_settings=("log_std_anneal_steps=256",),
                eval_moves=1, eval_methods="rl,optimal", sim_moves=1, detune=None)
 
 
@@ -192,6 +198,7 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
     done = stage("train", f"PPO-LSTM for {b.train_steps} steps on the surrogate")
     _feedvib("train", "--rig", str(rig_file), "--surrogate", str(work / "surrogate.json"),
              "--steps", str(b.train_steps), "--n-envs", str(b.train_envs),
+             *[arg for item in b.train_settings for arg in ("--set", item)],
              "-o", str(work / "run"))
     done()
 
