@@ -184,7 +184,8 @@ def test_messages_breaking_the_declared_layout_go_to_json(what):
         _same(load_recording(data, require=[sc.AXIS_TOPIC]).axis, slow)
 
 
-@pytest.mark.parametrize("bad", [b".5", b"+1", b"5.", b"01x", b"inf", b"1e5e5", b"--1"])
+@pytest.mark.parametrize("bad", [b".5", b"+1", b"5.", b"01x", b"inf", b"1e5e5", b"--1", b"01",
+                                 b"-01", b"00", b"-00.5"])
 def test_numbers_json_does_not_allow_are_left_to_json(bad):
     messages = [_compact(_axis_row(i)) for i in range(10)]
     messages[3] = messages[3].replace(b'"command_mm_s":3.0', b'"command_mm_s":' + bad)

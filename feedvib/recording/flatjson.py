@@ -18,8 +18,9 @@ dozen numpy passes per block and no Python per message:
    into float64/int64; the shortest round-trip text gives back the same double, as
    ``json.loads`` does.
 
-Numbers must look like JSON numbers at both ends (``-`` or a digit first, a digit last; Arrow
-alone would also take ``.5``, ``+1``, ``5.``, ``inf``), ``null`` is a missing float, strings
+Numbers must look like JSON numbers at both ends (``-`` or a digit first, a digit last, no
+leading zero; Arrow alone would also take ``.5``, ``+1``, ``5.``, ``inf``, ``01``; it still
+takes ``1.e5``, which no JSON encoder writes), ``null`` is a missing float, strings
 must be quoted, valid UTF-8 and without escapes. Whenever a check fails the function returns
 None and the caller parses the messages with ``json.loads``: slower, never different.
 """
@@ -144,6 +145,12 @@ def _decode_block(block: np.ndarray, records: np.ndarray, layout: _Layout,
             # JSON numbers start with '-' or a digit and end in a digit (Arrow would also
             # take '.5', '+1', '5.', 'inf'); 'null' is a missing float.
             number = _NUMBER_FIRST[first] & _DIGIT[last]
+            # …and have no leading zero ('01', '-01'; Arrow reads them as 1 and -1).
+            lead = value_start[j] + (first == ord("-"))
+            zero = np.flatnonzero(block[lead] == ord("0"))
+            if len(zero):
+                number[zero] &= ~_DIGIT[block[lead[zero] + 1]] | (lead[zero] + 1
+                                                                   >= value_end[j][zero])
             if not number.all():
                 null = ~number
                 span = value_start[j][null]
