@@ -68,9 +68,13 @@ class TrainConfig:
     log_std_init: float = -1.0
     """Initial log standard deviation of the Gaussian action (−1: σ ≈ 0.37 of full speed)."""
 
-    log_std_final: float | None = -4.0
+    log_std_final: float | None = -3.0
     """Cap on log σ reached after ``log_std_anneal_steps`` (falling linearly from
-    ``log_std_init``); None: PPO's own noise. See ``callbacks.ExplorationSchedule``."""
+    ``log_std_init``); None: PPO's own noise. See ``callbacks.ExplorationSchedule``. −3
+    (σ ≈ 5 % of full speed) rather than −4: on the 8–16 Hz rig the lower cap left 7 % of the
+    moves, all below 11 Hz, in a limit cycle the policy's own feedback drives. 300k steps,
+    200 held-out moves: at −4 the final model 92.5 % success (median 1.20 s), the best by
+    validation 96 % (1.82 s, from 30k steps); at −3 the best 96.5 % (1.01–1.02 s, two seeds)."""
     log_std_anneal_steps: int = 200_000
     """Env steps over which the log-σ cap falls to ``log_std_final``."""
 
