@@ -132,3 +132,17 @@ def test_envelope_aware_moves_stay_inside_the_envelope(planner, start, target):
                              cfg.timing.control_step_s, states[:-1, 1])
     np.testing.assert_allclose(clamped, move.commands_mm_s, atol=1e-6)
     assert abs(states[-1, 0] - target) < 1e-5 and np.abs(states[-1, 1:]).max() < 1e-4
+
+
+def test_a_step_saturated_in_every_cycle_is_planned():
+    # A stiff, lightly damped mode (as a short, noisy fit may report) makes the shaper
+    # seeds of the search saturate the drive for a whole control step.
+    cfg = reference_rig()
+    cfg = cfg.replace(modes=(dataclasses.replace(cfg.modes[0], freq_hz=62.9, damping=0.003,
+                                                 gain=2.38),))
+    planner = OptimalPlanner(cfg)
+    move = planner.solve(100.0)
+    assert int(np.abs(planner.regime_pattern(move.commands_mm_s)).max()) <= planner.cycles
+    states = simulate_commands(model_plant(cfg), move.commands_mm_s, tail_steps=20)[0]
+    assert np.abs(states[move.n_steps:, 0] - 100.0).max() < 1e-4
+    assert np.abs(states[move.n_steps:, 2:]).max() < 1e-4

@@ -219,7 +219,8 @@ class OptimalPlanner:
             # cycle bound all; saturated cycles: the error shrinks towards the switch, so
             # the last saturated cycle is the binding one. _predict replays every cycle.
             for j in sorted({int(m[k]), self.cycles - 1}):
-                if j < m[k]:
+                # A step saturated in all its cycles has no lag cycle to bound.
+                if j < m[k] or j >= self.cycles:
                     continue
                 row, b0 = v_minus_u(k, j)
                 hi = band * (1.0 - SATURATION_MARGIN)
