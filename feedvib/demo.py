@@ -52,9 +52,11 @@ class Budget:
     train_steps: int = 600_000
     train_envs: int = 32
     train_settings: tuple[str, ...] = ("shaping_form=max", "shaping_position_weight=3",
-                                       "log_std_anneal_steps=400000", "mode_freq_margin=0.25")
+                                       "log_std_anneal_steps=400000", "log_std_final=-4",
+                                       "mode_freq_margin=0.25")
     """``feedvib train --set`` items: the time-like shaping with a stronger pull to the
-    target, exploration noise annealed over two thirds of the run, and the mode's frequency
+    target, exploration noise annealed to a log-σ cap of −4 over two thirds of the run (the
+    default cap of −3 left 62 % success over ADS here, −4 100 %), and the mode's frequency
     randomised ±25 % (the fit's intervals are ±0.1 %; the robustness stage detunes ±20 %)."""
     eval_moves: int = 8
     eval_methods: str = "rl,unshaped,zv,zvd,ei,optimal"
