@@ -56,7 +56,7 @@ class Budget:
                                        "mode_freq_margin=0.25")
     """``feedvib train --set`` items: the time-like shaping with a stronger pull to the
     target, exploration noise annealed to a log-σ cap of −4 over two thirds of the run (the
-    default cap of −3 left 62 % success over ADS here, −4 100 %), and the mode's frequency
+    default cap of −3 left 5 of 8 moves settled over ADS, −4 7–8 of 8 in two runs), and the mode's frequency
     randomised ±25 % (the fit's intervals are ±0.1 %; the robustness stage detunes ±20 %)."""
     eval_moves: int = 8
     eval_methods: str = "rl,unshaped,zv,zvd,ei,optimal"
