@@ -25,3 +25,14 @@ def cli_error_line(capsys: pytest.CaptureFixture[str]) -> Callable[[list[str]], 
         return err
 
     return run
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Run the test with one torch intra-op thread (restored afterwards)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -31,6 +31,9 @@ from feedvib.train.fast_recurrent import (
     process_sequence,
 )
 
+# Deterministic, and friendly to the shared 2-core machine.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 N_ENVS, N_STEPS, BATCH = 4, 48, 64
 HYPER = dict(n_steps=N_STEPS, batch_size=BATCH, n_epochs=2, ent_coef=0.01, seed=7,
              policy_kwargs=dict(lstm_hidden_size=16, net_arch=[32]))
@@ -289,12 +292,3 @@ def test_save_and_load_keep_the_fast_policy(tmp_path) -> None:
     a2, s2 = loaded.predict(obs, deterministic=True)
     np.testing.assert_array_equal(a1, a2)
     np.testing.assert_array_equal(s1[0], s2[0])
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Deterministic, and friendly to the shared 2-core machine.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)

@@ -22,6 +22,9 @@ from feedvib.config import RandomizeParams, reference_rig
 from feedvib.train.config import TrainConfig
 from feedvib.train.fast_recurrent import FastRecurrentPPO, FlatAdam
 
+# Deterministic, and friendly to the shared 2-core machine.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 N_ENVS, N_STEPS = 3, 40
 HYPER = dict(n_steps=N_STEPS, batch_size=50, n_epochs=2, ent_coef=0.01, seed=3,
              policy_kwargs=dict(lstm_hidden_size=12, net_arch=[16]))
@@ -199,11 +202,3 @@ def test_model_files_load_in_the_other_implementation(tmp_path, saver: type,
     # And it trains on from there (the fast model rebuilds its flat optimiser).
     loaded.learn(N_STEPS * N_ENVS, reset_num_timesteps=False)
     assert all(bool(th.isfinite(p).all()) for p in loaded.policy.parameters())
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
