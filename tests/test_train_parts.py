@@ -201,3 +201,64 @@ def test_time_like_potential_closed_form() -> None:
                 -(max(1.0, 6.0) + 2 * math.log(8.0)),  # calming (two e-folds) wins
                 -(max(0.125, 3.0) + 0.0)]  # at the tolerance's edge: ln⁺ 1 = 0
     np.testing.assert_allclose(phi, expected, rtol=1e-5)
+
+
+def test_precision_fraction_pulls_inside_the_tolerance() -> None:
+    """With fraction c the precision term is w_e·ln⁺(|e|/(c·tol)): zero only within c·tol."""
+    from feedvib.task import make_observation, position_tolerance_mm
+
+    rig = reference_rig()
+    errors = np.array([-0.2, -0.5, -1.0])  # mm; 100 mm moves: tolerance 1 mm
+    tol = position_tolerance_mm(rig.task, np.full(3, 100.0))
+    obs = make_observation(errors, np.zeros(3), np.zeros((3, 5)), 400.0, tol, np.zeros(3))
+    phi = potential(obs, rig, 0.0, 0.0, precision_weight=2.0, form="max",
+                    precision_fraction=0.25)
+    np.testing.assert_allclose(phi, [0.0, -2 * math.log(2.0), -2 * math.log(4.0)], rtol=1e-5)
+    unchanged = potential(obs, rig, 0.0, 0.0, precision_weight=2.0, form="max")
+    np.testing.assert_allclose(unchanged, 0.0, atol=1e-12)
+    with pytest.raises(ConfigError, match="shaping_precision_fraction"):
+        TrainConfig(shaping_precision_fraction=0.0).validate()
+
+
+def test_arrival_cost_charges_each_episode_its_residual_vibration_once() -> None:
+    """Summed over an episode, the arrival cost is w_a × the peak |deflection| seen from the
+    first step inside the position tolerance on (§7's residual), charged as the peak grows;
+    episodes that never arrive pay nothing."""
+    from feedvib.task import FINE_ERROR_INDEX, make_observation, position_tolerance_mm
+    from feedvib.train.shaping import arrival_vibration_mm
+
+    rig = reference_rig().replace(task=TaskParams(horizon_steps=40))
+    tol = position_tolerance_mm(rig.task, np.full(2, 100.0))
+    window = np.array([[0.0, 0.3, -0.7, 0.1, 0.0], [0.0, 0.3, -0.7, 0.1, 0.0]])
+    obs = make_observation(np.array([-0.5, -5.0]), np.zeros(2), window, 400.0, tol,
+                           np.zeros(2))
+    np.testing.assert_allclose(arrival_vibration_mm(obs, rig), [0.7, 0.0], rtol=1e-5)
+
+    weight, n = 2.5, 6
+    args = (rig, 1.0, 3.0, 3.0, 1.0, 3.0, "max")
+    plain = PotentialShaping(FeedDriveVecEnv(rig, n, seed=3), *args)
+    priced = PotentialShaping(FeedDriveVecEnv(rig, n, seed=3), *args, arrival_weight=weight)
+    obs = plain.reset()
+    priced.reset()
+    gains = np.array([20.0, 20.0, 20.0, 0.0, 5.0, 20.0])  # env 3 never moves
+    paid, arrived, peak = np.zeros(n), np.zeros(n, bool), np.zeros(n)
+    episodes = 0
+    for _ in range(3 * rig.task.horizon_steps):
+        # A stiff P-controller: full speed to the target, a hard stop, ringing inside.
+        action = np.clip(-gains[:, None] * obs[:, :1], -1, 1).astype(np.float32)
+        obs, r_plain, done, infos = plain.step(action)
+        _, r_priced, _, _ = priced.step(action)
+        paid += (r_plain - r_priced) / weight
+        ended = obs.copy()
+        for i in np.flatnonzero(done):
+            ended[i] = infos[i]["terminal_observation"]
+        for i in range(n):
+            arrived[i] |= abs(ended[i, FINE_ERROR_INDEX]) <= 1.0
+            if arrived[i]:
+                peak[i] = max(peak[i], float(np.max(np.abs(ended[i, 2:7]))))
+        if done.any():
+            episodes += 1
+            np.testing.assert_allclose(paid, peak, rtol=1e-4, atol=1e-5)
+            assert paid[3] == 0.0 and np.count_nonzero(peak > 0.05) >= 2
+            paid[:], arrived[:], peak[:] = 0.0, False, 0.0
+    assert episodes == 3

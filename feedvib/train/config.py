@@ -105,6 +105,13 @@ class TrainConfig:
     """``max`` (default): the time-like potential, the longer of travelling and calming down;
     ``sum``: session 1's sum of the terms, which also prices the ringing while travelling
     (see :mod:`feedvib.train.shaping`)."""
+    shaping_precision_fraction: float = 1.0
+    """``max`` form: the precision term counts the error above this fraction of the move's
+    tolerance (1: anywhere inside the tolerance is as good as the target itself)."""
+    arrival_vibration_weight: float = 0.0
+    """Cost per step and mm of deflection while the position is inside its tolerance (what
+    DESIGN.md §7's residual vibration counts); not a potential, it trades settling time for
+    a gentler arrival. 0: off."""
     shaping_fade_start_steps: int | None = None
     """Env steps after which the shaping fades out (linearly to 0 over
     ``shaping_fade_steps``), leaving the task's own reward; None: shaped throughout."""
@@ -157,8 +164,12 @@ class TrainConfig:
             raise ConfigError(f"shaping_form must be sum or max, got {self.shaping_form!r}")
         if not 0.0 <= self.mode_freq_margin < 1.0:
             raise ConfigError(f"mode_freq_margin must be in [0, 1), got {self.mode_freq_margin}")
+        if not 0.0 < self.shaping_precision_fraction <= 1.0:
+            raise ConfigError(f"shaping_precision_fraction must be in (0, 1], got "
+                              f"{self.shaping_precision_fraction}")
         for name in ("ent_coef", "vf_coef", "shaping_position_weight",
-                     "shaping_precision_weight", "shaping_vibration_weight"):
+                     "shaping_precision_weight", "shaping_vibration_weight",
+                     "arrival_vibration_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be ≥ 0, got {getattr(self, name)}")
         if self.shaping_gamma is not None and not 0.0 < self.shaping_gamma <= 1.0:

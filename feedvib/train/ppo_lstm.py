@@ -255,11 +255,14 @@ def make_train_env(config: TrainConfig, rig: RigConfig) -> Any:
 
     env: Any = FeedDriveVecEnv(rig, n_envs=config.n_envs, seed=config.seed)
     if (config.shaping_position_weight > 0 or config.shaping_precision_weight > 0
-            or config.shaping_vibration_weight > 0 or config.reward_scale != 1.0):
+            or config.shaping_vibration_weight > 0 or config.reward_scale != 1.0
+            or config.arrival_vibration_weight > 0):
         shaping_gamma = config.gamma if config.shaping_gamma is None else config.shaping_gamma
         env = PotentialShaping(env, rig, shaping_gamma, config.shaping_position_weight,
                                config.shaping_vibration_weight, config.reward_scale,
-                               config.shaping_precision_weight, config.shaping_form)
+                               config.shaping_precision_weight, config.shaping_form,
+                               config.shaping_precision_fraction,
+                               config.arrival_vibration_weight)
     if config.algo != "ppo-lstm":
         env = VecFrameStack(env, config.frame_stack)
     return env

@@ -73,7 +73,7 @@ FORMS = ("sum", "max")
 
 def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
               vibration_weight: float, precision_weight: float = 0.0,
-              form: str = "sum") -> np.ndarray:
+              form: str = "sum", precision_fraction: float = 1.0) -> np.ndarray:
     """Φ of feed-drive observations (…, 4 + history), see the module docstring.
 
     :param obs: observations as :func:`feedvib.task.make_observation` builds them (scaled
@@ -84,6 +84,10 @@ def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
     :param vibration_weight: w_y.
     :param precision_weight: w_e.
     :param form: ``"sum"`` or ``"max"`` (the time-like form).
+    :param precision_fraction: ``max`` form only: the precision term counts the error above
+        this fraction of the move's tolerance (1: the tolerance itself, so that anywhere inside
+        it is as good as the centre; below 1 the policy is pulled further in, which leaves a
+        margin against drifting out).
     """
     task = config.task
     obs = np.asarray(obs, dtype=np.float64)
@@ -100,19 +104,40 @@ def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
                                                        1.0))
         within = np.abs(obs[..., FINE_ERROR_INDEX])  # |e| / the move's tolerance, ≤ OBS_CLIP
         return -(np.maximum(travel, calming)
-                 + precision_weight * np.log(np.maximum(within, 1.0)))
+                 + precision_weight * np.log(np.maximum(within / precision_fraction, 1.0)))
     return -(position_weight * steps_to_go
              + precision_weight * np.log1p(error_mm / task.position_tol_min_mm)
              + vibration_weight * np.log1p(vibration_mm / task.vibration_tol_mm))
 
 
+def arrival_vibration_mm(obs: np.ndarray, config: RigConfig) -> np.ndarray:
+    """max |deflection| of the observation's history where the position is inside the move's
+    tolerance, else 0, mm: what DESIGN.md §7's residual vibration counts."""
+    obs = np.asarray(obs, dtype=np.float64)
+    history = config.task.deflection_history
+    vibration_mm = np.max(np.abs(obs[..., 2:2 + history]), axis=-1) * DEFLECTION_SCALE_MM
+    return np.where(np.abs(obs[..., FINE_ERROR_INDEX]) <= 1.0, vibration_mm, 0.0)
+
+
 class PotentialShaping(VecEnvWrapper):
-    """Rewards ``scale·(r + weight·(γ·Φ(s') − Φ(s)))`` for a feed-drive VecEnv.
+    """Rewards ``scale·(r + weight·(γ·Φ(s') − Φ(s)) − w_a·Δpeak)`` for a feed-drive VecEnv.
+
+    ``Δpeak`` is the growth, at this step, of the peak |deflection| since the position first
+    entered its tolerance (:func:`arrival_vibration_mm`), so each episode pays
+    ``w_a·residual vibration`` of DESIGN.md §7 once, spread over the steps that set it.
+    Unlike Φ it is a cost, not a potential: it changes the optimal policy, on purpose. The
+    task's reward does not mind how hard the axis brakes inside the tolerance, §7's residual
+    does, and a time-optimal stop brakes hardest at the very end (the optimal move's residual
+    is only ~70 % below an unshaped stop's). A cost per step inside the tolerance would be
+    the obvious alternative; it teaches the policy to stay just outside (15 % success in a
+    600k-step run with 1 per step and mm), because the training episodes, rung by the
+    exploration noise, never reach the goal's 0 reward that would outweigh it.
 
     At an episode's end ``s'`` is the terminal observation, not the next episode's first.
     :attr:`weight` (1 at the start) may be changed between steps, e.g. faded to 0 by
     :class:`~feedvib.train.callbacks.ShapingSchedule`; both potentials of a step are then
-    weighted alike, so the term stays a difference of one potential.
+    weighted alike, so the term stays a difference of one potential. It does not scale the
+    arrival cost.
 
     :param venv: a VecEnv with feed-drive observations (not frame-stacked).
     :param gamma: the learner's discount factor.
@@ -122,12 +147,17 @@ class PotentialShaping(VecEnvWrapper):
     :param scale: factor applied to the shaped reward.
     :param precision_weight: w_e of :func:`potential`.
     :param form: how :func:`potential` combines its terms (:data:`FORMS`).
+    :param precision_fraction: see :func:`potential`.
+    :param arrival_weight: w_a, cost per mm of residual vibration (0: none).
     """
 
     def __init__(self, venv: VecEnv, config: RigConfig, gamma: float, position_weight: float,
                  vibration_weight: float, scale: float = 1.0,
-                 precision_weight: float = 0.0, form: str = "sum") -> None:
+                 precision_weight: float = 0.0, form: str = "sum",
+                 precision_fraction: float = 1.0, arrival_weight: float = 0.0) -> None:
         super().__init__(venv)
+        self.precision_fraction = precision_fraction
+        self.arrival_weight = arrival_weight
         self.form = form
         self.precision_weight = precision_weight
         self.scale = scale
@@ -138,14 +168,31 @@ class PotentialShaping(VecEnvWrapper):
         self.weight = 1.0
         """Factor on the shaping term (0: the task's own reward, times ``scale``)."""
         self._last_potential = np.zeros(venv.num_envs)
+        self._arrived = np.zeros(venv.num_envs, dtype=bool)
+        self._residual_mm = np.zeros(venv.num_envs)
 
     def _phi(self, obs: np.ndarray) -> np.ndarray:
         return potential(obs, self.config, self.position_weight, self.vibration_weight,
-                         self.precision_weight, self.form)
+                         self.precision_weight, self.form, self.precision_fraction)
+
+    def _residual_growth(self, next_obs: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        """How much this step raised each episode's residual vibration, mm; resets the
+        bookkeeping of the episodes that ended."""
+        task = self.config.task
+        vibration_mm = np.max(np.abs(next_obs[:, 2:2 + task.deflection_history]),
+                              axis=-1) * DEFLECTION_SCALE_MM
+        self._arrived |= np.abs(next_obs[:, FINE_ERROR_INDEX]) <= 1.0
+        residual = np.where(self._arrived, np.maximum(self._residual_mm, vibration_mm), 0.0)
+        growth = residual - self._residual_mm
+        self._residual_mm = np.where(dones, 0.0, residual)
+        self._arrived &= ~dones
+        return growth
 
     def reset(self) -> np.ndarray:
         obs = self.venv.reset()
         self._last_potential = self._phi(obs)
+        self._arrived[:] = False
+        self._residual_mm[:] = 0.0
         return obs
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -158,6 +205,8 @@ class PotentialShaping(VecEnvWrapper):
         next_potential = self._phi(next_obs)
         shaped = self.scale * (rewards + self.weight * (self.gamma * next_potential
                                                          - self._last_potential))
+        if self.arrival_weight > 0:
+            shaped -= self.scale * self.arrival_weight * self._residual_growth(next_obs, dones)
         # After a reset the next step starts from the new episode's first observation.
         self._last_potential = np.where(dones, self._phi(obs), next_potential)
         return obs, shaped.astype(np.float32), dones, infos
