@@ -49,10 +49,13 @@ class StallingCruise(Program):
         return SPEED_MM_S, []
 
 
-def _record(tmp_path: Any, port: int, sample_buffer: bool) -> tuple[dict, Any, dict]:
+def _record(tmp_path: Any, port: int, sample_buffer: bool,
+            start_cycle: int = 0) -> tuple[dict, Any, dict]:
     path = tmp_path / f"rec-{port}.mcap"
-    with VirtualPlc(RIG, port=port, position_mm=150.0, sample_buffer=sample_buffer,
-                    rt_priority=30) as plc:
+    plc = VirtualPlc(RIG, port=port, position_mm=150.0, sample_buffer=sample_buffer,
+                     rt_priority=30)
+    plc.program.outputs.cycle = start_cycle  # a PLC that has run for a while
+    with plc:
         client = plc.client_config()
         axis = PyadsAxis(client, timeout_s=0.2, rt_priority=20).open()
         assert axis.has_sample_buffer is sample_buffer
@@ -90,6 +93,25 @@ def test_missed_steps_are_filled_in_from_the_plc_sample_buffer(tmp_path) -> None
     assert len(rec.deflection) == len(rec.axis)
     assert rec.deflection["time_s"].tolist() == rec.axis["time_s"].tolist()
     assert SAMPLE_SLOTS * CFG.timing.plc_cycle_s > CFG.limits.watchdog_s
+
+
+def test_a_recording_across_the_udint_wrap_of_the_cycle_counter(tmp_path) -> None:
+    """A PLC 49.7 days up: its UDINT counter wraps to 0 during the recording. The log's
+    cycles and times run on, and the samples of a stall right at the wrap are filled in."""
+    from feedvib.ads.cycles import UDINT_WRAP
+
+    # The program stalls 0.5 s after the first read; the counter wraps ~0.3 s after the PLC
+    # starts, plus however long connecting takes: inside the 1.5 s, around the stall.
+    result, rec, report = _record(tmp_path, 49162, sample_buffer=True,
+                                  start_cycle=UDINT_WRAP - 800)
+    cycles = rec.axis["plc_cycle"].to_numpy()
+    assert cycles[0] < UDINT_WRAP < cycles[-1]
+    assert np.all(np.diff(cycles) >= 0)
+    assert np.diff(cycles).max() <= 1.5 * CFG.timing.cycles_per_step
+    t = rec.axis["time_s"].to_numpy()
+    np.testing.assert_allclose(t, cycles * CFG.timing.plc_cycle_s, rtol=0, atol=1e-6)
+    assert report["channels"]["/axis/state"]["dropped_samples"] == 0
+    assert result["loop"]["missed_steps"] >= 2 and result["backfilled"] >= 2
 
 
 def test_a_plc_without_the_buffer_still_records_and_shows_the_gap(tmp_path) -> None:

@@ -30,6 +30,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from feedvib.ads.cycles import CycleCounter, unwrap_cycles
 from feedvib.ads.realtime import realtime
 from feedvib.ads.symbols import (
     SAMPLE_COLUMNS,
@@ -199,6 +200,8 @@ class PyadsAxis(AxisBase):
         self._enabled = False
         self._command_mm_s = 0.0
         self._last: AxisState | None = None
+        # Kept across reconnects: the PLC's counter runs on while the link is down.
+        self._cycles = CycleCounter()
 
     @property
     def address(self) -> str:
@@ -341,18 +344,19 @@ class PyadsAxis(AxisBase):
             if isinstance(value, str) or value is None:  # pyads puts the ADS error text here
                 raise DeviceError(f"{self.address}: reading {name!r} failed: {value}")
             out[fld] = value
+        cycle = self._cycles.unwrap(int(out["cycle"]))
         return AxisState(
             position_mm=float(out["act_pos"]), velocity_mm_s=float(out["act_velo"]),
-            plc_cycle=int(out["cycle"]), deflection_mm=float(out.get("deflection", math.nan)),
+            plc_cycle=cycle, deflection_mm=float(out.get("deflection", math.nan)),
             error=bool(out["error"]), error_id=int(out["error_id"]),
             command_mm_s=self._command_mm_s, enabled=self._enabled,
-            samples=self._samples(values.get(self._samples_name))
+            samples=self._samples(values.get(self._samples_name), cycle)
             if self.has_sample_buffer else None)
 
-    def _samples(self, raw: Any) -> np.ndarray:
+    def _samples(self, raw: Any, cycle: int) -> np.ndarray:
         if not isinstance(raw, list | tuple) or len(raw) != SAMPLE_SLOTS * len(SAMPLE_COLUMNS):
             raise DeviceError(f"{self.address}: reading {self._samples_name!r} failed: {raw}")
-        return sample_rows(np.asarray(raw, dtype=np.float64))
+        return sample_rows(np.asarray(raw, dtype=np.float64), near_cycle=cycle)
 
     def read_state(self) -> AxisState:
         """One sum-read (a single ADS round trip) of every PLC→PC symbol.
@@ -432,11 +436,18 @@ def session_timeout_s(config: RigConfig) -> float:
     return max(config.timing.control_step_s, 0.5 * config.limits.watchdog_s)
 
 
-def sample_rows(flat: np.ndarray) -> np.ndarray:
+def sample_rows(flat: np.ndarray, near_cycle: int | None = None) -> np.ndarray:
     """The sample buffer as read (flat LREALs, ring order) → rows oldest first, unfilled
-    slots dropped."""
+    slots dropped.
+
+    :param near_cycle: the unwrapped cycle of the read the buffer came with: the rows' UDINT
+        cycles are unwrapped against it (:mod:`feedvib.ads.cycles`); None: taken as they are.
+    """
     rows = flat.reshape(SAMPLE_SLOTS, len(SAMPLE_COLUMNS))
     rows = rows[np.isfinite(rows[:, 0])]
+    if near_cycle is not None:
+        rows = rows.copy()
+        rows[:, 0] = unwrap_cycles(rows[:, 0], near_cycle)
     return rows[np.argsort(rows[:, 0], kind="stable")]
 
 

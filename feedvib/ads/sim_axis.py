@@ -27,6 +27,7 @@ import math
 import time
 
 from feedvib.ads.axis import AxisBase, AxisState, sample_rows
+from feedvib.ads.cycles import CycleCounter
 from feedvib.ads.symbols import uses_ads_deflection
 from feedvib.config import RigConfig
 from feedvib.errors import ConfigError
@@ -60,6 +61,7 @@ class SimAxis(AxisBase):
         self.cycles_run = 0
         self._t0 = time.perf_counter()
         self._command_mm_s = 0.0
+        self._cycles = CycleCounter()
 
     # -- time ---------------------------------------------------------------------------------
 
@@ -101,12 +103,13 @@ class SimAxis(AxisBase):
         """The PLC outputs of the last cycle."""
         self._catch_up()
         out = self.program.outputs
+        cycle = self._cycles.unwrap(out.cycle)
         return AxisState(
-            position_mm=out.position_mm, velocity_mm_s=out.velocity_mm_s, plc_cycle=out.cycle,
+            position_mm=out.position_mm, velocity_mm_s=out.velocity_mm_s, plc_cycle=cycle,
             deflection_mm=out.deflection_mm if self.deflection else math.nan,
             error=out.error, error_id=out.error_id, command_mm_s=self._command_mm_s,
             enabled=self.program.inputs.enable,
-            samples=sample_rows(self.program.samples.ravel()))
+            samples=sample_rows(self.program.samples.ravel(), near_cycle=cycle))
 
     def command(self, velocity_mm_s: float) -> None:
         """Set the velocity command and bump the heartbeat (taken by the next PLC cycle)."""

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from feedvib.ads.cycles import unwrap_cycle
 from feedvib.config import RigConfig, load_rig
 from feedvib.errors import ConfigError, DeviceError, InputError, OutputError
 from feedvib.recording.programs import Program, make_program
@@ -185,9 +186,13 @@ class PlcClock:
         self._pairs: list[tuple[float, float]] = []  # (round trip s, offset s)
         self._lock = threading.Lock()
         self.offset_s: float | None = None
+        self.last_cycle: int | None = None
+        """The (unwrapped) cycle of the last read: camera stamps carry the PLC's raw UDINT
+        counter and are unwrapped against it."""
 
     def observe(self, before_s: float, after_s: float, cycle: int) -> None:
         """A read that started at ``before_s`` and returned ``cycle`` at ``after_s``."""
+        self.last_cycle = int(cycle)
         offset = cycle_time_s(cycle, self.plc_cycle_s) - 0.5 * (before_s + after_s)
         with self._lock:
             self._pairs.append((after_s - before_s, offset))
@@ -320,7 +325,9 @@ class CameraThread:
                 sample = self.tracker.update(frame, stamp_s)
                 done_s = time.monotonic()
                 if stamp is not None and stamp.plc_cycle is not None:
-                    t_plc: float | None = cycle_time_s(stamp.plc_cycle, self.clock.plc_cycle_s)
+                    cycle = stamp.plc_cycle if self.clock.last_cycle is None else \
+                        unwrap_cycle(stamp.plc_cycle, self.clock.last_cycle)
+                    t_plc: float | None = cycle_time_s(cycle, self.clock.plc_cycle_s)
                     offset = self.clock.offset_s
                     exposed_s = t_plc - offset if offset is not None else arrived_s
                 else:

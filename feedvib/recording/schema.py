@@ -78,7 +78,9 @@ AXIS = ChannelSpec(
     description="Axis state once per PLC cycle (or per control step when read over ADS).",
     properties={
         "time_s": _number("time on the recording's time base, s (plc_cycle × cycle time)"),
-        "plc_cycle": {"type": "integer", "description": "PLC cycle counter (MAIN.nCycle)"},
+        "plc_cycle": {"type": "integer",
+                      "description": "PLC cycle counter (MAIN.nCycle), unwrapped past its "
+                                     "UDINT wrap"},
         "position_mm": _number("actual position, mm"),
         "velocity_mm_s": _number("actual velocity, mm/s"),
         "command_mm_s": _number("velocity command in force, mm/s (after the safety envelope)"),

@@ -1,0 +1,43 @@
+"""The PLC's UDINT cycle counter wraps after 2³² cycles; the PC unwraps it."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from feedvib.ads.axis import sample_rows
+from feedvib.ads.cycles import UDINT_WRAP, CycleCounter, unwrap_cycle, unwrap_cycles
+from feedvib.ads.symbols import SAMPLE_COLUMNS, SAMPLE_SLOTS
+
+
+def test_unwrap_across_the_wrap() -> None:
+    near = UDINT_WRAP - 5  # 4294967291, the raw value too
+    assert unwrap_cycle(3, near) == UDINT_WRAP + 3  # wrapped: 8 cycles later
+    assert unwrap_cycle(UDINT_WRAP - 10, near) == UDINT_WRAP - 10  # 5 cycles earlier
+    assert unwrap_cycle(UDINT_WRAP - 10, UDINT_WRAP + 2) == UDINT_WRAP - 10  # read after it
+    counter = CycleCounter()
+    raws = [UDINT_WRAP - 40, UDINT_WRAP - 20, 0, 20, 40]
+    assert [counter.unwrap(r) for r in raws] == [UDINT_WRAP - 40, UDINT_WRAP - 20, UDINT_WRAP,
+                                                UDINT_WRAP + 20, UDINT_WRAP + 40]
+
+
+@given(near=st.integers(0, 1 << 45), delta=st.integers(-(1 << 31) + 1, (1 << 31) - 1))
+def test_unwrap_recovers_any_cycle_within_half_the_range(near: int, delta: int) -> None:
+    true = max(0, near + delta)
+    assert unwrap_cycle(true % UDINT_WRAP, near) == true
+    assert unwrap_cycles(np.array([float(true % UDINT_WRAP)]), near)[0] == true
+
+
+def test_sample_buffer_rows_sort_across_the_wrap() -> None:
+    """Ring rows of cycles 2³²−60 … 2³²+67 (raw 0 … 67 after the wrap) come out in time order."""
+    cycles = np.arange(UDINT_WRAP - 60, UDINT_WRAP + SAMPLE_SLOTS - 60)
+    ring = np.full((SAMPLE_SLOTS, len(SAMPLE_COLUMNS)), np.nan)
+    for c in cycles:
+        ring[c % SAMPLE_SLOTS] = (c % UDINT_WRAP, float(c - cycles[0]), 0.0, 0.0)
+    rows = sample_rows(ring.ravel(), near_cycle=int(cycles[-1]))
+    np.testing.assert_array_equal(rows[:, 0], cycles)
+    np.testing.assert_array_equal(rows[:, 1], np.arange(SAMPLE_SLOTS))
+    # Without unwrapping the raw counter sorts the wrapped rows first: the bug this prevents.
+    raw = sample_rows(ring.ravel())
+    assert raw[0, 0] == 0 and raw[-1, 0] == UDINT_WRAP - 1
