@@ -116,6 +116,7 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
                 timelines.append(self.timeline)
     from feedvib.ads.safety import SafeAxis
     from feedvib.evaluate.inference import LstmPolicy
+    from feedvib.evaluate.metrics import summarize
     from feedvib.evaluate.runner import (
         Runner,
         RunnerSettings,
@@ -156,6 +157,10 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
             server.wait(timeout=5)
     records = result.records["rl"]
     timing = loop_timing(records)
+    judged = [r.metrics for r in records if r.metrics is not None]
+    # How well the moves went: meaningful only with a trained policy (FEEDVIB_BENCH_POLICY).
+    quality = {k: round(v, 4) if isinstance(v, float) else v
+               for k, v in summarize(judged).items()} if judged else {}
     # Every step of every loop run (positioning too): which late steps had CPU time stolen by
     # the hypervisor around them (no priority inside the machine helps against that).
     steps = np.concatenate(timelines) if timelines else np.zeros((0, 5))
@@ -173,7 +178,8 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
             "all_runs_io_max_ms": round(1000 * float(np.max(
                 (steps[:, 2] - steps[:, 1]) + (steps[:, 4] - steps[:, 3]))), 2)
             if len(steps) else None,
-            **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in timing.items()}}
+            **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in timing.items()},
+            "moves_judged": quality}
 
 
 def run() -> dict[str, Any]:
