@@ -262,24 +262,3 @@ def test_arrival_cost_charges_each_episode_its_residual_vibration_once() -> None
             assert paid[3] == 0.0 and np.count_nonzero(peak > 0.05) >= 2
             paid[:], arrived[:], peak[:] = 0.0, False, 0.0
     assert episodes == 3
-
-
-def test_arrival_schedule_ramps_the_cost_in() -> None:
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.logger import configure
-
-    from feedvib.train.callbacks import ArrivalSchedule
-
-    schedule = ArrivalSchedule(full_weight=6.0, start_steps=100, ramp_steps=200)
-    assert [schedule.weight(s) for s in (0, 100, 200, 300, 900)] == [0.0, 0.0, 3.0, 6.0, 6.0]
-    rig = reference_rig()
-    shaped = PotentialShaping(FeedDriveVecEnv(rig, 2, seed=0), rig, 1.0, 1.0, 3.0,
-                              arrival_weight=6.0)
-    model = PPO("MlpPolicy", shaped, n_steps=8, batch_size=8)
-    model.set_logger(configure(None, []))
-    schedule.init_callback(model)
-    model.num_timesteps = 150
-    schedule.on_rollout_start()
-    assert shaped.arrival_weight == 1.5
-    with pytest.raises(ConfigError, match="arrival_ramp_start_steps"):
-        TrainConfig(arrival_ramp_start_steps=-1).validate()

@@ -232,57 +232,18 @@ class ShapingSchedule(BaseCallback):
         return float(min(1.0, max(0.0, 1.0 - (steps - self.start_steps) / self.fade_steps)))
 
     def _on_rollout_start(self) -> None:
-        env = shaping_wrapper(self.training_env)
+        from feedvib.train.shaping import PotentialShaping
+
+        env = self.training_env
+        # The shaping sits under the frame stacking of the baselines, if any.
+        while env is not None and not isinstance(env, PotentialShaping):
+            env = getattr(env, "venv", None)
         if env is not None:
             env.weight = self.weight(self.model.num_timesteps)
             self.logger.record("train/shaping_weight", env.weight)
 
     def _on_step(self) -> bool:
         return True
-
-
-class ArrivalSchedule(BaseCallback):
-    """Ramps the arrival cost of the training env in: w_a from 0 to its full value, linearly.
-
-    Why: while the exploration noise is still large it rings the attachment inside the
-    tolerance whatever the policy does, and the policy can dodge that cost only by not
-    arriving at all (measured: validation success fell to 0 % for a while at w_a = 7–10,
-    155–165k steps into the noise anneal). Ramping w_a in while the noise falls lets it
-    learn to arrive first and to arrive gently second. Set before each rollout.
-
-    :param full_weight: w_a at the end of the ramp (per mm of residual vibration).
-    :param start_steps: env steps at which the ramp begins (w_a = 0 before).
-    :param ramp_steps: env steps over which w_a rises to ``full_weight``.
-    """
-
-    def __init__(self, full_weight: float, start_steps: int, ramp_steps: int) -> None:
-        super().__init__()
-        self.full_weight = full_weight
-        self.start_steps, self.ramp_steps = start_steps, max(1, ramp_steps)
-
-    def weight(self, steps: int) -> float:
-        """w_a after ``steps`` env steps."""
-        return self.full_weight * float(min(1.0, max(0.0, (steps - self.start_steps)
-                                                     / self.ramp_steps)))
-
-    def _on_rollout_start(self) -> None:
-        env = shaping_wrapper(self.training_env)
-        if env is not None:
-            env.arrival_weight = self.weight(self.model.num_timesteps)
-            self.logger.record("train/arrival_weight", env.arrival_weight)
-
-    def _on_step(self) -> bool:
-        return True
-
-
-def shaping_wrapper(env: object) -> object | None:
-    """The :class:`~feedvib.train.shaping.PotentialShaping` in a VecEnv stack (it sits under
-    the frame stacking of the baselines, if any), or None."""
-    from feedvib.train.shaping import PotentialShaping
-
-    while env is not None and not isinstance(env, PotentialShaping):
-        env = getattr(env, "venv", None)
-    return env
 
 
 def checkpoint_path(run_dir: Path, steps: int) -> Path:

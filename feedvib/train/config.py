@@ -112,11 +112,6 @@ class TrainConfig:
     """Cost per step and mm of deflection while the position is inside its tolerance (what
     DESIGN.md §7's residual vibration counts); not a potential, it trades settling time for
     a gentler arrival. 0: off."""
-    arrival_ramp_start_steps: int = 0
-    """Env steps before which the arrival cost is off; it then ramps in linearly over
-    ``arrival_ramp_steps`` (see ``callbacks.ArrivalSchedule``)."""
-    arrival_ramp_steps: int = 1
-    """Env steps over which the arrival cost rises to ``arrival_vibration_weight``."""
     shaping_fade_start_steps: int | None = None
     """Env steps after which the shaping fades out (linearly to 0 over
     ``shaping_fade_steps``), leaving the task's own reward; None: shaped throughout."""
@@ -154,12 +149,11 @@ class TrainConfig:
         for name in ("total_steps", "n_envs", "n_steps", "batch_size", "n_epochs",
                      "lstm_hidden_size", "frame_stack", "buffer_size", "eval_every_steps",
                      "eval_episodes", "checkpoint_every_steps", "torch_threads",
-                     "log_std_anneal_steps", "shaping_fade_steps", "arrival_ramp_steps"):
+                     "log_std_anneal_steps", "shaping_fade_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be ≥ 1, got {getattr(self, name)}")
-        if self.learning_starts < 0 or self.plot_moves < 0 or self.arrival_ramp_start_steps < 0:
-            raise ConfigError("learning_starts, plot_moves and arrival_ramp_start_steps must "
-                              "be ≥ 0")
+        if self.learning_starts < 0 or self.plot_moves < 0:
+            raise ConfigError("learning_starts and plot_moves must be ≥ 0")
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ConfigError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got "
                               f"{self.gamma}, {self.gae_lambda}")

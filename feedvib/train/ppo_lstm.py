@@ -121,7 +121,6 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     from stable_baselines3.common.callbacks import CallbackList
 
     from feedvib.train.callbacks import (
-        ArrivalSchedule,
         Checkpoints,
         ExplorationSchedule,
         PeriodicEval,
@@ -169,10 +168,6 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     if config.shaping_fade_start_steps is not None:
         all_callbacks.append(ShapingSchedule(config.shaping_fade_start_steps,
                                              config.shaping_fade_steps))
-    if config.arrival_vibration_weight > 0:
-        all_callbacks.append(ArrivalSchedule(config.arrival_vibration_weight,
-                                             config.arrival_ramp_start_steps,
-                                             config.arrival_ramp_steps))
     start_steps, t0 = model.num_timesteps, time.perf_counter()
     interrupted = False
     try:
