@@ -24,7 +24,7 @@ import numpy as np
 from feedvib.config import RandomizeParams, reference_rig
 from feedvib.control.policies import make_policy
 from feedvib.train.callbacks import read_csv
-from feedvib.train.config import TrainConfig
+from feedvib.train.config import TrainConfig, parse_settings, train_config_from_dict
 from feedvib.train.evaluation import evaluate_policy_batch, steps_to_success
 from feedvib.train.fast_recurrent import FastRecurrentPPO
 from feedvib.train.ppo_lstm import train
@@ -45,7 +45,10 @@ RUN_DIR = Path(__file__).parent / "results" / "learning_run"
 def run() -> dict:
     rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
     shutil.rmtree(RUN_DIR, ignore_errors=True)
-    config = TrainConfig(run_dir=str(RUN_DIR))
+    # FEEDVIB_BENCH_SET="key=value key=value": other TrainConfig settings, to compare.
+    overrides = parse_settings(os.environ.get("FEEDVIB_BENCH_SET", "").split())
+    config = train_config_from_dict({**TrainConfig(run_dir=str(RUN_DIR)).to_dict(),
+                                     **overrides})
     start = time.perf_counter()
     result = train(config, rig=rig, progress=False)
     train_s = time.perf_counter() - start
@@ -56,6 +59,7 @@ def run() -> dict:
     steps = curve["steps"]
     return {
         "rig": "reference, freq_hz 8-16 (uniform), damping 0.02",
+        "settings_changed": overrides,
         "run_dir": str(RUN_DIR),
         "train_steps": result.steps,
         "train_wall_s": round(train_s, 1),

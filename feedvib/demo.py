@@ -55,10 +55,12 @@ class Budget:
                                        "log_std_anneal_steps=400000", "log_std_final=-4",
                                        "mode_freq_margin=0.25")
     """``feedvib train --set`` items: the time-like shaping with a stronger pull to the
-    target, exploration noise annealed to a log-σ cap of −4 over two thirds of the run (the
-    default cap of −3 left 5 of 8 moves settled over ADS, −4 7–8 of 8 in two runs), and the mode's frequency
-    randomised ±25 % (the fit's intervals are ±0.1 %; the robustness stage detunes ±20 %)."""
-    eval_moves: int = 8
+    target; exploration noise annealed to a log-σ cap of −4 over two thirds of the run (the
+    default cap of −3 left 5 of 8 moves settled over ADS, −4 7–8 of 8 in two runs); the
+    mode's frequency randomised ±25 % (the fit's intervals are ±0.1 %; the robustness stage
+    detunes ±20 %). The arrival cost is the default's (``arrival_vibration_weight``)."""
+    eval_moves: int = 20
+    """Moves per method over ADS (20: one failed move is 5 %)."""
     eval_methods: str = "rl,unshaped,zv,zvd,ei,optimal"
     sim_moves: int = 20
     detune: str | None = "0.2"

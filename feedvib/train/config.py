@@ -108,10 +108,15 @@ class TrainConfig:
     shaping_precision_fraction: float = 1.0
     """``max`` form: the precision term counts the error above this fraction of the move's
     tolerance (1: anywhere inside the tolerance is as good as the target itself)."""
-    arrival_vibration_weight: float = 0.0
-    """Cost per step and mm of deflection while the position is inside its tolerance (what
-    DESIGN.md §7's residual vibration counts); not a potential, it trades settling time for
-    a gentler arrival. 0: off."""
+    arrival_vibration_weight: float = 5.0
+    """Cost per mm of residual vibration (DESIGN.md §7: peak deflection once the position is
+    inside its tolerance), charged as the peak grows; not a potential, it trades settling
+    time for a gentle arrival (see ``shaping.PotentialShaping``). Measured at 5 against 0:
+    on the demo's surrogate (±25 % frequency, 40 simulated moves, two seeds) the residual
+    falls from 70 % to 95–98 % below the unshaped move's, success 95 % → 95–98 %, median
+    settling 1.02 → 1.07–1.12 s; on the 8–16 Hz rig (300k steps, 200 held-out moves) success
+    96.5 % → 99 %, median settling 1.01 → 1.24 s. At 7–10 training was unstable and slow
+    (validation success dropped to 0 % for a while; median 1.4–2.2 s). 0: off."""
     shaping_fade_start_steps: int | None = None
     """Env steps after which the shaping fades out (linearly to 0 over
     ``shaping_fade_steps``), leaving the task's own reward; None: shaped throughout."""
