@@ -51,6 +51,13 @@ crutch for finding the goal at all; once the training episodes reach it, fading 
 :class:`~feedvib.train.callbacks.ShapingSchedule`) leaves the task's own objective, the
 number of steps outside the goal.
 
+One term is not a potential: the arrival cost (``TrainConfig.arrival_vibration_weight``,
+:class:`PotentialShaping`) charges each episode w_a × its residual vibration, DESIGN.md §7's
+peak deflection once the position is inside its tolerance. The task's reward does not see
+how hard the axis brakes inside the tolerance, and a fast stop brakes hardest right there;
+with the cost the policy calms the mode before it arrives (on the demo's surrogate: residual
+95–98 % below the unshaped move's instead of 70 %, for 5–10 % more settling time).
+
 The shaped reward may be multiplied by a constant ``scale`` (no optimal policy changes
 either). It is 1 by default: in the tuning runs behind the defaults a scale of 0.1 (with a
 higher learning rate) had learned nothing after 100,000 steps while 1 reached 90 % success. The episode statistics
