@@ -56,6 +56,8 @@ def run() -> dict:
     model = FastRecurrentPPO.load(RUN_DIR / "best_model.zip", device="cpu")
     test = evaluate_policy_batch(model, rig, TEST_MOVES, TEST_SEED)
     zvd = evaluate_policy_batch(make_policy("zvd", reference_rig()), rig, TEST_MOVES, TEST_SEED)
+    unshaped = evaluate_policy_batch(make_policy("unshaped", reference_rig()), rig, TEST_MOVES,
+                                     TEST_SEED)
     steps = curve["steps"]
     return {
         "rig": "reference, freq_hz 8-16 (uniform), damping 0.02",
@@ -73,6 +75,11 @@ def run() -> dict:
         "policy_success_rate": test.success_rate,
         "policy_median_settling_s": _finite(test.median_settling_s),
         "policy_mean_settling_s": _finite(test.mean_settling_s),
+        "policy_residual_mean_mm": _finite(test.residual_mean_mm),
+        "zvd_12hz_residual_mean_mm": _finite(zvd.residual_mean_mm),
+        "unshaped_residual_mean_mm": _finite(unshaped.residual_mean_mm),
+        "policy_residual_below_unshaped": _finite(1 - test.residual_mean_mm
+                                                  / unshaped.residual_mean_mm),
         "zvd_12hz_success_rate": zvd.success_rate,
         "zvd_12hz_median_settling_s": _finite(zvd.median_settling_s),
         "zvd_12hz_mean_settling_s": _finite(zvd.mean_settling_s),

@@ -15,6 +15,7 @@ from feedvib.envs.rollout import rollout
 from feedvib.errors import ConfigError, InputError
 from feedvib.train.config import TrainConfig, load_train_config, train_config_from_dict
 from feedvib.train.evaluation import evaluate_policy_batch, steps_to_success, summarize
+from feedvib.task import position_tolerance_mm
 from feedvib.train.shaping import PotentialShaping, potential
 
 
@@ -79,14 +80,21 @@ def test_batch_evaluation_agrees_with_single_rollouts() -> None:
     moves.reset()
     env = FeedDriveEnv(rig)
     dt = rig.timing.control_step_s
+    residuals = []
     for i in range(n):
         traj = rollout(env, zvd, options={"start_mm": moves.batch.start_mm[i],
                                           "target_mm": moves.batch.target_mm[i]}, seed=i)
         outside = np.flatnonzero(traj.reward < 0)
         settling = (outside[-1] + 1) * dt if len(outside) else 0.0
         assert result.settling_s[i] == pytest.approx(settling, abs=1e-9)
+        # §7's residual on the sampled trajectory (after the first step, as the batch sees it).
+        tol = position_tolerance_mm(rig.task, traj.target_mm - traj.start_mm)
+        inside = np.flatnonzero(np.abs(traj.position_mm[1:] - traj.target_mm) <= tol)
+        residuals.append(np.abs(traj.measured_deflection_mm[1:][inside[0]:]).max())
+    assert result.residual_mean_mm == pytest.approx(np.mean(residuals), rel=1e-3)
     unshaped = evaluate_policy_batch(make_policy("unshaped", rig), rig, n, seed)
     assert unshaped.mean_return < result.mean_return
+    assert unshaped.residual_mean_mm > 2 * result.residual_mean_mm
 
 
 def test_summary_counts_failures_as_never_settled() -> None:

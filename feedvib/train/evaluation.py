@@ -8,12 +8,14 @@ the end; ``settling_time_s``: since when it has held for good).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from feedvib.config import RigConfig
+from feedvib.task import DEFLECTION_SCALE_MM, FINE_ERROR_INDEX
 
 
 @dataclass(frozen=True)
@@ -33,6 +35,10 @@ class EvalResult:
     """Mean undiscounted return of the task's reward (−steps outside the goal)."""
     settling_s: tuple[float, ...]
     """Settling time of every move, s (NaN where it failed)."""
+    residual_mean_mm: float = float("nan")
+    """Mean residual vibration (DESIGN.md §7) as the observations show it: peak |measured
+    deflection| at the control steps from the first step inside the position tolerance on,
+    mm (moves that never arrive are left out; NaN when none arrived)."""
 
 
 def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int,
@@ -57,16 +63,27 @@ def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int
     state = None
     episode_start = np.ones(n_moves, dtype=bool)
     returns = np.zeros(n_moves)
+    arrived = np.zeros(n_moves, dtype=bool)
+    residual_mm = np.zeros(n_moves)
+    newest = 1 + config.task.deflection_history  # the newest deflection sample's index
     for _ in range(config.task.horizon_steps):
         action, state = model.predict(obs, state=state, episode_start=episode_start,
                                       deterministic=True)
         obs, reward, dones, infos = env.step(action)
         returns += reward
         episode_start = dones
+        seen = np.stack([infos[i]["terminal_observation"] if dones[i] else obs[i]
+                         for i in range(n_moves)]) if dones.any() else obs
+        seen = seen[:, -(config.task.deflection_history + 4):]  # the newest frame if stacked
+        arrived |= np.abs(seen[:, FINE_ERROR_INDEX]) <= 1.0
+        residual_mm = np.where(arrived, np.maximum(residual_mm, np.abs(seen[:, newest])
+                                                   * DEFLECTION_SCALE_MM), 0.0)
     # Every rig ends its episode on the same (last) step: the horizon is fixed.
     assert bool(np.all(dones)), "all evaluation episodes end together at the horizon"
-    return summarize(np.array([info["is_success"] for info in infos]),
-                     np.array([info["settling_time_s"] for info in infos]), returns)
+    result = summarize(np.array([info["is_success"] for info in infos]),
+                       np.array([info["settling_time_s"] for info in infos]), returns)
+    residual = float(np.mean(residual_mm[arrived])) if arrived.any() else float("nan")
+    return dataclasses.replace(result, residual_mean_mm=residual)
 
 
 def summarize(success: np.ndarray, settling_s: np.ndarray, returns: np.ndarray) -> EvalResult:
