@@ -13,9 +13,9 @@ from feedvib.control.policies import make_policy
 from feedvib.envs import FeedDriveEnv, FeedDriveVecEnv
 from feedvib.envs.rollout import rollout
 from feedvib.errors import ConfigError, InputError
+from feedvib.task import position_tolerance_mm
 from feedvib.train.config import TrainConfig, load_train_config, train_config_from_dict
 from feedvib.train.evaluation import evaluate_policy_batch, steps_to_success, summarize
-from feedvib.task import position_tolerance_mm
 from feedvib.train.shaping import PotentialShaping, potential
 
 
