@@ -22,28 +22,6 @@ import numpy as np
 from feedvib.config import reference_rig
 from feedvib.recording import RecordingWriter, load_recording
 
-_PLC = """
-import signal, sys, threading, time
-import numpy as np
-from feedvib.ads.realtime import realtime_process
-from feedvib.config import reference_rig
-from feedvib.rig.plc import VirtualPlc
-
-stop = threading.Event()
-signal.signal(signal.SIGTERM, lambda *args: stop.set())
-samples = []
-with VirtualPlc(reference_rig(), port=int(sys.argv[2]), mjpeg_port=int(sys.argv[3]),
-                rt_priority=20) as plc, realtime_process(19):
-    # The truth poller takes the PLC's lock: real time too, or a preempted poller would
-    # hold the lock (and the interpreter lock) against the PLC task.
-    print(plc.mjpeg_url, flush=True)
-    while not stop.is_set():
-        _, outputs, _, deflection = plc.snapshot()
-        samples.append((outputs.cycle, deflection))
-        time.sleep(0.002)
-np.save(sys.argv[1], np.array(samples))
-"""
-
 
 def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     import dataclasses
@@ -76,7 +54,8 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     path, truth_file = tmp_path / "ads.mcap", tmp_path / "truth.npy"
     cpu_before = cpu_counters()
     stock_loop, loop_module.ControlLoop = loop_module.ControlLoop, TimedLoop
-    plc = subprocess.Popen([sys.executable, "-c", _PLC, str(truth_file), "49110", "8130"],
+    plc = subprocess.Popen([sys.executable, "-m", "feedvib.rig.truth", str(truth_file),
+                            "49110", "8130"],
                            stdout=subprocess.PIPE, text=True)
     try:
         url = plc.stdout.readline().strip()

@@ -9,7 +9,6 @@ import dataclasses
 import signal
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
@@ -33,30 +32,9 @@ rendering would take the CPU from the PLC's own task, so the test's camera runs 
 (the 60 s run at the reference rig's 120 fps is in ``benchmarks/bench_record_ads.py``)."""
 
 
-_PLC = textwrap.dedent("""
-    import dataclasses, signal, sys, threading, time
-    import numpy as np
-    from feedvib.ads.realtime import realtime_process
-    from feedvib.config import reference_rig
-    from feedvib.rig.plc import VirtualPlc
-
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *args: stop.set())
-    samples = []
-    config = reference_rig()
-    config = config.replace(sensors=dataclasses.replace(config.sensors,
-                                                        camera_fps=float(sys.argv[4])))
-    with VirtualPlc(config, port=int(sys.argv[2]), mjpeg_port=int(sys.argv[3]),
-                    rt_priority=20) as plc, realtime_process(19):
-        # (The truth poller takes the PLC's lock: real time too, see feedvib.ads.realtime.)
-        print(plc.mjpeg_url, flush=True)
-        while not stop.is_set():
-            # Ground truth: the simulator's true deflection with its PLC cycle.
-            _, outputs, _, deflection = plc.snapshot()
-            samples.append((outputs.cycle, deflection))
-            time.sleep(0.002)
-    np.save(sys.argv[1], np.array(samples))
-""")
+_PLC = ["-m", "feedvib.rig.truth"]
+"""The virtual PLC with its camera in its own process, logging the simulator's true deflection
+(``python -m feedvib.rig.truth TRUTH ADS_PORT MJPEG_PORT CAMERA_FPS``)."""
 
 
 def _lag_s(t_cam: np.ndarray, y_cam: np.ndarray, t_true: np.ndarray, y_true: np.ndarray
@@ -81,7 +59,7 @@ def test_ads_recording_with_the_virtual_camera(tmp_path):
     path = tmp_path / "ads.mcap"
     truth_file = tmp_path / "truth.npy"
     # The virtual PLC runs in its own process, as a real PLC runs on its own machine.
-    plc = subprocess.Popen([sys.executable, "-c", _PLC, str(truth_file), "48952", "8102",
+    plc = subprocess.Popen([sys.executable, *_PLC, str(truth_file), "48952", "8102",
                             str(CAMERA_FPS)],
                            stdout=subprocess.PIPE, text=True)
     try:
@@ -197,7 +175,7 @@ def test_record_command_with_a_camera_stream_and_calibration(tmp_path, capsys):
     config = config.replace(sensors=dataclasses.replace(config.sensors, camera_fps=CAMERA_FPS))
     rig.write_text(to_toml(config))
     path = tmp_path / "cam.mcap"
-    plc = subprocess.Popen([sys.executable, "-c", _PLC, str(tmp_path / "truth.npy"), "48957",
+    plc = subprocess.Popen([sys.executable, *_PLC, str(tmp_path / "truth.npy"), "48957",
                             "8105", str(CAMERA_FPS)], stdout=subprocess.PIPE, text=True)
     try:
         url = plc.stdout.readline().strip()
