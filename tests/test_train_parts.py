@@ -232,16 +232,9 @@ def test_arrival_cost_charges_each_episode_its_residual_vibration_once() -> None
     """Summed over an episode, the arrival cost is w_a × the peak |deflection| seen from the
     first step inside the position tolerance on (§7's residual), charged as the peak grows;
     episodes that never arrive pay nothing."""
-    from feedvib.task import FINE_ERROR_INDEX, make_observation, position_tolerance_mm
-    from feedvib.train.shaping import arrival_vibration_mm
+    from feedvib.task import FINE_ERROR_INDEX
 
     rig = reference_rig().replace(task=TaskParams(horizon_steps=40))
-    tol = position_tolerance_mm(rig.task, np.full(2, 100.0))
-    window = np.array([[0.0, 0.3, -0.7, 0.1, 0.0], [0.0, 0.3, -0.7, 0.1, 0.0]])
-    obs = make_observation(np.array([-0.5, -5.0]), np.zeros(2), window, 400.0, tol,
-                           np.zeros(2))
-    np.testing.assert_allclose(arrival_vibration_mm(obs, rig), [0.7, 0.0], rtol=1e-5)
-
     weight, n = 2.5, 6
     args = (rig, 1.0, 3.0, 3.0, 1.0, 3.0, "max")
     plain = PotentialShaping(FeedDriveVecEnv(rig, n, seed=3), *args)

@@ -99,8 +99,7 @@ def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
     task = config.task
     obs = np.asarray(obs, dtype=np.float64)
     error_mm = np.abs(obs[..., 0]) * POSITION_SCALE_MM
-    vibration_mm = np.max(np.abs(obs[..., 2:2 + task.deflection_history]),
-                          axis=-1) * DEFLECTION_SCALE_MM
+    vibration_mm = window_peak_mm(obs, config)
     steps_to_go = error_mm / (config.limits.velocity_mm_s * config.timing.control_step_s)
     if form == "max":
         # Steps to settle ≈ the longer of travelling and calming down, plus the last
@@ -117,21 +116,19 @@ def potential(obs: np.ndarray, config: RigConfig, position_weight: float,
              + vibration_weight * np.log1p(vibration_mm / task.vibration_tol_mm))
 
 
-def arrival_vibration_mm(obs: np.ndarray, config: RigConfig) -> np.ndarray:
-    """max |deflection| of the observation's history where the position is inside the move's
-    tolerance, else 0, mm: what DESIGN.md §7's residual vibration counts."""
-    obs = np.asarray(obs, dtype=np.float64)
+def window_peak_mm(obs: np.ndarray, config: RigConfig) -> np.ndarray:
+    """max |deflection| over the observation's deflection samples, mm."""
     history = config.task.deflection_history
-    vibration_mm = np.max(np.abs(obs[..., 2:2 + history]), axis=-1) * DEFLECTION_SCALE_MM
-    return np.where(np.abs(obs[..., FINE_ERROR_INDEX]) <= 1.0, vibration_mm, 0.0)
+    return np.max(np.abs(np.asarray(obs)[..., 2:2 + history]), axis=-1) * DEFLECTION_SCALE_MM
 
 
 class PotentialShaping(VecEnvWrapper):
     """Rewards ``scale·(r + weight·(γ·Φ(s') − Φ(s)) − w_a·Δpeak)`` for a feed-drive VecEnv.
 
     ``Δpeak`` is the growth, at this step, of the peak |deflection| since the position first
-    entered its tolerance (:func:`arrival_vibration_mm`), so each episode pays
-    ``w_a·residual vibration`` of DESIGN.md §7 once, spread over the steps that set it.
+    entered its tolerance, so each episode pays ``w_a·residual vibration`` of DESIGN.md §7
+    once, spread over the steps that set it. (The peak is over each observation's deflection
+    samples, :func:`window_peak_mm`, so the last samples before the arrival count too.)
     Unlike Φ it is a cost, not a potential: it changes the optimal policy, on purpose. The
     task's reward does not mind how hard the axis brakes inside the tolerance, §7's residual
     does, and a time-optimal stop brakes hardest at the very end (the optimal move's residual
@@ -185,11 +182,10 @@ class PotentialShaping(VecEnvWrapper):
     def _residual_growth(self, next_obs: np.ndarray, dones: np.ndarray) -> np.ndarray:
         """How much this step raised each episode's residual vibration, mm; resets the
         bookkeeping of the episodes that ended."""
-        task = self.config.task
-        vibration_mm = np.max(np.abs(next_obs[:, 2:2 + task.deflection_history]),
-                              axis=-1) * DEFLECTION_SCALE_MM
         self._arrived |= np.abs(next_obs[:, FINE_ERROR_INDEX]) <= 1.0
-        residual = np.where(self._arrived, np.maximum(self._residual_mm, vibration_mm), 0.0)
+        residual = np.where(self._arrived, np.maximum(self._residual_mm,
+                                                      window_peak_mm(next_obs, self.config)),
+                            0.0)
         growth = residual - self._residual_mm
         self._residual_mm = np.where(dones, 0.0, residual)
         self._arrived &= ~dones
