@@ -55,7 +55,8 @@ class AxisState:
     velocity_mm_s: float
     """Actual velocity, mm/s."""
     plc_cycle: int
-    """PLC cycle counter (1 ms per count): the time base of logs."""
+    """PLC cycle counter (1 ms per count), unwrapped past the UDINT's wrap
+    (:mod:`feedvib.ads.cycles`): the time base of logs."""
     deflection_mm: float
     """Deflection from the ADS sensor symbol, mm; NaN when the deflection comes from a camera."""
     error: bool
