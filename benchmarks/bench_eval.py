@@ -164,17 +164,15 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
     # Every step of every loop run (positioning too): which late steps had CPU time stolen by
     # the hypervisor around them (no priority inside the machine helps against that).
     steps = np.concatenate(timelines) if timelines else np.zeros((0, 5))
-    lag = steps[:, 1] - steps[:, 0]
-    late = steps[lag > 0.002]
-    stolen = [steal_log.stolen_s(row[0] - 0.01, row[1]) for row in late]
+    attribution = steal_log.late_step_steal(steps)
     return {"moves": len(records), "faults": sum(r.fault is not None for r in records),
             "fault_messages": [f"move {r.move.index}: {r.fault}" for r in records
                                if r.fault is not None],
             "aborted": result.aborted, "wall_s": round(wall, 1),
             "load_average_1min": round(os.getloadavg()[0], 2),
             "cpu_steal_pct": None if steal is None else round(steal, 1),
-            "all_runs_steps": len(steps), "all_runs_late_steps": len(late),
-            "all_runs_late_steps_with_cpu_stolen": int(sum(x > 0 for x in stolen)),
+            "all_runs_steps": len(steps),
+            **{f"all_runs_{k}": v for k, v in attribution.items()},
             "all_runs_io_max_ms": round(1000 * float(np.max(
                 (steps[:, 2] - steps[:, 1]) + (steps[:, 4] - steps[:, 3]))), 2)
             if len(steps) else None,

@@ -76,7 +76,6 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
         plc.wait(timeout=30)
     steal = steal_percent(cpu_before, cpu_counters())
     steps = np.concatenate(timelines)
-    late = steps[steps[:, 1] - steps[:, 0] > 0.002]
     report = inspect_recording(path)
     rec = load_recording(path)
     cycles, y_true = np.load(truth_file).T
@@ -100,8 +99,7 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
         "dropped_axis_samples": report["channels"]["/axis/state"]["dropped_samples"],
         "backfilled_axis_samples": result["backfilled"],
         "cpu_steal_pct": None if steal is None else round(steal, 1),
-        "late_steps_with_cpu_stolen": int(sum(
-            steal_log.stolen_s(row[0] - 0.01, row[1]) > 0 for row in late)),
+        **{k: v for k, v in steal_log.late_step_steal(steps).items() if k != "late_steps"},
         "camera_rate_hz": round(report["channels"]["/deflection"]["rate_hz"], 2),
         "camera_target_hz": fps,
         "failed_frames": result["failed_frames"],

@@ -150,3 +150,27 @@ def test_steal_sampler_counts_stolen_time_in_windows() -> None:
     # What the samples saw is what the two readings around them saw, at most.
     assert 0.0 <= total <= (after[1] - before[1]) * tick_s + 1e-12
     assert sampler.stolen_s(times[-1] + 1.0, times[-1] + 2.0) == 0.0  # after the samples
+
+
+def test_steal_windows_count_the_ticks_between_the_samples_around_them() -> None:
+    """Synthetic samples: 3 ticks stolen between t = 1 and 2, 2 more between 4 and 5."""
+    import numpy as np
+    import pytest
+
+    from feedvib.ads.realtime import StealSampler
+
+    sampler = StealSampler()
+    tick_s = sampler._tick_s
+    sampler.samples = [(0.0, 10), (1.0, 10), (2.0, 13), (3.0, 13), (4.0, 13), (5.0, 15)]
+    starts = np.array([1.2, 0.1, 2.1, 3.5, 1.5, 9.0])
+    ends = np.array([1.8, 0.9, 2.9, 4.5, 4.5, 9.5])
+    expected = np.array([3, 0, 0, 2, 5, 0]) * tick_s
+    np.testing.assert_allclose(sampler.stolen_in_windows(starts, ends), expected)
+    assert [sampler.stolen_s(a, b) for a, b in zip(starts, ends, strict=True)] == \
+        pytest.approx(expected.tolist())
+    # Steps (deadline, start): two late ones, one inside the stolen second; two on time, one
+    # of them in a window with steal (the base rate the attribution is read against).
+    timeline = np.array([[1.50, 1.51], [3.40, 3.403], [1.20, 1.2001], [3.30, 3.3002]])
+    assert sampler.late_step_steal(timeline) == {
+        "late_steps": 2, "late_steps_with_cpu_stolen": 1,
+        "on_time_steps_with_cpu_stolen_pct": 50.0}

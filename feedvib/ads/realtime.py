@@ -35,6 +35,8 @@ import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+import numpy as np
+
 from feedvib.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -268,11 +270,32 @@ class StealSampler:
     def stolen_s(self, t0_s: float, t1_s: float) -> float:
         """CPU time stolen (over all CPUs) between the samples around ``[t0_s, t1_s]``
         (``time.perf_counter`` times), s."""
-        import bisect
+        return float(self.stolen_in_windows(np.array([t0_s]), np.array([t1_s]))[0])
 
-        times = [t for t, _ in self.samples]
-        i = max(0, bisect.bisect_left(times, t0_s) - 1)
-        j = min(len(times) - 1, bisect.bisect_right(times, t1_s))
-        if j <= i:
-            return 0.0
-        return (self.samples[j][1] - self.samples[i][1]) * self._tick_s
+    def stolen_in_windows(self, t0_s: np.ndarray, t1_s: np.ndarray) -> np.ndarray:
+        """:meth:`stolen_s` of many windows at once, s (arrays of window starts and ends)."""
+        if not self.samples:
+            return np.zeros(len(t0_s))
+        times, stolen = np.array(self.samples, dtype=np.float64).T
+        i = np.maximum(0, np.searchsorted(times, t0_s, "left") - 1)
+        j = np.minimum(len(times) - 1, np.searchsorted(times, t1_s, "right"))
+        return np.where(j > i, (stolen[j] - stolen[i]) * self._tick_s, 0.0)
+
+    def late_step_steal(self, timeline: np.ndarray, late_after_s: float = 0.002
+                        ) -> dict[str, int | float | None]:
+        """How many late control steps had CPU time stolen around them, next to the base rate:
+        the share of on-time steps that had some too (steal comes in 10 ms ticks, so a window
+        often holds some by chance).
+
+        :param timeline: a loop's per-step timeline (deadline and start as its first two
+            columns, ``time.perf_counter`` times; :attr:`~feedvib.ads.loop.ControlLoop.timeline`).
+        :param late_after_s: a step that starts later than this after its deadline is late.
+        """
+        timeline = np.asarray(timeline, dtype=np.float64).reshape(-1, timeline.shape[-1])
+        late = timeline[:, 1] - timeline[:, 0] > late_after_s
+        stolen = self.stolen_in_windows(timeline[:, 0] - 0.01, timeline[:, 1]) > 0
+        on_time = ~late
+        return {"late_steps": int(late.sum()),
+                "late_steps_with_cpu_stolen": int((stolen & late).sum()),
+                "on_time_steps_with_cpu_stolen_pct":
+                    round(100.0 * float(stolen[on_time].mean()), 1) if on_time.any() else None}
