@@ -291,7 +291,7 @@ class StealSampler:
             columns, ``time.perf_counter`` times; :attr:`~feedvib.ads.loop.ControlLoop.timeline`).
         :param late_after_s: a step that starts later than this after its deadline is late.
         """
-        timeline = np.asarray(timeline, dtype=np.float64).reshape(-1, timeline.shape[-1])
+        timeline = np.asarray(timeline, dtype=np.float64)
         late = timeline[:, 1] - timeline[:, 0] > late_after_s
         stolen = self.stolen_in_windows(timeline[:, 0] - 0.01, timeline[:, 1]) > 0
         on_time = ~late

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from feedvib.config import RigConfig
-from feedvib.task import DEFLECTION_SCALE_MM, FINE_ERROR_INDEX
+from feedvib.task import DEFLECTION_SCALE_MM, FINE_ERROR_INDEX, observation_size
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int
         episode_start = dones
         seen = np.stack([infos[i]["terminal_observation"] if dones[i] else obs[i]
                          for i in range(n_moves)]) if dones.any() else obs
-        seen = seen[:, -(config.task.deflection_history + 4):]  # the newest frame if stacked
+        seen = seen[:, -observation_size(config.task):]  # the newest frame if stacked
         arrived |= np.abs(seen[:, FINE_ERROR_INDEX]) <= 1.0
         residual_mm = np.where(arrived, np.maximum(residual_mm, np.abs(seen[:, newest])
                                                    * DEFLECTION_SCALE_MM), 0.0)
