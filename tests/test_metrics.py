@@ -31,10 +31,31 @@ def test_hand_made_move():
     m = move_metrics(t, pos, defl, 0.0, 100.0, TASK)
     # Goal needs the last 2 samples calm: index 6 has |0.06| in its window, index 7 is first.
     assert m.settling_time_s == pytest.approx(0.7)
-    assert m.residual_vibration_mm == pytest.approx(0.2)  # from index 3 on
+    assert m.arrival_vibration_mm == pytest.approx(0.2)  # from index 3 on
+    assert math.isnan(m.residual_vibration_mm)  # no commands given: unknown
     assert m.peak_deflection_mm == pytest.approx(0.5)
     assert m.final_error_mm == pytest.approx(0.0)
     assert m.success
+
+
+def test_residual_counts_from_the_commanded_rest():
+    # Commands 0…3 move (0.4 mm/s is below 0.5 % of the 100 mm/s peak: rest), so the motion is
+    # at rest from sample 4 on; the braking peak 0.5 at sample 3 is not residual, 0.3 is.
+    t = np.arange(8) * 0.02
+    pos = np.array([0, 2, 4, 5, 5, 5, 5, 5.0])
+    defl = np.array([0, 0.2, -0.4, 0.5, -0.3, 0.2, -0.1, 0.0])
+    commands = np.array([100.0, 100.0, 50.0, 10.0, 0.4, 0.0, 0.0])
+    m = move_metrics(t, pos, defl, 0.0, 5.0, TASK, commands)
+    assert m.residual_vibration_mm == pytest.approx(0.3)
+    assert m.residual_rms_mm == pytest.approx(math.sqrt((0.09 + 0.04 + 0.01) / 4))
+    assert m.arrival_vibration_mm == pytest.approx(0.5)  # in position from sample 3
+
+
+def test_a_command_that_never_rests_leaves_the_last_sample():
+    t = np.arange(4) * 0.02
+    m = move_metrics(t, [0, 1, 2, 3.0], [0, 0.1, -0.2, 0.07], 0.0, 3.0, TASK,
+                     np.array([50.0, 50.0, 50.0]))
+    assert m.residual_vibration_mm == pytest.approx(0.07)
 
 
 def test_goal_lost_again_counts_from_the_last_entry():

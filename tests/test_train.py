@@ -19,7 +19,7 @@ import pytest
 
 from feedvib.cli import main
 from feedvib.config import RandomizeParams, reference_rig
-from feedvib.task import observation_size
+from feedvib.control.feedforward import feedforward_observation_size
 from feedvib.train.callbacks import latest_checkpoint, read_csv
 from feedvib.train.config import TrainConfig, load_train_config
 from feedvib.train.ppo_lstm import train, train_from_options
@@ -50,7 +50,8 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     assert saved["rig"]["randomize"]["freq_hz"] == [8.0, 16.0]
     assert load_train_config(run / "config.json") == config
     evals = read_csv(run / "eval.csv")
-    np.testing.assert_array_equal(evals["steps"], [600, 1200])
+    # A residual policy (the default) is also judged at step 0: its plan alone.
+    np.testing.assert_array_equal(evals["steps"], [0, 600, 1200])
     assert np.all((evals["success_rate"] >= 0) & (evals["success_rate"] <= 1))
     assert result.success_rate == evals["success_rate"][-1]
     stats = read_csv(run / "training.csv")
@@ -60,14 +61,14 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     assert np.all(stats["mean_abs_command_mm_s"] <= 400.0)
 
     model = FastRecurrentPPO.load(run / "model.zip", device="cpu")
-    action, state = model.predict(np.zeros((2, observation_size(reference_rig().task)), np.float32),
-                                  deterministic=True)
+    action, state = model.predict(np.zeros((2, feedforward_observation_size(reference_rig())),
+                                           np.float32), deterministic=True)
     assert action.shape == (2, 1) and state[0].shape == (1, 2, 16)
 
     # Resume with more steps: continues from the checkpoint, appends to eval.csv.
     more = train_from_options(run, steps=1800, resume=True, progress=False)
     assert more.steps == 1800
-    assert read_csv(run / "eval.csv")["steps"].tolist() == [600, 1200, 1800]
+    assert read_csv(run / "eval.csv")["steps"].tolist() == [0, 600, 1200, 1800]
     assert load_train_config(run / "config.json").total_steps == 1200  # the record stays
 
 

@@ -53,10 +53,16 @@ class FeedDriveBatch:
     :param batch_size: number of rigs.
     :param randomize: draw plant parameters per episode within ``config.randomize``; when
         False every episode uses the nominal plant.
+    :param distance_grid_mm: draw move distances from these values only (each drawn distance
+        goes to the nearest); None: any distance in the task's range. A residual policy's
+        training uses a grid so that it plans each distance once.
     """
 
-    def __init__(self, config: RigConfig, batch_size: int = 1, randomize: bool = True) -> None:
+    def __init__(self, config: RigConfig, batch_size: int = 1, randomize: bool = True,
+                 distance_grid_mm: np.ndarray | None = None) -> None:
         self.config = config
+        self.distance_grid_mm = (None if distance_grid_mm is None
+                                 else np.sort(np.abs(np.asarray(distance_grid_mm, float))))
         self.batch_size = batch_size
         self.randomize = randomize
         self.task = config.task
@@ -94,6 +100,10 @@ class FeedDriveBatch:
         lo, hi = lim.soft_min_mm + margin, lim.soft_max_mm - margin
         longest = min(task.max_move_mm, hi - lo)
         distance = rng.uniform(min(task.min_move_mm, longest), longest, size=n)
+        if self.distance_grid_mm is not None:
+            grid = self.distance_grid_mm
+            nearest = np.abs(grid[None, :] - distance[:, None]).argmin(axis=1)
+            distance = np.minimum(grid[nearest], longest)
         start = rng.uniform(lo, hi, size=n)
         up = rng.random(n) < 0.5
         # Go the other way where the drawn direction leaves no room for the distance.

@@ -30,11 +30,13 @@ class FeedDriveVecEnv(VecEnv):
     :param seed: seed of the random stream (plant draws, moves, sensor noise).
     :param surrogate: a fitted surrogate file replacing the rig's plant and ranges.
     :param randomize: draw plant parameters per episode within ``config.randomize``.
+    :param distance_grid_mm: draw move distances from these values only (see
+        :class:`~feedvib.envs.core.FeedDriveBatch`).
     """
 
     def __init__(self, config: RigConfig | str | Path | None = None, n_envs: int = 16,
                  seed: int | None = None, surrogate: str | Path | None = None,
-                 randomize: bool = True) -> None:
+                 randomize: bool = True, distance_grid_mm: np.ndarray | None = None) -> None:
         self.config = resolve_config(config, surrogate)
         obs_dim = observation_size(self.config.task)
         self.render_mode = None
@@ -43,7 +45,8 @@ class FeedDriveVecEnv(VecEnv):
             spaces.Box(-OBS_CLIP, OBS_CLIP, (obs_dim,), np.float32),
             spaces.Box(-1.0, 1.0, (1,), np.float32),
         )
-        self.batch = FeedDriveBatch(self.config, n_envs, randomize=randomize)
+        self.batch = FeedDriveBatch(self.config, n_envs, randomize=randomize,
+                                    distance_grid_mm=distance_grid_mm)
         self.rng = np.random.default_rng(seed)
         self._actions = np.zeros(n_envs)
 

@@ -11,8 +11,14 @@ The goal of §4 holds at sample i when ``|position_i − target| ≤ tol(distanc
 
 * settling time: ``time_s[i*] − time_s[0]`` for the first i* from which the goal holds at
   every later sample up to the end; ``inf`` when it does not hold at the end.
-* residual vibration: peak |deflection| from the first sample inside the position tolerance
-  to the end (NaN if the position never gets there).
+* residual vibration: peak |deflection| once the commanded motion has come to rest — from
+  the sample after the last command above :data:`REST_COMMAND_FRACTION` of the move's peak
+  command, to the end — and its RMS over the same samples (NaN without the commands). What
+  rings there is what the controller left; earlier samples still hold its braking.
+* arrival vibration: peak |deflection| from the first sample inside the position tolerance
+  to the end (NaN if the position never gets there). A fast stop brakes hardest right
+  there, so this counts the braking transient too (the time-optimal move scores ~1 mm on
+  the reference rig); it is kept for comparison with earlier reports.
 * peak deflection: peak |deflection| over the whole trajectory.
 * final error: ``position[-1] − target``.
 * success: the move settled (finite settling time).
@@ -33,6 +39,11 @@ from feedvib.config import TaskParams
 from feedvib.errors import InputError
 from feedvib.task import goal_holds, position_tolerance_mm
 
+REST_COMMAND_FRACTION = 0.005
+"""A command at most this fraction of the move's peak |command| counts as rest (2 mm/s of a
+400 mm/s move). The time-optimal move's last step is a small reverse command (1–3 % of the
+peak) that brings it to rest exactly: that still counts as motion."""
+
 
 @dataclass(frozen=True)
 class MoveMetrics:
@@ -43,13 +54,19 @@ class MoveMetrics:
     settling_time_s: float
     """Time from the move start until the goal holds for good, s (inf if never)."""
     residual_vibration_mm: float
-    """Peak |deflection| after the position first entered its tolerance, mm (NaN if never)."""
+    """Peak |deflection| once the commanded motion has come to rest, mm (NaN without the
+    commands)."""
     peak_deflection_mm: float
     """Peak |deflection| over the whole trajectory, mm."""
     final_error_mm: float
     """Final position − target, mm."""
     success: bool
     """The move settled before the trajectory ended."""
+    residual_rms_mm: float = math.nan
+    """RMS deflection over the same samples as :attr:`residual_vibration_mm`, mm."""
+    arrival_vibration_mm: float = math.nan
+    """Peak |deflection| after the position first entered its tolerance, mm (NaN if never;
+    includes the braking transient)."""
 
     def to_dict(self) -> dict[str, float | bool]:
         return asdict(self)
@@ -76,8 +93,21 @@ def settling_index(goal: np.ndarray) -> int | None:
     return 0 if failing.size == 0 else int(failing[-1]) + 1
 
 
+def rest_index(command_mm_s: np.ndarray) -> int:
+    """Index of the first sample after the last command that is not rest (0 if none is).
+
+    :param command_mm_s: (T,) commands; command j acts between samples j and j+1.
+    """
+    command = np.abs(np.asarray(command_mm_s, dtype=np.float64))
+    if command.size == 0:
+        return 0
+    moving = np.flatnonzero(command > REST_COMMAND_FRACTION * command.max())
+    return 0 if moving.size == 0 else int(moving[-1]) + 1
+
+
 def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.ndarray,
-                 start_mm: float, target_mm: float, task: TaskParams) -> MoveMetrics:
+                 start_mm: float, target_mm: float, task: TaskParams,
+                 command_mm_s: np.ndarray | None = None) -> MoveMetrics:
     """The §7 metrics of one trajectory.
 
     :param time_s: (T+1,) sample times, s (index 0 = move start).
@@ -86,6 +116,7 @@ def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.
     :param start_mm: start position, mm.
     :param target_mm: target position, mm.
     :param task: tolerances and deflection history length.
+    :param command_mm_s: (≤ T,) the commands applied (for the residual vibration; None: NaN).
     :raises InputError: arrays of different or zero length, or non-finite samples.
     """
     time_s = np.asarray(time_s, dtype=np.float64)
@@ -102,8 +133,13 @@ def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.
     settling = math.inf if index is None else float(time_s[index] - time_s[0])
     in_position = np.abs(position_mm - target_mm) <= position_tolerance_mm(task, distance)
     arrived = np.flatnonzero(in_position)
-    residual = (float(np.max(np.abs(deflection_mm[arrived[0]:]))) if arrived.size
-                else math.nan)
+    arrival = (float(np.max(np.abs(deflection_mm[arrived[0]:]))) if arrived.size
+               else math.nan)
+    residual = rms = math.nan
+    if command_mm_s is not None:
+        after_rest = deflection_mm[min(rest_index(command_mm_s), len(deflection_mm) - 1):]
+        residual = float(np.max(np.abs(after_rest)))
+        rms = float(np.sqrt(np.mean(after_rest ** 2)))
     return MoveMetrics(
         distance_mm=distance,
         settling_time_s=settling,
@@ -111,6 +147,8 @@ def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.
         peak_deflection_mm=float(np.max(np.abs(deflection_mm))),
         final_error_mm=float(position_mm[-1] - target_mm),
         success=index is not None,
+        residual_rms_mm=rms,
+        arrival_vibration_mm=arrival,
     )
 
 
@@ -118,7 +156,8 @@ def trajectory_metrics(trajectory: object) -> MoveMetrics:
     """:func:`move_metrics` of anything with the trajectory fields (e.g. the env's rollout)."""
     t = trajectory
     return move_metrics(t.time_s, t.position_mm, t.deflection_mm,  # type: ignore[attr-defined]
-                        t.start_mm, t.target_mm, t.task)  # type: ignore[attr-defined]
+                        t.start_mm, t.target_mm, t.task,  # type: ignore[attr-defined]
+                        t.command_mm_s)  # type: ignore[attr-defined]
 
 
 def summarize(metrics: Sequence[MoveMetrics]) -> dict[str, float]:
@@ -129,7 +168,8 @@ def summarize(metrics: Sequence[MoveMetrics]) -> dict[str, float]:
 
     :returns: ``n_moves``, ``success_rate``, ``settling_median_s``, ``settling_p90_s``,
         ``settling_mean_s``, ``settling_median_all_s``, ``residual_mean_mm``,
-        ``residual_max_mm``, ``peak_deflection_mean_mm``, ``peak_deflection_max_mm``,
+        ``residual_max_mm``, ``residual_rms_mean_mm``, ``arrival_vibration_mean_mm``,
+        ``peak_deflection_mean_mm``, ``peak_deflection_max_mm``,
         ``final_error_abs_mean_mm``, ``final_error_abs_max_mm``.
     """
     if not metrics:
@@ -137,6 +177,8 @@ def summarize(metrics: Sequence[MoveMetrics]) -> dict[str, float]:
     settling = np.array([m.settling_time_s for m in metrics])
     ok = np.isfinite(settling)
     residual = np.array([m.residual_vibration_mm for m in metrics])
+    rms = np.array([m.residual_rms_mm for m in metrics])
+    arrival = np.array([m.arrival_vibration_mm for m in metrics])
     peak = np.array([m.peak_deflection_mm for m in metrics])
     error = np.abs(np.array([m.final_error_mm for m in metrics]))
 
@@ -153,6 +195,8 @@ def summarize(metrics: Sequence[MoveMetrics]) -> dict[str, float]:
         "settling_median_all_s": float(np.median(settling)),
         "residual_mean_mm": stat(np.mean, residual),
         "residual_max_mm": stat(np.max, residual),
+        "residual_rms_mean_mm": stat(np.mean, rms),
+        "arrival_vibration_mean_mm": stat(np.mean, arrival),
         "peak_deflection_mean_mm": float(peak.mean()),
         "peak_deflection_max_mm": float(peak.max()),
         "final_error_abs_mean_mm": float(error.mean()),

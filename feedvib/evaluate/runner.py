@@ -35,6 +35,7 @@ step, ``/events`` (``method_start``, ``move_start``, ``target``, ``settled``, ``
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -551,13 +552,12 @@ class Runner:
         if len(arr):
             if fault is None and len(arr) == horizon + 1:
                 metrics = move_metrics(arr[:, 0], arr[:, 1], arr[:, 3], move.start_mm,
-                                       move.target_mm, self.task)
+                                       move.target_mm, self.task, np.array(commands))
             else:
                 # An aborted move is judged on what happened (and counts as failed).
                 full = move_metrics(arr[:, 0], arr[:, 1], arr[:, 3], move.start_mm,
-                                    move.target_mm, self.task)
-                metrics = MoveMetrics(full.distance_mm, math.inf, full.residual_vibration_mm,
-                                      full.peak_deflection_mm, full.final_error_mm, False)
+                                    move.target_mm, self.task, np.array(commands))
+                metrics = dataclasses.replace(full, settling_time_s=math.inf, success=False)
         return MoveRecord(
             method=method, move=move, time_s=arr[:, 0], position_mm=arr[:, 1],
             velocity_mm_s=arr[:, 2], deflection_mm=arr[:, 3],

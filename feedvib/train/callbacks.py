@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -123,11 +124,18 @@ class PeriodicEval(BaseCallback):
     :param n_moves: held-out moves per evaluation.
     :param seed: seed of the held-out moves.
     :param frame_stack: frames to stack for non-recurrent models (None: recurrent).
+    :param deployable: ``(model, n_envs) -> policy`` that runs the moves (e.g. the plan plus
+        the model's correction); None: the model itself.
+    :param distance_grid_mm: draw the moves' distances from these values (as training does).
     """
 
     def __init__(self, run_dir: Path, config: RigConfig, every_steps: int, n_moves: int,
-                 seed: int, frame_stack: int | None = None) -> None:
+                 seed: int, frame_stack: int | None = None,
+                 deployable: Callable[[Any, int], Any] | None = None,
+                 distance_grid_mm: np.ndarray | None = None) -> None:
         super().__init__()
+        self.deployable = deployable
+        self.distance_grid_mm = distance_grid_mm
         self.run_dir = run_dir
         self.config = config
         self.every_steps = every_steps
@@ -147,6 +155,10 @@ class PeriodicEval(BaseCallback):
             self.best_key = max(keys)
 
     def _on_training_start(self) -> None:
+        if self.deployable is not None and self.num_timesteps == 0:
+            # A residual policy starts at its plan: judge that too, so that the best model
+            # is never worse than the plan alone on the validation moves.
+            self.evaluate()
         self._next_eval = self.num_timesteps + self.every_steps
 
     def _on_step(self) -> bool:
@@ -157,8 +169,10 @@ class PeriodicEval(BaseCallback):
 
     def evaluate(self) -> EvalResult:
         """Evaluate now, log the row, save ``best_model.zip`` when it is the best so far."""
-        result = evaluate_policy_batch(self.model, self.config, self.n_moves, self.seed,
-                                       self.frame_stack)
+        policy = self.model if self.deployable is None else \
+            self.deployable(self.model, self.n_moves)
+        result = evaluate_policy_batch(policy, self.config, self.n_moves, self.seed,
+                                       self.frame_stack, self.distance_grid_mm)
         self.last, self.last_steps = result, self.num_timesteps
         _append_row(self.run_dir / "eval.csv", EVAL_FIELDS, {
             "steps": self.num_timesteps, "success_rate": result.success_rate,

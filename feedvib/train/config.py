@@ -15,6 +15,8 @@ from typing import Any
 
 from feedvib.errors import ConfigError, InputError
 
+FEEDFORWARD_KINDS = ("none", "optimal")
+"""Feed-forwards a policy can correct (:mod:`feedvib.control.feedforward`)."""
 ALGOS = ("ppo-lstm", "ppo", "sac", "ddpg")
 """Algorithms ``train`` knows: the recurrent agent of the paper and three frame-stacked
 SB3 baselines for the comparison the paper mentions."""
@@ -39,6 +41,13 @@ class TrainConfig:
     """Seed of the training envs, the network initialisation and the sampling."""
     n_envs: int = 32
     """Rigs simulated in parallel (one numpy call per step)."""
+    feedforward: str = "optimal"
+    """``optimal``: the policy corrects the time-optimal move planned on its model (the rig
+    or surrogate), see :mod:`feedvib.control.feedforward`; ``none``: it commands the axis
+    alone, as in the paper. ``ppo-lstm`` only: the frame-stacked baselines command alone."""
+    feedforward_grid: int = 64
+    """With a feed-forward: training moves go these many distances (log-spaced over the
+    task's range), so each plan is solved once; deployed, every distance gets its own plan."""
 
     # --- PPO / PPO-LSTM ---------------------------------------------------------------------
     learning_rate: float = 3e-4
@@ -165,6 +174,11 @@ class TrainConfig:
         for name in ("learning_rate", "clip_range", "max_grad_norm", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.feedforward not in FEEDFORWARD_KINDS:
+            raise ConfigError(f"feedforward must be one of {', '.join(FEEDFORWARD_KINDS)}, "
+                              f"got {self.feedforward!r}")
+        if self.feedforward_grid < 1:
+            raise ConfigError(f"feedforward_grid must be ≥ 1, got {self.feedforward_grid}")
         if self.shaping_form not in ("sum", "max"):
             raise ConfigError(f"shaping_form must be sum or max, got {self.shaping_form!r}")
         if not 0.0 <= self.mode_freq_margin < 1.0:

@@ -42,7 +42,8 @@ class EvalResult:
 
 
 def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int,
-                          frame_stack: int | None = None) -> EvalResult:
+                          frame_stack: int | None = None,
+                          distance_grid_mm: np.ndarray | None = None) -> EvalResult:
     """Run ``model`` deterministically on ``n_moves`` moves drawn with ``seed``.
 
     :param model: an SB3 model (recurrent or not); its ``predict`` is called once per step
@@ -51,12 +52,15 @@ def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int
     :param n_moves: moves (and rigs) in the batch.
     :param seed: seed of the moves, plants and sensor noise (the same seed, the same moves).
     :param frame_stack: stack this many observations (for the frame-stacked baselines).
+    :param distance_grid_mm: draw distances from these values only (as a residual policy's
+        training does, so its plans are solved already).
     """
     from stable_baselines3.common.vec_env import VecFrameStack
 
     from feedvib.envs import FeedDriveVecEnv
 
-    env: Any = FeedDriveVecEnv(config, n_envs=n_moves, seed=seed)
+    env: Any = FeedDriveVecEnv(config, n_envs=n_moves, seed=seed,
+                               distance_grid_mm=distance_grid_mm)
     if frame_stack:
         env = VecFrameStack(env, frame_stack)
     obs = env.reset()

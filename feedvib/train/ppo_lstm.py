@@ -24,6 +24,7 @@ import json
 import math
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -144,7 +145,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     stacked = config.algo != "ppo-lstm"
 
     # 3–4. Env and model.
-    env = make_train_env(config, rig)
+    planner = make_planner(config, rig)
+    env = make_train_env(config, rig, planner)
     model = (_load_model(config, checkpoint, env) if checkpoint is not None
              else make_model(config, env, tensorboard_log=str(run_dir / "tb")))
     if model.num_timesteps >= config.total_steps:
@@ -153,7 +155,9 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
 
     # 5. Learn.
     evaluator = PeriodicEval(run_dir, rig, config.eval_every_steps, config.eval_episodes,
-                             config.eval_seed, config.frame_stack if stacked else None)
+                             config.eval_seed, config.frame_stack if stacked else None,
+                             deployable=partial(deployable_policy, planner=planner),
+                             distance_grid_mm=None if planner is None else planner.grid_mm)
     checkpoints = Checkpoints(run_dir, config.checkpoint_every_steps)
     stats_every = config.n_steps * config.n_envs if config.algo in ("ppo-lstm", "ppo") \
         else 10 * config.n_envs * rig.task.horizon_steps
@@ -199,7 +203,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     final = evaluator.last
     if final is None or evaluator.last_steps != model.num_timesteps:
         final = evaluator.evaluate()
-    _write_plots(run_dir, model, rig, config)
+    _write_plots(run_dir, deployable_policy(model, 1, planner), rig, config)
     return TrainResult(run_dir, config.algo, model.num_timesteps, wall,
                        (model.num_timesteps - start_steps) / max(wall, 1e-9),
                        final.success_rate, final.mean_settling_s, final.median_settling_s,
@@ -246,14 +250,37 @@ def train_from_options(run_dir: Path, rig_path: Path | None = None,
 # --- the pieces ----------------------------------------------------------------------------
 
 
-def make_train_env(config: TrainConfig, rig: RigConfig) -> Any:
-    """The vectorised, shaped (and for the baselines frame-stacked) training env."""
+def make_planner(config: TrainConfig, rig: RigConfig) -> Any:
+    """The feed-forward's planner on the rig's nominal model, every grid distance solved
+    (None without a feed-forward, and for the frame-stacked baselines)."""
+    if config.feedforward == "none" or config.algo != "ppo-lstm":
+        return None
+    from feedvib.control.feedforward import MovePlanner, distance_grid_mm
+
+    planner = MovePlanner(rig, distance_grid_mm(rig, config.feedforward_grid))
+    planner.plan_all(planner.grid_mm)
+    return planner
+
+
+def deployable_policy(model: Any, batch_size: int, planner: Any) -> Any:
+    """What runs a move: the model, or the plan plus the model's correction."""
+    if planner is None:
+        return model
+    from feedvib.control.feedforward import FeedforwardPolicy
+
+    return FeedforwardPolicy(model, planner, batch_size)
+
+
+def make_train_env(config: TrainConfig, rig: RigConfig, planner: Any = None) -> Any:
+    """The vectorised, shaped (and for the baselines frame-stacked) training env; around it
+    the feed-forward when ``planner`` is given (the shaping sees the task's observations)."""
     from stable_baselines3.common.vec_env import VecFrameStack
 
     from feedvib.envs import FeedDriveVecEnv
     from feedvib.train.shaping import PotentialShaping
 
-    env: Any = FeedDriveVecEnv(rig, n_envs=config.n_envs, seed=config.seed)
+    env: Any = FeedDriveVecEnv(rig, n_envs=config.n_envs, seed=config.seed,
+                               distance_grid_mm=None if planner is None else planner.grid_mm)
     if (config.shaping_position_weight > 0 or config.shaping_precision_weight > 0
             or config.shaping_vibration_weight > 0 or config.reward_scale != 1.0
             or config.arrival_vibration_weight > 0):
@@ -265,6 +292,10 @@ def make_train_env(config: TrainConfig, rig: RigConfig) -> Any:
                                config.arrival_vibration_weight)
     if config.algo != "ppo-lstm":
         env = VecFrameStack(env, config.frame_stack)
+    if planner is not None:
+        from feedvib.envs.feedforward import FeedforwardVecEnv
+
+        env = FeedforwardVecEnv(env, planner)
     return env
 
 
@@ -356,11 +387,11 @@ def _best(evaluator: Any) -> float:
     return evaluator.best_key[0] if math.isfinite(evaluator.best_key[0]) else math.nan
 
 
-def _write_plots(run_dir: Path, model: Any, rig: RigConfig, config: TrainConfig) -> None:
+def _write_plots(run_dir: Path, policy: Any, rig: RigConfig, config: TrainConfig) -> None:
     from feedvib.train.plots import plot_eval_traces, plot_training
 
     plot_training(run_dir / "training.csv", run_dir / "eval.csv", run_dir / "training.png")
     if config.plot_moves:
-        plot_eval_traces(model, rig, run_dir / "eval_traces.png", n_moves=config.plot_moves,
+        plot_eval_traces(policy, rig, run_dir / "eval_traces.png", n_moves=config.plot_moves,
                          frame_stack=config.frame_stack if config.algo != "ppo-lstm" else None,
                          seed=config.eval_seed)

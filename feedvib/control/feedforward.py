@@ -1,0 +1,265 @@
+"""The planned move as a feed-forward: what a residual policy adds its correction to.
+
+A residual policy does not command the axis from scratch. At a move's start it plans the
+time-optimal move on its MODEL (:class:`~feedvib.control.optimal.OptimalPlanner`, the rig or
+surrogate it was trained for) and, every control step, commands that plan's command plus a
+learned correction::
+
+    action = clip(planned_command / v_max + correction, −1, 1)
+
+On the model the plan alone is the physical limit (rest at the target, no residual vibration);
+the correction is there for what the model gets wrong: another frequency or damping, a mode it
+lacks, commands that land a PLC cycle late. A correction of 0 plays the plan, so a freshly
+initialised policy (whose mean action is ≈ 0) starts at the optimal move instead of at a
+random walk, and learning only has to keep the moves that the plan already gets right.
+
+The policy sees the task's observation (:mod:`feedvib.task`) followed by
+:data:`FEATURE_NAMES`, the plan's view of the same step:
+
+=====  ========================================  ==============================
+index  quantity                                  scale
+=====  ========================================  ==============================
+F+0    planned command of this step              ÷ velocity limit
+F+1    planned command of the next step          ÷ velocity limit
+F+2    model's deflection as the sensor shows it ÷ :data:`~feedvib.task.DEFLECTION_SCALE_MM`
+F+3    (position error − planned error)          ÷ the move's position tolerance
+F+4    plan time left                            s
+=====  ========================================  ==============================
+
+(F = the task's observation size; all clipped to ±:data:`~feedvib.task.OBS_CLIP`.) The
+deflection channel lags the plan by the sensor's latency and half a frame, as the measured one
+does, so "measured − planned" is what the model did not predict.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from feedvib.config import RigConfig
+from feedvib.control.optimal import OptimalPlanner
+from feedvib.task import (
+    DEFLECTION_SCALE_MM,
+    OBS_CLIP,
+    observation_size,
+    position_error_from_observation,
+    position_tolerance_mm,
+)
+
+FEATURE_NAMES = ("planned_command", "planned_next_command", "planned_deflection",
+                 "deviation_from_plan", "plan_time_left_s")
+"""The channels appended to the task's observation, in order."""
+N_FEATURES = len(FEATURE_NAMES)
+LIMIT_MARGIN_MM = 1.0
+"""Plans assume the target lies this far inside a soft limit (the observation does not say
+where the move is; see :class:`~feedvib.control.policies.OptimalPolicy`)."""
+
+
+def feedforward_observation_size(config: RigConfig) -> int:
+    """Length of a residual policy's observation: the task's plus :data:`N_FEATURES`."""
+    return observation_size(config.task) + N_FEATURES
+
+
+@dataclass(frozen=True)
+class PlannedMove:
+    """One plan, tabulated per control step for the features (positive distance)."""
+
+    commands_mm_s: np.ndarray
+    """(N,) planned commands."""
+    sensed_deflection_mm: np.ndarray
+    """(N+1,) the model's deflection as the sensor reports it after each step (step 0: the
+    start)."""
+    position_error_mm: np.ndarray
+    """(N+1,) planned position − target after each step."""
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.commands_mm_s.shape[0])
+
+
+class MovePlanner:
+    """Time-optimal plans on one model, cached per distance.
+
+    :param config: the MODEL (nominal plant, limits, timing, sensors).
+    :param distance_grid_mm: training draws its distances from this grid (see
+        :func:`distance_grid_mm`); a distance within ``snap_mm`` of a grid value reuses that
+        value's plan, so a training run solves each grid distance once.
+    :param snap_mm: how close a distance must be to a grid value to share its plan.
+    """
+
+    def __init__(self, config: RigConfig, distance_grid_mm: np.ndarray | None = None,
+                 snap_mm: float = 1e-3) -> None:
+        self.config = config
+        self.planner = OptimalPlanner(config)
+        self.grid_mm = None if distance_grid_mm is None else np.sort(np.abs(distance_grid_mm))
+        self.snap_mm = snap_mm
+        timing = config.timing
+        sensors = config.sensors
+        # The newest frame at a step's end was exposed latency + (on average) half a frame
+        # period before it: that is the plan cycle the measured deflection corresponds to.
+        self.sensor_lag_cycles = int(round(
+            (sensors.camera_latency_s + 0.5 / sensors.camera_fps) / timing.plc_cycle_s))
+        self.cycles_per_step = timing.cycles_per_step
+        self._plans: dict[float, PlannedMove] = {}
+
+    def key(self, distance_mm: float) -> float:
+        """The |distance| whose plan serves ``distance_mm`` (a grid value when close)."""
+        d = abs(float(distance_mm))
+        if self.grid_mm is not None and len(self.grid_mm):
+            i = int(np.argmin(np.abs(self.grid_mm - d)))
+            if abs(self.grid_mm[i] - d) <= self.snap_mm:
+                return float(self.grid_mm[i])
+        return round(d, 6)
+
+    def plan(self, distance_mm: float) -> PlannedMove:
+        """The plan for ``|distance_mm|`` (positive direction); solved once per key."""
+        key = self.key(distance_mm)
+        known = self._plans.get(key)
+        if known is not None:
+            return known
+        if key == 0.0:
+            move = PlannedMove(np.zeros(0), np.zeros(1), np.zeros(1))
+        else:
+            solved = self.planner.solve(key, room_mm=key + LIMIT_MARGIN_MM)
+            k = self.cycles_per_step
+            cycles = np.arange(solved.n_steps + 1) * k - self.sensor_lag_cycles
+            sensed = solved.deflection_mm[np.clip(cycles, 0, len(solved.deflection_mm) - 1)]
+            sensed = np.where(cycles < 0, 0.0, sensed)
+            move = PlannedMove(solved.commands_mm_s.copy(), sensed,
+                               solved.states[:, 0] - key)
+        self._plans[key] = move
+        return move
+
+    def plan_all(self, distances_mm: np.ndarray) -> None:
+        """Solve every distance's plan now (before a real-time loop or a training run)."""
+        for d in np.asarray(distances_mm, dtype=np.float64).reshape(-1):
+            self.plan(float(d))
+
+
+def distance_grid_mm(config: RigConfig, n: int) -> np.ndarray:
+    """``n`` move distances spaced evenly in log between the task's shortest and longest
+    move (the longest cut to the soft-limit span, as the env draws them)."""
+    task, lim = config.task, config.limits
+    longest = min(task.max_move_mm, lim.soft_max_mm - lim.soft_min_mm - 2.0)
+    shortest = min(task.min_move_mm, longest)
+    if n <= 1 or shortest == longest:
+        return np.array([longest])
+    return np.geomspace(shortest, longest, n)
+
+
+class PlanTracker:
+    """Where each of a batch of moves is in its plan; builds features and actions.
+
+    Used by the training env and by the deployed policy alike, so both see the same
+    features for the same move.
+
+    :param planner: the plans.
+    :param batch_size: moves tracked at once.
+    """
+
+    def __init__(self, planner: MovePlanner, batch_size: int) -> None:
+        self.planner = planner
+        self.config = planner.config
+        self.batch_size = batch_size
+        self.velocity_mm_s = self.config.limits.velocity_mm_s
+        self.step_s = self.config.timing.control_step_s
+        self.plans: list[PlannedMove] = [planner.plan(0.0)] * batch_size
+        self.sign = np.ones(batch_size)
+        self.tolerance_mm = np.ones(batch_size)
+        self.step = np.zeros(batch_size, dtype=np.int64)
+
+    def start(self, observation: np.ndarray, index: np.ndarray | None = None) -> None:
+        """Start moves from their first observations (the distance is −position error).
+
+        :param observation: (B, obs) task observations of the tracked batch (all rows).
+        :param index: rows that start a move now (all when None).
+        """
+        idx = np.arange(self.batch_size) if index is None else np.asarray(index)
+        distance = -position_error_from_observation(np.asarray(observation)[idx])
+        for i, d in zip(idx, distance, strict=True):
+            self.plans[i] = self.planner.plan(float(d))
+        self.sign[idx] = np.where(distance >= 0, 1.0, -1.0)
+        self.tolerance_mm[idx] = position_tolerance_mm(self.config.task, distance)
+        self.step[idx] = 0
+
+    def _at(self, attr: str, offset: int) -> np.ndarray:
+        out = np.zeros(self.batch_size)
+        for i, plan in enumerate(self.plans):
+            table = getattr(plan, attr)
+            k = int(self.step[i]) + offset
+            if k < len(table):
+                out[i] = table[k]
+        return out
+
+    def features(self, observation: np.ndarray) -> np.ndarray:
+        """(B, obs + :data:`N_FEATURES`) float32: the observations with the plan's view."""
+        obs = np.asarray(observation, dtype=np.float32)
+        error = position_error_from_observation(obs)
+        n = np.array([plan.n_steps for plan in self.plans])
+        planned_error = self.sign * self._at("position_error_mm", 0)
+        extra = np.stack([
+            self.sign * self._at("commands_mm_s", 0) / self.velocity_mm_s,
+            self.sign * self._at("commands_mm_s", 1) / self.velocity_mm_s,
+            self.sign * self._at("sensed_deflection_mm", 0) / DEFLECTION_SCALE_MM,
+            (error - planned_error) / self.tolerance_mm,
+            np.maximum(n - self.step, 0) * self.step_s,
+        ], axis=1)
+        np.clip(extra, -OBS_CLIP, OBS_CLIP, out=extra)
+        return np.concatenate([obs, extra.astype(np.float32)], axis=1)
+
+    def action(self, correction: np.ndarray) -> np.ndarray:
+        """(B,) task actions: the plan's command of this step plus the correction, in [−1, 1];
+        then every tracked move advances one step. NaN stays NaN (the envelope stops it)."""
+        planned = self.sign * self._at("commands_mm_s", 0) / self.velocity_mm_s
+        action = np.clip(planned + np.asarray(correction, dtype=np.float64).reshape(-1), -1, 1)
+        self.step += 1
+        return action
+
+
+class FeedforwardPolicy:
+    """A residual policy behind SB3's ``predict`` contract: plan + the inner policy's
+    correction.
+
+    :param inner: the correction policy (an SB3 model, or a deployed
+        :class:`~feedvib.evaluate.inference.LstmPolicy`) on the extended observation.
+    :param planner: the plans (on the model the policy was trained for).
+    :param batch_size: envs per ``predict`` call.
+    """
+
+    name = "rl"
+
+    def __init__(self, inner: Any, planner: MovePlanner, batch_size: int = 1) -> None:
+        self.inner = inner
+        self.planner = planner
+        self.tracker = PlanTracker(planner, batch_size)
+
+    @property
+    def last_value(self) -> float:
+        return getattr(self.inner, "last_value", math.nan)
+
+    def plan(self, distance_mm: float) -> np.ndarray:
+        """Solve a move's plan ahead of a real-time loop (:meth:`Runner.plan_ahead`)."""
+        return self.planner.plan(distance_mm).commands_mm_s
+
+    def reset(self) -> None:
+        reset = getattr(self.inner, "reset", None)
+        if callable(reset):
+            reset()
+
+    def predict(self, observation: np.ndarray, state: Any = None,
+                episode_start: np.ndarray | None = None, deterministic: bool = True
+                ) -> tuple[np.ndarray, Any]:
+        obs = np.asarray(observation, dtype=np.float32)
+        obs = obs.reshape(1, -1) if obs.ndim == 1 else obs
+        starts = (np.ones(len(obs), dtype=bool) if episode_start is None
+                  else np.asarray(episode_start, dtype=bool).reshape(-1))
+        if starts.any():
+            self.tracker.start(obs, np.flatnonzero(starts))
+        extended = self.tracker.features(obs)
+        correction, state = self.inner.predict(extended, state=state, episode_start=starts,
+                                               deterministic=deterministic)
+        action = self.tracker.action(np.asarray(correction, dtype=np.float64).reshape(-1))
+        return action.astype(np.float32).reshape(-1, 1), state
