@@ -33,7 +33,7 @@ FRAME_S = 1.0 / 120.0
 
 
 def random_rigs(rng: np.random.Generator, n: int) -> PlantBatchParams:
-    """One-mode rigs across the randomisation ranges of DESIGN.md §3."""
+    """One-mode rigs across the randomisation ranges of docs/design.md §3."""
     return PlantBatchParams(
         tau_v_s=rng.uniform(0.004, 0.02, n), accel_limit_mm_s2=rng.uniform(5e3, 2e4, n),
         coulomb_mm_s2=rng.uniform(5.0, 50.0, n), viscous_1_s=rng.uniform(0.05, 0.5, n),

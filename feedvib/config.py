@@ -2,7 +2,7 @@
 
 Every section maps onto a frozen dataclass; unknown keys, wrong types and values out of range
 raise :class:`~feedvib.errors.ConfigError` naming the offending key. The embedded reference rig
-(DESIGN.md §3) is :func:`reference_rig`, also shipped as ``feedvib/rigs/reference.toml``.
+(docs/design.md §3) is :func:`reference_rig`, also shipped as ``feedvib/rigs/reference.toml``.
 
 Example::
 
@@ -158,7 +158,7 @@ class LimitParams:
 
 @dataclass(frozen=True)
 class TaskParams:
-    """The decision problem (DESIGN.md §4): goal tolerances, horizon, move sampling."""
+    """The decision problem (docs/design.md §4): goal tolerances, horizon, move sampling."""
 
     horizon_steps: int = 150
     """Control steps per episode (150 × 20 ms = 3 s)."""
@@ -269,7 +269,7 @@ _NET_ID = re.compile(r"^(\d{1,3}\.){5}\d{1,3}$")
 
 @dataclass(frozen=True)
 class SymbolNames:
-    """ADS symbol names of the PLC contract (DESIGN.md §5)."""
+    """ADS symbol names of the PLC contract (docs/design.md §5)."""
 
     act_pos: str = "MAIN.fActPos"
     act_velo: str = "MAIN.fActVelo"
@@ -392,7 +392,7 @@ class RigConfig:
 
 
 def reference_rig() -> RigConfig:
-    """The embedded reference rig of DESIGN.md §3."""
+    """The embedded reference rig of docs/design.md §3."""
     return RigConfig().validate()
 
 

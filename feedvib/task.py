@@ -1,4 +1,4 @@
-"""The decision problem of DESIGN.md §4, shared by the env, the policies and the judges.
+"""The decision problem of docs/design.md §4, shared by the env, the policies and the judges.
 
 Observation vector (float32), all scaled to about unit range and clipped to ±:data:`OBS_CLIP`:
 

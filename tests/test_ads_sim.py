@@ -1,7 +1,7 @@
 """The virtual PLC's task, SimAxis, the safety envelope and the control loop, on simulated time.
 
 Closed forms where there are some (first-order velocity loop with friction), the contract of
-DESIGN.md §5 (watchdog, faults, clamps) everywhere else. No ADS here: see test_ads_pyads.py.
+docs/design.md §5 (watchdog, faults, clamps) everywhere else. No ADS here: see test_ads_pyads.py.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Grey-box identification against rigs with known true parameters.
 
 The recordings come from the exact simulated plant (:mod:`feedvib.rig.plant`) with the sensor
-models of DESIGN.md §3: 1 µm encoder, noisy velocity, a 120 fps camera with one frame of
+models of docs/design.md §3: 1 µm encoder, noisy velocity, a 120 fps camera with one frame of
 latency, 5 µm noise and dropped frames.
 """
 
@@ -106,7 +106,7 @@ def test_two_modes_are_found_when_the_rig_has_two():
 
 
 def random_rigs(rng: np.random.Generator, n: int) -> PlantBatchParams:
-    """Rigs across the randomisation ranges of DESIGN.md §3 (one mode each)."""
+    """Rigs across the randomisation ranges of docs/design.md §3 (one mode each)."""
     return PlantBatchParams(
         tau_v_s=rng.uniform(0.004, 0.02, n),
         accel_limit_mm_s2=rng.uniform(5_000.0, 20_000.0, n),

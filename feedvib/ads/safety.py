@@ -1,4 +1,4 @@
-"""The safety envelope around any :class:`~feedvib.ads.axis.AxisIO` (DESIGN.md "Safety").
+"""The safety envelope around any :class:`~feedvib.ads.axis.AxisIO` (docs/design.md §8).
 
 :class:`SafeAxis` is itself an ``AxisIO``; every feedvib command that moves an axis goes
 through it:
@@ -12,7 +12,7 @@ through it:
 - leaving the ``with`` block — normally, on any exception, on Ctrl-C — commands zero and
   disables; an ``atexit`` hook does the same if the interpreter exits while the axis is open.
 
-The PLC clamps again (DESIGN.md §8): this envelope is the first of two.
+The PLC clamps again (docs/design.md §8): this envelope is the first of two.
 """
 
 from __future__ import annotations

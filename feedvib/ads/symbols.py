@@ -1,4 +1,4 @@
-"""The ADS symbol contract of DESIGN.md §5: names, PLC types, directions and error ids.
+"""The ADS symbol contract of docs/design.md §5: names, PLC types, directions and error ids.
 
 The names themselves are configurable (``[ads.symbols]`` in the rig file,
 :class:`~feedvib.config.SymbolNames`); this module fixes what every name must *be* on the PLC,

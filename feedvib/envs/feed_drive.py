@@ -35,7 +35,7 @@ class FeedDriveEnv(gym.Env):
     friction) carries a structure that rings after every fast move. Each episode asks for a
     move from a random start to a random target within the soft limits, on a plant whose
     parameters are drawn within the rig's ``[randomize]`` ranges. The agent sees no frequency:
-    it has to infer the vibration from the last deflection samples (DESIGN.md §4; Gulde et
+    it has to infer the vibration from the last deflection samples (docs/design.md §4; Gulde et
     al., PPO-LSTM on a linear direct drive).
 
     ## Action Space

@@ -1,1 +1,1 @@
-"""Judging moves (DESIGN.md §7): metrics from trajectories and method comparisons."""
+"""Judging moves (docs/design.md §7): metrics from trajectories and method comparisons."""

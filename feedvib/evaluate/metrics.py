@@ -1,4 +1,4 @@
-"""Judging a move (DESIGN.md §7) from plain trajectory arrays.
+"""Judging a move (docs/design.md §7) from plain trajectory arrays.
 
 A trajectory is sampled at the control step; index 0 is the move start::
 

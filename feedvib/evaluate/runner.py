@@ -6,7 +6,7 @@ sequence of moves (:func:`plan_moves`, seeded) through the safety envelope
 (:class:`~feedvib.ads.loop.ControlLoop`): in real time on a PLC, as fast as the CPU allows on
 a manual-clock :class:`~feedvib.ads.sim_axis.SimAxis`.
 
-One move, as the env defines an episode (DESIGN.md §4):
+One move, as the env defines an episode (docs/design.md §4):
 
 1. **positioning** — a slow proportional approach to the move's start, then a dwell until the
    axis is at rest and calm (the previous move usually ended there already);

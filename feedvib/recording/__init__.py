@@ -1,4 +1,4 @@
-"""Recordings of axis and deflection as MCAP files (DESIGN.md §6).
+"""Recordings of axis and deflection as MCAP files (docs/design.md §6).
 
 :class:`~feedvib.recording.writer.RecordingWriter` writes them (off the control thread),
 :func:`~feedvib.recording.reader.load_recording` reads them into pandas DataFrames, and

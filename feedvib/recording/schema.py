@@ -1,4 +1,4 @@
-"""The channels of a feedvib recording (DESIGN.md §6): topics, JSON schemas, field layouts.
+"""The channels of a feedvib recording (docs/design.md §6): topics, JSON schemas, field layouts.
 
 Every channel is JSON-encoded with a JSON schema so that Foxglove and any MCAP reader can
 open and plot it. The writer emits the fields of the flat channels (``/axis/state``,

@@ -1,4 +1,4 @@
-"""Physics of the reference rig (DESIGN.md §3), vectorised over a batch of rigs.
+"""Physics of the reference rig (docs/design.md §3), vectorised over a batch of rigs.
 
 The translator is a velocity-controlled drive: its velocity follows the command like a
 first-order lag with time constant ``tau_v_s``, except that its acceleration is limited to

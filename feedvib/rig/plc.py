@@ -1,4 +1,4 @@
-"""The virtual PLC: the ADS contract of DESIGN.md §5 running on the simulated rig.
+"""The virtual PLC: the ADS contract of docs/design.md §5 running on the simulated rig.
 
 Two layers, physics separate from I/O:
 

@@ -1,6 +1,6 @@
 """Sensor models of the reference rig: encoder quantisation and a frame-based deflection sensor.
 
-The deflection sensor behaves like the camera of DESIGN.md §3: it exposes a frame at
+The deflection sensor behaves like the camera of docs/design.md §3: it exposes a frame at
 ``camera_fps``, the frame's value becomes available ``camera_latency_s`` later, carries Gaussian
 noise, and a dropped frame leaves the previous value in place. Frame times are quantised to
 the PLC cycle, the time base of everything else.

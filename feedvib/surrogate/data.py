@@ -19,7 +19,7 @@ Held frames (a camera repeating its last value after a dropped frame, or a logge
 the latest frame every cycle) are removed: only a change of value is a new frame.
 
 :func:`simulate_recording` produces the same arrays from the simulated rig with known true
-parameters (DESIGN.md §3 sensors: 1 µm encoder, 120 fps camera, latency, noise, drops).
+parameters (docs/design.md §3 sensors: 1 µm encoder, 120 fps camera, latency, noise, drops).
 """
 
 from __future__ import annotations

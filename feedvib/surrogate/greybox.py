@@ -1,4 +1,4 @@
-"""Grey-box identification: the DESIGN.md §3 plant fitted by nonlinear least squares.
+"""Grey-box identification: the docs/design.md §3 plant fitted by nonlinear least squares.
 
 Model (the structure of :mod:`feedvib.rig.plant`, cycle by cycle):
 

@@ -1,6 +1,6 @@
 """The surrogate file: a fitted plant with its uncertainty, as JSON, and as a rig config.
 
-A surrogate holds, for every parameter of the DESIGN.md §3 plant structure, the estimate and
+A surrogate holds, for every parameter of the docs/design.md §3 plant structure, the estimate and
 its 95 % confidence interval, plus the deflection sensor's latency, noise and frame rate, the
 fit quality and where the data came from. :meth:`Surrogate.to_rig_config` turns it into a
 :class:`~feedvib.config.RigConfig` whose nominal plant is the fitted one and whose

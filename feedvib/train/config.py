@@ -109,7 +109,7 @@ class TrainConfig:
     """``max`` form: the precision term counts the error above this fraction of the move's
     tolerance (1: anywhere inside the tolerance is as good as the target itself)."""
     arrival_vibration_weight: float = 5.0
-    """Cost per mm of residual vibration (DESIGN.md §7: peak deflection once the position is
+    """Cost per mm of residual vibration (docs/design.md §7: peak deflection once the position is
     inside its tolerance), charged as the peak grows; not a potential, it trades settling
     time for a gentle arrival (see ``shaping.PotentialShaping``). Measured at 5 against 0:
     on the demo's surrogate (±25 % frequency, 40 simulated moves, two seeds) the residual

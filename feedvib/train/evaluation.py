@@ -2,7 +2,7 @@
 
 All moves run as one :class:`~feedvib.envs.FeedDriveVecEnv` batch (one numpy call per step),
 one whole episode per rig, with deterministic actions. Success and settling time follow
-DESIGN.md §7 as the env reports them at the episode's end (``is_success``: the goal holds at
+docs/design.md §7 as the env reports them at the episode's end (``is_success``: the goal holds at
 the end; ``settling_time_s``: since when it has held for good).
 """
 
@@ -36,7 +36,7 @@ class EvalResult:
     settling_s: tuple[float, ...]
     """Settling time of every move, s (NaN where it failed)."""
     residual_mean_mm: float = float("nan")
-    """Mean residual vibration (DESIGN.md §7) as the observations show it: peak |measured
+    """Mean residual vibration (docs/design.md §7) as the observations show it: peak |measured
     deflection| at the control steps from the first step inside the position tolerance on,
     mm (moves that never arrive are left out; NaN when none arrived)."""
 

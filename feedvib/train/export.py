@@ -7,7 +7,7 @@ state itself, so the graph is one control step of the deterministic actor::
 
 | tensor          | shape                     | meaning                                        |
 |-----------------|---------------------------|------------------------------------------------|
-| ``obs``         | (batch, obs_dim) float32  | the env's observation (DESIGN.md §4)           |
+| ``obs``         | (batch, obs_dim) float32  | the observation of docs/design.md §4           |
 | ``h``, ``c``    | (layers, batch, hidden)   | the actor LSTM's state after the previous step |
 | ``episode_start``| (batch,) float32         | 1.0 at a move's first step: the state is reset |
 | ``action``      | (batch, act_dim) float32  | the deterministic action, clipped to the box   |

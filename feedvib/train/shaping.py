@@ -1,6 +1,6 @@
 """Potential-based reward shaping for training on the sparse feed-drive reward.
 
-The task's reward is −1 per step outside the goal and 0 inside (DESIGN.md §4). A fresh policy
+The task's reward is −1 per step outside the goal and 0 inside (docs/design.md §4). A fresh policy
 commands about zero velocity and never reaches the goal by chance, so every return is
 −horizon and PPO sees no gradient. Shaping with a potential Φ (Ng, Harada & Russell 1999)
 
@@ -52,7 +52,7 @@ crutch for finding the goal at all; once the training episodes reach it, fading 
 number of steps outside the goal.
 
 One term is not a potential: the arrival cost (``TrainConfig.arrival_vibration_weight``,
-:class:`PotentialShaping`) charges each episode w_a × its residual vibration, DESIGN.md §7's
+:class:`PotentialShaping`) charges each episode w_a × its residual vibration, docs/design.md §7's
 peak deflection once the position is inside its tolerance. The task's reward does not see
 how hard the axis brakes inside the tolerance, and a fast stop brakes hardest right there;
 with the cost the policy calms the mode before it arrives (on the demo's surrogate: residual
@@ -126,7 +126,7 @@ class PotentialShaping(VecEnvWrapper):
     """Rewards ``scale·(r + weight·(γ·Φ(s') − Φ(s)) − w_a·Δpeak)`` for a feed-drive VecEnv.
 
     ``Δpeak`` is the growth, at this step, of the peak |deflection| since the position first
-    entered its tolerance, so each episode pays ``w_a·residual vibration`` of DESIGN.md §7
+    entered its tolerance, so each episode pays ``w_a·residual vibration`` of docs/design.md §7
     once, spread over the steps that set it. (The peak is over each observation's deflection
     samples, :func:`window_peak_mm`, so the last samples before the arrival count too.)
     Unlike Φ it is a cost, not a potential: it changes the optimal policy, on purpose. The
