@@ -7,13 +7,39 @@ from pathlib import Path
 from typing import Any
 
 import click
-from rich.console import Console
+from rich.console import Console, ConsoleDimensions
 
 from feedvib.config import RigConfig, load_rig
 from feedvib.jsonsafe import to_jsonable
 
+LOG_WIDTH = 1000
+"""Columns of human output that does not go to a terminal (a pipe, a log file)."""
+
+
+class WideWhenNotTerminal(Console):
+    """A rich console that does not cut tables to 80 columns when nobody sees its width.
+
+    Rich lays out for 80 columns when the output is not a terminal, and a table wider than
+    that loses the ends of its headers and cells ("met…"); in a pipe or a log there is no
+    screen edge to respect, so the width is then :data:`LOG_WIDTH` (tables still take only
+    the width they need). A terminal's width, ``COLUMNS`` from the environment and a width
+    given to the constructor are kept.
+    """
+
+    @property
+    def size(self) -> ConsoleDimensions:
+        size = super().size
+        if self._width is None and "COLUMNS" not in self._environ and not self.is_terminal:
+            return ConsoleDimensions(max(size.width, LOG_WIDTH), size.height)
+        return size
+
+    @size.setter
+    def size(self, new_size: tuple[int, int]) -> None:
+        Console.size.fset(self, new_size)  # type: ignore[attr-defined]
+
+
 #: Human output goes to stderr so that ``--json`` output on stdout stays machine-readable.
-console = Console(stderr=True)
+console = WideWhenNotTerminal(stderr=True)
 
 
 def emit_json(data: Any) -> None:
