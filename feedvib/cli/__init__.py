@@ -62,7 +62,9 @@ class LazyGroup(click.Group):
 def cli() -> None:
     """Vibration-free fast moves of feed axes: calibrate, record, fit, train, eval.
 
-    Example: feedvib sim compare --moves 20
+    \b
+    Example:
+      feedvib sim compare --moves 20
     """
 
 

@@ -23,7 +23,9 @@ def shaper(kind: str, freq_hz: float, damping: float, plot_path: Path | None,
            as_json: bool) -> None:
     """Design an input shaper and print its impulses.
 
-    Example: feedvib shaper --type zvd --freq 12 --damping 0.02 --plot zvd.png
+    \b
+    Example:
+      feedvib shaper --type zvd --freq 12 --damping 0.02 --plot zvd.png
     """
     from feedvib.control.shapers import design_shaper
 
@@ -44,7 +46,9 @@ def shaper(kind: str, freq_hz: float, damping: float, plot_path: Path | None,
 def sim() -> None:
     """Moves of the baseline methods on the simulated rig.
 
-    Example: feedvib sim compare --moves 20
+    \b
+    Example:
+      feedvib sim compare --moves 20
     """
 
 
@@ -62,7 +66,9 @@ def move(distance_mm: float, method: str, seed: int, plot_path: Path | None,
          rig_path: Path | None, as_json: bool) -> None:
     """Run one move on the simulated rig and print the §7 metrics.
 
-    Example: feedvib sim move --distance 100 --method zv --plot zv.png
+    \b
+    Example:
+      feedvib sim move --distance 100 --method zv --plot zv.png
     """
     from feedvib.evaluate.compare import plot_move, simulate_move
 
@@ -88,7 +94,9 @@ def move(distance_mm: float, method: str, seed: int, plot_path: Path | None,
 def compare(n_moves: int, seed: int, rig_path: Path | None, as_json: bool) -> None:
     """The §7 table of every method over the same random moves, relative to the optimum.
 
-    Example: feedvib sim compare --moves 20 --seed 1 --json
+    \b
+    Example:
+      feedvib sim compare --moves 20 --seed 1 --json
     """
     from rich import box
     from rich.progress import Progress

@@ -46,7 +46,10 @@ def eval_cmd(net_id: str | None, sim: bool, rig_path: Path | None, policy: Path 
              deflection_symbol: str | None, on_fault: str, as_json: bool) -> None:
     """Run the trained policy, the input shapers and the optimal move on the same moves.
 
-    Example: feedvib eval --sim --policy runs/demo --moves 50 --detune 0.2 --report report/
+    \b
+    Examples:
+      feedvib eval --sim --policy runs/demo --moves 50 --report report/
+      feedvib eval --sim --methods zv,zvd,optimal --moves 20 --detune 0.2
     """
     from feedvib.evaluate.report import run_and_report
     from feedvib.evaluate.session import resolve_options

@@ -33,7 +33,9 @@ def fit(recordings: tuple[Path, ...], output: Path, modes: str, holdout: float, 
     Recordings logged every PLC cycle (--sim) and over ADS (one sample per control step,
     placed by its PLC cycle) are both accepted.
 
-    Example: feedvib fit recordings/run.mcap -o surrogate.json --report fit-report
+    \b
+    Example:
+      feedvib fit recordings/run.mcap -o surrogate.json --report fit-report
     """
     from feedvib.surrogate.fit import fit_recordings
     from feedvib.surrogate.report import summary_table

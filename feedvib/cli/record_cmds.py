@@ -23,7 +23,7 @@ _PROGRAMS = ("moves", "chirp", "prbs", "manual")
               help="Deflection from a camera: device index, video file, stream URL (MJPEG), "
                    "or virtual[?options].")
 @click.option("--calibration", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Camera model JSON from `feedvib calibrate` (needed with --camera).")
+              help="Camera model YAML from `feedvib calibrate` (needed with --camera).")
 @click.option("--deflection-symbol", default=None, metavar="SYM",
               help="Deflection from this ADS symbol instead of a camera, e.g. MAIN.fDeflection.")
 @click.option("--program", type=click.Choice(_PROGRAMS), default="moves", show_default=True,
@@ -44,7 +44,9 @@ def record(sim: bool, net_id: str | None, ip: str | None, rig_path: Path | None,
            output: Path | None, force: bool, as_json: bool) -> None:
     """Record axis state and deflection while running an excitation program.
 
-    Example: feedvib record --sim --program chirp --duration 60 -o recordings/chirp.mcap
+    \b
+    Example:
+      feedvib record --sim --program chirp --duration 60 -o recordings/chirp.mcap
     """
     from feedvib.recording.recorder import RecordOptions, record_run
 
@@ -69,7 +71,9 @@ def record(sim: bool, net_id: str | None, ip: str | None, rig_path: Path | None,
 def recover(file: Path, output: Path, force: bool, as_json: bool) -> None:
     """Rewrite every complete chunk of a truncated recording into a valid, indexed file.
 
-    Example: feedvib recover recordings/killed.mcap -o recordings/killed-fixed.mcap
+    \b
+    Example:
+      feedvib recover recordings/killed.mcap -o recordings/killed-fixed.mcap
     """
     from feedvib.recording.recover import recover_file
 
@@ -87,7 +91,9 @@ def recover(file: Path, output: Path, force: bool, as_json: bool) -> None:
 def inspect(file: Path, as_json: bool) -> None:
     """Channels, counts, rates, time span, gaps, dropped samples, metadata, clean close.
 
-    Example: feedvib inspect recordings/sample-virtual-rig.mcap --json
+    \b
+    Example:
+      feedvib inspect recordings/sample-virtual-rig.mcap --json
     """
     from feedvib.recording.inspect import inspect_recording, print_report
 
@@ -109,7 +115,9 @@ def inspect(file: Path, as_json: bool) -> None:
 def export(file: Path, fmt: str, output: Path | None, force: bool, as_json: bool) -> None:
     """One table per channel plus axis-aligned deflection, on the common time base.
 
-    Example: feedvib export recordings/sample-virtual-rig.mcap --format csv -o /tmp/tables
+    \b
+    Example:
+      feedvib export recordings/sample-virtual-rig.mcap --format csv -o tables
     """
     from feedvib.recording.export import export_recording
 

@@ -15,7 +15,9 @@ from feedvib.cli._common import console, emit_json, json_option, load_rig_option
 def rig() -> None:
     """The axis: rig files, the virtual PLC, and the smallest hardware commands.
 
-    Example: feedvib rig serve --port 48898
+    \b
+    Example:
+      feedvib rig serve --port 48898
     """
 
 
@@ -25,7 +27,9 @@ def rig() -> None:
 def show(file: Path, as_json: bool) -> None:
     """Validate a rig file and print it with every default filled in.
 
-    Example: feedvib rig show feedvib/rigs/reference.toml
+    \b
+    Example:
+      feedvib rig show feedvib/rigs/reference.toml
     """
     from feedvib.config import load_rig, to_toml
 
@@ -66,7 +70,9 @@ def serve(rig_path: Path | None, port: int, host: str, mjpeg_port: int | None, s
           as_json: bool) -> None:
     """Run the virtual PLC: the simulated rig behind a real ADS server, in real time.
 
-    Example: feedvib rig serve --port 48898 --mjpeg-port 8090
+    \b
+    Example:
+      feedvib rig serve --port 48898 --mjpeg-port 8090
     """
     from feedvib.rig.plc import VirtualPlc
     from feedvib.rig.plc import serve as serve_plc
@@ -92,7 +98,9 @@ def jog(rig_path: Path | None, net_id: str | None, ip: str | None, velocity: flo
         duration: float, as_json: bool) -> None:
     """Move the axis at a constant velocity, then stop, through the safety envelope.
 
-    Example: feedvib rig jog --ads 127.0.0.1.1.1 --velocity 50 --duration 1
+    \b
+    Example:
+      feedvib rig jog --ads 127.0.0.1.1.1 --velocity 50 --duration 1
     """
     from feedvib.ads.commands import jog as jog_axis
     from feedvib.ads.commands import resolve_plc
@@ -114,7 +122,9 @@ def jog(rig_path: Path | None, net_id: str | None, ip: str | None, velocity: flo
 def status(rig_path: Path | None, net_id: str | None, ip: str | None, as_json: bool) -> None:
     """Read the axis state once (does not enable or move anything).
 
-    Example: feedvib rig status --ads 127.0.0.1.1.1 --ip 127.0.0.1:48898
+    \b
+    Example:
+      feedvib rig status --ads 127.0.0.1.1.1 --ip 127.0.0.1:48898
     """
     from feedvib.ads.commands import resolve_plc
     from feedvib.ads.commands import status as read_status

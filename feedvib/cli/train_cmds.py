@@ -31,7 +31,9 @@ def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None,
           settings: tuple[str, ...], as_json: bool) -> None:
     """Train a PPO-LSTM policy (or a baseline) for vibration-free moves.
 
-    Example: feedvib train --rig rigs/my-axis.toml --steps 300000 -o runs/my-axis
+    \b
+    Example:
+      feedvib train --rig rigs/my-axis.toml --steps 300000 -o runs/my-axis
     """
     from feedvib.train.config import parse_settings
     from feedvib.train.ppo_lstm import train_from_options

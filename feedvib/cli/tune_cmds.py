@@ -50,7 +50,10 @@ def tune(rig_path: Path | None, surrogate_path: Path | None, trials: int, steps_
     Several workers (processes or machines) fill one study when given the same --storage
     URL and --study name.
 
-    Example: feedvib tune --trials 20 --storage postgresql://optuna@db/optuna -o runs/tune
+    \b
+    Examples:
+      feedvib tune --trials 20 --steps-per-trial 50000 -o runs/tune
+      feedvib tune --storage postgresql://optuna@db/optuna --study a -o runs/tune
     """
     from feedvib.train.tune import TuneConfig, run_study
 
@@ -86,7 +89,9 @@ def export_policy(run: Path, onnx_path: Path, opset: int, check_episodes: int,
 
     RUN is a run folder (best_model.zip or model.zip inside) or a model .zip.
 
-    Example: feedvib export-policy runs/ppo-lstm -o policy.onnx
+    \b
+    Example:
+      feedvib export-policy runs/ppo-lstm -o policy.onnx
     """
     from feedvib.train.export import export_policy as export
 

@@ -74,8 +74,9 @@ def calibrate(source: str, kind: str, cols: int, rows: int, square_mm: float,
               as_json: bool) -> None:
     """Calibrate a camera (intrinsics, distortion, mm per pixel) from views of a board.
 
-    Example: feedvib calibrate --source calib/ --board chessboard --cols 9 --rows 6
-    --square-mm 25 --out camera.yaml --preview undistorted.png
+    \b
+    Example:
+      feedvib calibrate --source calib/ --square-mm 25 --out camera.yaml
     """
     from feedvib.vision.calibrate import run_calibration
 
@@ -112,7 +113,9 @@ def calibrate(source: str, kind: str, cols: int, rows: int, square_mm: float,
 def camera() -> None:
     """Camera tools: check a source, render synthetic calibration images.
 
-    Example: feedvib camera check --source virtual --seconds 2
+    \b
+    Example:
+      feedvib camera check --source virtual --seconds 2
     """
 
 
@@ -131,7 +134,9 @@ def check(source: str, seconds: float, model_path: Path | None, plot_path: Path 
           rig_path: Path | None, as_json: bool) -> None:
     """Track the markers for a while: frame rate, dropped frames, noise floor at rest.
 
-    Example: feedvib camera check --source virtual --seconds 2 --plot trace.png
+    \b
+    Example:
+      feedvib camera check --source virtual --seconds 2 --plot trace.png
     """
     from feedvib.vision.check import check_camera
 
@@ -162,7 +167,9 @@ def render_calibration(out_dir: Path, kind: str, cols: int, rows: int, square_mm
                        blank_views: int, seed: int, as_json: bool) -> None:
     """Render board images seen by the virtual camera (known intrinsics in truth.yaml).
 
-    Example: feedvib camera render-calibration --out calib/ --views 20
+    \b
+    Example:
+      feedvib camera render-calibration --out calib/ --views 20
     """
     from feedvib.vision.render import render_calibration_set
 
