@@ -56,8 +56,11 @@ def cited_paths(text: str, top_level: set[str]) -> set[str]:
         candidate = candidate.removeprefix("./")
         if not _PATHLIKE.fullmatch(candidate) or candidate.startswith("."):
             continue
+        # A file has an extension, a folder a trailing slash (so the env id
+        # ``feedvib/FeedDrive-v0`` is no path); a top-level name stands for itself.
+        last = candidate.rstrip("/").split("/")[-1]
         if candidate.split("/")[0] in top_level and (
-                "/" in candidate or "." in candidate or candidate in top_level):
+                candidate.endswith("/") or "." in last or candidate in top_level):
             found.add(candidate)
     return found
 
@@ -79,9 +82,10 @@ def test_cited_repository_paths_exist(doc: str) -> None:
 
 def test_cited_paths_finds_what_it_should() -> None:
     text = ("see `feedvib/task.py`, ![x](docs/eval-traces.png), `recordings/*.mcap`, "
-            "`feedvib.task`, `feedvib train`, [link](https://example.com/a.md), `Makefile`")
-    assert cited_paths(text, {"feedvib", "docs", "recordings", "Makefile"}) == {
-        "feedvib/task.py", "docs/eval-traces.png", "Makefile"}
+            "`feedvib.task`, `feedvib train`, [link](https://example.com/a.md), `Makefile`, "
+            "`feedvib/FeedDrive-v0`, `plc/`, `benchmarks/results/`")
+    assert cited_paths(text, {"feedvib", "docs", "recordings", "Makefile", "plc"}) == {
+        "feedvib/task.py", "docs/eval-traces.png", "Makefile", "plc/"}
 
 
 # --- command lines ------------------------------------------------------------------------------
