@@ -110,31 +110,68 @@ def parse_command_line(line: str) -> click.Context:
     return ctx
 
 
-COMMAND_DOCS = ("README.md", "plc/README.md")
+COMMAND_DOCS = ("README.md", "docs/design.md", "plc/README.md", "recordings/README.md")
 """Documents whose ``feedvib ...`` command lines must parse."""
+SHELL_LANGUAGES = ("", "sh", "bash", "shell", "console")
+
+
+def code_blocks(text: str) -> Iterator[tuple[str, str]]:
+    """``(language, body)`` of every fenced code block of Markdown text."""
+    language, body = None, []
+    for line in text.splitlines():
+        if line.lstrip().startswith("```"):
+            if language is None:
+                language, body = line.lstrip()[3:].strip(), []
+            else:
+                yield language, "\n".join(body)
+                language = None
+        elif language is not None:
+            body.append(line)
 
 
 def readme_command_lines(doc: str = "README.md") -> list[str]:
-    """``feedvib ...`` lines of a Markdown file: in shell code blocks, inline code in tables, and
-    inline code elsewhere that has options (a bare ``feedvib train`` in prose names the
-    command rather than showing a command line)."""
+    """``feedvib ...`` lines of a Markdown file: in shell (or unlabelled) code blocks, with
+    ``\\`` continuations joined, and in inline code (which may run over a line break)."""
     text = (REPO / doc).read_text(encoding="utf-8")
     lines = []
-    for block in re.findall(r"^```(?:sh|bash|shell|console)\n(.*?)^```", text, re.S | re.M):
-        for line in block.splitlines():
+    for language, body in code_blocks(text):
+        if language not in SHELL_LANGUAGES:
+            continue
+        for line in body.replace("\\\n", " ").splitlines():
             line = line.strip().removeprefix("$ ")
             if line.startswith("feedvib "):
-                lines.append(line)
-    outside_blocks = re.sub(r"^```.*?^```", "", text, flags=re.S | re.M)
-    for line in outside_blocks.splitlines():
-        for span in _CODE_SPAN.findall(line):
-            in_table = line.lstrip().startswith("|")
-            if span.startswith("feedvib ") and (in_table or " -" in span):
-                lines.append(span)
+                lines.append(" ".join(line.split()))
+    outside_blocks = re.sub(r"^ *```.*?^ *```", "", text, flags=re.S | re.M)
+    for span in re.findall(r"`([^`]+)`", outside_blocks):
+        span = " ".join(span.split())
+        if span.startswith("feedvib "):
+            lines.append(span)
     return lines
 
 
+def check_command_line(line: str) -> None:
+    """Parse a command line; a bare command name (``feedvib rig serve``, as prose names a
+    command) only has to exist."""
+    words = line.split()
+    command: click.Command = cli
+    ctx = click.Context(cli, info_name="feedvib")
+    for word in words[1:]:
+        sub = command.get_command(ctx, word) if isinstance(command, click.Group) else None
+        if sub is None:
+            break
+        command, ctx = sub, click.Context(sub, info_name=word, parent=ctx)
+    else:
+        return  # only command names
+    try:
+        parse_command_line(line)
+    except click.exceptions.Exit as done:  # --help and --version end parsing early
+        assert done.exit_code == 0, line
+
+
 def test_readme_has_command_lines() -> None:
+    assert "feedvib record --sim --program moves --duration 60 --axis-rate 500 --seed 7 " \
+        "-o recordings/sample-virtual-rig.mcap --force" in readme_command_lines(
+            "recordings/README.md")
     lines = readme_command_lines()
     # The command table alone names a dozen commands; fewer means the extraction broke.
     assert len(lines) >= 12, lines
@@ -142,10 +179,10 @@ def test_readme_has_command_lines() -> None:
     assert {"calibrate", "record", "fit", "train", "eval"} <= named
 
 
-@pytest.mark.parametrize("line", [line for doc in COMMAND_DOCS
-                                  for line in readme_command_lines(doc)])
+@pytest.mark.parametrize("line", sorted({line for doc in COMMAND_DOCS
+                                         for line in readme_command_lines(doc)}))
 def test_readme_command_line_parses(line: str) -> None:
-    parse_command_line(line)
+    check_command_line(line)
 
 
 def all_commands() -> Iterator[tuple[str, click.Command]]:
@@ -203,6 +240,10 @@ def test_help_example_parses_and_survives_width_80(name: str) -> None:
 def test_parse_command_line_catches_drift() -> None:
     """The parser above is strict: a wrong option, choice or missing argument fails."""
     parse_command_line("feedvib rig jog --ads 127.0.0.1.1.1 --velocity 5 --duration 1")
+    check_command_line("feedvib rig serve")
+    check_command_line("feedvib --help")
+    with pytest.raises(click.UsageError):
+        check_command_line("feedvib rig walk")  # a bare name must exist
     for bad in ("feedvib calibrate IMAGES --board chessboard",  # --source is required
                 "feedvib record --sim --program sweep",  # not a program
                 "feedvib sim compare --moves many",  # not a number
