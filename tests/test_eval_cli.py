@@ -170,4 +170,4 @@ def test_unreachable_plc_and_bad_policy_file_exit_2(tmp_path: Path,
 
 def test_help_has_an_example(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = _run(capsys, "--help")
-    assert code == 0 and "Example: feedvib eval" in out
+    assert code == 0 and "Examples:\n    feedvib eval " in out

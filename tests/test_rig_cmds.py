@@ -238,7 +238,7 @@ def test_every_rig_command_has_an_example(command: str,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = run_cli(["rig", command, "--help"], capsys)
     assert code == 0
-    assert "Example: feedvib rig " + command in out
+    assert "Example:\n    feedvib rig " + command in out  # a \b block: never rewrapped
 
 
 def test_serve_randomize_draws_the_plant_from_the_rig_ranges(tmp_path: Path) -> None:
