@@ -30,30 +30,38 @@ class _RegisterWhenGymnasiumLoads:
     """A meta path finder that runs :func:`register_envs` once ``import gymnasium`` is done.
 
     It finds nothing itself: it asks the other finders for gymnasium's spec and wraps its
-    loader, so that the module gymnasium gets is the one it would have got anyway. (Plain
-    classes, not ``importlib.abc``: importing that alone costs 9 ms.)
+    loader, so that the module gymnasium gets is the one it would have got anyway. It leaves
+    ``sys.meta_path`` only when gymnasium has been executed (a mere ``find_spec`` lookup does
+    not use it up). Plain classes, not ``importlib.abc``: importing that alone costs 9 ms.
     """
+
+    def __init__(self) -> None:
+        self._looking = False
 
     # (Annotations with builtins only: importing ``typing`` would triple this module's cost.)
     def find_spec(self, fullname: str, path: object = None, target: object = None) -> object:
-        if fullname != "gymnasium":
+        if fullname != "gymnasium" or self._looking:
             return None
-        sys.meta_path.remove(self)  # one shot; and the lookup below must not find us again
-        for finder in list(sys.meta_path):
-            find_spec = getattr(finder, "find_spec", None)
-            spec = None if find_spec is None else find_spec(fullname, path, target)
-            if spec is not None:
-                break
-        else:
-            return None
+        self._looking = True  # the finders asked below may ask the meta path again
+        try:
+            for finder in list(sys.meta_path):
+                find_spec = None if finder is self else getattr(finder, "find_spec", None)
+                spec = None if find_spec is None else find_spec(fullname, path, target)
+                if spec is not None:
+                    break
+            else:
+                return None
+        finally:
+            self._looking = False
         if spec.loader is not None and hasattr(spec.loader, "exec_module"):
-            spec.loader = _RegisteringLoader(spec.loader)
+            spec.loader = _RegisteringLoader(spec.loader, self)
         return spec
 
 
 class _RegisteringLoader:
-    def __init__(self, loader: object) -> None:
+    def __init__(self, loader: object, finder: _RegisterWhenGymnasiumLoads) -> None:
         self._loader = loader
+        self._finder = finder
 
     def create_module(self, spec: object) -> object:
         return self._loader.create_module(spec)
@@ -64,6 +72,8 @@ class _RegisteringLoader:
         if module.__spec__ is not None:
             module.__spec__.loader = self._loader
         self._loader.exec_module(module)
+        if self._finder in sys.meta_path:
+            sys.meta_path.remove(self._finder)
         register_envs()
 
 

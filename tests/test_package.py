@@ -31,16 +31,23 @@ def test_import_feedvib_loads_neither_gymnasium_nor_torch() -> None:
     assert loaded == "[]"
 
 
-@pytest.mark.parametrize("imports", ["import feedvib; import gymnasium as gym",
-                                     "import gymnasium as gym; import feedvib"])
+@pytest.mark.parametrize("imports", [
+    "import feedvib; import gymnasium as gym",
+    "import gymnasium as gym; import feedvib",
+    # Looking gymnasium up without importing it must not use the registration up.
+    "import feedvib, importlib.util; importlib.util.find_spec('gymnasium'); "
+    "import gymnasium as gym",
+])
 def test_make_works_after_plain_import_feedvib(imports: str) -> None:
     out = _run(f"{imports}\n"
                "env = gym.make('feedvib/FeedDrive-v0')\n"
                "obs, info = env.reset(seed=0)\n"
+               "import sys\n"
                "print(type(env.unwrapped).__module__, obs.shape, "
-               "type(gym.__spec__.loader).__name__)")
+               "type(gym.__spec__.loader).__name__, "
+               "all(type(f).__module__ != 'feedvib' for f in sys.meta_path))")
     # The loader check: the module gymnasium got is the one a plain import gives it.
-    assert out == "feedvib.envs.feed_drive (9,) SourceFileLoader"
+    assert out == "feedvib.envs.feed_drive (9,) SourceFileLoader True"
 
 
 def test_gymnasium_alone_does_not_know_the_env() -> None:
