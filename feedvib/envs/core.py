@@ -56,11 +56,15 @@ class FeedDriveBatch:
     :param distance_grid_mm: draw move distances from these values only (each drawn distance
         goes to the nearest); None: any distance in the task's range. A residual policy's
         training uses a grid so that it plans each distance once.
+    :param nominal_share: see :attr:`nominal_share`.
     """
 
     def __init__(self, config: RigConfig, batch_size: int = 1, randomize: bool = True,
-                 distance_grid_mm: np.ndarray | None = None) -> None:
+                 distance_grid_mm: np.ndarray | None = None, nominal_share: float = 0.0) -> None:
         self.config = config
+        self.nominal_share = nominal_share
+        """With ``randomize``: this fraction of the episodes (drawn per episode) runs the
+        nominal plant instead of a randomised one."""
         self.distance_grid_mm = (None if distance_grid_mm is None
                                  else np.sort(np.abs(np.asarray(distance_grid_mm, float))))
         self.batch_size = batch_size
@@ -129,6 +133,9 @@ class FeedDriveBatch:
         if params is None:
             params = (sample_params(self.config, rng, n) if self.randomize
                       else nominal_params(self.config, n))
+            if self.randomize and self.nominal_share > 0:
+                params = _with_nominal(params, nominal_params(self.config, n),
+                                       rng.random(n) < self.nominal_share)
         if params.n_modes < self.plant.n_modes:
             params = _pad_modes(params, self.plant.n_modes)
         if index is None:
@@ -242,6 +249,14 @@ class FeedDriveBatch:
         """Time until the goal held for good, for episodes whose goal holds now (else NaN)."""
         settled = self.last_unsettled_step < self.steps
         return np.where(settled, self.last_unsettled_step * self.dt_s, np.nan)
+
+
+def _with_nominal(params: PlantBatchParams, nominal: PlantBatchParams, mask: np.ndarray
+                  ) -> PlantBatchParams:
+    """``params`` with the rigs where ``mask`` holds replaced by ``nominal``'s."""
+    pick = lambda a, b: np.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)  # noqa: E731
+    return PlantBatchParams(**{name: pick(getattr(params, name), getattr(nominal, name))
+                               for name in params.__dataclass_fields__})
 
 
 def _pad_modes(params: PlantBatchParams, n_modes: int) -> PlantBatchParams:

@@ -32,11 +32,13 @@ class FeedDriveVecEnv(VecEnv):
     :param randomize: draw plant parameters per episode within ``config.randomize``.
     :param distance_grid_mm: draw move distances from these values only (see
         :class:`~feedvib.envs.core.FeedDriveBatch`).
+    :param nominal_share: fraction of episodes on the nominal plant (see there).
     """
 
     def __init__(self, config: RigConfig | str | Path | None = None, n_envs: int = 16,
                  seed: int | None = None, surrogate: str | Path | None = None,
-                 randomize: bool = True, distance_grid_mm: np.ndarray | None = None) -> None:
+                 randomize: bool = True, distance_grid_mm: np.ndarray | None = None,
+                 nominal_share: float = 0.0) -> None:
         self.config = resolve_config(config, surrogate)
         obs_dim = observation_size(self.config.task)
         self.render_mode = None
@@ -46,7 +48,8 @@ class FeedDriveVecEnv(VecEnv):
             spaces.Box(-1.0, 1.0, (1,), np.float32),
         )
         self.batch = FeedDriveBatch(self.config, n_envs, randomize=randomize,
-                                    distance_grid_mm=distance_grid_mm)
+                                    distance_grid_mm=distance_grid_mm,
+                                    nominal_share=nominal_share)
         self.rng = np.random.default_rng(seed)
         self._actions = np.zeros(n_envs)
 

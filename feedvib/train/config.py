@@ -94,6 +94,10 @@ class TrainConfig:
     temperature), and a policy only copes with frequencies it trained on. 0: the ranges as
     given."""
 
+    nominal_share: float = 0.0
+    """Fraction of the training episodes (drawn per episode) on the model's nominal plant
+    instead of a randomised one: the plant the policy will most likely meet."""
+
     # --- reward shaping (training only; evaluation uses the task's reward) ------------------
     shaping_position_weight: float = 3.0
     """w_p of the potential Φ, per control step the position error takes at full speed (3:
@@ -181,6 +185,8 @@ class TrainConfig:
             raise ConfigError(f"feedforward_grid must be ≥ 1, got {self.feedforward_grid}")
         if self.shaping_form not in ("sum", "max"):
             raise ConfigError(f"shaping_form must be sum or max, got {self.shaping_form!r}")
+        if not 0.0 <= self.nominal_share <= 1.0:
+            raise ConfigError(f"nominal_share must be in [0, 1], got {self.nominal_share}")
         if not 0.0 <= self.mode_freq_margin < 1.0:
             raise ConfigError(f"mode_freq_margin must be in [0, 1), got {self.mode_freq_margin}")
         if not 0.0 < self.shaping_precision_fraction <= 1.0:

@@ -280,7 +280,8 @@ def make_train_env(config: TrainConfig, rig: RigConfig, planner: Any = None) -> 
     from feedvib.train.shaping import PotentialShaping
 
     env: Any = FeedDriveVecEnv(rig, n_envs=config.n_envs, seed=config.seed,
-                               distance_grid_mm=None if planner is None else planner.grid_mm)
+                               distance_grid_mm=None if planner is None else planner.grid_mm,
+                               nominal_share=config.nominal_share)
     if (config.shaping_position_weight > 0 or config.shaping_precision_weight > 0
             or config.shaping_vibration_weight > 0 or config.reward_scale != 1.0
             or config.arrival_vibration_weight > 0):
