@@ -17,7 +17,7 @@ from feedvib.cli._common import console, emit_json, json_option, load_rig_option
                    "as possible.")
 @rig_option
 @click.option("--policy", type=click.Path(path_type=Path),
-              help="Run folder of `feedvib train` (or its model .zip); needed for rl.")
+              help="Run folder of `feedvib train` (or its policy.json); needed for rl.")
 @click.option("--methods", default="rl,unshaped,zv,zvd,ei,optimal", show_default=True,
               help="Comma-separated methods: rl, unshaped, zv, zvd, mzv, ei, optimal.")
 @click.option("--moves", "n_moves", type=click.IntRange(min=1), default=50, show_default=True,

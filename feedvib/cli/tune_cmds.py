@@ -39,7 +39,8 @@ def _print_trial(trial: Any) -> None:
 @click.option("--metric", type=click.Choice(["success", "return"]), default="success",
               show_default=True, help="Objective: success rate or mean return.")
 @click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
-              required=True, help="Run folder for best_params.json, the plot, best_model.zip.")
+              required=True,
+              help="Run folder for best_params.json, the plot, best_model.zip, best_policy.json.")
 @json_option
 def tune(rig_path: Path | None, surrogate_path: Path | None, trials: int, steps_per_trial: int,
          storage: str | None, study_name: str | None, seed: int, n_envs: int | None,
@@ -72,28 +73,53 @@ def tune(rig_path: Path | None, surrogate_path: Path | None, trials: int, steps_
 @click.command("export-policy")
 @click.argument("run", type=click.Path(path_type=Path))
 @click.option("-o", "--out", "onnx_path", type=click.Path(dir_okay=False, path_type=Path),
-              required=True, help="ONNX file to write.")
+              default=None, help="ONNX file to write.")
 @click.option("--opset", default=17, show_default=True, help="ONNX opset.")
 @click.option("--check-episodes", default=2, show_default=True,
-              help="Feed-drive episodes to compare onnxruntime with torch over (0: no check).")
+              help="Feed-drive episodes to compare onnxruntime with the numpy policy over "
+                   "(0: no check).")
 @click.option("--rig", "rig_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Rig TOML of the check episodes (default: the run's config.json, else the "
-                   "reference rig).")
+              help="Rig TOML of the check episodes (default: the rig the policy file records, "
+                   "else the reference rig).")
+@click.option("--weights-only", is_flag=True,
+              help="Convert the run's SB3 model.zip/best_model.zip to the weights-only "
+                   "policy.json/best_policy.json that eval and export read. Unpickles the "
+                   "zips: only for run folders you trust.")
 @json_option
-def export_policy(run: Path, onnx_path: Path, opset: int, check_episodes: int,
-                  rig_path: Path | None, as_json: bool) -> None:
+def export_policy(run: Path, onnx_path: Path | None, opset: int, check_episodes: int,
+                  rig_path: Path | None, weights_only: bool, as_json: bool) -> None:
     """Export a trained LSTM policy to ONNX: (obs, h, c, episode_start) -> (action, h, c).
 
-    RUN is a run folder (best_model.zip or model.zip inside) or a model .zip.
+    RUN is a run folder (best_policy.json or policy.json inside) or a policy.json. Old run
+    folders hold only SB3 zips: convert them first with --weights-only (which may be given
+    together with -o).
 
     Example: feedvib export-policy runs/ppo-lstm -o policy.onnx
     """
+    from feedvib.errors import ConfigError
+
+    if onnx_path is None and not weights_only:
+        raise ConfigError("give -o FILE.onnx to export, or --weights-only to convert the run's "
+                          "SB3 zips to policy.json")
+    converted: list[Path] = []
+    if weights_only:
+        from feedvib.train.weights import convert_run
+
+        converted = convert_run(run)
+    if onnx_path is None:
+        if as_json:
+            emit_json({"policy_paths": [str(p) for p in converted]})
+        else:
+            console.print("wrote " + ", ".join(str(p) for p in converted))
+        return
     from feedvib.train.export import export_policy as export
 
+    if converted and run.is_file():  # a converted .zip: export the file written next to it
+        run = converted[0]
     result = export(run, onnx_path, opset=opset, check_episodes=check_episodes, config=rig_path)
     if as_json:
-        emit_json(result.to_dict())
+        emit_json({**result.to_dict(), "converted": [str(p) for p in converted]})
     else:
-        console.print(f"wrote {result.onnx_path} from {result.model_path} (opset {result.opset},"
-                      f" LSTM {result.lstm_layers}×{result.lstm_hidden}); max |onnx − torch| "
+        console.print(f"wrote {result.onnx_path} from {result.policy_path} (opset {result.opset},"
+                      f" LSTM {result.lstm_layers}×{result.lstm_hidden}); max |onnx − numpy| "
                       f"{result.max_abs_diff:.2g} over {result.checked_steps} steps")

@@ -82,7 +82,7 @@ class EvalOptions:
     """AMS Net ID of the PLC (``ads``; default the rig's ``ads.net_id``)."""
     methods: tuple[str, ...] = DEFAULT_METHODS
     policy: Path | None = None
-    """Run folder (or model file) of the trained policy, needed for ``rl``."""
+    """Run folder (or its ``policy.json``) of the trained policy, needed for ``rl``."""
     surrogate: Path | None = None
     """Fitted surrogate: the model of the baselines (default: the rig itself)."""
     n_moves: int = 50
@@ -193,8 +193,17 @@ def build_policies(options: EvalOptions, model: RigConfig) -> dict[str, Any]:
             raise ConfigError("--methods rl needs --policy runs/NAME (a `feedvib train` run); "
                               "or leave rl out of --methods")
         from feedvib.evaluate.inference import LstmPolicy
+        from feedvib.task import observation_size
 
-        policies[RL] = LstmPolicy.load(options.policy)
+        # The weights-only file: loading it executes nothing it reads (feedvib.policy_file).
+        policy = LstmPolicy.load(options.policy)
+        expected = observation_size(options.rig.task)
+        if policy.obs_dim != expected:
+            raise ConfigError(f"the policy {policy.source.path} takes {policy.obs_dim} "
+                              f"observations, the rig's task gives {expected} (its "
+                              "deflection_history differs); evaluate it on the rig it was "
+                              "trained for")
+        policies[RL] = policy
     for method in options.methods:
         if method != RL:
             policies[method] = make_policy(method, model)
@@ -228,9 +237,9 @@ def resolve_options(rig: RigConfig, *, sim: bool, net_id: str | None, rig_given:
         raise ConfigError("--methods rl needs --policy runs/NAME (a `feedvib train` run); "
                           "or leave rl out of --methods")
     if RL in parsed:
-        from feedvib.evaluate.inference import find_model_file
+        from feedvib.policy_file import find_policy_file
 
-        find_model_file(policy)  # type: ignore[arg-type]
+        find_policy_file(policy)  # type: ignore[arg-type]
     if surrogate is not None and not surrogate.is_file():
         raise InputError(f"surrogate {surrogate} does not exist; fit one with "
                          "`feedvib fit recordings/*.mcap -o surrogate.json`")

@@ -4,7 +4,7 @@ Each callback does one thing and writes into the run folder:
 
 * :class:`TrainingStats` → ``training.csv`` (episode reward, deflection, velocity commands,
   entropy loss over steps: the curves of the paper's Figure 4),
-* :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip``,
+* :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip`` (with ``best_policy.json``),
 * :class:`Checkpoints` → ``checkpoints/step_<N>.zip`` (resumable),
 * :class:`RichProgress` → a progress bar with the latest success rate and settling time,
 * :class:`ExplorationSchedule` → caps the Gaussian policy's standard deviation over training,
@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -123,11 +124,16 @@ class PeriodicEval(BaseCallback):
     :param n_moves: held-out moves per evaluation.
     :param seed: seed of the held-out moves.
     :param frame_stack: frames to stack for non-recurrent models (None: recurrent).
+    :param save_policy: ``save_policy(model, model_path)`` after each save of
+        ``best_model.zip``: writes its weights-only file (``best_policy.json``), what
+        deployment reads.
     """
 
     def __init__(self, run_dir: Path, config: RigConfig, every_steps: int, n_moves: int,
-                 seed: int, frame_stack: int | None = None) -> None:
+                 seed: int, frame_stack: int | None = None,
+                 save_policy: Callable[[Any, Path], Any] | None = None) -> None:
         super().__init__()
+        self.save_policy = save_policy
         self.run_dir = run_dir
         self.config = config
         self.every_steps = every_steps
@@ -173,6 +179,8 @@ class PeriodicEval(BaseCallback):
         if key > self.best_key:
             self.best_key = key
             self.model.save(self.run_dir / "best_model.zip")
+            if self.save_policy is not None:
+                self.save_policy(self.model, self.run_dir / "best_model.zip")
         return result
 
 

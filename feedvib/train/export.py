@@ -7,7 +7,7 @@ state itself, so the graph is one control step of the deterministic actor::
 
 | tensor          | shape                     | meaning                                        |
 |-----------------|---------------------------|------------------------------------------------|
-| ``obs``         | (batch, obs_dim) float32  | the env's observation (DESIGN.md §4)           |
+| ``obs``         | (batch, obs_dim) float32  | the env's observation (docs/design.md §4)      |
 | ``h``, ``c``    | (layers, batch, hidden)   | the actor LSTM's state after the previous step |
 | ``episode_start``| (batch,) float32         | 1.0 at a move's first step: the state is reset |
 | ``action``      | (batch, act_dim) float32  | the deterministic action, clipped to the box   |
@@ -15,7 +15,11 @@ state itself, so the graph is one control step of the deterministic actor::
 
 This is exactly what ``RecurrentActorCriticPolicy.predict(obs, state, episode_start,
 deterministic=True)`` computes for one step (the reset ``state × (1 − episode_start)`` is the
-stock one): :func:`compare_with_torch` runs both side by side over real episodes.
+stock one). The graph is built from the run's weights-only policy file
+(:mod:`feedvib.policy_file`), never from SB3's pickled ``model.zip``, and
+:func:`compare_with_numpy` runs it side by side with feedvib's numpy policy
+(:class:`~feedvib.evaluate.inference.LstmPolicy`, the one ``feedvib eval`` deploys) over real
+episodes; :func:`compare_with_torch` does the same against an SB3 policy.
 Only the actor is exported; the critic is not needed to act.
 """
 
@@ -31,14 +35,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from feedvib.errors import ConfigError, InputError, OutputError
+from feedvib.policy_file import PolicyFile, find_policy_file, read_policy_file
 
 if TYPE_CHECKING:  # heavy imports stay inside the functions
     import torch as th
     from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
-
-#: Model files looked for in a run folder, in this order: the best model of the periodic
-#: evaluation (what one deploys), then the final model.
-MODEL_FILES: tuple[str, ...] = ("best_model.zip", "model.zip")
 
 #: ONNX opset of the exported graph; onnxruntime ≥ 1.12 runs it (LSTM-14 and friends).
 DEFAULT_OPSET = 17
@@ -56,7 +57,8 @@ class ExportResult:
     """What :func:`export_policy` wrote and how well it matches the torch policy."""
 
     onnx_path: Path
-    model_path: Path
+    policy_path: Path
+    """The weights-only ``policy.json`` the graph was built from."""
     opset: int
     obs_dim: int
     action_dim: int
@@ -65,7 +67,8 @@ class ExportResult:
     checked_steps: int
     """Steps compared between onnxruntime and torch (0 when the check was skipped)."""
     max_abs_diff: float
-    """Largest |onnx − torch| over actions and states in the check (NaN when skipped)."""
+    """Largest |onnx − numpy policy| over actions and states in the check (NaN when
+    skipped)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}
@@ -76,25 +79,6 @@ def check_opset(opset: int) -> None:
     if opset not in OPSETS:
         raise InputError(f"opset {opset} is not supported; use {OPSETS.start}–{OPSETS.stop - 1} "
                          f"(default {DEFAULT_OPSET})")
-
-
-def find_model(run: str | Path) -> Path:
-    """The model file of a run: ``run`` itself if it is a ``.zip``, else the first of
-    :data:`MODEL_FILES` inside the folder ``run``.
-
-    :raises InputError: when there is no such file.
-    """
-    path = Path(run)
-    if path.is_file():
-        return path
-    if not path.exists():
-        raise InputError(f"run {str(path)!r} does not exist; give a run folder written by "
-                         "'feedvib train' or 'feedvib tune', or a model .zip")
-    for name in MODEL_FILES:
-        if (path / name).is_file():
-            return path / name
-    raise InputError(f"no model in {str(path)!r} (looked for {', '.join(MODEL_FILES)}); "
-                     "train one with 'feedvib train -o RUN' first")
 
 
 def run_rig(run_dir: Path) -> Any:
@@ -113,6 +97,9 @@ def run_rig(run_dir: Path) -> Any:
 
 def load_recurrent_policy(model_path: str | Path) -> RecurrentActorCriticPolicy:
     """Load the recurrent policy of an SB3 model file (stock or fast RecurrentPPO), on CPU.
+
+    Unpickles the zip: for converting one's own runs (``export-policy --weights-only``) and
+    tests, never on the deployment path.
 
     :raises InputError: when the file is not an SB3 model or its policy is not recurrent.
     """
@@ -141,34 +128,47 @@ def load_recurrent_policy(model_path: str | Path) -> RecurrentActorCriticPolicy:
     return policy
 
 
-def actor_module(policy: RecurrentActorCriticPolicy) -> th.nn.Module:
+def actor_module(policy: PolicyFile) -> th.nn.Module:
     """A ``torch.nn.Module`` computing one deterministic step of ``policy``'s actor.
 
     ``forward(obs, h, c, episode_start) -> (action, h_out, c_out)``; see the module docstring.
+    Built from the weights-only file's arrays (plain ``nn.LSTM`` and ``nn.Linear``).
     """
     import torch as th
-    from gymnasium import spaces
-    from stable_baselines3.common.distributions import DiagGaussianDistribution
+    from torch import nn
 
-    if not isinstance(policy.action_space, spaces.Box):
-        raise InputError(f"only Box action spaces can be exported, not {policy.action_space}")
-    if not isinstance(policy.action_dist, DiagGaussianDistribution):
-        raise InputError("only Gaussian policies (use_sde=False) can be exported, not "
-                         f"{type(policy.action_dist).__name__}")
-    if not isinstance(policy.observation_space, spaces.Box):
-        raise InputError(f"only Box observations can be exported, not {policy.observation_space}")
+    if policy.kind != "lstm":
+        raise InputError(f"export-policy exports kind 'lstm', not {policy.kind!r}")
+    arch = policy.architecture
+    hidden, layers = arch["lstm_hidden_size"], arch["lstm_layers"]
+    activation = nn.Tanh if arch["activation"] == "tanh" else nn.ReLU
 
-    low = th.as_tensor(policy.action_space.low, dtype=th.float32)
-    high = th.as_tensor(policy.action_space.high, dtype=th.float32)
+    def tensor(name: str) -> th.Tensor:
+        return th.from_numpy(np.array(policy.tensor(name), dtype=np.float32))
 
-    class RecurrentActor(th.nn.Module):
+    lstm = nn.LSTM(arch["observation_size"], hidden, num_layers=layers)
+    lstm.load_state_dict({f"{name}_l{k}": tensor(f"actor.lstm.{name}_l{k}") for k in
+                          range(layers) for name in ("weight_ih", "weight_hh", "bias_ih",
+                                                     "bias_hh")})
+    modules: list[nn.Module] = []
+    width = hidden
+    for i, size in enumerate(arch["net_arch"]["pi"]):
+        linear = nn.Linear(width, size)
+        linear.load_state_dict({"weight": tensor(f"actor.mlp.{i}.weight"),
+                                "bias": tensor(f"actor.mlp.{i}.bias")})
+        modules += [linear, activation()]
+        width = size
+    action_net = nn.Linear(width, arch["action_size"])
+    action_net.load_state_dict({"weight": tensor("action.weight"), "bias": tensor("action.bias")})
+    low = th.as_tensor(policy.meta["action"]["low"], dtype=th.float32)
+    high = th.as_tensor(policy.meta["action"]["high"], dtype=th.float32)
+
+    class RecurrentActor(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.features = policy.pi_features_extractor
-            self.lstm = policy.lstm_actor
-            self.mlp = policy.mlp_extractor.policy_net
-            self.action_net = policy.action_net
-            self.squash = bool(policy.squash_output)
+            self.lstm = lstm
+            self.mlp = nn.Sequential(*modules)
+            self.action_net = action_net
             self.register_buffer("low", low)
             self.register_buffer("high", high)
 
@@ -176,23 +176,22 @@ def actor_module(policy: RecurrentActorCriticPolicy) -> th.nn.Module:
                     episode_start: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
             # The stock reset: the state is multiplied by (1 − episode_start) before the step.
             keep = (1.0 - episode_start).view(1, -1, 1)
-            features = self.features(obs.float())
+            features = obs.float().flatten(1)
             latent, (h_out, c_out) = self.lstm(features.unsqueeze(0), (keep * h, keep * c))
             mean = self.action_net(self.mlp(latent.squeeze(0)))
-            if self.squash:  # predict() maps [-1, 1] onto the box
-                action = self.low + 0.5 * (mean + 1.0) * (self.high - self.low)
-            else:  # predict() clips the Gaussian's mean to the box
-                action = th.maximum(th.minimum(mean, self.high), self.low)
+            # predict() clips the Gaussian's mean to the box.
+            action = th.maximum(th.minimum(mean, self.high), self.low)
             return action, h_out, c_out
 
     return RecurrentActor().eval()
 
 
-def export_onnx(policy: RecurrentActorCriticPolicy, onnx_path: str | Path,
+def export_onnx(policy: PolicyFile, onnx_path: str | Path,
                 opset: int = DEFAULT_OPSET, metadata: dict[str, str] | None = None) -> Path:
     """Write ``policy``'s deterministic actor step as an ONNX graph (dynamic batch size).
 
-    :param policy: a recurrent SB3 policy.
+    :param policy: a weights-only ``lstm`` policy (:func:`feedvib.policy_file.load_policy`;
+        from an SB3 policy: :func:`feedvib.train.weights.policy_file_from_sb3`).
     :param onnx_path: output file.
     :param opset: ONNX opset.
     :param metadata: extra ``metadata_props`` (strings) stored in the model.
@@ -203,8 +202,9 @@ def export_onnx(policy: RecurrentActorCriticPolicy, onnx_path: str | Path,
 
     check_opset(opset)
     module = actor_module(policy)
-    obs_dim = int(np.prod(policy.observation_space.shape))
-    layers, hidden = policy.lstm_actor.num_layers, policy.lstm_actor.hidden_size
+    arch = policy.architecture
+    obs_dim = arch["observation_size"]
+    layers, hidden = arch["lstm_layers"], arch["lstm_hidden_size"]
     example = (th.zeros(1, obs_dim), th.zeros(layers, 1, hidden), th.zeros(layers, 1, hidden),
                th.ones(1))
     out = Path(onnx_path)
@@ -229,10 +229,10 @@ def export_onnx(policy: RecurrentActorCriticPolicy, onnx_path: str | Path,
             raise OutputError(f"cannot write {str(out)!r}: {exc.strerror}") from exc
     model = onnx.load(str(out))
     info = {"producer": "feedvib export-policy", "obs_dim": str(obs_dim),
-            "action_dim": str(int(np.prod(policy.action_space.shape))),
+            "action_dim": str(arch["action_size"]),
             "lstm_layers": str(layers), "lstm_hidden": str(hidden),
-            "action_low": json.dumps(policy.action_space.low.tolist()),
-            "action_high": json.dumps(policy.action_space.high.tolist()),
+            "action_low": json.dumps(policy.meta["action"]["low"]),
+            "action_high": json.dumps(policy.meta["action"]["high"]),
             **(metadata or {})}
     for key, value in info.items():
         entry = model.metadata_props.add()
@@ -242,14 +242,13 @@ def export_onnx(policy: RecurrentActorCriticPolicy, onnx_path: str | Path,
     return out
 
 
-def compare_with_torch(policy: RecurrentActorCriticPolicy, onnx_path: str | Path,
-                       observations: np.ndarray, episode_starts: np.ndarray) -> float:
-    """Run ``policy.predict`` and the ONNX graph side by side, each carrying its own state.
+Reference = Any
+"""``step(obs (batch, obs_dim), episode_start (batch,)) -> (action, h, c)``, each as numpy."""
 
-    :param observations: (T, batch, obs_dim) observations in time order.
-    :param episode_starts: (T, batch) 1 where a new episode starts.
-    :return: the largest absolute difference over all actions and states.
-    """
+
+def _compare(onnx_path: str | Path, observations: np.ndarray, episode_starts: np.ndarray,
+             reference: Reference, layers: int, hidden: int) -> float:
+    """Largest |onnx − reference| over all actions and states, each side with its own state."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -257,28 +256,70 @@ def compare_with_torch(policy: RecurrentActorCriticPolicy, onnx_path: str | Path
     options.intra_op_num_threads = options.inter_op_num_threads = 1
     session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
     n_batch = observations.shape[1]
-    layers, hidden = policy.lstm_actor.num_layers, policy.lstm_actor.hidden_size
     h = np.zeros((layers, n_batch, hidden), np.float32)
     c = np.zeros_like(h)
-    torch_state: tuple[np.ndarray, ...] | None = None
     worst = 0.0
     for obs, start in zip(observations, episode_starts, strict=True):
         obs32 = np.asarray(obs, np.float32)
         start32 = np.asarray(start, np.float32)
         action, h, c = session.run(None, {"obs": obs32, "h": h, "c": c, "episode_start": start32})
-        torch_action, torch_state = policy.predict(obs32, state=torch_state,
-                                                   episode_start=start32.astype(bool),
-                                                   deterministic=True)
-        worst = max(worst, float(np.abs(action - torch_action.reshape(action.shape)).max()),
-                    float(np.abs(h - torch_state[0]).max()),
-                    float(np.abs(c - torch_state[1]).max()))
+        ref_action, ref_h, ref_c = reference(obs32, start32)
+        worst = max(worst, float(np.abs(action - ref_action.reshape(action.shape)).max()),
+                    float(np.abs(h - ref_h).max()), float(np.abs(c - ref_c).max()))
     return worst
 
 
-def feed_drive_observations(policy: RecurrentActorCriticPolicy, episodes: int = 2,
-                            seed: int = 0, config: Any = None) -> tuple[np.ndarray, np.ndarray]:
+def compare_with_torch(policy: RecurrentActorCriticPolicy, onnx_path: str | Path,
+                       observations: np.ndarray, episode_starts: np.ndarray) -> float:
+    """Run an SB3 ``policy.predict`` and the ONNX graph side by side.
+
+    :param observations: (T, batch, obs_dim) observations in time order.
+    :param episode_starts: (T, batch) 1 where a new episode starts.
+    :return: the largest absolute difference over all actions and states.
+    """
+    state: list[Any] = [None]
+
+    def reference(obs: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, ...]:
+        action, state[0] = policy.predict(obs, state=state[0], episode_start=start.astype(bool),
+                                          deterministic=True)
+        return action, state[0][0], state[0][1]
+
+    return _compare(onnx_path, observations, episode_starts, reference,
+                    policy.lstm_actor.num_layers, policy.lstm_actor.hidden_size)
+
+
+def compare_with_numpy(policy: PolicyFile, onnx_path: str | Path, observations: np.ndarray,
+                       episode_starts: np.ndarray) -> float:
+    """Run feedvib's numpy policy (one :class:`LstmPolicy` per batch column) and the ONNX graph
+    side by side: two independent implementations of the same file.
+
+    :param observations: (T, batch, obs_dim) observations in time order.
+    :param episode_starts: (T, batch) 1 where a new episode starts.
+    :return: the largest absolute difference over all actions and states.
+    """
+    from feedvib.evaluate.inference import LstmPolicy
+
+    columns = [LstmPolicy(policy) for _ in range(observations.shape[1])]
+
+    def reference(obs: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, ...]:
+        actions = [p.predict(o, episode_start=s[None])[0][0] for p, o, s in
+                   zip(columns, obs, start.astype(bool), strict=True)]
+        # (layers, hidden) per column → (layers, batch, hidden) as the graph's states.
+        h = np.stack([p.actor_state[0] for p in columns], axis=1)
+        c = np.stack([p.actor_state[1] for p in columns], axis=1)
+        return np.asarray(actions), h, c
+
+    arch = policy.architecture
+    return _compare(onnx_path, observations, episode_starts, reference, arch["lstm_layers"],
+                    arch["lstm_hidden_size"])
+
+
+def feed_drive_observations(policy: Any, episodes: int = 2, seed: int = 0,
+                            config: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """Observations of real ``FeedDriveEnv`` episodes driven by ``policy`` (deterministic).
 
+    :param policy: anything with SB3's ``predict`` for one env: an
+        :class:`~feedvib.evaluate.inference.LstmPolicy` or an SB3 policy.
     :param episodes: number of consecutive episodes (150 steps each by default).
     :param config: rig config or rig file of the env (default: the reference rig).
     :return: observations (T, 1, obs_dim) and episode starts (T, 1).
@@ -286,10 +327,11 @@ def feed_drive_observations(policy: RecurrentActorCriticPolicy, episodes: int = 
     from feedvib.envs.feed_drive import FeedDriveEnv
 
     env = FeedDriveEnv(config)
-    if env.observation_space.shape != policy.observation_space.shape:
-        raise InputError(f"the policy expects observations of shape "
-                         f"{policy.observation_space.shape}, the feed-drive env gives "
-                         f"{env.observation_space.shape}")
+    expected = (getattr(policy, "obs_dim", None)
+                or int(np.prod(policy.observation_space.shape)))
+    if env.observation_space.shape != (expected,):
+        raise InputError(f"the policy expects {expected} observations, the feed-drive env "
+                         f"gives {env.observation_space.shape[0]}")
     observations, starts = [], []
     state = None
     for episode in range(episodes):
@@ -310,46 +352,62 @@ def feed_drive_observations(policy: RecurrentActorCriticPolicy, episodes: int = 
 def export_policy(run: str | Path, onnx_path: str | Path, opset: int = DEFAULT_OPSET,
                   check_episodes: int = 2, tolerance: float = 1e-5,
                   config: Any = None) -> ExportResult:
-    """Export the policy of a training run to ONNX and check it against torch.
+    """Export the policy of a training run to ONNX and check it against the numpy policy.
 
-    :param run: a run folder (``best_model.zip`` or ``model.zip`` inside) or a model ``.zip``.
+    Reads only the run's weights-only policy file (``best_policy.json``, else
+    ``policy.json``); an old run folder with only SB3 zips is refused with the command that
+    converts it.
+
+    :param run: a run folder or its ``policy.json``.
     :param onnx_path: the ONNX file to write.
     :param opset: ONNX opset.
-    :param check_episodes: feed-drive episodes over which onnxruntime is compared with torch
-        (0 skips the check, e.g. for a policy of another env).
-    :param tolerance: largest accepted |onnx − torch| over actions and states.
-    :param config: rig config or file for the check episodes (default: the rig the run's
-        ``config.json`` records next to the model, else the reference rig).
-    :raises InputError: no model, not a recurrent policy.
-    :raises OutputError: the file cannot be written or does not match torch.
+    :param check_episodes: feed-drive episodes over which onnxruntime is compared with the
+        numpy policy (0 skips the check, e.g. for a policy of another env).
+    :param tolerance: largest accepted |onnx − numpy| over actions and states.
+    :param config: rig config or file for the check episodes (default: the rig the policy
+        file records, else the run's ``config.json``, else the reference rig).
+    :raises InputError: no or a broken policy file, an SB3 zip only.
+    :raises OutputError: the file cannot be written or does not match the numpy policy.
     """
     check_opset(opset)  # before loading anything
     if check_episodes < 0:
         raise InputError(f"--check-episodes must be ≥ 0, got {check_episodes}")
-    model_path = find_model(run)
+    policy_path = find_policy_file(run)
+    policy = read_policy_file(policy_path)
     if config is None:
-        config = run_rig(model_path.parent)
-    policy = load_recurrent_policy(model_path)
+        config = policy_rig(policy) or run_rig(policy_path.parent)
     out = export_onnx(policy, onnx_path, opset=opset,
-                      metadata={"source_model": model_path.name})
+                      metadata={"source_policy": policy_path.name})
     checked, worst = 0, float("nan")
     if check_episodes > 0:
-        import torch as th
+        from feedvib.evaluate.inference import LstmPolicy
 
-        threads = th.get_num_threads()
-        th.set_num_threads(1)  # batch-1 steps: extra threads only add contention
-        try:
-            observations, starts = feed_drive_observations(policy, check_episodes, config=config)
-            worst = compare_with_torch(policy, out, observations, starts)
-        finally:
-            th.set_num_threads(threads)
+        observations, starts = feed_drive_observations(LstmPolicy(policy), check_episodes,
+                                                       config=config)
+        worst = compare_with_numpy(policy, out, observations, starts)
         checked = len(observations)
         if not worst <= tolerance:
-            raise OutputError(f"the exported graph differs from the torch policy by {worst:.3g} "
+            raise OutputError(f"the exported graph differs from the policy file by {worst:.3g} "
                               f"(> {tolerance:g}); {str(out)!r} should not be deployed")
-    return ExportResult(onnx_path=out, model_path=model_path, opset=opset,
-                        obs_dim=int(np.prod(policy.observation_space.shape)),
-                        action_dim=int(np.prod(policy.action_space.shape)),
-                        lstm_layers=policy.lstm_actor.num_layers,
-                        lstm_hidden=policy.lstm_actor.hidden_size,
+    arch = policy.architecture
+    return ExportResult(onnx_path=out, policy_path=policy_path, opset=opset,
+                        obs_dim=arch["observation_size"], action_dim=arch["action_size"],
+                        lstm_layers=arch["lstm_layers"], lstm_hidden=arch["lstm_hidden_size"],
                         checked_steps=checked, max_abs_diff=worst)
+
+
+def policy_rig(policy: PolicyFile) -> Any:
+    """The rig a policy file records (None when it records none).
+
+    :raises InputError: the recorded rig is malformed.
+    """
+    from feedvib.config import rig_from_dict
+
+    data = policy.meta.get("rig")
+    if data is None:
+        return None
+    try:
+        return rig_from_dict(data, source=str(policy.path))
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise InputError(f"{str(policy.path)!r} holds no usable rig ({exc}); pass --rig") \
+            from None

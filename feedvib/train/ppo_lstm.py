@@ -15,6 +15,12 @@ Read top to bottom, a run is:
    moves (``eval.csv``, ``best_model.zip``), checkpoints, a progress bar; Ctrl-C saves a
    resumable checkpoint and ends the run cleanly,
 6. the final model (``model.zip``), a last evaluation and the plots.
+
+Next to each ``model.zip``/``best_model.zip`` of a ``ppo-lstm`` run goes its weights-only
+policy file (``policy.json`` + ``policy.safetensors``, ``best_policy.*``;
+:mod:`feedvib.policy_file`): what ``feedvib eval`` and ``export-policy`` read. The zips are
+kept for ``--resume`` only. The frame-stacked baselines (ppo, sac, ddpg) are for the
+comparison of training curves and are not deployable: they get no policy file.
 """
 
 from __future__ import annotations
@@ -58,6 +64,8 @@ class TrainResult:
     """True when Ctrl-C ended the run early (a resumable checkpoint was saved)."""
     model_path: Path
     """``model.zip`` (or the interrupt checkpoint)."""
+    policy_path: Path | None = None
+    """``policy.json``, the weights-only final policy (None: interrupted, or a baseline)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
@@ -152,8 +160,10 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                          f"--steps to continue it")
 
     # 5. Learn.
+    save_policy = None if stacked else policy_saver(config, rig)
     evaluator = PeriodicEval(run_dir, rig, config.eval_every_steps, config.eval_episodes,
-                             config.eval_seed, config.frame_stack if stacked else None)
+                             config.eval_seed, config.frame_stack if stacked else None,
+                             save_policy=save_policy)
     checkpoints = Checkpoints(run_dir, config.checkpoint_every_steps)
     stats_every = config.n_steps * config.n_envs if config.algo in ("ppo-lstm", "ppo") \
         else 10 * config.n_envs * rig.task.horizon_steps
@@ -194,6 +204,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
 
     # 6. Final model, a checkpoint to extend the run from, last evaluation, plots.
     model.save(run_dir / "model.zip")
+    policy_path = None if save_policy is None else save_policy(model, run_dir / "model.zip")
     if not checkpoint_path(run_dir, model.num_timesteps).exists():
         checkpoints.save()
     final = evaluator.last
@@ -203,7 +214,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     return TrainResult(run_dir, config.algo, model.num_timesteps, wall,
                        (model.num_timesteps - start_steps) / max(wall, 1e-9),
                        final.success_rate, final.mean_settling_s, final.median_settling_s,
-                       _best(evaluator), False, run_dir / "model.zip")
+                       _best(evaluator), False, run_dir / "model.zip", policy_path)
 
 
 def train_from_options(run_dir: Path, rig_path: Path | None = None,
@@ -244,6 +255,20 @@ def train_from_options(run_dir: Path, rig_path: Path | None = None,
 
 
 # --- the pieces ----------------------------------------------------------------------------
+
+
+def policy_saver(config: TrainConfig, rig: RigConfig) -> Any:
+    """``save(model, model_path) -> policy.json``: the weights-only file next to a saved zip,
+    recording the rig, the surrogate and the settings of this run."""
+    from feedvib.train.weights import save_policy_file, surrogate_document
+
+    settings = config.to_dict()
+    surrogate = surrogate_document(settings)
+
+    def save(model: Any, model_path: Path) -> Path:
+        return save_policy_file(model, model_path, rig, settings, surrogate)
+
+    return save
 
 
 def make_train_env(config: TrainConfig, rig: RigConfig) -> Any:

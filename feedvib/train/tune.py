@@ -19,7 +19,8 @@ concurrent workers from proposing the point another one is still evaluating.
 
 Outputs in the run folder: ``best_params.json`` (best value, its Optuna params and the
 ``TrainConfig`` settings that reproduce it), ``trials.csv``, ``optimization_history.png`` and,
-when this worker ran the best trial, ``best_model.zip`` (``feedvib export-policy`` reads it).
+when this worker ran the best trial, ``best_model.zip`` (for training on) and its weights-only
+``best_policy.json`` (what ``feedvib export-policy`` and ``feedvib eval`` read).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from feedvib.errors import DeviceError, InputError, OutputError
+from feedvib.policy_file import POLICY_FILES, read_policy_file, write_policy_file
 
 if TYPE_CHECKING:
     import optuna
@@ -390,7 +392,10 @@ def _learn(train_config: Any, rig: RigConfig, callback: Any) -> Any:
 
 
 def _save_trial(run_dir: Path, model: Any, train_config: Any, rig: RigConfig) -> None:
-    """``config.json`` (the layout of a training run's) and ``model.zip`` of a trial."""
+    """``config.json`` (the layout of a training run's), ``model.zip`` and its weights-only
+    ``policy.json`` (what ``export-policy`` and ``eval`` read) of a trial."""
+    from feedvib.train.ppo_lstm import policy_saver
+
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(
@@ -400,6 +405,7 @@ def _save_trial(run_dir: Path, model: Any, train_config: Any, rig: RigConfig) ->
     except OSError as exc:
         raise OutputError(f"cannot write the trial folder {str(run_dir)!r}: "
                           f"{exc.strerror}") from exc
+    policy_saver(train_config, rig)(model, run_dir / "model.zip")
 
 
 def run_study(config: TuneConfig, on_trial: Callable[[Any], None] | None = None) -> TuneResult:
@@ -498,6 +504,11 @@ def write_outputs(study: optuna.Study, result: TuneResult, out_dir: Path) -> dic
             raise OutputError(f"cannot copy the best model to {str(out_dir)!r}: "
                               f"{exc.strerror}") from exc
         paths["best_model"] = out_dir / "best_model.zip"
+    best_policy = best_model.with_name(POLICY_FILES[-1])
+    if best_policy.is_file():
+        # Written anew rather than copied: the JSON names its tensor file, whose name changes.
+        paths["best_policy"] = write_policy_file(read_policy_file(best_policy),
+                                                 out_dir / POLICY_FILES[0])
     return {k: str(v) for k, v in paths.items()}
 
 
