@@ -123,7 +123,11 @@ def load_recurrent_policy(model_path: str | Path) -> RecurrentActorCriticPolicy:
     from sb3_contrib import RecurrentPPO
 
     # RecurrentPPO.load rebuilds the stored policy class (stock or fast) exactly as saved.
-    policy = RecurrentPPO.load(path, device="cpu").policy
+    try:
+        policy = RecurrentPPO.load(path, device="cpu").policy
+    except Exception as exc:  # noqa: BLE001 - a damaged entry fails anywhere in SB3's set-up
+        raise InputError(f"{str(path)!r} is not a loadable RecurrentPPO model "
+                         f"({type(exc).__name__}: {str(exc)[:120]})") from None
     policy.set_training_mode(False)
     return policy
 
