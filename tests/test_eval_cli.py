@@ -12,7 +12,7 @@ import pytest
 
 from feedvib.cli import main
 from feedvib.config import reference_rig, to_toml
-from feedvib.evaluate.inference import LstmPolicy, load_recurrent_model
+from feedvib.evaluate.inference import LstmPolicy
 from feedvib.evaluate.session import EvalOptions, run_eval
 from feedvib.recording.reader import load_recording
 from feedvib.rig.plc import VirtualPlc
@@ -27,6 +27,7 @@ def policy_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny RecurrentPPO trained for a few hundred steps on the env: exercises the rl path."""
     from feedvib.envs import FeedDriveVecEnv
     from feedvib.train.fast_recurrent import FastRecurrentPPO
+    from feedvib.train.weights import save_policy_file
 
     run = tmp_path_factory.mktemp("runs") / "tiny"
     env = FeedDriveVecEnv(CFG, n_envs=4, seed=0)
@@ -35,6 +36,8 @@ def policy_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
                              policy_kwargs={"lstm_hidden_size": 16, "net_arch": [16]})
     model.learn(128)
     model.save(run / "model.zip")
+    # What `feedvib train` writes next to it, and the only file eval reads.
+    save_policy_file(model, run / "model.zip", CFG, None)
     return run
 
 
@@ -65,8 +68,10 @@ def test_rl_keeps_its_lstm_state_within_a_move_and_resets_it_between_moves(
     horizon = CFG.task.horizon_steps
     assert len(obs) == 3 * horizon
     # Stock SB3 predict, state carried step to step and reset at each move's first step,
-    # gives the actions the fast path sent.
-    model = load_recurrent_model(policy_run)
+    # gives the actions the fast path sent (the test's own zip: safe to unpickle).
+    from sb3_contrib import RecurrentPPO
+
+    model = RecurrentPPO.load(policy_run / "model.zip", device="cpu")
     state = None
     for k, o in enumerate(obs):
         action, state = model.predict(o[None], state=state,
@@ -76,7 +81,7 @@ def test_rl_keeps_its_lstm_state_within_a_move_and_resets_it_between_moves(
     # The critic's value is logged too.
     assert np.isfinite(policy["value"].to_numpy(dtype=float)).all()
     # Without the resets the actions would differ: the state matters.
-    fast = LstmPolicy(model.policy)
+    fast = LstmPolicy.load(policy_run)
     unreset = [fast.predict(o[None], episode_start=np.array([k == 0]))[0][0, 0]
                for k, o in enumerate(obs)]
     assert np.max(np.abs(np.array(unreset) - logged)) > 1e-4
@@ -165,7 +170,7 @@ def test_unreachable_plc_and_bad_policy_file_exit_2(tmp_path: Path,
     junk = tmp_path / "model.zip"
     junk.write_bytes(b"not a zip")
     code, _, err = _run(capsys, "--sim", "--policy", str(junk), "--methods", "rl")
-    assert code == 2 and "not a RecurrentPPO model" in err
+    assert code == 2 and "--weights-only" in err and len(err.strip().splitlines()) == 1
 
 
 def test_help_has_an_example(capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,8 +1,9 @@
 """The exported ONNX policy computes what the torch policy computes, in onnxruntime.
 
 Tiny RecurrentPPO models are trained here (a few hundred steps on the feed-drive env) so the
-test does not depend on a training run; the comparison runs real episodes, each side carrying
-its own LSTM state.
+test does not depend on a training run; the graph is built from their weights-only policy
+files, and compared over real episodes, each side carrying its own LSTM state, with the SB3
+torch policy and with feedvib's numpy policy.
 """
 
 from __future__ import annotations
@@ -22,14 +23,18 @@ from stable_baselines3 import PPO
 from feedvib.cli import main
 from feedvib.config import reference_rig
 from feedvib.envs import FeedDriveVecEnv
+from feedvib.evaluate.inference import LstmPolicy
+from feedvib.policy_file import load_policy
 from feedvib.task import observation_size
 from feedvib.train.export import (
+    compare_with_numpy,
     compare_with_torch,
     export_onnx,
     feed_drive_observations,
     load_recurrent_policy,
 )
 from feedvib.train.fast_recurrent import FastRecurrentPPO
+from feedvib.train.weights import policy_file_from_sb3, save_policy_file
 
 OBS_DIM = observation_size(reference_rig().task)
 
@@ -47,12 +52,14 @@ def one_torch_thread() -> Iterator[None]:
 
 @pytest.fixture(scope="module")
 def fast_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A run folder holding a fast RecurrentPPO trained for 256 steps (``model.zip``)."""
+    """A run folder holding a fast RecurrentPPO trained for 256 steps (``model.zip`` and its
+    ``policy.json``)."""
     run = tmp_path_factory.mktemp("run")
     model = FastRecurrentPPO("MlpLstmPolicy", FeedDriveVecEnv(n_envs=4, seed=0), **TINY,
                              policy_kwargs=dict(lstm_hidden_size=16, net_arch=[32]))
     model.learn(256)
     model.save(run / "model.zip")
+    save_policy_file(model, run / "model.zip", reference_rig(), None)
     return run
 
 
@@ -74,7 +81,7 @@ def test_cli_export_matches_torch_over_real_episodes(fast_run: Path, tmp_path: P
     report = json.loads(capsys.readouterr().out)
     assert report["checked_steps"] == 300  # two whole 150-step episodes
     assert report["max_abs_diff"] <= 1e-5
-    assert report["model_path"].endswith("model.zip")
+    assert report["policy_path"].endswith("policy.json")
 
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["obs", "h", "c", "episode_start"]
@@ -82,16 +89,20 @@ def test_cli_export_matches_torch_over_real_episodes(fast_run: Path, tmp_path: P
     meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     assert meta["lstm_hidden"] == "16" and meta["obs_dim"] == str(OBS_DIM)
 
-    # Independently of the command's own check: drive the ONNX graph over a fresh episode.
+    # Independently of the command's own check: drive the ONNX graph over fresh episodes and
+    # compare it with the SB3 torch policy of the zip (the test's own: safe to unpickle).
+    # Tolerance 1e-5: float32 LSTMs of two runtimes, rounding differs in the last bits.
     policy = load_recurrent_policy(fast_run / "model.zip")
     obs, starts = feed_drive_observations(policy, episodes=2, seed=99)
     assert compare_with_torch(policy, out, obs, starts) <= 1e-5
+    # The numpy policy eval deploys drives the same episodes as torch.
+    assert compare_with_numpy(load_policy(fast_run), out, obs, starts) <= 1e-5
 
 
 def test_stock_two_layer_lstm_batch_with_mid_sequence_starts(stock_two_layer: Path,
                                                              tmp_path: Path) -> None:
     policy = load_recurrent_policy(stock_two_layer)
-    out = export_onnx(policy, tmp_path / "stock.onnx")
+    out = export_onnx(policy_file_from_sb3(policy), tmp_path / "stock.onnx")
     # A batch of 3 rigs whose episodes start at different times (resets mid-sequence).
     env = FeedDriveVecEnv(n_envs=3, seed=5)
     obs = env.reset()
@@ -108,11 +119,13 @@ def test_stock_two_layer_lstm_batch_with_mid_sequence_starts(stock_two_layer: Pa
         start = dones.copy()
     worst = compare_with_torch(policy, out, np.asarray(observations), np.asarray(starts))
     assert worst <= 1e-5
+    # The numpy policy's two-layer LSTM, one instance per rig, against the same graph.
+    assert compare_with_numpy(policy_file_from_sb3(policy), out, np.asarray(observations),
+                              np.asarray(starts)) <= 1e-5
 
 
 def test_episode_start_resets_the_state(fast_run: Path, tmp_path: Path) -> None:
-    policy = load_recurrent_policy(fast_run / "model.zip")
-    out = export_onnx(policy, tmp_path / "p.onnx")
+    out = export_onnx(load_policy(fast_run), tmp_path / "p.onnx")
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(2, OBS_DIM)).astype(np.float32)
@@ -131,30 +144,44 @@ def test_episode_start_resets_the_state(fast_run: Path, tmp_path: Path) -> None:
     assert np.all(np.abs(reset[0]) <= 1.0)  # actions are clipped to the action box
 
 
-def test_bad_runs_exit_2_with_one_line(tmp_path: Path, cli_error_line) -> None:
+def test_bad_runs_exit_2_with_one_line(tmp_path: Path, cli_error_line,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
     out = str(tmp_path / "p.onnx")
     assert "does not exist" in cli_error_line(["export-policy", str(tmp_path / "nope"),
                                                     "-o", out])
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert "no model" in cli_error_line(["export-policy", str(empty), "-o", out])
+    assert "holds no best_policy.json or policy.json" in cli_error_line(
+        ["export-policy", str(empty), "-o", out])
+    assert "-o FILE.onnx" in cli_error_line(["export-policy", str(empty)])
     junk = tmp_path / "junk.zip"
     junk.write_text("not a zip")
-    assert "not an SB3 model" in cli_error_line(["export-policy", str(junk), "-o", out])
+    assert "--weights-only" in cli_error_line(["export-policy", str(junk), "-o", out])
+    # The conversion refuses what is not a recurrent SB3 model (after its warning line).
+    assert "not an SB3 model" in _weights_only_error(junk, capsys)
     ppo = PPO("MlpPolicy", FeedDriveVecEnv(n_envs=1, seed=0), n_steps=16, batch_size=16,
               device="cpu")
     ppo.save(tmp_path / "ppo.zip")
-    assert "not a recurrent" in cli_error_line(["export-policy", str(tmp_path / "ppo.zip"),
-                                                     "-o", out])
+    assert "not a recurrent" in _weights_only_error(tmp_path / "ppo.zip", capsys)
+
+
+def _weights_only_error(path: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    """The conversion's error line, after its one warning line (both on stderr)."""
+    with pytest.raises(SystemExit) as exc:
+        main(["export-policy", str(path), "--weights-only"])
+    warning, error = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and "unpickles" in warning and error.startswith("error: ")
+    return error
 
 
 def test_actions_beyond_the_box_are_clipped_like_predict(fast_run: Path, tmp_path: Path) -> None:
     policy = load_recurrent_policy(fast_run / "model.zip")
     with th.no_grad():  # push the Gaussian's mean far outside [-1, 1], both ways
         policy.action_net.bias.fill_(3.0)
-    out = export_onnx(policy, tmp_path / "big.onnx")
+    out = export_onnx(policy_file_from_sb3(policy), tmp_path / "big.onnx")
     obs, starts = feed_drive_observations(policy, episodes=1, seed=4)
     assert compare_with_torch(policy, out, obs, starts) <= 1e-5
+    assert LstmPolicy(policy_file_from_sb3(policy)).step(obs[0, 0])[0] == 1.0
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     zeros = np.zeros((1, 1, 16), np.float32)
     action = session.run(None, {"obs": obs[0], "h": zeros, "c": zeros,

@@ -19,6 +19,9 @@ import pytest
 
 from feedvib.cli import main
 from feedvib.config import RandomizeParams, reference_rig
+from feedvib.errors import InputError
+from feedvib.evaluate.inference import LstmPolicy
+from feedvib.policy_file import find_policy_file, read_policy_file
 from feedvib.task import observation_size
 from feedvib.train.callbacks import latest_checkpoint, read_csv
 from feedvib.train.config import TrainConfig, load_train_config
@@ -41,8 +44,11 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     config = TrainConfig(run_dir=str(run), total_steps=1200, seed=3, **TINY)
     result = train(config, rig=rig, progress=False)
     assert result.steps == 1200 and not result.interrupted
-    for name in ("config.json", "model.zip", "best_model.zip", "eval.csv", "training.csv"):
+    for name in ("config.json", "model.zip", "best_model.zip", "eval.csv", "training.csv",
+                 "policy.json", "policy.safetensors", "best_policy.json",
+                 "best_policy.safetensors"):
         assert (run / name).exists(), name
+    assert result.policy_path == run / "policy.json"
     assert _png(run / "training.png") and _png(run / "eval_traces.png")
     assert list((run / "tb").rglob("events.out.tfevents.*"))
     assert latest_checkpoint(run).name == "step_0000001200.zip"
@@ -63,6 +69,22 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     action, state = model.predict(np.zeros((2, observation_size(reference_rig().task)), np.float32),
                                   deterministic=True)
     assert action.shape == (2, 1) and state[0].shape == (1, 2, 16)
+    # The weights-only file of the final model acts like it (float32 paths: atol 1e-5) and
+    # records the rig and the settings of the run.
+    policy = read_policy_file(run / "policy.json")
+    assert policy.meta["train"] == config.to_dict() and policy.meta["rig"] == saved["rig"]
+    assert policy.meta["source"]["num_timesteps"] == 1200
+    fast = LstmPolicy(policy)
+    rng = np.random.default_rng(0)
+    observations = rng.uniform(-1, 1, (20, observation_size(reference_rig().task)))
+    observations = observations.astype(np.float32)
+    state = None
+    for k, obs in enumerate(observations):
+        start = np.array([k == 0])
+        expected, state = model.predict(obs[None], state=state, episode_start=start,
+                                        deterministic=True)
+        np.testing.assert_allclose(fast.predict(obs[None], episode_start=start)[0], expected,
+                                   rtol=0, atol=1e-5)
 
     # Resume with more steps: continues from the checkpoint, appends to eval.csv.
     more = train_from_options(run, steps=1800, resume=True, progress=False)
@@ -91,6 +113,10 @@ def test_frame_stacked_baselines_train(tmp_path: Path, algo: str) -> None:
     result = train(config, progress=False)
     assert result.steps >= 600 and _png(tmp_path / algo / "eval_traces.png")
     assert read_csv(tmp_path / algo / "eval.csv")["steps"].tolist() == [result.steps]
+    # Not deployable: no weights-only file, and eval says why.
+    assert result.policy_path is None and not (tmp_path / algo / "policy.json").exists()
+    with pytest.raises(InputError, match="does not deploy"):
+        find_policy_file(tmp_path / algo)
 
 
 def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path: Path) -> None:

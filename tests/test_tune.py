@@ -64,17 +64,17 @@ def test_local_study_outputs_and_resume(tmp_path: Path, capsys: pytest.CaptureFi
         study_name="tune-a", storage=_journal(run / "study.journal")).trials]
     assert numbers == [0, 1, 2]
 
-    # The tuning folder is a run folder for export-policy (best_model.zip).
+    # The tuning folder is a run folder for export-policy (best_policy.json).
     main(["export-policy", str(run), "-o", str(tmp_path / "p.onnx"), "--check-episodes", "1",
           "--json"])
     exported = json.loads(capsys.readouterr().out)
-    assert exported["model_path"].endswith("best_model.zip")
+    assert exported["policy_path"].endswith("best_policy.json")
     assert exported["max_abs_diff"] <= 1e-5
-    # So is each trial's folder (model.zip, and config.json naming the rig of the check).
+    # So is each trial's folder (policy.json, naming the rig of the check).
     main(["export-policy", first["best_run_dir"], "-o", str(tmp_path / "t.onnx"),
           "--check-episodes", "1", "--json"])
     exported = json.loads(capsys.readouterr().out)
-    assert exported["model_path"].endswith("model.zip") and exported["checked_steps"] == 150
+    assert exported["policy_path"].endswith("/policy.json") and exported["checked_steps"] == 150
 
 
 def test_median_pruner_stops_a_trial_below_earlier_ones(tmp_path: Path,
