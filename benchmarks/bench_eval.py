@@ -4,11 +4,12 @@ Targets (issue 8): inference p99 ≤ 1 ms and no late steps over N moves on loop
 
 Stock alternative measured in the same run: calling SB3's ``model.predict`` once per step
 (with the LSTM state passed in and out as numpy, as SB3's own evaluation does) against
-feedvib's :class:`~feedvib.evaluate.inference.LstmPolicy` (states kept as torch tensors,
-deterministic actor + critic under ``inference_mode``), on the same observations of a real
-episode. The network is the size ``feedvib train`` builds by default (its ``TrainConfig``);
-timing does not depend on how well it was trained, so the bench builds it untrained unless
-``FEEDVIB_BENCH_POLICY`` names a run folder.
+feedvib's :class:`~feedvib.evaluate.inference.LstmPolicy` (the deterministic actor and the
+critic in numpy, from the weights-only policy file, states kept inside), on the same
+observations of a real episode. The network is the size ``feedvib train`` builds by default
+(its ``TrainConfig``); timing does not depend on how well it was trained, so the bench builds
+it untrained unless ``FEEDVIB_BENCH_POLICY`` names a run folder of one's own (its SB3 zip is
+unpickled for the stock comparison: only for runs one trusts).
 
 The loop part runs :class:`~feedvib.evaluate.runner.Runner` — the code ``feedvib eval --ads``
 runs — with the fast policy against the virtual PLC in its own process (``feedvib rig serve``,
@@ -43,9 +44,12 @@ def _model() -> Any:
     """The policy to time: a trained run if given, else the default architecture untrained."""
     path = os.environ.get("FEEDVIB_BENCH_POLICY")
     if path:
-        from feedvib.evaluate.inference import load_recurrent_model
+        from feedvib.policy_file import MODEL_FILES
+        from feedvib.train.fast_recurrent import FastRecurrentPPO
 
-        return load_recurrent_model(path)
+        run = Path(path)
+        zips = [run / name for name in MODEL_FILES if (run / name).is_file()]
+        return FastRecurrentPPO.load(zips[0] if zips else run, device="cpu")
     from feedvib.envs import FeedDriveVecEnv
     from feedvib.train.config import TrainConfig
     from feedvib.train.fast_recurrent import FastRecurrentPPO
@@ -54,6 +58,14 @@ def _model() -> Any:
     env = FeedDriveVecEnv(reference_rig(), n_envs=1, seed=0)
     return FastRecurrentPPO("MlpLstmPolicy", env, seed=0, device="cpu", policy_kwargs={
         "lstm_hidden_size": cfg.lstm_hidden_size, "net_arch": list(cfg.net_arch)})
+
+
+def _fast(model: Any) -> Any:
+    """The deployed policy of ``model``: its weights-only file, run in numpy."""
+    from feedvib.evaluate.inference import LstmPolicy
+    from feedvib.train.weights import policy_file_from_sb3
+
+    return LstmPolicy(policy_file_from_sb3(model.policy))
 
 
 def _ms(values_s: np.ndarray) -> dict[str, float]:
@@ -67,9 +79,9 @@ def inference(model: Any) -> dict[str, Any]:
     """Per-step time of the fast path and of stock ``model.predict`` on real observations."""
     from feedvib.envs import FeedDriveEnv
     from feedvib.envs.rollout import rollout
-    from feedvib.evaluate.inference import LstmPolicy, Sb3Policy
+    from feedvib.evaluate.inference import Sb3Policy
 
-    fast, stock = LstmPolicy(model.policy), Sb3Policy(model)
+    fast, stock = _fast(model), Sb3Policy(model)
     env = FeedDriveEnv(reference_rig())
     observations = np.concatenate([rollout(env, fast, seed=s).observation[:-1]
                                    for s in range(INFERENCE_STEPS // 150 + 1)])
@@ -115,7 +127,6 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
             finally:
                 timelines.append(self.timeline)
     from feedvib.ads.safety import SafeAxis
-    from feedvib.evaluate.inference import LstmPolicy
     from feedvib.evaluate.metrics import summarize
     from feedvib.evaluate.runner import (
         Runner,
@@ -146,7 +157,7 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
                 with SafeAxis(axis, rig) as safe, StealSampler() as steal_log:
                     runner = Runner(safe, rig, StateDeflection(),
                                     settings=RunnerSettings(rt_priority=RT_PRIORITY))
-                    result = runner.run({"rl": LstmPolicy(model.policy)},
+                    result = runner.run({"rl": _fast(model)},
                                         plan_moves(rig, n_moves, seed=0))
             finally:
                 runner_module.ControlLoop = ControlLoop

@@ -50,6 +50,7 @@ def run() -> dict[str, Any]:
         load_recurrent_policy,
     )
     from feedvib.train.ppo_lstm import make_model, make_train_env
+    from feedvib.train.weights import policy_file_from_sb3
 
     th.set_num_threads(1)
     rig = reference_rig()
@@ -59,7 +60,8 @@ def run() -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         model.save(Path(tmp) / "model.zip")
         policy = load_recurrent_policy(Path(tmp) / "model.zip")
-        onnx_path = export_onnx(policy, Path(tmp) / "policy.onnx")
+        # The graph is built from the weights-only file, as `feedvib export-policy` builds it.
+        onnx_path = export_onnx(policy_file_from_sb3(policy), Path(tmp) / "policy.onnx")
         observations, starts = feed_drive_observations(policy, EPISODES, seed=7, config=rig)
         max_diff = compare_with_torch(policy, onnx_path, observations, starts)
 
