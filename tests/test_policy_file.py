@@ -11,10 +11,14 @@ which does, is the positive control that the payload is live.
 from __future__ import annotations
 
 import base64
+import hashlib
 import json
+import os
 import pathlib
 import pickle
 import shutil
+import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -38,6 +42,7 @@ from feedvib.policy_file import (
 from feedvib.train.fast_recurrent import FastRecurrentPPO
 from feedvib.train.weights import policy_file_from_sb3, save_policy_file
 
+ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(n_steps=32, batch_size=64, n_epochs=1, device="cpu")
 ARCHITECTURES = {
     "critic-lstm": dict(lstm_hidden_size=16, net_arch=[32]),
@@ -296,8 +301,6 @@ def test_a_tensor_file_that_is_not_safetensors(clean_run: Path, tmp_path: Path) 
     shutil.copytree(clean_run, run)
     policy = read_policy_file(run / "policy.json")
     (run / "policy.safetensors").write_bytes(b"\xff" * 64)
-    import hashlib
-
     policy.meta["tensors"]["sha256"] = hashlib.sha256(b"\xff" * 64).hexdigest()
     (run / "policy.json").write_text(json.dumps(policy.meta))
     with pytest.raises(InputError, match="not a safetensors file"):
@@ -334,3 +337,14 @@ def test_baseline_runs_are_not_deployable(tmp_path: Path, cli_error_line) -> Non
     (run / "model.zip").write_bytes(b"whatever")
     line = cli_error_line(["eval", "--sim", "--policy", str(run), "--methods", "rl"])
     assert "'sac'" in line and "does not deploy" in line
+
+
+def test_loading_for_deployment_imports_neither_torch_nor_sb3(clean_run: Path) -> None:
+    """The layering: evaluation reads the file without the training stack (fresh process)."""
+    code = ("import sys; from feedvib.evaluate.inference import LstmPolicy; "
+            f"p = LstmPolicy.load({str(clean_run)!r}); p.step([0.0] * p.obs_dim); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & "
+            "{'torch', 'stable_baselines3', 'sb3_contrib', 'cloudpickle'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert out.stdout.strip() == "[]", out.stderr
