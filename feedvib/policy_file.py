@@ -243,6 +243,8 @@ def write_policy_file(policy: PolicyFile, json_path: str | Path) -> Path:
     The tensors go first and the JSON, which names the tensor file and its SHA-256, last, each
     through a temporary file and a rename, so a reader never sees half a policy.
 
+    Afterwards ``policy.meta`` is the document written and ``policy.path`` is ``json_path``.
+
     :raises InputError: the policy fails its kind's check (nothing is written).
     :raises OutputError: the files cannot be written.
     """
@@ -306,7 +308,7 @@ def read_policy_file(json_path: str | Path) -> PolicyFile:
                          f" (written by feedvib {written_by}); this feedvib {__version__} "
                          f"reads version {FORMAT_VERSION}")
     kind = meta.get("kind")
-    check = KINDS.get(kind)  # type: ignore[arg-type]
+    check = KINDS.get(kind) if isinstance(kind, str) else None
     if check is None:
         raise InputError(f"{str(path)!r} holds a policy of kind {kind!r}, written by feedvib "
                          f"{written_by}; this feedvib {__version__} reads only kinds "
@@ -349,7 +351,8 @@ def find_policy_file(run: str | Path) -> Path:
     if path.is_file():
         if path.suffix == ".zip":
             raise InputError(_convert_hint(path, path))
-        return path
+        # The tensor file given for its policy: the JSON beside it says what the tensors are.
+        return path.with_suffix(".json") if path.suffix == ".safetensors" else path
     if not path.exists():
         raise InputError(f"policy run {str(path)!r} does not exist; train one with "
                          f"`feedvib train -o {path}`")

@@ -24,7 +24,7 @@ def test_quick_demo_runs_every_stage_and_writes_the_report(tmp_path: Path) -> No
     assert stages == ["1/6 calibrate", "2/6 record", "3/6 fit", "4/6 train", "5/6 eval",
                       "6/6 robustness"]
     assert (work / "camera.yaml").is_file() and (work / "surrogate.json").is_file()
-    assert any((work / "run").glob("*.zip"))
+    assert any((work / "run").glob("*.zip")) and (work / "run" / "policy.json").is_file()
     for folder in ("report", "report-sim"):
         data = json.loads((work / folder / "results.json").read_text())
         assert set(data["tables"][0]["methods"]) >= {"rl", "optimal"}
