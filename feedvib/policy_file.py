@@ -32,7 +32,8 @@ command to the network's output). A file of a kind this feedvib does not know is
 the kind and the feedvib version that wrote it.
 
 This module imports neither torch nor SB3: evaluation and export read it without the
-training stack (docs/design.md §6).
+training stack: the policy is the artifact that flows from train/ to evaluate/ (docs/design.md
+§2).
 """
 
 from __future__ import annotations
@@ -350,6 +351,11 @@ def find_policy_file(run: str | Path) -> Path:
     path = Path(run)
     if path.is_file():
         if path.suffix == ".zip":
+            beside = policy_path_for_model(path)
+            if beside.is_file():
+                raise InputError(f"{str(path)!r} is SB3's pickled model, which deployment "
+                                 f"does not open; pass its weights-only {str(beside)!r} or "
+                                 "the run folder")
             raise InputError(_convert_hint(path, path))
         # The tensor file given for its policy: the JSON beside it says what the tensors are.
         return path.with_suffix(".json") if path.suffix == ".safetensors" else path

@@ -229,6 +229,9 @@ def test_deployment_never_runs_the_planted_pickle(clean_run: Path, tmp_path: Pat
         assert code == 0, err
         code, _, err = _cli(capsys, *export_args)
         assert code == 0 and onnx_path.is_file(), err
+        code, _, err = _cli(capsys, "eval", "--sim", "--policy", str(run / "model.zip"),
+                            "--methods", "rl")
+        assert code == 2 and "pass its weights-only" in err and "policy.json" in err
     else:
         with pytest.raises(InputError, match="--weights-only"):
             LstmPolicy.load(run)

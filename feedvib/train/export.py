@@ -54,7 +54,7 @@ OUTPUT_NAMES = ("action", "h_out", "c_out")
 
 @dataclass(frozen=True)
 class ExportResult:
-    """What :func:`export_policy` wrote and how well it matches the torch policy."""
+    """What :func:`export_policy` wrote and how well it matches the numpy policy."""
 
     onnx_path: Path
     policy_path: Path
@@ -65,7 +65,7 @@ class ExportResult:
     lstm_layers: int
     lstm_hidden: int
     checked_steps: int
-    """Steps compared between onnxruntime and torch (0 when the check was skipped)."""
+    """Steps compared between onnxruntime and the numpy policy (0: the check was skipped)."""
     max_abs_diff: float
     """Largest |onnx − numpy policy| over actions and states in the check (NaN when
     skipped)."""
