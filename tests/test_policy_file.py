@@ -11,6 +11,7 @@ which does, is the positive control that the payload is live.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import hashlib
 import json
 import os
@@ -29,7 +30,7 @@ from sb3_contrib.common.recurrent.type_aliases import RNNStates
 
 from feedvib import __version__
 from feedvib.cli import main
-from feedvib.config import reference_rig
+from feedvib.config import reference_rig, to_toml
 from feedvib.envs import FeedDriveEnv, FeedDriveVecEnv
 from feedvib.errors import FeedvibError, InputError
 from feedvib.evaluate.inference import LstmPolicy
@@ -351,3 +352,13 @@ def test_loading_for_deployment_imports_neither_torch_nor_sb3(clean_run: Path) -
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert out.stdout.strip() == "[]", out.stderr
+
+
+def test_eval_refuses_a_policy_of_another_observation_size(clean_run: Path, tmp_path: Path,
+                                                          cli_error_line) -> None:
+    rig = reference_rig()
+    other = rig.replace(task=dataclasses.replace(rig.task, deflection_history=3))
+    (tmp_path / "short.toml").write_text(to_toml(other))
+    line = cli_error_line(["eval", "--sim", "--rig", str(tmp_path / "short.toml"), "--policy",
+                           str(clean_run), "--methods", "rl", "--moves", "1"])
+    assert "takes 9 observations" in line and "gives 7" in line

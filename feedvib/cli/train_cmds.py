@@ -46,7 +46,8 @@ def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None,
         console.print(f"{'interrupted' if result.interrupted else 'trained'} {result.steps} "
                       f"steps ({result.steps_per_s:.0f} steps/s): success "
                       f"{100 * result.success_rate:.1f} %, mean settling "
-                      f"{result.mean_settling_s:.2f} s -> {result.model_path}")
+                      f"{result.mean_settling_s:.2f} s -> "
+                      f"{result.policy_path or result.model_path}")
     if result.interrupted:
         console.print(f"resume with: feedvib train -o {run_dir} --resume")
         sys.exit(130)
