@@ -86,8 +86,12 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
         np.testing.assert_allclose(fast.predict(obs[None], episode_start=start)[0], expected,
                                    rtol=0, atol=1e-5)
 
-    # Resume with more steps: continues from the checkpoint, appends to eval.csv.
+    # Resume with more steps: continues from the checkpoint, appends to eval.csv; a run
+    # folder from before the weights-only format gets its best model's file on the way.
+    (run / "best_policy.json").unlink()
     more = train_from_options(run, steps=1800, resume=True, progress=False)
+    assert read_policy_file(run / "best_policy.json").meta["source"]["model_file"] == \
+        "best_model.zip"
     assert more.steps == 1800
     assert read_csv(run / "eval.csv")["steps"].tolist() == [600, 1200, 1800]
     assert load_train_config(run / "config.json").total_steps == 1200  # the record stays

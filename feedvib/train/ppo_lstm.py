@@ -35,6 +35,7 @@ from typing import Any
 
 from feedvib.config import RigConfig, rig_from_dict
 from feedvib.errors import ConfigError, InputError, OutputError
+from feedvib.policy_file import policy_path_for_model
 from feedvib.train.config import TrainConfig, load_train_config, train_config_from_dict
 
 
@@ -161,6 +162,13 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
 
     # 5. Learn.
     save_policy = None if stacked else policy_saver(config, rig)
+    best_zip = run_dir / "best_model.zip"
+    if (save_policy is not None and best_zip.is_file()
+            and not policy_path_for_model(best_zip).is_file()):
+        # A run from before the weights-only format: resuming unpickles this run's own zips
+        # anyway, so give its best model the file deployment reads (else eval would silently
+        # fall back to the final model).
+        save_policy(algo_class(config.algo).load(best_zip, device="cpu"), best_zip)
     evaluator = PeriodicEval(run_dir, rig, config.eval_every_steps, config.eval_episodes,
                              config.eval_seed, config.frame_stack if stacked else None,
                              save_policy=save_policy)

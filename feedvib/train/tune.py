@@ -332,8 +332,8 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
     ``make_model``), so a trial trains exactly the agent ``feedvib train`` trains, without a
     run's TensorBoard logs, checkpoints and plots (a trial is not resumed, and those would
     cost more than a small trial's training). Each trial's folder
-    ``RUN/trials/<study>/<number>`` holds ``config.json`` (as a training run writes it) and
-    the final ``model.zip``.
+    ``RUN/trials/<study>/<number>`` holds ``config.json`` (as a training run writes it), the
+    final ``model.zip`` and its weights-only ``policy.json``.
     """
     import optuna
     import torch as th
