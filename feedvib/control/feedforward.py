@@ -235,6 +235,14 @@ class FeedforwardPolicy:
         self.inner = inner
         self.planner = planner
         self.tracker = PlanTracker(planner, batch_size)
+        self.last_input: np.ndarray | None = None
+        """The inner policy's input of the last call: the observations with the plan's view."""
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of the task observation this policy takes (the inner one's, less the
+        plan's channels)."""
+        return int(self.inner.obs_dim) - N_FEATURES
 
     @property
     def last_value(self) -> float:
@@ -258,7 +266,7 @@ class FeedforwardPolicy:
                   else np.asarray(episode_start, dtype=bool).reshape(-1))
         if starts.any():
             self.tracker.start(obs, np.flatnonzero(starts))
-        extended = self.tracker.features(obs)
+        extended = self.last_input = self.tracker.features(obs)
         correction, state = self.inner.predict(extended, state=state, episode_start=starts,
                                                deterministic=deterministic)
         action = self.tracker.action(np.asarray(correction, dtype=np.float64).reshape(-1))

@@ -4,7 +4,7 @@ Each callback does one thing and writes into the run folder:
 
 * :class:`TrainingStats` → ``training.csv`` (episode reward, deflection, velocity commands,
   entropy loss over steps: the curves of the paper's Figure 4),
-* :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip``,
+* :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip`` (with ``best_policy.json``),
 * :class:`Checkpoints` → ``checkpoints/step_<N>.zip`` (resumable),
 * :class:`RichProgress` → a progress bar with the latest success rate and settling time,
 * :class:`ExplorationSchedule` → caps the Gaussian policy's standard deviation over training,
@@ -127,15 +127,20 @@ class PeriodicEval(BaseCallback):
     :param deployable: ``(model, n_envs) -> policy`` that runs the moves (e.g. the plan plus
         the model's correction); None: the model itself.
     :param distance_grid_mm: draw the moves' distances from these values (as training does).
+    :param save_policy: ``save_policy(model, model_path)`` after each save of
+        ``best_model.zip``: writes its weights-only file (``best_policy.json``), what
+        deployment reads.
     """
 
     def __init__(self, run_dir: Path, config: RigConfig, every_steps: int, n_moves: int,
                  seed: int, frame_stack: int | None = None,
                  deployable: Callable[[Any, int], Any] | None = None,
-                 distance_grid_mm: np.ndarray | None = None) -> None:
+                 distance_grid_mm: np.ndarray | None = None,
+                 save_policy: Callable[[Any, Path], Any] | None = None) -> None:
         super().__init__()
         self.deployable = deployable
         self.distance_grid_mm = distance_grid_mm
+        self.save_policy = save_policy
         self.run_dir = run_dir
         self.config = config
         self.every_steps = every_steps
@@ -187,6 +192,8 @@ class PeriodicEval(BaseCallback):
         if key > self.best_key:
             self.best_key = key
             self.model.save(self.run_dir / "best_model.zip")
+            if self.save_policy is not None:
+                self.save_policy(self.model, self.run_dir / "best_model.zip")
         return result
 
 
