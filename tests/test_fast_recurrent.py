@@ -290,5 +290,10 @@ def test_save_and_load_keep_the_fast_policy(tmp_path) -> None:
     obs = np.random.default_rng(0).normal(size=(3, 3)).astype(np.float32)
     a1, s1 = model.predict(obs, deterministic=True)
     a2, s2 = loaded.predict(obs, deterministic=True)
-    np.testing.assert_array_equal(a1, a2)
-    np.testing.assert_array_equal(s1[0], s2[0])
+    assert isinstance(loaded.policy.optimizer, th.optim.Adam)
+    # Trained and loaded weights are the same numbers in differently placed tensors; BLAS may
+    # pick another kernel (summation order) for them: equal to float32 rounding, not bit-exact.
+    for p_m, p_l in zip(model.policy.parameters(), loaded.policy.parameters(), strict=True):
+        np.testing.assert_array_equal(p_l.detach().numpy(), p_m.detach().numpy())
+    np.testing.assert_allclose(a2, a1, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(s2[0], s1[0], rtol=1e-6, atol=1e-6)

@@ -150,6 +150,57 @@ def test_unsupported_optimisers_take_the_stock_update() -> None:
     assert not FlatAdam.supports(th.optim.Adam([th.nn.Parameter(th.zeros(3, dtype=th.float64))]))
 
 
+def _misaligned_policy_params() -> list[th.nn.Parameter]:
+    # Odd sizes first (a one-element log_std as in the policy), so that packed slots would
+    # start at offsets that are not multiples of 16 float32.
+    g = th.Generator().manual_seed(2)
+    return [th.nn.Parameter(th.randn(s, generator=g)) for s in [(1,), (3, 5), (7,), (16,)]]
+
+
+def test_flat_adam_slots_are_64_byte_aligned_and_gradients_accumulate() -> None:
+    params = _misaligned_policy_params()
+    optimizer = th.optim.Adam(params, lr=1e-2)
+    flat = FlatAdam(optimizer)
+    assert flat.param.data_ptr() % 64 == 0 and flat.grad.data_ptr() % 64 == 0
+    for p in params:
+        assert p.data_ptr() % 64 == 0 and p.grad.data_ptr() % 64 == 0
+        state = optimizer.state[p]
+        assert state["exp_avg"].data_ptr() % 64 == 0
+        assert state["exp_avg_sq"].data_ptr() % 64 == 0
+    x = th.linspace(-1.0, 1.0, 5)
+    # Two backward passes accumulate into the flat gradient's views: twice the closed form.
+    for _ in range(2):
+        loss = (params[0] * (params[1] @ x).sum() + params[2].square().sum()
+                + params[3].sum())
+        loss.backward()
+    expected = [2 * (params[1] @ x).sum().reshape(1), 2 * params[0] * x.expand(3, 5),
+                2 * 2 * params[2], th.full((16,), 2.0)]
+    expected = [g.detach() for g in expected]
+    for p, g in zip(params, expected, strict=True):
+        # Autograd's products against the closed form: float32 rounding.
+        th.testing.assert_close(p.grad, g, rtol=1e-6, atol=1e-6)
+    # The flat gradient holds them (the padding between slots stays zero).
+    assert float(flat.grad.square().sum()) == pytest.approx(
+        sum(float(g.square().sum()) for g in expected), rel=1e-6)
+    before = [p.detach().clone() for p in params]
+    flat.step()
+    assert flat.bound()
+    for p, b in zip(params, before, strict=True):
+        assert p.data_ptr() % 64 == 0
+        # Adam's first step moves every element by lr against its gradient's sign.
+        th.testing.assert_close(p.detach(), b - 1e-2 * th.sign(p.grad), rtol=1e-5, atol=1e-5)
+
+
+def test_flat_adam_stays_aligned_through_training() -> None:
+    model = FastRecurrentPPO("MlpLstmPolicy", _env(), **HYPER)
+    model.learn(N_STEPS * N_ENVS)
+    flat = model._flat_adam
+    assert flat is not None and flat.bound()
+    for name, p in model.policy.named_parameters():
+        assert p.data_ptr() % 64 == 0, name
+        assert p.grad is not None and p.grad.data_ptr() % 64 == 0, name
+
+
 def test_one_update_matches_stock_on_feed_drive() -> None:
     """Our hyperparameters' shape (one episode per rollout, several sequences per padded
     minibatch, gradient clipping at 0.5), smaller: stock train() and the fast one from the

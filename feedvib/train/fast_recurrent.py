@@ -309,6 +309,37 @@ class NumpyPolicyStep:
         return _run_numpy_mlp(_run_numpy_mlp(h_new, self.vf_layers), self.value_layer)
 
 
+ALIGN_BYTES = 64
+"""Alignment of every parameter slot in :class:`FlatAdam`'s buffers (a cache line, and the
+alignment torch's CPU allocator gives a fresh tensor)."""
+
+
+def _aligned_offsets(numels: list[int], item_bytes: int = 4) -> tuple[list[int], int]:
+    """Element offsets of consecutive slots of ``numels`` elements, each rounded up to a
+    multiple of :data:`ALIGN_BYTES`, and the total length.
+
+    :param numels: elements per slot.
+    :param item_bytes: bytes per element (4 for float32).
+    """
+    step = ALIGN_BYTES // item_bytes
+    offsets, total = [], 0
+    for n in numels:
+        offsets.append(total)
+        total += -(-n // step) * step
+    return offsets, total
+
+
+def _aligned_zeros(n: int, dtype: th.dtype) -> th.Tensor:
+    """A zero CPU tensor of ``n`` elements whose data starts at an :data:`ALIGN_BYTES`
+    boundary (sliced out of a slightly longer one: the allocator's alignment is not part
+    of torch's API)."""
+    item = th.empty(0, dtype=dtype).element_size()
+    spare = ALIGN_BYTES // item
+    raw = th.zeros(n + spare, dtype=dtype)
+    start = (-raw.data_ptr() % ALIGN_BYTES) // item
+    return raw[start:start + n]
+
+
 class FlatAdam:
     """A policy's ``torch.optim.Adam`` stepped as ONE tensor.
 
@@ -332,29 +363,32 @@ class FlatAdam:
         self.optimizer = optimizer
         group = optimizer.param_groups[0]
         self.params: list[nn.Parameter] = list(group["params"])
-        numels = [p.numel() for p in self.params]
-        self.param = th.cat([p.detach().reshape(-1) for p in self.params])
-        self.grad = th.zeros_like(self.param)
+        # Every parameter's slot starts at a 64-byte boundary: a view at an odd offset
+        # (the one-element log_std comes first) makes BLAS take another kernel than for
+        # the aligned tensors of a loaded model, and the actions differ by float rounding.
+        # The padding between slots is zero in all four buffers and stays zero: its
+        # gradient is zero, so Adam's moments and update there are zero too.
+        self.offsets, total = _aligned_offsets([p.numel() for p in self.params])
+        self.param = _aligned_zeros(total, self.params[0].dtype)
+        self.grad = _aligned_zeros(total, self.params[0].dtype)
         states = [optimizer.state[p] for p in self.params]
-        if states[0]:
-            step = states[0]["step"].clone()
-            exp_avg = th.cat([s["exp_avg"].reshape(-1) for s in states])
-            exp_avg_sq = th.cat([s["exp_avg_sq"].reshape(-1) for s in states])
-        else:
-            step = th.tensor(0.0)
-            exp_avg, exp_avg_sq = th.zeros_like(self.param), th.zeros_like(self.param)
+        exp_avg = _aligned_zeros(total, self.params[0].dtype)
+        exp_avg_sq = _aligned_zeros(total, self.params[0].dtype)
+        step = states[0]["step"].clone() if states[0] else th.tensor(0.0)
         self._views: list[tuple[th.Tensor, th.Tensor, th.Tensor]] = []
-        split = zip(self.params, *(th.split(t, numels) for t in
-                                   (self.param, self.grad, exp_avg, exp_avg_sq)), strict=True)
-        for p, p_flat, g_flat, m_flat, v_flat in split:
-            p.data = p_flat.view_as(p)
-            p.grad = g_flat.view_as(p)
+        for p, state, offset in zip(self.params, states, self.offsets, strict=True):
+            p_flat, g_flat, m_flat, v_flat = (t[offset:offset + p.numel()].view_as(p) for t in
+                                              (self.param, self.grad, exp_avg, exp_avg_sq))
+            p_flat.copy_(p.detach())
+            if state:
+                m_flat.copy_(state["exp_avg"])
+                v_flat.copy_(state["exp_avg_sq"])
+            p.data = p_flat
+            p.grad = g_flat
             # One step tensor for all: the flat update's in-place increment counts for every
             # parameter, as the per-parameter updates would.
-            optimizer.state[p] = {"step": step, "exp_avg": m_flat.view_as(p),
-                                  "exp_avg_sq": v_flat.view_as(p)}
-            self._views.append((p.grad, optimizer.state[p]["exp_avg"],
-                                optimizer.state[p]["exp_avg_sq"]))
+            optimizer.state[p] = {"step": step, "exp_avg": m_flat, "exp_avg_sq": v_flat}
+            self._views.append((p.grad, m_flat, v_flat))
         self._step = step
         options = {key: value for key, value in group.items() if key != "params"}
         options.update(foreach=False, fused=False)
@@ -388,16 +422,15 @@ class FlatAdam:
 
     def bound(self) -> bool:
         """Whether the parameters, gradients and state are still this object's views."""
-        item, offset = self.param.element_size(), 0
-        base = self.param.data_ptr()
-        for p, (grad, exp_avg, exp_avg_sq) in zip(self.params, self._views, strict=True):
+        item, base = self.param.element_size(), self.param.data_ptr()
+        for p, (grad, exp_avg, exp_avg_sq), offset in zip(self.params, self._views,
+                                                          self.offsets, strict=True):
             state = self.optimizer.state.get(p, {})
             if (p.data_ptr() != base + offset * item or p.grad is not grad
                     or state.get("exp_avg") is not exp_avg
                     or state.get("exp_avg_sq") is not exp_avg_sq
                     or state.get("step") is not self._step):
                 return False
-            offset += p.numel()
         group_params = self.optimizer.param_groups[0]["params"]
         return len(group_params) == len(self.params) and all(
             a is b for a, b in zip(group_params, self.params, strict=True))
