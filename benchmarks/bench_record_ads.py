@@ -26,8 +26,6 @@ from feedvib.recording import RecordingWriter, load_recording
 def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     import dataclasses
     import signal
-    import subprocess
-    import sys
 
     import feedvib.ads.loop as loop_module
     from feedvib.ads import PyadsAxis
@@ -46,6 +44,7 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     from feedvib.recording.inspect import inspect_recording
     from feedvib.recording.programs import make_program
     from feedvib.recording.recorder import CameraThread, PlcClock, record_axis
+    from feedvib.rig.truth import start_truth_plc
     from feedvib.vision.camera_model import CameraModel
     from feedvib.vision.sources import open_source
     from feedvib.vision.track import DeflectionTracker
@@ -54,12 +53,9 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
     path, truth_file = tmp_path / "ads.mcap", tmp_path / "truth.npy"
     cpu_before = cpu_counters()
     stock_loop, loop_module.ControlLoop = loop_module.ControlLoop, TimedLoop
-    plc = subprocess.Popen([sys.executable, "-m", "feedvib.rig.truth", str(truth_file),
-                            "49110", "8130"],
-                           stdout=subprocess.PIPE, text=True)
+    plc, address, url = start_truth_plc(truth_file)
     try:
-        url = plc.stdout.readline().strip()
-        client = config.replace(ads=dataclasses.replace(config.ads, ip="127.0.0.1:49110"))
+        client = config.replace(ads=dataclasses.replace(config.ads, ip=address))
         model = CameraModel.default()
         with RecordingWriter(path, client, camera=model.to_dict()) as writer, \
                 StealSampler() as steal_log:

@@ -1,14 +1,11 @@
 """Recording the virtual PLC over real ADS (loopback TCP) with the virtual camera streamed as
 MJPEG over HTTP, tracked by the real OpenCV tracker: no dropped axis samples at the control
-rate, camera frames at their rate, and camera and axis on one clock within one frame.
-(Ports 48950–48999, HTTP 8100–8109.)"""
+rate, camera frames at their rate, and camera and axis on one clock within one frame."""
 
 from __future__ import annotations
 
 import dataclasses
 import signal
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -19,6 +16,7 @@ from feedvib.recording import RecordingWriter, load_recording
 from feedvib.recording.inspect import inspect_recording
 from feedvib.recording.programs import make_program
 from feedvib.recording.recorder import CameraThread, PlcClock, record_axis
+from feedvib.rig.truth import start_truth_plc
 
 # Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
 # failure is retried (the assertions are the same on every run).
@@ -30,11 +28,6 @@ CAMERA_FPS = 30.0
 """The virtual camera renders every frame in Python; on the shared test machine 120 fps of
 rendering would take the CPU from the PLC's own task, so the test's camera runs at 30 fps
 (the 60 s run at the reference rig's 120 fps is in ``benchmarks/bench_record_ads.py``)."""
-
-
-_PLC = ["-m", "feedvib.rig.truth"]
-"""The virtual PLC with its camera in its own process, logging the simulator's true deflection
-(``python -m feedvib.rig.truth TRUTH ADS_PORT MJPEG_PORT CAMERA_FPS``)."""
 
 
 def _lag_s(t_cam: np.ndarray, y_cam: np.ndarray, t_true: np.ndarray, y_true: np.ndarray
@@ -59,13 +52,10 @@ def test_ads_recording_with_the_virtual_camera(tmp_path):
     path = tmp_path / "ads.mcap"
     truth_file = tmp_path / "truth.npy"
     # The virtual PLC runs in its own process, as a real PLC runs on its own machine.
-    plc = subprocess.Popen([sys.executable, *_PLC, str(truth_file), "48952", "8102",
-                            str(CAMERA_FPS)],
-                           stdout=subprocess.PIPE, text=True)
+    # (It logs the simulator's true deflection, and binds free ports it prints.)
+    plc, address, url = start_truth_plc(truth_file, camera_fps=CAMERA_FPS)
     try:
-        url = plc.stdout.readline().strip()
-        assert url.startswith("http://"), url
-        client = config.replace(ads=dataclasses.replace(config.ads, ip="127.0.0.1:48952"))
+        client = config.replace(ads=dataclasses.replace(config.ads, ip=address))
         model = CameraModel.default()
         source = open_source(url)
         assert isinstance(source, MjpegSource)
@@ -125,7 +115,7 @@ def test_ads_recording_with_the_virtual_camera(tmp_path):
     assert slope == pytest.approx(1.0, abs=0.02)  # no gain lost to stamp jitter
 
 
-def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys):
+def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys, unserved_address):
     """``feedvib record --ads NETID --ip HOST:PORT --deflection-symbol SYM`` end to end."""
     import json
 
@@ -133,9 +123,9 @@ def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys):
     from feedvib.rig.plc import VirtualPlc
 
     path = tmp_path / "ads.mcap"
-    with VirtualPlc(reference_rig(), port=48955):
+    with VirtualPlc(reference_rig(), port=0) as plc:
         try:
-            main(["record", "--ads", "127.0.0.1.1.1", "--ip", "127.0.0.1:48955",
+            main(["record", "--ads", "127.0.0.1.1.1", "--ip", plc.address,
                   "--deflection-symbol", "MAIN.fDeflection", "--program", "prbs",
                   "--duration", "2", "-o", str(path), "--json"])
         except SystemExit as exc:
@@ -151,7 +141,7 @@ def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys):
     assert rec.axis["position_mm"].max() - rec.axis["position_mm"].min() > 1.0
     assert rec.metadata["recording"]["loop"]["steps"] == 100
     with pytest.raises(SystemExit) as exc:
-        main(["record", "--ads", "127.0.0.1.1.1", "--ip", "127.0.0.1:48956", "--duration",
+        main(["record", "--ads", "127.0.0.1.1.1", "--ip", unserved_address, "--duration",
               "1", "--deflection-symbol", "MAIN.fDeflection", "-o", str(tmp_path / "x.mcap")])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -175,13 +165,11 @@ def test_record_command_with_a_camera_stream_and_calibration(tmp_path, capsys):
     config = config.replace(sensors=dataclasses.replace(config.sensors, camera_fps=CAMERA_FPS))
     rig.write_text(to_toml(config))
     path = tmp_path / "cam.mcap"
-    plc = subprocess.Popen([sys.executable, *_PLC, str(tmp_path / "truth.npy"), "48957",
-                            "8105", str(CAMERA_FPS)], stdout=subprocess.PIPE, text=True)
+    plc, address, url = start_truth_plc(tmp_path / "truth.npy", camera_fps=CAMERA_FPS)
     try:
-        url = plc.stdout.readline().strip()
         try:
             main(["record", "--rig", str(rig), "--ads", "127.0.0.1.1.1", "--ip",
-                  "127.0.0.1:48957", "--camera", url, "--calibration", str(calibration),
+                  address, "--camera", url, "--calibration", str(calibration),
                   "--program", "moves", "--duration", "3", "-o", str(path), "--json"])
         except SystemExit as exc:
             assert exc.code == 0

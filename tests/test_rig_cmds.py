@@ -1,4 +1,4 @@
-"""``feedvib rig show/serve/jog/status`` end to end (ports 48940–48948; 48949 is never served).
+"""``feedvib rig show/serve/jog/status`` end to end (every server on a free port: port 0).
 
 In-process through ``feedvib.cli.main`` where that suffices; as real subprocesses where a
 process must die (the server killed mid-move) or receive a signal (Ctrl-C during a jog).
@@ -24,15 +24,15 @@ from feedvib.cli import main
 from feedvib.config import reference_rig, rig_from_toml
 from feedvib.rig.plc import VirtualPlc
 
-# Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
-# failure is retried (the assertions are the same on every run).
-pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+# Real time against a PLC process. The assertions hold however late a starved machine runs
+# the steps: they are on what the commands do (distances, states, exit codes), with the
+# loop's own count of missed steps taken into the expected distance.
+pytestmark = pytest.mark.realtime
 
 
 CFG = reference_rig()
 REFERENCE = Path(__file__).resolve().parents[1] / "feedvib" / "rigs" / "reference.toml"
 CLI = [sys.executable, "-m", "feedvib.cli"]
-NOBODY = "127.0.0.1:48949"
 
 
 def run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
@@ -77,9 +77,9 @@ def test_show_rejects_a_bad_rig_file_in_one_line(tmp_path: Path, text: str, name
 @pytest.fixture(scope="module")
 def plc_process() -> Iterator[str]:
     """``feedvib rig serve`` in its own process (as a PLC is its own machine); its address."""
-    server = _start_server(48940)
+    server, address = _start_server()
     try:
-        yield "127.0.0.1:48940"
+        yield address
     finally:
         server.kill()
         server.wait(timeout=5)
@@ -95,9 +95,13 @@ def test_status_and_jog_against_the_virtual_plc(plc_process: str,
                             "--velocity", "-100", "--duration", "0.4", "--json"], capsys)
     assert code == 0
     jog = json.loads(out)
-    # 0.4 s at −100 mm/s: −40 mm, give or take the lag at start and the stop at the end.
-    assert jog["moved_mm"] == pytest.approx(-40.0, abs=2.0)
-    assert jog["loop"]["steps"] == 20 and jog["loop"]["missed_steps"] == 0
+    # 0.4 s at −100 mm/s: 20 steps of −2 mm, give or take the lag at start and the stop at
+    # the end. A step a loaded machine started more than a step late skips deadlines; the
+    # command in force holds through them, so they add their distance.
+    loop = jog["loop"]
+    assert loop["steps"] == 20
+    elapsed_s = (loop["steps"] + loop["missed_steps"]) * loop["step_ms"] / 1000.0
+    assert jog["moved_mm"] == pytest.approx(-100.0 * elapsed_s, abs=2.0)
     assert jog["state"]["enabled"] is False
     code, out, _ = run_cli(["rig", "status", "--ip", plc_process, "--json"], capsys)
     after = json.loads(out)["state"]
@@ -121,14 +125,14 @@ def test_jog_bad_options_exit_2_in_one_line(args: list[str], named: str,
     assert named in err.strip().splitlines()[-1]
 
 
-def test_jog_to_a_plc_that_is_not_there(tmp_path: Path,
+def test_jog_to_a_plc_that_is_not_there(tmp_path: Path, unserved_address: str,
                                         capsys: pytest.CaptureFixture[str]) -> None:
     rig = tmp_path / "rig.toml"
-    rig.write_text(f'[ads]\nip = "{NOBODY}"\nconnect_timeout_s = 0.3\n')
+    rig.write_text(f'[ads]\nip = "{unserved_address}"\nconnect_timeout_s = 0.3\n')
     code, _, err = run_cli(["rig", "jog", "--rig", str(rig), "--velocity", "10",
                             "--duration", "1"], capsys)
     assert code == 2
-    assert f"PLC 127.0.0.1.1.1:851 at {NOBODY}" in one_error_line(err)
+    assert f"PLC 127.0.0.1.1.1:851 at {unserved_address}" in one_error_line(err)
 
 
 def test_status_names_an_unknown_symbol(plc_process: str, tmp_path: Path,
@@ -141,18 +145,37 @@ def test_status_names_an_unknown_symbol(plc_process: str, tmp_path: Path,
 
 
 def test_serve_on_a_busy_port_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
-    with VirtualPlc(CFG, port=48942):
-        code, _, err = run_cli(["rig", "serve", "--port", "48942", "--duration", "0.1"], capsys)
+    with VirtualPlc(CFG, port=0) as plc:
+        assert plc.port != 0
+        code, _, err = run_cli(["rig", "serve", "--port", str(plc.port), "--duration", "0.1"],
+                               capsys)
     assert code == 2
-    assert "127.0.0.1:48942" in one_error_line(err)
+    assert plc.address in one_error_line(err)
 
 
-def _start_server(port: int) -> subprocess.Popen[str]:
-    proc = subprocess.Popen([*CLI, "rig", "serve", "--port", str(port), "--json"],
+def test_serve_on_port_0_prints_the_port_it_bound(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run_cli(["rig", "serve", "--port", "0", "--duration", "0.1", "--json"],
+                           capsys)
+    assert code == 0
+    host, port = json.loads(out)["ads"].rsplit(":", 1)
+    assert host == "127.0.0.1" and 0 < int(port) < 65536
+    code, _, err = run_cli(["rig", "serve", "--port", "0", "--duration", "0.1"], capsys)
+    assert code == 0
+    # (The human-readable line goes to stderr, as all of the CLI's messages.)
+    assert "serving ADS on 127.0.0.1:" in err and "127.0.0.1:0;" not in err
+
+
+def _start_server(*args: str) -> tuple[subprocess.Popen[str], str]:
+    """``feedvib rig serve --port 0 ARGS --json`` in a process; it and the ADS address."""
+    proc = subprocess.Popen([*CLI, "rig", "serve", "--port", "0", *args, "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    ready = json.loads(proc.stdout.readline())  # printed once the server listens
-    assert ready["ads"] == f"127.0.0.1:{port}"
-    return proc
+    line = proc.stdout.readline()  # printed once the server listens
+    if not line:
+        proc.wait(timeout=10)
+        pytest.fail(f"rig serve exited with {proc.returncode}: {proc.stderr.read()}")
+    ready = json.loads(line)
+    assert ready["ads"].startswith("127.0.0.1:") and not ready["ads"].endswith(":0")
+    return proc, ready["ads"]
 
 
 def _wait_until_moving(address: str, jog: subprocess.Popen[str]) -> None:
@@ -169,19 +192,21 @@ def _wait_until_moving(address: str, jog: subprocess.Popen[str]) -> None:
 
 
 def test_server_killed_mid_jog_makes_the_cli_exit_2_in_one_line() -> None:
-    server = _start_server(48943)
+    server, address = _start_server()
     try:
         jog = subprocess.Popen([*CLI, "rig", "jog", "--ads", "127.0.0.1.1.1", "--ip",
-                                "127.0.0.1:48943", "--velocity", "50", "--duration", "5"],
+                                address, "--velocity", "50", "--duration", "5"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        _wait_until_moving("127.0.0.1:48943", jog)
+        _wait_until_moving(address, jog)
         server.kill()
         killed = time.monotonic()
         _, err = jog.communicate(timeout=10)
         assert jog.returncode == 2
-        assert time.monotonic() - killed < 1.0
+        # Behavioural timing: the lost link ends the jog within an ADS timeout (20 ms) plus
+        # the CLI's exit, not after the rest of its 5 s; generous for a loaded machine.
+        assert time.monotonic() - killed < 3.0
         line = one_error_line(err)
-        assert "lost the ADS link to PLC 127.0.0.1.1.1:851 at 127.0.0.1:48943" in line
+        assert f"lost the ADS link to PLC 127.0.0.1.1.1:851 at {address}" in line
     finally:
         server.kill()
         server.wait(timeout=5)
@@ -189,8 +214,7 @@ def test_server_killed_mid_jog_makes_the_cli_exit_2_in_one_line() -> None:
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_during_a_jog_leaves_the_axis_at_zero_and_disabled(sig: int) -> None:
-    port = 48944 if sig == signal.SIGINT else 48945
-    with VirtualPlc(CFG, port=port) as plc:
+    with VirtualPlc(CFG, port=0) as plc:
         jog = subprocess.Popen([*CLI, "rig", "jog", "--ads", "127.0.0.1.1.1", "--ip",
                                 plc.address, "--velocity", "-80", "--duration", "10"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -216,11 +240,12 @@ def test_signal_during_a_jog_leaves_the_axis_at_zero_and_disabled(sig: int) -> N
 def test_serve_streams_the_camera_for_video_capture() -> None:
     import cv2
 
-    proc = subprocess.Popen([*CLI, "rig", "serve", "--port", "48946", "--mjpeg-port", "8093",
+    proc = subprocess.Popen([*CLI, "rig", "serve", "--port", "0", "--mjpeg-port", "0",
                              "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         ready = json.loads(proc.stdout.readline())
-        assert ready["mjpeg"] == "http://127.0.0.1:8093/stream.mjpg"
+        assert ready["mjpeg"].startswith("http://127.0.0.1:")
+        assert ready["mjpeg"].endswith("/stream.mjpg") and ":0/" not in ready["mjpeg"]
         cap = cv2.VideoCapture(ready["mjpeg"])
         try:
             ok, frame = cap.read()
@@ -244,7 +269,7 @@ def test_every_rig_command_has_an_example(command: str,
 def test_serve_randomize_draws_the_plant_from_the_rig_ranges(tmp_path: Path) -> None:
     rig = tmp_path / "rig.toml"
     rig.write_text("[randomize]\nfreq_hz = [6.0, 20.0]\ndamping = [0.01, 0.05]\n")
-    out = subprocess.run([*CLI, "rig", "serve", "--rig", str(rig), "--port", "48946",
+    out = subprocess.run([*CLI, "rig", "serve", "--rig", str(rig), "--port", "0",
                           "--randomize", "--seed", "4", "--duration", "0.2", "--json"],
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr

@@ -48,11 +48,12 @@ def _plc_options(func: object) -> object:
 
 @rig.command()
 @rig_option
-@click.option("--port", default=48898, show_default=True, help="TCP port of the ADS server.")
+@click.option("--port", type=click.IntRange(0, 65535), default=48898, show_default=True,
+              help="TCP port of the ADS server (0: a free one, printed once it listens).")
 @click.option("--host", default="127.0.0.1", show_default=True,
               help="Address to bind (loopback unless you mean otherwise).")
-@click.option("--mjpeg-port", type=int, default=None,
-              help="Also serve the virtual camera as MJPEG on this HTTP port.")
+@click.option("--mjpeg-port", type=click.IntRange(0, 65535), default=None,
+              help="Also serve the virtual camera as MJPEG on this HTTP port (0: a free one).")
 @click.option("--seed", default=0, show_default=True,
               help="Seed of the sensor noise (and of the plant with --randomize).")
 @click.option("--randomize", is_flag=True,

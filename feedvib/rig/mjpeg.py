@@ -56,7 +56,7 @@ class MjpegServer:
         :class:`StampedFrame` whose stamps go into the part headers.
     :param fps: frame rate, frames per second.
     :param host: address to bind (loopback by default).
-    :param port: TCP port.
+    :param port: TCP port; 0 binds a free one, which :attr:`port` holds after :meth:`start`.
     :param quality: JPEG quality 1–100.
     """
 
@@ -96,6 +96,7 @@ class MjpegServer:
             raise DeviceError(f"cannot serve MJPEG on {self.host}:{self.port}: {err.strerror}; "
                               f"choose another port") from None
         httpd.daemon_threads = True
+        self.port = int(httpd.server_address[1])  # the one the system chose for port 0
         self._httpd = httpd
         self._running = True
         self._threads = [

@@ -384,12 +384,14 @@ class VirtualPlc:
             axis = PyadsAxis(plc.client_config()).open()
 
     :param config: the rig; its ``[ads.symbols]`` names the variables served.
-    :param port: TCP port (the ADS router port 48898 by default).
+    :param port: TCP port (the ADS router port 48898 by default); 0 binds a free one, which
+        :attr:`port` (and :attr:`address`, :meth:`client_config`) hold after :meth:`start`.
     :param host: address to bind; loopback unless told otherwise.
     :param params: plant parameters (default nominal).
     :param position_mm: start position (default: middle of the soft limits).
     :param seed: seed of the sensor noise.
-    :param mjpeg_port: also serve the virtual camera as MJPEG on this port (None: no camera).
+    :param mjpeg_port: also serve the virtual camera as MJPEG on this port (None: no camera;
+        0: a free port, which :attr:`mjpeg_port` holds after :meth:`start`).
     :param rt_priority: run the PLC task and the ADS connections under SCHED_FIFO at this
         priority, as a real PLC runs real time (needs root or CAP_SYS_NICE; else normal).
     :param sample_buffer: serve the optional sample ring buffer (``ads.symbols.samples``);
@@ -464,6 +466,9 @@ class VirtualPlc:
             # The stock server binds with SO_REUSEADDR and listens only in its thread, where a
             # busy port would fail silently: listen here, so that a busy port is an error.
             server.server.listen(5)
+            # Port 0 asked the system for a free port: report the one it gave.
+            self.port = int(server.server.getsockname()[1])
+            server.port = self.port
         except OSError as err:
             if server is not None:
                 server.server.close()
@@ -632,6 +637,7 @@ class VirtualPlc:
         below = None if self.rt_priority is None else max(1, self.rt_priority - 1)
         with realtime(below):
             self._mjpeg = server.start()
+        self.mjpeg_port = self._mjpeg.port
 
     # -- for tests and tools ------------------------------------------------------------------------
 
