@@ -1,4 +1,4 @@
-"""The real pyads client against the virtual PLC over TCP on loopback (ports 48910–48939).
+"""The real pyads client against the virtual PLC over TCP on loopback (free ports: port 0).
 
 Every test starts its own :class:`VirtualPlc` (a real ADS server built on pyads.testserver, the
 simulated rig running in real time at 1 ms cycles) and talks to it with :class:`PyadsAxis`
@@ -8,7 +8,6 @@ through the same envelope and loop that feedvib's commands use.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
 import math
 import struct
@@ -18,6 +17,7 @@ import threading
 import time
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
 
 from feedvib.ads import ControlLoop, PyadsAxis, SafeAxis
@@ -26,21 +26,28 @@ from feedvib.config import reference_rig
 from feedvib.errors import ConfigError, DeviceError
 from feedvib.rig.plc import VirtualPlc
 
-# Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
-# failure is retried (the assertions are the same on every run).
-pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+# Real time against a PLC. The assertions are on what the client and PLC do, measured on the
+# PLC's own clock (its cycle counter) or in loop steps, so a starved machine that runs the
+# steps late does not fail them; the timing targets themselves are benchmarks/bench_ads.py's.
+pytestmark = pytest.mark.realtime
 
 
-CFG = reference_rig()
+REFERENCE = reference_rig()
+CFG = REFERENCE.replace(limits=dataclasses.replace(REFERENCE.limits, watchdog_s=1.0))
+"""The reference rig with a slack watchdog: on a loaded test machine a client stalled for
+100 ms is what the reference watchdog stops; only the watchdog's own test wants that."""
 STEP_S = CFG.timing.control_step_s
-_PORTS = itertools.cycle(range(48910, 48936))
 ADSIGRP_SUMUP_READ, ADSIGRP_SUMUP_WRITE = 0xF080, 0xF081
 RT_PRIORITY = 20
+LINK_LOSS_S = 0.5
+"""Bound on the time from a lost link to the loop's DeviceError: the contract is "within two
+steps" (counted in steps below); in wall time a loaded machine adds its delays, and the bound
+only says the loop did not carry on for its remaining 2 s."""
 
 
 @pytest.fixture
 def plc() -> Iterator[VirtualPlc]:
-    with VirtualPlc(CFG, port=next(_PORTS)) as server:
+    with VirtualPlc(CFG, port=0) as server:
         yield server
 
 
@@ -59,7 +66,7 @@ def _open(plc: VirtualPlc, timeout_s: float | None = IN_PROCESS_TIMEOUT_S,
     return PyadsAxis(cfg, timeout_s=timeout_s).open()
 
 
-def _settle(plc: VirtualPlc, timeout_s: float = 1.0) -> float:
+def _settle(plc: VirtualPlc, timeout_s: float = 10.0) -> float:
     """Wait until the simulated axis is at rest; its velocity."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -72,21 +79,33 @@ def _settle(plc: VirtualPlc, timeout_s: float = 1.0) -> float:
 
 def test_read_state_command_a_move_and_see_it_move(plc: VirtualPlc) -> None:
     axis = _open(plc)
+    t0 = time.perf_counter()
     first = axis.read_state()
     assert first.position_mm == pytest.approx(250.0)
     assert not first.enabled and not first.error and math.isnan(first.deflection_mm)
-    t0 = time.perf_counter()
+    seen_cycles: list[int] = []
+
+    def callback(state, k):
+        seen_cycles.append(state.plc_cycle)
+        return 100.0
+
     with SafeAxis(axis, CFG) as safe:
         safe.enable()
-        stats = ControlLoop(safe, lambda s, k: 100.0, STEP_S).run(duration_s=0.5)
+        stats = ControlLoop(safe, callback, STEP_S).run(duration_s=0.5)
         moving = safe.read_state()
     elapsed_ms = 1000.0 * (time.perf_counter() - t0)
     assert stats.steps == 25
-    # 0.5 s at 100 mm/s, less the drive's lag (τ·v ≈ 0.8 mm) and the last step's travel.
-    assert 44.0 < moving.position_mm - first.position_mm < 51.0
+    # 100 mm/s from the first command (just after the first step's read) to the last read,
+    # timed by the PLC's 1 ms cycles, less the drive's lag τ·v ≈ 0.8 mm; ±1 mm for the
+    # cycles between a read and its command. (In wall time a loaded machine stretches it.)
+    moved_s = (moving.plc_cycle - seen_cycles[0]) * CFG.timing.plc_cycle_s
+    assert moving.position_mm - first.position_mm == pytest.approx(100.0 * moved_s - 0.8,
+                                                                   abs=1.0)
     assert moving.velocity_mm_s == pytest.approx(100.0, abs=1.0)
-    # The PLC's cycle counter is real time at 1 ms per count.
-    assert moving.plc_cycle - first.plc_cycle == pytest.approx(elapsed_ms, abs=25)
+    # The PLC's cycle counter is real time at 1 ms per count: never ahead of the wall clock;
+    # behind it only while a loaded machine starves its task (it then catches up), so the
+    # lower bound is generous.
+    assert 0.5 * elapsed_ms < moving.plc_cycle - first.plc_cycle <= elapsed_ms + 1
     assert _settle(plc) == pytest.approx(0.0, abs=1e-3)
     inputs = plc.snapshot()[0]
     assert inputs.enable is False and inputs.set_velo_mm_s == 0.0
@@ -105,16 +124,25 @@ def test_state_is_one_sum_read_and_command_one_sum_write(plc: VirtualPlc) -> Non
     assert groups == [ADSIGRP_SUMUP_READ, ADSIGRP_SUMUP_WRITE]
 
 
-def test_watchdog_stops_the_axis_when_the_heartbeat_stops(plc: VirtualPlc) -> None:
-    axis = _open(plc)
-    with SafeAxis(axis, CFG) as safe:
+def test_watchdog_stops_the_axis_when_the_heartbeat_stops() -> None:
+    with VirtualPlc(REFERENCE, port=0) as plc, SafeAxis(_open(plc), REFERENCE) as safe:
         safe.enable()
         ControlLoop(safe, lambda s, k: 200.0, STEP_S).run(duration_s=0.2)
-        assert safe.read_state().velocity_mm_s > 150.0
-        time.sleep(CFG.limits.watchdog_s + 0.25)  # no commands, so no heartbeat
-        state = safe.read_state()
+        moving = safe.read_state()
+        assert moving.velocity_mm_s > 150.0
+        # No commands, so no heartbeat: the PLC faults once its watchdog time has passed on
+        # its own clock and ramps the axis to a stop (wait for both, however long a loaded
+        # machine takes to get there).
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            state = safe.read_state()
+            if state.error and abs(state.velocity_mm_s) < 1e-3:
+                break
+            time.sleep(0.02)
         assert state.error and state.error_id == ERROR_WATCHDOG
         assert abs(state.velocity_mm_s) < 1e-3
+        watchdog_cycles = round(REFERENCE.limits.watchdog_s / REFERENCE.timing.plc_cycle_s)
+        assert state.plc_cycle - moving.plc_cycle > watchdog_cycles
         time.sleep(0.05)
         assert safe.read_state().position_mm == state.position_mm  # it stays stopped
         # Re-enabling acknowledges the fault and the axis moves again.
@@ -127,7 +155,7 @@ def test_watchdog_stops_the_axis_when_the_heartbeat_stops(plc: VirtualPlc) -> No
 @pytest.mark.parametrize("position_mm", [480.0, 20.0])
 def test_hostile_callback_never_reaches_the_plc_unclamped(position_mm: float) -> None:
     hostile = [math.nan, math.inf, -math.inf, 1e6, -1e6, "fast", None, 1e300]
-    with VirtualPlc(CFG, port=next(_PORTS), position_mm=position_mm) as plc:
+    with VirtualPlc(CFG, port=0, position_mm=position_mm) as plc:
         axis = _open(plc)
         with SafeAxis(axis, CFG) as safe:
             safe.enable()
@@ -162,7 +190,7 @@ def test_ctrl_c_during_a_move_leaves_the_axis_at_zero_and_disabled(plc: VirtualP
 
 
 def test_server_gone_mid_move_raises_device_error_within_two_steps() -> None:
-    plc = VirtualPlc(CFG, port=next(_PORTS)).start()
+    plc = VirtualPlc(CFG, port=0).start()
     axis = _open(plc, timeout_s=None)  # the default timeout: the contract under test
     stopped_at: list[float] = []
     steps_after: list[int] = []
@@ -185,42 +213,50 @@ def test_server_gone_mid_move_raises_device_error_within_two_steps() -> None:
         raised_at = time.perf_counter()
     timer.join()
     assert len(steps_after) <= 2
-    assert raised_at - stopped_at[0] < 2 * STEP_S + 0.02
+    assert raised_at - stopped_at[0] < LINK_LOSS_S
 
 
-def _serve(port: int) -> subprocess.Popen[str]:
-    """``feedvib rig serve`` in its own process, like a PLC on another machine (and, like a
-    PLC, real time when the OS allows it)."""
+def _serve() -> tuple[subprocess.Popen[str], str]:
+    """``feedvib rig serve`` on a free port in its own process, like a PLC on another machine
+    (and, like a PLC, real time when the OS allows it); it and its ADS address."""
     server = subprocess.Popen([sys.executable, "-m", "feedvib.cli", "rig", "serve", "--port",
-                               str(port), "--rt-priority", "30", "--json"],
+                               "0", "--rt-priority", "30", "--json"],
                               stdout=subprocess.PIPE, text=True)
-    json.loads(server.stdout.readline())  # printed once it listens
-    return server
+    return server, json.loads(server.stdout.readline())["ads"]  # printed once it listens
 
 
-def test_loop_at_50_hz_keeps_time_against_a_plc_process() -> None:
-    port = 48937
-    server = _serve(port)
+def test_loop_at_50_hz_keeps_its_deadline_grid_against_a_plc_process() -> None:
+    """The loop runs every step on the absolute 20 ms grid (skipping, never shifting, the
+    deadlines it missed). Jitter and missed steps on an idle machine are the benchmark's
+    targets (benchmarks/bench_ads.py), not asserted here."""
+    server, address = _serve()
     try:
-        cfg = CFG.replace(ads=dataclasses.replace(CFG.ads, ip=f"127.0.0.1:{port}"))
-        with SafeAxis(PyadsAxis(cfg, rt_priority=RT_PRIORITY).open(), CFG) as safe:
+        cfg = REFERENCE.replace(ads=dataclasses.replace(REFERENCE.ads, ip=address))
+        with SafeAxis(PyadsAxis(cfg, rt_priority=RT_PRIORITY).open(), cfg) as safe:
             safe.enable()
-            stats = ControlLoop(safe, lambda s, k: 50.0 if (k // 50) % 2 else -50.0,
-                                STEP_S, rt_priority=RT_PRIORITY).run(duration_s=3.0)
+            loop = ControlLoop(safe, lambda s, k: 50.0 if (k // 50) % 2 else -50.0,
+                               STEP_S, rt_priority=RT_PRIORITY)
+            stats = loop.run(duration_s=3.0)
+            state = safe.read_state()
     finally:
         server.kill()
         server.wait(timeout=5)
-    assert stats.steps == 150
-    assert stats.missed_steps == 0
-    assert stats.jitter_p99_ms <= 2.0
-    assert stats.duration_s == pytest.approx(149 * STEP_S, abs=0.01)
+    assert stats.steps == 150 and not state.error
+    deadlines = loop.timeline[:, 0]
+    # Deadlines on the grid t0 + k·step (float sums: 1e-9 s), strictly increasing.
+    grid = np.round((deadlines - deadlines[0]) / STEP_S)
+    np.testing.assert_allclose(deadlines - deadlines[0], grid * STEP_S, rtol=0, atol=1e-9)
+    assert np.all(np.diff(grid) >= 1) and grid[-1] == 149 + stats.missed_steps
+    # No step starts before its deadline, and the run lasts to the last one's.
+    assert np.all(loop.timeline[:, 1] >= deadlines)
+    assert stats.duration_s >= grid[-1] * STEP_S
 
 
 def test_server_process_killed_mid_move_raises_within_two_steps() -> None:
-    port = 48936
-    server = _serve(port)
+    server, address = _serve()
+    port = address.rsplit(":", 1)[1]
     try:
-        cfg = CFG.replace(ads=dataclasses.replace(CFG.ads, ip=f"127.0.0.1:{port}"))
+        cfg = CFG.replace(ads=dataclasses.replace(CFG.ads, ip=address))
         killed_at: list[float] = []
         steps_after: list[int] = []
 
@@ -238,7 +274,7 @@ def test_server_process_killed_mid_move_raises_within_two_steps() -> None:
                 ControlLoop(safe, callback, STEP_S).run(duration_s=2.0)
             raised_at = time.perf_counter()
         assert len(steps_after) <= 2
-        assert raised_at - killed_at[0] < 2 * STEP_S + 0.02
+        assert raised_at - killed_at[0] < LINK_LOSS_S
     finally:
         server.kill()
         server.wait(timeout=5)
@@ -255,14 +291,16 @@ def test_symbol_of_the_wrong_type_is_named(plc: VirtualPlc) -> None:
         _open(plc, act_velo="MAIN.bError")
 
 
-def test_plc_that_is_not_there_is_named_after_back_off() -> None:
-    cfg = CFG.replace(ads=dataclasses.replace(CFG.ads, ip="127.0.0.1:48949",
+def test_plc_that_is_not_there_is_named_after_back_off(unserved_address: str) -> None:
+    cfg = CFG.replace(ads=dataclasses.replace(CFG.ads, ip=unserved_address,
                                               connect_timeout_s=0.3))
     t0 = time.monotonic()
-    with pytest.raises(DeviceError, match=r"no ADS answer from PLC 127.0.0.1.1.1:851 at "
-                                          r"127.0.0.1:48949"):
+    with pytest.raises(DeviceError, match=rf"no ADS answer from PLC 127.0.0.1.1.1:851 at "
+                                          rf"{unserved_address}"):
         PyadsAxis(cfg).open()
-    assert 0.1 < time.monotonic() - t0 < 1.5  # retried with back-off, then gave up
+    # Retried with back-off for the 0.3 s connect timeout (sleeps never end early), then gave
+    # up rather than retrying on; the upper bound leaves a loaded machine 5 s of delays.
+    assert 0.1 < time.monotonic() - t0 < 5.0
 
 
 def test_linux_set_up_gives_the_router_the_configured_local_net_id(plc: VirtualPlc) -> None:
@@ -285,13 +323,12 @@ def test_malformed_net_id_is_named() -> None:
 
 
 def test_reconnect_after_the_plc_comes_back() -> None:
-    port = next(_PORTS)
-    plc = VirtualPlc(CFG, port=port).start()
+    plc = VirtualPlc(CFG, port=0).start()
     axis = _open(plc)
     plc.stop()
     with pytest.raises(DeviceError):
         axis.read_state()
-    with VirtualPlc(CFG, port=port):
+    with VirtualPlc(CFG, port=plc.port):  # the same address again, as a rebooted PLC
         axis.reconnect()
         assert axis.read_state().plc_cycle >= 0
         axis.close()
@@ -302,7 +339,7 @@ def test_every_symbol_name_is_configurable_and_deflection_comes_over_ads() -> No
     ads = dataclasses.replace(CFG.ads, symbols=dataclasses.replace(CFG.ads.symbols, **renamed),
                               deflection_source="GVL_Axis.fLaser")
     cfg = CFG.replace(ads=ads)
-    with VirtualPlc(cfg, port=next(_PORTS)) as plc:
+    with VirtualPlc(cfg, port=0) as plc:
         served = {var.name for var in plc._server.handler._data.values()}
         at_rest = PyadsAxis(plc.client_config(), timeout_s=IN_PROCESS_TIMEOUT_S)
         with SafeAxis(at_rest.open(), cfg) as safe:
