@@ -1,4 +1,4 @@
-"""The virtual camera over MJPEG/HTTP, read back with OpenCV's real network path (8090–8099)."""
+"""The virtual camera over MJPEG/HTTP, read back with OpenCV's real network path (free ports)."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def _gray(frame: np.ndarray) -> np.ndarray:
 def test_video_capture_reads_the_stream_frame_for_frame() -> None:
     camera = VirtualCamera()
     truth = camera.render(250.0, 0.3, np.random.default_rng(0))
-    with MjpegServer(lambda: truth, fps=60.0, port=8090) as server:
+    with MjpegServer(lambda: truth, fps=60.0, port=0) as server:
         cap = cv2.VideoCapture(server.url)
         try:
             assert cap.isOpened()
@@ -42,8 +42,9 @@ def test_video_capture_reads_the_stream_frame_for_frame() -> None:
 
 def test_stream_shows_the_deflection_of_the_virtual_plc() -> None:
     camera = VirtualCamera(noise_gray=0.0)
-    with VirtualPlc(CFG, port=48947, mjpeg_port=8091) as plc:
-        assert plc.mjpeg_url == "http://127.0.0.1:8091/stream.mjpg"
+    with VirtualPlc(CFG, port=0, mjpeg_port=0) as plc:
+        assert plc.port != 0 and plc.mjpeg_port != 0
+        assert plc.mjpeg_url == f"http://127.0.0.1:{plc.mjpeg_port}/stream.mjpg"
         jpeg = urllib.request.urlopen(plc._mjpeg.snapshot_url, timeout=5).read()
         _, _, position, deflection = plc.snapshot()
     frame = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
@@ -55,9 +56,10 @@ def test_stream_shows_the_deflection_of_the_virtual_plc() -> None:
 
 
 def test_unknown_path_is_404_and_busy_port_is_an_error() -> None:
-    with MjpegServer(lambda: np.zeros((8, 8), np.uint8), fps=10.0, port=8092):
+    with MjpegServer(lambda: np.zeros((8, 8), np.uint8), fps=10.0, port=0) as server:
+        assert server.port != 0  # the port the system gave
         with pytest.raises(urllib.error.HTTPError) as exc:
-            urllib.request.urlopen("http://127.0.0.1:8092/nothing", timeout=5)
+            urllib.request.urlopen(f"http://127.0.0.1:{server.port}/nothing", timeout=5)
         assert exc.value.code == 404
-        with pytest.raises(DeviceError, match="127.0.0.1:8092"):
-            MjpegServer(lambda: np.zeros((8, 8), np.uint8), fps=10.0, port=8092).start()
+        with pytest.raises(DeviceError, match=f"127.0.0.1:{server.port}"):
+            MjpegServer(lambda: np.zeros((8, 8), np.uint8), fps=10.0, port=server.port).start()

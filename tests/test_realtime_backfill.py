@@ -1,6 +1,6 @@
 """Zero dropped axis samples despite missed control steps: the PLC's sample buffer
 (``ads.symbols.samples``), read in the same sum-read over real ADS on loopback, fills in what a
-stalled PC missed; a PLC without the buffer still works and shows the gap. (Ports 49160–49169.)
+stalled PC missed; a PLC without the buffer still works and shows the gap. (Free ports.)
 """
 
 from __future__ import annotations
@@ -21,7 +21,9 @@ from feedvib.recording.programs import Program
 from feedvib.recording.recorder import record_axis
 from feedvib.rig.plc import VirtualPlc
 
-pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+# Real time (the stall is forced; a loaded machine only adds missed steps, which the
+# assertions count rather than exclude).
+pytestmark = pytest.mark.realtime
 
 CFG = reference_rig()
 RIG = CFG.replace(limits=dataclasses.replace(CFG.limits, watchdog_s=0.5))
@@ -49,18 +51,34 @@ class StallingCruise(Program):
         return SPEED_MM_S, []
 
 
-def _record(tmp_path: Any, port: int, sample_buffer: bool,
-            start_cycle: int = 0) -> tuple[dict, Any, dict]:
-    path = tmp_path / f"rec-{port}.mcap"
-    plc = VirtualPlc(RIG, port=port, position_mm=150.0, sample_buffer=sample_buffer,
+def _record(tmp_path: Any, sample_buffer: bool,
+            cycles_to_wrap: int | None = None) -> tuple[dict, Any, dict]:
+    """Record 1.5 s of the stalling cruise over ADS.
+
+    :param cycles_to_wrap: set the PLC's counter this many cycles before its UDINT wrap just
+        before the client connects (a PLC that has run for 49.7 days), and stall right before
+        the wrap, wherever the connection's time put it; None: a fresh PLC, stall at 0.5 s.
+    """
+    from feedvib.ads.cycles import UDINT_WRAP
+
+    path = tmp_path / "rec.mcap"
+    plc = VirtualPlc(RIG, port=0, position_mm=150.0, sample_buffer=sample_buffer,
                      rt_priority=30)
-    plc.program.outputs.cycle = start_cycle  # a PLC that has run for a while
     with plc:
+        if cycles_to_wrap is not None:
+            with plc.lock:
+                plc.program.outputs.cycle = UDINT_WRAP - cycles_to_wrap
         client = plc.client_config()
         axis = PyadsAxis(client, timeout_s=0.2, rt_priority=20).open()
         assert axis.has_sample_buffer is sample_buffer
         program = StallingCruise(client, np.random.default_rng(0))
-        program.start_s = axis.read_state().plc_cycle * CFG.timing.plc_cycle_s
+        start_cycle = axis.read_state().plc_cycle
+        program.start_s = start_cycle * CFG.timing.plc_cycle_s
+        if cycles_to_wrap is not None:
+            # Two steps before the wrap, so the deadlines the stall misses straddle it.
+            to_wrap_s = (UDINT_WRAP - start_cycle) * CFG.timing.plc_cycle_s
+            assert to_wrap_s > 0.1, "connecting took longer than the counter's headroom"
+            program.stall_at_s = to_wrap_s - 2 * CFG.timing.control_step_s
         with RecordingWriter(path, client) as writer:
             result = record_axis(axis, client, program, 1.5, writer,
                                  deflection_symbol="MAIN.fDeflection", rt_priority=20)
@@ -68,7 +86,7 @@ def _record(tmp_path: Any, port: int, sample_buffer: bool,
 
 
 def test_missed_steps_are_filled_in_from_the_plc_sample_buffer(tmp_path) -> None:
-    result, rec, report = _record(tmp_path, 49160, sample_buffer=True)
+    result, rec, report = _record(tmp_path, sample_buffer=True)
     loop = result["loop"]
     assert loop["missed_steps"] >= 2  # the stall really cost steps
     # ...and none of their samples: the buffer filled them in, on the 20 ms grid.
@@ -100,10 +118,9 @@ def test_a_recording_across_the_udint_wrap_of_the_cycle_counter(tmp_path) -> Non
     cycles and times run on, and the samples of a stall right at the wrap are filled in."""
     from feedvib.ads.cycles import UDINT_WRAP
 
-    # The program stalls 0.5 s after the first read; the counter wraps ~0.3 s after the PLC
-    # starts, plus however long connecting takes: inside the 1.5 s, around the stall.
-    result, rec, report = _record(tmp_path, 49162, sample_buffer=True,
-                                  start_cycle=UDINT_WRAP - 800)
+    # The counter wraps 1 s after it is set, less however long connecting takes: inside the
+    # 1.5 s, with the stall just before it.
+    result, rec, report = _record(tmp_path, sample_buffer=True, cycles_to_wrap=1000)
     cycles = rec.axis["plc_cycle"].to_numpy()
     assert cycles[0] < UDINT_WRAP < cycles[-1]
     assert np.all(np.diff(cycles) >= 0)
@@ -115,7 +132,7 @@ def test_a_recording_across_the_udint_wrap_of_the_cycle_counter(tmp_path) -> Non
 
 
 def test_a_plc_without_the_buffer_still_records_and_shows_the_gap(tmp_path) -> None:
-    result, rec, report = _record(tmp_path, 49161, sample_buffer=False)
+    result, rec, report = _record(tmp_path, sample_buffer=False)
     loop = result["loop"]
     assert loop["missed_steps"] >= 2
     assert result["backfilled"] == 0

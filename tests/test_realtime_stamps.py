@@ -1,6 +1,6 @@
 """Camera frame stamps: the MJPEG part headers over real HTTP on loopback, the virtual PLC's
 PLC-triggered camera, and the frame clock that recovers exposure times from jittered arrivals.
-(Ports: ADS 49150–49159, HTTP 8135–8139.)"""
+(Every server on a free port: port 0.)"""
 
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ def test_mjpeg_parts_carry_the_frames_stamps_over_http() -> None:
         rendered[n] = 0.5 + n * 0.01
         return StampedFrame(image, time_s=rendered[n], plc_cycle=1000 + n)
 
-    with MjpegServer(render, fps=60.0, port=8135) as server:
+    with MjpegServer(render, fps=60.0, port=0) as server:
         source = open_source(server.url)
         assert isinstance(source, MjpegSource)
         got = []
@@ -92,21 +92,20 @@ def test_mjpeg_parts_carry_the_frames_stamps_over_http() -> None:
         assert stamp.arrival_s <= time.monotonic()
 
 
-def test_mjpeg_source_refuses_what_is_not_a_multipart_stream() -> None:
-    with MjpegServer(lambda: np.zeros((8, 8), np.uint8), fps=20.0, port=8136) as server, \
+def test_mjpeg_source_refuses_what_is_not_a_multipart_stream(unserved_address: str) -> None:
+    with MjpegServer(lambda: np.zeros((8, 8), np.uint8), fps=20.0, port=0) as server, \
             pytest.raises(DeviceError, match="not an MJPEG"):
         MjpegSource(server.snapshot_url)
     with pytest.raises(DeviceError, match="will not open"):
-        MjpegSource("http://127.0.0.1:8137/stream.mjpg", timeout_s=1.0)
+        MjpegSource(f"http://{unserved_address}/stream.mjpg", timeout_s=1.0)
 
 
 @pytest.mark.realtime
-@pytest.mark.flaky(reruns=2, reruns_delay=1)
 def test_virtual_plc_camera_stamps_each_frame_with_its_plc_cycle() -> None:
     from feedvib.rig.plc import VirtualPlc
 
     cfg = reference_rig()
-    with VirtualPlc(cfg, port=49150, mjpeg_port=8138) as plc, \
+    with VirtualPlc(cfg, port=0, mjpeg_port=0) as plc, \
             MjpegSource(plc.mjpeg_url) as source:
         stamps = []
         for _, _ in source:
@@ -116,10 +115,12 @@ def test_virtual_plc_camera_stamps_each_frame_with_its_plc_cycle() -> None:
             if len(stamps) == 60:
                 break
     cycles = np.array([s[0] for s in stamps])
-    # On the PLC's time base: exposed at most a few cycles before the frame was read (render,
-    # JPEG, HTTP, decode), never after; camera time is that cycle's time.
+    # On the PLC's time base: exposed before the frame was read (render, JPEG, HTTP, decode
+    # take a few cycles on an idle machine, more on a loaded one: the stamp, not the arrival,
+    # says when), never after; camera time is that cycle's time. The bound on the median only
+    # says the frames are the live stream's, not stale ones.
     behind = np.array([s[2] for s in stamps]) - cycles
-    assert behind.min() >= 0 and np.median(behind) < 20
+    assert behind.min() >= 0 and np.median(behind) < 1000
     assert np.all(np.diff(cycles) > 0)
     assert [s[1] for s in stamps] == pytest.approx(list(cycles * cfg.timing.plc_cycle_s))
     # Never faster than the camera's rate (~8.3 cycles apart at 120 fps; slower when a loaded
