@@ -105,16 +105,14 @@ def test_eval_sim_cli_writes_report_and_json(policy_run: Path, rig_file: Path,
 
 
 @pytest.mark.realtime
-@pytest.mark.flaky(reruns=2, reruns_delay=1)  # real time against a PLC process
 def test_eval_over_ads_on_the_virtual_plc(rig_file: Path, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
-    ads = dataclasses.replace(CFG.ads, ip="127.0.0.1:49003",
-                              deflection_source="MAIN.fDeflection")
+    ads = dataclasses.replace(CFG.ads, deflection_source="MAIN.fDeflection")
     rig = tmp_path / "plc.toml"
-    rig.write_text(to_toml(CFG.replace(ads=ads)))
     # The PLC task real time (SCHED_FIFO where allowed), as on a real PLC: on a busy machine
     # an in-process server at normal priority answers too late for a 20 ms step.
-    with VirtualPlc(CFG.replace(ads=ads), port=49003, rt_priority=PLC_RT_PRIORITY):
+    with VirtualPlc(CFG.replace(ads=ads), port=0, rt_priority=PLC_RT_PRIORITY) as plc:
+        rig.write_text(to_toml(plc.client_config()))  # ads.ip: the port it bound
         code, out, err = _run(capsys, "--rig", str(rig), "--methods", "optimal",
                               "--moves", "2", "--json", "--recording",
                               str(tmp_path / "ads.mcap"))
@@ -123,9 +121,12 @@ def test_eval_over_ads_on_the_virtual_plc(rig_file: Path, tmp_path: Path,
     # Whether the open-loop optimum settles on a loaded machine depends on how evenly the
     # commands arrive (±ms of jitter per step); that it ran, on time, to the target does not.
     # (The no-missed-steps target at 50 Hz is benchmarks/bench_eval.py's, on a quiet machine;
-    # the test machine runs other test suites at the same time.)
-    assert stats["faults"] == 0 and stats["steps"] == 2 * 51 and stats["missed_steps"] <= 2
-    assert stats["final_error_abs_max_mm"] < 0.5
+    # the test machine runs other test suites at the same time.) A missed deadline keeps the
+    # command in force one step longer, which can move the open-loop end point by up to
+    # v_max · step; the bound grants exactly that per missed step.
+    assert stats["faults"] == 0 and stats["steps"] == 2 * 51
+    per_missed_mm = CFG.limits.velocity_mm_s * CFG.timing.control_step_s
+    assert stats["final_error_abs_max_mm"] < 0.5 + per_missed_mm * stats["missed_steps"]
     rec = load_recording(tmp_path / "ads.mcap")
     # Real time: the PLC's 1 ms cycle advances ~20 per control step.
     cycles = np.diff(rec.axis["plc_cycle"].to_numpy())
@@ -154,9 +155,9 @@ def test_bad_input_exits_2_with_one_line(args: list[str], message: str,
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], err
 
 
-def test_unreachable_plc_and_bad_policy_file_exit_2(tmp_path: Path,
+def test_unreachable_plc_and_bad_policy_file_exit_2(tmp_path: Path, unserved_address: str,
                                                     capsys: pytest.CaptureFixture[str]) -> None:
-    ads = dataclasses.replace(CFG.ads, ip="127.0.0.1:49009", connect_timeout_s=0.3,
+    ads = dataclasses.replace(CFG.ads, ip=unserved_address, connect_timeout_s=0.3,
                               deflection_source="MAIN.fDeflection")
     rig = tmp_path / "away.toml"
     rig.write_text(to_toml(CFG.replace(ads=ads)))

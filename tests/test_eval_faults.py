@@ -2,13 +2,12 @@
 
 Each one must stop the axis, mark the move failed in the results and the log, and either let
 the run go on or end it cleanly, leaving a valid MCAP file. The link test uses the real pyads
-client against the virtual PLC over TCP on loopback (ports 49000–49009).
+client against the virtual PLC over TCP on loopback (free ports).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +31,9 @@ from feedvib.recording.reader import load_recording
 from feedvib.recording.writer import RecordingWriter
 from feedvib.rig.plc import VirtualPlc
 
-# Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
-# failure is retried (the assertions are the same on every run).
-pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+# Real time against a PLC. The link is cut at a step of the move, not at a wall-clock time,
+# so a loaded machine that positions slowly still loses it mid-move.
+pytestmark = pytest.mark.realtime
 
 
 REF = reference_rig()
@@ -61,6 +60,22 @@ class NanAt:
         if self.moves_started == self.move_index and self.k == self.step:
             return np.full_like(action, np.nan), state
         return action, state
+
+
+class StopsPlcAt:
+    """A policy that stops the (in-process) virtual PLC at one step of its first move, as a
+    PLC dies mid-move: the next ADS request finds no server."""
+
+    def __init__(self, inner: object, plc: VirtualPlc, step: int) -> None:
+        self.inner, self.plc, self.step = inner, plc, step
+        self.plan = inner.plan
+        self.k = 0
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        self.k += 1
+        if self.k == self.step:
+            self.plc.stop()
+        return self.inner.predict(observation, state, episode_start, deterministic)
 
 
 def _run_sim(policy: object, tmp_path: Path, on_fault: str, deflection: object | None = None
@@ -145,24 +160,21 @@ def test_plc_link_lost_mid_move_ends_the_run_with_a_valid_log(tmp_path: Path) ->
                               connect_timeout_s=0.3)
     cfg = CFG.replace(ads=ads)
     path = tmp_path / "link.mcap"
-    with VirtualPlc(cfg, port=49001, position_mm=MOVES[0].start_mm) as plc:
+    with VirtualPlc(cfg, port=0, position_mm=MOVES[0].start_mm) as plc:
         axis = PyadsAxis(plc.client_config()).open()
-        policy = make_policy("optimal", cfg)
+        # The PLC goes away at step 20 of the 60-step move.
+        policy = StopsPlcAt(make_policy("optimal", cfg), plc, step=20)
         move = Move(0, MOVES[0].start_mm, MOVES[0].target_mm)
-        # Kill the PLC half a second into the move (positioning takes ~0.2 s).
-        killer = threading.Timer(0.7, plc.stop)
-        try:
-            with RecordingWriter(path, rig=cfg) as writer, SafeAxis(axis, cfg) as safe:
-                runner = Runner(safe, cfg, StateDeflection(), writer=writer)
-                runner.plan_ahead(policy, [move])  # the LP, before the clock starts
-                killer.start()
-                result = runner.run({"optimal": policy}, [move])
-        finally:
-            killer.cancel()
+        with RecordingWriter(path, rig=cfg) as writer, SafeAxis(axis, cfg) as safe:
+            runner = Runner(safe, cfg, StateDeflection(), writer=writer)
+            runner.plan_ahead(policy, [move])  # the LP, before the clock starts
+            result = runner.run({"optimal": policy}, [move])
     record = result.records["optimal"][0]
     assert record.fault is not None and "lost the ADS link" in record.fault
     assert not record.success and result.aborted is not None
-    assert 5 < len(record.command_mm_s) < 40  # mid-move
+    # Mid-move, right where the PLC went away: its step's command either failed (19 logged)
+    # or went into the closing socket and the next read failed (20).
+    assert len(record.command_mm_s) in (19, 20)
     rec = load_recording(path)
     assert (rec.events["kind"] == "fault").sum() == 1
     assert len(rec.axis) >= len(record.command_mm_s)
@@ -173,18 +185,13 @@ def test_link_lost_then_continue_still_ends_when_the_plc_stays_away() -> None:
     ads = dataclasses.replace(CFG.ads, deflection_source="MAIN.fDeflection",
                               connect_timeout_s=0.2)
     cfg = CFG.replace(ads=ads)
-    with VirtualPlc(cfg, port=49002, position_mm=MOVES[0].start_mm) as plc:
+    with VirtualPlc(cfg, port=0, position_mm=MOVES[0].start_mm) as plc:
         axis = PyadsAxis(plc.client_config()).open()
-        policy = make_policy("optimal", cfg)
-        killer = threading.Timer(0.5, plc.stop)
-        try:
-            with SafeAxis(axis, cfg) as safe:
-                runner = Runner(safe, cfg, StateDeflection(),
-                                settings=RunnerSettings(on_fault="continue"))
-                runner.plan_ahead(policy, MOVES)
-                killer.start()
-                result = runner.run({"optimal": policy}, MOVES)
-        finally:
-            killer.cancel()
+        policy = StopsPlcAt(make_policy("optimal", cfg), plc, step=10)
+        with SafeAxis(axis, cfg) as safe:
+            runner = Runner(safe, cfg, StateDeflection(),
+                            settings=RunnerSettings(on_fault="continue"))
+            runner.plan_ahead(policy, MOVES)
+            result = runner.run({"optimal": policy}, MOVES)
     assert len(result.records["optimal"]) == 1
     assert result.aborted is not None and "lost the ADS link" in result.aborted
