@@ -32,9 +32,10 @@ from feedvib.config import RigConfig, reference_rig, to_toml
 from feedvib.errors import FeedvibError, OutputError
 
 ADS_PORT = 49040
-"""TCP port of the demo's virtual PLC (loopback only); the next two ports are used too."""
+"""TCP port of the demo's virtual PLC (loopback only); the next two ports are used too
+(0: a free port for each of the three)."""
 MJPEG_PORT = 8118
-"""HTTP port of the demo's virtual camera stream (loopback only)."""
+"""HTTP port of the demo's virtual camera stream (loopback only; 0: a free one)."""
 CAMERA_RECORD_S = 15.0  # at most; a third of the fit recording
 """Length of the camera recording over ADS, s (it shows the camera path; the fit uses the
 recording of the PLC's sensor)."""
@@ -84,9 +85,9 @@ def demo_rig(ads_port: int = ADS_PORT) -> RigConfig:
     return rig.replace(name="virtual-rig", ads=ads)
 
 
-def _on_port(rig: RigConfig, port: int) -> RigConfig:
-    """The same rig, its PLC on another loopback port."""
-    return rig.replace(ads=dataclasses.replace(rig.ads, ip=f"127.0.0.1:{port}"))
+def _nth_port(first_port: int, n: int) -> int:
+    """The port of the demo's ``n``-th PLC: ``first_port + n``, or 0 (a free one) for 0."""
+    return first_port + n if first_port else 0
 
 
 def _feedvib(*args: str) -> None:
@@ -118,8 +119,9 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
 
     :param workdir: folder for everything the pipeline writes (cleared first with ``force``).
     :param budget: how much work each stage does (:data:`FULL` or :data:`QUICK`).
-    :param ads_port: TCP port of the virtual PLC.
-    :param mjpeg_port: HTTP port of the virtual camera.
+    :param ads_port: TCP port of the first virtual PLC, the next two serve the later ADS
+        stages; 0: free ports (the rig files written name the ports bound).
+    :param mjpeg_port: HTTP port of the virtual camera (0: a free one).
     :param force: replace an existing ``workdir``.
     :param say: progress lines (default: the rich console).
     :raises DemoError: a stage failed.
@@ -135,7 +137,6 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
     work.mkdir(parents=True)
     rig = demo_rig(ads_port)
     rig_file = work / "virtual-rig.toml"
-    rig_file.write_text(to_toml(rig))
     b = budget
     started = time.perf_counter()
     times: dict[str, float] = {}
@@ -166,6 +167,8 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
               "--duration", str(camera_s), "-o", str(work / "recording-camera.mcap"), "--force"]
     with VirtualPlc(rig, port=ads_port, mjpeg_port=mjpeg_port,
                     rt_priority=PLC_RT_PRIORITY) as plc:
+        rig = plc.client_config()  # ads.ip: the port it bound
+        rig_file.write_text(to_toml(rig))
         done = stage("record", f"{camera_s:g} s over ADS ({plc.address}) with the camera "
                      f"{plc.mjpeg_url}, then {b.record_s:g} s with the PLC's deflection "
                      f"sensor for the fit")
@@ -180,13 +183,12 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
     # deflection source), read in the axis' sum-read. The virtual camera's frames carry
     # stamps that jitter by several ms when the machine is loaded (rendering runs late),
     # which the fit measures (deflection_timing_jitter_s) but which biases the mode gain low
-    # (a 60 s run: 10 ms, gain 0.69 for 1.0). A fresh server on the next port: pyads keeps
+    # (a 60 s run: 10 ms, gain 0.69 for 1.0). A fresh server on another port: pyads keeps
     # one connection per address per process.
     recording = work / "recording.mcap"
-    sensor_rig = _on_port(rig, ads_port + 1)
     sensor_file = work / "virtual-rig-b.toml"
-    sensor_file.write_text(to_toml(sensor_rig))
-    with VirtualPlc(sensor_rig, port=ads_port + 1, rt_priority=PLC_RT_PRIORITY):
+    with VirtualPlc(rig, port=_nth_port(ads_port, 1), rt_priority=PLC_RT_PRIORITY) as plc:
+        sensor_file.write_text(to_toml(plc.client_config()))
         _feedvib("record", "--ads", rig.ads.net_id, "--rig", str(sensor_file), "--program",
                  "moves", "--duration", str(b.record_s), "-o", str(recording), "--force",
                  "--deflection-symbol", rig.ads.symbols.deflection)
@@ -206,10 +208,9 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
              "-o", str(work / "run"))
     done()
 
-    eval_rig = _on_port(rig, ads_port + 2)
     eval_file = work / "virtual-rig-eval.toml"
-    eval_file.write_text(to_toml(eval_rig))
-    with VirtualPlc(eval_rig, port=ads_port + 2, rt_priority=PLC_RT_PRIORITY) as plc:
+    with VirtualPlc(rig, port=_nth_port(ads_port, 2), rt_priority=PLC_RT_PRIORITY) as plc:
+        eval_file.write_text(to_toml(plc.client_config()))
         done = stage("eval", f"{b.eval_moves} moves per method over ADS ({plc.address}), "
                      "real time")
         _feedvib("eval", "--ads", rig.ads.net_id, "--rig", str(eval_file),

@@ -9,14 +9,14 @@ import pytest
 
 from feedvib.demo import QUICK, run_demo
 
-# Real time against a PLC process: a starved 2-core machine can miss a deadline, so a
-# failure is retried (the assertions are the same on every run).
-pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+# Real time against a PLC. The assertions are on what the stages produce (files, a report
+# with every method, the simulated optimum settling), none on how on time the ADS stages ran.
+pytestmark = pytest.mark.realtime
 
 
 def test_quick_demo_runs_every_stage_and_writes_the_report(tmp_path: Path) -> None:
     said: list[str] = []
-    report = run_demo(tmp_path / "demo", QUICK, ads_port=49020, mjpeg_port=8112,
+    report = run_demo(tmp_path / "demo", QUICK, ads_port=0, mjpeg_port=0,
                       say=said.append)
     work = tmp_path / "demo"
     assert report == work / "report" / "report.md" and report.is_file()
@@ -33,3 +33,9 @@ def test_quick_demo_runs_every_stage_and_writes_the_report(tmp_path: Path) -> No
     sim = json.loads((work / "report-sim" / "results.json").read_text())
     assert sim["tables"][0]["methods"]["optimal"]["success_rate"] == 1.0
     assert "report:" in said[-1]
+    # The rig files of the ADS stages name the ports the PLCs bound (free ports: port 0).
+    from feedvib.config import load_rig
+
+    ips = {load_rig(work / name).ads.ip for name in
+           ("virtual-rig.toml", "virtual-rig-b.toml", "virtual-rig-eval.toml")}
+    assert len(ips) == 3 and not any(ip.endswith(":0") for ip in ips)

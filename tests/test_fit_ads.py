@@ -4,7 +4,7 @@ with the PLC cycle, with jitter and missed steps; deflection from the PLC's sens
 The plant is the virtual PLC's own task (:class:`~feedvib.rig.plc.PlcProgram`), stepped by a
 deterministic loop that logs exactly like :func:`~feedvib.recording.recorder.record_axis`, and
 (slow test) the real :class:`~feedvib.rig.plc.VirtualPlc` over loopback ADS recorded by
-``feedvib record``. Both are fitted through real MCAP files. (Ports 49100–49149.)
+``feedvib record``. Both are fitted through real MCAP files. (A free port for the PLC.)
 """
 
 from __future__ import annotations
@@ -111,8 +111,8 @@ def test_fit_of_a_recording_made_over_real_ads(tmp_path, capsys):
 
     path, out = tmp_path / "ads.mcap", tmp_path / "s.json"
     cfg = reference_rig()
-    with VirtualPlc(cfg, port=49101, rt_priority=30):
-        assert run(["record", "--ads", "127.0.0.1.1.1", "--ip", "127.0.0.1:49101",
+    with VirtualPlc(cfg, port=0, rt_priority=30) as plc:
+        assert run(["record", "--ads", "127.0.0.1.1.1", "--ip", plc.address,
                     "--deflection-symbol", "MAIN.fDeflection", "--program", "moves",
                     "--duration", "24", "-o", str(path), "--json"]) == 0
     recorded = json.loads(capsys.readouterr().out)
