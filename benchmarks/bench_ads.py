@@ -33,20 +33,20 @@ from feedvib.ads.commands import RT_PRIORITY
 from feedvib.ads.realtime import realtime
 from feedvib.config import reference_rig
 
-PORT = 48948
 PLC_RT_PRIORITY = 30
 ROUND_TRIPS = 2000
 NAIVE_S = 10.0
 """Length of the stock sleep loop, s (its drift is plain after a few seconds)."""
 
 
-def _server() -> subprocess.Popen[str]:
+def _server() -> tuple[subprocess.Popen[str], str]:
+    """``feedvib rig serve`` on a free port; the process and its ADS address."""
     # The virtual PLC runs its task real time (SCHED_FIFO) when allowed, as a real PLC does.
     proc = subprocess.Popen([sys.executable, "-m", "feedvib.cli", "rig", "serve", "--port",
-                             str(PORT), "--rt-priority", str(PLC_RT_PRIORITY), "--json"],
+                             "0", "--rt-priority", str(PLC_RT_PRIORITY), "--json"],
                             stdout=subprocess.PIPE, text=True)
-    json.loads(proc.stdout.readline())  # the server prints one line once it listens
-    return proc
+    # The server prints one line once it listens, with the port it bound.
+    return proc, json.loads(proc.stdout.readline())["ads"]
 
 
 def _ms(values_s: list[float]) -> dict[str, float]:
@@ -113,8 +113,8 @@ def naive_loop(axis: PyadsAxis, duration_s: float, step_s: float = 0.02) -> dict
 
 def run(duration_s: float = 60.0) -> dict[str, Any]:
     cfg = reference_rig()
-    cfg = cfg.replace(ads=dataclasses.replace(cfg.ads, ip=f"127.0.0.1:{PORT}"))
-    server = _server()
+    server, address = _server()
+    cfg = cfg.replace(ads=dataclasses.replace(cfg.ads, ip=address))
     try:
         # A generous timeout: this measures latency; the naive path makes 3 requests per read.
         axis = PyadsAxis(cfg, timeout_s=1.0, rt_priority=RT_PRIORITY).open()

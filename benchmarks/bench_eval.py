@@ -34,7 +34,6 @@ import numpy as np
 
 from feedvib.config import reference_rig, to_toml
 
-PORT = 49120
 PLC_RT_PRIORITY = 30
 INFERENCE_STEPS = 3000
 
@@ -126,17 +125,19 @@ def loop(model: Any, n_moves: int) -> dict[str, Any]:
     )
 
     rig = reference_rig()
-    rig = rig.replace(ads=dataclasses.replace(rig.ads, ip=f"127.0.0.1:{PORT}",
+    rig = rig.replace(ads=dataclasses.replace(rig.ads,
                                               deflection_source=rig.ads.symbols.deflection))
     with tempfile.TemporaryDirectory() as tmp:
         rig_file = Path(tmp) / "rig.toml"
         rig_file.write_text(to_toml(rig))
         server = subprocess.Popen(
             [sys.executable, "-m", "feedvib.cli", "rig", "serve", "--rig", str(rig_file),
-             "--port", str(PORT), "--rt-priority", str(PLC_RT_PRIORITY), "--json"],
+             "--port", "0", "--rt-priority", str(PLC_RT_PRIORITY), "--json"],
             stdout=subprocess.PIPE, text=True)
         try:
-            json.loads(server.stdout.readline())  # it prints one line once it listens
+            # It prints one line once it listens, with the (free) port it bound.
+            address = json.loads(server.stdout.readline())["ads"]
+            rig = rig.replace(ads=dataclasses.replace(rig.ads, ip=address))
             # The ADS timeout `feedvib eval --ads` uses (run_on_ads).
             axis = PyadsAxis(rig, rt_priority=RT_PRIORITY, timeout_s=session_timeout_s(rig)).open()
             started = time.perf_counter()
