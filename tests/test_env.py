@@ -183,7 +183,9 @@ def test_single_rig_fast_path_equals_the_batch_path():
             obs, reward, goal, truncated, command = fast.step_one(action, rng_fast)
             result = generic.step(np.array([action]), rng_generic)
             np.testing.assert_allclose(obs, result.observation[0], rtol=0, atol=1e-6)
-            assert (reward, goal, truncated) == (result.reward[0], result.goal[0],
-                                                 result.truncated[0])
+            # Scalar against batch arithmetic: the reward to float rounding; goal and
+            # truncation are decisions on states that agree to 1e-9 mm (below).
+            assert reward == pytest.approx(result.reward[0], rel=1e-9, abs=1e-12)
+            assert (goal, truncated) == (result.goal[0], result.truncated[0])
             assert command == pytest.approx(result.command_mm_s[0], abs=1e-9)
         np.testing.assert_allclose(fast.plant.state, generic.plant.state, atol=1e-9)

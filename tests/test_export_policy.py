@@ -126,7 +126,9 @@ def test_episode_start_resets_the_state(fast_run: Path, tmp_path: Path) -> None:
     carried = session.run(None, {"obs": obs, "h": h, "c": c,
                                  "episode_start": np.zeros(2, np.float32)})
     for a, b in zip(reset, fresh, strict=True):
-        np.testing.assert_array_equal(a, b)
+        # Two routes to a zero state (the graph's multiply by 1 − start, or zeros given):
+        # equal to float32 rounding.
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
     assert np.abs(carried[1] - fresh[1]).max() > 1e-3  # the state does matter
     assert np.all(np.abs(reset[0]) <= 1.0)  # actions are clipped to the action box
 

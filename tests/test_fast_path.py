@@ -130,10 +130,14 @@ def test_scalar_observation_equals_the_array_observation(error: float, velocity:
     want = make_observation(np.array([error]), np.array([velocity]), np.array([window]),
                             400.0, np.array([tolerance]), np.array([command]))[0]
     got = make_observation_one(error, velocity, window, 400.0, tolerance, command)
-    np.testing.assert_array_equal(got, want)
-    # The fine channel is the error over the tolerance, the last one the command's fraction.
-    assert got[7] == np.float32(np.clip(error / tolerance, -10.0, 10.0))
-    assert got[8] == np.float32(command / 400.0)
+    # Scalar against vectorised arithmetic, both rounded to float32 at the end: the same
+    # formulas, equal to float32 rounding (one ulp: 1.2e-7 relative; 1e-7 absolute near 0).
+    np.testing.assert_allclose(got, want, rtol=2.4e-7, atol=1e-7)
+    # The fine channel is the error over the tolerance, the last one the command's fraction
+    # (the closed forms, in float64: float32 rounding apart).
+    assert got[7] == pytest.approx(np.clip(error / tolerance, -10.0, 10.0), rel=1.2e-7,
+                                   abs=1e-7)
+    assert got[8] == pytest.approx(command / 400.0, rel=1.2e-7, abs=1e-7)
 
 
 def test_env_info_matches_the_batch_state() -> None:

@@ -95,7 +95,8 @@ def test_minibatches_outputs_and_gradients_match_stock() -> None:
     assert len(stock_batches) == len(fast_batches) == N_STEPS * N_ENVS // BATCH
     starts_seen = 0
     for sb, fb in zip(stock_batches, fast_batches, strict=True):
-        # The vectorised padding yields the very same tensors.
+        # The vectorised padding yields the very same tensors (copies and zeros, no
+        # arithmetic: bit-exact on any CPU).
         for name in ("observations", "actions", "old_values", "old_log_prob", "advantages",
                      "returns", "episode_starts", "mask"):
             a, b = getattr(sb, name), getattr(fb, name)

@@ -75,6 +75,7 @@ def test_time_major_minibatches_match_stock_minibatches_and_evaluation() -> None
         starts_seen += int(starts.sum())
         mask = time_major(sb.mask) > 1e-8
         padding_seen += int((~mask).sum())
+        # The minibatch fields are copies of the buffer's (no arithmetic): bit-exact.
         assert th.equal(fb.valid, th.nonzero(mask).flatten())
         assert th.equal(fb.observations, time_major(sb.observations))
         assert th.equal(fb.actions, time_major(sb.actions))

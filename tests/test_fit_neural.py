@@ -24,10 +24,13 @@ def test_neural_model_is_compared_with_the_greybox_on_held_out_data(tmp_path):
     assert np.isfinite(v["neural"]["deflection"])
     assert v["greybox"]["deflection"] > v["neural"]["deflection"]
     assert result.surrogate.fit["nrmse_pct"]["neural"] == v["neural"]
-    # Weights round-trip to identical simulations.
+    # Weights round-trip to the same simulations. (Trained and loaded tensors hold the same
+    # numbers in other memory: BLAS may take another kernel, equal to float32 rounding over
+    # 200 free-running steps.)
     path = result.neural.save(tmp_path / "net.pt")
     loaded = NeuralModel.load(path)
     grid = resample(data[0], loaded.dt_s)
     starts = np.array([100, 2000])
-    np.testing.assert_array_equal(result.neural.simulate(grid, starts, 200)[1],
-                                  loaded.simulate(grid, starts, 200)[1])
+    np.testing.assert_allclose(loaded.simulate(grid, starts, 200)[1],
+                               result.neural.simulate(grid, starts, 200)[1],
+                               rtol=1e-5, atol=1e-6)

@@ -27,8 +27,9 @@ def _record(program: str, duration_s: float, seed: int = 0, **kw) -> bytes:
 
 
 def test_recording_matches_the_plant_driven_by_the_logged_commands():
-    """Re-simulate the plant from the recorded commands: positions agree exactly, and the
-    deflection frames differ from the true deflection only by the sensor noise."""
+    """Re-simulate the plant from the recorded commands: positions agree to the encoder's
+    quantum, and the deflection frames differ from the true deflection only by the sensor
+    noise."""
     config = reference_rig()
     rec = load_recording(_record("chirp", 6.0, seed=2))
     axis, frames = rec.axis, rec.deflection
@@ -42,9 +43,16 @@ def test_recording_matches_the_plant_driven_by_the_logged_commands():
     for command in commands:
         true.append(plant.step(np.array([command]), sample_cycles=np.arange(0, k + 1))[0, :-1])
     true = np.concatenate(true + [plant.step(np.array([0.0]), np.array([0]))[0]])
-    np.testing.assert_array_equal(
-        quantize_position(true[: len(axis), OUT_POSITION], 1e-3)[1:],
-        axis["position_mm"].to_numpy()[1:])
+    # The log holds the true position rounded to the 1 µm encoder. The recorder samples the
+    # plant on another cycle grid (frame cycles too), so its true position differs from this
+    # one by float rounding, which can tip a value sitting on a rounding boundary into the
+    # next quantum: compare the continuous positions, within half a quantum plus 1e-9 mm.
+    true_mm = true[: len(axis), OUT_POSITION][1:]
+    logged_mm = axis["position_mm"].to_numpy()[1:]
+    np.testing.assert_allclose(logged_mm, true_mm, rtol=0, atol=0.5e-3 + 1e-9)
+    # ...and the logged values are encoder readings (whole quanta).
+    np.testing.assert_allclose(logged_mm, quantize_position(logged_mm, 1e-3), rtol=0,
+                               atol=1e-9)
 
     ok = frames["quality"].to_numpy() > 0
     cycles = np.round(frames["time_s"].to_numpy() * 1000).astype(int)

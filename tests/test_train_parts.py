@@ -158,7 +158,9 @@ def test_shaping_fades_to_the_task_reward() -> None:
         r_full, r_faded, r_raw = full.step(action)[1], faded.step(action)[1], raw.step(action)[1]
         expected = 0.5 * r_raw + faded.weight * (r_full - 0.5 * r_raw)
         np.testing.assert_allclose(r_faded, expected, rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(r_faded, 0.5 * r_raw)
+    # At weight 0 the wrapper's sum is the scaled task reward (its arithmetic against this
+    # product: float rounding).
+    np.testing.assert_allclose(r_faded, 0.5 * r_raw, rtol=1e-6, atol=1e-9)
 
     schedule = ShapingSchedule(start_steps=100, fade_steps=200)
     assert [schedule.weight(s) for s in (0, 100, 200, 300, 900)] == [1.0, 1.0, 0.5, 0.0, 0.0]
