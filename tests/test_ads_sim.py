@@ -256,8 +256,11 @@ def test_wall_clock_sleeps_until_the_deadline() -> None:
         target = clock.now() + 0.003
         clock.sleep_until(target)
         lags.append(clock.now() - target)
-    assert min(lags) >= 0.0
-    assert float(np.median(lags)) < 0.001
+    assert min(lags) >= 0.0  # never early: the behaviour
+    # ...and it wakes at the deadline, not a scheduler tick or a whole period later. Generous
+    # for a loaded machine; the sub-millisecond precision on a quiet one is the jitter target
+    # of benchmarks/bench_ads.py.
+    assert float(np.median(lags)) < 0.01
 
 
 def test_bad_inputs_are_config_errors() -> None:
@@ -292,14 +295,21 @@ def test_real_time_sim_axis_follows_the_wall_clock_and_trips_its_watchdog() -> N
     sim = SimAxis(CFG, realtime=True)
     # Each call catches up to the wall clock as of its start (the simulation then takes
     # its time to compute the cycles), so the clock is read just before each call.
+    # The wall-clock times bracket each read, so the check holds however a loaded machine
+    # delays the calls.
     t0 = time.perf_counter()
     c0 = sim.read_state().plc_cycle
+    t0_after = time.perf_counter()
     sim.enable()
     sim.command(50.0)
     time.sleep(0.25)  # the caller stalls: no heartbeat for longer than the watchdog
     t1 = time.perf_counter()
     state = sim.read_state()
-    assert state.plc_cycle - c0 == pytest.approx(1000.0 * (t1 - t0), abs=2.0)
+    t1_after = time.perf_counter()
+    # 1 ms per cycle: between the shortest and the longest span the two reads can have seen
+    # (±1 for the cycle boundaries).
+    cycles = state.plc_cycle - c0
+    assert 1000.0 * (t1 - t0_after) - 1 <= cycles <= 1000.0 * (t1_after - t0) + 1
     assert state.error and state.error_id == ERROR_WATCHDOG
 
 

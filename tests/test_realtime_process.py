@@ -140,7 +140,10 @@ def test_steal_sampler_counts_stolen_time_in_windows() -> None:
 
     before = cpu_counters()
     with StealSampler(period_s=0.005) as sampler:
-        time.sleep(0.1)
+        # Until it has sampled (20 periods on a quiet machine; a loaded one may take longer).
+        deadline = time.monotonic() + 10
+        while len(sampler.samples) < 5 and time.monotonic() < deadline:
+            time.sleep(0.02)
     after = cpu_counters()
     assert len(sampler.samples) >= 5
     times = [t for t, _ in sampler.samples]

@@ -233,8 +233,13 @@ def test_signal_during_a_jog_leaves_the_axis_at_zero_and_disabled(sig: int) -> N
         inputs, outputs, _, _ = plc.snapshot()
         assert inputs.enable is False and inputs.set_velo_mm_s == 0.0
         assert not outputs.error  # it stopped because it was told to, not by the watchdog
-        time.sleep(0.2)
+        # The drive ramps down (~0.2 s from 80 mm/s); wait for it, however slow the machine.
+        deadline = time.monotonic() + 10
+        while (not math.isclose(plc.snapshot()[1].velocity_mm_s, 0.0, abs_tol=1e-3)
+               and time.monotonic() < deadline):
+            time.sleep(0.02)
         assert math.isclose(plc.snapshot()[1].velocity_mm_s, 0.0, abs_tol=1e-3)
+        assert not plc.snapshot()[1].error
 
 
 def test_serve_streams_the_camera_for_video_capture() -> None:
