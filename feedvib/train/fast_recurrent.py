@@ -344,7 +344,7 @@ class FlatAdam:
     """A policy's ``torch.optim.Adam`` stepped as ONE tensor.
 
     The parameters, their gradients and Adam's two moment estimates become views of four
-    flat buffers, so that zeroing the gradients, clipping their norm and the Adam update
+    flat buffers (every parameter's slot starts at a 64-byte boundary), so that zeroing the gradients, clipping their norm and the Adam update
     are a handful of operations on one tensor instead of a few per parameter (21 here). The
     optimiser keeps its per-parameter state (those views, and one shared step counter), so
     its ``state_dict`` and the saved model are those of the stock one; the update is
