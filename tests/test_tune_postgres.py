@@ -1,8 +1,8 @@
 """Two ``feedvib tune`` worker processes fill one study in a real PostgreSQL server.
 
 The fixture starts a throw-away cluster from the Debian package's binaries (``make test``
-installs the package when it is missing) on 127.0.0.1:55432, as the ``postgres`` user when
-run as root (the server refuses to run as root), and removes it afterwards.
+installs the package when it is missing) on a free port of 127.0.0.1, as the ``postgres``
+user when run as root (the server refuses to run as root), and removes it afterwards.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import optuna
 import psycopg2
 import pytest
 
-PORT = 55432
 USER = "feedvib"
 DATABASE = "optuna"
 
@@ -41,11 +40,18 @@ def _as_server_user(argv: list[str]) -> list[str]:
     return ["runuser", "-u", "postgres", "--", *argv] if os.geteuid() == 0 else argv
 
 
+def _port(url: str) -> int:
+    """The port of a ``postgresql://user@host:port/db`` URL."""
+    return int(url.rsplit(":", 1)[1].split("/", 1)[0])
+
+
 @pytest.fixture(scope="module")
 def postgres_url() -> Iterator[str]:
+    # PostgreSQL takes no port 0: ask the system for a free port and hand it over (another
+    # process could take it in between, but no fixed port collides with a parallel run).
     with socket.socket() as probe:
-        if probe.connect_ex(("127.0.0.1", PORT)) == 0:
-            pytest.fail(f"port {PORT} is taken (a server left from an earlier run?)")
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
     root = Path(tempfile.mkdtemp(prefix="feedvib-pg-"))
     data = root / "data"
     if os.geteuid() == 0:
@@ -55,17 +61,17 @@ def postgres_url() -> Iterator[str]:
     try:
         run([_pg_bin("initdb"), "-D", str(data), "-U", USER, "-A", "trust", "-E", "UTF8",
              "--no-sync"])
-        options = (f"-p {PORT} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off "
+        options = (f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off "
                    "-c max_connections=40")
         run([_pg_bin("pg_ctl"), "-D", str(data), "-l", str(root / "server.log"), "-w",
              "-t", "60", "-o", options, "start"])
         try:
-            conn = psycopg2.connect(host="127.0.0.1", port=PORT, user=USER, dbname="postgres")
+            conn = psycopg2.connect(host="127.0.0.1", port=port, user=USER, dbname="postgres")
             conn.autocommit = True
             with conn.cursor() as cursor:
                 cursor.execute(f"CREATE DATABASE {DATABASE}")
             conn.close()
-            yield f"postgresql://{USER}@127.0.0.1:{PORT}/{DATABASE}"
+            yield f"postgresql://{USER}@127.0.0.1:{port}/{DATABASE}"
         finally:
             run([_pg_bin("pg_ctl"), "-D", str(data), "-m", "fast", "-w", "stop"])
     finally:
@@ -109,7 +115,8 @@ def test_two_workers_share_one_study(postgres_url: str, tmp_path: Path) -> None:
     assert all(o["storage"].startswith("postgresql") for o in outputs)
 
     # The trials really live in PostgreSQL (Optuna's schema), not in a local file.
-    conn = psycopg2.connect(host="127.0.0.1", port=PORT, user=USER, dbname=DATABASE)
+    conn = psycopg2.connect(host="127.0.0.1", port=_port(postgres_url), user=USER,
+                            dbname=DATABASE)
     with conn, conn.cursor() as cursor:
         cursor.execute("SELECT count(*) FROM trials JOIN studies USING (study_id) "
                        "WHERE study_name = 'shared'")

@@ -346,8 +346,9 @@ class FlatAdam:
     The parameters, their gradients and Adam's two moment estimates become views of four
     flat buffers (every parameter's slot starts at a 64-byte boundary), so that zeroing the
     gradients, clipping their norm and the Adam update are a handful of operations on one
-    tensor instead of a few per parameter (21 here). The optimiser keeps its per-parameter state (those views, and one shared step counter), so
-    its ``state_dict`` and the saved model are those of the stock one; the update is
+    tensor instead of a few per parameter (21 here). The optimiser keeps its per-parameter
+    state (those views, and one shared step counter), so its ``state_dict`` and the saved
+    model are those of the stock one; the update is
     ``torch.optim.Adam``'s own, run on the flat tensor with the same hyperparameters, so
     it is element for element the stock update (the gradient norm of the clipping is summed
     in another order: equal to float rounding).
