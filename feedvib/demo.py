@@ -114,7 +114,7 @@ def _plane_image(path: Path) -> tuple[float, int]:
 
 def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: int = ADS_PORT,
              mjpeg_port: int = MJPEG_PORT, force: bool = True,
-             say: Callable[[str], None] | None = None) -> Path:
+             say: Callable[[str], None] | None = None, rig: RigConfig | None = None) -> Path:
     """Run every stage; return the path of the evaluation report (``report.md``).
 
     :param workdir: folder for everything the pipeline writes (cleared first with ``force``).
@@ -124,6 +124,8 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
     :param mjpeg_port: HTTP port of the virtual camera (0: a free one).
     :param force: replace an existing ``workdir``.
     :param say: progress lines (default: the rich console).
+    :param rig: the rig the virtual PLCs simulate (default :func:`demo_rig`); its ``ads.ip``
+        is replaced by the address each PLC binds.
     :raises DemoError: a stage failed.
     """
     from feedvib.cli._common import console
@@ -135,7 +137,7 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
             raise OutputError(f"{work} exists; remove it or pass --force")
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    rig = demo_rig(ads_port)
+    rig = rig or demo_rig(ads_port)
     rig_file = work / "virtual-rig.toml"
     b = budget
     started = time.perf_counter()

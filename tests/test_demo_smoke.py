@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import pytest
 
-from feedvib.demo import QUICK, run_demo
+from feedvib.demo import QUICK, demo_rig, run_demo
 
 # Real time against a PLC. The assertions are on what the stages produce (files, a report
 # with every method, the simulated optimum settling), none on how on time the ADS stages ran.
@@ -16,8 +17,13 @@ pytestmark = pytest.mark.realtime
 
 def test_quick_demo_runs_every_stage_and_writes_the_report(tmp_path: Path) -> None:
     said: list[str] = []
+    # A slack watchdog (and with it the ADS timeout, half of it): the reference 100 ms is what
+    # a loaded test machine's stall of the in-process PLC or of a 12 s recording trips, and
+    # the stages are under test here, not the watchdog (test_ads_pyads.py tests that).
+    rig = demo_rig(0)
+    rig = rig.replace(limits=dataclasses.replace(rig.limits, watchdog_s=0.5))
     report = run_demo(tmp_path / "demo", QUICK, ads_port=0, mjpeg_port=0,
-                      say=said.append)
+                      say=said.append, rig=rig)
     work = tmp_path / "demo"
     assert report == work / "report" / "report.md" and report.is_file()
     stages = [line.split(":")[0] for line in said if line[:1].isdigit()]

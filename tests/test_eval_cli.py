@@ -108,10 +108,15 @@ def test_eval_sim_cli_writes_report_and_json(policy_run: Path, rig_file: Path,
 def test_eval_over_ads_on_the_virtual_plc(rig_file: Path, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     ads = dataclasses.replace(CFG.ads, deflection_source="MAIN.fDeflection")
+    # A slack watchdog (the session's ADS timeout is half of it): a loaded test machine's
+    # stall past the reference 100 ms would end the run as a lost link; the eval path is
+    # under test here, not the watchdog.
+    limits = dataclasses.replace(CFG.limits, watchdog_s=0.5)
     rig = tmp_path / "plc.toml"
     # The PLC task real time (SCHED_FIFO where allowed), as on a real PLC: on a busy machine
     # an in-process server at normal priority answers too late for a 20 ms step.
-    with VirtualPlc(CFG.replace(ads=ads), port=0, rt_priority=PLC_RT_PRIORITY) as plc:
+    with VirtualPlc(CFG.replace(ads=ads, limits=limits), port=0,
+                    rt_priority=PLC_RT_PRIORITY) as plc:
         rig.write_text(to_toml(plc.client_config()))  # ads.ip: the port it bound
         code, out, err = _run(capsys, "--rig", str(rig), "--methods", "optimal",
                               "--moves", "2", "--json", "--recording",

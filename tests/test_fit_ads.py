@@ -107,12 +107,21 @@ def test_fit_of_a_20_ms_recording_with_jitter_and_missed_steps(tmp_path):
 
 @pytest.mark.slow
 def test_fit_of_a_recording_made_over_real_ads(tmp_path, capsys):
+    import dataclasses
+
+    from feedvib.config import to_toml
     from feedvib.rig.plc import VirtualPlc
 
     path, out = tmp_path / "ads.mcap", tmp_path / "s.json"
     cfg = reference_rig()
+    # A slack watchdog (the recording's ADS timeout is half of it): on a loaded test machine
+    # a 24 s real-time recording can meet a stall past the reference 100 ms; the fit of what
+    # was recorded is under test here, not the watchdog.
+    cfg = cfg.replace(limits=dataclasses.replace(cfg.limits, watchdog_s=0.5))
+    rig = tmp_path / "rig.toml"
+    rig.write_text(to_toml(cfg))
     with VirtualPlc(cfg, port=0, rt_priority=30) as plc:
-        assert run(["record", "--ads", "127.0.0.1.1.1", "--ip", plc.address,
+        assert run(["record", "--rig", str(rig), "--ads", "127.0.0.1.1.1", "--ip", plc.address,
                     "--deflection-symbol", "MAIN.fDeflection", "--program", "moves",
                     "--duration", "24", "-o", str(path), "--json"]) == 0
     recorded = json.loads(capsys.readouterr().out)
