@@ -127,6 +127,7 @@ class PeriodicEval(BaseCallback):
     :param deployable: ``(model, n_envs) -> policy`` that runs the moves (e.g. the plan plus
         the model's correction); None: the model itself.
     :param distance_grid_mm: draw the moves' distances from these values (as training does).
+    :param nominal_share: fraction of the moves on the nominal plant (as training has).
     :param save_policy: ``save_policy(model, model_path)`` after each save of
         ``best_model.zip``: writes its weights-only file (``best_policy.json``), what
         deployment reads.
@@ -136,8 +137,10 @@ class PeriodicEval(BaseCallback):
                  seed: int, frame_stack: int | None = None,
                  deployable: Callable[[Any, int], Any] | None = None,
                  distance_grid_mm: np.ndarray | None = None,
-                 save_policy: Callable[[Any, Path], Any] | None = None) -> None:
+                 save_policy: Callable[[Any, Path], Any] | None = None,
+                 nominal_share: float = 0.0) -> None:
         super().__init__()
+        self.nominal_share = nominal_share
         self.deployable = deployable
         self.distance_grid_mm = distance_grid_mm
         self.save_policy = save_policy
@@ -177,7 +180,8 @@ class PeriodicEval(BaseCallback):
         policy = self.model if self.deployable is None else \
             self.deployable(self.model, self.n_moves)
         result = evaluate_policy_batch(policy, self.config, self.n_moves, self.seed,
-                                       self.frame_stack, self.distance_grid_mm)
+                                       self.frame_stack, self.distance_grid_mm,
+                                       self.nominal_share)
         self.last, self.last_steps = result, self.num_timesteps
         _append_row(self.run_dir / "eval.csv", EVAL_FIELDS, {
             "steps": self.num_timesteps, "success_rate": result.success_rate,

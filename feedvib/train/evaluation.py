@@ -43,7 +43,8 @@ class EvalResult:
 
 def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int,
                           frame_stack: int | None = None,
-                          distance_grid_mm: np.ndarray | None = None) -> EvalResult:
+                          distance_grid_mm: np.ndarray | None = None,
+                          nominal_share: float = 0.0) -> EvalResult:
     """Run ``model`` deterministically on ``n_moves`` moves drawn with ``seed``.
 
     :param model: an SB3 model (recurrent or not); its ``predict`` is called once per step
@@ -54,13 +55,14 @@ def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int
     :param frame_stack: stack this many observations (for the frame-stacked baselines).
     :param distance_grid_mm: draw distances from these values only (as a residual policy's
         training does, so its plans are solved already).
+    :param nominal_share: fraction of the moves on the nominal plant (as in training).
     """
     from stable_baselines3.common.vec_env import VecFrameStack
 
     from feedvib.envs import FeedDriveVecEnv
 
     env: Any = FeedDriveVecEnv(config, n_envs=n_moves, seed=seed,
-                               distance_grid_mm=distance_grid_mm)
+                               distance_grid_mm=distance_grid_mm, nominal_share=nominal_share)
     if frame_stack:
         env = VecFrameStack(env, frame_stack)
     obs = env.reset()
