@@ -37,7 +37,7 @@ def test_shaper_plot_is_a_png(capsys, tmp_path):
 @pytest.mark.parametrize("argv, words", [
     (["shaper", "--freq", "-5"], "positive"),
     (["shaper", "--freq", "10", "--damping", "1.0"], "damping"),
-    (["shaper", "--type", "zvdd", "--freq", "10"], "unknown shaper type"),
+    (["shaper", "--type", "zvddd", "--freq", "10"], "unknown shaper type"),
     (["sim", "move", "--distance", "50", "--method", "pid"], "unknown method"),
     (["sim", "move", "--distance", "0"], "non-zero"),
     (["sim", "move", "--distance", "600"], "does not fit"),

@@ -54,7 +54,7 @@ def test_single_observation_and_unknown_method():
     action, _ = policy.predict(_obs([-50.0])[0])
     assert action.shape == (1,) and 0 < action[0] <= 1
     with pytest.raises(ConfigError, match="unshaped, zv, zvd, mzv, ei, optimal"):
-        make_policy("zvdd", reference_rig())
+        make_policy("zvddd", reference_rig())
 
 
 @pytest.mark.parametrize("method", METHODS)

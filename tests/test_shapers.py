@@ -30,6 +30,8 @@ from feedvib.errors import ConfigError
 from feedvib.rig.plant import BatchPlant, nominal_params
 
 freqs = st.floats(0.5, 200.0)
+# Closed-form positive shapers (SI is numerical and slow, UM-ZV has a negative impulse).
+POSITIVE_CLOSED_FORM = tuple(k for k in SHAPER_TYPES if k not in ("si", "um-zv"))
 dampings = st.floats(0.0, 0.3)
 
 
@@ -59,7 +61,7 @@ def test_undamped_closed_forms():
 
 
 @settings(max_examples=60, deadline=None)
-@given(kind=st.sampled_from(SHAPER_TYPES), freq=freqs, damping=dampings)
+@given(kind=st.sampled_from(POSITIVE_CLOSED_FORM), freq=freqs, damping=dampings)
 def test_amplitudes_sum_to_one_and_positive(kind, freq, damping):
     s = design_shaper(kind, freq, damping)
     assert sum(s.amplitudes) == pytest.approx(1.0, abs=1e-12)
@@ -93,7 +95,7 @@ def test_zvd_more_robust_than_zv(damping, error):
     dict(kind="zv", freq_hz=0.0, damping=0.1),
     dict(kind="zvd", freq_hz=10.0, damping=1.0),
     dict(kind="zvd", freq_hz=10.0, damping=-0.01),
-    dict(kind="zvdd", freq_hz=10.0, damping=0.1),
+    dict(kind="zvddd", freq_hz=10.0, damping=0.1),
     dict(kind="ei", freq_hz=math.nan, damping=0.1),
 ])
 def test_bad_design_inputs(bad):
@@ -155,7 +157,7 @@ def test_matched_realisation_cancels_exactly():
 
 
 @settings(max_examples=25, deadline=None)
-@given(kind=st.sampled_from(SHAPER_TYPES), freq=st.floats(2.0, 40.0),
+@given(kind=st.sampled_from(POSITIVE_CLOSED_FORM), freq=st.floats(2.0, 40.0),
        damping=st.floats(0.0, 0.2), realisation=st.sampled_from(REALISATIONS))
 def test_discrete_taps_keep_the_distance(kind, freq, damping, realisation):
     taps = discrete_shaper(design_shaper(kind, freq, damping), 0.02, realisation)
