@@ -53,7 +53,7 @@ def test_single_observation_and_unknown_method():
     policy = make_policy("optimal", reference_rig())
     action, _ = policy.predict(_obs([-50.0])[0])
     assert action.shape == (1,) and 0 < action[0] <= 1
-    with pytest.raises(ConfigError, match="unshaped, zv, zvd, mzv, ei, optimal"):
+    with pytest.raises(ConfigError, match="unshaped, trapezoid, zv, zvd"):
         make_policy("zvddd", reference_rig())
 
 

@@ -13,6 +13,19 @@ reads the distance to go from the observation (``−(position − goal)``, see
 MODEL (a :class:`~feedvib.config.RigConfig`, which may differ from the true plant — that is
 what the robustness tests vary), and then plays it, one command per step, 0 after the end.
 
+Methods (:data:`METHODS`):
+
+* ``zv``, ``zvd``, ``mzv``, ``ei``, ``2hump-ei``, … (every shaper of
+  :data:`~feedvib.control.shapers.SHAPER_DEFS`): the shaper applied as practitioners apply
+  it, to an acceleration-limited trapezoid whose acceleration is chosen on the model
+  (:class:`ProfileShaperPolicy`, :mod:`feedvib.control.profiles`);
+* ``best-shaper``: the shaper :mod:`feedvib.control.recommend` picks for the model's
+  frequency band, applied the same way;
+* ``trapezoid``: the unshaped trapezoid at its best acceleration on the model;
+* ``zv-step``, ``zvd-step``, ``mzv-step``, ``ei-step``: a shaper applied to the velocity STEP
+  at the limit (:class:`ShaperPolicy`; far more timing-sensitive, kept for comparison);
+* ``unshaped``: the velocity step; ``optimal``: the model-based time-optimal move.
+
 The recurrent ``state`` is a :class:`SequenceState` carrying every env's plan and step
 counter; pass back what ``predict`` returned, and ``None`` or ``episode_start=True`` to
 start over.
@@ -33,13 +46,22 @@ from feedvib.control.moves import (
     unshaped_commands,
 )
 from feedvib.control.optimal import OptimalPlanner
+from feedvib.control.profiles import choose_accel, profile_move
 from feedvib.control.shapers import SHAPER_TYPES, Shaper, design_shaper
 from feedvib.errors import ConfigError, InputError
 from feedvib.rig.plant import PlantBatchParams
 from feedvib.task import position_error_from_observation
 
-METHODS = ("unshaped", *SHAPER_TYPES, "optimal")
+STEP_SHAPERS = ("zv", "zvd", "mzv", "ei")
+"""Shapers also offered applied to the velocity step, as ``<name>-step``."""
+STEP_SUFFIX = "-step"
+BEST_SHAPER = "best-shaper"
+TRAPEZOID = "trapezoid"
+METHODS = ("unshaped", TRAPEZOID, *SHAPER_TYPES, BEST_SHAPER,
+           *(k + STEP_SUFFIX for k in STEP_SHAPERS), "optimal")
 """Method names :func:`make_policy` knows."""
+CLASSICAL_METHODS = tuple(m for m in METHODS if m != "unshaped")
+"""Methods that count for the best classical bar (every shaper and the optimal move)."""
 
 
 @dataclass
@@ -133,12 +155,22 @@ class UnshapedPolicy(SequencePolicy):
         return trim_to_distance(lambda d: unshaped_commands(d, v, dt), distance_mm, self._plant)
 
 
+def mode_taps(config: RigConfig, shapers: list[Shaper], realisation: str = "matched"
+              ) -> np.ndarray:
+    """Taps at the control step of shapers (one per mode), realised and convolved."""
+    dt = config.timing.control_step_s
+    taps = np.ones(1)
+    for s in shapers:
+        taps = np.convolve(taps, discrete_shaper(s, dt, realisation, config.timing.plc_cycle_s))
+    return taps
+
+
 class ShaperPolicy(SequencePolicy):
-    """The unshaped move convolved with an input shaper, realised at the control step.
+    """The velocity STEP at the limit convolved with an input shaper (method ``<kind>-step``).
 
     :param config: the model; without ``shaper`` one shaper of ``kind`` is designed per mode
         of the model (frequency and damping from the rig file) and they are convolved.
-    :param kind: ``zv``, ``zvd``, ``mzv`` or ``ei``.
+    :param kind: a registered positive shaper, e.g. ``zv`` or ``zvd``.
     :param shaper: a given shaper instead (then only it is used).
     :param realisation: how impulses between control steps are realised
         (:func:`feedvib.control.moves.discrete_shaper`).
@@ -147,16 +179,11 @@ class ShaperPolicy(SequencePolicy):
     def __init__(self, config: RigConfig, kind: str = "zv", shaper: Shaper | None = None,
                  realisation: str = "matched") -> None:
         super().__init__(config)
-        dt = config.timing.control_step_s
         shapers = [shaper] if shaper is not None else [
             design_shaper(kind, m.freq_hz, m.damping) for m in config.modes]
-        taps = np.ones(1)
-        for s in shapers:
-            taps = np.convolve(taps, discrete_shaper(s, dt, realisation,
-                                                     config.timing.plc_cycle_s))
         self.shapers = tuple(shapers)
-        self.taps = taps
-        self.name = shapers[0].kind
+        self.taps = mode_taps(config, shapers, realisation)
+        self.name = shapers[0].kind + STEP_SUFFIX
         self._plant = model_plant(config)
 
     def _plan(self, distance_mm: float) -> np.ndarray:
@@ -164,6 +191,61 @@ class ShaperPolicy(SequencePolicy):
         return trim_to_distance(
             lambda d: shape_commands(unshaped_commands(d, v, dt), self.taps), distance_mm,
             self._plant)
+
+
+class ProfileShaperPolicy(SequencePolicy):
+    """A shaper applied to an acceleration-limited trapezoid (:mod:`~feedvib.control.profiles`).
+
+    The acceleration is chosen on the model at the first plan (:func:`~feedvib.control.
+    profiles.choose_accel`: the fastest settled moves that keep the drive out of saturation),
+    unless given.
+
+    :param config: the model; without ``shapers`` one ``kind`` shaper per mode, convolved.
+    :param kind: a key of :data:`~feedvib.control.shapers.SHAPER_DEFS`, or ``trapezoid``
+        for no shaper.
+    :param shapers: given shapers (one per mode) instead.
+    :param accel_mm_s2: the profile's acceleration (default: chosen on the model).
+    :param jerk_steps: > 1 for an S-curve whose acceleration ramps over that many steps.
+    :param name: the method name (default ``kind``).
+    """
+
+    def __init__(self, config: RigConfig, kind: str = "zv",
+                 shapers: list[Shaper] | None = None, realisation: str = "matched",
+                 accel_mm_s2: float | None = None, jerk_steps: int = 1,
+                 name: str | None = None) -> None:
+        super().__init__(config)
+        if shapers is None:
+            shapers = [] if kind == TRAPEZOID else [
+                design_shaper(kind, m.freq_hz, m.damping) for m in config.modes]
+        self.shapers = tuple(shapers)
+        self.taps = mode_taps(config, list(shapers), realisation)
+        self.name = name or kind
+        self.jerk_steps = jerk_steps
+        self._accel = accel_mm_s2
+        self._plant = model_plant(config)
+
+    @property
+    def accel_mm_s2(self) -> float:
+        """The profile's acceleration, mm/s² (chosen on the model when first asked)."""
+        if self._accel is None:
+            self._accel = choose_accel(self.config, self.taps, self._plant,
+                                       jerk_steps=self.jerk_steps)
+        return self._accel
+
+    def _plan(self, distance_mm: float) -> np.ndarray:
+        return profile_move(self.config, distance_mm, self.accel_mm_s2, self.taps, self._plant,
+                            self.jerk_steps)
+
+
+def best_shaper_policy(config: RigConfig, detune: float | None = None) -> ProfileShaperPolicy:
+    """Method ``best-shaper``: the shaper :func:`~feedvib.control.recommend.
+    recommend_for_config` picks for the model's band, on the trapezoid."""
+    from feedvib.control.recommend import recommend_for_config
+
+    rec = recommend_for_config(config, detune)
+    policy = ProfileShaperPolicy(config, rec.best.kind, list(rec.best.shapers), name=BEST_SHAPER)
+    policy.recommendation = rec  # type: ignore[attr-defined]
+    return policy
 
 
 class OptimalPolicy(SequencePolicy):
@@ -218,7 +300,7 @@ class ReplayPolicy(SequencePolicy):
 
 
 def make_policy(method: str, config: RigConfig) -> SequencePolicy:
-    """A baseline policy by name: ``unshaped``, ``zv``, ``zvd``, ``mzv``, ``ei``, ``optimal``.
+    """A baseline policy by name (see :data:`METHODS` and the module docstring).
 
     :param method: the method name (case-insensitive).
     :param config: the model the policy plans on.
@@ -227,8 +309,12 @@ def make_policy(method: str, config: RigConfig) -> SequencePolicy:
     key = method.lower()
     if key == "unshaped":
         return UnshapedPolicy(config)
-    if key in SHAPER_TYPES:
-        return ShaperPolicy(config, kind=key)
+    if key in SHAPER_TYPES or key == TRAPEZOID:
+        return ProfileShaperPolicy(config, kind=key)
+    if key == BEST_SHAPER:
+        return best_shaper_policy(config)
+    if key.endswith(STEP_SUFFIX) and key[:-len(STEP_SUFFIX)] in STEP_SHAPERS:
+        return ShaperPolicy(config, kind=key[:-len(STEP_SUFFIX)])
     if key == "optimal":
         return OptimalPolicy(config)
     raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from feedvib.config import RigConfig, validate_net_id
+from feedvib.control.policies import METHODS
 from feedvib.errors import ConfigError, InputError, OutputError
 from feedvib.evaluate.metrics import summarize
 from feedvib.evaluate.robustness import NOMINAL, Detuning, parse_detune, true_params
@@ -46,7 +47,8 @@ from feedvib.evaluate.runner import (
 RL = "rl"
 LIMIT = "limit"
 """Row of the optimal move solved on the true plant (simulated targets only)."""
-ALL_METHODS = (RL, "unshaped", "zv", "zvd", "mzv", "ei", "optimal")
+ALL_METHODS = (RL, *METHODS)
+"""``rl`` and every baseline of :data:`feedvib.control.policies.METHODS`."""
 DEFAULT_METHODS = (RL, "unshaped", "zv", "zvd", "ei", "optimal")
 
 
