@@ -7,6 +7,7 @@ import json
 import pytest
 
 from feedvib.cli import main
+from feedvib.control.policies import COMPARE_METHODS
 
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:
@@ -81,7 +82,7 @@ def test_sim_compare_json(capsys):
     code, out, err = run(capsys, "sim", "compare", "--moves", "2", "--seed", "3", "--json")
     data = json.loads(out)
     assert code == 0 and len(data["moves"]) == 2
-    assert set(data["methods"]) == {"unshaped", "zv", "zvd", "mzv", "ei", "optimal"}
+    assert set(data["methods"]) == set(COMPARE_METHODS)
     assert data["methods"]["optimal"]["settling_ratio_median"] == pytest.approx(1.0)
     assert data["methods"]["optimal"]["success_rate"] == 1.0
     assert data["methods"]["zv"]["settling_ratio_median"] >= 1.0

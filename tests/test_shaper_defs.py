@@ -112,12 +112,12 @@ def test_more_humps_buy_insensitivity():
 def test_si_meets_its_band_and_is_no_longer_than_the_ei_family(insensitivity):
     s = si_shaper(10.0, 0.02, insensitivity, V)
     f = np.linspace(10 * (1 - insensitivity / 2), 10 * (1 + insensitivity / 2), 2001)
-    # Between the LP's 41 sampled frequencies V may exceed V_tol by a fraction of itself.
+    # Between the LP's 31 sampled frequencies V may exceed V_tol by a fraction of itself.
     assert residual_vibration_ratio(s, f, 0.02).max() <= V * 1.02
     assert min(s.amplitudes) >= 0
     # The EI shapers meeting this band are feasible for the LP, so SI is never longer.
     longest = {0.3: "ei", 0.6: "2hump-ei"}[insensitivity]
-    assert s.duration_s <= design_shaper(longest, 10.0, 0.02).duration_s + 0.1 / 64 + 1e-12
+    assert s.duration_s <= design_shaper(longest, 10.0, 0.02).duration_s + 0.1 / 48 + 1e-12
 
 
 def test_simultaneous_multi_mode_is_zero_at_both_and_shorter_than_convolved():

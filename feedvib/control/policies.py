@@ -60,8 +60,10 @@ TRAPEZOID = "trapezoid"
 METHODS = ("unshaped", TRAPEZOID, *SHAPER_TYPES, BEST_SHAPER,
            *(k + STEP_SUFFIX for k in STEP_SHAPERS), "optimal")
 """Method names :func:`make_policy` knows."""
-CLASSICAL_METHODS = tuple(m for m in METHODS if m != "unshaped")
-"""Methods that count for the best classical bar (every shaper and the optimal move)."""
+COMPARE_METHODS = ("unshaped", "zv", "zvd", "mzv", "ei", "2hump-ei", BEST_SHAPER, "zv-step",
+                   "zvd-step", "optimal")
+"""The default of ``feedvib sim compare``: the main shapers on the trapezoid, the recommended
+one, two step-based ones for contrast, and the optimal move."""
 
 
 @dataclass

@@ -21,8 +21,8 @@ ei         (1+V)/4, (1−V)/2·K, (1+V)/4·K²                      0, T_d/2, T_
 3hump-ei   a, bK, (1−2a−2b)K², bK³, aK⁴,                        0 … 2T_d by T_d/2
            a = (1+3V+2√(2V(V+1)))/16, b = (1−V)/4
 um-zv      1, −1, 1 (unity magnitude, negative middle)         0, t₂, t₃ solved exactly
-si         numerical: shortest positive shaper with V ≤ V_tol  on a T_d/64 grid
-           over f·[1 − I/2, 1 + I/2] (:func:`si_shaper`)
+si         numerical: shortest positive shaper with V ≤ V_tol
+           over f·[1 − I/2, 1 + I/2] on a T_d/48 grid (:func:`si_shaper`)
 =========  ==================================================  =========================
 
 Sources: ZV, ZVD, ZVDD — Singer & Seering (1990), "Preshaping command inputs to reduce
@@ -310,14 +310,14 @@ class BandSpec:
     """Largest residual vibration allowed in the band (0 with a zero width: exactly zero)."""
 
 
-def lp_shaper(specs: Sequence[BandSpec], resolution: int = 64, n_freq: int = 41,
-              n_directions: int = 16, max_periods: float = 6.0, kind: str = "si") -> Shaper:
+def lp_shaper(specs: Sequence[BandSpec], resolution: int = 48, n_freq: int = 31,
+              n_directions: int = 12, max_periods: float = 6.0, kind: str = "si") -> Shaper:
     """The shortest positive shaper meeting every band, by linear programming.
 
     Impulses live on a grid of ``T/resolution`` (T: the shortest damped period of the specs).
     For a duration D, "amplitudes ≥ 0 summing to 1 with V ≤ vtol at ``n_freq`` frequencies of
     every band" is a linear feasibility problem once |z| ≤ vtol is replaced by the inscribed
-    ``n_directions``-gon (``Re(z·e^{−iφ}) ≤ vtol·cos(π/n)``, a 2 % tighter bound); feasibility
+    ``n_directions``-gon (``Re(z·e^{−iφ}) ≤ vtol·cos(π/n)``, a 3.4 % tighter bound); feasibility
     is monotone in D (a later reference time only decays the vibration), so the shortest D is
     found by bisection, and at it the LP minimises the mean delay ``Σ Aᵢtᵢ``. Between the
     sampled frequencies V may exceed vtol by a fraction of a percent of itself.

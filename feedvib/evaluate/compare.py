@@ -12,7 +12,7 @@ time is reported as a ratio to it.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,10 +21,68 @@ import numpy as np
 
 from feedvib.config import RigConfig
 from feedvib.control.optimal import OptimalPlanner
-from feedvib.control.policies import METHODS, ReplayPolicy, make_policy
+from feedvib.control.policies import COMPARE_METHODS, METHODS, ReplayPolicy, make_policy
 from feedvib.control.shapers import Shaper, residual_vibration_curve
 from feedvib.errors import ConfigError, OutputError
 from feedvib.evaluate.metrics import MoveMetrics, summarize, trajectory_metrics
+
+BEST_CLASSICAL_MIN_SUCCESS = 0.98
+"""Share of moves a classical method must settle to count for the best classical bar."""
+
+
+def best_classical(results: Mapping[str, Mapping[str, Any]],
+                   min_success: float = BEST_CLASSICAL_MIN_SUCCESS) -> tuple[str, float] | None:
+    """The fastest classical method that settles at least ``min_success`` of the moves.
+
+    Classical: any baseline of :data:`feedvib.control.policies.METHODS` (every shaper, the
+    trapezoid, the optimal move on the MODEL) — not the policy ``rl`` and not the physical
+    limit ``limit`` (the optimal move solved on the true plant, which no controller knows).
+
+    :param results: method → summary with ``success_rate`` and ``settling_median_s`` (a row
+        of :meth:`Comparison.table` or an eval table's ``summary``).
+    :returns: ``(method, median settling time in s)``, or None when none qualifies.
+    """
+    best: tuple[str, float] | None = None
+    for method, row in results.items():
+        median = float(row.get("settling_median_s", math.nan))
+        if (method in METHODS and float(row.get("success_rate", 0.0)) >= min_success
+                and math.isfinite(median) and (best is None or median < best[1])):
+            best = (method, median)
+    return best
+
+
+def versus_best_classical(results: Mapping[str, Mapping[str, Any]], method: str = "rl"
+                          ) -> dict[str, Any]:
+    """How ``method`` does against the best classical bar, for tables and JSON.
+
+    :returns: ``best`` (method or None), ``best_median_s``, and when ``method`` is present,
+        ``ratio`` = its median settling time ÷ the best's (< 1: it beats the bar), its
+        ``success_rate`` and a one-line ``text``.
+    """
+    best = best_classical(results)
+    out: dict[str, Any] = {"best": best[0] if best else None,
+                           "best_median_s": best[1] if best else math.nan}
+    row = results.get(method)
+    if row is None:
+        out["text"] = (f"best classical (≥ {100 * BEST_CLASSICAL_MIN_SUCCESS:.0f} % settled): "
+                       + (f"{best[0]}, median {best[1]:.3f} s" if best else "none"))
+        return out
+    mine = float(row.get("settling_median_s", math.nan))
+    success = float(row.get("success_rate", math.nan))
+    ratio = mine / best[1] if best and math.isfinite(mine) else math.nan
+    out.update(ratio=ratio, success_rate=success)
+    if best is None:
+        out["text"] = (f"no classical method settles ≥ {100 * BEST_CLASSICAL_MIN_SUCCESS:.0f} % "
+                       f"of the moves; {method} settles {100 * success:.0f} %")
+    elif not math.isfinite(ratio):
+        out["text"] = f"{method} settles no move; best classical {best[0]} {best[1]:.3f} s"
+    else:
+        verdict = (f"beats it by {100 * (1 - ratio):.0f} %" if ratio < 1 else
+                   f"trails it by {100 * (ratio - 1):.0f} %" if ratio > 1 else "ties it")
+        out["text"] = (f"{method} median {mine:.3f} s vs best classical {best[0]} "
+                       f"{best[1]:.3f} s: ×{ratio:.2f}, {method} {verdict} "
+                       f"({method} settles {100 * success:.0f} %)")
+    return out
 
 
 @dataclass
@@ -68,8 +126,10 @@ class Comparison:
         return rows
 
     def to_dict(self) -> dict[str, Any]:
+        table = self.table()
         return {
-            "methods": self.table(),
+            "methods": table,
+            "best_classical": versus_best_classical(table),
             "moves": [{"start_mm": float(s), "target_mm": float(t)}
                       for s, t in zip(self.start_mm, self.target_mm, strict=True)],
             "settling_time_s": {m: [x.settling_time_s for x in self.metrics[m]]
@@ -104,7 +164,7 @@ def simulate_move(config: RigConfig, method: str, distance_mm: float,
     """One move of one method on the simulated rig.
 
     :param config: the rig (true plant and the method's model).
-    :param method: ``unshaped``, ``zv``, ``zvd``, ``mzv``, ``ei`` or ``optimal``.
+    :param method: a method of :data:`feedvib.control.policies.METHODS`.
     :param distance_mm: signed distance, mm.
     :param start_mm: start position (default: the move centred in the soft limits).
     :param seed: seed of the env (sensor noise, dropped frames).
@@ -128,7 +188,7 @@ def simulate_move(config: RigConfig, method: str, distance_mm: float,
 
 
 def compare_methods(config: RigConfig, n_moves: int = 20, seed: int = 0,
-                    methods: Sequence[str] = METHODS,
+                    methods: Sequence[str] = COMPARE_METHODS,
                     progress: Callable[[int, int], None] | None = None) -> Comparison:
     """Every method over the same ``n_moves`` random moves of the rig's task distribution.
 

@@ -1,0 +1,258 @@
+"""Which shaper for a fitted axis: worst-case residual over the frequency band, and its cost.
+
+Like Klipper's ``calibrate_shaper``, but judged against the task's tolerance, not a fixed 5 %.
+
+The percentage criterion
+------------------------
+A shaped trapezoid leaves ``V(f)`` times the vibration the same trapezoid leaves unshaped
+(the shaper is linear and time-invariant, so it scales the residual of any input by V). The
+unshaped trapezoid of acceleration ``a`` changes the acceleration four times by ``a``; each
+change excites the mode (participation γ, ω = 2πf) with the amplitude of its static
+deflection ``γ·a/ω²``, and in the worst case the four add up. So the **excitation** of the
+move is ``E = 4·|γ|·a/ω²`` and the shaper meets the task when
+
+    V_worst ≤ V_allowed = task.vibration_tol_mm / E,
+
+with V_worst the largest V over the band of frequencies the mode may have. ``a`` defaults to
+the drive's acceleration limit (the largest a profile may use), which makes the criterion
+conservative. With several modes, each must meet its own V_allowed.
+
+The band is the fitted frequency's 95 % interval (a surrogate from ``feedvib fit``), or
+``f·[1 − detune/2, 1 + detune/2]`` for a given ``detune``. The recommendation is the
+shortest shaper (least added time) that meets the criterion over the band; if none does,
+the one with the least worst-case residual relative to its allowance, and the reason says
+so. Besides the registry's shapers, an SI shaper designed for exactly this band and
+allowance (``si-band``) is assessed: by construction the shortest positive shaper that
+meets it, when the linear program finds one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from feedvib.config import RigConfig
+from feedvib.control.shapers import (
+    SHAPER_TYPES,
+    Shaper,
+    convolve_shapers,
+    design_shaper,
+    residual_vibration_ratio,
+    si_shaper,
+)
+from feedvib.errors import ConfigError
+
+N_BAND_POINTS = 201
+"""Frequencies at which V is evaluated across each band."""
+SI_BAND = "si-band"
+"""Name of the SI shaper designed for the assessed band."""
+SI_MARGIN = 0.9
+"""The band-designed SI aims at this fraction of the allowance (the LP samples the band)."""
+
+
+@dataclass(frozen=True)
+class ModeBand:
+    """A mode to shape for: fitted frequency, damping, participation and frequency band."""
+
+    freq_hz: float
+    damping: float
+    gain: float
+    low_hz: float
+    high_hz: float
+
+    def __post_init__(self) -> None:
+        if not (0 < self.low_hz <= self.freq_hz <= self.high_hz and math.isfinite(self.high_hz)):
+            raise ConfigError(f"the frequency band {self.low_hz}–{self.high_hz} Hz must be "
+                              f"finite, positive and contain {self.freq_hz} Hz")
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """One shaper over the bands."""
+
+    kind: str
+    shapers: tuple[Shaper, ...]
+    """One per mode (convolved when moving)."""
+    duration_s: float
+    """Time the (convolved) shaper adds to a move, s."""
+    worst_residual: tuple[float, ...]
+    """Per mode, the largest V over its band."""
+    allowed: tuple[float, ...]
+    """Per mode, V_allowed."""
+
+    @property
+    def margin(self) -> float:
+        """Largest ``worst / allowed`` over the modes (≤ 1: meets the task)."""
+        return max(w / a for w, a in zip(self.worst_residual, self.allowed, strict=True))
+
+    @property
+    def passes(self) -> bool:
+        return self.margin <= 1.0
+
+    def to_dict(self) -> dict[str, object]:
+        return {"shaper": self.kind, "duration_s": self.duration_s,
+                "worst_residual_pct": [100 * w for w in self.worst_residual],
+                "allowed_pct": [100 * a for a in self.allowed], "passes": self.passes,
+                "impulses": [s.to_dict() for s in self.shapers]}
+
+
+@dataclass(frozen=True)
+class Recommendation:
+    """The table and the pick."""
+
+    modes: tuple[ModeBand, ...]
+    accel_mm_s2: float
+    vibration_tol_mm: float
+    assessments: tuple[Assessment, ...]
+    best: Assessment
+    reason: str
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "recommended": self.best.kind, "reason": self.reason,
+            "accel_mm_s2": self.accel_mm_s2, "vibration_tol_mm": self.vibration_tol_mm,
+            "modes": [{"freq_hz": m.freq_hz, "damping": m.damping, "gain": m.gain,
+                       "band_hz": [m.low_hz, m.high_hz],
+                       "excitation_mm": excitation_mm(m, self.accel_mm_s2)}
+                      for m in self.modes],
+            "shapers": [a.to_dict() for a in self.assessments],
+        }
+
+
+def excitation_mm(mode: ModeBand, accel_mm_s2: float) -> float:
+    """E = 4·|γ|·a/ω²: worst-case residual of the unshaped trapezoid (module docstring), mm."""
+    omega = 2 * math.pi * mode.freq_hz
+    return 4 * abs(mode.gain) * accel_mm_s2 / omega**2
+
+
+def bands_from_config(config: RigConfig, detune: float | None = None) -> tuple[ModeBand, ...]:
+    """The model's modes with their bands.
+
+    :param detune: band width as a fraction of each frequency; None takes the per-mode
+        randomisation ranges of the rig (a surrogate's 95 % intervals), else ±10 %.
+    """
+    ranges = config.randomize.mode_freq_hz
+    out = []
+    for i, m in enumerate(config.modes):
+        if detune is not None:
+            if not (math.isfinite(detune) and 0 < detune < 2):
+                raise ConfigError(f"--detune must be in (0, 2), got {detune}")
+            lo, hi = m.freq_hz * (1 - detune / 2), m.freq_hz * (1 + detune / 2)
+        elif ranges is not None and i < len(ranges):
+            lo, hi = min(ranges[i][0], m.freq_hz), max(ranges[i][1], m.freq_hz)
+        else:
+            lo, hi = 0.9 * m.freq_hz, 1.1 * m.freq_hz
+        out.append(ModeBand(m.freq_hz, m.damping, m.gain, lo, hi))
+    return tuple(out)
+
+
+def _assess(kind: str, shapers: Sequence[Shaper], modes: Sequence[ModeBand],
+            allowed: Sequence[float]) -> Assessment:
+    total = convolve_shapers(*shapers) if len(shapers) > 1 else shapers[0]
+    worst = tuple(float(np.max(residual_vibration_ratio(
+        total, np.linspace(m.low_hz, m.high_hz, N_BAND_POINTS), m.damping))) for m in modes)
+    return Assessment(kind, tuple(shapers), total.duration_s, worst, tuple(allowed))
+
+
+def assess_shapers(modes: Sequence[ModeBand], accel_mm_s2: float, vibration_tol_mm: float,
+                   kinds: Sequence[str] = SHAPER_TYPES, band_si: bool = True
+                   ) -> Recommendation:
+    """Every shaper's worst-case residual over the bands, and the recommendation.
+
+    :param modes: the modes and their bands.
+    :param accel_mm_s2: the profile's acceleration (sets the excitation), mm/s².
+    :param vibration_tol_mm: the task's vibration tolerance, mm.
+    :param kinds: registered shapers to assess.
+    :param band_si: also design and assess an SI shaper for exactly these bands.
+    """
+    if not modes:
+        raise ConfigError("the model has no mode to shape for")
+    if not (accel_mm_s2 > 0 and vibration_tol_mm > 0):
+        raise ConfigError(f"acceleration and vibration tolerance must be positive, got "
+                          f"{accel_mm_s2} and {vibration_tol_mm}")
+    allowed = [vibration_tol_mm / excitation_mm(m, accel_mm_s2) for m in modes]
+    rows = [_assess(k, [design_shaper(k, m.freq_hz, m.damping) for m in modes], modes, allowed)
+            for k in kinds]
+    if band_si and all(a < 1 for a in allowed):
+        try:
+            shapers = []
+            for m, a in zip(modes, allowed, strict=True):
+                # Symmetric band around the fitted frequency covering the interval.
+                width = 2 * max(m.high_hz - m.freq_hz, m.freq_hz - m.low_hz) / m.freq_hz
+                shapers.append(si_shaper(m.freq_hz, m.damping, min(width, 1.9), SI_MARGIN * a))
+            rows.append(_assess(SI_BAND, shapers, modes, allowed))
+        except ConfigError:
+            pass  # no positive shaper within the LP's horizon: the band is too wide
+    passing = [r for r in rows if r.passes]
+    if passing:
+        best = min(passing, key=lambda r: (r.duration_s, r.margin))
+        reason = (f"{best.kind} is the shortest shaper (+{1000 * best.duration_s:.0f} ms) whose "
+                  f"worst-case residual over the band stays within the tolerance "
+                  f"({_pct(best.worst_residual)} ≤ {_pct(best.allowed)} allowed)")
+    else:
+        best = min(rows, key=lambda r: (r.margin, r.duration_s))
+        reason = (f"no shaper keeps the worst case within the tolerance "
+                  f"({_pct(best.allowed)} allowed); {best.kind} comes closest "
+                  f"({_pct(best.worst_residual)}, +{1000 * best.duration_s:.0f} ms)")
+    return Recommendation(tuple(modes), float(accel_mm_s2), float(vibration_tol_mm),
+                          tuple(rows), best, reason)
+
+
+def _pct(values: Sequence[float]) -> str:
+    return " / ".join(f"{100 * v:.2f} %" for v in values)
+
+
+def recommend_for_config(config: RigConfig, detune: float | None = None,
+                         accel_mm_s2: float | None = None) -> Recommendation:
+    """:func:`assess_shapers` for a model rig (a surrogate's :meth:`to_rig_config`).
+
+    :param accel_mm_s2: default: the drive's acceleration limit.
+    """
+    accel = config.axis.accel_limit_mm_s2 if accel_mm_s2 is None else accel_mm_s2
+    return assess_shapers(bands_from_config(config, detune), accel, config.task.vibration_tol_mm)
+
+
+def plot_recommendation(rec: Recommendation, path: object) -> object:
+    """Residual vibration vs frequency per shaper, bands and allowances marked (PNG).
+
+    One panel per mode; the recommended shaper is drawn bold, the band shaded, the fitted
+    frequency dashed and the allowance dotted. V is on a log axis so that the allowance
+    (often ≲ 1 %) and the humps are both readable.
+    """
+    from feedvib.evaluate.compare import _pyplot, _save  # plotting lives with the evaluation
+
+    plt = _pyplot()
+    n = len(rec.modes)
+    fig, axes = plt.subplots(n, 1, figsize=(12.5, 4.8 * n), squeeze=False)
+    for i, (mode, ax) in enumerate(zip(rec.modes, axes[:, 0], strict=True)):
+        span = max(mode.high_hz - mode.low_hz, 0.2 * mode.freq_hz)
+        f = np.linspace(max(mode.freq_hz - 1.5 * span, 0.05 * mode.freq_hz),
+                        mode.freq_hz + 1.5 * span, 600)
+        for j, a in enumerate(rec.assessments):
+            total = convolve_shapers(*a.shapers) if len(a.shapers) > 1 else a.shapers[0]
+            v = np.maximum(residual_vibration_ratio(total, f, mode.damping), 1e-5)
+            best = a.kind == rec.best.kind
+            ax.plot(f, 100 * v, lw=2.8 if best else 1.1, color=f"C{j % 10}",
+                    ls="-" if j < 10 else "--", zorder=3 if best else 2,
+                    label=f"{a.kind} (+{1000 * a.duration_s:.0f} ms, worst "
+                          f"{100 * a.worst_residual[i]:.2g} %){'  ← recommended' if best else ''}")
+        ax.axvspan(mode.low_hz, mode.high_hz, color="0.85", zorder=0,
+                   label=f"band {mode.low_hz:.2f}–{mode.high_hz:.2f} Hz")
+        ax.axvline(mode.freq_hz, color="k", ls="--", lw=1.0,
+                   label=f"fitted {mode.freq_hz:.2f} Hz, ζ = {mode.damping:.3g}")
+        allowed = 100 * rec.best.allowed[i]
+        ax.axhline(allowed, color="r", ls=":", lw=1.5, label=f"allowed {allowed:.2g} %")
+        ax.set_yscale("log")
+        ax.set_ylim(1e-2, 120)
+        ax.set_xlim(f[0], f[-1])
+        ax.set_xlabel("true mode frequency [Hz]")
+        ax.set_ylabel("residual vibration V [% of unshaped]")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.set_title(f"mode {i + 1}: recommended {rec.best.kind}", fontsize=11)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    fig.suptitle(rec.reason, fontsize=8.5, wrap=True)
+    fig.tight_layout()
+    return _save(fig, path)
