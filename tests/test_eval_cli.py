@@ -101,6 +101,13 @@ def test_eval_sim_cli_writes_report_and_json(policy_run: Path, rig_file: Path,
     assert image is not None and image.shape[0] > 300
     md = (report / "report.md").read_text()
     assert "| optimal |" in md and "robustness.png" in md
+    # Every condition names its best classical method: the fastest settling ≥ 98 %.
+    assert "policy vs best classical — nominal:" in md and "+20%:" in md
+    for table in data["tables"]:
+        rows = table["methods"]
+        ok = {m: r["settling_median_s"] for m, r in rows.items()
+              if m in ("zvd", "optimal") and r["success_rate"] >= 0.98}
+        assert table["best_classical"]["best"] == (min(ok, key=ok.get) if ok else None)
     assert json.loads((report / "results.json").read_text())["n_moves"] == 2
 
 

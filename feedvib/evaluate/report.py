@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from feedvib.errors import OutputError
+from feedvib.evaluate.compare import BEST_CLASSICAL_MIN_SUCCESS, versus_best_classical
 from feedvib.evaluate.runner import MoveRecord
 from feedvib.evaluate.session import LIMIT, EvalOptions, EvalResult, Table, run_eval
 from feedvib.jsonsafe import to_jsonable
@@ -97,6 +98,29 @@ def timing_line(result: EvalResult) -> str:
             f"jitter p99 {_fmt(jitter, '.3f')} ms")
 
 
+def best_classical_line(table: Table) -> str:
+    """Per table: the fastest classical method settling ≥ 98 % and how ``rl`` compares."""
+    return versus_best_classical(table.summary)["text"]
+
+
+def summary_line(result: EvalResult) -> str:
+    """The policy against the best classical bar in every condition, on one line."""
+    parts = []
+    for table in result.tables:
+        v = versus_best_classical(table.summary)
+        if v["best"] is None:
+            parts.append(f"{table.label}: no classical method settles ≥ "
+                         f"{100 * BEST_CLASSICAL_MIN_SUCCESS:.0f} %")
+        elif "ratio" not in v:
+            parts.append(f"{table.label}: best classical {v['best']} {v['best_median_s']:.2f} s")
+        elif not math.isfinite(v["ratio"]):
+            parts.append(f"{table.label}: rl settles no move (best classical {v['best']})")
+        else:
+            word = "beats" if v["ratio"] < 1 else "trails" if v["ratio"] > 1 else "ties"
+            parts.append(f"{table.label}: rl {word} {v['best']} (×{v['ratio']:.2f})")
+    return "policy vs best classical — " + "; ".join(parts)
+
+
 def markdown(result: EvalResult, images: dict[str, str]) -> str:
     """The report as Markdown (tables, faults, pictures)."""
     o = result.options
@@ -107,6 +131,7 @@ def markdown(result: EvalResult, images: dict[str, str]) -> str:
         f"- methods: {', '.join(o.methods)}; {o.n_moves} moves, seed {o.seed}",
         f"- policy: {o.policy or '—'}; recording: {result.recording or '—'}",
         f"- {timing_line(result)}; wall time {result.wall_time_s:.0f} s",
+        f"- **{summary_line(result)}**",
     ]
     if result.aborted:
         lines.append(f"- **run ended early**: {result.aborted}")
@@ -124,7 +149,7 @@ def markdown(result: EvalResult, images: dict[str, str]) -> str:
                      + "|")
         for row in table_rows(table):
             lines.append("| " + " | ".join(row) + " |")
-        lines.append("")
+        lines += ["", best_classical_line(table) + ".", ""]
     lines += [LEGEND, ""]
     faults = result.faults()
     if faults:
@@ -328,9 +353,11 @@ def run_and_report(options: EvalOptions, report_dir: Path | None, console: Any,
     if report_dir is not None:
         result.report = write_report(result, report_dir)
     if not quiet:
-        for table in summary_tables(result):
-            console.print(table)
+        for table, rich in zip(result.tables, summary_tables(result), strict=True):
+            console.print(rich)
+            console.print(best_classical_line(table))
         console.print(timing_line(result))
+        console.print(summary_line(result))
         for fault in result.faults():
             console.print(f"[red]fault[/red] {fault['table']} {fault['method']} move "
                           f"{fault['move']}: {fault['fault']}")

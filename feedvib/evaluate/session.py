@@ -136,7 +136,9 @@ class EvalResult:
                 if r.fault is not None]
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly: options, per-table summaries, faults."""
+        """JSON-friendly: options, per-table summaries and best classical bar, faults."""
+        from feedvib.evaluate.compare import versus_best_classical
+
         o = self.options
         return {
             "target": o.target, "methods": list(o.methods), "n_moves": o.n_moves,
@@ -146,7 +148,8 @@ class EvalResult:
             "report": str(self.report) if self.report else None,
             "aborted": self.aborted, "wall_time_s": self.wall_time_s,
             "tables": [{"detune": t.detuning.shift, "label": t.label,
-                        "reference": t.reference, "methods": t.summary}
+                        "reference": t.reference, "methods": t.summary,
+                        "best_classical": versus_best_classical(t.summary)}
                        for t in self.tables],
             "faults": self.faults(),
         }
