@@ -16,7 +16,7 @@ shaping, and the residual after shaping scales with that.
   of the design mode in the drive's linear regime), trimmed on the model to end exactly at
   the target.
 * :func:`choose_accel`: the profile's acceleration, like Klipper's ``max_accel``: a few
-  accelerations are tried on the MODEL plant for short, medium and long moves; those whose
+  accelerations are tried on the MODEL plant for moves from short to long; those whose
   moves saturate the drive (``|v_cmd − v| > a_max·τ`` at a step start, where the drive
   leaves its linear regime — see :mod:`feedvib.rig.plant` — and no linear shaper holds) or
   do not settle are dropped, and the fastest of the rest (least total settling time) wins.
@@ -42,6 +42,8 @@ from feedvib.rig.plant import BatchPlant
 
 ACCEL_FRACTIONS = (1.0, 0.7, 0.5, 0.4, 0.3, 0.2, 0.14, 0.1, 0.07, 0.05)
 """Accelerations tried by :func:`choose_accel`, as fractions of the drive's limit."""
+PROBE_MOVES = 7
+"""Distances each candidate acceleration is tried on (:func:`probe_distances`)."""
 SATURATION_MARGIN = 0.98
 """A move counts as saturating when ``|v_cmd − v|`` reaches this fraction of a_max·τ."""
 
@@ -161,12 +163,17 @@ def check_on_model(config: RigConfig, commands_mm_s: np.ndarray, distance_mm: fl
     return ModelCheck(metrics.settling_time_s, float(gap / limit))
 
 
-def probe_distances(config: RigConfig) -> tuple[float, ...]:
-    """Short, medium and long move of the task distribution (what the choice is tried on)."""
+def probe_distances(config: RigConfig, n: int = PROBE_MOVES) -> tuple[float, ...]:
+    """Distances the choice is tried on: geometric from the task's shortest to its longest.
+
+    A shaper that leaves some vibration at its design point (EI: 5 %) settles or not
+    depending on how the profile's acceleration changes line up with the mode, which varies
+    with the distance; several distances catch most of the unlucky ones.
+    """
     lim, task = config.limits, config.task
     longest = min(task.max_move_mm, lim.soft_max_mm - lim.soft_min_mm - 2.0)
     shortest = min(task.min_move_mm, longest)
-    return (shortest, math.sqrt(shortest * longest), longest)
+    return tuple(float(d) for d in np.geomspace(shortest, longest, n))
 
 
 def choose_accel(config: RigConfig, taps: np.ndarray, plant: BatchPlant | None = None,
