@@ -126,7 +126,8 @@ def sim() -> None:
 @click.option("--method", default="optimal", show_default=True,
               help="A method: unshaped, trapezoid, a shaper on the trapezoid (zv, zvd, zvdd, "
                    "mzv, ei, 2hump-ei, 3hump-ei, um-zv, si), best-shaper, a shaper on the "
-                   "velocity step (zv-step, zvd-step, mzv-step, ei-step) or optimal.")
+                   "velocity step (zv-step, zvd-step, mzv-step, ei-step), optimal or "
+                   "optimal-robust (at rest over the model's frequency band).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Sensor noise seed.")
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Write position, command and deflection over time (PNG).")
@@ -159,7 +160,8 @@ def move(distance_mm: float, method: str, seed: int, plot_path: Path | None,
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of moves and noise.")
 @click.option("--methods", default=None,
               help="Comma-separated methods (see `feedvib sim move --help`; default: unshaped, "
-                   "zv, zvd, mzv, ei, 2hump-ei, best-shaper, zv-step, zvd-step, optimal).")
+                   "zv, zvd, mzv, ei, 2hump-ei, best-shaper, zv-step, zvd-step, optimal, "
+                   "optimal-robust).")
 @rig_option
 @json_option
 def compare(n_moves: int, seed: int, methods: str | None, rig_path: Path | None,

@@ -22,7 +22,8 @@ from feedvib.cli._common import console, emit_json, json_option, load_rig_option
               help="Comma-separated methods: rl, unshaped, trapezoid, a shaper on the "
                    "trapezoid (zv, zvd, zvdd, mzv, ei, 2hump-ei, 3hump-ei, um-zv, si), "
                    "best-shaper (the one `feedvib shaper --recommend` picks), a shaper on the "
-                   "velocity step (zv-step, zvd-step, mzv-step, ei-step), optimal.")
+                   "velocity step (zv-step, zvd-step, mzv-step, ei-step), optimal, "
+                   "optimal-robust.")
 @click.option("--moves", "n_moves", type=click.IntRange(min=1), default=50, show_default=True,
               help="Random moves per method (the same, seeded, for every method).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the moves.")

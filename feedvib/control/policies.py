@@ -24,7 +24,9 @@ Methods (:data:`METHODS`):
 * ``trapezoid``: the unshaped trapezoid at its best acceleration on the model;
 * ``zv-step``, ``zvd-step``, ``mzv-step``, ``ei-step``: a shaper applied to the velocity STEP
   at the limit (:class:`ShaperPolicy`; far more timing-sensitive, kept for comparison);
-* ``unshaped``: the velocity step; ``optimal``: the model-based time-optimal move.
+* ``unshaped``: the velocity step; ``optimal``: the model-based time-optimal move;
+  ``optimal-robust``: the time-optimal move that brings the model with its mode frequencies
+  at −δ, 0, +δ to rest (δ: the model's band, as for ``best-shaper``).
 
 The recurrent ``state`` is a :class:`SequenceState` carrying every env's plan and step
 counter; pass back what ``predict`` returned, and ``None`` or ``episode_start=True`` to
@@ -45,7 +47,7 @@ from feedvib.control.moves import (
     trim_to_distance,
     unshaped_commands,
 )
-from feedvib.control.optimal import OptimalPlanner
+from feedvib.control.optimal import OptimalPlanner, RobustOptimalPlanner
 from feedvib.control.profiles import choose_accel, profile_move
 from feedvib.control.shapers import SHAPER_TYPES, Shaper, design_shaper
 from feedvib.errors import ConfigError, InputError
@@ -57,13 +59,14 @@ STEP_SHAPERS = ("zv", "zvd", "mzv", "ei")
 STEP_SUFFIX = "-step"
 BEST_SHAPER = "best-shaper"
 TRAPEZOID = "trapezoid"
+OPTIMAL_ROBUST = "optimal-robust"
 METHODS = ("unshaped", TRAPEZOID, *SHAPER_TYPES, BEST_SHAPER,
-           *(k + STEP_SUFFIX for k in STEP_SHAPERS), "optimal")
+           *(k + STEP_SUFFIX for k in STEP_SHAPERS), "optimal", OPTIMAL_ROBUST)
 """Method names :func:`make_policy` knows."""
 COMPARE_METHODS = ("unshaped", "zv", "zvd", "mzv", "ei", "2hump-ei", BEST_SHAPER, "zv-step",
-                   "zvd-step", "optimal")
+                   "zvd-step", "optimal", OPTIMAL_ROBUST)
 """The default of ``feedvib sim compare``: the main shapers on the trapezoid, the recommended
-one, two step-based ones for contrast, and the optimal move."""
+one, two step-based ones for contrast, and the optimal move, nominal and robust."""
 
 
 @dataclass
@@ -281,6 +284,26 @@ class OptimalPolicy(SequencePolicy):
         return self.planner.solve(distance_mm, room_mm=room).commands_mm_s
 
 
+class RobustOptimalPolicy(OptimalPolicy):
+    """Method ``optimal-robust``: :class:`~feedvib.control.optimal.RobustOptimalPlanner` over
+    the model's frequency band (a surrogate's interval, else ±10 %).
+
+    :param detune: relative half-width of the band instead of the model's.
+    """
+
+    name = OPTIMAL_ROBUST
+
+    def __init__(self, config: RigConfig, detune: float | None = None,
+                 limit_margin_mm: float | None = 1.0) -> None:
+        super().__init__(config, limit_margin_mm=limit_margin_mm)
+        if detune is None:
+            from feedvib.control.recommend import bands_from_config
+
+            detune = max(max(b.high_hz / b.freq_hz - 1, 1 - b.low_hz / b.freq_hz)
+                         for b in bands_from_config(config))
+        self.planner = RobustOptimalPlanner(config, detune)
+
+
 class ReplayPolicy(SequencePolicy):
     """Plays one fixed command sequence in every episode, whatever the distance it sees.
 
@@ -319,4 +342,6 @@ def make_policy(method: str, config: RigConfig) -> SequencePolicy:
         return ShaperPolicy(config, kind=key[:-len(STEP_SUFFIX)])
     if key == "optimal":
         return OptimalPolicy(config)
+    if key == OPTIMAL_ROBUST:
+        return RobustOptimalPolicy(config)
     raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")

@@ -1,0 +1,45 @@
+"""The robust time-optimal move: calm over the frequency band, at a stated time cost."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from feedvib.config import reference_rig
+from feedvib.control.moves import model_plant, simulate_commands
+from feedvib.control.optimal import OptimalPlanner, RobustOptimalPlanner, robust_time_cost
+from feedvib.control.policies import RobustOptimalPolicy, make_policy
+from feedvib.errors import ConfigError
+
+
+def _residual_mm(cfg, commands, factor):
+    mode = cfg.modes[0]
+    true = cfg.replace(modes=(dataclasses.replace(mode, freq_hz=mode.freq_hz * factor),))
+    state = simulate_commands(model_plant(true), commands, tail_steps=0)[0, -1]
+    return float(np.hypot(state[2], state[3] / (2 * np.pi * mode.freq_hz * factor)))
+
+
+@pytest.mark.parametrize("distance", [60.0, -230.0])
+def test_robust_move_is_calm_over_the_band_and_costs_some_time(distance):
+    cfg = reference_rig()
+    nominal = OptimalPlanner(cfg).solve(distance)
+    robust = RobustOptimalPlanner(cfg, detune=0.1).solve(distance)
+    assert robust.verify_error < 1e-6  # still exactly at rest at the target on the model
+    factors = np.linspace(0.9, 1.1, 41)
+    tol = cfg.task.vibration_tol_mm
+    robust_worst = max(_residual_mm(cfg, robust.commands_mm_s, f) for f in factors)
+    nominal_worst = max(_residual_mm(cfg, nominal.commands_mm_s, f) for f in factors)
+    assert robust_worst <= tol < nominal_worst
+    assert nominal.duration_s <= robust.duration_s <= 2 * nominal.duration_s
+
+
+def test_time_cost_and_policy():
+    cfg = reference_rig()
+    cost = robust_time_cost(cfg, [60.0, 150.0], 0.1)
+    assert cost["ratio"] >= 1.0 and cost["robust_median_s"] >= cost["nominal_median_s"]
+    policy = make_policy("optimal-robust", cfg)
+    assert isinstance(policy, RobustOptimalPolicy) and policy.planner.detune == pytest.approx(0.1)
+    with pytest.raises(ConfigError):
+        RobustOptimalPlanner(cfg, detune=1.5)
