@@ -58,13 +58,19 @@ def shaper(kind: str, freq_hz: float | None, damping: float, insensitivity: floa
         return
     if freq_hz is None:
         raise ConfigError("give the mode frequency --freq HZ (or --recommend SURROGATE)")
-    from feedvib.control.shapers import design_shaper, si_shaper
+    from feedvib.control.shapers import (
+        EI_VIBRATION_TOL,
+        SI_INSENSITIVITY,
+        design_shaper,
+        si_shaper,
+    )
 
     if insensitivity is not None or vtol is not None:
         if kind.lower() != "si":
             raise ConfigError("--insensitivity and --vtol are for --type si")
-        s = si_shaper(freq_hz, damping, 0.5 if insensitivity is None else insensitivity,
-                      0.05 if vtol is None else vtol)
+        s = si_shaper(freq_hz, damping,
+                      SI_INSENSITIVITY if insensitivity is None else insensitivity,
+                      EI_VIBRATION_TOL if vtol is None else vtol)
     else:
         s = design_shaper(kind, freq_hz, damping)
     if plot_path is not None:

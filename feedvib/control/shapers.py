@@ -387,7 +387,9 @@ def lp_shaper(specs: Sequence[BandSpec], resolution: int = 48, n_freq: int = 31,
             lo = mid
         else:
             hi, best = mid, x
-    amps = np.where(best > 1e-9, best, 0.0)
+    # Vertices of the LP carry a few negligible impulses; dropping those below 1e-4 changes
+    # V by less than 1e-4 (the sum of what is dropped).
+    amps = np.where(best > 1e-4, best, 0.0)
     keep = np.flatnonzero(amps)
     amps, times = amps[keep], keep * step_s
     times = times - times[0]
