@@ -10,6 +10,10 @@ array ``commands_mm_s`` of length N, after which the command is 0.
 * :func:`unshaped_move` / :func:`shaped_move`: the same, trimmed on the plant MODEL so that
   the model ends exactly at the target despite friction and the acceleration limit.
 
+These shape the velocity STEP: the methods ``zv-step``, ``zvd-step``, … and the optimal
+planner's regime seeds. The methods ``zv``, ``zvd``, … shape an acceleration-limited
+trapezoid instead (:mod:`feedvib.control.profiles`), with the same taps.
+
 Realising a shaper at the control step
 --------------------------------------
 Impulse times are rarely multiples of Δ = 20 ms (a 12 Hz ZV's second impulse is at 41.7 ms).
