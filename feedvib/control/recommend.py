@@ -132,7 +132,8 @@ def bands_from_config(config: RigConfig, detune: float | None = None) -> tuple[M
     """The model's modes with their bands.
 
     :param detune: band width as a fraction of each frequency; None takes the per-mode
-        randomisation ranges of the rig (a surrogate's 95 % intervals), else ±10 %.
+        randomisation ranges of the rig (a surrogate's 95 % intervals), else (no range, or
+        an unidentified one) ±10 %.
     """
     ranges = config.randomize.mode_freq_hz
     out = []
@@ -141,7 +142,8 @@ def bands_from_config(config: RigConfig, detune: float | None = None) -> tuple[M
             if not (math.isfinite(detune) and 0 < detune < 2):
                 raise ConfigError(f"--detune must be in (0, 2), got {detune}")
             lo, hi = m.freq_hz * (1 - detune / 2), m.freq_hz * (1 + detune / 2)
-        elif ranges is not None and i < len(ranges):
+        elif (ranges is not None and i < len(ranges) and 0 < ranges[i][0]
+              and math.isfinite(ranges[i][1])):
             lo, hi = min(ranges[i][0], m.freq_hz), max(ranges[i][1], m.freq_hz)
         else:
             lo, hi = 0.9 * m.freq_hz, 1.1 * m.freq_hz
