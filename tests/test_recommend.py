@@ -85,6 +85,10 @@ def test_bands_come_from_the_surrogate_interval_or_the_detune():
     assert (band.low_hz, band.high_hz) == pytest.approx((10.8, 13.2))
     with pytest.raises(ConfigError, match="--detune"):
         bands_from_config(cfg, detune=2.5)
+    # A clean-data fit's hair-thin interval is widened to ±1 %.
+    thin = Surrogate.from_rig(reference_rig(), 1e-5).to_rig_config(reference_rig())
+    (band,) = bands_from_config(thin)
+    assert (band.low_hz, band.high_hz) == pytest.approx((11.88, 12.12))
 
 
 def test_best_shaper_method_plays_the_recommended_shaper():

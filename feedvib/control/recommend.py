@@ -17,8 +17,9 @@ with V_worst the largest V over the band of frequencies the mode may have. ``a``
 the drive's acceleration limit (the largest a profile may use), which makes the criterion
 conservative. With several modes, each must meet its own V_allowed.
 
-The band is the fitted frequency's 95 % interval (a surrogate from ``feedvib fit``), or
-``f·[1 − detune/2, 1 + detune/2]`` for a given ``detune``. The recommendation is the
+The band is the fitted frequency's 95 % interval (a surrogate from ``feedvib fit``), at
+least ±1 % (:data:`MIN_HALF_BAND`), or ``f·[1 − detune/2, 1 + detune/2]`` for a given
+``detune``. The recommendation is the
 shortest shaper (least added time) that meets the criterion over the band; if none does,
 the one with the least worst-case residual relative to its allowance, and the reason says
 so. Besides the registry's shapers, an SI shaper designed for exactly this band and
@@ -49,6 +50,11 @@ N_BAND_POINTS = 201
 """Frequencies at which V is evaluated across each band."""
 SI_BAND = "si-band"
 """Name of the SI shaper designed for the assessed band."""
+MIN_HALF_BAND = 0.01
+"""Bands are at least ±1 % of the fitted frequency: a fit to clean data can give a 95 %
+interval of ±0.001 % (the virtual rig's sample recording), far narrower than a mode drifts
+with load, position and temperature, and a shaper chosen for it would be all speed and no
+robustness."""
 SI_MARGIN = 0.9
 """The band-designed SI aims at this fraction of the allowance (the LP samples the band)."""
 
@@ -147,6 +153,8 @@ def bands_from_config(config: RigConfig, detune: float | None = None) -> tuple[M
             lo, hi = min(ranges[i][0], m.freq_hz), max(ranges[i][1], m.freq_hz)
         else:
             lo, hi = 0.9 * m.freq_hz, 1.1 * m.freq_hz
+        lo = min(lo, (1 - MIN_HALF_BAND) * m.freq_hz)
+        hi = max(hi, (1 + MIN_HALF_BAND) * m.freq_hz)
         out.append(ModeBand(m.freq_hz, m.damping, m.gain, lo, hi))
     return tuple(out)
 
