@@ -7,6 +7,7 @@ import json
 import pytest
 
 from feedvib.cli import main
+from feedvib.control.policies import COMPARE_METHODS
 
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:
@@ -37,7 +38,7 @@ def test_shaper_plot_is_a_png(capsys, tmp_path):
 @pytest.mark.parametrize("argv, words", [
     (["shaper", "--freq", "-5"], "positive"),
     (["shaper", "--freq", "10", "--damping", "1.0"], "damping"),
-    (["shaper", "--type", "zvdd", "--freq", "10"], "unknown shaper type"),
+    (["shaper", "--type", "zvddd", "--freq", "10"], "unknown shaper type"),
     (["sim", "move", "--distance", "50", "--method", "pid"], "unknown method"),
     (["sim", "move", "--distance", "0"], "non-zero"),
     (["sim", "move", "--distance", "600"], "does not fit"),
@@ -81,7 +82,7 @@ def test_sim_compare_json(capsys):
     code, out, err = run(capsys, "sim", "compare", "--moves", "2", "--seed", "3", "--json")
     data = json.loads(out)
     assert code == 0 and len(data["moves"]) == 2
-    assert set(data["methods"]) == {"unshaped", "zv", "zvd", "mzv", "ei", "optimal"}
+    assert set(data["methods"]) == set(COMPARE_METHODS)
     assert data["methods"]["optimal"]["settling_ratio_median"] == pytest.approx(1.0)
     assert data["methods"]["optimal"]["success_rate"] == 1.0
     assert data["methods"]["zv"]["settling_ratio_median"] >= 1.0

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from feedvib.config import RigConfig, validate_net_id
+from feedvib.control.policies import METHODS
 from feedvib.errors import ConfigError, InputError, OutputError
 from feedvib.evaluate.metrics import summarize
 from feedvib.evaluate.robustness import NOMINAL, Detuning, parse_detune, true_params
@@ -46,7 +47,8 @@ from feedvib.evaluate.runner import (
 RL = "rl"
 LIMIT = "limit"
 """Row of the optimal move solved on the true plant (simulated targets only)."""
-ALL_METHODS = (RL, "unshaped", "zv", "zvd", "mzv", "ei", "optimal")
+ALL_METHODS = (RL, *METHODS)
+"""``rl`` and every baseline of :data:`feedvib.control.policies.METHODS`."""
 DEFAULT_METHODS = (RL, "unshaped", "zv", "zvd", "ei", "optimal")
 
 
@@ -134,7 +136,9 @@ class EvalResult:
                 if r.fault is not None]
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly: options, per-table summaries, faults."""
+        """JSON-friendly: options, per-table summaries and best classical bar, faults."""
+        from feedvib.evaluate.compare import versus_best_classical
+
         o = self.options
         return {
             "target": o.target, "methods": list(o.methods), "n_moves": o.n_moves,
@@ -144,7 +148,8 @@ class EvalResult:
             "report": str(self.report) if self.report else None,
             "aborted": self.aborted, "wall_time_s": self.wall_time_s,
             "tables": [{"detune": t.detuning.shift, "label": t.label,
-                        "reference": t.reference, "methods": t.summary}
+                        "reference": t.reference, "methods": t.summary,
+                        "best_classical": versus_best_classical(t.summary)}
                        for t in self.tables],
             "faults": self.faults(),
         }
