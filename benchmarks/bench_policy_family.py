@@ -10,8 +10,9 @@ acceleration limit 5,000–20,000 mm/s². For each rig, as a user would:
    two training seeds;
 3. run 50 seeded moves per method on the true plant, nominal and with the true frequencies
    20 % below and above the surrogate's: the policy, the unshaped move, the ZV, ZVD, MZV and
-   EI shapers and the optimal move planned on the surrogate, against the optimal move solved
-   on the true plant with the move's start known (the physical limit, "limit").
+   EI shapers on acceleration-limited profiles, the recommended shaper, ZV on velocity steps,
+   and the optimal move planned on the surrogate (nominal and robust), against the optimal move
+   solved on the true plant with the move's start known (the physical limit, "limit").
 
 Per rig and overall: success rate, median of the per-move settling ratios to the limit
 (a failed move counts as infinitely slow), residual vibration once the commanded motion has
@@ -52,8 +53,9 @@ FAMILY_SEED = 2026
 MOVES = 50
 MOVE_SEED = 4242
 DETUNES = (0.0, -0.2, 0.2)
-SHAPERS = ("zv", "zvd", "mzv", "ei")
-CLASSICAL = (*SHAPERS, "optimal")
+SHAPERS = ("zv", "zvd", "mzv", "ei", "best-shaper")
+"""Shapers on acceleration-limited profiles, and the one ``shaper --recommend`` picks."""
+CLASSICAL = (*SHAPERS, "zv-step", "optimal", "optimal-robust")
 SETTLED_BAR = 0.98
 """A classical method must settle this fraction of moves to count as the bar."""
 
@@ -177,9 +179,10 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
     planner = MovePlanner(model_rig)
     start, target = _moves(truth, n_moves)
     optimal_plans = [planner.plan(d).commands_mm_s * np.sign(d) for d in target - start]
+    # Open-loop baselines cache their plans per distance: one object serves every condition.
     policies: dict[str, Any] = {
-        "unshaped": lambda: make_policy("unshaped", model_rig),
-        **{s: (lambda s=s: make_policy(s, model_rig)) for s in SHAPERS},
+        "unshaped": make_policy("unshaped", model_rig),
+        **{name: make_policy(name, model_rig) for name in CLASSICAL if name != "optimal"},
         "optimal": lambda: PlannedCommands(optimal_plans, model_rig.limits.velocity_mm_s),
     }
     runs = []
@@ -293,7 +296,8 @@ def plot(jobs: list[dict[str, Any]], seeds: tuple[int, ...], path: Path) -> Path
     fig, (ax_ratio, ax_ok) = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
     x = np.arange(len(jobs))
     styles = {"zv": ("v", "tab:orange"), "zvd": ("^", "tab:green"), "mzv": ("<", "tab:olive"),
-              "ei": (">", "tab:purple"), "optimal": ("s", "tab:gray")}
+              "ei": (">", "tab:purple"), "best-shaper": ("D", "tab:blue"),
+              "optimal": ("s", "tab:gray"), "optimal-robust": ("P", "k")}
     cap = 4.0
     for name, (marker, color) in styles.items():
         ratios = [min(_value(j["conditions"]["nominal"]["methods"][name]["ratio_median"]), cap)
