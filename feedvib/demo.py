@@ -50,19 +50,16 @@ class Budget:
 
     calibration_views: int = 15
     record_s: float = 60.0
-    train_steps: int = 600_000
-    train_envs: int = 32
-    train_settings: tuple[str, ...] = ("shaping_form=max", "shaping_position_weight=3",
-                                       "log_std_anneal_steps=400000", "log_std_final=-4",
-                                       "mode_freq_margin=0.25")
-    """``feedvib train --set`` items: the time-like shaping with a stronger pull to the
-    target; exploration noise annealed to a log-σ cap of −4 over two thirds of the run (the
-    default cap of −3 left 5 of 8 moves settled over ADS, −4 7–8 of 8 in two runs); the
-    mode's frequency randomised ±25 % (the fit's intervals are ±0.1 %; the robustness stage
-    detunes ±20 %). The arrival cost is the default's (``arrival_vibration_weight``)."""
+    train_steps: int | None = None
+    """``feedvib train --steps``; None: the default, as a user who types the README's command
+    gets it."""
+    train_envs: int | None = None
+    """``feedvib train --n-envs``; None: the default."""
+    train_settings: tuple[str, ...] = ()
+    """``feedvib train --set`` items; the full demo passes none: the defaults are the recipe."""
     eval_moves: int = 20
     """Moves per method over ADS (20: one failed move is 5 %)."""
-    eval_methods: str = "rl,unshaped,zv,zvd,ei,optimal"
+    eval_methods: str = "rl,unshaped,zv,zvd,best-shaper,optimal"
     sim_moves: int = 20
     detune: str | None = "0.2"
 
@@ -203,9 +200,11 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
              str(work / "fit-report"), "--modes", "auto", "--force")
     done()
 
-    done = stage("train", f"PPO-LSTM for {b.train_steps} steps on the surrogate")
+    steps = "the default number of" if b.train_steps is None else str(b.train_steps)
+    done = stage("train", f"PPO-LSTM for {steps} steps on the surrogate")
     _feedvib("train", "--rig", str(rig_file), "--surrogate", str(work / "surrogate.json"),
-             "--steps", str(b.train_steps), "--n-envs", str(b.train_envs),
+             *(("--steps", str(b.train_steps)) if b.train_steps is not None else ()),
+             *(("--n-envs", str(b.train_envs)) if b.train_envs is not None else ()),
              *[arg for item in b.train_settings for arg in ("--set", item)],
              "-o", str(work / "run"))
     done()
