@@ -189,3 +189,58 @@ def test_unreachable_plc_and_bad_policy_file_exit_2(tmp_path: Path, unserved_add
 def test_help_has_an_example(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = _run(capsys, "--help")
     assert code == 0 and "Examples:\n    feedvib eval " in out
+
+
+@pytest.fixture(scope="module")
+def residual_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A residual policy as `feedvib train` writes it, trained for a handful of steps: its
+    correction is still ≈ 0, so it plays the plan."""
+    from feedvib.train.config import TrainConfig
+    from feedvib.train.ppo_lstm import train
+
+    run = tmp_path_factory.mktemp("runs") / "residual"
+    train(TrainConfig(run_dir=str(run), total_steps=200, n_envs=4, n_steps=50, batch_size=100,
+                      n_epochs=1, lstm_hidden_size=16, net_arch=[16], eval_every_steps=200,
+                      eval_episodes=4, checkpoint_every_steps=200, plot_moves=0,
+                      feedforward_grid=4),
+          rig=CFG.replace(randomize=dataclasses.replace(CFG.randomize)), progress=False)
+    return run
+
+
+def test_a_residual_policy_plays_its_plan_in_eval(residual_run: Path, rig_file: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    from feedvib.control.feedforward import FeedforwardPolicy
+    from feedvib.evaluate.inference import load_deployed_policy
+    from feedvib.task import make_observation
+
+    policy = load_deployed_policy(residual_run)
+    assert isinstance(policy, FeedforwardPolicy)
+    # Its first action is the plan's first command plus the network's correction.
+    distance = 60.0
+    obs = make_observation(-distance, 0.0, np.zeros(5), 400.0, 0.6, 0.0)
+    action, _ = policy.predict(obs[None], episode_start=np.array([True]))
+    correction, _ = policy.inner.predict(policy.last_input, episode_start=np.array([True]))
+    first = policy.planner.plan(distance).commands_mm_s[0] / CFG.limits.velocity_mm_s
+    assert float(action[0, 0]) == pytest.approx(first + float(correction[0, 0]), abs=1e-6)
+    code, out, err = _run(capsys, "--sim", "--rig", str(rig_file), "--policy",
+                          str(residual_run), "--methods", "rl,optimal", "--moves", "3", "--json")
+    assert code == 0, err
+    rows = json.loads(out)["tables"][0]["methods"]
+    assert rows["rl"]["n_moves"] == 3 and rows["rl"]["faults"] == 0
+
+
+@pytest.mark.realtime
+def test_a_residual_policy_over_ads(residual_run: Path, tmp_path: Path,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """Plans solved ahead of the loop, corrections on time, every step over real ADS."""
+    ads = dataclasses.replace(CFG.ads, deflection_source="MAIN.fDeflection")
+    limits = dataclasses.replace(CFG.limits, watchdog_s=0.5)  # as above: the path is tested
+    rig = tmp_path / "plc.toml"
+    with VirtualPlc(CFG.replace(ads=ads, limits=limits), port=0,
+                    rt_priority=PLC_RT_PRIORITY) as plc:
+        rig.write_text(to_toml(plc.client_config()))
+        code, out, err = _run(capsys, "--rig", str(rig), "--policy", str(residual_run),
+                              "--methods", "rl", "--moves", "2", "--json")
+    assert code == 0, err
+    stats = json.loads(out)["tables"][0]["methods"]["rl"]
+    assert stats["faults"] == 0 and stats["steps"] == 2 * 51

@@ -226,7 +226,7 @@ class FeedforwardPolicy:
     :param inner: the correction policy (an SB3 model, or a deployed
         :class:`~feedvib.evaluate.inference.LstmPolicy`) on the extended observation.
     :param planner: the plans (on the model the policy was trained for).
-    :param batch_size: envs per ``predict`` call.
+    :param batch_size: envs per ``predict`` call (another size is taken at a batch start).
     """
 
     name = "rl"
@@ -264,6 +264,11 @@ class FeedforwardPolicy:
         obs = obs.reshape(1, -1) if obs.ndim == 1 else obs
         starts = (np.ones(len(obs), dtype=bool) if episode_start is None
                   else np.asarray(episode_start, dtype=bool).reshape(-1))
+        if len(obs) != self.tracker.batch_size:
+            if not starts.all():
+                raise ValueError(f"a batch of {len(obs)} moves in the middle of "
+                                 f"{self.tracker.batch_size}: start them all together")
+            self.tracker = PlanTracker(self.planner, len(obs))
         if starts.any():
             self.tracker.start(obs, np.flatnonzero(starts))
         extended = self.last_input = self.tracker.features(obs)
