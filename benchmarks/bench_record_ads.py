@@ -7,7 +7,8 @@ of the camera rate, camera-to-truth time alignment within one frame (the simulat
 deflection, polled in the PLC process, is the reference). No stock alternative exists for this
 one; the numbers are absolute, with the load average and the share of CPU time the hypervisor
 stole during the run recorded beside them (a stolen CPU delays even SCHED_FIFO threads).
-Missed loop steps are reported; their samples come from the PLC's sample buffer.
+Every PLC cycle is logged from the PLC's sample buffer (1 kHz); missed loop steps are
+reported, and lose no sample.
 """
 
 from __future__ import annotations
@@ -97,7 +98,8 @@ def _ads_camera(tmp_path: Path, duration_s: float = 60.0) -> dict:
         "loop_late_steps": result["loop"]["late_steps"],
         "loop_jitter_p99_ms": round(result["loop"]["jitter_p99_ms"], 3),
         "dropped_axis_samples": report["channels"]["/axis/state"]["dropped_samples"],
-        "backfilled_axis_samples": result["backfilled"],
+        "axis_rate_hz": result["axis_rate_hz"],
+        "overrun_cycles": result.get("overrun_cycles"),
         "cpu_steal_pct": None if steal is None else round(steal, 1),
         **{k: v for k, v in steal_log.late_step_steal(steps).items() if k != "late_steps"},
         "camera_rate_hz": round(report["channels"]["/deflection"]["rate_hz"], 2),

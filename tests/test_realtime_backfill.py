@@ -1,6 +1,7 @@
 """Zero dropped axis samples despite missed control steps: the PLC's sample buffer
-(``ads.symbols.samples``), read in the same sum-read over real ADS on loopback, fills in what a
-stalled PC missed; a PLC without the buffer still works and shows the gap. (Ports 49160–49169.)
+(``ads.symbols.samples``), read in the same sum-read over real ADS on loopback, gives every PLC
+cycle, also those of the steps a stalled PC missed; a PLC without the buffer still works (one
+sample per step) and shows the gap. (Ports 49160–49169.)
 """
 
 from __future__ import annotations
@@ -71,14 +72,12 @@ def test_missed_steps_are_filled_in_from_the_plc_sample_buffer(tmp_path) -> None
     result, rec, report = _record(tmp_path, 49160, sample_buffer=True)
     loop = result["loop"]
     assert loop["missed_steps"] >= 2  # the stall really cost steps
-    # ...and none of their samples: the buffer filled them in, on the 20 ms grid.
+    # ...and none of their samples: every PLC cycle is logged from the buffer, once.
     assert report["channels"]["/axis/state"]["dropped_samples"] == 0
-    assert result["backfilled"] >= loop["missed_steps"] >= 2
-    assert len(rec.axis) == loop["steps"] + result["backfilled"]
+    assert result["axis_sampling"] == "plc_cycle" and result["overrun_cycles"] == 0
     cycles = rec.axis["plc_cycle"].to_numpy()
-    # In order; the same cycle twice only when the PLC itself stalled between two reads.
-    assert np.all(np.diff(cycles) >= 0)
-    assert np.diff(cycles).max() <= 1.5 * CFG.timing.cycles_per_step
+    assert len(rec.axis) == result["axis"] == cycles[-1] - cycles[0] + 1
+    np.testing.assert_array_equal(np.diff(cycles), 1)
     # At constant speed the filled-in samples lie on the line through their neighbours
     # (encoder resolution 1 µm): real PLC samples of those cycles, not copies.
     t = rec.axis["time_s"].to_numpy()
@@ -106,19 +105,18 @@ def test_a_recording_across_the_udint_wrap_of_the_cycle_counter(tmp_path) -> Non
                                   start_cycle=UDINT_WRAP - 800)
     cycles = rec.axis["plc_cycle"].to_numpy()
     assert cycles[0] < UDINT_WRAP < cycles[-1]
-    assert np.all(np.diff(cycles) >= 0)
-    assert np.diff(cycles).max() <= 1.5 * CFG.timing.cycles_per_step
+    np.testing.assert_array_equal(np.diff(cycles), 1)
     t = rec.axis["time_s"].to_numpy()
     np.testing.assert_allclose(t, cycles * CFG.timing.plc_cycle_s, rtol=0, atol=1e-6)
     assert report["channels"]["/axis/state"]["dropped_samples"] == 0
-    assert result["loop"]["missed_steps"] >= 2 and result["backfilled"] >= 2
+    assert result["loop"]["missed_steps"] >= 2 and result["overrun_cycles"] == 0
 
 
 def test_a_plc_without_the_buffer_still_records_and_shows_the_gap(tmp_path) -> None:
     result, rec, report = _record(tmp_path, 49161, sample_buffer=False)
     loop = result["loop"]
     assert loop["missed_steps"] >= 2
-    assert result["backfilled"] == 0
+    assert result["axis_sampling"] == "control_step"
     assert len(rec.axis) == loop["steps"]
     # The gap shows: at least the stall's samples are missing (more when a loaded machine
     # stalls the PC again; fewer PLC cycles pass than deadlines when it stalls the PLC too).

@@ -87,12 +87,11 @@ def test_ads_recording_with_the_virtual_camera(tmp_path):
     rec = load_recording(path)
     report = inspect_recording(path)
     loop = result["loop"]
-    # One sample per step the loop ran, plus those of missed or very late steps, filled in
-    # from the PLC's sample buffer: none dropped.
-    assert len(rec.axis) == result["axis"] == loop["steps"] + result["backfilled"]
-    step = config.timing.cycles_per_step
-    gaps = np.diff(rec.axis["plc_cycle"].to_numpy())
-    assert np.median(gaps) == step
+    # Every PLC cycle, from the PLC's sample buffer (also those of missed or very late steps):
+    # none dropped, none twice.
+    cycles = rec.axis["plc_cycle"].to_numpy()
+    assert len(rec.axis) == result["axis"] == cycles[-1] - cycles[0] + 1
+    np.testing.assert_array_equal(np.diff(cycles), 1)
     assert report["channels"]["/axis/state"]["dropped_samples"] == 0
     assert loop["steps"] == round(DURATION_S / config.timing.control_step_s)
     # Camera: frames logged at (about) the camera's rate, tracked.
@@ -142,8 +141,11 @@ def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys):
             assert exc.code == 0
     result = json.loads(capsys.readouterr().out)
     rec = load_recording(path)
-    # 100 steps, plus the samples of missed steps from the PLC's buffer (none unless loaded).
-    assert len(rec.axis) == result["axis"] == 100 + result["backfilled"]
+    # Every PLC cycle of the 100 steps (20 cycles each), from the PLC's sample buffer.
+    cycles = rec.axis["plc_cycle"].to_numpy()
+    assert len(rec.axis) == result["axis"] == cycles[-1] - cycles[0] + 1
+    np.testing.assert_array_equal(np.diff(cycles), 1)
+    assert len(rec.axis) >= 99 * reference_rig().timing.cycles_per_step
     assert len(rec.deflection) == len(rec.axis)
     assert set(rec.deflection["source"]) == {"MAIN.fDeflection"}
     # Axis and deflection come from the same sum-read: same PLC cycles.

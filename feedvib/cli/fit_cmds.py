@@ -30,19 +30,24 @@ def fit(recordings: tuple[Path, ...], output: Path, modes: str, holdout: float, 
         report_dir: Path | None, force: bool, seed: int, as_json: bool) -> None:
     """Fit the drive, the vibration modes and the deflection sensor to RECORDINGS.
 
-    Recordings logged every PLC cycle (--sim) and over ADS (one sample per control step,
-    placed by its PLC cycle) are both accepted.
+    Recordings logged every PLC cycle (--sim, or over ADS from a PLC with the sample buffer)
+    and once per control step (a PLC without it; placed by its PLC cycle) are both accepted.
+    Modes are seen up to half the deflection's sample rate; a warning says when that rate (the
+    camera's, the sensor's or the control step's) leaves higher modes unseen.
 
     Example: feedvib fit recordings/run.mcap -o surrogate.json --report fit-report
     """
     from feedvib.surrogate.fit import fit_recordings
-    from feedvib.surrogate.report import summary_table
+    from feedvib.surrogate.report import band_warnings, summary_table
 
     with console.status("fitting…"):
         result = fit_recordings(list(recordings), output, modes=modes, holdout=holdout,
                                 model=model, report_dir=report_dir, force=force, seed=seed)
     if as_json:
         emit_json(result.summary())
-        return
-    console.print(summary_table(result))
-    console.print(f"wrote {', '.join(result.paths.values())}")
+    else:
+        console.print(summary_table(result))
+        console.print(f"wrote {', '.join(result.paths.values())}")
+    # On stderr in both modes: a mode the recording could not show is a fact about the model.
+    for line in band_warnings(result):
+        console.print(f"[yellow]warning:[/] {line}", soft_wrap=True, highlight=False)

@@ -7,11 +7,15 @@ Two ways to get the data, one file format:
   as fast as the CPU allows (or paced with ``realtime``), deterministic for a seed, and logs
   every PLC cycle: a 60 s recording takes seconds.
 - :func:`record_axis` — any :class:`~feedvib.ads.axis.AxisIO` (the PLC over ADS, or a
-  ``SimAxis``) in a real-time :class:`~feedvib.ads.loop.ControlLoop`, one axis sample per
-  control step; deflection from an ADS symbol (same sum-read) or from a camera tracked on
-  its own thread (:class:`CameraThread`), mapped onto the PLC time base. A step the loop
-  missed (a stalled PC) is filled in from the PLC's sample buffer when it has one
-  (``ads.symbols.samples``), so no axis sample is lost.
+  ``SimAxis``) in a real-time :class:`~feedvib.ads.loop.ControlLoop`. From a PLC with the
+  sample buffer (``ads.symbols.samples``, read in every step's sum-read) every PLC cycle is
+  logged: each read's rows since the last logged cycle, so a 1 ms PLC gives a 1 kHz log
+  (modes up to 500 Hz, as far as the deflection sensor reaches) and a missed step loses
+  nothing; only a stall longer than the buffer leaves a gap (a ``sample_buffer_overrun``
+  event, counted in the summary). A PLC without the buffer gives one sample per control
+  step (Nyquist 25 Hz at 20 ms). Deflection from an ADS symbol (the buffer's column, or the
+  same sum-read) or from a camera tracked on its own thread (:class:`CameraThread`), mapped
+  onto the PLC time base.
 
 In both, the writer (:class:`~feedvib.recording.writer.RecordingWriter`) encodes and writes
 on its own thread; the control loop only appends to a queue.
@@ -30,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from feedvib.ads.cycles import unwrap_cycle
+from feedvib.ads.symbols import SAMPLE_SLOTS
 from feedvib.config import RigConfig, load_rig
 from feedvib.errors import ConfigError, DeviceError, InputError, OutputError
 from feedvib.recording.programs import Program, make_program
@@ -38,6 +43,10 @@ from feedvib.recording.writer import RecordingWriter
 RT_PRIORITY = 20
 """SCHED_FIFO priority of the control loop and its ADS link when allowed (as ``feedvib rig
 jog`` runs): the recorder's own threads then never delay a command."""
+
+MAX_LISTED_GAPS = 100
+"""Sample-buffer overruns listed (first and last lost cycle) in the recording's summary; all
+of them are events and counted in ``overrun_cycles``."""
 
 VELOCITY_RESOLUTION_MM_S = 0.001
 """Resolution of the simulated drive's velocity reading, mm/s (like a real drive's estimate)."""
@@ -372,11 +381,14 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
     """Record an :class:`~feedvib.ads.axis.AxisIO` running ``program`` in a control loop.
 
     :param axis: the axis, wrapped in :class:`~feedvib.ads.safety.SafeAxis` here.
-    :param deflection_symbol: log ``AxisState.deflection_mm`` (read in the same sum-read).
+    :param deflection_symbol: log the PLC's deflection sensor under this source name: every
+        cycle from the sample buffer's column, or ``AxisState.deflection_mm`` (same sum-read)
+        once per step from a PLC without the buffer.
     :param camera: a camera thread (started here once PLC time is known), or None.
     :param clock: the loop's clock (default the wall clock; a manual ``SimAxis`` gives its own).
     :param rt_priority: run the control loop under SCHED_FIFO at this priority (if allowed).
-    :returns: loop timing, counts and camera latency.
+    :returns: loop timing, counts, how the axis was sampled (``axis_sampling``:
+        ``plc_cycle`` or ``control_step``), cycles lost to buffer overruns and camera latency.
     """
     from feedvib.ads.loop import ControlLoop
     from feedvib.ads.safety import SafeAxis
@@ -384,8 +396,11 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
     dt = config.timing.plc_cycle_s
     per_step = config.timing.cycles_per_step
     plc_clock = camera.clock if camera is not None else PlcClock(dt)
-    counts = {"axis": 0, "deflection": 0, "backfilled": 0}
-    last_cycle = [None]
+    counts = {"axis": 0, "deflection": 0}
+    last_cycle: list[int | None] = [None]  # the last cycle in the log
+    last_read: list[int | None] = [None]  # the cycle of the last read
+    start_cycle = [0]  # the cycle of the read before the loop: the log starts there
+    overrun: dict[str, Any] = {"cycles": 0, "gaps": []}
     steps_with_gap = [0]
     next_report = [0.0]
     with SafeAxis(axis, config) as safe:
@@ -403,47 +418,68 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
             def command(self, value: float) -> None:
                 safe.command(value)
 
-        def backfill(state: Any) -> None:
-            """Log the samples of the steps the loop missed, from the PLC's sample buffer:
-            on the control-rate grid continued from the last logged cycle, with the command
-            that was in force (the last one sent)."""
+        def log_rows(state: Any) -> None:
+            """Log every PLC cycle since the last logged one from the PLC's sample buffer,
+            with the command that was in force (the last one sent: see
+            :func:`~feedvib.surrogate.data.to_cycle_grid`). Cycles that already left the
+            buffer (the PC stalled longer than it holds) are a gap, said in an event."""
             rows = state.samples
-            if rows is None or last_cycle[0] is None or not len(rows):
-                return
-            wanted = np.arange(last_cycle[0] + per_step, state.plc_cycle - per_step // 2,
-                               per_step)
-            at = np.searchsorted(rows[:, 0], wanted)
-            for cycle, i in zip(wanted.tolist(), at.tolist(), strict=True):
-                if i >= len(rows) or rows[i, 0] != cycle:
-                    continue  # older than the buffer: dropped after all
-                _, position, velocity, deflection = rows[i].tolist()
-                t_missed = cycle_time_s(cycle, dt)
-                writer.write_axis(t_missed, cycle, position, velocity, state.command_mm_s)
-                counts["axis"] += 1
-                counts["backfilled"] += 1
+            if last_cycle[0] is None:
+                # From the read before the loop on (the axis still at rest there: the fit's
+                # modes start from rest), as far back as the buffer goes.
+                rows = rows[rows[:, 0] >= start_cycle[0]]
+            else:
+                rows = rows[rows[:, 0] > last_cycle[0]]
+            # A slot "newer" than the read is a stale one from before a jump of the counter.
+            rows = rows[rows[:, 0] <= state.plc_cycle]
+            if not len(rows):
+                return  # the PLC did not run a cycle since the last read
+            cycles = rows[:, 0].astype(np.int64)
+            before = [last_cycle[0]] if last_cycle[0] is not None else []
+            steps = np.diff(np.concatenate([before, cycles]))
+            for at in np.flatnonzero(steps > 1).tolist():
+                lost_to = int(cycles[at]) - 1
+                lost_from = lost_to - int(steps[at]) + 2
+                overrun["cycles"] += lost_to - lost_from + 1
+                if len(overrun["gaps"]) < MAX_LISTED_GAPS:
+                    overrun["gaps"].append([lost_from, lost_to])
+                writer.write_event(cycle_time_s(lost_from, dt), "sample_buffer_overrun",
+                                   {"first_lost_cycle": lost_from, "last_lost_cycle": lost_to,
+                                    "lost_cycles": lost_to - lost_from + 1,
+                                    "buffer_cycles": SAMPLE_SLOTS})
+            command = state.command_mm_s
+            for cycle, (_, position, velocity, deflection) in zip(cycles.tolist(),
+                                                                 rows.tolist(), strict=True):
+                t_row = cycle_time_s(cycle, dt)
+                writer.write_axis(t_row, cycle, position, velocity, command)
                 if deflection_symbol is not None:
-                    writer.write_deflection(t_missed, deflection, deflection_symbol,
+                    writer.write_deflection(t_row, deflection, deflection_symbol,
                                             1.0 if math.isfinite(deflection) else 0.0, 0.0)
-                    counts["deflection"] += 1
+            counts["axis"] += len(cycles)
+            counts["deflection"] += len(cycles) if deflection_symbol is not None else 0
+            last_cycle[0] = int(cycles[-1])
 
         def step(state: Any, index: int) -> float:
             t = cycle_time_s(state.plc_cycle, dt)
-            gap = None if last_cycle[0] is None else state.plc_cycle - last_cycle[0]
+            gap = None if last_read[0] is None else state.plc_cycle - last_read[0]
             if gap is not None and gap > 1.5 * per_step:
                 steps_with_gap[0] += 1
-            if gap is not None and gap >= 2 * per_step:  # a control-rate sample is missing
-                backfill(state)
+            last_read[0] = state.plc_cycle
             wanted, events = program.step(t, state.position_mm)
             for kind, data in events:
                 writer.write_event(t, kind, data)
-            writer.write_axis(t, state.plc_cycle, state.position_mm, state.velocity_mm_s,
-                              state.command_mm_s)
-            counts["axis"] += 1
-            if deflection_symbol is not None:
-                writer.write_deflection(t, state.deflection_mm, deflection_symbol,
-                                        1.0 if math.isfinite(state.deflection_mm) else 0.0, 0.0)
-                counts["deflection"] += 1
-            last_cycle[0] = state.plc_cycle
+            if state.samples is not None:
+                log_rows(state)
+            else:  # a PLC without the buffer: the step's own sample
+                writer.write_axis(t, state.plc_cycle, state.position_mm, state.velocity_mm_s,
+                                  state.command_mm_s)
+                counts["axis"] += 1
+                if deflection_symbol is not None:
+                    writer.write_deflection(t, state.deflection_mm, deflection_symbol,
+                                            1.0 if math.isfinite(state.deflection_mm) else 0.0,
+                                            0.0)
+                    counts["deflection"] += 1
+                last_cycle[0] = state.plc_cycle
             if progress is not None and time.monotonic() >= next_report[0]:
                 next_report[0] = time.monotonic() + 0.25
                 progress({"time_s": t, "duration_s": duration_s, "position_mm": state.position_mm,
@@ -456,8 +492,15 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
 
         timed = TimedAxis()
         timed.read_state()
-        t0 = cycle_time_s(safe.last_state.plc_cycle, dt)
-        writer.write_event(t0, "recording_start", {"source": "axis", **program.describe()})
+        start_cycle[0] = safe.last_state.plc_cycle
+        t0 = cycle_time_s(start_cycle[0], dt)
+        full_rate = safe.last_state.samples is not None
+        # Said up front (and in the summary), so that a reader of a cut-off file knows which
+        # band the axis and deflection channels can resolve.
+        sampling = {"axis_sampling": "plc_cycle" if full_rate else "control_step",
+                    "axis_rate_hz": 1.0 / (dt if full_rate else config.timing.control_step_s)}
+        writer.write_event(t0, "recording_start", {"source": "axis", **sampling,
+                                                   **program.describe()})
         if camera is not None:
             # Started before the loop, so that the loop runs it (and the writer) real time
             # just below itself: a camera or writer thread holding the interpreter lock while
@@ -472,9 +515,11 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
             safe.command(0.0)
         state = safe.read_state()
         writer.write_event(cycle_time_s(state.plc_cycle, dt), "program_end", {})
-    result: dict[str, Any] = {"source": "axis", "loop": stats.to_dict(), **counts,
+    result: dict[str, Any] = {"source": "axis", "loop": stats.to_dict(), **counts, **sampling,
                               "steps_with_cycle_gap": steps_with_gap[0],
                               "clock_offset_s": plc_clock.offset_s}
+    if full_rate:
+        result.update(overrun_cycles=overrun["cycles"], overrun_gaps=overrun["gaps"])
     if camera is not None:
         lat = np.asarray(camera.latencies_s)
         result.update(frames=camera.frames, failed_frames=camera.failed,
@@ -574,7 +619,8 @@ def record_run(options: RecordOptions) -> dict[str, Any]:
     if options.camera_source is not None and options.deflection_symbol is not None:
         raise ConfigError("give either --camera or --deflection-symbol, not both")
     if options.axis_rate_hz is not None and not options.sim:
-        raise ConfigError("--axis-rate applies to --sim; over ADS the axis is logged once per "
+        raise ConfigError("--axis-rate applies to --sim; over ADS the axis is logged every "
+                          "PLC cycle (from the PLC's sample buffer) or, without one, once per "
                           "control step")
     if options.sim and (options.camera_source or options.deflection_symbol):
         raise ConfigError("--sim simulates its own camera-like sensor; --camera and "

@@ -132,6 +132,11 @@ class PlcProgram:
         self._reaction_s = self.dt_s
         self._free_mm = self._free_distance_mm()
         self._publish()
+        # The start state is a published cycle too: a recording that starts at once logs the
+        # axis at rest from cycle 0 on.
+        out = self.outputs
+        self.samples[out.cycle % SAMPLE_SLOTS] = (out.cycle, out.position_mm, out.velocity_mm_s,
+                                                  out.deflection_mm)
 
     # -- the task ---------------------------------------------------------------------------
 

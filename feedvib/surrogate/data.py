@@ -219,7 +219,8 @@ def from_recording(recording: Any, name: str = "<recording>") -> FitData:
         raise InputError(f"{name}: the deflection signal is constant ({raw[0]:g} mm in all "
                          f"{len(raw)} samples; sensor not tracking?): use {NEEDED}")
     metadata = getattr(recording, "metadata", {}) or {}
-    info = {"metadata": metadata, "recorded_latency_s": recorded_latency}
+    info = {"metadata": metadata, "recorded_latency_s": recorded_latency,
+            "deflection": _deflection_sampling(deflection, logged, valid)}
     columns = {c: axis[c].to_numpy(dtype=np.float64) for c in columns}
     cycles = axis["plc_cycle"].to_numpy() if "plc_cycle" in axis.columns else None
     if cycles is not None and len(cycles) > 2 and np.any(np.diff(cycles) > 1):
@@ -239,6 +240,23 @@ def from_recording(recording: Any, name: str = "<recording>") -> FitData:
         time_s=columns["time_s"], command_mm_s=columns["command_mm_s"],
         position_mm=columns["position_mm"], velocity_mm_s=columns["velocity_mm_s"],
         frame_time_s=frame_t, deflection_mm=frame_y, name=name, info=info)
+
+
+def _deflection_sampling(deflection: Any, logged_s: np.ndarray, valid: np.ndarray | None
+                         ) -> dict[str, Any]:
+    """How the deflection was logged: its source and the spacing of the logged rows, s.
+
+    Held values make the frames sparser than the rows; the two together tell a sensor's own
+    rate from a log that holds one row per control step
+    (:func:`~feedvib.surrogate.spectral.observable_band`).
+    """
+    source = None
+    if "source" in deflection.columns and len(deflection):
+        source = str(deflection["source"].astype(str).mode().iloc[0])
+    keep = np.isfinite(logged_s) if valid is None else np.isfinite(logged_s) & valid
+    rows = np.unique(logged_s[keep])
+    period = float(np.median(np.diff(rows))) if len(rows) > 2 else None
+    return {"source": source, "logged_period_s": period}
 
 
 def _plc_cycle_s(metadata: dict[str, Any], time_s: np.ndarray, cycles: np.ndarray) -> float:

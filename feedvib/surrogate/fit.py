@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from feedvib.errors import ConfigError, InputError, OutputError
-from feedvib.surrogate import report
+from feedvib.surrogate import report, spectral
 from feedvib.surrogate.data import FitData, from_recording, holdout_mask
 from feedvib.surrogate.greybox import GreyBoxFit, Simulation, fit_greybox, simulate
 from feedvib.surrogate.model import (
@@ -130,7 +130,12 @@ def to_surrogate(fit: GreyBoxFit, data: list[FitData], validation: dict[str, Any
         latency_s=est["latency_s"], noise_mm=fit.sensor_noise_mm,
         drop_prob=float(np.mean([d.drop_fraction for d in data])),
         frame_rate_hz=float(1.0 / np.mean([d.frame_period_s for d in data])))
+    # The modes are searched in the fastest-sampled recording (fit_greybox): its band is the
+    # one the surrogate vouches for; a mode above it may exist unseen.
+    bands = [spectral.observable_band(d) for d in data]
     quality = {
+        "band": max(bands, key=lambda b: b.nyquist_hz).to_dict(),
+        "recording_bands": [b.to_dict() for b in bands],
         "nrmse_pct": validation,
         "n_modes": len(fit.modes),
         "mode_selection": fit.selection,

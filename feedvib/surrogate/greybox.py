@@ -493,7 +493,7 @@ def fit_modes(problem: Problem, modes: list[Mode], latency_s: float, offset_mm: 
     """Stage 2: least squares of the deflection for a fixed simulated velocity."""
     m = len(modes)
     x0 = np.concatenate([_mode_coords(modes), [latency_s, offset_mm]])
-    lo, hi = _mode_bounds(m, problem.dt_s, problem.data[0].frame_period_s)
+    lo, hi = _mode_bounds(m, problem.dt_s, min(d.frame_period_s for d in problem.data))
     lo, hi = lo + [-0.05, -np.inf], hi + [0.5, np.inf]
     x0 = np.clip(x0, np.array(lo) + 1e-9, np.array(hi) - 1e-9)
     sol = scipy.optimize.least_squares(
@@ -594,13 +594,13 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     # Stage 2: candidate numbers of modes.
     t2 = time.perf_counter()
     if start == "spectral":
-        peaks = []
-        for d in data:
-            f, g, coh = spectral.frequency_response(d, v_full.velocity_mm_s[: len(d.time_s)] if len(data) == 1
-                                                    else None)
-            peaks += spectral.mode_peaks(f, g, coh, MAX_AUTO_MODES, fs_hz=1.0 / d.frame_period_s)
-            break  # the longest/first recording suffices for a start
-        peaks = spectral.require_peaks(peaks, data[0].name)
+        # One recording suffices for a start: the one whose deflection is sampled fastest,
+        # which sees the most modes (spectral.observable_band); the first of equals.
+        d = data[int(np.argmax([-d_.frame_period_s for d_ in data]))]
+        f, g, coh = spectral.frequency_response(d, v_full.velocity_mm_s[: len(d.time_s)]
+                                                if len(data) == 1 else None)
+        peaks = spectral.mode_peaks(f, g, coh, MAX_AUTO_MODES, fs_hz=1.0 / d.frame_period_s)
+        peaks = spectral.require_peaks(peaks, d.name)
         candidates = ([int(n_modes)] if n_modes != "auto" else
                       list(range(1, min(MAX_AUTO_MODES, len(peaks)) + 1)))
         if candidates[-1] > len(peaks):
@@ -665,7 +665,7 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
 
     x0 = np.concatenate([translator.coords(), _mode_coords(best["modes"]),
                          [best["latency"], best["offset"]]])
-    lo, hi = _mode_bounds(m, problem.dt_s, data[0].frame_period_s)
+    lo, hi = _mode_bounds(m, problem.dt_s, min(d.frame_period_s for d in data))
     bounds = ([-np.inf] * 4 + lo + [-0.05, -np.inf], [np.inf] * 4 + hi + [0.5, np.inf])
     x0 = np.clip(x0, np.array(bounds[0]) + 1e-9, np.array(bounds[1]) - 1e-9)
     sol = scipy.optimize.least_squares(residual, x0, jac=jacobian, method="trf", x_scale="jac",

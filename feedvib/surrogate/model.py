@@ -117,6 +117,14 @@ class Surrogate:
     """Path (relative to the surrogate file) of the neural model's weights, if any."""
     feedvib_version: str = __version__
 
+    @property
+    def band(self) -> dict[str, Any] | None:
+        """The mode frequencies the recordings could show (``fit.band``: ``low_hz``,
+        ``high_hz``, ``blind_above_hz``, ``limited_by``, ``warning``), or None when unknown
+        (a surrogate made from a rig file). A mode above the band may exist unseen."""
+        band = self.fit.get("band")
+        return band if isinstance(band, dict) else None
+
     def to_rig_config(self, base: RigConfig | None = None, *, widen: float = 1.0) -> RigConfig:
         """A rig whose nominal plant is this surrogate, randomised within its 95 % intervals.
 

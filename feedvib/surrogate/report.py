@@ -73,6 +73,10 @@ def plot_frequency_response(result: FitResult, path: Path) -> Path:
     ax_mag.loglog(f, np.abs(g_model), "C0", label="grey-box model")
     for m in result.greybox.modes:
         ax_mag.axvline(m.freq_hz, color="C1", lw=0.8, ls="--")
+    # Above the search band the fit can not vouch for the absence of a mode: shade it.
+    band = spectral.observable_band(data)
+    ax_mag.axvspan(band.high_hz, max(band.nyquist_hz, float(f[-1])), color="0.85", zorder=0,
+                   label=f"blind above {band.nyquist_hz:.3g} Hz ({band.limited_by})")
     ax_mag.set_ylabel("|deflection / acceleration|  [mm/(mm/s²)]")
     ax_mag.legend()
     ax_mag.set_title("Frequency response: base acceleration → deflection (incl. latency)")
@@ -154,6 +158,18 @@ def write_report(result: FitResult, folder: Path) -> dict[str, str]:
         raise OutputError(f"cannot write the report into {folder}: {exc}") from None
 
 
+def band_warnings(result: FitResult) -> list[str]:
+    """What the CLI says about the band the recordings can not show: one line per recording
+    whose deflection is sampled slower than the PLC cycle (see
+    :func:`~feedvib.surrogate.spectral.observable_band`)."""
+    lines = []
+    for d, band in zip(result.data, result.surrogate.fit.get("recording_bands", []),
+                       strict=False):
+        if band["limited_by"] != "plc_cycle":
+            lines.append(f"{d.name}: {band['warning']}")
+    return lines
+
+
 def summary_table(result: FitResult) -> Table:
     """One-screen summary: every parameter with its 95 % interval, then the validation."""
     from rich.table import Table
@@ -180,6 +196,10 @@ def summary_table(result: FitResult) -> Table:
     row("deflection latency", s.sensor.latency_s, 1000.0, "ms")
     table.add_row("deflection noise", f"{s.sensor.noise_mm * 1000:.3g} µm", "")
     table.add_row("dropped frames", f"{100 * s.sensor.drop_prob:.2g} %", "")
+    band = s.band
+    if band is not None:
+        table.add_row("modes searched in", f"{band['low_hz']:.3g}–{band['high_hz']:.3g} Hz",
+                      f"blind above {band['blind_above_hz']:.3g} Hz ({band['limited_by']})")
     v = result.validation
     for model in ("greybox", "neural"):
         if model in v:

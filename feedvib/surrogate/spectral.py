@@ -10,6 +10,10 @@ alone:
   squares; the acceleration limit is the plateau of the measured acceleration;
 * **modes**: peaks of the measured frequency response from base acceleration to deflection
   (Welch H1 estimate), their half-power bandwidth (damping) and height (gain).
+
+:func:`observable_band` says which mode frequencies a recording can show at all: the
+deflection's sample rate (the camera's frame rate, the sensor's own update rate, or one sample
+per control step when the PLC has no sample buffer) caps it at that rate's Nyquist frequency.
 """
 
 from __future__ import annotations
@@ -25,6 +29,11 @@ from feedvib.surrogate.data import NEEDED, FitData
 #: Candidate command delays tried by :func:`translator_arx`, in samples: negative when the
 #: logger stamps a command with the sample at the end of the interval it acted over.
 COMMAND_DELAYS = range(-2, 4)
+#: Fraction of the deflection's sample rate up to which :func:`mode_peaks` looks for
+#: resonances (0.9 × its Nyquist frequency: a peak right at Nyquist is not resolved).
+SEARCH_FRACTION = 0.45
+#: Lowest frequency :func:`mode_peaks` looks at, Hz (below, a move's own spectrum dominates).
+MIN_SEARCH_HZ = 0.5
 
 
 @dataclass(frozen=True)
@@ -174,7 +183,7 @@ def frequency_response(data: FitData, velocity_mm_s: np.ndarray | None = None,
     v_avg = (np.interp(grid, data.time_s, cumulative)
              - np.interp(grid - period, data.time_s, cumulative)) / period
     fs = 1.0 / period
-    nperseg = nperseg or int(min(1024, 2 ** np.floor(np.log2(max(len(grid) // 4, 16)))))
+    nperseg = nperseg or welch_segment(len(grid))
     f, p_vv = scipy.signal.welch(v_avg, fs=fs, nperseg=nperseg)
     _, p_yy = scipy.signal.welch(y, fs=fs, nperseg=nperseg)
     _, p_vy = scipy.signal.csd(v_avg, y, fs=fs, nperseg=nperseg)
@@ -185,9 +194,14 @@ def frequency_response(data: FitData, velocity_mm_s: np.ndarray | None = None,
     return f[1:], g[1:], coherence[1:]
 
 
+def welch_segment(n_samples: int) -> int:
+    """Welch segment length of :func:`frequency_response` for ``n_samples`` frames."""
+    return int(min(1024, 2 ** np.floor(np.log2(max(n_samples // 4, 16)))))
+
+
 def mode_peaks(freq_hz: np.ndarray, response: np.ndarray, coherence: np.ndarray,
-               max_modes: int = 3, nyquist_fraction: float = 0.45, fs_hz: float | None = None,
-               min_coherence: float = 0.3) -> list[ModeGuess]:
+               max_modes: int = 3, nyquist_fraction: float = SEARCH_FRACTION,
+               fs_hz: float | None = None, min_coherence: float = 0.3) -> list[ModeGuess]:
     """Resonances of a frequency response, largest participation (gain) first.
 
     :param freq_hz: frequencies of ``response``.
@@ -201,7 +215,8 @@ def mode_peaks(freq_hz: np.ndarray, response: np.ndarray, coherence: np.ndarray,
     :param fs_hz: sample rate of the response (default: 2 × the highest frequency).
     """
     fs_hz = fs_hz or 2.0 * float(freq_hz[-1])
-    band = (freq_hz >= max(2.0 * freq_hz[0], 0.5)) & (freq_hz <= nyquist_fraction * fs_hz)
+    band = (freq_hz >= max(2.0 * freq_hz[0], MIN_SEARCH_HZ)) & \
+        (freq_hz <= nyquist_fraction * fs_hz)
     f, mag, coh = freq_hz[band], np.abs(response[band]), coherence[band]
     ok = np.isfinite(mag) & (mag > 0)
     f, mag, coh = f[ok], mag[ok], coh[ok]
@@ -247,3 +262,65 @@ def require_peaks(guesses: list[ModeGuess], name: str) -> list[ModeGuess]:
                          f"recording does not excite the structure (or the deflection is not "
                          f"measured): use {NEEDED}")
     return guesses
+
+
+@dataclass(frozen=True)
+class Band:
+    """The mode frequencies a recording can show (see :func:`observable_band`)."""
+
+    low_hz: float
+    """Lowest frequency the resonance search looks at, Hz."""
+    high_hz: float
+    """Highest frequency the resonance search looks at, Hz (:data:`SEARCH_FRACTION` of the
+    deflection's sample rate)."""
+    nyquist_hz: float
+    """Half the deflection's sample rate: no mode above it can be seen, Hz."""
+    limited_by: str
+    """What sets the rate: ``plc_cycle``, ``control_step``, ``camera`` or ``sensor``."""
+    reason: str
+    """Why, and what to record instead."""
+
+    @property
+    def warning(self) -> str:
+        """The one-line statement of the blind band."""
+        return f"modes above {self.nyquist_hz:.3g} Hz cannot be seen: {self.reason}"
+
+    def to_dict(self) -> dict[str, float | str]:
+        return {"low_hz": self.low_hz, "high_hz": self.high_hz,
+                "blind_above_hz": self.nyquist_hz, "limited_by": self.limited_by,
+                "warning": self.warning}
+
+
+def observable_band(data: FitData) -> Band:
+    """The band of mode frequencies ``data`` can resolve, and what limits it.
+
+    The modes are seen only in the deflection, so its effective sample rate (held values
+    removed: :attr:`FitData.frame_period_s`) decides; the axis is simulated on the PLC cycle
+    whatever its log rate. What sets that rate, from ``data.info["deflection"]`` (written by
+    :func:`~feedvib.surrogate.data.from_recording`): a camera's frame rate; one logged row per
+    control step (a PLC read without its sample buffer), when every logged row is a new
+    value; the PLC cycle itself; else the sensor's own update rate.
+    """
+    dt = data.dt_s
+    fs = 1.0 / data.frame_period_s
+    info = data.info.get("deflection") or {}
+    source = str(info.get("source", ""))
+    per_row_s = float(info.get("logged_period_s") or dt)
+    if "camera" in source.lower():
+        limited_by = "camera"
+        reason = (f"the camera delivers {fs:.3g} frames/s; record with a faster camera or a "
+                  f"deflection sensor on the PLC")
+    elif fs >= 0.9 / per_row_s and per_row_s > 1.5 * dt:
+        limited_by = "control_step"
+        reason = (f"the recording holds one sample per {1000 * per_row_s:.3g} ms; record from "
+                  f"a PLC with the sample buffer or a faster sensor")
+    elif fs >= 0.9 / dt:
+        limited_by = "plc_cycle"
+        reason = f"the PLC cycle is {1000 * dt:.3g} ms; record from a faster PLC task"
+    else:
+        limited_by = "sensor"
+        reason = (f"the deflection sensor updates {fs:.3g} times a second; use a faster "
+                  f"sensor")
+    n_frames = max(int(data.duration_s * fs), 1)
+    low = max(2.0 * fs / welch_segment(n_frames), MIN_SEARCH_HZ)
+    return Band(float(low), float(SEARCH_FRACTION * fs), float(0.5 * fs), limited_by, reason)
