@@ -45,12 +45,15 @@ class SimAxis(AxisBase):
     :param realtime: follow the wall clock instead of :meth:`advance`.
     :param deflection: report the PLC's deflection sensor in :attr:`AxisState.deflection_mm`;
         default: when the rig's ``ads.deflection_source`` is an ADS symbol, else NaN (camera).
+    :param sample_buffer: serve the PLC's sample buffer in :attr:`AxisState.samples`; False
+        is a PLC without it (as ``VirtualPlc(sample_buffer=False)``).
     """
 
     def __init__(self, config: RigConfig, params: PlantBatchParams | None = None,
                  position_mm: float | None = None, seed: int = 0, realtime: bool = False,
-                 deflection: bool | None = None) -> None:
+                 deflection: bool | None = None, sample_buffer: bool = True) -> None:
         self.config = config
+        self.sample_buffer = bool(sample_buffer)
         self.program = PlcProgram(config, params, position_mm, seed)
         self.realtime = bool(realtime)
         self.dt_s = config.timing.plc_cycle_s
@@ -109,7 +112,8 @@ class SimAxis(AxisBase):
             deflection_mm=out.deflection_mm if self.deflection else math.nan,
             error=out.error, error_id=out.error_id, command_mm_s=self._command_mm_s,
             enabled=self.program.inputs.enable,
-            samples=sample_rows(self.program.samples.ravel(), near_cycle=cycle))
+            samples=sample_rows(self.program.samples.ravel(), near_cycle=cycle)
+            if self.sample_buffer else None)
 
     def command(self, velocity_mm_s: float) -> None:
         """Set the velocity command and bump the heartbeat (taken by the next PLC cycle)."""
