@@ -8,7 +8,9 @@ The fitting core never sees a file format. One recording becomes one :class:`Fit
 * deflection frames at the times they were *logged* (``frame_time_s``); the sensor latency
   (logged minus exposed) is a fit parameter, not something the data carry.
 
-A recording read over ADS once per control step (one axis sample every ``k`` PLC cycles,
+A recording over ADS from a PLC with the sample buffer holds every PLC cycle, like ``--sim``
+(a stall longer than the buffer leaves a gap, bridged below). One read over ADS once per
+control step (a PLC without the buffer: one axis sample every ``k`` PLC cycles,
 stamped with ``plc_cycle``, with jitter and the occasional missed step) is placed on the same
 PLC-cycle grid by :func:`to_cycle_grid`: the state is *measured* only at the cycles it was read
 (``measured``), the command is known at every cycle (each recorder logs with a sample the
@@ -224,7 +226,8 @@ def from_recording(recording: Any, name: str = "<recording>") -> FitData:
     columns = {c: axis[c].to_numpy(dtype=np.float64) for c in columns}
     cycles = axis["plc_cycle"].to_numpy() if "plc_cycle" in axis.columns else None
     if cycles is not None and len(cycles) > 2 and np.any(np.diff(cycles) > 1):
-        # One sample per control step (ADS), or decimated: place the samples by PLC cycle.
+        # One sample per control step (ADS without the sample buffer), decimated, or gaps
+        # where a PLC's sample buffer overran: place the samples by PLC cycle.
         plc_cycle_s = _plc_cycle_s(metadata, columns["time_s"], cycles)
         grid = to_cycle_grid(cycles, columns["position_mm"], columns["velocity_mm_s"],
                              columns["command_mm_s"], plc_cycle_s, name)
