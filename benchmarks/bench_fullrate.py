@@ -27,10 +27,12 @@ TWO_MODES = reference_rig().replace(modes=(ModeParams(12.0, 0.02, 1.0),
 def _record_and_fit(folder: Path, sample_buffer: bool, port: int) -> dict:
     import contextlib
     import io
+    import signal
+    import subprocess
+    import sys
 
     from feedvib.cli import main
     from feedvib.recording import load_recording
-    from feedvib.rig.plc import VirtualPlc
     from feedvib.surrogate.model import load_surrogate
 
     name = "full" if sample_buffer else "step"
@@ -48,11 +50,21 @@ def _record_and_fit(folder: Path, sample_buffer: bool, port: int) -> dict:
                         from None
         return stdout.getvalue()
 
-    with VirtualPlc(TWO_MODES, port=port, rt_priority=30, sample_buffer=sample_buffer):
+    # The virtual PLC in its own process (`feedvib rig serve`), as a real PLC runs on its own
+    # machine: the recorder's threads never take the interpreter lock from its 1 ms task.
+    plc = subprocess.Popen([sys.executable, "-m", "feedvib.cli", "rig", "serve", "--rig",
+                            str(rig), "--port", str(port), "--rt-priority", "30", "--json",
+                            *([] if sample_buffer else ["--no-sample-buffer"])],
+                           stdout=subprocess.PIPE, text=True)
+    try:
+        json.loads(plc.stdout.readline())  # ready
         recorded = json.loads(cli(["record", "--rig", str(rig), "--ads", "127.0.0.1.1.1",
                                    "--ip", f"127.0.0.1:{port}", "--deflection-symbol",
                                    "MAIN.fDeflection", "--program", "moves", "--duration",
                                    str(DURATION_S), "-o", str(path), "--json"]))
+    finally:
+        plc.send_signal(signal.SIGTERM)
+        plc.wait(timeout=30)
     cli(["fit", str(path), "-o", str(out), "--json"])
     s = load_surrogate(out)
     rec = load_recording(path)

@@ -60,10 +60,13 @@ def _plc_options(func: object) -> object:
 @click.option("--duration", type=float, default=None, help="Stop after this many seconds.")
 @click.option("--rt-priority", type=click.IntRange(1, 99), default=None,
               help="Run the PLC task under SCHED_FIFO at this priority (root/CAP_SYS_NICE).")
+@click.option("--no-sample-buffer", "no_sample_buffer", is_flag=True,
+              help="Serve a PLC without the sample buffer (MAIN.aSamples): recordings then "
+                   "hold one sample per control step.")
 @json_option
 def serve(rig_path: Path | None, port: int, host: str, mjpeg_port: int | None, seed: int,
           randomize: bool, duration: float | None, rt_priority: int | None,
-          as_json: bool) -> None:
+          no_sample_buffer: bool, as_json: bool) -> None:
     """Run the virtual PLC: the simulated rig behind a real ADS server, in real time.
 
     Example: feedvib rig serve --port 48898 --mjpeg-port 8090
@@ -80,7 +83,8 @@ def serve(rig_path: Path | None, port: int, host: str, mjpeg_port: int | None, s
                           f"{info['ads']}; camera: {info['mjpeg'] or 'off'} (Ctrl-C stops)")
 
     serve_plc(load_rig_option(rig_path), port=port, host=host, mjpeg_port=mjpeg_port, seed=seed,
-              duration_s=duration, on_ready=ready, rt_priority=rt_priority, randomize=randomize)
+              duration_s=duration, on_ready=ready, rt_priority=rt_priority, randomize=randomize,
+              sample_buffer=not no_sample_buffer)
 
 
 @rig.command()
