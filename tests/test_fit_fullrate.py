@@ -39,15 +39,6 @@ TWO_MODES = reference_rig().replace(modes=(ModeParams(12.0, 0.02, 1.0),
 randomisation's second-mode ranges)."""
 
 
-def run(argv: list[str]) -> int:
-    """Run the CLI in-process; its exit code."""
-    try:
-        main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
-
-
 def _recording(rows_s: np.ndarray, values: np.ndarray, source: str, dt_s: float = 0.001,
                duration_s: float = 20.0) -> types.SimpleNamespace:
     """A recording as ``load_recording`` gives it: axis every PLC cycle, deflection rows."""
@@ -104,9 +95,8 @@ def test_a_20_ms_recording_says_it_cannot_see_the_35_hz_mode(tmp_path, capsys) -
                              20.0, writer, deflection_symbol="MAIN.fDeflection",
                              clock=axis.clock)
     assert result["axis_sampling"] == "control_step"
-    code = run(["fit", str(path), "-o", str(out), "--json"])
+    main(["fit", str(path), "-o", str(out), "--json"])  # a failure exits: the test fails
     stdout, stderr = capsys.readouterr()
-    assert code == 0, stderr
     warning = ("modes above 25 Hz cannot be seen: the recording holds one sample per 20 ms; "
                "record from a PLC with the sample buffer or a faster sensor")
     assert warning in " ".join(stderr.split())  # the console may wrap the line
@@ -119,7 +109,7 @@ def test_a_20_ms_recording_says_it_cannot_see_the_35_hz_mode(tmp_path, capsys) -
     assert all(m["freq_hz"].value < band["blind_above_hz"] for m in s.modes)
     assert s.modes[0]["freq_hz"].value == pytest.approx(12.0, rel=0.01)
     # The human output says it too.
-    assert run(["fit", str(path), "-o", str(out), "--force"]) == 0
+    main(["fit", str(path), "-o", str(out), "--force"])
     stderr = " ".join(capsys.readouterr().err.split())
     assert "warning: step.mcap: " + warning in stderr
     assert "blind above 25 Hz" in stderr
@@ -135,18 +125,17 @@ def test_two_modes_recorded_over_real_ads_at_full_rate(tmp_path, capsys) -> None
     rig, path, out = tmp_path / "two.toml", tmp_path / "ads.mcap", tmp_path / "s.json"
     rig.write_text(to_toml(TWO_MODES))
     with VirtualPlc(TWO_MODES, port=49175, rt_priority=30):
-        assert run(["record", "--rig", str(rig), "--ads", "127.0.0.1.1.1", "--ip",
-                    "127.0.0.1:49175", "--deflection-symbol", "MAIN.fDeflection", "--program",
-                    "moves", "--duration", "20", "-o", str(path), "--json"]) == 0
+        main(["record", "--rig", str(rig), "--ads", "127.0.0.1.1.1", "--ip", "127.0.0.1:49175",
+              "--deflection-symbol", "MAIN.fDeflection", "--program", "moves", "--duration",
+              "20", "-o", str(path), "--json"])
     recorded = json.loads(capsys.readouterr().out)
     assert recorded["axis_sampling"] == "plc_cycle"
     # Every cycle of the 20 s (the loop runs 1000 steps of 20 cycles), unless a stall of the
     # machine outlasted the buffer (then the gap is counted, and still small).
     assert recorded["axis"] + recorded["overrun_cycles"] >= 999 * 20
     assert recorded["overrun_cycles"] < 1000
-    code = run(["fit", str(path), "-o", str(out), "--json"])
+    main(["fit", str(path), "-o", str(out), "--json"])  # a failure exits: the test fails
     stdout, stderr = capsys.readouterr()
-    assert code == 0, stderr
     s = load_surrogate(out)
     assert len(s.modes) == 2, json.loads(stdout)["surrogate"]["fit"]["mode_selection"]
     first, second = s.modes
