@@ -34,7 +34,8 @@ def test_sample_buffer_rows_sort_across_the_wrap() -> None:
     cycles = np.arange(UDINT_WRAP - 60, UDINT_WRAP + SAMPLE_SLOTS - 60)
     ring = np.full((SAMPLE_SLOTS, len(SAMPLE_COLUMNS)), np.nan)
     for c in cycles:
-        ring[c % SAMPLE_SLOTS] = (c % UDINT_WRAP, float(c - cycles[0]), 0.0, 0.0)
+        ring[c % SAMPLE_SLOTS, :2] = (c % UDINT_WRAP, float(c - cycles[0]))
+        ring[c % SAMPLE_SLOTS, 2:] = 0.0
     rows = sample_rows(ring.ravel(), near_cycle=int(cycles[-1]))
     np.testing.assert_array_equal(rows[:, 0], cycles)
     np.testing.assert_array_equal(rows[:, 1], np.arange(SAMPLE_SLOTS))

@@ -59,9 +59,9 @@ def test_main_declares_the_optional_sample_buffer_as_the_client_reads_it() -> No
     # One slot per cycle, its columns in the client's order.
     written = re.findall(rf"{name}\[nSlot(?: \+ (\d))?\] := (\w+)", body)
     order = {int(i or 0): value for i, value in written}
-    assert [order[i] for i in range(4)] == ["UDINT_TO_LREAL", "fActPos", "fActVelo",
-                                            "fDeflection"]
-    assert len(symbols.SAMPLE_COLUMNS) == 4
+    assert [order[i] for i in range(5)] == ["UDINT_TO_LREAL", "fActPos", "fActVelo",
+                                            "fDeflection", "fActiveVelo"]
+    assert len(symbols.SAMPLE_COLUMNS) == 5
 
 
 def test_error_ids_match_the_client() -> None:

@@ -68,9 +68,10 @@ class AxisState:
     enabled: bool
     """Whether this PC has enabled the drive."""
     samples: np.ndarray | None = None
-    """The PLC's sample buffer read with this state (rows (cycle, position, velocity,
-    deflection) of its last :data:`~feedvib.ads.symbols.SAMPLE_SLOTS` cycles, oldest first),
-    or None when the PLC has none."""
+    """The PLC's sample buffer read with this state (rows of
+    :data:`~feedvib.ads.symbols.SAMPLE_COLUMNS`, (cycle, position, velocity, deflection,
+    command), of its last :data:`~feedvib.ads.symbols.SAMPLE_SLOTS` cycles, oldest first), or
+    None when the PLC has none."""
 
 
 @runtime_checkable

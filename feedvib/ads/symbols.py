@@ -47,17 +47,21 @@ SPECS: dict[str, SymbolSpec] = {spec.field: spec for spec in CONTRACT}
 
 # --- the optional sample buffer ----------------------------------------------------------------
 #
-# ``MAIN.aSamples : ARRAY [0..SAMPLE_SLOTS * 4 - 1] OF LREAL`` (``ads.symbols.samples``,
+# ``MAIN.aSamples : ARRAY [0..SAMPLE_SLOTS * 5 - 1] OF LREAL`` (``ads.symbols.samples``,
 # PLC→PC, optional): the PLC's last SAMPLE_SLOTS cycles, slot ``nCycle MOD SAMPLE_SLOTS``
-# holding ``(nCycle, fActPos, fActVelo, fDeflection)`` of that cycle. Read in the same
-# sum-read as the rest, it lets a PC that missed a control step (a stalled or preempted PC)
-# recover the samples of the steps it missed: SAMPLE_SLOTS cycles are 128 ms at 1 ms, more
-# than the PLC's 100 ms watchdog, so a PC still in control never loses one. A PLC without the
-# symbol works as before (the step's own sample only).
+# holding ``(nCycle, fActPos, fActVelo, fDeflection, fActiveVelo)`` of that cycle, the last
+# being the velocity the PLC commanded the drive over the cycle that ended there (after its
+# checks and clamp, 0 while halted). Read in the same sum-read as the rest, it gives the PC
+# every PLC cycle: ``feedvib record`` logs them all (1 kHz; modes up to 500 Hz, as far as the
+# deflection sensor reaches), with the command as the drive got it, to the cycle, however late
+# the PC's write arrived; also those of steps a stalled or preempted PC missed:
+# SAMPLE_SLOTS cycles are 128 ms at 1 ms, more than the PLC's 100 ms watchdog, so a PC still in
+# control never loses one. A PLC without the symbol works as before (the step's own sample
+# only, one per control step).
 
 SAMPLE_SLOTS = 128
 """Cycles the sample buffer holds."""
-SAMPLE_COLUMNS = ("cycle", "position_mm", "velocity_mm_s", "deflection_mm")
+SAMPLE_COLUMNS = ("cycle", "position_mm", "velocity_mm_s", "deflection_mm", "command_mm_s")
 """What each slot holds, in this order (all LREAL; the cycle is exact below 2**53)."""
 SAMPLES_PLC_TYPE = f"ARRAY [0..{SAMPLE_SLOTS * len(SAMPLE_COLUMNS) - 1}] OF LREAL"
 """IEC type the PLC declares for the buffer."""

@@ -420,7 +420,8 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
 
         def log_rows(state: Any) -> None:
             """Log every PLC cycle since the last logged one from the PLC's sample buffer,
-            with the command that was in force (the last one sent: see
+            with the command the drive got over the cycle that ended there (the buffer's
+            column: exact to the cycle, whenever the PC's write arrived; the convention of
             :func:`~feedvib.surrogate.data.to_cycle_grid`). Cycles that already left the
             buffer (the PC stalled longer than it holds) are a gap, said in an event."""
             rows = state.samples
@@ -447,9 +448,8 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
                                    {"first_lost_cycle": lost_from, "last_lost_cycle": lost_to,
                                     "lost_cycles": lost_to - lost_from + 1,
                                     "buffer_cycles": SAMPLE_SLOTS})
-            command = state.command_mm_s
-            for cycle, (_, position, velocity, deflection) in zip(cycles.tolist(),
-                                                                 rows.tolist(), strict=True):
+            for cycle, (_, position, velocity, deflection, command) in zip(
+                    cycles.tolist(), rows.tolist(), strict=True):
                 t_row = cycle_time_s(cycle, dt)
                 writer.write_axis(t_row, cycle, position, velocity, command)
                 if deflection_symbol is not None:

@@ -118,7 +118,9 @@ class PlcProgram:
         self.outputs = PlcOutputs()
         self.samples = np.full((SAMPLE_SLOTS, len(SAMPLE_COLUMNS)), np.nan)
         """The sample ring buffer (``MAIN.aSamples``): row ``cycle % SAMPLE_SLOTS`` holds
-        (cycle, position, velocity, deflection) as published in that cycle; NaN before."""
+        (cycle, position, velocity, deflection) as published in that cycle and the drive's
+        command over the cycle that ended there (:data:`~feedvib.ads.symbols.SAMPLE_COLUMNS`);
+        NaN before."""
         self._last_heartbeat = 0
         self._heartbeat_age = 0
         """PLC cycles since the heartbeat last changed (counted, not summed: no drift)."""
@@ -136,7 +138,7 @@ class PlcProgram:
         # axis at rest from cycle 0 on.
         out = self.outputs
         self.samples[out.cycle % SAMPLE_SLOTS] = (out.cycle, out.position_mm, out.velocity_mm_s,
-                                                  out.deflection_mm)
+                                                  out.deflection_mm, 0.0)
 
     # -- the task ---------------------------------------------------------------------------
 
@@ -202,7 +204,7 @@ class PlcProgram:
         out.cycle = (out.cycle + 1) & _UDINT_MASK
         self._publish()
         self.samples[out.cycle % SAMPLE_SLOTS] = (out.cycle, out.position_mm, out.velocity_mm_s,
-                                                  out.deflection_mm)
+                                                  out.deflection_mm, target)
 
     def _free_distance_mm(self) -> float:
         """Distance from a soft limit beyond which the clamp never binds.
@@ -303,7 +305,7 @@ class PlcProgram:
         cycles = (first + np.arange(k)) & _UDINT_MASK
         rows = np.column_stack([
             cycles, np.round(samples[1:, OUT_POSITION] / resolution) * resolution,
-            samples[1:, OUT_VELOCITY], sensed])
+            samples[1:, OUT_VELOCITY], sensed, np.full(k, raw)])
         self.samples[cycles % SAMPLE_SLOTS] = rows
 
     def _fault(self, error_id: int) -> None:
