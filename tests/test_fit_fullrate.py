@@ -12,6 +12,9 @@ sample rate) for each limit. (Ports 49175–49179.)
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
 import types
 
 import numpy as np
@@ -120,14 +123,22 @@ def test_a_20_ms_recording_says_it_cannot_see_the_35_hz_mode(tmp_path, capsys) -
 def test_two_modes_recorded_over_real_ads_at_full_rate(tmp_path, capsys) -> None:
     """``feedvib record --ads`` from the virtual PLC (sample buffer, real ADS on loopback),
     then ``feedvib fit``: both modes, the 35 Hz one within 1 % of the truth."""
-    from feedvib.rig.plc import VirtualPlc
-
     rig, path, out = tmp_path / "two.toml", tmp_path / "ads.mcap", tmp_path / "s.json"
     rig.write_text(to_toml(TWO_MODES))
-    with VirtualPlc(TWO_MODES, port=49175, rt_priority=30):
+    # The virtual PLC in its own process, as a real PLC runs on its own machine: the
+    # recorder's threads (1000 axis and deflection rows a second) never take the interpreter
+    # lock from its 1 ms task.
+    plc = subprocess.Popen([sys.executable, "-m", "feedvib.cli", "rig", "serve", "--rig",
+                            str(rig), "--port", "49175", "--rt-priority", "30", "--json"],
+                           stdout=subprocess.PIPE, text=True)
+    try:
+        assert json.loads(plc.stdout.readline())["plant"]["modes"][1]["freq_hz"] == 35.0
         main(["record", "--rig", str(rig), "--ads", "127.0.0.1.1.1", "--ip", "127.0.0.1:49175",
               "--deflection-symbol", "MAIN.fDeflection", "--program", "moves", "--duration",
               "20", "-o", str(path), "--json"])
+    finally:
+        plc.send_signal(signal.SIGTERM)
+        plc.wait(timeout=30)
     recorded = json.loads(capsys.readouterr().out)
     assert recorded["axis_sampling"] == "plc_cycle"
     # Every cycle of the 20 s (the loop runs 1000 steps of 20 cycles), unless a stall of the
