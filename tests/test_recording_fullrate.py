@@ -119,3 +119,20 @@ def test_a_stall_longer_than_the_buffer_leaves_a_gap_said_in_an_event(tmp_path) 
         (first_lost, last_lost, lost)
     assert inspect_recording(tmp_path / "stall.mcap")["channels"]["/axis/state"][
         "dropped_samples"] == lost
+
+
+def test_a_deflection_symbol_outside_the_buffer_is_logged_once_per_step(tmp_path) -> None:
+    """The buffer's deflection column is ``ads.symbols.deflection``; a sensor wired to another
+    symbol is read in each step's sum-read, so it is logged once per step (axis still every
+    cycle)."""
+    axis = SimAxis(CFG, position_mm=250.0, deflection=True)
+    with RecordingWriter(tmp_path / "laser.mcap", CFG) as writer:
+        result = record_axis(axis, CFG, make_program("moves", CFG, np.random.default_rng(0)),
+                             1.0, writer, deflection_symbol="MAIN.fLaser", clock=axis.clock)
+    rec = load_recording(tmp_path / "laser.mcap")
+    assert result["axis_sampling"] == "plc_cycle"
+    assert len(rec.axis) == (result["loop"]["steps"] - 1) * STEP + 1
+    assert len(rec.deflection) == result["deflection"] == result["loop"]["steps"]
+    assert set(rec.deflection["source"]) == {"MAIN.fLaser"}
+    np.testing.assert_array_equal(np.diff(rec.deflection["time_s"].to_numpy() * 1000).round(),
+                                  STEP)

@@ -382,8 +382,9 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
 
     :param axis: the axis, wrapped in :class:`~feedvib.ads.safety.SafeAxis` here.
     :param deflection_symbol: log the PLC's deflection sensor under this source name: every
-        cycle from the sample buffer's column, or ``AxisState.deflection_mm`` (same sum-read)
-        once per step from a PLC without the buffer.
+        cycle from the sample buffer's column when it is the contract's symbol
+        (``ads.symbols.deflection``), else ``AxisState.deflection_mm`` (same sum-read) once per
+        step.
     :param camera: a camera thread (started here once PLC time is known), or None.
     :param clock: the loop's clock (default the wall clock; a manual ``SimAxis`` gives its own).
     :param rt_priority: run the control loop under SCHED_FIFO at this priority (if allowed).
@@ -400,6 +401,10 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
     last_cycle: list[int | None] = [None]  # the last cycle in the log
     last_read: list[int | None] = [None]  # the cycle of the last read
     start_cycle = [0]  # the cycle of the read before the loop: the log starts there
+    # The buffer's deflection column is the contract's symbol; another one (a rig wiring its
+    # sensor elsewhere) is logged from each step's read.
+    buffer_deflection = deflection_symbol is not None and \
+        deflection_symbol == config.ads.symbols.deflection
     overrun: dict[str, Any] = {"cycles": 0, "gaps": []}
     steps_with_gap = [0]
     next_report = [0.0]
@@ -452,11 +457,11 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
                     cycles.tolist(), rows.tolist(), strict=True):
                 t_row = cycle_time_s(cycle, dt)
                 writer.write_axis(t_row, cycle, position, velocity, command)
-                if deflection_symbol is not None:
+                if buffer_deflection:
                     writer.write_deflection(t_row, deflection, deflection_symbol,
                                             1.0 if math.isfinite(deflection) else 0.0, 0.0)
             counts["axis"] += len(cycles)
-            counts["deflection"] += len(cycles) if deflection_symbol is not None else 0
+            counts["deflection"] += len(cycles) if buffer_deflection else 0
             last_cycle[0] = int(cycles[-1])
 
         def step(state: Any, index: int) -> float:
@@ -474,12 +479,12 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
                 writer.write_axis(t, state.plc_cycle, state.position_mm, state.velocity_mm_s,
                                   state.command_mm_s)
                 counts["axis"] += 1
-                if deflection_symbol is not None:
-                    writer.write_deflection(t, state.deflection_mm, deflection_symbol,
-                                            1.0 if math.isfinite(state.deflection_mm) else 0.0,
-                                            0.0)
-                    counts["deflection"] += 1
                 last_cycle[0] = state.plc_cycle
+            if deflection_symbol is not None and not (buffer_deflection and state.samples
+                                                      is not None):
+                writer.write_deflection(t, state.deflection_mm, deflection_symbol,
+                                        1.0 if math.isfinite(state.deflection_mm) else 0.0, 0.0)
+                counts["deflection"] += 1
             if progress is not None and time.monotonic() >= next_report[0]:
                 next_report[0] = time.monotonic() + 0.25
                 progress({"time_s": t, "duration_s": duration_s, "position_mm": state.position_mm,
