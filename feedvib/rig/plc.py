@@ -118,7 +118,9 @@ class PlcProgram:
         self.outputs = PlcOutputs()
         self.samples = np.full((SAMPLE_SLOTS, len(SAMPLE_COLUMNS)), np.nan)
         """The sample ring buffer (``MAIN.aSamples``): row ``cycle % SAMPLE_SLOTS`` holds
-        (cycle, position, velocity, deflection) as published in that cycle; NaN before."""
+        (cycle, position, velocity, deflection) as published in that cycle and the drive's
+        command over the cycle that ended there (:data:`~feedvib.ads.symbols.SAMPLE_COLUMNS`);
+        NaN before."""
         self._last_heartbeat = 0
         self._heartbeat_age = 0
         """PLC cycles since the heartbeat last changed (counted, not summed: no drift)."""
@@ -132,6 +134,11 @@ class PlcProgram:
         self._reaction_s = self.dt_s
         self._free_mm = self._free_distance_mm()
         self._publish()
+        # The start state is a published cycle too: a recording that starts at once logs the
+        # axis at rest from cycle 0 on.
+        out = self.outputs
+        self.samples[out.cycle % SAMPLE_SLOTS] = (out.cycle, out.position_mm, out.velocity_mm_s,
+                                                  out.deflection_mm, 0.0)
 
     # -- the task ---------------------------------------------------------------------------
 
@@ -197,7 +204,7 @@ class PlcProgram:
         out.cycle = (out.cycle + 1) & _UDINT_MASK
         self._publish()
         self.samples[out.cycle % SAMPLE_SLOTS] = (out.cycle, out.position_mm, out.velocity_mm_s,
-                                                  out.deflection_mm)
+                                                  out.deflection_mm, target)
 
     def _free_distance_mm(self) -> float:
         """Distance from a soft limit beyond which the clamp never binds.
@@ -298,7 +305,7 @@ class PlcProgram:
         cycles = (first + np.arange(k)) & _UDINT_MASK
         rows = np.column_stack([
             cycles, np.round(samples[1:, OUT_POSITION] / resolution) * resolution,
-            samples[1:, OUT_VELOCITY], sensed])
+            samples[1:, OUT_VELOCITY], sensed, np.full(k, raw)])
         self.samples[cycles % SAMPLE_SLOTS] = rows
 
     def _fault(self, error_id: int) -> None:
@@ -660,12 +667,14 @@ def _decode(var: Any, fmt: str, previous: Any) -> Any:
 def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.0.0.1",
           mjpeg_port: int | None = None, seed: int = 0, duration_s: float | None = None,
           on_ready: Any = None, rt_priority: int | None = None,
-          randomize: bool = False) -> None:
+          randomize: bool = False, sample_buffer: bool = True) -> None:
     """Run the virtual PLC until Ctrl-C, SIGTERM or ``duration_s`` (``feedvib rig serve``).
 
     :param on_ready: called with the started :class:`VirtualPlc` (the CLI prints addresses).
     :param randomize: draw the plant from the rig's ``[randomize]`` ranges (with ``seed``)
         instead of its nominal parameters: an axis whose dynamics the tools must find out.
+    :param sample_buffer: serve the sample buffer (False: a PLC without it, whose recordings
+        hold one sample per control step).
     """
     params = None
     if randomize:
@@ -680,7 +689,8 @@ def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _terminate)
     with VirtualPlc(config, port=port, host=host, params=params, mjpeg_port=mjpeg_port,
-                    seed=seed, rt_priority=rt_priority) as plc, realtime_process(None):
+                    seed=seed, rt_priority=rt_priority, sample_buffer=sample_buffer) as plc, \
+            realtime_process(None):
         # (Short switch interval, and the objects of the start-up frozen out of garbage
         # collection, so a collection never holds the interpreter lock for long.)
         if on_ready is not None:
