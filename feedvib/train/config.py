@@ -1,8 +1,10 @@
 """``TrainConfig``: every setting of one training run, in one flat dataclass (cleanrl style).
 
 The run folder keeps it as ``config.json``; :func:`load_train_config` reads it back for
-``--resume``. Defaults are the tuned PPO-LSTM settings of ``benchmarks/bench_learning.py``
-and finish in well under 15 minutes on a 2-core machine.
+``--resume``. The defaults are the best recipe measured on the family of axes of
+``benchmarks/bench_policy_family.py`` (a residual policy on the time-optimal move, see
+:mod:`feedvib.control.feedforward`); a run takes about 2.5 CPU minutes on this 2-core machine.
+``--set feedforward=none`` (with the shaping weights of one's choice) gives the paper's MDP.
 """
 
 from __future__ import annotations
@@ -35,8 +37,8 @@ class TrainConfig:
     algo: str = "ppo-lstm"
     """``ppo-lstm`` (fast RecurrentPPO, MlpLstmPolicy) or ``ppo``/``sac``/``ddpg`` on
     frame-stacked observations."""
-    total_steps: int = 300_000
-    """Environment steps to train for (summed over all envs)."""
+    total_steps: int = 600_000
+    """Environment steps to train for (summed over all envs); about 2.5 CPU minutes here."""
     seed: int = 0
     """Seed of the training envs, the network initialisation and the sampling."""
     n_envs: int = 32
@@ -74,29 +76,39 @@ class TrainConfig:
     """Hidden units of the actor's and the critic's LSTM."""
     net_arch: list[int] = field(default_factory=lambda: [64, 64])
     """Hidden layers of the MLP heads after the LSTM (or of the frame-stacked policies)."""
-    log_std_init: float = -1.0
-    """Initial log standard deviation of the Gaussian action (−1: σ ≈ 0.37 of full speed)."""
+    log_std_init: float = -3.0
+    """Initial log standard deviation of the Gaussian action (−3: σ ≈ 5 % of full speed,
+    20 mm/s at 400 mm/s). A residual policy starts at the optimal move: its exploration
+    only has to try corrections, and at −1 (the paper-style policy's setting, σ ≈ 37 %) the
+    noise alone rings every training move far past the tolerance."""
 
-    log_std_final: float | None = -3.0
+    log_std_final: float | None = -4.5
     """Cap on log σ reached after ``log_std_anneal_steps`` (falling linearly from
     ``log_std_init``); None: PPO's own noise. See ``callbacks.ExplorationSchedule``. −3
     (σ ≈ 5 % of full speed) rather than −4: on the 8–16 Hz rig the lower cap left 7 % of the
     moves, all below 11 Hz, in a limit cycle the policy's own feedback drives. 300k steps,
     200 held-out moves: at −4 the final model 92.5 % success (median 1.20 s), the best by
-    validation 96 % (1.82 s, from 30k steps); at −3 the best 96.5 % (1.01–1.02 s, two seeds)."""
+    validation 96 % (1.82 s, from 30k steps); at −3 the best 96.5 % (1.01–1.02 s, two seeds).
+    The residual policy (default): −4.5 (σ ≈ 1.1 %, 4.4 mm/s); a cap of −5.5 from −3.5 made
+    the 5.6 Hz family rig slower (1.24× vs 1.22× the limit) and the 4.1 Hz one no better."""
     log_std_anneal_steps: int = 200_000
     """Env steps over which the log-σ cap falls to ``log_std_final``."""
 
-    mode_freq_margin: float = 0.0
+    mode_freq_margin: float = 0.2
     """Randomise every mode's frequency over at least ±this fraction of its nominal value
     (on top of the rig's or the surrogate's ranges): a fit's intervals say how well the
     recording pinned the frequency down, not how far the structure drifts (payload, tool,
     temperature), and a policy only copes with frequencies it trained on. 0: the ranges as
-    given."""
+    given. 0.2 (default): the ±20 % that the robustness tables detune; on the family rigs
+    tried the residual policy then settles 96–100 % of the moves at ±20 %, where every
+    classical method but one fails."""
 
-    nominal_share: float = 0.0
+    nominal_share: float = 0.9
     """Fraction of the training episodes (drawn per episode) on the model's nominal plant
-    instead of a randomised one: the plant the policy will most likely meet."""
+    instead of a randomised one: the plant the policy will most likely meet. Measured on the
+    5.6 Hz family rig (600k steps, 50 moves on the true plant): 0 → 2.0× the limit's settling
+    time (300k), 0.5 → 1.54×, 0.8 → 1.25×, 0.9 → 1.22×, all settling 100 % nominal and
+    98–100 % at ±20 %."""
 
     # --- reward shaping (training only; evaluation uses the task's reward) ------------------
     shaping_position_weight: float = 3.0
@@ -118,18 +130,23 @@ class TrainConfig:
     """``max`` (default): the time-like potential, the longer of travelling and calming down;
     ``sum``: session 1's sum of the terms, which also prices the ringing while travelling
     (see :mod:`feedvib.train.shaping`)."""
-    shaping_precision_fraction: float = 1.0
+    shaping_precision_fraction: float = 0.05
     """``max`` form: the precision term counts the error above this fraction of the move's
-    tolerance (1: anywhere inside the tolerance is as good as the target itself)."""
-    arrival_vibration_weight: float = 5.0
-    """Cost per mm of residual vibration (docs/design.md §7: peak deflection once the position is
-    inside its tolerance), charged as the peak grows; not a potential, it trades settling
+    tolerance (1: anywhere inside the tolerance is as good as the target itself). 0.05
+    (default): the residual policy's mean final error on two family rigs fell from 0.94 and
+    0.16 mm (at 1) to 0.01 and 0.10 mm, at no cost in settling time."""
+    arrival_vibration_weight: float = 0.0
+    """Cost per mm of arrival vibration (docs/design.md §7: peak deflection once the position
+    is inside its tolerance), charged as the peak grows; not a potential, it trades settling
     time for a gentle arrival (see ``shaping.PotentialShaping``). Measured at 5 against 0:
     on the demo's surrogate (±25 % frequency, 40 simulated moves, two seeds) the residual
     falls from 70 % to 95–98 % below the unshaped move's, success 95 % → 95–98 %, median
     settling 1.02 → 1.07–1.12 s; on the 8–16 Hz rig (300k steps, 200 held-out moves) success
     96.5 % → 99 %, median settling 1.01 → 1.24 s. At 7–10 training was unstable and slow
-    (validation success dropped to 0 % for a while; median 1.4–2.2 s). 0: off."""
+    (validation success dropped to 0 % for a while; median 1.4–2.2 s). 0: off, the default
+    for the residual policy, which starts at the optimal move and so leaves little to calm
+    (two family rigs, 600k steps: 1.25×/1.15× the limit's settling time without it, 1.51×/
+    1.22× with 5; residual vibration after the commanded rest 0.02–0.04 mm either way)."""
     shaping_fade_start_steps: int | None = None
     """Env steps after which the shaping fades out (linearly to 0 over
     ``shaping_fade_steps``), leaving the task's own reward; None: shaped throughout."""
