@@ -11,6 +11,7 @@ sample rate) for each limit. (Free ports.)
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -37,9 +38,13 @@ from feedvib.surrogate.spectral import (
 )
 
 TWO_MODES = reference_rig().replace(modes=(ModeParams(12.0, 0.02, 1.0),
-                                           ModeParams(35.0, 0.03, 0.3)))
+                                           ModeParams(35.0, 0.03, 0.3)),
+                                    limits=dataclasses.replace(reference_rig().limits,
+                                                               watchdog_s=0.5))
 """12 Hz as the reference rig, plus 35 Hz (ratio 2.9, participation 0.3: within the
-randomisation's second-mode ranges)."""
+randomisation's second-mode ranges). A slack watchdog (0.5 s): a loaded test machine's
+stall past the reference 100 ms would end the recording as a lost link; the recording path
+is under test here, not the watchdog."""
 
 
 def _recording(rows_s: np.ndarray, values: np.ndarray, source: str, dt_s: float = 0.001,

@@ -23,7 +23,6 @@ from feedvib.control.feedforward import feedforward_observation_size
 from feedvib.errors import InputError
 from feedvib.evaluate.inference import LstmPolicy
 from feedvib.policy_file import find_policy_file, read_policy_file
-from feedvib.task import observation_size
 from feedvib.train.callbacks import latest_checkpoint, read_csv
 from feedvib.train.config import TrainConfig, load_train_config
 from feedvib.train.ppo_lstm import train, train_from_options
@@ -78,8 +77,8 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     assert policy.meta["source"]["num_timesteps"] == 1200
     fast = LstmPolicy(policy)
     rng = np.random.default_rng(0)
-    observations = rng.uniform(-1, 1, (20, observation_size(reference_rig().task)))
-    observations = observations.astype(np.float32)
+    observations = rng.uniform(-1, 1, (20, feedforward_observation_size(reference_rig())))
+    observations = observations.astype(np.float32)  # the network's input: task + plan
     state = None
     for k, obs in enumerate(observations):
         start = np.array([k == 0])

@@ -82,16 +82,19 @@ def test_median_pruner_stops_a_trial_below_earlier_ones(tmp_path: Path,
                                                         ) -> None:
     run = tmp_path / "tune-p"
     run.mkdir()
-    # Three earlier trials that reached full success at every evaluation: a fresh policy
-    # (success 0 after 600 steps) is below their median and must be pruned there.
+    # Three earlier trials whose moves held the goal from the first step at every evaluation
+    # (mean return 0, more than any real move reaches): a new trial is below their median
+    # and must be pruned at its first evaluation. (A success rate would not do: the default
+    # residual policy starts at the optimal move and may settle every move at once.)
     study = optuna.create_study(study_name="tune-p", direction="maximize",
                                 storage=_journal(run / "study.journal"))
-    study.set_user_attr("metric", "success")
+    study.set_user_attr("metric", "return")
     for _ in range(3):
         study.add_trial(optuna.trial.create_trial(
-            value=1.0, intermediate_values={600: 1.0, 1200: 1.0, 1800: 1.0, 2400: 1.0}))
+            value=0.0, intermediate_values={600: 0.0, 1200: 0.0, 1800: 0.0, 2400: 0.0}))
     main(["tune", "--trials", "1", "--steps-per-trial", "2400", "--n-envs", "8",
-          "--eval-every", "600", "--eval-episodes", "8", "-o", str(run), "--json"])
+          "--eval-every", "600", "--eval-episodes", "8", "--metric", "return", "-o", str(run),
+          "--json"])
     result = json.loads(capsys.readouterr().out)
     assert result["n_pruned"] == 1
     trial = optuna.load_study(study_name="tune-p",

@@ -48,7 +48,7 @@ def shaper(kind: str, freq_hz: float | None, damping: float, insensitivity: floa
     excitation 4·γ·a/ω²; see feedvib.control.recommend).
 
     \b
-    Examples:
+    Example:
       feedvib shaper --type zvd --freq 12 --damping 0.02 --plot zvd.png
       feedvib shaper --recommend surrogate.json --detune 0.2 --plot shapers.png
     """

@@ -173,7 +173,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
         save_policy(algo_class(config.algo).load(best_zip, device="cpu"), best_zip)
     evaluator = PeriodicEval(run_dir, rig, config.eval_every_steps, config.eval_episodes,
                              config.eval_seed, config.frame_stack if stacked else None,
-                             deployable=partial(deployable_policy, planner=planner),
+                             deployable=None if planner is None else
+                             partial(deployable_policy, planner=planner),
                              distance_grid_mm=None if planner is None else planner.grid_mm,
                              save_policy=save_policy, nominal_share=config.nominal_share)
     checkpoints = Checkpoints(run_dir, config.checkpoint_every_steps)

@@ -188,13 +188,17 @@ def metric_value(result: EvalResult, metric: str) -> float:
     return result.success_rate if metric == "success" else result.mean_return
 
 
-def trial_callback(trial: optuna.Trial, rig: RigConfig, config: TuneConfig) -> Any:
+def trial_callback(trial: optuna.Trial, rig: RigConfig, config: TuneConfig,
+                   planner: Any = None) -> Any:
     """The SB3 callback of a trial's ``model.learn``: evaluates every ``config.eval_interval``
     steps on the held-out moves, reports to ``trial``, stops learning when the pruner says so,
-    and evaluates once more at the end (the trial's value)."""
+    and evaluates once more at the end (the trial's value).
+
+    :param planner: a residual policy's plans (``ppo_lstm.make_planner``); None: none."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     from feedvib.train.evaluation import evaluate_policy_batch
+    from feedvib.train.ppo_lstm import deployable_policy
 
     class OptunaTrialReport(BaseCallback):
         def __init__(self) -> None:
@@ -205,8 +209,10 @@ def trial_callback(trial: optuna.Trial, rig: RigConfig, config: TuneConfig) -> A
             self.last_step = -1
 
         def evaluate(self) -> None:
-            self.last = evaluate_policy_batch(self.model, rig, config.eval_episodes,
-                                              config.eval_seed)
+            policy = deployable_policy(self.model, config.eval_episodes, planner)
+            self.last = evaluate_policy_batch(
+                policy, rig, config.eval_episodes, config.eval_seed,
+                distance_grid_mm=None if planner is None else planner.grid_mm)
             self.last_step = self.num_timesteps
             trial.report(metric_value(self.last, config.metric), step=self.num_timesteps)
             trial.set_user_attr("success_rate", self.last.success_rate)
@@ -339,6 +345,7 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
     import torch as th
 
     from feedvib.train.config import TrainConfig
+    from feedvib.train.ppo_lstm import make_planner
 
     worker = f"{socket.gethostname()}:{os.getpid()}"
     n_envs = config.n_envs or TrainConfig().n_envs
@@ -357,9 +364,11 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
             eval_every_steps=config.eval_interval, eval_episodes=config.eval_episodes,
             eval_seed=config.eval_seed, **settings).validate()
         th.set_num_threads(train_config.torch_threads)
-        report = trial_callback(trial, rig, config)
         try:
-            model = _learn(train_config, rig, report)
+            # The residual policy's plans take seconds: inside, so a Ctrl-C there is recorded.
+            planner = make_planner(train_config, rig)
+            report = trial_callback(trial, rig, config, planner)
+            model = _learn(train_config, rig, report, planner)
         except KeyboardInterrupt:
             trial.set_user_attr("fail_reason", "interrupted (Ctrl-C)")
             raise
@@ -378,11 +387,11 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
     return objective
 
 
-def _learn(train_config: Any, rig: RigConfig, callback: Any) -> Any:
+def _learn(train_config: Any, rig: RigConfig, callback: Any, planner: Any = None) -> Any:
     """A fresh model of ``train_config`` trained for its ``total_steps`` with ``callback``."""
     from feedvib.train.ppo_lstm import make_model, make_train_env
 
-    env = make_train_env(train_config, rig)
+    env = make_train_env(train_config, rig, planner)
     try:
         model = make_model(train_config, env)
         model.learn(train_config.total_steps, callback=callback)
