@@ -1,7 +1,6 @@
 """Learning: PPO-LSTM on the reference rig with the mode's frequency randomised 8–16 Hz.
 
-One training run with the default :class:`~feedvib.train.config.TrainConfig` (at most
-300,000 env steps), evaluated periodically on validation moves (``eval.csv``: the learning
+One training run with the default :class:`~feedvib.train.config.TrainConfig`, evaluated periodically on validation moves (``eval.csv``: the learning
 curve, and the choice of ``best_model.zip``). The chosen model is then tested on 200
 held-out moves (other seed, so neither training nor model selection saw them) next to the
 ZVD shaper designed for the centre of the range (12 Hz, the rig file's nominal mode) and
@@ -22,12 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from feedvib.config import RandomizeParams, reference_rig
+from feedvib.control.feedforward import MovePlanner
 from feedvib.control.policies import make_policy
 from feedvib.train.callbacks import read_csv
 from feedvib.train.config import TrainConfig, parse_settings, train_config_from_dict
 from feedvib.train.evaluation import evaluate_policy_batch, steps_to_success
 from feedvib.train.fast_recurrent import FastRecurrentPPO
-from feedvib.train.ppo_lstm import train
+from feedvib.train.ppo_lstm import deployable_policy, train
 
 TEST_MOVES = 200
 TEST_SEED = 20_240_607
@@ -54,7 +54,10 @@ def run() -> dict:
     train_s = time.perf_counter() - start
     curve = read_csv(RUN_DIR / "eval.csv")
     model = FastRecurrentPPO.load(RUN_DIR / "best_model.zip", device="cpu")
-    test = evaluate_policy_batch(model, rig, TEST_MOVES, TEST_SEED)
+    # A residual policy (the default) runs with its plans, each held-out move's own.
+    planner = None if config.feedforward == "none" else MovePlanner(rig)
+    test = evaluate_policy_batch(deployable_policy(model, TEST_MOVES, planner), rig,
+                                 TEST_MOVES, TEST_SEED)
     zvd = evaluate_policy_batch(make_policy("zvd", reference_rig()), rig, TEST_MOVES, TEST_SEED)
     unshaped = evaluate_policy_batch(make_policy("unshaped", reference_rig()), rig, TEST_MOVES,
                                      TEST_SEED)
