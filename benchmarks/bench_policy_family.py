@@ -334,6 +334,33 @@ def plot(jobs: list[dict[str, Any]], seeds: tuple[int, ...], path: Path) -> Path
     return path
 
 
+def markdown(summary: dict[str, Any]) -> str:
+    """The per-rig table of :func:`summarise` as Markdown (better seed; worse in brackets)."""
+    def pct(x: Any) -> str:
+        return f"{100 * _value(x):.0f} %"
+
+    def ratio(x: Any) -> str:
+        v = _value(x)
+        return "∞" if math.isinf(v) else f"{v:.2f}×"
+
+    lines = ["| rig | RL settled | RL ÷ limit | best classical (÷ limit) | RL at ±20 %: settled, "
+             "residual (best shaper's) | RL final error |",
+             "|---|---|---|---|---|---|"]
+    for r in summary["per_rig"]:
+        b, w = r["best"], r["worst"]
+        bar = r["best_classical_nominal"]
+        bar_text = f"{bar['method']} ({ratio(bar['ratio_median'])})" if bar else "none"
+        detuned = ", ".join(f"{c} {_value(b['residual_detuned_mm'][c]):.2f} mm "
+                            f"({r['best_shaper_residual_detuned_mm'][c]:.2f})"
+                            for c in b["residual_detuned_mm"])
+        lines.append(
+            f"| {r['index']}: {r['rig']} | {pct(b['success_nominal'])} "
+            f"({pct(w['success_nominal'])}) | {ratio(b['ratio_nominal'])} "
+            f"({ratio(w['ratio_nominal'])}) | {bar_text} | ≥ {pct(b['success_detuned_min'])}; "
+            f"{detuned} | {_value(b['final_error_mean_mm']):.3f} mm |")
+    return "\n".join(lines) + "\n"
+
+
 def run() -> dict[str, Any]:
     quick = os.environ.get("FEEDVIB_FAMILY_QUICK") == "1"
     from feedvib.train.config import parse_settings
@@ -354,6 +381,7 @@ def run() -> dict[str, Any]:
     wall = time.perf_counter() - t0
     summary = summarise(jobs, seeds)
     figure = plot(jobs, seeds, RESULTS / "policy_family.png")
+    (RESULTS / "policy_family.md").write_text(markdown(summary), encoding="utf-8")
     return {
         "quick": quick, "settings_changed": settings, "seeds": list(seeds),
         "moves_per_method": n_moves, "wall_s": round(wall, 1), "figure": str(figure),
