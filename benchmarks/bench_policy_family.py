@@ -298,7 +298,7 @@ def plot(jobs: list[dict[str, Any]], seeds: tuple[int, ...], path: Path) -> Path
     styles = {"zv": ("v", "tab:orange"), "zvd": ("^", "tab:green"), "mzv": ("<", "tab:olive"),
               "ei": (">", "tab:purple"), "best-shaper": ("D", "tab:blue"),
               "optimal": ("s", "tab:gray"), "optimal-robust": ("P", "k")}
-    cap = 4.0
+    cap = 2.5
     for name, (marker, color) in styles.items():
         ratios = [min(_value(j["conditions"]["nominal"]["methods"][name]["ratio_median"]), cap)
                   for j in jobs]
@@ -311,7 +311,7 @@ def plot(jobs: list[dict[str, Any]], seeds: tuple[int, ...], path: Path) -> Path
     ax_ratio.axhline(1.0, color="k", lw=0.8)
     ax_ratio.axhline(1.15, color="tab:red", lw=0.8, ls="--", label="target 1.15×")
     ax_ratio.set_ylabel(f"median settling ÷ limit\n(capped at {cap:g}; failed = cap)")
-    ax_ratio.set_ylim(0.8, cap + 0.2)
+    ax_ratio.set_ylim(0.8, cap + 0.1)
     ax_ratio.legend(ncol=4, fontsize=8, loc="upper left")
     width = 0.8 / (3 * len(seeds))
     for k, cond in enumerate(("nominal", "-20%", "+20%")):
@@ -326,7 +326,9 @@ def plot(jobs: list[dict[str, Any]], seeds: tuple[int, ...], path: Path) -> Path
     ax_ok.set_ylabel("RL success rate")
     ax_ok.set_ylim(0, 1.05)
     ax_ok.legend(ncol=3, fontsize=8, loc="lower left")
-    ax_ok.set_xticks(x, [j["rig"].replace("; ", "\n", 1) for j in jobs], fontsize=6)
+    # The modes name a rig; the rest of its description is in the JSON and the table.
+    ax_ok.set_xticks(x, [f"rig {j['index']}\n" + j["rig"].split("; ")[0].replace(" + ", "\n+ ")
+                         for j in jobs], fontsize=7)
     fig.suptitle("feedvib policy over a family of axes (defaults, 50 moves each)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
