@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from feedvib.cli._common import console, emit_json, json_option, load_rig_option, rig_option
+
+if TYPE_CHECKING:
+    from feedvib.evaluate.session import EvalOptions, EvalResult
 
 
 @click.command("eval")
@@ -55,7 +59,6 @@ def eval_cmd(net_id: str | None, sim: bool, rig_path: Path | None, policy: Path 
       feedvib eval --sim --policy runs/demo --moves 50 --report report/
       feedvib eval --sim --methods zv,zvd,optimal --moves 20 --detune 0.2
     """
-    from feedvib.evaluate.report import run_and_report
     from feedvib.evaluate.session import resolve_options
 
     options = resolve_options(load_rig_option(rig_path), sim=sim, net_id=net_id,
@@ -63,6 +66,76 @@ def eval_cmd(net_id: str | None, sim: bool, rig_path: Path | None, policy: Path 
                               surrogate=surrogate, n_moves=n_moves, seed=seed, detune=detune,
                               report_dir=report_dir, recording=recording, force=force,
                               on_fault=on_fault, deflection_symbol=deflection_symbol)
-    result = run_and_report(options, report_dir, console, quiet=as_json)
+    result = run_and_report(options, report_dir, quiet=as_json)
     if as_json:
         emit_json(result.to_dict())
+
+
+def summary_tables(result: EvalResult) -> list[Any]:
+    """Rich tables of every plant, for the terminal."""
+    from rich.table import Table as RichTable
+
+    from feedvib.evaluate.report import COLUMNS, table_rows, table_title
+
+    out = []
+    for table in result.tables:
+        rich = RichTable(title=table_title(result, table), title_justify="left")
+        rich.add_column("method", style="bold")
+        for title, _, _ in COLUMNS:
+            rich.add_column(title, justify="right")
+        for row in table_rows(table):
+            rich.add_row(*row)
+        out.append(rich)
+    return out
+
+
+def run_and_report(options: EvalOptions, report_dir: Path | None,
+                   quiet: bool = False) -> EvalResult:
+    """Run the evaluation with a progress bar, write the report, print the tables.
+
+    :param options: what to run.
+    :param report_dir: report folder, or None for none.
+    :param quiet: no tables on the terminal (``--json``).
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from feedvib.evaluate.report import (
+        best_classical_line,
+        summary_line,
+        timing_line,
+        write_report,
+    )
+    from feedvib.evaluate.runner import MoveRecord
+    from feedvib.evaluate.session import LIMIT, run_eval
+
+    plants = 1 + (len(options.detune) if options.target == "sim" else 0)
+    total = plants * len(options.methods) * options.n_moves
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  console=console, transient=True) as bar:
+        task = bar.add_task("eval", total=total)
+
+        def progress(label: str, method: str, index: int, record: MoveRecord) -> None:
+            if method == LIMIT:
+                return
+            state = "fault" if record.fault else ("ok" if record.success else "not settled")
+            bar.update(task, advance=1, description=f"{label} {method} move {index}: {state}")
+
+        result = run_eval(options, progress)
+    if report_dir is not None:
+        result.report = write_report(result, report_dir)
+    if not quiet:
+        for table, rich in zip(result.tables, summary_tables(result), strict=True):
+            console.print(rich)
+            console.print(best_classical_line(table))
+        console.print(timing_line(result))
+        console.print(summary_line(result))
+        for fault in result.faults():
+            console.print(f"[red]fault[/red] {fault['table']} {fault['method']} move "
+                          f"{fault['move']}: {fault['fault']}")
+        if result.aborted:
+            console.print(f"[red]run ended early:[/red] {result.aborted}")
+        if result.recording:
+            console.print(f"recording: {result.recording}")
+        if result.report:
+            console.print(f"report: {result.report}")
+    return result

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -48,6 +49,7 @@ def record(sim: bool, net_id: str | None, ip: str | None, rig_path: Path | None,
     Example:
       feedvib record --sim --program chirp --duration 60 -o recordings/chirp.mcap
     """
+    from feedvib.cli.live import LiveDisplay
     from feedvib.recording.recorder import RecordOptions, record_run
 
     result = record_run(RecordOptions(
@@ -55,7 +57,7 @@ def record(sim: bool, net_id: str | None, ip: str | None, rig_path: Path | None,
         calibration=calibration, deflection_symbol=deflection_symbol, program=program,
         duration_s=duration, seed=seed, realtime=realtime, axis_rate_hz=axis_rate,
         output=output, force=force,
-        command_line=["feedvib", *sys.argv[1:]], live=not as_json))
+        command_line=["feedvib", *sys.argv[1:]]), display=None if as_json else LiveDisplay())
     if as_json:
         emit_json(result)
     else:
@@ -95,13 +97,43 @@ def inspect(file: Path, as_json: bool) -> None:
     Example:
       feedvib inspect recordings/sample-virtual-rig.mcap --json
     """
-    from feedvib.recording.inspect import inspect_recording, print_report
+    from feedvib.recording.inspect import inspect_recording
 
     report = inspect_recording(file)
     if as_json:
         emit_json(report)
     else:
         print_report(report)
+
+
+def print_report(report: dict[str, Any]) -> None:
+    """Human-readable rendering of :func:`~feedvib.recording.inspect.inspect_recording`
+    (rich, on stderr)."""
+    from rich.table import Table
+
+    state = "[green]closed cleanly[/]" if report["closed_cleanly"] else \
+        f"[red]NOT closed cleanly[/] ({report.get('problem')}; {report.get('advice')})"
+    console.print(f"[bold]{report['path']}[/]  {report['size_bytes'] / 1e6:.2f} MB, "
+                  f"{report['chunks']} chunks, {report['duration_s']:.2f} s — {state}",
+                  soft_wrap=True)
+    table = Table("topic", "messages", "rate Hz", "span s", "gaps", "dropped", "notes")
+    for topic, t in report["channels"].items():
+        notes = []
+        if "failed_measurements" in t:
+            notes.append(f"{t['failed_measurements']} failed")
+        if "latency_median_s" in t:
+            notes.append(f"latency {1000 * t['latency_median_s']:.1f} ms")
+        if "kinds" in t:
+            notes.append(", ".join(f"{k}×{v}" for k, v in t["kinds"].items()))
+        rate = t.get("rate_hz")
+        table.add_row(topic, str(t.get("count", 0)), f"{rate:.1f}" if rate else "-",
+                      f"{t['span_s']:.3f}" if "span_s" in t else "-", str(t.get("gaps", "-")),
+                      str(t.get("dropped_samples", t.get("missing_in_gaps", "-"))),
+                      "; ".join(notes))
+    console.print(table)
+    meta = report["metadata"]
+    for name, value in meta.items():
+        console.print(f"[bold]{name}[/]: {value}", soft_wrap=True)
 
 
 @click.command()

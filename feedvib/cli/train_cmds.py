@@ -35,12 +35,13 @@ def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None,
     Example:
       feedvib train --rig rigs/my-axis.toml --steps 300000 -o runs/my-axis
     """
+    from feedvib.cli.live import RichProgress
     from feedvib.train.config import parse_settings
     from feedvib.train.ppo_lstm import train_from_options
 
     result = train_from_options(run_dir, rig_path=rig_path, surrogate_path=surrogate_path,
                                 steps=steps, seed=seed, resume=resume, algo=algo,
-                                n_envs=n_envs, progress=not as_json,
+                                n_envs=n_envs, progress=None if as_json else RichProgress(),
                                 settings=parse_settings(settings))
     if as_json:
         emit_json(result.to_dict())

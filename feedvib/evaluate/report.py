@@ -9,7 +9,8 @@
     settling.png       settling-time distribution per method (nominal plant)
     robustness.png     residual vibration and settling time per method and detuning
 
-:func:`summary_tables` gives the same tables as rich tables for the terminal.
+:func:`table_rows`, :func:`table_title` and the ``*_line`` functions give the cells and the
+lines the terminal shows (the CLI renders them, ``feedvib.cli.eval_cmds``).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 from feedvib.errors import OutputError
 from feedvib.evaluate.compare import BEST_CLASSICAL_MIN_SUCCESS, versus_best_classical
 from feedvib.evaluate.runner import MoveRecord
-from feedvib.evaluate.session import LIMIT, EvalOptions, EvalResult, Table, run_eval
+from feedvib.evaluate.session import EvalResult, Table
 from feedvib.jsonsafe import to_jsonable
 
 #: (column title, summary key, format) of the tables.
@@ -64,26 +65,11 @@ def table_rows(table: Table) -> list[list[str]]:
             for method, stats in table.summary.items()]
 
 
-def _title(result: EvalResult, table: Table) -> str:
+def table_title(result: EvalResult, table: Table) -> str:
+    """The heading of one table: the plant it ran on, the moves and the target."""
     plant = "true frequency = model" if table.detuning.shift == 0 else \
         f"true frequency {table.label} from the model"
     return f"{table.label} ({plant}; {result.options.n_moves} moves, {result.options.target})"
-
-
-def summary_tables(result: EvalResult) -> list[Any]:
-    """Rich tables of every plant, for the terminal."""
-    from rich.table import Table as RichTable
-
-    out = []
-    for table in result.tables:
-        rich = RichTable(title=_title(result, table), title_justify="left")
-        rich.add_column("method", style="bold")
-        for title, _, _ in COLUMNS:
-            rich.add_column(title, justify="right")
-        for row in table_rows(table):
-            rich.add_row(*row)
-        out.append(rich)
-    return out
 
 
 def timing_line(result: EvalResult) -> str:
@@ -137,7 +123,7 @@ def markdown(result: EvalResult, images: dict[str, str]) -> str:
         lines.append(f"- **run ended early**: {result.aborted}")
     lines.append("")
     for table in result.tables:
-        lines += [f"## {_title(result, table)}", ""]
+        lines += [f"## {table_title(result, table)}", ""]
         if table.reference:
             lines.append(f"Settling ratio relative to `{table.reference}`"
                          + (" (the optimal move solved on the true plant)."
@@ -207,7 +193,7 @@ def plot_traces(method: str, records: list[MoveRecord], path: Path) -> bool:
         settle = rec.settling_time_s
         extra = f"settled {settle:.2f} s" if math.isfinite(settle) else \
             ("fault: " + rec.fault[:40] if rec.fault else "not settled")
-        axes[0, col].set_title(f"{method}, {name} move {rec.move.index} "
+        axes[0, col].settable_title(f"{method}, {name} move {rec.move.index} "
                                f"({rec.move.distance_mm:+.0f} mm; {extra})", fontsize=9)
         if len(rec.command_mm_s):
             axes[1, col].step(t[:len(rec.command_mm_s)], rec.command_mm_s, where="post",
@@ -244,7 +230,7 @@ def plot_settling(table: Table, path: Path) -> None:
                    color="C3", label="not settled" if i == 0 or not ok.all() else None)
     ax.set_xticks(range(len(methods)), methods)
     ax.set_ylabel("settling time, s")
-    ax.set_title(f"settling time per move ({table.label}); × = not settled")
+    ax.settable_title(f"settling time per move ({table.label}); × = not settled")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -265,7 +251,7 @@ def plot_robustness(result: EvalResult, path: Path) -> None:
             x = np.arange(len(methods)) + (i - (len(tables) - 1) / 2) * width
             ax.bar(x, np.nan_to_num(values, nan=0.0), width, label=table.label)
         ax.set_xticks(range(len(methods)), methods)
-        ax.set_title(title)
+        ax.settable_title(title)
         ax.legend(title="true freq. vs model", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -324,47 +310,3 @@ def write_report(result: EvalResult, directory: str | Path) -> Path:
         raise OutputError(f"could not write the report to {folder}: {err.strerror or err}; "
                           "choose a writable --report folder") from None
     return path
-
-
-def run_and_report(options: EvalOptions, report_dir: Path | None, console: Any,
-                   quiet: bool = False) -> EvalResult:
-    """Run the evaluation with a progress bar, write the report, print the tables.
-
-    :param options: what to run.
-    :param report_dir: report folder, or None for none.
-    :param console: a rich console (stderr) for the progress bar and the tables.
-    :param quiet: no tables on the terminal (``--json``).
-    """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
-    plants = 1 + (len(options.detune) if options.target == "sim" else 0)
-    total = plants * len(options.methods) * options.n_moves
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  console=console, transient=True) as bar:
-        task = bar.add_task("eval", total=total)
-
-        def progress(label: str, method: str, index: int, record: MoveRecord) -> None:
-            if method == LIMIT:
-                return
-            state = "fault" if record.fault else ("ok" if record.success else "not settled")
-            bar.update(task, advance=1, description=f"{label} {method} move {index}: {state}")
-
-        result = run_eval(options, progress)
-    if report_dir is not None:
-        result.report = write_report(result, report_dir)
-    if not quiet:
-        for table, rich in zip(result.tables, summary_tables(result), strict=True):
-            console.print(rich)
-            console.print(best_classical_line(table))
-        console.print(timing_line(result))
-        console.print(summary_line(result))
-        for fault in result.faults():
-            console.print(f"[red]fault[/red] {fault['table']} {fault['method']} move "
-                          f"{fault['move']}: {fault['fault']}")
-        if result.aborted:
-            console.print(f"[red]run ended early:[/red] {result.aborted}")
-        if result.recording:
-            console.print(f"recording: {result.recording}")
-        if result.report:
-            console.print(f"report: {result.report}")
-    return result

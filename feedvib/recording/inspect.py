@@ -126,34 +126,3 @@ def inspect_recording(source: str | Path | bytes | IO[bytes]) -> dict[str, Any]:
     spans = [t["span_s"] for t in topics.values() if t.get("span_s") is not None]
     report["duration_s"] = max(spans) if spans else 0.0
     return report
-
-
-def print_report(report: dict[str, Any]) -> None:
-    """Human-readable rendering of :func:`inspect_recording` (rich, on stderr)."""
-    from rich.table import Table
-
-    from feedvib.cli._common import console
-
-    state = "[green]closed cleanly[/]" if report["closed_cleanly"] else \
-        f"[red]NOT closed cleanly[/] ({report.get('problem')}; {report.get('advice')})"
-    console.print(f"[bold]{report['path']}[/]  {report['size_bytes'] / 1e6:.2f} MB, "
-                  f"{report['chunks']} chunks, {report['duration_s']:.2f} s — {state}",
-                  soft_wrap=True)
-    table = Table("topic", "messages", "rate Hz", "span s", "gaps", "dropped", "notes")
-    for topic, t in report["channels"].items():
-        notes = []
-        if "failed_measurements" in t:
-            notes.append(f"{t['failed_measurements']} failed")
-        if "latency_median_s" in t:
-            notes.append(f"latency {1000 * t['latency_median_s']:.1f} ms")
-        if "kinds" in t:
-            notes.append(", ".join(f"{k}×{v}" for k, v in t["kinds"].items()))
-        rate = t.get("rate_hz")
-        table.add_row(topic, str(t.get("count", 0)), f"{rate:.1f}" if rate else "-",
-                      f"{t['span_s']:.3f}" if "span_s" in t else "-", str(t.get("gaps", "-")),
-                      str(t.get("dropped_samples", t.get("missing_in_gaps", "-"))),
-                      "; ".join(notes))
-    console.print(table)
-    meta = report["metadata"]
-    for name, value in meta.items():
-        console.print(f"[bold]{name}[/]: {value}", soft_wrap=True)

@@ -27,6 +27,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -558,7 +559,6 @@ class RecordOptions:
     output: Path | None = None
     force: bool = False
     command_line: list[str] | None = None
-    live: bool = True
 
 
 def default_output(program: str, directory: Path = Path("recordings")) -> Path:
@@ -566,49 +566,15 @@ def default_output(program: str, directory: Path = Path("recordings")) -> Path:
     return directory / f"{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-{program}.mcap"
 
 
-class LiveDisplay:
-    """The live rich panel: samples written, rates, dropped frames, current deflection."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self._live: Any = None
-        self._t0 = time.monotonic()
-
-    def __enter__(self) -> LiveDisplay:
-        if self.enabled:
-            from rich.live import Live
-
-            from feedvib.cli._common import console
-
-            self._live = Live(console=console, refresh_per_second=4, transient=True)
-            self._live.__enter__()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._live is not None:
-            self._live.__exit__(*exc)
-
-    def __call__(self, info: dict[str, Any]) -> None:
-        if self._live is None:
-            return
-        from rich.table import Table
-
-        wall = max(time.monotonic() - self._t0, 1e-9)
-        table = Table(show_header=False, title="feedvib record")
-        table.add_row("time", f"{info['time_s']:.2f} / {info['duration_s']:.0f} s "
-                      f"({info['time_s'] / wall:.1f}× real time)")
-        table.add_row("axis samples", f"{info['axis']} ({info['axis'] / wall:.0f}/s)")
-        table.add_row("frames", f"{info['frames']} ({info['dropped_frames']} dropped)")
-        table.add_row("position", f"{info['position_mm']:.3f} mm")
-        table.add_row("deflection", f"{info['deflection_mm']:+.4f} mm")
-        written = info["written"]
-        table.add_row("written", f"{sum(written.values())} messages (queue {info['backlog']})")
-        self._live.update(table)
-
-
-def record_run(options: RecordOptions) -> dict[str, Any]:
+def record_run(options: RecordOptions,
+               display: AbstractContextManager[Progress | None] | None = None
+               ) -> dict[str, Any]:
     """``feedvib record``: choose the axis and deflection source, run, write, report.
 
+    :param options: what to record, from where, to which file.
+    :param display: a live display, entered once the checks passed and the axis is open (so
+        that its clock starts with the recording) and called about 4 times a second with the
+        live numbers; the CLI passes its panel, None shows nothing.
     :raises ConfigError: contradictory or missing options.
     :raises OutputError: the output exists without ``force`` or cannot be written.
     :raises DeviceError: the PLC or camera cannot be reached, or the camera failed during the
@@ -647,7 +613,7 @@ def record_run(options: RecordOptions) -> dict[str, Any]:
                              if hasattr(camera_model, "to_dict") else camera_model,
                              force=options.force, command_line=options.command_line,
                              time_base="plc_cycle")
-    with writer, LiveDisplay(options.live) as live:
+    with writer, (display or nullcontext()) as live:
         if plc is None:
             result = record_sim(config, program, options.duration_s, writer, seed=options.seed,
                                 realtime=options.realtime, progress=live,
@@ -691,7 +657,8 @@ def _open_plc(config: RigConfig, options: RecordOptions) -> tuple[Any, RigConfig
 
 
 def _record_plc(plc: tuple[Any, RigConfig], program: Program, options: RecordOptions,
-                writer: RecordingWriter, camera_model: Any, live: Progress) -> dict[str, Any]:
+                writer: RecordingWriter, camera_model: Any, live: Progress | None
+                ) -> dict[str, Any]:
     axis, config = plc
     camera = None
     if options.camera_source is not None:

@@ -17,8 +17,6 @@ from feedvib.surrogate.data import FitData
 from feedvib.surrogate.greybox import Simulation
 
 if TYPE_CHECKING:
-    from rich.table import Table
-
     from feedvib.surrogate.fit import FitResult
 
 
@@ -168,41 +166,3 @@ def band_warnings(result: FitResult) -> list[str]:
         if band["limited_by"] != "plc_cycle":
             lines.append(f"{d.name}: {band['warning']}")
     return lines
-
-
-def summary_table(result: FitResult) -> Table:
-    """One-screen summary: every parameter with its 95 % interval, then the validation."""
-    from rich.table import Table
-
-    s = result.surrogate
-    table = Table(title=f"feedvib fit: {len(s.modes)} mode(s), "
-                        f"{', '.join(d.name for d in result.data)}", title_justify="left")
-    for col in ("parameter", "estimate", "95 % interval"):
-        table.add_column(col, justify="right" if col != "parameter" else "left")
-
-    def row(name: str, est: Any, scale: float = 1.0, unit: str = "") -> None:
-        lo, hi = est.ci95
-        table.add_row(name, f"{est.value * scale:.5g} {unit}",
-                      f"[{lo * scale:.5g}, {hi * scale:.5g}]")
-
-    row("drive lag τ", s.axis["tau_v_s"], 1000.0, "ms")
-    row("acceleration limit", s.axis["accel_limit_mm_s2"], 1.0, "mm/s²")
-    row("Coulomb friction", s.axis["coulomb_mm_s2"], 1.0, "mm/s²")
-    row("viscous friction", s.axis["viscous_1_s"], 1.0, "1/s")
-    for i, m in enumerate(s.modes):
-        row(f"mode {i + 1} frequency", m["freq_hz"], 1.0, "Hz")
-        row(f"mode {i + 1} damping", m["damping"])
-        row(f"mode {i + 1} gain", m["gain"])
-    row("deflection latency", s.sensor.latency_s, 1000.0, "ms")
-    table.add_row("deflection noise", f"{s.sensor.noise_mm * 1000:.3g} µm", "")
-    table.add_row("dropped frames", f"{100 * s.sensor.drop_prob:.2g} %", "")
-    band = s.band
-    if band is not None:
-        table.add_row("modes searched in", f"{band['low_hz']:.3g}–{band['high_hz']:.3g} Hz",
-                      f"blind above {band['blind_above_hz']:.3g} Hz ({band['limited_by']})")
-    v = result.validation
-    for model in ("greybox", "neural"):
-        if model in v:
-            table.add_row(f"NRMSE fit ({model}, {v['on']})",
-                          f"v {v[model]['velocity']:.1f} %  y {v[model]['deflection']:.1f} %", "")
-    return table

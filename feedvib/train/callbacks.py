@@ -6,7 +6,8 @@ Each callback does one thing and writes into the run folder:
   entropy loss over steps: the curves of the paper's Figure 4),
 * :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip`` (with ``best_policy.json``),
 * :class:`Checkpoints` → ``checkpoints/step_<N>.zip`` (resumable),
-* :class:`RichProgress` → a progress bar with the latest success rate and settling time,
+* :class:`ProgressHook` → steps, steps/s and the latest success rate and settling time as
+  dicts, for a progress display (the CLI's bar),
 * :class:`ExplorationSchedule` → caps the Gaussian policy's standard deviation over training,
 * :class:`ShapingSchedule` → fades the reward shaping out, leaving the task's own reward.
 """
@@ -312,61 +313,43 @@ class Checkpoints(BaseCallback):
         return path
 
 
-class RichProgress(BaseCallback):
-    """A rich progress bar: steps, steps/s, the latest evaluation's success and settling.
+class ProgressHook(BaseCallback):
+    """Progress of the run as plain dicts, for a display outside the library (the CLI's bar).
+
+    ``on_progress`` gets ``{"event", "steps", "total_steps", "steps_per_s", "success_rate",
+    "mean_settling_s"}`` with ``event`` "start" (once), "step" (every 1 % of the run) and "end";
+    the last two are the latest periodic evaluation's (None before the first).
 
     :param total_steps: the run's target step count.
-    :param evaluator: the :class:`PeriodicEval` whose last result is shown.
-    :param disable: draw nothing (e.g. for ``--json`` or tests).
+    :param evaluator: the :class:`PeriodicEval` whose last result is reported.
+    :param on_progress: called with each dict.
     """
 
-    def __init__(self, total_steps: int, evaluator: PeriodicEval, disable: bool = False) -> None:
+    def __init__(self, total_steps: int, evaluator: PeriodicEval,
+                 on_progress: Callable[[dict[str, Any]], None]) -> None:
         super().__init__()
         self.total_steps = total_steps
         self.evaluator = evaluator
-        self.disable = disable
-        self._progress: Any = None
-        self._task: Any = None
+        self.on_progress = on_progress
+
+    def _report(self, event: str) -> None:
+        last = self.evaluator.last
+        rate = (self.num_timesteps - self._n0) / max(time.perf_counter() - self._t0, 1e-9)
+        self.on_progress({"event": event, "steps": self.num_timesteps,
+                          "total_steps": self.total_steps, "steps_per_s": rate,
+                          "success_rate": None if last is None else last.success_rate,
+                          "mean_settling_s": None if last is None else last.mean_settling_s})
 
     def _on_training_start(self) -> None:
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        from feedvib.cli._common import console
-
-        self._progress = Progress(
-            TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("{task.fields[rate]:>6.0f} steps/s"),
-            TextColumn("success {task.fields[success]}"),
-            TextColumn("settling {task.fields[settling]}"),
-            TimeElapsedColumn(), TimeRemainingColumn(),
-            console=console, disable=self.disable, transient=False)
-        self._progress.start()
-        self._task = self._progress.add_task("train", total=self.total_steps,
-                                             completed=self.num_timesteps, rate=0.0,
-                                             success="  —", settling="  —")
         self._t0, self._n0 = time.perf_counter(), self.num_timesteps
+        self._report("start")
 
     def _on_step(self) -> bool:
         # Redrawing every step would cost more than a step; every 1 % is plenty.
         if self.n_calls % max(1, self.total_steps // (100 * self.training_env.num_envs)):
             return True
-        last = self.evaluator.last
-        rate = (self.num_timesteps - self._n0) / max(time.perf_counter() - self._t0, 1e-9)
-        self._progress.update(
-            self._task, completed=self.num_timesteps, rate=rate,
-            success="  —" if last is None else f"{100 * last.success_rate:5.1f} %",
-            settling="  —" if last is None or not math.isfinite(last.mean_settling_s)
-            else f"{last.mean_settling_s:.2f} s")
+        self._report("step")
         return True
 
     def _on_training_end(self) -> None:
-        if self._progress is not None:
-            self._progress.update(self._task, completed=self.num_timesteps)
-            self._progress.stop()
+        self._report("end")

@@ -29,6 +29,7 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -114,7 +115,8 @@ def with_freq_margin(rig: RigConfig, margin: float) -> RigConfig:
 
 
 def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = False,
-          progress: bool = True, callbacks: list[Any] | None = None) -> TrainResult:
+          progress: Callable[[dict[str, Any]], None] | None = None,
+          callbacks: list[Any] | None = None) -> TrainResult:
     """Train a policy for the feed-drive task as ``config`` says.
 
     :param config: the run's settings (``run_dir`` is where everything lands).
@@ -122,11 +124,19 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
         programmatic callers such as benchmarks and tuning).
     :param resume: continue the run in ``config.run_dir`` from its latest checkpoint, with
         the settings saved there (``config.total_steps`` may extend it).
-    :param progress: draw the rich progress bar.
+    :param progress: called with the run's progress as dicts (see
+        :class:`~feedvib.train.callbacks.ProgressHook`; the CLI passes its progress bar);
+        None or False reports nothing.
     :param callbacks: extra SB3 callbacks (e.g. an Optuna pruner).
     :raises OutputError: the run folder holds a run already and ``resume`` is false.
     :raises InputError: ``resume`` without a resumable run, or a bad surrogate file.
+    :raises ConfigError: ``progress`` is neither callable nor None/False (``True``, the old
+        "draw the bar" flag: the bar lives in ``feedvib.cli.live.RichProgress`` now).
     """
+    if not (progress is None or progress is False or callable(progress)):
+        raise ConfigError(f"progress must be a callable taking a dict, None or False, got "
+                          f"{progress!r}; for the progress bar pass "
+                          f"feedvib.cli.live.RichProgress()")
     import torch as th
     from stable_baselines3.common.callbacks import CallbackList
 
@@ -134,7 +144,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
         Checkpoints,
         ExplorationSchedule,
         PeriodicEval,
-        RichProgress,
+        ProgressHook,
         ShapingSchedule,
         TrainingStats,
         checkpoint_path,
@@ -183,7 +193,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     all_callbacks = [TrainingStats(run_dir / "training.csv", stats_every,
                                    rig.limits.velocity_mm_s),
                      evaluator, checkpoints,
-                     RichProgress(config.total_steps, evaluator, disable=not progress),
+                     *([ProgressHook(config.total_steps, evaluator, progress)] if progress
+                       else []),
                      *(callbacks or [])]
     if config.log_std_final is not None and config.algo in ("ppo-lstm", "ppo"):
         all_callbacks.append(ExplorationSchedule(config.log_std_init, config.log_std_final,
@@ -233,7 +244,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
 def train_from_options(run_dir: Path, rig_path: Path | None = None,
                        surrogate_path: Path | None = None, steps: int | None = None,
                        seed: int = 0, resume: bool = False, algo: str = "ppo-lstm",
-                       n_envs: int | None = None, progress: bool = True,
+                       n_envs: int | None = None,
+                       progress: Callable[[dict[str, Any]], None] | None = None,
                        settings: dict[str, Any] | None = None) -> TrainResult:
     """``feedvib train``'s options → :func:`train` (defaults of :class:`TrainConfig`).
 
