@@ -193,7 +193,7 @@ def plot_traces(method: str, records: list[MoveRecord], path: Path) -> bool:
         settle = rec.settling_time_s
         extra = f"settled {settle:.2f} s" if math.isfinite(settle) else \
             ("fault: " + rec.fault[:40] if rec.fault else "not settled")
-        axes[0, col].settable_title(f"{method}, {name} move {rec.move.index} "
+        axes[0, col].set_title(f"{method}, {name} move {rec.move.index} "
                                f"({rec.move.distance_mm:+.0f} mm; {extra})", fontsize=9)
         if len(rec.command_mm_s):
             axes[1, col].step(t[:len(rec.command_mm_s)], rec.command_mm_s, where="post",
@@ -230,7 +230,7 @@ def plot_settling(table: Table, path: Path) -> None:
                    color="C3", label="not settled" if i == 0 or not ok.all() else None)
     ax.set_xticks(range(len(methods)), methods)
     ax.set_ylabel("settling time, s")
-    ax.settable_title(f"settling time per move ({table.label}); × = not settled")
+    ax.set_title(f"settling time per move ({table.label}); × = not settled")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -251,7 +251,7 @@ def plot_robustness(result: EvalResult, path: Path) -> None:
             x = np.arange(len(methods)) + (i - (len(tables) - 1) / 2) * width
             ax.bar(x, np.nan_to_num(values, nan=0.0), width, label=table.label)
         ax.set_xticks(range(len(methods)), methods)
-        ax.settable_title(title)
+        ax.set_title(title)
         ax.legend(title="true freq. vs model", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
