@@ -122,3 +122,43 @@ def test_axis_rate_decimates_and_inspect_sees_it():
 def test_cycle_times_print_exactly():
     assert repr(cycle_time_s(12345, 0.001)) == "12.345"
     assert cycle_time_s(7, 0.0005) == 0.0035
+
+
+class _Display:
+    """A stand-in for the CLI's live panel: records when it is entered, called and left."""
+
+    def __init__(self) -> None:
+        self.log: list[str] = []
+        self.infos: list[dict] = []
+
+    def __enter__(self) -> _Display:
+        self.log.append("enter")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.log.append("exit")
+
+    def __call__(self, info: dict) -> None:
+        self.log.append("call")
+        self.infos.append(info)
+
+
+def test_record_run_feeds_its_display_only_while_recording(tmp_path):
+    from feedvib.errors import OutputError
+    from feedvib.recording.recorder import RecordOptions, record_run
+
+    output = tmp_path / "run.mcap"
+    display = _Display()
+    result = record_run(RecordOptions(sim=True, duration_s=1.0, output=output), display)
+    # Entered once, called between enter and exit (the first step reports at once: a 1 s
+    # sim takes less than the 0.25 s between reports, so maybe only then), left.
+    assert display.log[0] == "enter" and display.log[-1] == "exit"
+    assert display.log.count("enter") == 1 and "call" in display.log
+    last = display.infos[-1]
+    assert 0 <= last["time_s"] <= 1.0 and last["duration_s"] == 1.0
+    assert last["axis"] <= result["axis"]
+    # A run refused by its checks never shows the panel.
+    refused = _Display()
+    with pytest.raises(OutputError, match="already exists"):
+        record_run(RecordOptions(sim=True, duration_s=1.0, output=output), refused)
+    assert refused.log == []

@@ -42,7 +42,8 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     run = tmp_path / "run"
     rig = reference_rig().replace(randomize=RandomizeParams(freq_hz=(8.0, 16.0)))
     config = TrainConfig(run_dir=str(run), total_steps=1200, seed=3, **TINY)
-    result = train(config, rig=rig, progress=False)
+    events: list[dict] = []
+    result = train(config, rig=rig, progress=events.append)
     assert result.steps == 1200 and not result.interrupted
     for name in ("config.json", "model.zip", "best_model.zip", "eval.csv", "training.csv",
                  "policy.json", "policy.safetensors", "best_policy.json",
@@ -60,6 +61,18 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     np.testing.assert_array_equal(evals["steps"], [0, 600, 1200])
     assert np.all((evals["success_rate"] >= 0) & (evals["success_rate"] <= 1))
     assert result.success_rate == evals["success_rate"][-1]
+    # The progress hook (what the CLI's bar draws): start at 0 (with the step-0 judgement),
+    # steps in between, end at the run's last step with the last evaluation's numbers (the
+    # ones eval.csv holds).
+    assert [e["event"] for e in events[:1] + events[-1:]] == ["start", "end"]
+    assert events[0]["steps"] == 0 and events[0]["success_rate"] == evals["success_rate"][0]
+    steps = [e["steps"] for e in events]
+    assert steps == sorted(steps) and all(e["total_steps"] == 1200 for e in events)
+    assert any(0 < e["steps"] < 1200 for e in events if e["event"] == "step")
+    assert events[-1]["steps"] == 1200 and events[-1]["steps_per_s"] > 0
+    assert events[-1]["success_rate"] == evals["success_rate"][-1]
+    assert events[-1]["mean_settling_s"] == pytest.approx(evals["mean_settling_s"][-1],
+                                                          rel=1e-12, nan_ok=True)
     stats = read_csv(run / "training.csv")
     assert stats["steps"][-1] == 1200
     # Every episode lasts the horizon; returns count the steps outside the goal.
