@@ -93,19 +93,21 @@ def test_imports_are_resolved(source: str, module: str, expected: str) -> None:
     assert expected in found
 
 
+def importers_of(root: str, allowed: set[str]) -> dict[str, list[str]]:
+    """Library modules (except ``allowed``) that import ``root`` or a module under it, with
+    what they import."""
+    found = {module_name(p): sorted(m for m in imported_modules(p) if _is_under(m, root))
+             for p in library_modules() if module_name(p) not in allowed}
+    return {name: imports for name, imports in found.items() if imports}
+
+
 def test_library_code_does_not_import_the_cli() -> None:
-    offenders = {
-        module_name(p): sorted(m for m in imported_modules(p) if _is_under(m, "feedvib.cli"))
-        for p in library_modules() if module_name(p) not in MAY_IMPORT_CLI}
-    offenders = {k: v for k, v in offenders.items() if v}
+    offenders = importers_of("feedvib.cli", MAY_IMPORT_CLI)
     assert not offenders, (f"library modules import the CLI (return data or take a hook "
                            f"instead): {offenders}")
 
 
 def test_library_code_does_not_import_rich() -> None:
-    offenders = {
-        module_name(p): sorted(m for m in imported_modules(p) if _is_under(m, "rich"))
-        for p in library_modules() if module_name(p) not in MAY_IMPORT_RICH}
-    offenders = {k: v for k, v in offenders.items() if v}
+    offenders = importers_of("rich", MAY_IMPORT_RICH)
     assert not offenders, (f"library modules import rich (render in feedvib/cli/ "
                            f"instead): {offenders}")
