@@ -44,7 +44,7 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
 )
 LEGEND = ("ok = success rate; t50/t90 = settling time median/p90 over settled moves; ×lim = "
           "median settling time ÷ the reference's; resid = residual vibration (peak |deflection| "
-          "after the position entered its tolerance), mean; peak = peak |deflection|, mean; "
+          "once the commanded motion has come to rest), mean; peak = peak |deflection|, mean; "
           "err = |final position error|, mean; flt = faulted moves; inf50/inf99 = policy "
           "inference time per step, p50/p99.")
 
