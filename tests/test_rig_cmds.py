@@ -263,6 +263,23 @@ def test_serve_streams_the_camera_for_video_capture() -> None:
     assert proc.returncode == 0
 
 
+def test_sigint_stops_serve_even_when_the_parent_ignored_it() -> None:
+    """A shell script's background job starts with SIGINT ignored; ``kill -INT`` must still
+    stop it (the commands that drive an axis stop it on KeyboardInterrupt)."""
+    proc = subprocess.Popen([*CLI, "rig", "serve", "--port", "0", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        json.loads(proc.stdout.readline())  # listening
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0
+
+
 @pytest.mark.parametrize("command", ["show", "serve", "jog", "status"])
 def test_every_rig_command_has_an_example(command: str,
                                           capsys: pytest.CaptureFixture[str]) -> None:

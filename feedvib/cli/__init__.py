@@ -70,6 +70,7 @@ def cli() -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``feedvib`` console script."""
+    _interrupt_on_sigint()
     try:
         cli.main(args=argv, prog_name="feedvib", standalone_mode=False)
     except FeedvibError as exc:
@@ -83,3 +84,18 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2 if exc.exit_code == 1 else exc.exit_code)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
+
+
+def _interrupt_on_sigint() -> None:
+    """Make SIGINT raise KeyboardInterrupt even where the parent ignored it.
+
+    A shell script starts its background jobs with SIGINT ignored, and Python then keeps it
+    ignored: ``kill -INT`` (how a supervisor or a test stops a jog, a recording or a
+    training run) would leave the axis moving. Every command that drives an axis stops it on
+    KeyboardInterrupt, so the interrupt must arrive. (Only the main thread may do this.)
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -693,9 +693,10 @@ def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.
             realtime_process(None):
         # (Short switch interval, and the objects of the start-up frozen out of garbage
         # collection, so a collection never holds the interpreter lock for long.)
-        if on_ready is not None:
-            on_ready(plc)
         try:
+            # Ready is said inside the try: a Ctrl-C right after it ends serve cleanly too.
+            if on_ready is not None:
+                on_ready(plc)
             # Block without polling: a main thread that wakes up to poll takes the GIL from
             # the real-time task at random moments.
             if plc.task_failed.wait(timeout=duration_s):
