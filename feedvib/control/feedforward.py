@@ -160,16 +160,23 @@ class PlanTracker:
     :param batch_size: moves tracked at once.
     """
 
+    TABLES = ("commands_mm_s", "sensed_deflection_mm", "position_error_mm")
+    """The :class:`PlannedMove` tables kept per move, zero-padded to one width: past its
+    end a plan commands 0 and the model rests at the target."""
+
     def __init__(self, planner: MovePlanner, batch_size: int) -> None:
         self.planner = planner
         self.config = planner.config
         self.batch_size = batch_size
         self.velocity_mm_s = self.config.limits.velocity_mm_s
         self.step_s = self.config.timing.control_step_s
-        self.plans: list[PlannedMove] = [planner.plan(0.0)] * batch_size
         self.sign = np.ones(batch_size)
         self.tolerance_mm = np.ones(batch_size)
         self.step = np.zeros(batch_size, dtype=np.int64)
+        self.n_steps = np.zeros(batch_size, dtype=np.int64)
+        # (B, W) tables, looked up every step with one fancy index instead of a loop.
+        self._tables = {name: np.zeros((batch_size, 2)) for name in self.TABLES}
+        self._rows = np.arange(batch_size)
 
     def start(self, observation: np.ndarray, index: np.ndarray | None = None) -> None:
         """Start moves from their first observations (the distance is −position error).
@@ -179,33 +186,38 @@ class PlanTracker:
         """
         idx = np.arange(self.batch_size) if index is None else np.asarray(index)
         distance = -position_error_from_observation(np.asarray(observation)[idx])
-        for i, d in zip(idx, distance, strict=True):
-            self.plans[i] = self.planner.plan(float(d))
+        plans = [self.planner.plan(float(d)) for d in distance]
+        # The last column stays 0: a lookup past a plan's end lands there.
+        width = max([plan.n_steps + 2 for plan in plans], default=0)
+        for name, table in self._tables.items():
+            if width > table.shape[1]:
+                table = np.pad(table, ((0, 0), (0, width - table.shape[1])))
+                self._tables[name] = table
+            table[idx] = 0.0
+            for i, plan in zip(idx, plans, strict=True):
+                values = getattr(plan, name)
+                table[i, :len(values)] = values
+        self.n_steps[idx] = [plan.n_steps for plan in plans]
         self.sign[idx] = np.where(distance >= 0, 1.0, -1.0)
         self.tolerance_mm[idx] = position_tolerance_mm(self.config.task, distance)
         self.step[idx] = 0
 
-    def _at(self, attr: str, offset: int) -> np.ndarray:
-        out = np.zeros(self.batch_size)
-        for i, plan in enumerate(self.plans):
-            table = getattr(plan, attr)
-            k = int(self.step[i]) + offset
-            if k < len(table):
-                out[i] = table[k]
-        return out
+    def _at(self, name: str, offset: int) -> np.ndarray:
+        """Every move's value of table ``name`` at its step + ``offset`` (0 past the end)."""
+        table = self._tables[name]
+        return table[self._rows, np.minimum(self.step + offset, table.shape[1] - 1)]
 
     def features(self, observation: np.ndarray) -> np.ndarray:
         """(B, obs + :data:`N_FEATURES`) float32: the observations with the plan's view."""
         obs = np.asarray(observation, dtype=np.float32)
         error = position_error_from_observation(obs)
-        n = np.array([plan.n_steps for plan in self.plans])
         planned_error = self.sign * self._at("position_error_mm", 0)
         extra = np.stack([
             self.sign * self._at("commands_mm_s", 0) / self.velocity_mm_s,
             self.sign * self._at("commands_mm_s", 1) / self.velocity_mm_s,
             self.sign * self._at("sensed_deflection_mm", 0) / DEFLECTION_SCALE_MM,
             (error - planned_error) / self.tolerance_mm,
-            np.maximum(n - self.step, 0) * self.step_s,
+            np.maximum(self.n_steps - self.step, 0) * self.step_s,
         ], axis=1)
         np.clip(extra, -OBS_CLIP, OBS_CLIP, out=extra)
         return np.concatenate([obs, extra.astype(np.float32)], axis=1)

@@ -197,17 +197,16 @@ def build_policies(options: EvalOptions, model: RigConfig) -> dict[str, Any]:
         if options.policy is None:
             raise ConfigError("--methods rl needs --policy runs/NAME (a `feedvib train` run); "
                               "or leave rl out of --methods")
-        from feedvib.control.feedforward import N_FEATURES, FeedforwardPolicy
         from feedvib.evaluate.inference import load_deployed_policy
         from feedvib.task import observation_size
 
         # The weights-only file: loading it executes nothing it reads (feedvib.policy_file).
+        # A residual policy's obs_dim is the task's part of its network's input.
         policy = load_deployed_policy(options.policy)
-        network = policy.inner if isinstance(policy, FeedforwardPolicy) else policy
-        expected = observation_size(options.rig.task) + (
-            N_FEATURES if isinstance(policy, FeedforwardPolicy) else 0)
-        if network.obs_dim != expected:
-            raise ConfigError(f"the policy {network.source.path} takes {network.obs_dim} "
+        expected = observation_size(options.rig.task)
+        if policy.obs_dim != expected:
+            source = getattr(policy, "inner", policy).source.path
+            raise ConfigError(f"the policy {source} takes {policy.obs_dim} "
                               f"observations, the rig's task gives {expected} (its "
                               "deflection_history differs); evaluate it on the rig it was "
                               "trained for")

@@ -346,8 +346,8 @@ def feed_drive_observations(policy: Any, episodes: int = 2, seed: int = 0,
             starts.append([float(start)])
             action, state = policy.predict(obs[None], state=state,
                                            episode_start=np.array([start]), deterministic=True)
-            observations.append(getattr(policy, "last_input", None)
-                                if getattr(policy, "last_input", None) is not None else obs[None])
+            network_input = getattr(policy, "last_input", None)  # a residual policy's
+            observations.append(obs[None] if network_input is None else network_input)
             obs, _, terminated, truncated, _ = env.step(action.reshape(-1))
             start = False
             if terminated or truncated:
