@@ -152,6 +152,32 @@ def test_watchdog_stops_the_axis_when_the_heartbeat_stops() -> None:
         assert not state.error and state.velocity_mm_s < -50.0
 
 
+def test_a_stalled_plc_task_pauses_its_clock_instead_of_tripping_its_watchdog() -> None:
+    """A host stall of the PLC's task (here: its lock held for 300 ms, as the interpreter lock
+    of a loaded machine holds it) while the PC feeds the heartbeat on time: the task resumes
+    from now, its clock paused, and the watchdog does not halt the axis. (A task that caught
+    up 300 cycles in one burst saw one heartbeat for all of them, a watchdog trip.)"""
+    stall_s = 0.3
+    with VirtualPlc(REFERENCE, port=0) as plc, \
+            SafeAxis(_open(plc, timeout_s=2.0), REFERENCE) as safe:
+        safe.enable()
+        before = safe.read_state().plc_cycle
+        stall = threading.Timer(0.2, lambda: (plc.lock.acquire(), time.sleep(stall_s),
+                                              plc.lock.release()))
+        stall.start()
+        # The steps that wait for the held lock run late; then the loop goes on at 50 Hz.
+        ControlLoop(safe, lambda s, k: 20.0, STEP_S).run(duration_s=1.0)
+        stall.join()
+        state = safe.read_state()
+        assert not state.error, state.error_id
+        assert plc.overruns >= 1
+        # The stall's cycles never ran: the PLC's clock is behind the wall clock by about as
+        # much as the stall took (less the few cycles a task catches up).
+        stalled_cycles = stall_s / REFERENCE.timing.plc_cycle_s
+        assert plc.paused_cycles >= 0.8 * stalled_cycles
+        assert state.plc_cycle - before < 1.35 / REFERENCE.timing.plc_cycle_s - 0.8 * stalled_cycles
+
+
 @pytest.mark.parametrize("position_mm", [480.0, 20.0])
 def test_hostile_callback_never_reaches_the_plc_unclamped(position_mm: float) -> None:
     hostile = [math.nan, math.inf, -math.inf, 1e6, -1e6, "fast", None, 1e300]

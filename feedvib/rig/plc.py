@@ -33,6 +33,10 @@ _ADS_TYPES = {"LREAL": ("ADST_REAL64", "<d", 0.0), "BOOL": ("ADST_BIT", "<?", Fa
               "UDINT": ("ADST_UINT32", "<I", 0)}
 _ADSERR_DEVICE_ERROR = 0x700
 _ADSERR_SYMBOL_NOT_FOUND = 0x710
+MAX_CATCH_UP_CYCLES = 10
+"""A task this many cycles behind the wall clock or fewer catches up (a late wake-up); one
+further behind resumes from now, the cycles lost to the stall never run (like a TwinCAT task
+whose cycle was exceeded, which starts its next cycle late instead of running two)."""
 DEFAULT_ADS_TCP_PORT = 48898
 """TCP port of an ADS router; clients reach the virtual PLC with the default settings."""
 
@@ -104,7 +108,10 @@ class VirtualPlc:
         self.received_commands: deque[float] = deque(maxlen=100_000)
         """Every velocity command written over ADS, as received (before the PLC's clamp)."""
         self.overruns = 0
-        """Wake-ups that found the task more than 10 cycles behind the wall clock."""
+        """Wake-ups that found the task more than :data:`MAX_CATCH_UP_CYCLES` behind the wall
+        clock (a host stall); the PLC's time paused for each instead of running a burst."""
+        self.paused_cycles = 0
+        """PLC cycles the host stalls took from the task and that were never run."""
         self.task_error: BaseException | None = None
         self.task_failed = threading.Event()
         self._vars: dict[str, Any] = {}
@@ -275,8 +282,17 @@ class VirtualPlc:
         try:
             while self._running:
                 due = int((time.perf_counter() - t0) / dt)
-                if due - done > 10:
+                behind = due - done
+                if behind > MAX_CATCH_UP_CYCLES:
+                    # The host stalled the task (GIL, scheduler, a page-in): pause the PLC's
+                    # time rather than catch up. A burst of cycles that all see the inputs of
+                    # one moment is a stretch of PLC time without a new heartbeat: past the
+                    # watchdog's 100 cycles it halted an axis whose PC had fed it on time,
+                    # and a long burst under the lock delays the ADS answers past the timeout.
                     self.overruns += 1
+                    self.paused_cycles += behind - 1
+                    t0 += (behind - 1) * dt
+                    due = done + 1
                 while done < due and self._running:
                     with self.lock:
                         self._read_inputs()
