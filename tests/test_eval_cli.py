@@ -30,6 +30,7 @@ def policy_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from feedvib.train.weights import save_policy_file
 
     run = tmp_path_factory.mktemp("runs") / "tiny"
+    run.mkdir()
     env = FeedDriveVecEnv(CFG, n_envs=4, seed=0)
     model = FastRecurrentPPO("MlpLstmPolicy", env, n_steps=32, batch_size=64, n_epochs=1,
                              seed=0, device="cpu",
