@@ -142,5 +142,6 @@ def run(duration_s: float = 60.0) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 60.0
-    print(json.dumps(run(seconds), indent=2))
+    from benchmarks.run import run_one
+
+    run_one("ads", duration_s=float(sys.argv[1]) if len(sys.argv) > 1 else 60.0)

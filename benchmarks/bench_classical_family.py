@@ -248,6 +248,6 @@ def run() -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    import json
+    from benchmarks.run import run_one
 
-    print(json.dumps(run()["summary"], indent=2))
+    run_one("classical_family")

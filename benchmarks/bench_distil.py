@@ -112,3 +112,9 @@ def run() -> dict[str, Any]:
                       "settling; ONNX ≤ 1e-5 from torch over a move; only "
                       "Gemm/MatMul/Add/Tanh/Relu",
             "passed": passed}
+
+
+if __name__ == "__main__":
+    from benchmarks.run import run_one
+
+    run_one("distil")

@@ -207,4 +207,6 @@ def run() -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    print(json.dumps(run(), indent=2))
+    from benchmarks.run import run_one
+
+    run_one("eval")

@@ -103,3 +103,9 @@ def run() -> dict[str, Any]:
         "lstm": f"{layers}x{hidden}",
         "passed": bool(max_diff <= 1e-5 and speedup >= 3.0 and median <= 0.5),
     }
+
+
+if __name__ == "__main__":
+    from benchmarks.run import run_one
+
+    run_one("export")

@@ -15,9 +15,7 @@
 from __future__ import annotations
 
 import os
-import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -158,7 +156,6 @@ def run() -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    import json
+    from benchmarks.run import run_one
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    print(json.dumps(run(), indent=2))
+    run_one("fit")

@@ -110,4 +110,6 @@ def run() -> dict:
 
 
 if __name__ == "__main__":
-    print(json.dumps(run(), indent=2))
+    from benchmarks.run import run_one
+
+    run_one("fullrate")

@@ -96,3 +96,9 @@ def run() -> dict:
         "passed": bool(test.success_rate >= 0.95
                        and test.median_settling_s <= zvd.median_settling_s),
     }
+
+
+if __name__ == "__main__":
+    from benchmarks.run import run_one
+
+    run_one("learning")

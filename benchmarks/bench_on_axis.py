@@ -138,3 +138,9 @@ def run() -> dict[str, Any]:
         "setup_s": round(init_s, 1), "loop_wall_s": round(loop_s, 1),
         "passed": reached is not None and reached["axis_total_s"] / 60.0 <= BUDGET_MIN,
     }
+
+
+if __name__ == "__main__":
+    from benchmarks.run import run_one
+
+    run_one("on_axis")

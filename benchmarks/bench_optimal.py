@@ -91,3 +91,9 @@ def run() -> dict[str, Any]:
         "passed": bool(solve["optimal"]["solve_cpu_mean_s"] < SOLVE_TARGET_S
                        and best_ratio_min >= 1.0),
     }
+
+
+if __name__ == "__main__":
+    from benchmarks.run import run_one
+
+    run_one("optimal")

@@ -33,7 +33,6 @@ shaper's; ≤ 600,000 steps and ≤ 5 CPU minutes per training run.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import shutil
@@ -393,4 +392,6 @@ def run() -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    print(json.dumps(run()["summary"], indent=2))
+    from benchmarks.run import run_one
+
+    run_one("policy_family")

@@ -13,7 +13,6 @@ reported, and lose no sample.
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 from pathlib import Path
@@ -126,4 +125,6 @@ def run() -> dict:
 
 
 if __name__ == "__main__":
-    print(json.dumps(run(), indent=2))
+    from benchmarks.run import run_one
+
+    run_one("record_ads")

@@ -97,3 +97,9 @@ def run() -> dict:
         "single_env_vs_pendulum": round(single / pendulum_rate, 3),
         "passed": bool(fast >= 1_000_000 and single >= 20_000),
     }
+
+
+if __name__ == "__main__":
+    from benchmarks.run import run_one
+
+    run_one("rig")

@@ -151,3 +151,9 @@ def run() -> dict:
                        and results["tuned"]["fast_steps_per_cpu_s"] >= 2000.0),
     })
     return results
+
+
+if __name__ == "__main__":
+    from benchmarks.run import run_one
+
+    run_one("train")

@@ -160,6 +160,6 @@ def run() -> dict:
 
 
 if __name__ == "__main__":
-    import json
+    from benchmarks.run import run_one
 
-    print(json.dumps(run(), indent=2))
+    run_one("vision")
