@@ -107,6 +107,10 @@ def test_eval_sim_cli_writes_report_and_json(policy_run: Path, rig_file: Path,
     assert image is not None and image.shape[0] > 300
     md = (report / "report.md").read_text()
     assert "| optimal |" in md and "robustness.png" in md
+    # The ratio column is named after what it divides by (the limit when the truth is known).
+    for table in data["tables"]:
+        assert table["reference"] in ("limit", "optimal")
+        assert f"| method | ok | t50 s | t90 s | ×{table['reference']} |" in md
     # Every condition names its best classical method: the fastest settling ≥ 98 %.
     assert "policy vs best classical — nominal:" in md and "+20%:" in md
     for table in data["tables"]:

@@ -75,13 +75,13 @@ def summary_tables(result: EvalResult) -> list[Any]:
     """Rich tables of every plant, for the terminal."""
     from rich.table import Table as RichTable
 
-    from feedvib.evaluate.report import COLUMNS, table_rows, table_title
+    from feedvib.evaluate.report import column_titles, table_rows, table_title
 
     out = []
     for table in result.tables:
         rich = RichTable(title=table_title(result, table), title_justify="left")
         rich.add_column("method", style="bold")
-        for title, _, _ in COLUMNS:
+        for title in column_titles(table):
             rich.add_column(title, justify="right")
         for row in table_rows(table):
             rich.add_row(*row)

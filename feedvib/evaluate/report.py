@@ -35,7 +35,7 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("ok", "success_rate", "pct"),
     ("t50 s", "settling_median_s", ".2f"),
     ("t90 s", "settling_p90_s", ".2f"),
-    ("×lim", "settling_ratio_to_limit", ".2f"),
+    ("×ref", "settling_ratio_to_limit", ".2f"),
     ("resid mm", "residual_mean_mm", ".3f"),
     ("peak mm", "peak_deflection_mean_mm", ".3f"),
     ("err mm", "final_error_abs_mean_mm", ".3f"),
@@ -43,8 +43,9 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("inf50 ms", "inference_p50_ms", ".3f"),
     ("inf99 ms", "inference_p99_ms", ".3f"),
 )
-LEGEND = ("ok = success rate; t50/t90 = settling time median/p90 over settled moves; ×lim = "
-          "median settling time ÷ the reference's; resid = residual vibration (peak |deflection| "
+LEGEND = ("ok = success rate; t50/t90 = settling time median/p90 over settled moves; "
+          "×limit, ×optimal = median settling time ÷ that of the optimal move solved on the true "
+          "plant (limit) or on the model (optimal); resid = residual vibration (peak |deflection| "
           "once the commanded motion has come to rest), mean; peak = peak |deflection|, mean; "
           "err = |final position error|, mean; flt = faulted moves; inf50/inf99 = policy "
           "inference time per step, p50/p99.")
@@ -58,6 +59,14 @@ def _fmt(value: Any, fmt: str) -> str:
     if fmt == "d":
         return str(int(value))
     return format(value, fmt)
+
+
+def column_titles(table: Table) -> list[str]:
+    """The column titles of one table after ``method``: the ratio column is named after the
+    table's reference (``×limit`` in simulation, ``×optimal`` over ADS, where the true plant
+    is unknown)."""
+    ratio = f"×{table.reference}" if table.reference else "×ref"
+    return [ratio if title == "×ref" else title for title, _, _ in COLUMNS]
 
 
 def table_rows(table: Table) -> list[list[str]]:
@@ -130,7 +139,7 @@ def markdown(result: EvalResult, images: dict[str, str]) -> str:
                          + (" (the optimal move solved on the true plant)."
                             if table.reference == "limit" else " (the model's optimal move)."))
             lines.append("")
-        header = ["method", *(title for title, _, _ in COLUMNS)]
+        header = ["method", *column_titles(table)]
         lines.append("| " + " | ".join(header) + " |")
         lines.append("|" + "|".join("---" if i == 0 else "---:" for i in range(len(header)))
                      + "|")
