@@ -20,7 +20,8 @@ within 20 axis minutes.
 
 Environment overrides: ``FEEDVIB_ONAXIS_QUICK=1`` (a shortened run: 150k initial steps, two
 rounds of 6 moves and 60k steps), ``FEEDVIB_ONAXIS_ROUNDS``, ``FEEDVIB_ONAXIS_MOVES``,
-``FEEDVIB_ONAXIS_ROUND_STEPS``, ``FEEDVIB_ONAXIS_STEPS``.
+``FEEDVIB_ONAXIS_ROUND_STEPS``, ``FEEDVIB_ONAXIS_STEPS``, ``FEEDVIB_ONAXIS_SET="key=value ..."``
+(training settings of the rounds, over the initial policy's: ``train --ads --set``).
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ def run() -> dict[str, Any]:
     from feedvib.onaxis.rounds import train_on_axis
     from feedvib.plant.params import nominal_params
     from feedvib.rig.plc import VirtualPlc
-    from feedvib.train.config import TrainConfig
+    from feedvib.train.config import TrainConfig, parse_settings
     from feedvib.train.ppo_lstm import train
 
     quick = os.environ.get("FEEDVIB_ONAXIS_QUICK") == "1"
@@ -83,6 +84,7 @@ def run() -> dict[str, Any]:
     rounds = _env_int("FEEDVIB_ONAXIS_ROUNDS", 2 if quick else 4)
     moves = _env_int("FEEDVIB_ONAXIS_MOVES", 6 if quick else 10)
     round_steps = _env_int("FEEDVIB_ONAXIS_ROUND_STEPS", 60_000 if quick else 150_000)
+    round_settings = parse_settings(os.environ.get("FEEDVIB_ONAXIS_SET", "").split())
     shutil.rmtree(RUNS, ignore_errors=True)
     RUNS.mkdir(parents=True)
 
@@ -106,7 +108,7 @@ def run() -> dict[str, Any]:
         options = OnAxisOptions(rig=plc.client_config(), init=init, output=RUNS / "on-axis",
                                 rounds=rounds, moves_per_round=moves,
                                 steps_per_round=round_steps, seed=7, truth=truth,
-                                minutes=BUDGET_MIN)
+                                minutes=BUDGET_MIN, settings=round_settings)
         result = train_on_axis(options)
     loop_s = time.perf_counter() - started
     rows = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
@@ -122,7 +124,7 @@ def run() -> dict[str, Any]:
         "truth": {"modes_hz": [m.freq_hz for m in truth.modes],
                   "gains": [m.gain for m in truth.modes]},
         "settings": {"rounds": rounds, "moves_per_round": moves, "steps_per_round": round_steps,
-                     "budget_min": BUDGET_MIN},
+                     "budget_min": BUDGET_MIN, "round_settings": round_settings},
         "rounds": [{"round": r["round"], "axis_min": r["axis_total_s"] / 60.0,
                     "success_rate": r["success_rate"],
                     "settling_median_s": r["settling_median_s"],
