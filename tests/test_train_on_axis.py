@@ -9,6 +9,7 @@ axis stopped, the recording readable and the run resumable.
 from __future__ import annotations
 
 import dataclasses
+import json
 import threading
 import time
 from pathlib import Path
@@ -20,7 +21,7 @@ from feedvib.cli import main
 from feedvib.config import reference_rig, to_toml
 from feedvib.errors import DeviceError, InputError
 from feedvib.evaluate.inference import LstmPolicy
-from feedvib.onaxis.options import OnAxisOptions
+from feedvib.onaxis.options import ROUND_SETTINGS, OnAxisOptions
 from feedvib.onaxis.rounds import read_rounds, train_on_axis
 from feedvib.policy_file import read_policy_file
 from feedvib.recording.reader import load_recording
@@ -128,6 +129,9 @@ def test_rounds_refit_train_from_the_last_policy_and_resume(init_run: Path,
     assert rows[0]["policy"] == str(init_run)
     assert rows[1]["policy"] == str(out / "round-00" / "run")
     assert (out / "round-00" / "run" / "policy.json").is_file()
+    # The round trained with the rounds' own settings over the initial policy's.
+    trained = json.loads((out / "round-00" / "run" / "config.json").read_text())
+    assert trained["train"]["mode_freq_margin"] == ROUND_SETTINGS["mode_freq_margin"]
     assert (out / "rounds.png").read_bytes()[:4] == b"\x89PNG"
     assert [e["move"] for e in events if e["event"] == "move"] == [1, 2, 3, 1, 2, 3]
     # The fit found the axis's true frequency, not the rig file's 12 Hz.

@@ -18,6 +18,18 @@ axis_total_s), ``round`` (the row), ``fit`` (round, recordings), ``done``; and t
 own dicts (``start``, ``step``, ``end``, see :class:`~feedvib.train.callbacks.ProgressHook`)."""
 
 
+ROUND_SETTINGS: dict[str, Any] = {"mode_freq_margin": 0.05}
+"""Training settings of every round over the initial policy's own (``--set`` overrides them).
+
+A round's surrogate is fitted from this axis's own stints (within 0.1 % of its modes), so the
+rounds randomise the frequencies by ±5 % instead of the ±20 % that a surrogate-only policy needs
+against a model nothing has checked. Measured with ``benchmarks/bench_on_axis.py`` (the same
+moves per round in every run; settling ÷ the optimal move on the true plant, rounds 1–4, one run
+each; residual policy on the nominal optimal move): ±20 %, two runs, 1.21, 1.19, 1.21, 1.22 and
+1.26, 1.15, 1.25, 1.20 (never ≤ 1.15); ±5 % 1.24, 1.13, 1.15, 1.19 (≤ 1.15 after 1.8 axis
+minutes); ±5 % without randomised episodes 1.26, 1.21, 1.14, 1.15. A policy for an axis whose
+structure drifts (payload, tool) keeps ±20 % with ``--set mode_freq_margin=0.2``."""
+
 
 @dataclass(frozen=True)
 class OnAxisOptions:
@@ -42,7 +54,8 @@ class OnAxisOptions:
     seed: int = 0
     resume: bool = False
     settings: dict[str, Any] = field(default_factory=dict)
-    """Training settings over the initial policy's own (``--set KEY=VALUE``)."""
+    """Training settings over the initial policy's own and :data:`ROUND_SETTINGS`
+    (``--set KEY=VALUE``)."""
     truth: RigConfig | None = None
     """The axis's true plant, when known (a virtual PLC's rig): settling ÷ the optimal move
     solved on it (in simulation, no axis time)."""

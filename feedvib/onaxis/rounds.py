@@ -42,7 +42,7 @@ from typing import Any
 
 from feedvib.errors import ConfigError, DeviceError, InputError, OutputError
 from feedvib.evaluate.records import MoveRecord, plan_moves
-from feedvib.onaxis.options import OnAxisOptions, OnAxisResult, Progress
+from feedvib.onaxis.options import ROUND_SETTINGS, OnAxisOptions, OnAxisResult, Progress
 from feedvib.onaxis.stint import limit_settling_s, run_stint
 
 STATE_FILE = "on_axis.json"
@@ -268,6 +268,7 @@ def _fit_and_train(options: OnAxisOptions, row: dict[str, Any], rows: list[dict[
         shutil.rmtree(run_dir)  # a training cut short: start it again from the same policy
     start_policy = _policy_of_round(options, k)
     fields = init_settings(load_policy(start_policy).meta)
+    fields.update(ROUND_SETTINGS)
     fields.update(options.settings)
     fields.update(run_dir=str(run_dir), surrogate_path=str(surrogate_path),
                   rig_path=None, seed=options.seed + k, total_steps=options.steps_per_round)
