@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from feedvib.config import RandomizeParams, reference_rig
-from feedvib.control.feedforward import MovePlanner
+from feedvib.control.feedforward import planner_for
 from feedvib.control.policies import make_policy
 from feedvib.train.build import deployable_policy
 from feedvib.train.callbacks import read_csv
@@ -56,7 +56,7 @@ def run() -> dict:
     curve = read_csv(RUN_DIR / "eval.csv")
     model = FastRecurrentPPO.load(RUN_DIR / "best_model.zip", device="cpu")
     # A residual policy (the default) runs with its plans, each held-out move's own.
-    planner = None if config.feedforward == "none" else MovePlanner(rig)
+    planner = planner_for(rig, config.to_dict())
     test = evaluate_policy_batch(deployable_policy(model, TEST_MOVES, planner), rig,
                                  TEST_MOVES, TEST_SEED)
     zvd = evaluate_policy_batch(make_policy("zvd", reference_rig()), rig, TEST_MOVES, TEST_SEED)

@@ -164,7 +164,7 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
     """Fit rig ``index``, train one run per seed, evaluate everything."""
     import torch
 
-    from feedvib.control.feedforward import MovePlanner
+    from feedvib.control.feedforward import MovePlanner, planner_for
     from feedvib.control.policies import make_policy
     from feedvib.evaluate.batch import PlannedCommands
     from feedvib.train.build import deployable_policy
@@ -187,6 +187,7 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
         "optimal": lambda: PlannedCommands(optimal_plans, model_rig.limits.velocity_mm_s),
     }
     runs = []
+    deployed: dict[tuple[str, float], Any] = {}
     for seed in seeds:
         run_dir = RUNS / f"rig{index}-seed{seed}"
         shutil.rmtree(run_dir, ignore_errors=True)
@@ -197,10 +198,16 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
         result = train(config, rig=model_rig, progress=False)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         model = FastRecurrentPPO.load(run_dir / "best_model.zip", device="cpu")
-        use = planner if config.feedforward != "none" else None
+        # The plan the policy was trained to correct (optimal or robust), each move its own;
+        # one planner per kind and detune, so the seeds share its cached plans.
+        key = (config.feedforward, config.feedforward_detune)
+        if key not in deployed:
+            deployed[key] = (planner if config.feedforward == "optimal"
+                             else planner_for(model_rig, config.to_dict()))
+        use = deployed[key]
         policies[f"rl_seed{seed}"] = lambda m=model, p=use: deployable_policy(m, n_moves, p)
         runs.append({"seed": seed, "steps": result.steps, "train_cpu_s": round(cpu, 1),
-                     "train_wall_s": round(wall, 1),
+                     "train_wall_s": round(wall, 1), "planning_s": round(result.planning_s, 1),
                      "validation_success": _num(result.best_success_rate)})
     table = evaluate_rig(truth, policies, start, target)
     fitted = [{"freq_hz": round(m.freq_hz, 3), "damping": round(m.damping, 4)}

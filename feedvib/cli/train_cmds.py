@@ -76,6 +76,9 @@ def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None,
                       f"{100 * result.success_rate:.1f} %, mean settling "
                       f"{result.mean_settling_s:.2f} s -> "
                       f"{result.policy_path or result.model_path}")
+        if result.planning_s > 0:
+            # Robust plans take about a second each: say where the time before the bar went.
+            console.print(f"feed-forward plans solved in {result.planning_s:.1f} s")
     if result.interrupted:
         console.print(f"resume with: feedvib train -o {run_dir} --resume")
         sys.exit(130)

@@ -2,7 +2,9 @@
 
 A residual policy does not command the axis from scratch. At a move's start it plans the
 time-optimal move on its MODEL (:class:`~feedvib.control.optimal.OptimalPlanner`, the rig or
-surrogate it was trained for) and, every control step, commands that plan's command plus a
+surrogate it was trained for; with ``feedforward=robust`` the
+:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`'s move, calm over ±``detune`` of
+the model's frequencies) and, every control step, commands that plan's command plus a
 learned correction::
 
     action = clip(planned_command / v_max + correction, −1, 1)
@@ -34,6 +36,8 @@ does, so "measured − planned" is what the model did not predict.
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,6 +45,8 @@ import numpy as np
 
 from feedvib.config import RigConfig
 from feedvib.control.optimal import OptimalPlanner
+from feedvib.control.robust_optimal import RobustOptimalPlanner
+from feedvib.errors import ConfigError
 from feedvib.task import (
     DEFLECTION_SCALE_MM,
     OBS_CLIP,
@@ -56,6 +62,12 @@ N_FEATURES = len(FEATURE_NAMES)
 LIMIT_MARGIN_MM = 1.0
 """Plans assume the target lies this far inside a soft limit (the observation does not say
 where the move is; see :class:`~feedvib.control.policies.OptimalPolicy`)."""
+PLAN_KINDS = ("optimal", "robust")
+"""What a plan is: the time-optimal move on the model, or the robust optimal move (at rest
+on the model, calm on plants with the frequencies off by up to ± the detune)."""
+DEFAULT_DETUNE = 0.2
+"""The robust plan's relative frequency half-band unless a policy's settings say otherwise
+(``TrainConfig.feedforward_detune``)."""
 
 
 def feedforward_observation_size(config: RigConfig) -> int:
@@ -81,19 +93,32 @@ class PlannedMove:
 
 
 class MovePlanner:
-    """Time-optimal plans on one model, cached per distance.
+    """Time-optimal (or robust optimal) plans on one model, cached per distance.
 
     :param config: the MODEL (nominal plant, limits, timing, sensors).
     :param distance_grid_mm: training draws its distances from this grid (see
         :func:`distance_grid_mm`); a distance within ``snap_mm`` of a grid value reuses that
         value's plan, so a training run solves each grid distance once.
     :param snap_mm: how close a distance must be to a grid value to share its plan.
+    :param kind: one of :data:`PLAN_KINDS`: ``optimal`` plans with
+        :class:`~feedvib.control.optimal.OptimalPlanner`, ``robust`` with
+        :class:`~feedvib.control.robust_optimal.RobustOptimalPlanner` at ``detune``.
+    :param detune: the robust plan's relative frequency half-band (``robust`` only).
+    :raises ConfigError: an unknown kind, or a detune outside (0, 1) for ``robust``.
     """
 
     def __init__(self, config: RigConfig, distance_grid_mm: np.ndarray | None = None,
-                 snap_mm: float = 1e-3) -> None:
+                 snap_mm: float = 1e-3, kind: str = "optimal",
+                 detune: float = DEFAULT_DETUNE) -> None:
+        if kind not in PLAN_KINDS:
+            raise ConfigError(f"plan kind must be one of {', '.join(PLAN_KINDS)}, got {kind!r}")
         self.config = config
-        self.planner = OptimalPlanner(config)
+        self.kind = kind
+        self.detune = float(detune)
+        self.planner: OptimalPlanner = (RobustOptimalPlanner(config, detune=self.detune)
+                                        if kind == "robust" else OptimalPlanner(config))
+        self.solve_s = 0.0
+        """Wall time spent solving plans so far, s (a robust plan takes about a second)."""
         self.grid_mm = None if distance_grid_mm is None else np.sort(np.abs(distance_grid_mm))
         self.snap_mm = snap_mm
         timing = config.timing
@@ -123,7 +148,9 @@ class MovePlanner:
         if key == 0.0:
             move = PlannedMove(np.zeros(0), np.zeros(1), np.zeros(1))
         else:
+            started = time.perf_counter()
             solved = self.planner.solve(key, room_mm=key + LIMIT_MARGIN_MM)
+            self.solve_s += time.perf_counter() - started
             k = self.cycles_per_step
             cycles = np.arange(solved.n_steps + 1) * k - self.sensor_lag_cycles
             sensed = solved.deflection_mm[np.clip(cycles, 0, len(solved.deflection_mm) - 1)]
@@ -137,6 +164,26 @@ class MovePlanner:
         """Solve every distance's plan now (before a real-time loop or a training run)."""
         for d in np.asarray(distances_mm, dtype=np.float64).reshape(-1):
             self.plan(float(d))
+
+
+def planner_for(config: RigConfig, train: Mapping[str, Any] | None,
+                distance_grid_mm: np.ndarray | None = None) -> MovePlanner | None:
+    """The planner a policy trained with these settings corrects, on ``config`` (its model).
+
+    :param config: the model the policy was trained for.
+    :param train: its training settings (a policy file's ``train`` document or
+        ``TrainConfig.to_dict()``); files from before the feed-forward have none.
+    :param distance_grid_mm: the training grid (None when deployed: every move its own plan).
+    :return: None for a policy that commands the axis alone (``feedforward=none``).
+    :raises ConfigError: an unknown feed-forward kind or a bad detune.
+    """
+    settings = train or {}
+    kind = settings.get("feedforward", "none")
+    if kind == "none":
+        return None
+    # Only robust plans read the detune; files from before it was a setting are never robust.
+    detune = settings.get("feedforward_detune", DEFAULT_DETUNE)
+    return MovePlanner(config, distance_grid_mm, kind=kind, detune=float(detune))
 
 
 def distance_grid_mm(config: RigConfig, n: int) -> np.ndarray:

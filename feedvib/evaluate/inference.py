@@ -125,10 +125,11 @@ class Sb3Policy:
 def load_deployed_policy(path: str | Path) -> Any:
     """The policy of a run folder as it drives the axis, from the weights-only file only.
 
-    A residual policy (trained with ``feedforward=optimal``) comes back as a
+    A residual policy (trained with ``feedforward=optimal`` or ``robust``) comes back as a
     :class:`~feedvib.control.feedforward.FeedforwardPolicy`: it plans each move on the rig
-    recorded in the policy file (the model it was trained for) and adds the network's
-    correction; otherwise the :class:`LstmPolicy` itself.
+    recorded in the policy file (the model it was trained for), with the planner and detune
+    its training settings name, and adds the network's correction; otherwise the
+    :class:`LstmPolicy` itself.
 
     :raises InputError: no usable weights-only file (see :meth:`LstmPolicy.load`), or a
         residual policy whose file lacks its rig.
@@ -151,7 +152,7 @@ def deployed_policy(policy: PolicyFile) -> Any:
     if train.get("feedforward", "none") == "none":
         return network
     from feedvib.config import rig_from_dict
-    from feedvib.control.feedforward import FeedforwardPolicy, MovePlanner
+    from feedvib.control.feedforward import FeedforwardPolicy, planner_for
     from feedvib.errors import ConfigError
 
     if not isinstance(meta.get("rig"), dict):
@@ -161,4 +162,9 @@ def deployed_policy(policy: PolicyFile) -> Any:
         rig = rig_from_dict(meta["rig"], source=str(network.source.path))
     except ConfigError as exc:
         raise InputError(f"{network.source.path}: its rig is unusable ({exc})") from None
-    return FeedforwardPolicy(network, MovePlanner(rig))
+    try:
+        planner = planner_for(rig, train)
+    except ConfigError as exc:
+        raise InputError(f"{network.source.path}: its feed-forward is unusable ({exc})") \
+            from None
+    return FeedforwardPolicy(network, planner)

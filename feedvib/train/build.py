@@ -26,13 +26,14 @@ def policy_saver(config: TrainConfig, rig: RigConfig) -> Any:
 
 
 def make_planner(config: TrainConfig, rig: RigConfig) -> Any:
-    """The feed-forward's planner on the rig's nominal model, every grid distance solved
-    (None without a feed-forward, and for the frame-stacked baselines)."""
+    """The feed-forward's planner on the rig's nominal model (optimal or robust, as
+    ``config.feedforward`` says), every grid distance solved; its ``solve_s`` says how long
+    that took (None without a feed-forward, and for the frame-stacked baselines)."""
     if config.feedforward == "none" or config.algo != "ppo-lstm":
         return None
-    from feedvib.control.feedforward import MovePlanner, distance_grid_mm
+    from feedvib.control.feedforward import distance_grid_mm, planner_for
 
-    planner = MovePlanner(rig, distance_grid_mm(rig, config.feedforward_grid))
+    planner = planner_for(rig, config.to_dict(), distance_grid_mm(rig, config.feedforward_grid))
     planner.plan_all(planner.grid_mm)
     return planner
 

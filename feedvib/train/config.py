@@ -17,7 +17,7 @@ from typing import Any
 
 from feedvib.errors import ConfigError, InputError
 
-FEEDFORWARD_KINDS = ("none", "optimal")
+FEEDFORWARD_KINDS = ("none", "optimal", "robust")
 """Feed-forwards a policy can correct (:mod:`feedvib.control.feedforward`)."""
 BEST_BY = ("return", "success")
 """How a run's evaluations are ranked for ``best_model.zip`` (``TrainConfig.best_by``)."""
@@ -47,8 +47,16 @@ class TrainConfig:
     """Rigs simulated in parallel (one numpy call per step)."""
     feedforward: str = "optimal"
     """``optimal``: the policy corrects the time-optimal move planned on its model (the rig
-    or surrogate), see :mod:`feedvib.control.feedforward`; ``none``: it commands the axis
-    alone, as in the paper. ``ppo-lstm`` only: the frame-stacked baselines command alone."""
+    or surrogate), see :mod:`feedvib.control.feedforward`; ``robust``: it corrects the
+    robust optimal move (:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`, at
+    rest on the model and calm with the frequencies off by ± ``feedforward_detune``);
+    ``none``: it commands the axis alone, as in the paper. ``ppo-lstm`` only: the
+    frame-stacked baselines command alone."""
+    feedforward_detune: float = 0.2
+    """With ``feedforward=robust``: the relative frequency half-band the plan stays calm
+    over (0.2: the ±20 % the family benchmark detunes, where the robust optimal move alone
+    settled every move on every axis at 1.03–1.37× the limit). Training solves one robust
+    plan per grid distance (about a second each); deployed, one per move before the loop."""
     zero_init_correction: bool = True
     """With a feed-forward: the action head's weights and bias start at 0, so a fresh policy
     plays the plan exactly instead of the plan plus its random initial output. On the 4.1 Hz
@@ -225,6 +233,9 @@ class TrainConfig:
         if self.feedforward not in FEEDFORWARD_KINDS:
             raise ConfigError(f"feedforward must be one of {', '.join(FEEDFORWARD_KINDS)}, "
                               f"got {self.feedforward!r}")
+        if not 0.0 < self.feedforward_detune < 1.0:
+            raise ConfigError(f"feedforward_detune must be in (0, 1), got "
+                              f"{self.feedforward_detune}")
         if self.feedforward_grid < 1:
             raise ConfigError(f"feedforward_grid must be ≥ 1, got {self.feedforward_grid}")
         if not 0.0 <= self.best_success_floor <= 1.0:

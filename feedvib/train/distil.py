@@ -325,12 +325,12 @@ def compare_on_moves(policies: dict[str, Any], truth: Any, n_moves: int = 50,
 def deployed_teacher(teacher: PolicyFile, rig: Any) -> Any:
     """The teacher as ``deployed_policy`` runs it, batched: the torch actor, inside the plan
     of a residual policy."""
-    from feedvib.control.feedforward import FeedforwardPolicy, MovePlanner
+    from feedvib.control.feedforward import FeedforwardPolicy, planner_for
 
     network = TorchTeacher(teacher)
-    if (teacher.meta.get("train") or {}).get("feedforward", "none") == "none":
-        return network
-    return FeedforwardPolicy(network, MovePlanner(rig))
+    # The same planner and detune as the deployed policy's (and the training env's).
+    planner = planner_for(rig, teacher.meta.get("train"))
+    return network if planner is None else FeedforwardPolicy(network, planner)
 
 
 @dataclass(frozen=True)

@@ -79,6 +79,9 @@ class TrainResult:
     """``model.zip`` (or the interrupt checkpoint)."""
     policy_path: Path | None = None
     """``policy.json``, the weights-only final policy (None: interrupted, or a baseline)."""
+    planning_s: float = 0.0
+    """Wall time spent solving the feed-forward's grid plans before training, s (0 without
+    a feed-forward; about a second a plan for ``feedforward=robust``)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
@@ -186,6 +189,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
 
     # 3–4. Env and model.
     planner = make_planner(config, rig)
+    planning_s = 0.0 if planner is None else planner.solve_s
     env = make_train_env(config, rig, planner)
     model = (_load_model(config, checkpoint, env) if checkpoint is not None
              else make_model(config, env, tensorboard_log=str(run_dir / "tb")))
@@ -250,7 +254,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                            last.success_rate if last else math.nan,
                            last.mean_settling_s if last else math.nan,
                            last.median_settling_s if last else math.nan,
-                           _best(evaluator), True, path)
+                           _best(evaluator), True, path, planning_s=planning_s)
 
     # 6. Final model, a checkpoint to extend the run from, last evaluation, plots.
     model.save(run_dir / "model.zip")
@@ -264,7 +268,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     return TrainResult(run_dir, config.algo, model.num_timesteps, wall,
                        (model.num_timesteps - start_steps) / max(wall, 1e-9),
                        final.success_rate, final.mean_settling_s, final.median_settling_s,
-                       _best(evaluator), False, run_dir / "model.zip", policy_path)
+                       _best(evaluator), False, run_dir / "model.zip", policy_path,
+                       planning_s)
 
 
 def train_from_options(run_dir: Path, rig_path: Path | None = None,
