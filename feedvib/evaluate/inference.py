@@ -125,7 +125,7 @@ class Sb3Policy:
 def load_deployed_policy(path: str | Path) -> Any:
     """The policy of a run folder as it drives the axis, from the weights-only file only.
 
-    A residual policy (trained with ``feedforward=optimal`` or ``robust``) comes back as a
+    A residual policy (trained with ``feedforward=robust`` or ``optimal``) comes back as a
     :class:`~feedvib.control.feedforward.FeedforwardPolicy`: it plans each move on the rig
     recorded in the policy file (the model it was trained for), with the planner and detune
     its training settings name, and adds the network's correction; otherwise the

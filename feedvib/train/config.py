@@ -2,8 +2,8 @@
 
 The run folder keeps it as ``config.json``; :func:`load_train_config` reads it back for
 ``--resume``. The defaults are the best recipe measured on the family of axes of
-``benchmarks/bench_policy_family.py`` (a residual policy on the time-optimal move, see
-:mod:`feedvib.control.feedforward`); a run takes about 2.5 CPU minutes on this 2-core machine.
+``benchmarks/bench_policy_family.py`` (a residual policy on the robust optimal move, see
+:mod:`feedvib.control.feedforward`); a run takes about 2 CPU minutes on this 2-core machine.
 ``--set feedforward=none`` (with the shaping weights of one's choice) gives the paper's MDP.
 """
 
@@ -45,18 +45,24 @@ class TrainConfig:
     """Seed of the training envs, the network initialisation and the sampling."""
     n_envs: int = 32
     """Rigs simulated in parallel (one numpy call per step)."""
-    feedforward: str = "optimal"
-    """``optimal``: the policy corrects the time-optimal move planned on its model (the rig
-    or surrogate), see :mod:`feedvib.control.feedforward`; ``robust``: it corrects the
-    robust optimal move (:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`, at
-    rest on the model and calm with the frequencies off by ± ``feedforward_detune``);
-    ``none``: it commands the axis alone, as in the paper. ``ppo-lstm`` only: the
-    frame-stacked baselines command alone."""
+    feedforward: str = "robust"
+    """``robust`` (default): the policy corrects the robust optimal move planned on its model
+    (:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`: at rest on the model and
+    calm with the frequencies off by ± ``feedforward_detune``), see
+    :mod:`feedvib.control.feedforward`; ``optimal``: the time-optimal move on the model (the
+    rig or surrogate); ``none``: it commands the axis alone, as in the paper. ``ppo-lstm``
+    only: the frame-stacked baselines command alone. On the eight family axes (seed 0)
+    ``robust`` settled every move at ±20 % (``optimal``: 52 % and 2 % on two axes) at
+    1.03–1.37× the limit (``optimal``: 1.00–1.29×); the deployed model was the plan alone
+    (the step-0 evaluation) on seven of them."""
     feedforward_detune: float = 0.2
     """With ``feedforward=robust``: the relative frequency half-band the plan stays calm
     over (0.2: the ±20 % the family benchmark detunes, where the robust optimal move alone
     settled every move on every axis at 1.03–1.37× the limit). Training solves one robust
-    plan per grid distance (about a second each); deployed, one per move before the loop."""
+    plan per grid distance (0.2–0.5 s each on the family's axes: 10–33 s for the 64 of the
+    default grid); deployed, one per move before the loop. At 0.1 the policy was slower on the
+    slow axes (4.1 Hz: 1.46× against 1.37× the limit) and settled 38–58 % of the moves at
+    −20 % on three of four axes, where at 0.2 it settled all of them."""
     zero_init_correction: bool = True
     """With a feed-forward: the action head's weights and bias start at 0, so a fresh policy
     plays the plan exactly instead of the plan plus its random initial output. On the 4.1 Hz
