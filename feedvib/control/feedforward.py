@@ -9,11 +9,13 @@ learned correction::
 
     action = clip(planned_command / v_max + correction, −1, 1)
 
-On the model the plan alone is the physical limit (rest at the target, no residual vibration);
-the correction is there for what the model gets wrong: another frequency or damping, a mode it
-lacks, commands that land a PLC cycle late. A correction of 0 plays the plan, so a freshly
-initialised policy (whose mean action is ≈ 0) starts at the optimal move instead of at a
-random walk, and learning only has to keep the moves that the plan already gets right.
+On the model the optimal plan alone is the physical limit (rest at the target, no residual
+vibration); the robust one also rests there, a little later, and stays calm with the
+frequencies off by ± the detune. The correction is there for what the model gets wrong:
+another frequency or damping, a mode it lacks, commands that land a PLC cycle late. A
+correction of 0 plays the plan, so a freshly initialised policy (whose mean action is ≈ 0)
+starts at the planned move instead of at a random walk, and learning only has to keep the
+moves that the plan already gets right.
 
 The policy sees the task's observation (:mod:`feedvib.task`) followed by
 :data:`FEATURE_NAMES`, the plan's view of the same step:
