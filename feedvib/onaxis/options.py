@@ -18,12 +18,13 @@ axis_total_s), ``round`` (the row), ``fit`` (round, recordings), ``done``; and t
 own dicts (``start``, ``step``, ``end``, see :class:`~feedvib.train.callbacks.ProgressHook`)."""
 
 
-ROUND_SETTINGS: dict[str, Any] = {"mode_freq_margin": 0.05}
+ROUND_SETTINGS: dict[str, Any] = {"mode_freq_margin": 0.05, "feedforward_detune": 0.05}
 """Training settings of every round over the initial policy's own (``--set`` overrides them).
 
 A round's surrogate is fitted from this axis's own stints (within 0.1 % of its modes), so the
 rounds randomise the frequencies by ±5 % instead of the ±20 % that a surrogate-only policy needs
-against a model nothing has checked. Measured with ``benchmarks/bench_on_axis.py`` (the same
+against a model nothing has checked, and a robust plan (``feedforward=robust``) is planned for
+the same ±5 %. Measured with ``benchmarks/bench_on_axis.py`` (the same
 moves per round in every run; settling ÷ the optimal move on the true plant, rounds 1–4, one run
 each; residual policy on the nominal optimal move): ±20 %, two runs, 1.21, 1.19, 1.21, 1.22 and
 1.26, 1.15, 1.25, 1.20 (never ≤ 1.15); ±5 % 1.24, 1.13, 1.15, 1.19 (≤ 1.15 after 1.8 axis
