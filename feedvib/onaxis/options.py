@@ -24,12 +24,12 @@ ROUND_SETTINGS: dict[str, Any] = {"mode_freq_margin": 0.05, "feedforward_detune"
 A round's surrogate is fitted from this axis's own stints (within 0.1 % of its modes), so the
 rounds randomise the frequencies by ±5 % instead of the ±20 % that a surrogate-only policy needs
 against a model nothing has checked, and a robust plan (``feedforward=robust``) is planned for
-the same ±5 %. Measured with ``benchmarks/bench_on_axis.py`` (the same
-moves per round in every run; settling ÷ the optimal move on the true plant, rounds 1–4, one run
-each; residual policy on the nominal optimal move): ±20 %, two runs, 1.21, 1.19, 1.21, 1.22 and
-1.26, 1.15, 1.25, 1.20 (never ≤ 1.15); ±5 % 1.24, 1.13, 1.15, 1.19 (≤ 1.15 after 1.8 axis
-minutes); ±5 % without randomised episodes 1.26, 1.21, 1.14, 1.15. A policy for an axis whose
-structure drifts (payload, tool) keeps ±20 % with ``--set mode_freq_margin=0.2``."""
+the same ±5 %. Measured with ``benchmarks/bench_on_axis.py`` (single runs; settling ÷ the
+optimal move on the true plant, rounds 1–4; the README has every row): with the robust plan,
+±5 % gave 1.33 (9 of 10 settled), 1.18, 1.20, 1.16 and the initial policy's ±20 % 1.17, 1.31,
+1.25, 1.34; with the time-optimal plan, ±5 % gave 1.24, 1.13, 1.15, 1.19 and ±20 % 1.26, 1.15,
+1.25, 1.20. A policy for an axis whose structure drifts (payload, tool) keeps ±20 % with
+``--set mode_freq_margin=0.2 feedforward_detune=0.2``."""
 
 
 @dataclass(frozen=True)
