@@ -48,6 +48,7 @@ def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None,
     With --ads it learns on the axis: each round runs the policy on seeded moves through
     the safety envelope (logged to an MCAP file), refits the surrogate from every round's
     recording and trains on it in simulation from the policy (rounds.csv, rounds.png).
+    The rounds randomise the frequencies by ±5 %, not ±20 % (--set overrides).
 
     \b
     Example:
