@@ -25,7 +25,7 @@ import pytest
 from feedvib.ads.sim_axis import SimAxis
 from feedvib.cli import main
 from feedvib.config import ModeParams, reference_rig, to_toml
-from feedvib.recording import RecordingWriter
+from feedvib.recording import RecordingWriter, load_recording
 from feedvib.recording.programs import make_program
 from feedvib.recording.recorder import record_axis
 from feedvib.surrogate.data import from_recording
@@ -147,9 +147,13 @@ def test_two_modes_recorded_over_real_ads_at_full_rate(tmp_path, capsys) -> None
         plc.wait(timeout=30)
     recorded = json.loads(capsys.readouterr().out)
     assert recorded["axis_sampling"] == "plc_cycle"
-    # Every cycle of the 20 s (the loop runs 1000 steps of 20 cycles), unless a stall of the
-    # machine outlasted the buffer (then the gap is counted, and still small).
-    assert recorded["axis"] + recorded["overrun_cycles"] >= 999 * 20
+    # Every cycle of the PLC's time, unless a stall of the machine outlasted the buffer (then
+    # the gap is counted, and still small). The 1000 steps of 20 cycles span 20 s of it, less
+    # what a stall of the PLC's own task paused its clock for (docs/design.md §5).
+    cycles = load_recording(path).axis["plc_cycle"].to_numpy()
+    assert recorded["axis"] == len(cycles)
+    assert len(cycles) + recorded["overrun_cycles"] == cycles[-1] - cycles[0] + 1
+    assert len(cycles) + recorded["overrun_cycles"] >= 0.9 * 1000 * 20
     assert recorded["overrun_cycles"] < 1000
     main(["fit", str(path), "-o", str(out), "--json"])  # a failure exits: the test fails
     stdout, stderr = capsys.readouterr()

@@ -140,7 +140,8 @@ def test_record_command_over_ads_with_a_deflection_symbol(tmp_path, capsys, unse
     cycles = rec.axis["plc_cycle"].to_numpy()
     assert len(rec.axis) == result["axis"] == cycles[-1] - cycles[0] + 1
     np.testing.assert_array_equal(np.diff(cycles), 1)
-    assert len(rec.axis) >= 99 * reference_rig().timing.cycles_per_step
+    # The 100 steps span 2 s of PLC time, less the cycles a host stall paused it for.
+    assert len(rec.axis) >= 99 * reference_rig().timing.cycles_per_step - plc.paused_cycles
     assert len(rec.deflection) == len(rec.axis)
     assert set(rec.deflection["source"]) == {"MAIN.fDeflection"}
     # Axis and deflection come from the same sum-read: same PLC cycles.
