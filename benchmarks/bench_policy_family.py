@@ -185,8 +185,13 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
         **{name: make_policy(name, model_rig) for name in CLASSICAL if name != "optimal"},
         "optimal": lambda: PlannedCommands(optimal_plans, model_rig.limits.velocity_mm_s),
     }
+    # The plan the policies were trained to correct (optimal or robust; the same settings for
+    # every seed), each move its own: one planner, so the seeds share its cached plans (and the
+    # optimal one those of the optimal baseline).
+    trained = {**TrainConfig().to_dict(), **settings}
+    rl_planner = planner if trained["feedforward"] == "optimal" else \
+        planner_for(model_rig, trained)
     runs = []
-    deployed: dict[tuple[str, float], Any] = {}
     for seed in seeds:
         run_dir = RUNS / f"rig{index}-seed{seed}"
         shutil.rmtree(run_dir, ignore_errors=True)
@@ -197,14 +202,8 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
         result = train(config, rig=model_rig, progress=False)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         model = FastRecurrentPPO.load(run_dir / "best_model.zip", device="cpu")
-        # The plan the policy was trained to correct (optimal or robust), each move its own;
-        # one planner per kind and detune, so the seeds share its cached plans.
-        key = (config.feedforward, config.feedforward_detune)
-        if key not in deployed:
-            deployed[key] = (planner if config.feedforward == "optimal"
-                             else planner_for(model_rig, config.to_dict()))
-        use = deployed[key]
-        policies[f"rl_seed{seed}"] = lambda m=model, p=use: deployable_policy(m, n_moves, p)
+        policies[f"rl_seed{seed}"] = lambda m=model, p=rl_planner: deployable_policy(m, n_moves,
+                                                                                   p)
         runs.append({"seed": seed, "steps": result.steps, "train_cpu_s": round(cpu, 1),
                      "train_wall_s": round(wall, 1), "planning_s": round(result.planning_s, 1),
                      "validation_success": _num(result.best_success_rate)})
