@@ -332,3 +332,68 @@ def test_learning_rate_anneals_to_zero_over_the_run() -> None:
     assert model.policy.optimizer.param_groups[0]["lr"] <= 0.25 * config.learning_rate + 1e-12
     constant = make_model(dataclasses.replace(config, anneal_learning_rate=False), env)
     assert constant.lr_schedule(0.0) == pytest.approx(config.learning_rate)
+
+
+def test_final_error_reported_at_an_episodes_end_is_the_carriages_distance_to_its_target(
+        ) -> None:
+    """An axis commanded to stand still ends where it started: its final error is exactly
+    start − target for every move, and the batch evaluation averages its magnitude."""
+    rig = reference_rig().replace(task=TaskParams(horizon_steps=15))
+    env = FeedDriveVecEnv(rig, 4, seed=3)
+    env.reset()
+    start, target = env.batch.start_mm.copy(), env.batch.target_mm.copy()
+    for _ in range(rig.task.horizon_steps):
+        _, _, dones, infos = env.step(np.zeros(4))
+    assert dones.all()
+    np.testing.assert_allclose([info["final_error_mm"] for info in infos], start - target,
+                               atol=1e-9)
+
+    class StandStill:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros(len(obs)), state
+
+    result = evaluate_policy_batch(StandStill(), rig, 4, seed=3)
+    assert result.final_error_abs_mean_mm == pytest.approx(float(np.mean(np.abs(start - target))))
+
+
+def test_best_model_ranking_puts_models_that_stop_short_below_those_that_reach_the_target(
+        tmp_path) -> None:
+    """A model that enters the 1 %-of-distance tolerance early by braking short has the better
+    return; above the final-error bound it still ranks below one that stops on target. An
+    eval.csv from before the final-error column keeps its header when a resumed run appends."""
+    import csv
+
+    from feedvib.train.callbacks import EVAL_FIELDS, PeriodicEval, _append_row, read_csv
+
+    short = {"success_rate": 1.0, "mean_settling_s": 0.8, "mean_return": -40.0,
+             "final_error_mm": 0.37}
+    on_target = {"success_rate": 1.0, "mean_settling_s": 0.9, "mean_return": -45.0,
+                 "final_error_mm": 0.03}
+    rig = reference_rig()
+    bounded = PeriodicEval(tmp_path / "a", rig, 100, 4, 0, final_error_bound_mm=0.1)
+    unbounded = PeriodicEval(tmp_path / "b", rig, 100, 4, 0)
+    assert bounded._key(*on_target.values()) > bounded._key(*short.values())
+    assert unbounded._key(*short.values()) > unbounded._key(*on_target.values())
+    # Below the success floor, success still ranks first.
+    failing = {**on_target, "success_rate": 0.5}
+    assert bounded._key(*short.values()) > bounded._key(*failing.values())
+    with pytest.raises(ConfigError, match="best_final_error_mm"):
+        TrainConfig(best_final_error_mm=0.0).validate()
+
+    run = tmp_path / "old"
+    run.mkdir()
+    old_fields = tuple(f for f in EVAL_FIELDS if f != "final_error_abs_mean_mm")
+    _append_row(run / "eval.csv", old_fields, {"steps": 1000, "success_rate": 1.0,
+                                               "mean_settling_s": 1.0, "median_settling_s": 1.0,
+                                               "mean_return": -50.0, "wall_s": 1.0})
+    _append_row(run / "eval.csv", EVAL_FIELDS, {"steps": 2000, "success_rate": 1.0,
+                                                "mean_settling_s": 0.8, "median_settling_s": 0.8,
+                                                "mean_return": -40.0, "wall_s": 2.0,
+                                                "final_error_abs_mean_mm": 0.37})
+    with (run / "eval.csv").open(newline="") as fh:
+        assert tuple(next(csv.reader(fh))) == old_fields
+    columns = read_csv(run / "eval.csv")
+    np.testing.assert_array_equal(columns["mean_return"], [-50.0, -40.0])
+    resumed = PeriodicEval(run, rig, 100, 4, 0, final_error_bound_mm=0.1)
+    # The old rows carry no final error: they count as within the bound.
+    assert resumed.best_key == resumed._key(1.0, 0.8, -40.0)

@@ -75,7 +75,8 @@ def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None,
         console.print(f"{'interrupted' if result.interrupted else 'trained'} {result.steps} "
                       f"steps ({result.steps_per_s:.0f} steps/s): success "
                       f"{100 * result.success_rate:.1f} %, mean settling "
-                      f"{result.mean_settling_s:.2f} s -> "
+                      f"{result.mean_settling_s:.2f} s, final error "
+                      f"{result.final_error_abs_mean_mm:.2f} mm -> "
                       f"{result.policy_path or result.model_path}")
         if result.planning_s > 0:
             # Robust plans take about a second each: say where the time before the bar went.

@@ -80,6 +80,8 @@ class FeedDriveVecEnv(VecEnv):
                 "TimeLimit.truncated": True,
                 "is_success": bool(result.goal[i]),
                 "settling_time_s": float(settling[i]),
+                # The carriage's true position against the target, as eval's metric has it.
+                "final_error_mm": float(batch.plant.position_mm[i] - batch.target_mm[i]),
                 "episode": {"r": float(batch.episode_return[i]), "l": int(batch.steps[i]),
                             "t": 0.0},
             }

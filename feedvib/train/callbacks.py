@@ -31,19 +31,28 @@ from feedvib.train.config import BEST_BY
 from feedvib.train.evaluation import TrainEvalResult, evaluate_policy_batch
 
 EVAL_FIELDS = ("steps", "success_rate", "mean_settling_s", "median_settling_s", "mean_return",
-               "wall_s")
+               "final_error_abs_mean_mm", "wall_s")
 TRAINING_FIELDS = ("steps", "episode_reward", "mean_abs_deflection_mm", "max_abs_deflection_mm",
                    "mean_abs_command_mm_s", "entropy_loss")
 
 
 def _append_row(path: Path, fields: tuple[str, ...], row: dict[str, Any]) -> None:
-    """Append one CSV row, writing the header when the file is new."""
+    """Append one CSV row, writing the header when the file is new.
+
+    An existing file keeps its own header (a run resumed from an older version of feedvib
+    goes on with the columns it has), so the rows stay aligned with it.
+    """
     new = not path.exists()
+    if not new:
+        with path.open(newline="", encoding="utf-8") as fh:
+            header = next(csv.reader(fh), None)
+        fields = tuple(header) if header else fields
+        new = not header
     with path.open("a", newline="", encoding="utf-8") as fh:
         writer = csv.DictWriter(fh, fieldnames=fields)
         if new:
             writer.writeheader()
-        writer.writerow({k: row[k] for k in fields})
+        writer.writerow({k: row.get(k, "") for k in fields})
 
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:
@@ -120,9 +129,10 @@ class PeriodicEval(BaseCallback):
     """Evaluates on held-out moves every ``every_steps``; keeps the best model.
 
     Better means, with ``best_by="return"`` (default), a higher success rate up to
-    ``success_floor`` and then a higher mean return of the task's reward (−1 per step outside
-    the goal: the time to settle, a failed move counting the whole horizon); with
-    ``best_by="success"``, a higher success rate, ties broken by a shorter mean settling time.
+    ``success_floor``, then a mean |final position error| within ``final_error_bound_mm``, then
+    a higher mean return of the task's reward (−1 per step outside the goal: the time to
+    settle, a failed move counting the whole horizon); with ``best_by="success"``, a higher
+    success rate, ties broken by a shorter mean settling time.
 
     :param run_dir: the run folder (``eval.csv``, ``best_model.zip``).
     :param config: the rig the moves are drawn on.
@@ -135,7 +145,9 @@ class PeriodicEval(BaseCallback):
     :param distance_grid_mm: draw the moves' distances from these values (as training does).
     :param nominal_share: fraction of the moves on the nominal plant (as training has).
     :param best_by: ``return`` or ``success``, see above.
-    :param success_floor: with ``return``: the success rate from which the return alone ranks.
+    :param success_floor: with ``return``: the success rate from which precision and return rank.
+    :param final_error_bound_mm: with ``return``: an evaluation whose moves stop further from
+        their targets than this on average ranks below every one that stops closer.
     :param save_policy: ``save_policy(model, model_path)`` after each save of
         ``best_model.zip``: writes its weights-only file (``best_policy.json``), what
         deployment reads.
@@ -147,12 +159,13 @@ class PeriodicEval(BaseCallback):
                  distance_grid_mm: np.ndarray | None = None,
                  save_policy: Callable[[Any, Path], Any] | None = None,
                  nominal_share: float = 0.0, best_by: str = "return",
-                 success_floor: float = 0.98) -> None:
+                 success_floor: float = 0.98, final_error_bound_mm: float = math.inf) -> None:
         super().__init__()
         if best_by not in BEST_BY:
             raise ConfigError(f"best_by must be one of {', '.join(BEST_BY)}, got {best_by!r}")
         self.best_by = best_by
         self.success_floor = success_floor
+        self.final_error_bound_mm = final_error_bound_mm
         self.nominal_share = nominal_share
         self.deployable = deployable
         self.distance_grid_mm = distance_grid_mm
@@ -165,15 +178,17 @@ class PeriodicEval(BaseCallback):
         self.frame_stack = frame_stack
         self.last: TrainEvalResult | None = None
         self.last_steps = -1
-        self.best_key = (-math.inf, -math.inf)
+        self.best_key: tuple[float, ...] = (-math.inf, -math.inf, -math.inf)
         self._next_eval = 0
         self._start = time.perf_counter()
         previous = read_csv(run_dir / "eval.csv")
         if previous:
             # On resume the best so far is the best of the rows already written.
-            self.best_key = max(self._key(success, settle, ret) for success, settle, ret in
+            final_error = previous.get("final_error_abs_mean_mm",
+                                       np.full(len(previous["steps"]), math.nan))
+            self.best_key = max(self._key(*row) for row in
                                 zip(previous["success_rate"], previous["mean_settling_s"],
-                                    previous["mean_return"], strict=True))
+                                    previous["mean_return"], final_error, strict=True))
 
     def _on_training_start(self) -> None:
         if self.deployable is not None and self.num_timesteps == 0:
@@ -200,11 +215,14 @@ class PeriodicEval(BaseCallback):
             "steps": self.num_timesteps, "success_rate": result.success_rate,
             "mean_settling_s": result.mean_settling_s,
             "median_settling_s": result.median_settling_s, "mean_return": result.mean_return,
+            "final_error_abs_mean_mm": round(result.final_error_abs_mean_mm, 4),
             "wall_s": round(time.perf_counter() - self._start, 2)})
         self.logger.record("eval/success_rate", result.success_rate)
         self.logger.record("eval/mean_settling_s", result.mean_settling_s)
         self.logger.record("eval/mean_return", result.mean_return)
-        key = self._key(result.success_rate, result.mean_settling_s, result.mean_return)
+        self.logger.record("eval/final_error_abs_mean_mm", result.final_error_abs_mean_mm)
+        key = self._key(result.success_rate, result.mean_settling_s, result.mean_return,
+                        result.final_error_abs_mean_mm)
         if key > self.best_key:
             self.best_key = key
             self.model.save(self.run_dir / "best_model.zip")
@@ -213,13 +231,17 @@ class PeriodicEval(BaseCallback):
         return result
 
 
-    def _key(self, success_rate: float, mean_settling_s: float,
-             mean_return: float) -> tuple[float, float]:
-        """The ordering of evaluations (larger is better), see the class docstring."""
+    def _key(self, success_rate: float, mean_settling_s: float, mean_return: float,
+             final_error_mm: float = math.nan) -> tuple[float, ...]:
+        """The ordering of evaluations (larger is better), see the class docstring.
+
+        An unknown final error (a row from an older eval.csv) counts as within the bound.
+        """
         settle = mean_settling_s if math.isfinite(mean_settling_s) else math.inf
         if self.best_by == "return":
-            return (min(success_rate, self.success_floor), mean_return)
-        return (success_rate, -settle)
+            precise = not final_error_mm > self.final_error_bound_mm
+            return (min(success_rate, self.success_floor), float(precise), mean_return)
+        return (success_rate, -settle, 0.0)
 
 
 class ExplorationSchedule(BaseCallback):

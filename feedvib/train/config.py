@@ -211,6 +211,13 @@ class TrainConfig:
     floor the plan alone (step 0: 93 % of the validation moves, those on a detuned plant
     failing) outranked every trained model on the 12.9 Hz family rig by half a step of mean
     return."""
+    best_final_error_mm: float = 0.1
+    """With ``best_by=return``: among the evaluations at ``best_success_floor``, those whose
+    moves stop further than this from their targets on average (mm) rank below every one that
+    stops closer. Why: the goal's position tolerance is 1 % of the distance, and the return
+    rewards entering it early, so a model that brakes short of the target by a few tenths of
+    a millimetre outranked the plan alone (0.37 mm mean on the 22.6 Hz family rig, 0.38 mm in
+    a ``make demo``); a machine tool expects its target."""
     checkpoint_every_steps: int = 60_000
     """Save a resumable checkpoint every this many steps."""
     torch_threads: int = 1
@@ -247,6 +254,9 @@ class TrainConfig:
         if not 0.0 <= self.best_success_floor <= 1.0:
             raise ConfigError(f"best_success_floor must be in [0, 1], got "
                               f"{self.best_success_floor}")
+        if not self.best_final_error_mm > 0:
+            raise ConfigError(f"best_final_error_mm must be positive, got "
+                              f"{self.best_final_error_mm}")
         if self.best_by not in BEST_BY:
             raise ConfigError(f"best_by must be one of {', '.join(BEST_BY)}, got "
                               f"{self.best_by!r}")

@@ -39,6 +39,9 @@ class TrainEvalResult:
     """Mean residual vibration (docs/design.md §7) as the observations show it: peak |measured
     deflection| at the control steps from the first step inside the position tolerance on,
     mm (moves that never arrive are left out; NaN when none arrived)."""
+    final_error_abs_mean_mm: float = float("nan")
+    """Mean |carriage position − target| at the episode's end over all moves, mm (NaN when
+    the episodes did not report it)."""
 
 
 def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int,
@@ -87,9 +90,11 @@ def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int
     # Every rig ends its episode on the same (last) step: the horizon is fixed.
     assert bool(np.all(dones)), "all evaluation episodes end together at the horizon"
     result = summarize_episodes(np.array([info["is_success"] for info in infos]),
-                       np.array([info["settling_time_s"] for info in infos]), returns)
+                                np.array([info["settling_time_s"] for info in infos]), returns)
     residual = float(np.mean(residual_mm[arrived])) if arrived.any() else float("nan")
-    return dataclasses.replace(result, residual_mean_mm=residual)
+    final_error = float(np.mean([abs(info["final_error_mm"]) for info in infos]))
+    return dataclasses.replace(result, residual_mean_mm=residual,
+                               final_error_abs_mean_mm=final_error)
 
 
 def summarize_episodes(success: np.ndarray, settling_s: np.ndarray, returns: np.ndarray

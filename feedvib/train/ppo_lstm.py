@@ -82,6 +82,8 @@ class TrainResult:
     planning_s: float = 0.0
     """Wall time spent solving the feed-forward's grid plans before training, s (0 without
     a feed-forward; about a second a plan for ``feedforward=robust``)."""
+    final_error_abs_mean_mm: float = float("nan")
+    """Mean |final position error| of the final model's held-out moves, mm."""
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
@@ -216,7 +218,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                              partial(deployable_policy, planner=planner),
                              distance_grid_mm=None if planner is None else planner.grid_mm,
                              save_policy=save_policy, nominal_share=config.nominal_share,
-                             best_by=config.best_by, success_floor=config.best_success_floor)
+                             best_by=config.best_by, success_floor=config.best_success_floor,
+                             final_error_bound_mm=config.best_final_error_mm)
     checkpoints = Checkpoints(run_dir, config.checkpoint_every_steps)
     stats_every = config.n_steps * config.n_envs if config.algo in ("ppo-lstm", "ppo") \
         else 10 * config.n_envs * rig.task.horizon_steps
@@ -269,7 +272,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                        (model.num_timesteps - start_steps) / max(wall, 1e-9),
                        final.success_rate, final.mean_settling_s, final.median_settling_s,
                        _best(evaluator), False, run_dir / "model.zip", policy_path,
-                       planning_s)
+                       planning_s, final.final_error_abs_mean_mm)
 
 
 def train_from_options(run_dir: Path, rig_path: Path | None = None,
