@@ -235,3 +235,43 @@ def test_trains_on_a_surrogate_with_its_uncertainty(tmp_path: Path) -> None:
     rig = json.loads((run / "config.json").read_text())["rig"]
     # Domain randomisation over the surrogate's 95 % intervals: 12 Hz ± 20 %.
     np.testing.assert_allclose(rig["randomize"]["mode_freq_hz"], [[9.6, 14.4]])
+
+
+def test_plan_rig_plans_on_the_model_while_the_episodes_run_on_another_plant(
+        tmp_path: Path) -> None:
+    """Learning on an axis: the episodes run on its plant (here 20 % softer), the plan is the
+    model's. The step-0 evaluation (a zero correction: the plan alone) equals the model's plan
+    played on the axis's plant by the evaluation's own code path, and differs from the plan
+    solved on the axis itself; the weights-only file records the model it plans on."""
+    import dataclasses
+
+    from feedvib.control.feedforward import FeedforwardPolicy, distance_grid_mm, planner_for
+    from feedvib.errors import ConfigError
+    from feedvib.train.evaluation import evaluate_policy_batch
+
+    model_rig = reference_rig()
+    axis = model_rig.replace(modes=(dataclasses.replace(model_rig.modes[0], freq_hz=9.6),))
+    settings = {**TINY, "plot_moves": 0, "feedforward": "optimal", "mode_freq_margin": 0.0,
+                "nominal_share": 1.0, "eval_episodes": 8}
+
+    class NoCorrection:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros((len(obs), 1), np.float32), state
+
+    step0 = {}
+    for name, plan_rig in (("model", model_rig), ("axis", None)):
+        run = tmp_path / name
+        config = TrainConfig(run_dir=str(run), total_steps=600, seed=1, **settings)
+        train(config, rig=axis, progress=False, plan_rig=plan_rig)
+        step0[name] = read_csv(run / "eval.csv")["mean_return"][0]
+    planner = planner_for(model_rig, config.to_dict(),
+                          distance_grid_mm(model_rig, config.feedforward_grid))
+    expected = evaluate_policy_batch(FeedforwardPolicy(NoCorrection(), planner, 8), axis, 8,
+                                     config.eval_seed, distance_grid_mm=planner.grid_mm,
+                                     nominal_share=1.0)
+    assert step0["model"] == pytest.approx(expected.mean_return, abs=1e-9)
+    assert step0["model"] != pytest.approx(step0["axis"], abs=0.5)
+    recorded = read_policy_file(tmp_path / "model" / "best_policy.json").meta["rig"]
+    assert recorded["modes"][0]["freq_hz"] == pytest.approx(12.0)
+    with pytest.raises(ConfigError, match="plan_rig"):
+        train(config, resume=True, plan_rig=model_rig)

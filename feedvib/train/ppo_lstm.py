@@ -131,7 +131,8 @@ def with_freq_margin(rig: RigConfig, margin: float) -> RigConfig:
 
 def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = False,
           progress: Callable[[dict[str, Any]], None] | None = None,
-          callbacks: list[Any] | None = None, init: Path | None = None) -> TrainResult:
+          callbacks: list[Any] | None = None, init: Path | None = None,
+          plan_rig: RigConfig | None = None) -> TrainResult:
     """Train a policy for the feed-drive task as ``config`` says.
 
     :param config: the run's settings (``run_dir`` is where everything lands).
@@ -146,6 +147,9 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     :param init: start from the weights of this run folder's (or ``policy.json``'s)
         weights-only policy instead of a fresh network (:func:`init_settings` gives the
         settings it needs); nothing of that run is unpickled. Not with ``resume``.
+    :param plan_rig: plan the feed-forward on this model instead of the training rig, and
+        record it in the weights-only files: for learning on an axis (or a simulation of
+        one), whose plant is the axis's while the plan stays its model's. Not with ``resume``.
     :raises OutputError: the run folder holds a run already and ``resume`` is false.
     :raises InputError: ``resume`` without a resumable run, or a bad surrogate file.
     :raises ConfigError: ``progress`` is neither callable nor None/False (``True``, the old
@@ -169,6 +173,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     )
 
     run_dir = Path(config.run_dir)
+    if plan_rig is not None and resume:
+        raise ConfigError("plan_rig applies to a new run; a resumed run plans on its own rig")
     if init is not None and (resume or config.algo != "ppo-lstm"):
         raise ConfigError("--init starts a new ppo-lstm run from a policy; it does not apply "
                           "to --resume or to the frame-stacked baselines")
@@ -190,7 +196,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     stacked = config.algo != "ppo-lstm"
 
     # 3–4. Env and model.
-    planner = make_planner(config, rig)
+    planner = make_planner(config, plan_rig or rig)
     planning_s = 0.0 if planner is None else planner.solve_s
     env = make_train_env(config, rig, planner)
     model = (_load_model(config, checkpoint, env) if checkpoint is not None
@@ -204,7 +210,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                          f"--steps to continue it")
 
     # 5. Learn.
-    save_policy = None if stacked else policy_saver(config, rig)
+    save_policy = None if stacked else policy_saver(config, plan_rig or rig)
     best_zip = run_dir / "best_model.zip"
     if (save_policy is not None and best_zip.is_file()
             and not policy_path_for_model(best_zip).is_file()):
