@@ -15,6 +15,10 @@ is measured here on the same simulated plant the virtual PLC serves in ``bench_o
    evaluation of the rounds' 10 seeded moves (the same moves each time), with their ratio to
    the optimal move solved on the true plant.
 
+Two exploration settings: the initial policy's own (``init_settings``: log σ where its
+training ended, −4.5), and ``quiet`` (log σ −7, σ ≈ 0.4 mm/s), the largest white velocity
+noise under which most training moves on the family's lightly damped axes still settle.
+
 Axis time counts every training and evaluation episode at the control period (150 steps of
 20 ms = 3 s each); positioning between moves is not counted, so the figures are a lower
 bound (on the virtual PLC the rounds' stints spend about a third more). The result: axis
@@ -47,6 +51,8 @@ RUNS = RESULTS / "on_policy_runs"
 MOVES = 10
 MOVE_SEED = 7
 """The seed of the first stint of ``bench_on_axis``'s rounds: the same 10 moves."""
+VARIANTS = {"inherited": {}, "quiet": {"log_std_init": -7.0, "log_std_final": -7.5}}
+"""Exploration settings over the initial policy's, per variant."""
 
 
 class AxisEvaluation(BaseCallback):
@@ -96,12 +102,12 @@ class AxisEvaluation(BaseCallback):
         row = {"train_steps": int(self.num_timesteps),
                "axis_min": round(episodes * self.episode_s / 60.0, 2),
                "success_rate": float(np.mean([m.success for m in metrics])),
-               "ratio_median": float(np.median(settle) / self.limit_s),
+               "ratio_median": _finite(float(np.median(settle) / self.limit_s)),
                "final_error_abs_mean_mm": float(np.mean([abs(m.final_error_mm)
                                                          for m in metrics]))}
         self.rows.append(row)
         print(f"  {row['axis_min']:6.1f} axis min: {100 * row['success_rate']:.0f} % at "
-              f"{row['ratio_median']:.2f}× the limit", flush=True)
+              f"{row['ratio_median']}× the limit", flush=True)
         return row
 
     def _on_training_start(self) -> None:
@@ -112,6 +118,14 @@ class AxisEvaluation(BaseCallback):
 
     def _on_step(self) -> bool:
         return True
+
+
+def _finite(x: float) -> float | str:
+    return round(x, 4) if math.isfinite(x) else "inf"
+
+
+def _ratio(row: dict[str, Any]) -> float:
+    return math.inf if row["ratio_median"] == "inf" else float(row["ratio_median"])
 
 
 def on_axis_plant(truth: RigConfig) -> RigConfig:
@@ -142,44 +156,54 @@ def run() -> dict[str, Any]:
     horizon = truth.task.horizon_steps
     episode_s = horizon * truth.timing.control_step_s
     steps = int(budget_min * 60.0 / episode_s) * horizon
-    fields = init_settings(load_policy(init / "best_policy.json").meta)
-    fields.update(run_dir=str(RUNS / "on-policy"), surrogate_path=None, rig_path=None, seed=7,
-                  total_steps=steps, n_envs=n_envs, n_steps=horizon,
-                  batch_size=min(fields.get("batch_size", 1200), n_envs * horizon),
-                  mode_freq_margin=0.0, nominal_share=1.0, eval_every_steps=10 * steps,
-                  eval_episodes=MOVES, checkpoint_every_steps=10 * steps)
-    config = train_config_from_dict(fields)
-    evaluation = AxisEvaluation(truth, model, config.to_dict(), n_envs)
-    t1 = time.perf_counter()
-    train(config, rig=on_axis_plant(truth), progress=False, callbacks=[evaluation],
-          init=init / "best_policy.json", plan_rig=model)
-    learn_s = time.perf_counter() - t1
-    rows = evaluation.rows
-    reached = next((r for r in rows if r["success_rate"] >= TARGET_SUCCESS
-                    and r["ratio_median"] <= TARGET_RATIO), None)
-    best = min(rows, key=lambda r: (-r["success_rate"], r["ratio_median"]))
+    base = init_settings(load_policy(init / "best_policy.json").meta)
+    curves: dict[str, Any] = {}
+    learn_s = 0.0
+    for name, overrides in VARIANTS.items():
+        print(f"- on-policy, {name} exploration", flush=True)
+        fields = {**base, **overrides}
+        fields.update(run_dir=str(RUNS / name), surrogate_path=None, rig_path=None, seed=7,
+                      total_steps=steps, n_envs=n_envs, n_steps=horizon,
+                      batch_size=min(fields.get("batch_size", 1200), n_envs * horizon),
+                      mode_freq_margin=0.0, nominal_share=1.0, eval_every_steps=10 * steps,
+                      eval_episodes=MOVES, checkpoint_every_steps=10 * steps)
+        config = train_config_from_dict(fields)
+        evaluation = AxisEvaluation(truth, model, config.to_dict(), n_envs)
+        t1 = time.perf_counter()
+        train(config, rig=on_axis_plant(truth), progress=False, callbacks=[evaluation],
+              init=init / "best_policy.json", plan_rig=model)
+        learn_s += time.perf_counter() - t1
+        rows = evaluation.rows
+        reached = next((r for r in rows if r["success_rate"] >= TARGET_SUCCESS
+                        and _ratio(r) <= TARGET_RATIO), None)
+        curves[name] = {
+            "exploration": overrides or "the initial policy's",
+            "curve": rows,
+            "best": min(rows, key=lambda r: (-r["success_rate"], _ratio(r))),
+            "after_the_first_update": rows[1] if len(rows) > 1 else None,
+            "last": rows[-1],
+            "target_reached_at_axis_min": reached["axis_min"] if reached else None,
+        }
     rounds_file = RESULTS / "on_axis.json"
     rounds = json.loads(rounds_file.read_text()).get("rounds") \
         if rounds_file.is_file() else None
-    plot(rows, rounds, RESULTS / "on_policy.png")
+    plot(curves, rounds, RESULTS / "on_policy.png")
+    first = next(iter(curves.values()))["curve"][0]
     return {
         "quick": quick,
         "model_modes_hz": [m.freq_hz for m in model.modes],
         "truth_modes_hz": [m.freq_hz for m in truth.modes],
         "settings": {"initial_steps": init_steps, "episodes_per_update": n_envs,
                      "axis_min_budget": budget_min, "moves_per_evaluation": MOVES},
-        "limit_settling_s": evaluation.limit_s,
-        "curve": rows,
-        "surrogate_only": rows[0],
-        "best": best,
+        "surrogate_only": first,
+        "variants": curves,
         "target": {"success": TARGET_SUCCESS, "ratio": TARGET_RATIO},
-        "target_reached_at_axis_min": reached["axis_min"] if reached else None,
         "rounds_of_train_ads": rounds,
         "setup_s": round(init_s, 1), "learn_wall_s": round(learn_s, 1),
     }
 
 
-def plot(rows: list[dict[str, Any]], rounds: list[dict[str, Any]] | None, path: Path) -> Path:
+def plot(curves: dict[str, Any], rounds: list[dict[str, Any]] | None, path: Path) -> Path:
     """Ratio to the limit and success against axis minutes, with the rounds when known."""
     import matplotlib
 
@@ -187,11 +211,13 @@ def plot(rows: list[dict[str, Any]], rounds: list[dict[str, Any]] | None, path: 
     import matplotlib.pyplot as plt
 
     fig, (ax_ratio, ax_ok) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    minutes = [r["axis_min"] for r in rows]
     cap = 3.0
-    ax_ratio.plot(minutes, [min(r["ratio_median"], cap) for r in rows], "o-", ms=3,
-                  label="on-policy PPO updates")
-    ax_ok.plot(minutes, [100 * r["success_rate"] for r in rows], "o-", ms=3)
+    for name, curve in curves.items():
+        rows = curve["curve"]
+        minutes = [r["axis_min"] for r in rows]
+        ax_ratio.plot(minutes, [min(_ratio(r), cap) for r in rows], "o-", ms=3,
+                      label=f"on-policy PPO updates, {name} exploration")
+        ax_ok.plot(minutes, [100 * r["success_rate"] for r in rows], "o-", ms=3)
     if rounds:
         rm = [r["axis_min"] for r in rounds]
         ax_ratio.plot(rm, [min(r["settling_ratio_to_limit"] or cap, cap) for r in rounds],
