@@ -116,10 +116,26 @@ class TimingParams:
     """PLC task cycle and physics step, s."""
     control_step_s: float = 0.020
     """Agent (control) step, s; a whole number of PLC cycles."""
+    command_lead_s: float | None = None
+    """On a PLC with the optional command cycle (``ads.symbols.command_cycle``): how long
+    after the PLC cycle of the state it read the PC's command takes effect, s (a whole number
+    of PLC cycles, shorter than the control step; None: half the control step). The PC keeps
+    these cycles a whole control step apart, so the drive sees every command change exactly
+    one control step after the last, however the PC's write jitters, as long as it arrives
+    within the lead. On the virtual PLC beside two busy processes a 5 ms lead left 727 of
+    about 1,800 commands late (applied on arrival), 10 ms none."""
 
     def validate(self) -> None:
         _positive("timing.plc_cycle_s", self.plc_cycle_s)
         _positive("timing.control_step_s", self.control_step_s)
+        if self.command_lead_s is None:
+            return
+        lead = self.command_lead_s / self.plc_cycle_s
+        if not 0.0 <= self.command_lead_s < self.control_step_s or abs(lead - round(lead)) > 1e-6:
+            raise ConfigError(
+                f"timing.command_lead_s ({self.command_lead_s}) must be a whole number of PLC "
+                f"cycles ({self.plc_cycle_s}), at least 0 and shorter than the control step "
+                f"({self.control_step_s})")
         ratio = self.control_step_s / self.plc_cycle_s
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ConfigError(
@@ -131,6 +147,13 @@ class TimingParams:
     def cycles_per_step(self) -> int:
         """PLC cycles in one control step."""
         return round(self.control_step_s / self.plc_cycle_s)
+
+    @property
+    def command_lead_cycles(self) -> int:
+        """``command_lead_s`` in PLC cycles (half a control step when None)."""
+        if self.command_lead_s is None:
+            return self.cycles_per_step // 2
+        return round(self.command_lead_s / self.plc_cycle_s)
 
 
 @dataclass(frozen=True)
@@ -282,6 +305,8 @@ class SymbolNames:
     error_id: str = "MAIN.nErrorId"
     samples: str = "MAIN.aSamples"
     """Optional ring buffer of the PLC's last cycles' samples (see feedvib.plc.symbols)."""
+    command_cycle: str = "MAIN.nCommandCycle"
+    """Optional PC→PLC cycle from which the written command applies (see feedvib.plc.symbols)."""
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):

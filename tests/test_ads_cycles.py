@@ -42,3 +42,25 @@ def test_sample_buffer_rows_sort_across_the_wrap() -> None:
     # Without unwrapping the raw counter sorts the wrapped rows first: the bug this prevents.
     raw = sample_rows(ring.ravel())
     assert raw[0, 0] == 0 and raw[-1, 0] == UDINT_WRAP - 1
+
+
+def test_command_schedule_keeps_a_step_grid_through_read_jitter_and_re_anchors_on_drift(
+        ) -> None:
+    from feedvib.ads.cycles import CommandSchedule
+
+    schedule = CommandSchedule(step_cycles=20, lead_cycles=10)
+    # Reads jitter by up to ±3 cycles around a 20-cycle grid: the commands stay on it.
+    reads = 1000 + 20 * np.arange(8) + np.array([0, 2, -3, 1, 3, -2, 0, 1])
+    cycles = [schedule.next(int(r)) for r in reads]
+    assert cycles == [1010 + 20 * k for k in range(8)] and schedule.anchors == 1
+    # A missed step (the next read 40 cycles on) and a paused PLC (8 cycles short) anchor anew.
+    assert schedule.next(int(reads[-1]) + 40) == int(reads[-1]) + 50
+    assert schedule.next(int(reads[-1]) + 40 + 12) == int(reads[-1]) + 62
+    assert schedule.anchors == 3
+    schedule.reset()
+    assert schedule.next(5000) == 5010 and schedule.anchors == 4
+    # The counter wraps; 0 ("at once") is never a schedule.
+    wrap = CommandSchedule(step_cycles=20, lead_cycles=10)
+    assert wrap.next(2**32 - 15) == 2**32 - 5
+    assert wrap.next(2**32 + 5) == 15
+    assert CommandSchedule(20, 10).next(2**32 - 10) == 1

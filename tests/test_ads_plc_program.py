@@ -120,3 +120,18 @@ def test_st_stopping_speed_equals_feedvib_safety(distance: float, velocity: floa
     plc = _stopping_speed_from_st()(distance, velocity, accel, tau, reaction)
     pc = float(stopping_speed_mm_s(distance, velocity, accel, tau, reaction))
     assert math.isclose(plc, pc, rel_tol=1e-12, abs_tol=1e-9)
+
+
+def test_main_declares_the_optional_command_cycle_and_drives_the_latched_command() -> None:
+    decl_text, body = _pou("MAIN")
+    program, name = CFG.ads.symbols.command_cycle.split(".")
+    assert program == "MAIN"
+    assert _declarations(decl_text)[name][0] == symbols.COMMAND_CYCLE_PLC_TYPE
+    code = re.sub(r"\(\*.*?\*\)", "", body, flags=re.S)
+    # Latched when nCycle reaches it (modulo 2**32) or when it is 0; the checks and the
+    # clamp work on the latched command, never on fSetVelo directly.
+    assert re.search(rf"\({name} = 0\) OR \(\(nCycle - {name}\) < 16#80000000\)", code)
+    assert re.search(r"fLatchedVelo := fSetVelo;", code)
+    assert re.search(r"fCmd := fLatchedVelo;", code)
+    assert not re.search(r"fCmd := fSetVelo;", code)
+    assert "ERR_BAD_COMMAND" in code.split(f"({name} - nCycle)")[1].split("END_IF")[0]

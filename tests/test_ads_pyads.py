@@ -95,10 +95,12 @@ def test_read_state_command_a_move_and_see_it_move(plc: VirtualPlc) -> None:
         moving = safe.read_state()
     elapsed_ms = 1000.0 * (time.perf_counter() - t0)
     assert stats.steps == 25
-    # 100 mm/s from the first command (just after the first step's read) to the last read,
-    # timed by the PLC's 1 ms cycles, less the drive's lag τ·v ≈ 0.8 mm; ±1 mm for the
-    # cycles between a read and its command. (In wall time a loaded machine stretches it.)
-    moved_s = (moving.plc_cycle - seen_cycles[0]) * CFG.timing.plc_cycle_s
+    # 100 mm/s from the first command (scheduled the command lead after the first step's
+    # read) to the last read, timed by the PLC's 1 ms cycles, less the drive's lag
+    # τ·v ≈ 0.8 mm; ±1 mm for a write that arrived after its cycle. (In wall time a loaded
+    # machine stretches it.)
+    lead = CFG.timing.command_lead_cycles
+    moved_s = (moving.plc_cycle - seen_cycles[0] - lead) * CFG.timing.plc_cycle_s
     assert moving.position_mm - first.position_mm == pytest.approx(100.0 * moved_s - 0.8,
                                                                    abs=1.0)
     assert moving.velocity_mm_s == pytest.approx(100.0, abs=1.0)
@@ -381,3 +383,49 @@ def test_every_symbol_name_is_configurable_and_deflection_comes_over_ads() -> No
     # by about a/ω² ≈ 1.8 mm.
     assert abs(noise) < 0.05
     assert peak > 0.5
+
+
+def test_commands_reach_the_drive_a_whole_step_apart_on_the_command_cycle(
+        plc: VirtualPlc) -> None:
+    """Each step's command is scheduled on the PLC's step grid: the drive's command (the
+    sample buffer's last column, every cycle) changes exactly 20 cycles after the last, the
+    first one the lead after the cycle of the state it answered. Only a late write (counted by
+    the PLC) or a new anchor (counted by the client) may break the grid, each for at most two
+    intervals; stop applies at once."""
+    axis = _open(plc)
+    assert axis.has_command_cycle
+    drive: dict[int, float] = {}
+    read_cycles: list[int] = []
+
+    def callback(state, k):
+        read_cycles.append(state.plc_cycle)
+        drive.update((int(row[0]), float(row[4])) for row in state.samples)
+        return 5.0 * (k + 1)  # a new command every step
+
+    with SafeAxis(axis, CFG) as safe:
+        safe.enable()
+        ControlLoop(safe, callback, STEP_S).run(duration_s=1.0)
+        safe.stop()
+        assert plc.snapshot()[0].command_cycle == 0
+    cycles = np.array(sorted(drive))
+    commands = np.array([drive[c] for c in cycles])
+    assert np.all(np.diff(cycles) == 1), "every cycle of the span was read"
+    changes = cycles[1:][np.diff(commands) != 0]
+    intervals = np.diff(changes)
+    lead = CFG.timing.command_lead_cycles
+    disturbed = plc.program.late_commands + axis.schedule.anchors - 1  # the first anchor is due
+    assert len(changes) >= 40
+    assert np.count_nonzero(intervals != CFG.timing.cycles_per_step) <= 2 * disturbed
+    if disturbed == 0:
+        assert changes[0] == read_cycles[0] + lead
+
+
+def test_a_plc_without_the_command_cycle_gets_commands_applied_on_arrival() -> None:
+    with VirtualPlc(CFG, port=0, command_cycle=False) as server:
+        axis = _open(server)
+        assert not axis.has_command_cycle
+        with SafeAxis(axis, CFG) as safe:
+            safe.enable()
+            ControlLoop(safe, lambda state, k: 50.0, STEP_S).run(duration_s=0.2)
+            assert server.snapshot()[0].set_velo_mm_s == 50.0
+            assert server.snapshot()[1].velocity_mm_s > 20.0

@@ -30,10 +30,11 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from feedvib.ads.cycles import CycleCounter, unwrap_cycles
+from feedvib.ads.cycles import CommandSchedule, CycleCounter, unwrap_cycles
 from feedvib.config import RigConfig, validate_net_id
 from feedvib.errors import ConfigError, DeviceError
 from feedvib.plc.symbols import (
+    COMMAND_CYCLE_PLC_TYPE,
     SAMPLE_COLUMNS,
     SAMPLE_SLOTS,
     SAMPLES_PLC_TYPE,
@@ -197,6 +198,13 @@ class PyadsAxis(AxisBase):
         self._samples_name = symbols.samples
         self.has_sample_buffer = False
         """Whether the PLC offers the optional sample buffer (found by :meth:`open`)."""
+        self._command_cycle_name = symbols.command_cycle
+        self.has_command_cycle = False
+        """Whether the PLC offers the optional command cycle (found by :meth:`open`): then
+        every command is scheduled on a grid of whole control steps (:attr:`schedule`)."""
+        self.schedule = CommandSchedule(config.timing.cycles_per_step,
+                                        config.timing.command_lead_cycles)
+        """The command cycles, when the PLC has them (its ``anchors`` count new anchors)."""
         self._conn: Any = None
         self._heartbeat = 0
         self._enabled = False
@@ -228,15 +236,20 @@ class PyadsAxis(AxisBase):
                 self._connect(pyads)
                 connected = True
                 self._check_symbols(pyads)
-                self.has_sample_buffer = self._find_sample_buffer(pyads)
+                self.has_sample_buffer = self._find_optional(
+                    pyads, self._samples_name, "samples", SAMPLES_PLC_TYPE)
+                self.has_command_cycle = self._find_optional(
+                    pyads, self._command_cycle_name, "command_cycle", COMMAND_CYCLE_PLC_TYPE)
+                self.schedule.reset()
                 self._last = self._raw_read()
                 # Reading the PC→PLC symbols once caches their symbol info (pyads shares one
                 # cache for reads and writes), so that every command is a single sum-write;
                 # and our heartbeat continues the PLC's value, so the first step counts as a
                 # change.
                 names = self._names
-                written = self._conn.read_list_by_name([names["set_velo"], names["heartbeat"],
-                                                        names["enable"]])
+                written = self._conn.read_list_by_name(
+                    [names["set_velo"], names["heartbeat"], names["enable"]]
+                    + ([self._command_cycle_name] if self.has_command_cycle else []))
                 self._heartbeat = int(written[names["heartbeat"]])
                 return self
             except (pyads.ADSError, RuntimeError, OSError, DeviceError) as err:
@@ -308,20 +321,19 @@ class PyadsAxis(AxisBase):
                     f"{self.address}: symbol {name!r} (ads.symbols.{fld}) is {plc_type} on the "
                     f"PLC, the contract needs {want}")
 
-    def _find_sample_buffer(self, pyads: Any) -> bool:
-        """Whether the PLC has the optional sample buffer, of the contract's type."""
-        name = self._samples_name
+    def _find_optional(self, pyads: Any, name: str, field: str, plc_type: str) -> bool:
+        """Whether the PLC has the optional symbol ``name`` (``ads.symbols.<field>``), of the
+        contract's type; without it feedvib does without (see feedvib.plc.symbols)."""
         try:
-            symbol = self._conn.get_symbol(name)
-            plc_type = str(symbol.symbol_type).upper().replace(" ", "")
+            found = str(self._conn.get_symbol(name).symbol_type).upper().replace(" ", "")
         except pyads.ADSError as err:
             if getattr(err, "err_code", None) in (0x710, 0x701):
-                return False  # optional: a PLC without it logs each step's own sample
+                return False
             raise
-        if plc_type != SAMPLES_PLC_TYPE.replace(" ", ""):
+        if found != plc_type.replace(" ", ""):
             raise ConfigError(
-                f"{self.address}: symbol {name!r} (ads.symbols.samples) is {plc_type} on the "
-                f"PLC, the contract needs {SAMPLES_PLC_TYPE}; fix it or rename the symbol")
+                f"{self.address}: symbol {name!r} (ads.symbols.{field}) is {found} on the PLC, "
+                f"the contract needs {plc_type}; fix it or rename the symbol")
         return True
 
     # -- AxisIO -------------------------------------------------------------------------------
@@ -373,16 +385,24 @@ class PyadsAxis(AxisBase):
             raise self._lost(err) from None
         return self._last
 
-    def _write(self, velocity_mm_s: float, enabled: bool) -> None:
+    def _write(self, velocity_mm_s: float, enabled: bool, scheduled: bool = False) -> None:
+        """One sum-write; ``scheduled`` puts the command on the step grid, else (stop,
+        enable) it applies at once."""
         conn = self._require()
         self._heartbeat = (self._heartbeat + 1) & 0xFFFFFFFF
         names = self._names
+        values: dict[str, Any] = {names["set_velo"]: float(velocity_mm_s),
+                                  names["heartbeat"]: self._heartbeat,
+                                  names["enable"]: bool(enabled)}
+        if self.has_command_cycle:
+            if scheduled:
+                assert self._last is not None, "open() reads the state first"
+                values[self._command_cycle_name] = self.schedule.next(self._last.plc_cycle)
+            else:
+                self.schedule.reset()
+                values[self._command_cycle_name] = 0
         try:
-            result = conn.write_list_by_name({
-                names["set_velo"]: float(velocity_mm_s),
-                names["heartbeat"]: self._heartbeat,
-                names["enable"]: bool(enabled),
-            })
+            result = conn.write_list_by_name(values)
         except Exception as err:  # noqa: BLE001
             raise self._lost(err) from None
         bad = {k: v for k, v in result.items() if v != "no error"}
@@ -396,9 +416,10 @@ class PyadsAxis(AxisBase):
         """Write the velocity, the next heartbeat and the enable flag in one sum-write.
 
         The value is sent as given: clamping is :class:`~feedvib.ads.safety.SafeAxis`'s job
-        (and the PLC's).
+        (and the PLC's). On a PLC with the command cycle it applies on the step grid
+        (:class:`~feedvib.ads.cycles.CommandSchedule`).
         """
-        self._write(velocity_mm_s, self._enabled)
+        self._write(velocity_mm_s, self._enabled, scheduled=True)
 
     def enable(self) -> None:
         """Enable the drive; a latched PLC fault is cleared first by a disabled cycle."""

@@ -36,6 +36,7 @@ from feedvib.plc.symbols import (
     ERROR_WATCHDOG,
     SAMPLE_COLUMNS,
     SAMPLE_SLOTS,
+    cycle_reached,
 )
 from feedvib.safety import clamp_velocity, stopping_speed_mm_s
 
@@ -53,6 +54,8 @@ class PlcInputs:
     set_velo_mm_s: float = 0.0
     enable: bool = False
     heartbeat: int = 0
+    command_cycle: int = 0
+    """First cycle that drives ``set_velo_mm_s`` (0: at once; see feedvib.plc.symbols)."""
 
 
 @dataclass
@@ -106,6 +109,12 @@ class PlcProgram:
         """PLC cycles since the heartbeat last changed (counted, not summed: no drift)."""
         self._watchdog_cycles = round(config.limits.watchdog_s / self.dt_s)
         self._was_enabled = False
+        self._latched_mm_s = 0.0
+        """The command the drive follows: ``set_velo`` as of its command cycle."""
+        self._seen_command_cycle = 0
+        self.late_commands = 0
+        """Scheduled commands that arrived after their command cycle (applied on arrival, a
+        cycle or more late): the PC's write took longer than ``timing.command_lead_s``."""
         self._target_mm_s = 0.0
         self._no_frames = np.zeros((1, 0))
         self._accel = float(self.plant.params.accel_limit_mm_s2[0])
@@ -141,7 +150,22 @@ class PlcProgram:
         if enable and self._heartbeat_age > self._watchdog_cycles:
             self._fault(ERROR_WATCHDOG)
 
-        raw = float(inp.set_velo_mm_s)
+        # The cycle this call runs publishes nCycle + 1: it drives the written command once
+        # that reaches the command cycle (a PLC's cycle counts up first, then acts).
+        this_cycle = (out.cycle + 1) & _UDINT_MASK
+        scheduled = int(inp.command_cycle) & _UDINT_MASK
+        if not enable:
+            self._latched_mm_s = 0.0  # a new enable never resumes an old command
+        elif scheduled == 0 or cycle_reached(this_cycle, scheduled):
+            if scheduled not in (0, self._seen_command_cycle) and this_cycle != scheduled:
+                self.late_commands += 1
+            self._latched_mm_s = float(inp.set_velo_mm_s)
+        elif ((scheduled - this_cycle) & _UDINT_MASK) > self._watchdog_cycles:
+            # Held this long, the drive would follow an old command while the heartbeat says
+            # the PC is in control.
+            self._fault(ERROR_BAD_COMMAND)
+        self._seen_command_cycle = scheduled
+        raw = self._latched_mm_s
         if not math.isfinite(raw):
             raw = 0.0
             if enable:
@@ -233,8 +257,8 @@ class PlcProgram:
         inp, limits = self.inputs, self.config.limits
         if not (inp.enable and self._was_enabled) or self.outputs.error:
             return False
-        raw, vmax = inp.set_velo_mm_s, limits.velocity_mm_s
-        if not (math.isfinite(raw) and abs(raw) <= vmax):
+        raw, vmax = self._span_command(k), limits.velocity_mm_s
+        if raw is None or not (math.isfinite(raw) and abs(raw) <= vmax):
             return False
         velocity = float(self.plant.velocity_mm_s[0])
         if abs(velocity) > vmax:
@@ -249,15 +273,37 @@ class PlcProgram:
         return (limits.soft_min_mm + self._free_mm + reach <= position
                 <= limits.soft_max_mm - self._free_mm - reach)
 
+    def _span_command(self, k: int) -> float | None:
+        """The command the next ``k`` (enabled) cycles drive, if it is one for all of them:
+        None when a scheduled command takes over inside the span or lies past the watchdog."""
+        inp = self.inputs
+        first = (self.outputs.cycle + 1) & _UDINT_MASK
+        scheduled = int(inp.command_cycle) & _UDINT_MASK
+        if scheduled == 0 or cycle_reached(first, scheduled):
+            return float(inp.set_velo_mm_s)
+        last = (first + k - 1) & _UDINT_MASK
+        ahead = (scheduled - last) & _UDINT_MASK
+        if cycle_reached(last, scheduled) or ahead + k - 1 > self._watchdog_cycles:
+            return None
+        return self._latched_mm_s
+
     def _run_plain(self, k: int) -> None:
         """``k`` plain cycles at once (see :meth:`run`)."""
         inp = self.inputs
+        raw = self._span_command(k)
+        assert raw is not None, "run() checked the span with _plain_for"
+        scheduled = int(inp.command_cycle) & _UDINT_MASK
+        if (scheduled not in (0, self._seen_command_cycle)
+                and cycle_reached((self.outputs.cycle + 1) & _UDINT_MASK, scheduled)
+                and (self.outputs.cycle + 1) & _UDINT_MASK != scheduled):
+            self.late_commands += 1
+        self._seen_command_cycle = scheduled
+        self._latched_mm_s = raw
         if inp.heartbeat != self._last_heartbeat:
             self._last_heartbeat = inp.heartbeat
             self._heartbeat_age = k - 1  # 0 in the first cycle, then one more per cycle
         else:
             self._heartbeat_age += k
-        raw = float(inp.set_velo_mm_s)
         self._target_mm_s = raw
         plant = self._batch_plants.get(k)
         if plant is None:

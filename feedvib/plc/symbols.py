@@ -66,6 +66,29 @@ SAMPLE_COLUMNS = ("cycle", "position_mm", "velocity_mm_s", "deflection_mm", "com
 SAMPLES_PLC_TYPE = f"ARRAY [0..{SAMPLE_SLOTS * len(SAMPLE_COLUMNS) - 1}] OF LREAL"
 """IEC type the PLC declares for the buffer."""
 
+# --- the optional command cycle ----------------------------------------------------------------
+#
+# ``MAIN.nCommandCycle : UDINT`` (``ads.symbols.command_cycle``, PC→PLC, optional), written in
+# the same sum-write as fSetVelo: the PLC keeps driving the previous command until the first
+# cycle whose nCycle reaches it (modulo 2**32), then latches fSetVelo; 0 latches at once (stop,
+# enable, a PC that does not schedule). A PC that reads nCycle = r schedules its command for
+# r + the lead (``timing.command_lead_s``) and keeps those cycles a whole control step apart,
+# so the drive sees each command change exactly one control step after the last, whatever
+# the write's own jitter, where a command applied on arrival lands 1–2 cycles early or late
+# on a loaded PC (and an input shaper's or a planned move's timing is what cancels the
+# vibration). A cycle further ahead than the watchdog is a bad command (ERROR_BAD_COMMAND):
+# the axis would otherwise keep an old command while the heartbeat says the PC is in control.
+# A PLC without the symbol applies every command on arrival.
+
+COMMAND_CYCLE_PLC_TYPE = "UDINT"
+"""IEC type the PLC declares for the command cycle."""
+
+
+def cycle_reached(cycle: int, scheduled: int) -> bool:
+    """Whether counter value ``cycle`` is at or past ``scheduled`` (both modulo 2**32)."""
+    return ((cycle - scheduled) & 0xFFFFFFFF) < 0x80000000
+
+
 # nErrorId values. Small numbers are feedvib's own; a drive/NC fault passes the NC error id
 # through (TwinCAT NC ids start at 0x4000), so the two never collide.
 ERROR_NONE = 0
@@ -74,7 +97,8 @@ ERROR_WATCHDOG = 1
 ERROR_SOFT_LIMIT = 2
 """The axis was outside a soft position limit and moving (or commanded) further out."""
 ERROR_BAD_COMMAND = 3
-"""The velocity command was not a finite number; the PLC used 0."""
+"""The velocity command was not a finite number (the PLC used 0), or its command cycle lay
+further ahead than the watchdog."""
 ERROR_END_STOP = 4
 """The carriage hit the hard end of travel (virtual rig only)."""
 
@@ -82,7 +106,7 @@ ERROR_TEXT: dict[int, str] = {
     ERROR_NONE: "no error",
     ERROR_WATCHDOG: "watchdog: heartbeat stalled, axis ramped to a stop",
     ERROR_SOFT_LIMIT: "soft position limit violated",
-    ERROR_BAD_COMMAND: "velocity command was not finite",
+    ERROR_BAD_COMMAND: "velocity command not finite, or scheduled past the watchdog",
     ERROR_END_STOP: "hard end stop hit",
 }
 

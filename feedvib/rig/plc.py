@@ -91,15 +91,18 @@ class VirtualPlc:
         priority, as a real PLC runs real time (needs root or CAP_SYS_NICE; else normal).
     :param sample_buffer: serve the optional sample ring buffer (``ads.symbols.samples``);
         False serves a PLC without it (the client then logs only each step's own sample).
+    :param command_cycle: serve the optional command cycle (``ads.symbols.command_cycle``);
+        False serves a PLC without it, which applies every command on arrival.
     """
 
     def __init__(self, config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT,
                  host: str = "127.0.0.1", params: PlantBatchParams | None = None,
                  position_mm: float | None = None, seed: int = 0,
                  mjpeg_port: int | None = None, rt_priority: int | None = None,
-                 sample_buffer: bool = True) -> None:
+                 sample_buffer: bool = True, command_cycle: bool = True) -> None:
         self.config = config
         self.sample_buffer = bool(sample_buffer)
+        self.command_cycle = bool(command_cycle)
         self.rt_priority = rt_priority
         self.host, self.port = host, int(port)
         self.program = PlcProgram(config, params, position_mm, seed)
@@ -238,6 +241,10 @@ class VirtualPlc:
             var = cls(name, initial, getattr(constants, ads_type_name), plc_type)
             handler.add_variable(var)
             self._vars[fld] = var
+        if self.command_cycle:
+            var = PLCVariable(symbols.command_cycle, 0, constants.ADST_UINT32, "UDINT")
+            handler.add_variable(var)
+            self._vars["command_cycle"] = var
         if self.sample_buffer:
             var = PLCVariable(symbols.samples, self.program.samples.tobytes(),
                               constants.ADST_REAL64, SAMPLES_PLC_TYPE)
@@ -250,7 +257,9 @@ class VirtualPlc:
         inp, v = self.program.inputs, self._vars
         return PlcInputs(set_velo_mm_s=_decode(v["set_velo"], "<d", inp.set_velo_mm_s),
                          enable=_decode(v["enable"], "<?", inp.enable),
-                         heartbeat=_decode(v["heartbeat"], "<I", inp.heartbeat))
+                         heartbeat=_decode(v["heartbeat"], "<I", inp.heartbeat),
+                         command_cycle=_decode(v["command_cycle"], "<I", inp.command_cycle)
+                         if "command_cycle" in v else 0)
 
     def _read_inputs(self) -> None:
         self.program.inputs = self._written_inputs()
