@@ -68,10 +68,13 @@ def _plc_options(func: object) -> object:
 @click.option("--no-sample-buffer", "no_sample_buffer", is_flag=True,
               help="Serve a PLC without the sample buffer (MAIN.aSamples): recordings then "
                    "hold one sample per control step.")
+@click.option("--no-command-cycle", "no_command_cycle", is_flag=True,
+              help="Serve a PLC without the command cycle (MAIN.nCommandCycle): commands then "
+                   "apply when their write arrives, with its jitter.")
 @json_option
 def serve(rig_path: Path | None, port: int, host: str, mjpeg_port: int | None, seed: int,
           randomize: bool, duration: float | None, rt_priority: int | None,
-          no_sample_buffer: bool, as_json: bool) -> None:
+          no_sample_buffer: bool, no_command_cycle: bool, as_json: bool) -> None:
     """Run the virtual PLC: the simulated rig behind a real ADS server, in real time.
 
     \b
@@ -91,7 +94,7 @@ def serve(rig_path: Path | None, port: int, host: str, mjpeg_port: int | None, s
 
     serve_plc(load_rig_option(rig_path), port=port, host=host, mjpeg_port=mjpeg_port, seed=seed,
               duration_s=duration, on_ready=ready, rt_priority=rt_priority, randomize=randomize,
-              sample_buffer=not no_sample_buffer)
+              sample_buffer=not no_sample_buffer, command_cycle=not no_command_cycle)
 
 
 @rig.command()

@@ -376,7 +376,8 @@ def _decode(var: Any, fmt: str, previous: Any) -> Any:
 def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.0.0.1",
           mjpeg_port: int | None = None, seed: int = 0, duration_s: float | None = None,
           on_ready: Any = None, rt_priority: int | None = None,
-          randomize: bool = False, sample_buffer: bool = True) -> None:
+          randomize: bool = False, sample_buffer: bool = True,
+          command_cycle: bool = True) -> None:
     """Run the virtual PLC until Ctrl-C, SIGTERM or ``duration_s`` (``feedvib rig serve``).
 
     :param on_ready: called with the started :class:`VirtualPlc` (the CLI prints addresses).
@@ -384,6 +385,8 @@ def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.
         instead of its nominal parameters: an axis whose dynamics the tools must find out.
     :param sample_buffer: serve the sample buffer (False: a PLC without it, whose recordings
         hold one sample per control step).
+    :param command_cycle: serve the command cycle (False: a PLC that applies every command
+        on arrival).
     """
     params = None
     if randomize:
@@ -398,7 +401,8 @@ def serve(config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT, host: str = "127.
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _terminate)
     with VirtualPlc(config, port=port, host=host, params=params, mjpeg_port=mjpeg_port,
-                    seed=seed, rt_priority=rt_priority, sample_buffer=sample_buffer) as plc, \
+                    seed=seed, rt_priority=rt_priority, sample_buffer=sample_buffer,
+                    command_cycle=command_cycle) as plc, \
             realtime_process(None):
         # (Short switch interval, and the objects of the start-up frozen out of garbage
         # collection, so a collection never holds the interpreter lock for long.)
