@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import threading
 import time
 from pathlib import Path
@@ -126,6 +127,7 @@ def test_rounds_refit_train_from_the_last_policy_and_resume(init_run: Path,
     rows = read_rounds(out)
     assert [r["round"] for r in rows] == [0, 1] and result.stopped == "rounds"
     assert rows[0]["trained"] and not rows[1]["trained"]
+    assert result.to_dict()["best_policy"] in (rows[0]["policy"], rows[1]["policy"])
     assert rows[0]["policy"] == str(init_run)
     assert rows[1]["policy"] == str(out / "round-00" / "run")
     assert (out / "round-00" / "run" / "policy.json").is_file()
@@ -325,3 +327,17 @@ def test_bad_input_is_one_line_and_exit_2(args: list[str], message: str, init_ru
     assert code == 2, err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], err
+
+
+def test_the_best_stint_settles_the_most_moves_then_the_fastest(tmp_path: Path) -> None:
+    """Training in simulation can make the policy worse on the axis: the result names the
+    stint that did best, not only the last."""
+    from feedvib.onaxis.options import OnAxisResult
+
+    rows = [{"round": k, "policy": f"p{k}", "success_rate": ok, "settling_median_s": s}
+            for k, (ok, s) in enumerate([(1.0, 0.82), (1.0, 0.75), (0.9, 0.50),
+                                         (1.0, math.nan), (1.0, 0.96)])]
+    result = OnAxisResult(tmp_path, rows, "rounds", Path("p4"))
+    assert result.best is rows[1]
+    assert result.to_dict()["best_round"] == 1 and result.to_dict()["best_policy"] == "p1"
+    assert OnAxisResult(tmp_path, [], "rounds", None).best is None

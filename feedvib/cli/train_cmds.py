@@ -106,7 +106,11 @@ def _train_on_axis(net_id: str, rig_path: Path | None, init: Path | None, run_di
     if as_json:
         emit_json(result.to_dict())
     else:
-        last = result.rows[-1]
+        last, best = result.rows[-1], result.best
         console.print(f"{len(result.rows)} stints, {last['axis_total_s'] / 60:.1f} axis min "
                       f"({result.stopped}): success {100 * last['success_rate']:.0f} %, median "
                       f"settling {last['settling_median_s']:.2f} s -> {result.policy}")
+        if best is not None and best is not last:
+            console.print(f"best on the axis: round {best['round']} (success "
+                          f"{100 * best['success_rate']:.0f} %, median settling "
+                          f"{best['settling_median_s']:.2f} s) -> {best['policy']}")

@@ -76,9 +76,23 @@ class OnAxisResult:
     policy: Path | None
     """The last evaluated policy (run folder or policy file)."""
 
+    @property
+    def best(self) -> dict[str, Any] | None:
+        """The stint whose policy did best on the axis: the highest success rate, then the
+        shortest median settling time (None before the first stint). Training in simulation
+        can make a policy worse on the axis, so the last one is not always the one to keep."""
+        def key(row: dict[str, Any]) -> tuple[float, float]:
+            settle = row["settling_median_s"]
+            return (-row["success_rate"], settle if settle == settle else float("inf"))
+
+        return min(self.rows, key=key) if self.rows else None
+
     def to_dict(self) -> dict[str, Any]:
+        best = self.best
         return {"output": str(self.output), "rounds": self.rows, "stopped": self.stopped,
-                "policy": str(self.policy) if self.policy else None}
+                "policy": str(self.policy) if self.policy else None,
+                "best_round": best["round"] if best else None,
+                "best_policy": best["policy"] if best else None}
 
 
 
