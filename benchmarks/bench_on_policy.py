@@ -205,12 +205,9 @@ def run() -> dict[str, Any]:
 
 def plot(curves: dict[str, Any], rounds: list[dict[str, Any]] | None, path: Path) -> Path:
     """Ratio to the limit and success against axis minutes, with the rounds when known."""
-    import matplotlib
+    from feedvib.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_ratio, ax_ok) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig, (ax_ratio, ax_ok) = pyplot().subplots(2, 1, figsize=(8, 6), sharex=True)
     cap = 3.0
     for name, curve in curves.items():
         rows = curve["curve"]
@@ -232,9 +229,7 @@ def plot(curves: dict[str, Any], rounds: list[dict[str, Any]] | None, path: Path
     ax_ok.set_xlabel("axis time, minutes")
     fig.suptitle("Learning on the mismatched axis: axis minutes to the target")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 if __name__ == "__main__":
