@@ -146,8 +146,11 @@ def test_ctrl_c_ends_the_worker_cleanly_with_outputs(tmp_path: Path) -> None:
         while not running and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.5)
             if (run / "study.journal").is_file():
-                study = optuna.load_study(study_name="tune-i",
-                                          storage=_journal(run / "study.journal"))
+                try:
+                    study = optuna.load_study(study_name="tune-i",
+                                              storage=_journal(run / "study.journal"))
+                except KeyError:
+                    continue  # the journal exists, the worker has not recorded the study yet
                 running = any(t.state == optuna.trial.TrialState.RUNNING for t in study.trials)
         assert running, "the worker never started a trial"
         time.sleep(1.0)  # inside model.learn
