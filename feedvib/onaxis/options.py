@@ -3,6 +3,7 @@ did."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,7 +85,7 @@ class OnAxisResult:
         can make a policy worse on the axis, so the last one is not always the one to keep."""
         def key(row: dict[str, Any]) -> tuple[float, float]:
             settle = row["settling_median_s"]
-            return (-row["success_rate"], settle if settle == settle else float("inf"))
+            return (-row["success_rate"], math.inf if math.isnan(settle) else settle)
 
         return min(self.rows, key=key) if self.rows else None
 

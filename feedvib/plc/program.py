@@ -157,8 +157,7 @@ class PlcProgram:
         if not enable:
             self._latched_mm_s = 0.0  # a new enable never resumes an old command
         elif scheduled == 0 or cycle_reached(this_cycle, scheduled):
-            if scheduled not in (0, self._seen_command_cycle) and this_cycle != scheduled:
-                self.late_commands += 1
+            self._count_late(this_cycle, scheduled)
             self._latched_mm_s = float(inp.set_velo_mm_s)
         elif ((scheduled - this_cycle) & _UDINT_MASK) > self._watchdog_cycles:
             # Held this long, the drive would follow an old command while the heartbeat says
@@ -273,6 +272,12 @@ class PlcProgram:
         return (limits.soft_min_mm + self._free_mm + reach <= position
                 <= limits.soft_max_mm - self._free_mm - reach)
 
+    def _count_late(self, this_cycle: int, scheduled: int) -> None:
+        """Count a scheduled command latched in ``this_cycle`` past its own, on its first
+        sight (its write arrived after its command cycle)."""
+        if scheduled not in (0, self._seen_command_cycle) and this_cycle != scheduled:
+            self.late_commands += 1
+
     def _span_command(self, k: int) -> float | None:
         """The command the next ``k`` (enabled) cycles drive, if it is one for all of them:
         None when a scheduled command takes over inside the span or lies past the watchdog."""
@@ -293,10 +298,9 @@ class PlcProgram:
         raw = self._span_command(k)
         assert raw is not None, "run() checked the span with _plain_for"
         scheduled = int(inp.command_cycle) & _UDINT_MASK
-        if (scheduled not in (0, self._seen_command_cycle)
-                and cycle_reached((self.outputs.cycle + 1) & _UDINT_MASK, scheduled)
-                and (self.outputs.cycle + 1) & _UDINT_MASK != scheduled):
-            self.late_commands += 1
+        first = (self.outputs.cycle + 1) & _UDINT_MASK
+        if scheduled == 0 or cycle_reached(first, scheduled):
+            self._count_late(first, scheduled)
         self._seen_command_cycle = scheduled
         self._latched_mm_s = raw
         if inp.heartbeat != self._last_heartbeat:
