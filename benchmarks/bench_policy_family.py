@@ -33,6 +33,7 @@ shaper's; ≤ 600,000 steps and ≤ 5 CPU minutes per training run.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import shutil
@@ -185,12 +186,10 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
         **{name: make_policy(name, model_rig) for name in CLASSICAL if name != "optimal"},
         "optimal": lambda: PlannedCommands(optimal_plans, model_rig.limits.velocity_mm_s),
     }
-    # The plan the policies were trained to correct (optimal or robust; the same settings for
-    # every seed), each move its own: one planner, so the seeds share its cached plans (and the
-    # optimal one those of the optimal baseline).
-    trained = {**TrainConfig().to_dict(), **settings}
-    rl_planner = planner if trained["feedforward"] == "optimal" else \
-        planner_for(model_rig, trained)
+    # The plan each run was trained to correct (``auto`` resolved in its config.json), each
+    # move its own: runs with the same plan share one planner and its cached plans (and the
+    # optimal plan those of the optimal baseline).
+    rl_planners: dict[tuple, Any] = {}
     runs = []
     for seed in seeds:
         run_dir = RUNS / f"rig{index}-seed{seed}"
@@ -202,10 +201,19 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
         result = train(config, rig=model_rig, progress=False)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         model = FastRecurrentPPO.load(run_dir / "best_model.zip", device="cpu")
+        trained = json.loads((run_dir / "config.json").read_text())["train"]
+        key = (trained["feedforward"], trained.get("feedforward_detune"),
+               trained.get("settle_damping", 0.0), trained.get("settle_bandwidth_per_s", 0.0))
+        if key not in rl_planners:
+            made = planner_for(model_rig, trained)
+            rl_planners[key] = (planner.with_settle(made.settle)
+                                if trained["feedforward"] == "optimal" else made)
+        rl_planner = rl_planners[key]
         policies[f"rl_seed{seed}"] = lambda m=model, p=rl_planner: deployable_policy(m, n_moves,
                                                                                    p)
         runs.append({"seed": seed, "steps": result.steps, "train_cpu_s": round(cpu, 1),
                      "train_wall_s": round(wall, 1), "planning_s": round(result.planning_s, 1),
+                     "feedforward": result.feedforward,
                      "validation_success": _num(result.best_success_rate)})
     table = evaluate_rig(truth, policies, start, target)
     fitted = [{"freq_hz": round(m.freq_hz, 3), "damping": round(m.damping, 4)}

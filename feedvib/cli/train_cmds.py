@@ -80,7 +80,8 @@ def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None,
                       f"{result.policy_path or result.model_path}")
         if result.planning_s > 0:
             # Robust plans take about a second each: say where the time before the bar went.
-            console.print(f"feed-forward plans solved in {result.planning_s:.1f} s")
+            console.print(f"feed-forward: {result.feedforward} (plans solved and chosen in "
+                          f"{result.planning_s:.1f} s)")
     if result.interrupted:
         console.print(f"resume with: feedvib train -o {run_dir} --resume")
         sys.exit(130)

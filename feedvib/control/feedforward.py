@@ -37,6 +37,7 @@ does, so "measured − planned" is what the model did not predict.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Mapping
@@ -48,10 +49,12 @@ import numpy as np
 from feedvib.config import RigConfig
 from feedvib.control.optimal import OptimalPlanner
 from feedvib.control.robust_optimal import RobustOptimalPlanner
+from feedvib.control.settle import SettleGains, SettleRegulator
 from feedvib.errors import ConfigError
 from feedvib.task import (
     DEFLECTION_SCALE_MM,
     OBS_CLIP,
+    deflection_window_from_observation,
     observation_size,
     position_error_from_observation,
     position_tolerance_mm,
@@ -106,17 +109,20 @@ class MovePlanner:
         :class:`~feedvib.control.optimal.OptimalPlanner`, ``robust`` with
         :class:`~feedvib.control.robust_optimal.RobustOptimalPlanner` at ``detune``.
     :param detune: the robust plan's relative frequency half-band (``robust`` only).
+    :param settle: the gains of the regulator that damps what a plan leaves ringing once it
+        has ended (:mod:`feedvib.control.settle`); None: the policy's correction alone.
     :raises ConfigError: an unknown kind, or a detune outside (0, 1) for ``robust``.
     """
 
     def __init__(self, config: RigConfig, distance_grid_mm: np.ndarray | None = None,
                  snap_mm: float = 1e-3, kind: str = "optimal",
-                 detune: float = DEFAULT_DETUNE) -> None:
+                 detune: float = DEFAULT_DETUNE, settle: SettleGains | None = None) -> None:
         if kind not in PLAN_KINDS:
             raise ConfigError(f"plan kind must be one of {', '.join(PLAN_KINDS)}, got {kind!r}")
         self.config = config
         self.kind = kind
         self.detune = float(detune)
+        self.settle = settle
         self.planner: OptimalPlanner = (RobustOptimalPlanner(config, detune=self.detune)
                                         if kind == "robust" else OptimalPlanner(config))
         self.solve_s = 0.0
@@ -131,6 +137,12 @@ class MovePlanner:
             (sensors.camera_latency_s + 0.5 / sensors.camera_fps) / timing.plc_cycle_s))
         self.cycles_per_step = timing.cycles_per_step
         self._plans: dict[float, PlannedMove] = {}
+
+    def with_settle(self, settle: SettleGains | None) -> MovePlanner:
+        """This planner with other settle gains; it shares the plans solved so far."""
+        other = copy.copy(self)
+        other.settle = settle
+        return other
 
     def key(self, distance_mm: float) -> float:
         """The |distance| whose plan serves ``distance_mm`` (a grid value when close)."""
@@ -177,7 +189,9 @@ def planner_for(config: RigConfig, train: Mapping[str, Any] | None,
         ``TrainConfig.to_dict()``); files from before the feed-forward have none.
     :param distance_grid_mm: the training grid (None when deployed: every move its own plan).
     :return: None for a policy that commands the axis alone (``feedforward=none``).
-    :raises ConfigError: an unknown feed-forward kind or a bad detune.
+    :raises ConfigError: an unknown feed-forward kind (``auto`` must have been resolved by
+        :func:`feedvib.train.settle_choice.choose_feedforward`), a bad detune or bad settle
+        gains.
     """
     settings = train or {}
     kind = settings.get("feedforward", "none")
@@ -185,7 +199,13 @@ def planner_for(config: RigConfig, train: Mapping[str, Any] | None,
         return None
     # Only robust plans read the detune; files from before it was a setting are never robust.
     detune = settings.get("feedforward_detune", DEFAULT_DETUNE)
-    return MovePlanner(config, distance_grid_mm, kind=kind, detune=float(detune))
+    # Files from before the settle regulator have no gains: it stays off for them.
+    damping = float(settings.get("settle_damping", 0.0))
+    settle = (SettleGains.for_model(config, damping,
+                                    float(settings.get("settle_bandwidth_per_s", 0.0)))
+              if damping > 0 else None)
+    return MovePlanner(config, distance_grid_mm, kind=kind, detune=float(detune),
+                       settle=settle)
 
 
 def distance_grid_mm(config: RigConfig, n: int) -> np.ndarray:
@@ -221,6 +241,9 @@ class PlanTracker:
         self.step_s = self.config.timing.control_step_s
         self.sign = np.ones(batch_size)
         self.tolerance_mm = np.ones(batch_size)
+        self.regulator = None if planner.settle is None else SettleRegulator(planner.settle)
+        self._settle_action = np.zeros(batch_size)
+        """The regulator's command (÷ velocity limit) for the last observations seen."""
         self.step = np.zeros(batch_size, dtype=np.int64)
         self.n_steps = np.zeros(batch_size, dtype=np.int64)
         # (B, W) tables, looked up every step with one fancy index instead of a loop.
@@ -269,12 +292,21 @@ class PlanTracker:
             np.maximum(self.n_steps - self.step, 0) * self.step_s,
         ], axis=1)
         np.clip(extra, -OBS_CLIP, OBS_CLIP, out=extra)
+        if self.regulator is not None:
+            newest = deflection_window_from_observation(obs, self.config.task)[:, -1]
+            command = self.regulator.command_mm_s(newest, error)
+            self._settle_action = np.where(self.step >= self.n_steps, command, 0.0) \
+                / self.velocity_mm_s
         return np.concatenate([obs, extra.astype(np.float32)], axis=1)
 
     def action(self, correction: np.ndarray) -> np.ndarray:
         """(B,) task actions: the plan's command of this step plus the correction, in [−1, 1];
-        then every tracked move advances one step. NaN stays NaN (the envelope stops it)."""
+        then every tracked move advances one step. Once a plan has ended, the settle
+        regulator's command for the observations last passed to :meth:`features` is added
+        too. NaN stays NaN (the envelope stops it)."""
         planned = self.sign * self._at("commands_mm_s", 0) / self.velocity_mm_s
+        if self.regulator is not None:
+            planned = planned + self._settle_action
         action = np.clip(planned + np.asarray(correction, dtype=np.float64).reshape(-1), -1, 1)
         self.step += 1
         return action

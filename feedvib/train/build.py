@@ -33,6 +33,12 @@ def make_planner(config: TrainConfig, rig: RigConfig) -> Any:
         return None
     from feedvib.control.feedforward import distance_grid_mm, planner_for
 
+    if config.feedforward == "auto":
+        from feedvib.train.settle_choice import choose_feedforward
+
+        return choose_feedforward(rig, config.feedforward_detune,
+                                  distance_grid_mm(rig, config.feedforward_grid),
+                                  seed=config.eval_seed).planner
     planner = planner_for(rig, config.to_dict(), distance_grid_mm(rig, config.feedforward_grid))
     planner.plan_all(planner.grid_mm)
     return planner

@@ -11,14 +11,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from feedvib.errors import ConfigError, InputError
 
-FEEDFORWARD_KINDS = ("none", "optimal", "robust")
-"""Feed-forwards a policy can correct (:mod:`feedvib.control.feedforward`)."""
+FEEDFORWARD_KINDS = ("none", "optimal", "robust", "auto")
+"""Feed-forwards a policy can correct (:mod:`feedvib.control.feedforward`); ``auto`` is
+resolved to ``optimal`` with settle gains or ``robust`` when a run starts
+(:mod:`feedvib.train.settle_choice`)."""
 BEST_BY = ("return", "success")
 """How a run's evaluations are ranked for ``best_model.zip`` (``TrainConfig.best_by``)."""
 ALGOS = ("ppo-lstm", "ppo", "sac", "ddpg")
@@ -45,8 +48,14 @@ class TrainConfig:
     """Seed of the training envs, the network initialisation and the sampling."""
     n_envs: int = 32
     """Rigs simulated in parallel (one numpy call per step)."""
-    feedforward: str = "robust"
-    """``robust`` (default): the policy corrects the robust optimal move planned on its model
+    feedforward: str = "auto"
+    """``auto`` (default): the plan is chosen per model when the run starts
+    (:func:`feedvib.train.settle_choice.choose_feedforward`): the robust optimal move, or the
+    time-optimal move followed by the settle regulator, whichever settles every simulated
+    move of the model at frequency shifts up to ± ``feedforward_detune`` and is faster on the
+    model; the run's ``config.json`` keeps the choice (``feedforward``, ``settle_damping``,
+    ``settle_bandwidth_per_s``) and ``feedforward_choice.json`` every candidate's numbers.
+    ``robust``: the policy corrects the robust optimal move planned on its model
     (:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`: at rest on the model and
     calm with the frequencies off by ± ``feedforward_detune``), see
     :mod:`feedvib.control.feedforward`; ``optimal``: the time-optimal move on the model (the
@@ -63,6 +72,11 @@ class TrainConfig:
     default grid); deployed, one per move before the loop. At 0.1 the policy was slower on the
     slow axes (4.1 Hz: 1.46× against 1.37× the limit) and settled 38–58 % of the moves at
     −20 % on three of four axes, where at 0.2 it settled all of them."""
+    settle_damping: float = 0.0
+    """Damping ratio the settle regulator adds to the model's slowest mode once a plan has
+    ended (:mod:`feedvib.control.settle`); 0: no regulator. Set by ``feedforward=auto``."""
+    settle_bandwidth_per_s: float = 0.0
+    """The settle regulator's position gain, 1/s (mm/s of command per mm of error)."""
     zero_init_correction: bool = True
     """With a feed-forward: the action head's weights and bias start at 0, so a fresh policy
     plays the plan exactly instead of the plan plus its random initial output. On the 4.1 Hz
@@ -249,6 +263,13 @@ class TrainConfig:
         if not 0.0 < self.feedforward_detune < 1.0:
             raise ConfigError(f"feedforward_detune must be in (0, 1), got "
                               f"{self.feedforward_detune}")
+        for name in ("settle_damping", "settle_bandwidth_per_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be a finite number ≥ 0, got {value}")
+        if self.settle_damping > 0 and self.feedforward not in ("optimal", "robust"):
+            raise ConfigError("settle_damping applies to feedforward=optimal or robust "
+                              f"(auto chooses it), not {self.feedforward!r}")
         if self.feedforward_grid < 1:
             raise ConfigError(f"feedforward_grid must be ≥ 1, got {self.feedforward_grid}")
         if not 0.0 <= self.best_success_floor <= 1.0:

@@ -84,6 +84,8 @@ class TrainResult:
     a feed-forward; about a second a plan for ``feedforward=robust``)."""
     final_error_abs_mean_mm: float = float("nan")
     """Mean |final position error| of the final model's held-out moves, mm."""
+    feedforward: str = ""
+    """The plan the policy corrects, e.g. ``optimal + settle ζ 0.3, 8/s`` (empty: none)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
@@ -184,6 +186,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
 
         source = load_policy(init)  # plain JSON and tensors: read before anything is written
     # 1–2. Settings, rig and run folder.
+    choice = None
     if resume:
         config, rig, checkpoint = _resume_state(run_dir, config.total_steps)
         run_dir = Path(config.run_dir)
@@ -191,13 +194,20 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
         config.validate()
         rig = resolve_rig(config, rig)
         checkpoint = None
+        config, choice = _choose_feedforward(config, plan_rig or rig)
         _new_run_dir(run_dir, config, rig)
+        if choice is not None:
+            _write_choice(run_dir, choice)
     th.set_num_threads(config.torch_threads)
     stacked = config.algo != "ppo-lstm"
 
     # 3–4. Env and model.
-    planner = make_planner(config, plan_rig or rig)
-    planning_s = 0.0 if planner is None else planner.solve_s
+    if choice is not None:
+        planner, planning_s = choice.planner, choice.choosing_s
+    else:
+        planner = make_planner(config, plan_rig or rig)
+        planning_s = 0.0 if planner is None else planner.solve_s
+    plan_label = "" if planner is None else _plan_label(config)
     env = make_train_env(config, rig, planner)
     model = (_load_model(config, checkpoint, env) if checkpoint is not None
              else make_model(config, env, tensorboard_log=str(run_dir / "tb")))
@@ -263,7 +273,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                            last.success_rate if last else math.nan,
                            last.mean_settling_s if last else math.nan,
                            last.median_settling_s if last else math.nan,
-                           _best(evaluator), True, path, planning_s=planning_s)
+                           _best(evaluator), True, path, planning_s=planning_s,
+                           feedforward=plan_label)
 
     # 6. Final model, a checkpoint to extend the run from, last evaluation, plots.
     model.save(run_dir / "model.zip")
@@ -278,7 +289,45 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                        (model.num_timesteps - start_steps) / max(wall, 1e-9),
                        final.success_rate, final.mean_settling_s, final.median_settling_s,
                        _best(evaluator), False, run_dir / "model.zip", policy_path,
-                       planning_s, final.final_error_abs_mean_mm)
+                       planning_s, final.final_error_abs_mean_mm, plan_label)
+
+
+def _choose_feedforward(config: TrainConfig, model: RigConfig) -> tuple[TrainConfig, Any]:
+    """``feedforward=auto`` resolved on the model (the settings as given otherwise)."""
+    if config.feedforward != "auto" or config.algo != "ppo-lstm":
+        return config, None
+    from feedvib.control.feedforward import distance_grid_mm
+    from feedvib.train.settle_choice import choose_feedforward
+
+    choice = choose_feedforward(model, config.feedforward_detune,
+                                distance_grid_mm(model, config.feedforward_grid),
+                                seed=config.eval_seed)
+    chosen = choice.chosen
+    return dataclasses.replace(config, feedforward=chosen.kind,
+                               settle_damping=chosen.settle_damping,
+                               settle_bandwidth_per_s=chosen.settle_bandwidth_per_s), choice
+
+
+def _write_choice(run_dir: Path, choice: Any) -> None:
+    """``feedforward_choice.json``: the candidates of ``feedforward=auto`` and their moves."""
+    from feedvib.jsonsafe import to_jsonable
+
+    document = {"chosen": choice.chosen.label, "choosing_s": choice.choosing_s,
+                "candidates": [{"label": c.label, **dataclasses.asdict(c)}
+                               for c in choice.candidates]}
+    try:
+        (run_dir / "feedforward_choice.json").write_text(
+            json.dumps(to_jsonable(document), indent=2) + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise OutputError(f"cannot write {run_dir}/feedforward_choice.json: {exc}") from None
+
+
+def _plan_label(config: TrainConfig) -> str:
+    """What the policy corrects, in words (``robust``, ``optimal + settle ζ 0.3, 8/s``)."""
+    if config.settle_damping <= 0:
+        return config.feedforward
+    return (f"{config.feedforward} + settle ζ {config.settle_damping:g}, "
+            f"{config.settle_bandwidth_per_s:g}/s")
 
 
 def train_from_options(run_dir: Path, rig_path: Path | None = None,

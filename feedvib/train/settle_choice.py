@@ -1,0 +1,187 @@
+"""``feedforward=auto``: which plan a residual policy corrects, chosen by simulating the model.
+
+Two ways to stay calm when the true frequencies are off the model's:
+
+* the robust optimal move (:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`),
+  open loop, calm over ± the detune by construction; it costs time on slow, lightly damped
+  axes (1.30–1.37× the optimal move on the family's 4.1 and 4.5 Hz axes);
+* the time-optimal move on the model followed by the settle regulator
+  (:mod:`feedvib.control.settle`), which damps what the move left ringing; as fast as the
+  optimal move where the model is right, but only as good as the feedback loop's delay lets
+  it be (it destabilised the family's 13–23 Hz axes).
+
+:func:`choose_feedforward` plays each candidate (the robust move, and the optimal move with
+each regulator gain of :data:`DAMPING_CANDIDATES` × :data:`BANDWIDTH_CANDIDATES_PER_S`) on
+the same seeded moves of the model with its mode frequencies scaled over
+:func:`choice_shifts` and keeps, among the candidates that settle at least
+:data:`SUCCESS_FLOOR` of the moves at every shift and are about as fast as the fastest of
+them on the model itself, the one with the shortest median settling averaged over the
+shifts. The robust move is the fallback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from feedvib.config import RandomizeParams, RigConfig
+from feedvib.control.feedforward import MovePlanner
+from feedvib.control.settle import SettleGains
+
+DAMPING_CANDIDATES = (0.1, 0.2, 0.3, 0.4)
+"""Damping ratios the regulator may add (0.1–0.4 worked on the family's 4–10 Hz axes; 0.5
+and more went unstable on a 5.6 Hz axis with an 8 ms velocity loop)."""
+BANDWIDTH_CANDIDATES_PER_S = (4.0, 8.0)
+"""Position gains tried, 1/s (without one the damping left up to 7 mm of position error)."""
+SUCCESS_FLOOR = 0.98
+"""A candidate must settle this share of the moves at every frequency shift."""
+NOMINAL_SLACK_STEPS = 1
+NOMINAL_SLACK_FRACTION = 0.03
+"""Candidates within this much of the fastest nominal median (a control step, or 3 %) count
+as equally fast there; of those, the one fastest over all shifts is chosen (on the 4.1 Hz
+family axis ζ 0.3 settled the ±20 % moves in 1.1–1.3 s where ζ 0.2, one step faster at
+nominal, took 1.4–1.6 s)."""
+CHOICE_MOVES = 64
+"""Moves simulated per candidate and shift."""
+
+
+@dataclass(frozen=True)
+class CandidateResult:
+    """One candidate's moves on the model at each shift."""
+
+    kind: str
+    """The plan: ``robust`` or ``optimal``."""
+    settle_damping: float
+    """Damping the regulator adds (0: no regulator)."""
+    settle_bandwidth_per_s: float
+    """The regulator's position gain, 1/s."""
+    shifts: tuple[float, ...]
+    """Mode frequency factors the moves ran at."""
+    success_rate: tuple[float, ...]
+    """Share of the moves settled, per shift."""
+    median_settling_s: tuple[float, ...]
+    """Median settling time per shift, s (inf when half did not settle)."""
+
+    @property
+    def label(self) -> str:
+        if self.settle_damping <= 0:
+            return self.kind
+        return (f"{self.kind} + settle ζ {self.settle_damping:g}, "
+                f"{self.settle_bandwidth_per_s:g}/s")
+
+    @property
+    def eligible(self) -> bool:
+        return min(self.success_rate) >= SUCCESS_FLOOR
+
+    @property
+    def nominal_settling_s(self) -> float:
+        return self.median_settling_s[self.shifts.index(1.0)]
+
+
+@dataclass
+class FeedforwardChoice:
+    """What :func:`choose_feedforward` picked, and what every candidate did."""
+
+    chosen: CandidateResult
+    """The candidate picked."""
+    planner: MovePlanner
+    """Its planner, every grid distance solved."""
+    candidates: list[CandidateResult]
+    """Every candidate, in the order simulated."""
+    planning_s: float
+    """Wall time spent solving plans, s."""
+    choosing_s: float
+    """Wall time of the whole choice, s (planning included)."""
+
+
+def choice_shifts(detune: float) -> tuple[float, ...]:
+    """The frequency factors candidates are judged at: 1, 1 ± detune/2 and 1 ± detune."""
+    return (1 - detune, 1 - detune / 2, 1.0, 1 + detune / 2, 1 + detune)
+
+
+def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ...],
+                   n_moves: int = CHOICE_MOVES, seed: int = 0
+                   ) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Play ``planner``'s plans (and its regulator) with no correction on ``n_moves`` seeded
+    moves of ``rig``'s nominal plant with the mode frequencies scaled by each shift.
+
+    :param rig: the model.
+    :param planner: the plans (on the model), with or without settle gains.
+    :param shifts: frequency factors.
+    :param n_moves: moves per shift (the same moves at every shift).
+    :param seed: the moves' seed.
+    :return: the share of moves settled and the median settling time (s; inf when half did
+        not settle), per shift.
+    """
+    from feedvib.envs import FeedDriveVecEnv
+    from feedvib.envs.feedforward import FeedforwardVecEnv
+
+    success, median = [], []
+    calm = rig.replace(randomize=RandomizeParams())
+    for shift in shifts:
+        shifted = calm.replace(modes=tuple(dataclasses.replace(m, freq_hz=m.freq_hz * shift)
+                                           for m in calm.modes))
+        env = FeedforwardVecEnv(FeedDriveVecEnv(shifted, n_moves, seed=seed,
+                                                distance_grid_mm=planner.grid_mm,
+                                                randomize=False), planner)
+        env.reset()
+        zero = np.zeros((n_moves, 1), dtype=np.float32)
+        infos: list[dict] = []
+        for _ in range(rig.task.horizon_steps):
+            _, _, _, infos = env.step(zero)
+        settled = np.array([bool(info["is_success"]) for info in infos])
+        times = np.array([float(info["settling_time_s"]) for info in infos])
+        success.append(float(settled.mean()))
+        median.append(float(np.median(np.where(settled, times, np.inf))))
+        env.close()
+    return tuple(success), tuple(median)
+
+
+def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
+                       n_moves: int = CHOICE_MOVES, seed: int = 0,
+                       log: Callable[[str], None] | None = None) -> FeedforwardChoice:
+    """The plan (and settle gains) a policy trained for ``rig`` should correct.
+
+    :param rig: the model (the rig or surrogate the policy is trained for).
+    :param detune: the frequency half-band to stay calm over (the robust move's, and the
+        widest shift the candidates are judged at).
+    :param grid_mm: the training distance grid; every plan on it is solved.
+    :param n_moves: moves per candidate and shift.
+    :param seed: the moves' seed.
+    :param log: called with one line per candidate (None: quiet).
+    """
+    started = time.perf_counter()
+    shifts = choice_shifts(detune)
+    robust = MovePlanner(rig, grid_mm, kind="robust", detune=detune)
+    robust.plan_all(grid_mm)
+    optimal = MovePlanner(rig, grid_mm, kind="optimal")
+    optimal.plan_all(grid_mm)
+    results: list[tuple[CandidateResult, MovePlanner]] = []
+
+    def run(planner: MovePlanner, damping: float, bandwidth: float) -> None:
+        success, median = simulate_plans(rig, planner, shifts, n_moves, seed)
+        result = CandidateResult(planner.kind, damping, bandwidth, shifts, success, median)
+        results.append((result, planner))
+        if log is not None:
+            cells = ", ".join(f"{s:.2f}: {r:.0%} {t:.2f} s" for s, r, t in
+                              zip(result.shifts, result.success_rate,
+                                  result.median_settling_s, strict=True))
+            log(f"  {result.label}: {cells}")
+
+    run(robust, 0.0, 0.0)
+    for damping in DAMPING_CANDIDATES:
+        for bandwidth in BANDWIDTH_CANDIDATES_PER_S:
+            gains = SettleGains.for_model(rig, damping, bandwidth)
+            run(optimal.with_settle(gains), damping, bandwidth)
+    eligible = [(r, p) for r, p in results if r.eligible] or results[:1]
+    fastest = min(r.nominal_settling_s for r, _ in eligible)
+    near = fastest + max(NOMINAL_SLACK_STEPS * rig.timing.control_step_s,
+                         NOMINAL_SLACK_FRACTION * fastest)
+    chosen, planner = min(((r, p) for r, p in eligible if r.nominal_settling_s <= near),
+                          key=lambda rp: float(np.mean(rp[0].median_settling_s)))
+    return FeedforwardChoice(chosen, planner, [r for r, _ in results],
+                             robust.solve_s + optimal.solve_s, time.perf_counter() - started)

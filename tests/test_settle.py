@@ -1,0 +1,181 @@
+"""The settle regulator (feedvib.control.settle) and feedforward=auto's choice
+(feedvib.train.settle_choice): closed-form gains, the damping it adds measured on the
+simulated plant, the tracker's use of it, and the choice on a slow and a fast axis."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from feedvib.config import ModeParams, RandomizeParams, reference_rig
+from feedvib.control.feedforward import MovePlanner, PlanTracker, distance_grid_mm, planner_for
+from feedvib.control.settle import LIMIT_FRACTION, SettleGains, SettleRegulator
+from feedvib.errors import ConfigError
+from feedvib.train.config import TrainConfig
+from feedvib.train.settle_choice import choice_shifts, choose_feedforward
+
+
+def _rig(freq_hz: float, damping: float, latency_s: float = 0.004, tau_s: float = 0.004,
+         gain: float = 1.0):
+    base = reference_rig()
+    return base.replace(modes=(ModeParams(freq_hz=freq_hz, damping=damping, gain=gain),),
+                        axis=dataclasses.replace(base.axis, tau_v_s=tau_s),
+                        sensors=dataclasses.replace(base.sensors, camera_latency_s=latency_s),
+                        randomize=RandomizeParams())
+
+
+def _detuned(rig, factor: float):
+    return rig.replace(modes=tuple(dataclasses.replace(m, freq_hz=m.freq_hz * factor)
+                                   for m in rig.modes))
+
+
+def test_gains_follow_the_closed_form_for_the_slowest_mode() -> None:
+    rig = _rig(5.0, 0.01, gain=0.8).replace(
+        modes=(ModeParams(freq_hz=31.0, damping=0.02, gain=0.3),
+               ModeParams(freq_hz=5.0, damping=0.01, gain=0.8)))
+    gains = SettleGains.for_model(rig, 0.25, 6.0)
+    assert gains.deflection_gain_per_s == pytest.approx(2 * 0.25 * 2 * math.pi * 5.0 / 0.8)
+    assert gains.position_gain_per_s == 6.0
+    assert gains.limit_mm_s == pytest.approx(LIMIT_FRACTION * rig.limits.velocity_mm_s)
+
+
+@pytest.mark.parametrize("damping, bandwidth", [(-0.1, 4.0), (0.2, -1.0), (math.nan, 4.0),
+                                                (0.2, math.inf)])
+def test_bad_gains_are_refused(damping: float, bandwidth: float) -> None:
+    with pytest.raises(ConfigError, match="settle_"):
+        SettleGains.for_model(_rig(5.0, 0.01), damping, bandwidth)
+
+
+def test_the_command_is_the_law_clipped_to_its_limit() -> None:
+    regulator = SettleRegulator(SettleGains(10.0, 4.0, 30.0))
+    command = regulator.command_mm_s(np.array([1.0, 0.0, 5.0, -5.0, np.nan]),
+                                     np.array([0.5, -2.0, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(command[:4], [10.0 - 2.0, 8.0, 30.0, -30.0])
+    assert math.isnan(command[4])
+
+
+def _ring_after_plan(rig, truth, settle: SettleGains | None, n: int = 8):
+    """Moves planned on ``rig`` played on ``truth`` (no correction): the true deflection
+    after each plan has ended, and the final position errors."""
+    from feedvib.envs import FeedDriveVecEnv
+    from feedvib.envs.feedforward import FeedforwardVecEnv
+
+    grid = np.array([150.0])
+    planner = MovePlanner(rig, grid, settle=settle)
+    env = FeedforwardVecEnv(FeedDriveVecEnv(truth, n, seed=3, distance_grid_mm=grid,
+                                            randomize=False), planner)
+    env.reset()
+    n_plan = planner.plan(150.0).n_steps
+    batch = env.venv.batch
+    deflection = []
+    for _ in range(rig.task.horizon_steps - 1):
+        env.step(np.zeros((n, 1), dtype=np.float32))
+        deflection.append(batch.plant.deflection_mm.copy())
+    error = batch.plant.position_mm - batch.target_mm
+    return np.array(deflection)[n_plan + 2:], error
+
+
+def _decay_ratio(deflection: np.ndarray, freq_hz: float, step_s: float) -> float:
+    """The damping ratio fitted to the RMS envelope over successive periods (all moves)."""
+    per_period = max(1, int(round(1 / (freq_hz * step_s))))
+    n_periods = len(deflection) // per_period
+    rms = [np.sqrt(np.mean(deflection[k * per_period:(k + 1) * per_period] ** 2))
+           for k in range(n_periods)]
+    slope = np.polyfit(np.arange(n_periods), np.log(rms), 1)[0]  # log amplitude per period
+    return -slope / (2 * math.pi)
+
+
+def test_the_regulator_adds_about_the_damping_it_is_asked_for() -> None:
+    # A 2 Hz mode: the loop's delay (≈ 25 ms) is 0.3 rad of its period, so the added damping
+    # should be close to the asked-for one (cos 0.3 ≈ 0.95); the plan made for 2.4 Hz leaves
+    # the 2 Hz plant ringing after the move.
+    model = _rig(2.4, 0.005)
+    truth = _detuned(model, 1 / 1.2)
+    step_s = model.timing.control_step_s
+    free, _ = _ring_after_plan(model, truth, None)
+    assert _decay_ratio(free[:100], 2.0, step_s) == pytest.approx(0.005, abs=0.004)
+    damped, error = _ring_after_plan(model, truth, SettleGains.for_model(model, 0.05, 2.0))
+    # Asked for relative to the model's 2.4 Hz: 2·0.05·ω_model / ω_true more at 2 Hz.
+    expected = 0.005 + 0.05 * 1.2
+    measured = _decay_ratio(damped[:100], 2.0, step_s)
+    assert 0.7 * expected <= measured <= 1.15 * expected
+    # The position term brought the carriage back to the target it was pushed from.
+    assert np.max(np.abs(error)) < 0.5
+
+
+def test_the_tracker_plays_the_plan_then_the_regulator() -> None:
+    from feedvib.envs import FeedDriveVecEnv
+    from feedvib.task import deflection_window_from_observation, position_error_from_observation
+
+    model = _rig(4.0, 0.01)
+    truth = _detuned(model, 0.85)
+    grid = np.array([120.0])
+    gains = SettleGains.for_model(model, 0.3, 8.0)
+    plain = MovePlanner(model, grid)
+    tracked = {"off": PlanTracker(plain, 4), "on": PlanTracker(plain.with_settle(gains), 4)}
+    env = FeedDriveVecEnv(truth, 4, seed=1, distance_grid_mm=grid, randomize=False)
+    obs = env.reset()
+    for tracker in tracked.values():
+        tracker.start(obs)
+    n_plan = plain.plan(120.0).n_steps
+    regulator = SettleRegulator(gains)
+    for step in range(n_plan + 30):
+        for tracker in tracked.values():
+            tracker.features(obs)
+        off = tracked["off"].action(np.zeros(4))
+        on = tracked["on"].action(np.zeros(4))
+        if step < n_plan:
+            np.testing.assert_array_equal(on, off)  # silent during the plan
+        else:
+            expected = regulator.command_mm_s(
+                deflection_window_from_observation(obs, model.task)[:, -1],
+                position_error_from_observation(obs)) / model.limits.velocity_mm_s
+            np.testing.assert_allclose(on, np.clip(off + expected, -1, 1), atol=1e-12)
+        obs, _, _, _ = env.step(on)
+    assert np.abs(off).max() == 0.0  # the plan alone commands nothing after its end
+
+
+def test_planner_for_reads_the_settle_gains_and_old_files_have_none() -> None:
+    model = _rig(4.0, 0.01)
+    settings = {**TrainConfig(feedforward="optimal", settle_damping=0.3,
+                              settle_bandwidth_per_s=8.0).to_dict()}
+    planner = planner_for(model, settings)
+    assert planner.settle == SettleGains.for_model(model, 0.3, 8.0)
+    old = {"feedforward": "optimal"}
+    assert planner_for(model, old).settle is None
+
+
+@pytest.mark.parametrize("settings, match", [
+    ({"settle_damping": -0.1, "feedforward": "optimal"}, "settle_damping"),
+    ({"settle_bandwidth_per_s": math.nan}, "settle_bandwidth"),
+    ({"settle_damping": 0.2, "feedforward": "none"}, "settle_damping applies"),
+    ({"settle_damping": 0.2}, "settle_damping applies"),  # auto chooses it itself
+])
+def test_train_config_refuses_bad_settle_settings(settings: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        TrainConfig(**settings).validate()
+
+
+def test_choice_shifts_span_the_detune() -> None:
+    assert choice_shifts(0.2) == pytest.approx((0.8, 0.9, 1.0, 1.1, 1.2))
+
+
+def test_auto_chooses_the_regulator_on_a_slow_axis_and_the_robust_move_on_a_fast_one() -> None:
+    slow = _rig(4.0, 0.01)
+    choice = choose_feedforward(slow, 0.2, distance_grid_mm(slow, 6), n_moves=24)
+    by_label = {c.label: c for c in choice.candidates}
+    robust = by_label["robust"]
+    assert robust.eligible  # calm over ±20 % by construction
+    assert choice.chosen.kind == "optimal" and choice.chosen.settle_damping > 0
+    assert choice.planner.settle is not None
+    # Faster than the robust move on the model, and settling every shift.
+    assert choice.chosen.nominal_settling_s < 0.9 * robust.nominal_settling_s
+    assert min(choice.chosen.success_rate) >= 0.98
+    # A 22 Hz mode behind a 7 ms camera and an 11 ms velocity loop: feedback excites it.
+    fast = _rig(22.0, 0.006, latency_s=0.007, tau_s=0.011)
+    choice = choose_feedforward(fast, 0.2, distance_grid_mm(fast, 6), n_moves=24)
+    assert choice.chosen.kind == "robust" and choice.planner.settle is None
+    assert not any(c.eligible for c in choice.candidates if c.settle_damping > 0)
