@@ -106,21 +106,24 @@ def test_the_regulator_adds_about_the_damping_it_is_asked_for() -> None:
     assert np.max(np.abs(error)) < 0.5
 
 
-def test_the_tracker_plays_the_plan_then_the_regulator() -> None:
+def test_the_tracker_plays_the_plan_then_the_regulator_on_the_unplanned_deflection() -> None:
     from feedvib.envs import FeedDriveVecEnv
     from feedvib.task import deflection_window_from_observation, position_error_from_observation
 
-    model = _rig(4.0, 0.01)
+    model = _rig(8.0, 0.01)
     truth = _detuned(model, 0.85)
     grid = np.array([120.0])
-    gains = SettleGains.for_model(model, 0.3, 8.0)
+    gains = SettleGains.for_model(model, 0.3, 8.0, lead=True)
     plain = MovePlanner(model, grid)
     tracked = {"off": PlanTracker(plain, 4), "on": PlanTracker(plain.with_settle(gains), 4)}
     env = FeedDriveVecEnv(truth, 4, seed=1, distance_grid_mm=grid, randomize=False)
     obs = env.reset()
+    sign = -np.sign(position_error_from_observation(obs))
     for tracker in tracked.values():
         tracker.start(obs)
-    n_plan = plain.plan(120.0).n_steps
+    plan = plain.plan(120.0)
+    n_plan = plan.n_steps
+    sensed = np.append(plan.sensed_deflection_mm, 0.0)  # the model rests after the plan
     regulator = SettleRegulator(gains)
     for step in range(n_plan + 30):
         for tracker in tracked.values():
@@ -130,20 +133,44 @@ def test_the_tracker_plays_the_plan_then_the_regulator() -> None:
         if step < n_plan:
             np.testing.assert_array_equal(on, off)  # silent during the plan
         else:
+            window = deflection_window_from_observation(obs, model.task)
             expected = regulator.command_mm_s(
-                deflection_window_from_observation(obs, model.task)[:, -1],
-                position_error_from_observation(obs)) / model.limits.velocity_mm_s
+                window[:, -1] - sign * sensed[min(step, n_plan + 1)],
+                position_error_from_observation(obs),
+                window[:, -2] - sign * sensed[min(step - 1, n_plan + 1)],
+                model.timing.control_step_s) / model.limits.velocity_mm_s
             np.testing.assert_allclose(on, np.clip(off + expected, -1, 1), atol=1e-12)
         obs, _, _, _ = env.step(on)
     assert np.abs(off).max() == 0.0  # the plan alone commands nothing after its end
 
 
+@pytest.mark.parametrize("freq_hz, lead_s", [(4.0, 0.03), (12.0, 0.03), (18.0, 0.01)])
+def test_the_lead_predicts_a_sinusoid_at_the_model_frequency_exactly(freq_hz: float,
+                                                                     lead_s: float) -> None:
+    omega, h = 2 * math.pi * freq_hz, 0.02
+    regulator = SettleRegulator(SettleGains(1.0, 0.0, 1e9, omega, lead_s))
+    phase = np.linspace(0, 2 * math.pi, 7)
+    now = 1.7 * np.cos(phase)
+    before = 1.7 * np.cos(phase - omega * h)
+    ahead = 1.7 * np.cos(phase + omega * lead_s)
+    predicted = regulator.command_mm_s(now, np.zeros(7), before, h)
+    np.testing.assert_allclose(predicted, ahead, atol=1e-9)
+    with pytest.raises(ValueError, match="previous deflection"):
+        regulator.command_mm_s(now, np.zeros(7))
+
+
+def test_a_lead_is_refused_where_the_two_samples_can_not_give_it() -> None:
+    with pytest.raises(ConfigError, match="settle lead"):
+        SettleGains.for_model(_rig(24.0, 0.01), 0.1, 4.0, lead=True)
+    assert SettleGains.for_model(_rig(12.0, 0.01), 0.1, 4.0, lead=True).lead_s > 0
+
+
 def test_planner_for_reads_the_settle_gains_and_old_files_have_none() -> None:
-    model = _rig(4.0, 0.01)
+    model = _rig(8.0, 0.01)
     settings = {**TrainConfig(feedforward="optimal", settle_damping=0.3,
-                              settle_bandwidth_per_s=8.0).to_dict()}
+                              settle_bandwidth_per_s=8.0, settle_lead=True).to_dict()}
     planner = planner_for(model, settings)
-    assert planner.settle == SettleGains.for_model(model, 0.3, 8.0)
+    assert planner.settle == SettleGains.for_model(model, 0.3, 8.0, lead=True)
     old = {"feedforward": "optimal"}
     assert planner_for(model, old).settle is None
 

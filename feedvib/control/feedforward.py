@@ -202,7 +202,8 @@ def planner_for(config: RigConfig, train: Mapping[str, Any] | None,
     # Files from before the settle regulator have no gains: it stays off for them.
     damping = float(settings.get("settle_damping", 0.0))
     settle = (SettleGains.for_model(config, damping,
-                                    float(settings.get("settle_bandwidth_per_s", 0.0)))
+                                    float(settings.get("settle_bandwidth_per_s", 0.0)),
+                                    bool(settings.get("settle_lead", False)))
               if damping > 0 else None)
     return MovePlanner(config, distance_grid_mm, kind=kind, detune=float(detune),
                        settle=settle)
@@ -293,8 +294,13 @@ class PlanTracker:
         ], axis=1)
         np.clip(extra, -OBS_CLIP, OBS_CLIP, out=extra)
         if self.regulator is not None:
-            newest = deflection_window_from_observation(obs, self.config.task)[:, -1]
-            command = self.regulator.command_mm_s(newest, error)
+            # What rings is the deflection the plan did not predict: just after its end the
+            # lagging sensor still shows the braking the plan meant.
+            window = deflection_window_from_observation(obs, self.config.task)
+            newest = window[:, -1] - self.sign * self._at("sensed_deflection_mm", 0)
+            previous = (window[:, -2] - self.sign * self._at("sensed_deflection_mm", -1)
+                        if window.shape[1] > 1 else None)
+            command = self.regulator.command_mm_s(newest, error, previous, self.step_s)
             self._settle_action = np.where(self.step >= self.n_steps, command, 0.0) \
                 / self.velocity_mm_s
         return np.concatenate([obs, extra.astype(np.float32)], axis=1)

@@ -35,6 +35,11 @@ LIMIT_FRACTION = 0.25
 """The regulator's command is clipped to this fraction of the velocity limit (a wrong gain or
 a sensor glitch can not drive the axis at full speed; the envelope still applies on top)."""
 
+MIN_LEAD_CONDITION = 0.5
+"""The lead's prediction divides by ``sin ωh``: below 0.5 (a mode outside 4.2–20.8 Hz at 20 ms
+steps) it would amplify the camera's noise more than twice. Below 4.2 Hz the loop's delay is a
+small part of the period and the regulator works without the lead."""
+
 
 @dataclass(frozen=True)
 class SettleGains:
@@ -46,16 +51,23 @@ class SettleGains:
     """``c_x``: mm/s of command per mm of position error (1/s)."""
     limit_mm_s: float
     """Largest |command| the regulator gives, mm/s."""
+    omega_rad_s: float = 0.0
+    """The damped mode's angular frequency on the model, rad/s (for the lead)."""
+    lead_s: float = 0.0
+    """How far ahead the deflection is predicted, s (0: the newest sample as it is)."""
 
     @classmethod
     def for_model(cls, config: RigConfig, added_damping: float,
-                  position_bandwidth_per_s: float) -> SettleGains:
+                  position_bandwidth_per_s: float, lead: bool = False) -> SettleGains:
         """The gains that add ``added_damping`` (ζ) to ``config``'s slowest mode.
 
         :param config: the model (rig or surrogate) the plan was made for.
         :param added_damping: damping ratio to add (≥ 0).
         :param position_bandwidth_per_s: ``c_x`` (≥ 0, 1/s).
-        :raises ConfigError: a negative or non-finite gain, or a model without modes.
+        :param lead: predict the deflection :func:`loop_delay_s` ahead (see
+            :meth:`SettleRegulator.command_mm_s`).
+        :raises ConfigError: a negative or non-finite gain, a model without modes, or a lead
+            the model's sampling can not give (:func:`lead_is_usable`).
         """
         for name, value in (("settle_damping", added_damping),
                             ("settle_bandwidth_per_s", position_bandwidth_per_s)):
@@ -65,8 +77,32 @@ class SettleGains:
             raise ConfigError("the settle regulator needs a model with a vibration mode")
         slowest = min(config.modes, key=lambda mode: mode.freq_hz)
         omega = 2 * math.pi * slowest.freq_hz
+        if lead and not lead_is_usable(config):
+            raise ConfigError(f"a settle lead needs two deflection samples per step and a mode "
+                              f"well below the control rate's Nyquist frequency "
+                              f"(|sin ωh| ≥ {MIN_LEAD_CONDITION}); the model's "
+                              f"{slowest.freq_hz:g} Hz is not")
         return cls(2 * added_damping * omega / slowest.gain, float(position_bandwidth_per_s),
-                   LIMIT_FRACTION * config.limits.velocity_mm_s)
+                   LIMIT_FRACTION * config.limits.velocity_mm_s, omega,
+                   loop_delay_s(config) if lead else 0.0)
+
+
+def lead_is_usable(config: RigConfig) -> bool:
+    """Whether the two-sample prediction is well conditioned for ``config``'s slowest mode:
+    ``|sin ωh| ≥`` :data:`MIN_LEAD_CONDITION` (it divides by it), and two samples observed."""
+    slowest = min(config.modes, key=lambda mode: mode.freq_hz)
+    omega_h = 2 * math.pi * slowest.freq_hz * config.timing.control_step_s
+    return (config.task.deflection_history >= 2 and omega_h < math.pi
+            and math.sin(omega_h) >= MIN_LEAD_CONDITION)
+
+
+def loop_delay_s(config: RigConfig) -> float:
+    """How old the deflection is when the command it causes acts, on average, s: the
+    camera's latency and half a frame (the sample's age at the step's start), half a control
+    step (the command holds for a whole one) and the velocity loop's time constant."""
+    sensors = config.sensors
+    return (sensors.camera_latency_s + 0.5 / sensors.camera_fps
+            + 0.5 * config.timing.control_step_s + config.axis.tau_v_s)
 
 
 class SettleRegulator:
@@ -78,15 +114,31 @@ class SettleRegulator:
     def __init__(self, gains: SettleGains) -> None:
         self.gains = gains
 
-    def command_mm_s(self, deflection_mm: np.ndarray, position_error_mm: np.ndarray
-                     ) -> np.ndarray:
+    def command_mm_s(self, deflection_mm: np.ndarray, position_error_mm: np.ndarray,
+                     previous_deflection_mm: np.ndarray | None = None,
+                     step_s: float = 0.02) -> np.ndarray:
         """(B,) velocity commands, mm/s, for the newest deflection samples and position
         errors (position − target) of a batch. NaN stays NaN (the envelope stops it).
 
+        With a lead, the deflection is predicted ``T = lead_s`` ahead from the last two
+        samples ``y₀, y₋₁`` (``h = step_s`` apart) as a sinusoid at the model's ω would
+        continue: ``y(T) = (sin ω(T+h) · y₀ − sin ωT · y₋₁) / sin ωh``, which turns the delay's
+        phase lag ``ωT`` into none at the model's frequency.
+
         :param deflection_mm: (B,) newest measured deflection, mm.
         :param position_error_mm: (B,) encoder position − target, mm.
+        :param previous_deflection_mm: (B,) the sample before, mm (needed with a lead).
+        :param step_s: time between the two samples, s.
         """
         g = self.gains
-        command = (g.deflection_gain_per_s * np.asarray(deflection_mm, dtype=np.float64)
+        deflection = np.asarray(deflection_mm, dtype=np.float64)
+        if g.lead_s > 0:
+            if previous_deflection_mm is None:
+                raise ValueError("a regulator with a lead needs the previous deflection sample")
+            w, lead = g.omega_rad_s, g.lead_s
+            deflection = ((math.sin(w * (lead + step_s)) * deflection
+                           - math.sin(w * lead) * np.asarray(previous_deflection_mm))
+                          / math.sin(w * step_s))
+        command = (g.deflection_gain_per_s * deflection
                    - g.position_gain_per_s * np.asarray(position_error_mm, dtype=np.float64))
         return np.clip(command, -g.limit_mm_s, g.limit_mm_s)

@@ -77,6 +77,9 @@ class TrainConfig:
     ended (:mod:`feedvib.control.settle`); 0: no regulator. Set by ``feedforward=auto``."""
     settle_bandwidth_per_s: float = 0.0
     """The settle regulator's position gain, 1/s (mm/s of command per mm of error)."""
+    settle_lead: bool = False
+    """The settle regulator predicts the deflection over the feedback loop's delay (camera
+    latency, half a frame and a step, the velocity loop) before it damps it."""
     zero_init_correction: bool = True
     """With a feed-forward: the action head's weights and bias start at 0, so a fresh policy
     plays the plan exactly instead of the plan plus its random initial output. On the 4.1 Hz

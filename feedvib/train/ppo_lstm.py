@@ -305,7 +305,8 @@ def _choose_feedforward(config: TrainConfig, model: RigConfig) -> tuple[TrainCon
     chosen = choice.chosen
     return dataclasses.replace(config, feedforward=chosen.kind,
                                settle_damping=chosen.settle_damping,
-                               settle_bandwidth_per_s=chosen.settle_bandwidth_per_s), choice
+                               settle_bandwidth_per_s=chosen.settle_bandwidth_per_s,
+                               settle_lead=chosen.settle_lead), choice
 
 
 def _write_choice(run_dir: Path, choice: Any) -> None:
@@ -327,7 +328,7 @@ def _plan_label(config: TrainConfig) -> str:
     if config.settle_damping <= 0:
         return config.feedforward
     return (f"{config.feedforward} + settle ζ {config.settle_damping:g}, "
-            f"{config.settle_bandwidth_per_s:g}/s")
+            f"{config.settle_bandwidth_per_s:g}/s{', lead' if config.settle_lead else ''}")
 
 
 def train_from_options(run_dir: Path, rig_path: Path | None = None,

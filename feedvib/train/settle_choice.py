@@ -11,7 +11,8 @@ Two ways to stay calm when the true frequencies are off the model's:
   it be (it destabilised the family's 13–23 Hz axes).
 
 :func:`choose_feedforward` plays each candidate (the robust move, and the optimal move with
-each regulator gain of :data:`DAMPING_CANDIDATES` × :data:`BANDWIDTH_CANDIDATES_PER_S`) on
+each regulator gain of :data:`DAMPING_CANDIDATES` × :data:`BANDWIDTH_CANDIDATES_PER_S`,
+without and, where the sampling allows it, with the lead over the loop's delay) on
 the same seeded moves of the model with its mode frequencies scaled over
 :func:`choice_shifts` and keeps, among the candidates that settle at least
 :data:`SUCCESS_FLOOR` of the moves at every shift and are about as fast as the fastest of
@@ -30,7 +31,7 @@ import numpy as np
 
 from feedvib.config import RandomizeParams, RigConfig
 from feedvib.control.feedforward import MovePlanner
-from feedvib.control.settle import SettleGains
+from feedvib.control.settle import SettleGains, lead_is_usable
 
 DAMPING_CANDIDATES = (0.1, 0.2, 0.3, 0.4)
 """Damping ratios the regulator may add (0.1–0.4 worked on the family's 4–10 Hz axes; 0.5
@@ -59,6 +60,8 @@ class CandidateResult:
     """Damping the regulator adds (0: no regulator)."""
     settle_bandwidth_per_s: float
     """The regulator's position gain, 1/s."""
+    settle_lead: bool
+    """The regulator predicts the deflection over the loop's delay."""
     shifts: tuple[float, ...]
     """Mode frequency factors the moves ran at."""
     success_rate: tuple[float, ...]
@@ -71,7 +74,7 @@ class CandidateResult:
         if self.settle_damping <= 0:
             return self.kind
         return (f"{self.kind} + settle ζ {self.settle_damping:g}, "
-                f"{self.settle_bandwidth_per_s:g}/s")
+                f"{self.settle_bandwidth_per_s:g}/s{', lead' if self.settle_lead else ''}")
 
     @property
     def eligible(self) -> bool:
@@ -162,9 +165,10 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
     optimal.plan_all(grid_mm)
     results: list[tuple[CandidateResult, MovePlanner]] = []
 
-    def run(planner: MovePlanner, damping: float, bandwidth: float) -> None:
+    def run(planner: MovePlanner, damping: float, bandwidth: float, lead: bool) -> None:
         success, median = simulate_plans(rig, planner, shifts, n_moves, seed)
-        result = CandidateResult(planner.kind, damping, bandwidth, shifts, success, median)
+        result = CandidateResult(planner.kind, damping, bandwidth, lead, shifts, success,
+                                 median)
         results.append((result, planner))
         if log is not None:
             cells = ", ".join(f"{s:.2f}: {r:.0%} {t:.2f} s" for s, r, t in
@@ -172,11 +176,12 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
                                   result.median_settling_s, strict=True))
             log(f"  {result.label}: {cells}")
 
-    run(robust, 0.0, 0.0)
-    for damping in DAMPING_CANDIDATES:
-        for bandwidth in BANDWIDTH_CANDIDATES_PER_S:
-            gains = SettleGains.for_model(rig, damping, bandwidth)
-            run(optimal.with_settle(gains), damping, bandwidth)
+    run(robust, 0.0, 0.0, False)
+    for lead in (False, True) if lead_is_usable(rig) else (False,):
+        for damping in DAMPING_CANDIDATES:
+            for bandwidth in BANDWIDTH_CANDIDATES_PER_S:
+                gains = SettleGains.for_model(rig, damping, bandwidth, lead)
+                run(optimal.with_settle(gains), damping, bandwidth, lead)
     eligible = [(r, p) for r, p in results if r.eligible] or results[:1]
     fastest = min(r.nominal_settling_s for r, _ in eligible)
     near = fastest + max(NOMINAL_SLACK_STEPS * rig.timing.control_step_s,
