@@ -6,6 +6,7 @@ a run produces everything it promises, resumes, survives Ctrl-C, and rejects bad
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -55,7 +56,18 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     assert latest_checkpoint(run).name == "step_0000001200.zip"
     saved = json.loads((run / "config.json").read_text())
     assert saved["rig"]["randomize"]["freq_hz"] == [8.0, 16.0]
-    assert load_train_config(run / "config.json") == config
+    # feedforward=auto (the default) is resolved and kept: the plan, the settle gains.
+    loaded = load_train_config(run / "config.json")
+    assert loaded.feedforward in ("optimal", "robust")
+    assert loaded == dataclasses.replace(config, feedforward=loaded.feedforward,
+                                         settle_damping=loaded.settle_damping,
+                                         settle_bandwidth_per_s=loaded.settle_bandwidth_per_s,
+                                         settle_lead=loaded.settle_lead)
+    choice = json.loads((run / "feedforward_choice.json").read_text())
+    assert choice["chosen"] == result.feedforward
+    assert result.feedforward.startswith(loaded.feedforward)
+    assert (loaded.settle_damping > 0) == ("settle" in result.feedforward)
+    assert len(choice["candidates"]) >= 9
     evals = read_csv(run / "eval.csv")
     # A residual policy (the default) is also judged at step 0: its plan alone.
     np.testing.assert_array_equal(evals["steps"], [0, 600, 1200])
@@ -86,7 +98,7 @@ def test_run_folder_holds_everything_and_resume_extends_it(tmp_path: Path) -> No
     # The weights-only file of the final model acts like it (float32 paths: atol 1e-5) and
     # records the rig and the settings of the run.
     policy = read_policy_file(run / "policy.json")
-    assert policy.meta["train"] == config.to_dict() and policy.meta["rig"] == saved["rig"]
+    assert policy.meta["train"] == loaded.to_dict() and policy.meta["rig"] == saved["rig"]
     assert policy.meta["source"]["num_timesteps"] == 1200
     fast = LstmPolicy(policy)
     rng = np.random.default_rng(0)
