@@ -17,6 +17,11 @@ correction of 0 plays the plan, so a freshly initialised policy (whose mean acti
 starts at the planned move instead of at a random walk, and learning only has to keep the
 moves that the plan already gets right.
 
+With settle gains (``MovePlanner(settle=...)``, chosen by ``feedforward=auto``), the
+:class:`~feedvib.control.settle.SettleRegulator` adds its command once the plan has ended:
+active damping of the deflection the plan did not predict, for the ringing a plan for the
+model leaves on a plant whose frequencies are off. The policy's correction comes on top.
+
 The policy sees the task's observation (:mod:`feedvib.task`) followed by
 :data:`FEATURE_NAMES`, the plan's view of the same step:
 
