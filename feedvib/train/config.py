@@ -2,8 +2,10 @@
 
 The run folder keeps it as ``config.json``; :func:`load_train_config` reads it back for
 ``--resume``. The defaults are the best recipe measured on the family of axes of
-``benchmarks/bench_policy_family.py`` (a residual policy on the robust optimal move, see
-:mod:`feedvib.control.feedforward`); a run takes about 2 CPU minutes on this 2-core machine.
+``benchmarks/bench_policy_family.py`` (a residual policy on the plan ``feedforward=auto``
+chooses per model: the time-optimal move with the settle regulator, or the robust optimal
+move, see :mod:`feedvib.control.feedforward`); a run takes about 3 CPU minutes on this 2-core
+machine.
 ``--set feedforward=none`` (with the shaping weights of one's choice) gives the paper's MDP.
 """
 
@@ -62,8 +64,8 @@ class TrainConfig:
     rig or surrogate); ``none``: it commands the axis alone, as in the paper. ``ppo-lstm``
     only: the frame-stacked baselines command alone. On the eight family axes (seed 0)
     ``robust`` settled every move at ±20 % (``optimal``: 52 % and 2 % on two axes) at
-    1.03–1.37× the limit (``optimal``: 1.00–1.29×); the deployed model was the plan alone
-    (the step-0 evaluation) on seven of them."""
+    1.03–1.37× the limit (``optimal``: 1.00–1.29×); ``auto`` chose the regulator on six of
+    them and settled every move nominal and at ±20 % at 1.00–1.04× (two seeds)."""
     feedforward_detune: float = 0.2
     """With ``feedforward=robust``: the relative frequency half-band the plan stays calm
     over (0.2: the ±20 % the family benchmark detunes, where the robust optimal move alone
