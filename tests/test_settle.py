@@ -206,3 +206,20 @@ def test_auto_chooses_the_regulator_on_a_slow_axis_and_the_robust_move_on_a_fast
     choice = choose_feedforward(fast, 0.2, distance_grid_mm(fast, 6), n_moves=24)
     assert choice.chosen.kind == "robust" and choice.planner.settle is None
     assert not any(c.eligible for c in choice.candidates if c.settle_damping > 0)
+
+
+def test_make_planner_refuses_an_unresolved_auto_and_resolve_resolves_it() -> None:
+    from feedvib.train.build import make_planner, resolve_feedforward
+
+    model = _rig(4.0, 0.01)
+    config = TrainConfig(feedforward_grid=4)
+    with pytest.raises(ConfigError, match="resolved"):
+        make_planner(config, model)
+    resolved, planner, choice = resolve_feedforward(config, model)
+    assert resolved.feedforward == choice.chosen.kind == planner.kind
+    assert resolved.settle_damping == choice.chosen.settle_damping
+    assert planner_for(model, resolved.to_dict()).settle == planner.settle
+    # Settings that are not auto pass through, with their planner.
+    fixed = TrainConfig(feedforward="robust", feedforward_grid=4)
+    same, robust, none = resolve_feedforward(fixed, model)
+    assert same is fixed and robust.kind == "robust" and none is None

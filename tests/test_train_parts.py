@@ -307,7 +307,8 @@ def test_residual_policy_starts_at_its_plan(tmp_path) -> None:
     from feedvib.train.build import make_model, make_planner
 
     rig = reference_rig().replace(randomize=RandomizeParams())
-    config = TrainConfig(n_envs=2, lstm_hidden_size=8, net_arch=[8], feedforward_grid=3)
+    config = TrainConfig(n_envs=2, lstm_hidden_size=8, net_arch=[8], feedforward_grid=3,
+                         feedforward="robust")
     planner = make_planner(config, rig)
     env = FeedforwardVecEnv(FeedDriveVecEnv(rig, 2, seed=0, distance_grid_mm=planner.grid_mm),
                             planner)

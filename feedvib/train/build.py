@@ -4,10 +4,12 @@ the model, the weights-only saver (used by :func:`feedvib.train.ppo_lstm.train`,
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
 from feedvib.config import RigConfig
+from feedvib.errors import ConfigError
 from feedvib.train.config import TrainConfig
 
 
@@ -27,21 +29,43 @@ def policy_saver(config: TrainConfig, rig: RigConfig) -> Any:
 
 def make_planner(config: TrainConfig, rig: RigConfig) -> Any:
     """The feed-forward's planner on the rig's nominal model (optimal or robust, as
-    ``config.feedforward`` says), every grid distance solved; its ``solve_s`` says how long
-    that took (None without a feed-forward, and for the frame-stacked baselines)."""
+    ``config.feedforward`` says, with its settle gains), every grid distance solved; its
+    ``solve_s`` says how long that took (None without a feed-forward, and for the
+    frame-stacked baselines).
+
+    :raises ConfigError: ``feedforward=auto``, which :func:`resolve_feedforward` resolves
+        first (the choice belongs in the settings a run or trial saves).
+    """
     if config.feedforward == "none" or config.algo != "ppo-lstm":
         return None
+    if config.feedforward == "auto":
+        raise ConfigError("feedforward=auto must be resolved (build.resolve_feedforward) "
+                          "before its planner is made")
     from feedvib.control.feedforward import distance_grid_mm, planner_for
 
-    if config.feedforward == "auto":
-        from feedvib.train.settle_choice import choose_feedforward
-
-        return choose_feedforward(rig, config.feedforward_detune,
-                                  distance_grid_mm(rig, config.feedforward_grid),
-                                  seed=config.eval_seed).planner
     planner = planner_for(rig, config.to_dict(), distance_grid_mm(rig, config.feedforward_grid))
     planner.plan_all(planner.grid_mm)
     return planner
+
+
+def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfig, Any, Any]:
+    """The settings with ``feedforward=auto`` resolved on ``rig`` (the model), their planner
+    (every grid distance solved; None without a feed-forward) and the
+    :class:`~feedvib.train.settle_choice.FeedforwardChoice` (None unless ``auto``)."""
+    if config.feedforward != "auto" or config.algo != "ppo-lstm":
+        return config, make_planner(config, rig), None
+    from feedvib.control.feedforward import distance_grid_mm
+    from feedvib.train.settle_choice import choose_feedforward
+
+    choice = choose_feedforward(rig, config.feedforward_detune,
+                                distance_grid_mm(rig, config.feedforward_grid),
+                                seed=config.eval_seed)
+    chosen = choice.chosen
+    resolved = dataclasses.replace(config, feedforward=chosen.kind,
+                                   settle_damping=chosen.settle_damping,
+                                   settle_bandwidth_per_s=chosen.settle_bandwidth_per_s,
+                                   settle_lead=chosen.settle_lead)
+    return resolved, choice.planner, choice
 
 
 def deployable_policy(model: Any, batch_size: int, planner: Any) -> Any:

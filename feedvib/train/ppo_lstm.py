@@ -47,6 +47,7 @@ from feedvib.train.build import (
     make_planner,
     make_train_env,
     policy_saver,
+    resolve_feedforward,
 )
 from feedvib.train.config import TrainConfig, load_train_config, train_config_from_dict
 
@@ -194,7 +195,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
         config.validate()
         rig = resolve_rig(config, rig)
         checkpoint = None
-        config, choice = _choose_feedforward(config, plan_rig or rig)
+        # The plan (feedforward=auto: chosen on the model) is part of the saved settings.
+        config, planner, choice = resolve_feedforward(config, plan_rig or rig)
         _new_run_dir(run_dir, config, rig)
         if choice is not None:
             _write_choice(run_dir, choice)
@@ -202,11 +204,10 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     stacked = config.algo != "ppo-lstm"
 
     # 3–4. Env and model.
-    if choice is not None:
-        planner, planning_s = choice.planner, choice.choosing_s
-    else:
-        planner = make_planner(config, plan_rig or rig)
-        planning_s = 0.0 if planner is None else planner.solve_s
+    if resume:
+        planner = make_planner(config, rig)
+    planning_s = (choice.choosing_s if choice is not None
+                  else 0.0 if planner is None else planner.solve_s)
     plan_label = "" if planner is None else _plan_label(config)
     env = make_train_env(config, rig, planner)
     model = (_load_model(config, checkpoint, env) if checkpoint is not None
@@ -290,23 +291,6 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                        final.success_rate, final.mean_settling_s, final.median_settling_s,
                        _best(evaluator), False, run_dir / "model.zip", policy_path,
                        planning_s, final.final_error_abs_mean_mm, plan_label)
-
-
-def _choose_feedforward(config: TrainConfig, model: RigConfig) -> tuple[TrainConfig, Any]:
-    """``feedforward=auto`` resolved on the model (the settings as given otherwise)."""
-    if config.feedforward != "auto" or config.algo != "ppo-lstm":
-        return config, None
-    from feedvib.control.feedforward import distance_grid_mm
-    from feedvib.train.settle_choice import choose_feedforward
-
-    choice = choose_feedforward(model, config.feedforward_detune,
-                                distance_grid_mm(model, config.feedforward_grid),
-                                seed=config.eval_seed)
-    chosen = choice.chosen
-    return dataclasses.replace(config, feedforward=chosen.kind,
-                               settle_damping=chosen.settle_damping,
-                               settle_bandwidth_per_s=chosen.settle_bandwidth_per_s,
-                               settle_lead=chosen.settle_lead), choice
 
 
 def _write_choice(run_dir: Path, choice: Any) -> None:

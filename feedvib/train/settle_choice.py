@@ -23,6 +23,7 @@ shifts. The robust move is the fallback.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -65,7 +66,7 @@ class CandidateResult:
     shifts: tuple[float, ...]
     """Mode frequency factors the moves ran at."""
     success_rate: tuple[float, ...]
-    """Share of the moves settled, per shift."""
+    """Share of the moves settled, per shift (NaN: not played, another shift failed)."""
     median_settling_s: tuple[float, ...]
     """Median settling time per shift, s (inf when half did not settle)."""
 
@@ -78,7 +79,8 @@ class CandidateResult:
 
     @property
     def eligible(self) -> bool:
-        return min(self.success_rate) >= SUCCESS_FLOOR
+        # NaN (a shift not played after another failed) compares False.
+        return all(rate >= SUCCESS_FLOOR for rate in self.success_rate)
 
     @property
     def nominal_settling_s(self) -> float:
@@ -107,7 +109,7 @@ def choice_shifts(detune: float) -> tuple[float, ...]:
 
 
 def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ...],
-                   n_moves: int = CHOICE_MOVES, seed: int = 0
+                   n_moves: int = CHOICE_MOVES, seed: int = 0, stop_below: float = 0.0
                    ) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Play ``planner``'s plans (and its regulator) with no correction on ``n_moves`` seeded
     moves of ``rig``'s nominal plant with the mode frequencies scaled by each shift.
@@ -117,15 +119,19 @@ def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ..
     :param shifts: frequency factors.
     :param n_moves: moves per shift (the same moves at every shift).
     :param seed: the moves' seed.
+    :param stop_below: stop at the first shift that settles less than this share (the widest
+        shifts are played first, where a candidate fails if it fails at all); the shifts not
+        played get NaN.
     :return: the share of moves settled and the median settling time (s; inf when half did
-        not settle), per shift.
+        not settle), per shift in the order given.
     """
     from feedvib.envs import FeedDriveVecEnv
     from feedvib.envs.feedforward import FeedforwardVecEnv
 
-    success, median = [], []
+    success = dict.fromkeys(shifts, math.nan)
+    median = dict.fromkeys(shifts, math.nan)
     calm = rig.replace(randomize=RandomizeParams())
-    for shift in shifts:
+    for shift in sorted(shifts, key=lambda factor: -abs(factor - 1)):
         shifted = calm.replace(modes=tuple(dataclasses.replace(m, freq_hz=m.freq_hz * shift)
                                            for m in calm.modes))
         env = FeedforwardVecEnv(FeedDriveVecEnv(shifted, n_moves, seed=seed,
@@ -136,12 +142,14 @@ def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ..
         infos: list[dict] = []
         for _ in range(rig.task.horizon_steps):
             _, _, _, infos = env.step(zero)
+        env.close()
         settled = np.array([bool(info["is_success"]) for info in infos])
         times = np.array([float(info["settling_time_s"]) for info in infos])
-        success.append(float(settled.mean()))
-        median.append(float(np.median(np.where(settled, times, np.inf))))
-        env.close()
-    return tuple(success), tuple(median)
+        success[shift] = float(settled.mean())
+        median[shift] = float(np.median(np.where(settled, times, np.inf)))
+        if success[shift] < stop_below:
+            break
+    return tuple(success[s] for s in shifts), tuple(median[s] for s in shifts)
 
 
 def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
@@ -166,7 +174,7 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
     results: list[tuple[CandidateResult, MovePlanner]] = []
 
     def run(planner: MovePlanner, damping: float, bandwidth: float, lead: bool) -> None:
-        success, median = simulate_plans(rig, planner, shifts, n_moves, seed)
+        success, median = simulate_plans(rig, planner, shifts, n_moves, seed, SUCCESS_FLOOR)
         result = CandidateResult(planner.kind, damping, bandwidth, lead, shifts, success,
                                  median)
         results.append((result, planner))
