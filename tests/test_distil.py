@@ -202,7 +202,7 @@ def residual_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     train(TrainConfig(run_dir=str(run), total_steps=400, n_envs=4, n_steps=50, batch_size=100,
                       n_epochs=1, lstm_hidden_size=16, net_arch=[16], eval_every_steps=400,
                       eval_episodes=4, checkpoint_every_steps=400, plot_moves=0,
-                      feedforward_grid=8),
+                      feedforward_grid=8, feedforward_choice_moves=8),
           rig=CFG, progress=False)
     return run
 

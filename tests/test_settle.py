@@ -212,7 +212,7 @@ def test_make_planner_refuses_an_unresolved_auto_and_resolve_resolves_it() -> No
     from feedvib.train.build import make_planner, resolve_feedforward
 
     model = _rig(4.0, 0.01)
-    config = TrainConfig(feedforward_grid=4)
+    config = TrainConfig(feedforward_grid=4, feedforward_choice_moves=8)
     with pytest.raises(ConfigError, match="resolved"):
         make_planner(config, model)
     resolved, planner, choice = resolve_feedforward(config, model)

@@ -30,7 +30,7 @@ from feedvib.train.ppo_lstm import train, train_from_options
 
 TINY = dict(n_envs=4, n_steps=150, batch_size=300, n_epochs=1, lstm_hidden_size=16,
             net_arch=[16], eval_every_steps=600, eval_episodes=6, checkpoint_every_steps=600,
-            plot_moves=1, feedforward_grid=8)
+            plot_moves=1, feedforward_grid=8, feedforward_choice_moves=8)
 
 
 def _png(path: Path) -> bool:

@@ -59,7 +59,7 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
 
     choice = choose_feedforward(rig, config.feedforward_detune,
                                 distance_grid_mm(rig, config.feedforward_grid),
-                                seed=config.eval_seed)
+                                n_moves=config.feedforward_choice_moves, seed=config.eval_seed)
     chosen = choice.chosen
     resolved = dataclasses.replace(config, feedforward=chosen.kind,
                                    settle_damping=chosen.settle_damping,

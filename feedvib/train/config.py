@@ -74,6 +74,9 @@ class TrainConfig:
     default grid); deployed, one per move before the loop. At 0.1 the policy was slower on the
     slow axes (4.1 Hz: 1.46× against 1.37× the limit) and settled 38–58 % of the moves at
     −20 % on three of four axes, where at 0.2 it settled all of them."""
+    feedforward_choice_moves: int = 64
+    """With ``feedforward=auto``: seeded moves per candidate and frequency shift that the
+    choice simulates on the model (``eval_seed``)."""
     settle_damping: float = 0.0
     """Damping ratio the settle regulator adds to the model's slowest mode once a plan has
     ended (:mod:`feedvib.control.settle`); 0: no regulator. Set by ``feedforward=auto``."""
@@ -275,6 +278,9 @@ class TrainConfig:
         if self.settle_damping > 0 and self.feedforward not in ("optimal", "robust"):
             raise ConfigError("settle_damping applies to feedforward=optimal or robust "
                               f"(auto chooses it), not {self.feedforward!r}")
+        if self.feedforward_choice_moves < 1:
+            raise ConfigError(f"feedforward_choice_moves must be ≥ 1, got "
+                              f"{self.feedforward_choice_moves}")
         if self.feedforward_grid < 1:
             raise ConfigError(f"feedforward_grid must be ≥ 1, got {self.feedforward_grid}")
         if not 0.0 <= self.best_success_floor <= 1.0:

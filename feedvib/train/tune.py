@@ -314,7 +314,7 @@ def _plan(train_config: Any, rig: RigConfig, choices: dict[tuple, tuple[Any, Any
     if train_config.feedforward != "auto":
         return train_config, make_planner(train_config, rig)
     key = (train_config.feedforward_detune, train_config.feedforward_grid,
-           train_config.eval_seed, train_config.algo)
+           train_config.feedforward_choice_moves, train_config.eval_seed, train_config.algo)
     if key not in choices:
         resolved, planner, _ = resolve_feedforward(train_config, rig)
         choices[key] = ({name: getattr(resolved, name) for name in (
