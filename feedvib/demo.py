@@ -66,7 +66,8 @@ class Budget:
 
 FULL = Budget()
 QUICK = Budget(calibration_views=5, record_s=12.0, train_steps=256, train_envs=4,
-               train_settings=("log_std_anneal_steps=256",),
+               train_settings=("log_std_anneal_steps=256", "feedforward_grid=8",
+                               "feedforward_choice_moves=8"),
                eval_moves=1, eval_methods="rl,optimal", sim_moves=1, detune=None)
 
 

@@ -154,7 +154,8 @@ def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "feedvib.cli", "train", "-o", str(run), "--steps", "10000000",
-         "--n-envs", "4"], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+         "--n-envs", "4", "--set", "feedforward_grid=8", "--set", "feedforward_choice_moves=8"],
+        stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 90
         # training.csv appears after the first 150×4 steps: training is under way.

@@ -21,11 +21,13 @@ from optuna.storages.journal import JournalFileBackend, JournalStorage
 
 from feedvib.cli import main
 from feedvib.train.config import TrainConfig
-from feedvib.train.tune import NET_ARCHS, sample_hyperparameters
+from feedvib.train.tune import NET_ARCHS, TUNED_SETTINGS, sample_hyperparameters
 
+#: The feed-forward choice on 8 distances and 8 moves (not 32 and 64) for every trial.
+SMALL_CHOICE = ["--set", "feedforward_grid=8", "--set", "feedforward_choice_moves=8"]
 #: Tiny trials: 8 rigs, one evaluation per 600 steps on 8 held-out moves.
 TINY = ["--steps-per-trial", "1200", "--n-envs", "8", "--eval-every", "600",
-        "--eval-episodes", "8"]
+        "--eval-episodes", "8", *SMALL_CHOICE]
 
 
 def _journal(path: Path) -> JournalStorage:
@@ -47,7 +49,9 @@ def test_local_study_outputs_and_resume(tmp_path: Path, capsys: pytest.CaptureFi
     best = max(complete, key=lambda t: t.value)
     assert first["best_params"] == best.params
     # The settings reproduce the trial as a TrainConfig, and its run folder is a training run.
-    TrainConfig(**first["best_train_config"]).validate()
+    best_config = TrainConfig(**first["best_train_config"]).validate()
+    # --set reaches every trial and is part of the settings that reproduce it.
+    assert (best_config.feedforward_grid, best_config.feedforward_choice_moves) == (8, 8)
     assert (Path(first["best_run_dir"]) / "config.json").is_file()
 
     saved = json.loads((run / "best_params.json").read_text())
@@ -93,8 +97,8 @@ def test_median_pruner_stops_a_trial_below_earlier_ones(tmp_path: Path,
         study.add_trial(optuna.trial.create_trial(
             value=0.0, intermediate_values={600: 0.0, 1200: 0.0, 1800: 0.0, 2400: 0.0}))
     main(["tune", "--trials", "1", "--steps-per-trial", "2400", "--n-envs", "8",
-          "--eval-every", "600", "--eval-episodes", "8", "--metric", "return", "-o", str(run),
-          "--json"])
+          "--eval-every", "600", "--eval-episodes", "8", *SMALL_CHOICE, "--metric", "return",
+          "-o", str(run), "--json"])
     result = json.loads(capsys.readouterr().out)
     assert result["n_pruned"] == 1
     trial = optuna.load_study(study_name="tune-p",
@@ -112,6 +116,7 @@ def test_sampled_settings_are_valid_train_configs(seed: int, n_envs: int) -> Non
                                 sampler=optuna.samplers.RandomSampler(seed=seed))
     trial = study.ask()
     settings_ = sample_hyperparameters(trial, n_envs)
+    assert set(settings_) == TUNED_SETTINGS  # what --set refuses is what the study samples
     config = TrainConfig(n_envs=n_envs, **settings_).validate()
     assert config.batch_size <= config.n_steps * n_envs
     assert config.net_arch == NET_ARCHS[trial.params["net_arch"]]
@@ -128,6 +133,11 @@ def test_bad_input_exits_2_with_one_line(tmp_path: Path, cli_error_line) -> None
                                                             *out])
     assert "unsupported database" in cli_error_line(["tune", "--storage",
                                                           "redis://localhost/0", *out])
+    assert "the study tunes it" in cli_error_line(["tune", "--set", "gamma=0.9", *out])
+    assert "--steps-per-trial" in cli_error_line(["tune", "--set", "total_steps=9", *out])
+    assert "unknown training setting 'banana'" in cli_error_line(["tune", "--set", "banana=1",
+                                                                  *out])
+    assert "must be a number" in cli_error_line(["tune", "--set", "feedforward_grid=x", *out])
     # Nothing listens on port 1 of the loopback: the connection is refused at once.
     err = cli_error_line(["tune", "--storage",
                                "postgresql://feedvib:secret@127.0.0.1:1/optuna", *out])
@@ -138,7 +148,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path: Path, cli_error_line) -> None
 def test_ctrl_c_ends_the_worker_cleanly_with_outputs(tmp_path: Path) -> None:
     run = tmp_path / "tune-i"
     argv = [sys.executable, "-m", "feedvib.cli", "tune", "--trials", "3",
-            "--steps-per-trial", "200000", "--n-envs", "8", "-o", str(run)]
+            "--steps-per-trial", "200000", "--n-envs", "8", *SMALL_CHOICE, "-o", str(run)]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120

@@ -82,6 +82,8 @@ def _worker(url: str, out: Path) -> subprocess.Popen[str]:
     argv = [sys.executable, "-m", "feedvib.cli", "tune", "--trials", "2",
             "--steps-per-trial", "1200", "--n-envs", "8", "--eval-every", "600",
             "--eval-episodes", "8", "--storage", url, "--study", "shared", "--seed", "0",
+            # the feed-forward choice on 8 distances and 8 moves, not 32 and 64
+            "--set", "feedforward_grid=8", "--set", "feedforward_choice_moves=8",
             "-o", str(out), "--json"]
     return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

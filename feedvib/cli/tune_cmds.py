@@ -38,14 +38,17 @@ def _print_trial(trial: Any) -> None:
 @click.option("--eval-episodes", default=32, show_default=True, help="Held-out moves per eval.")
 @click.option("--metric", type=click.Choice(["success", "return"]), default="success",
               show_default=True, help="Objective: success rate or mean return.")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+              help="A training setting every trial keeps (a TrainConfig field the study does "
+                   "not tune), e.g. --set feedforward=robust.")
 @click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               required=True,
               help="Run folder for best_params.json, the plot, best_model.zip, best_policy.json.")
 @json_option
 def tune(rig_path: Path | None, surrogate_path: Path | None, trials: int, steps_per_trial: int,
          storage: str | None, study_name: str | None, seed: int, n_envs: int | None,
-         eval_every_steps: int | None, eval_episodes: int, metric: str, out_dir: Path,
-         as_json: bool) -> None:
+         eval_every_steps: int | None, eval_episodes: int, metric: str,
+         settings: tuple[str, ...], out_dir: Path, as_json: bool) -> None:
     """Search PPO-LSTM hyperparameters with Optuna (TPE sampler, median pruner).
 
     Several workers (processes or machines) fill one study when given the same --storage
@@ -55,11 +58,13 @@ def tune(rig_path: Path | None, surrogate_path: Path | None, trials: int, steps_
     Examples:
       feedvib tune --trials 20 --steps-per-trial 50000 -o runs/tune
       feedvib tune --storage postgresql://optuna@db/optuna --study a -o runs/tune
+      feedvib tune --set feedforward=robust --trials 10 -o runs/tune-robust
     """
+    from feedvib.train.config import parse_settings
     from feedvib.train.tune import TuneConfig, run_study
 
     config = TuneConfig(out_dir=out_dir, n_trials=trials, steps_per_trial=steps_per_trial,
-                        rig=rig_path, surrogate=surrogate_path, storage=storage,
+                        settings=parse_settings(settings), rig=rig_path, surrogate=surrogate_path, storage=storage,
                         study_name=study_name, seed=seed, n_envs=n_envs,
                         eval_every_steps=eval_every_steps, eval_episodes=eval_episodes,
                         metric=metric)

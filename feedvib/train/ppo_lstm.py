@@ -195,6 +195,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
         config.validate()
         rig = resolve_rig(config, rig)
         checkpoint = None
+        _refuse_existing_run(run_dir)  # before the choice's half minute, not after it
         # The plan (feedforward=auto: chosen on the model) is part of the saved settings.
         config, planner, choice = resolve_feedforward(config, plan_rig or rig)
         _new_run_dir(run_dir, config, rig)
@@ -403,11 +404,16 @@ def _load_model(config: TrainConfig, checkpoint: Path, env: Any) -> Any:
                     tensorboard_log=str(Path(config.run_dir) / "tb"))
 
 
-def _new_run_dir(run_dir: Path, config: TrainConfig, rig: RigConfig) -> None:
-    """Create the run folder and write ``config.json``; refuse to overwrite a run."""
+def _refuse_existing_run(run_dir: Path) -> None:
+    """:raises OutputError: ``run_dir`` holds a training run already."""
     if (run_dir / "config.json").exists():
         raise OutputError(f"{run_dir} holds a training run already; pass --resume to continue "
                           f"it or choose another -o folder")
+
+
+def _new_run_dir(run_dir: Path, config: TrainConfig, rig: RigConfig) -> None:
+    """Create the run folder and write ``config.json``; refuse to overwrite a run."""
+    _refuse_existing_run(run_dir)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(

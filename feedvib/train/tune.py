@@ -82,6 +82,8 @@ class TuneConfig:
         the budget).
     :param eval_episodes: held-out moves per evaluation (one batch).
     :param metric: ``"return"`` (mean episode return) or ``"success"`` (success rate).
+    :param settings: training settings every trial keeps (``--set``): ``TrainConfig`` fields
+        that neither the study tunes (:data:`TUNED_SETTINGS`) nor the options above set.
     """
 
     out_dir: Path
@@ -98,6 +100,7 @@ class TuneConfig:
     metric: str = "success"
     eval_seed: int = 1_000_003
     """Seed of the held-out moves, the same for every trial (``TrainConfig``'s default)."""
+    settings: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> TuneConfig:
         if self.n_trials < 1:
@@ -115,6 +118,14 @@ class TuneConfig:
         for name, path in (("rig", self.rig), ("surrogate", self.surrogate)):
             if path is not None and not Path(path).is_file():
                 raise InputError(f"--{name} {str(path)!r} is not a file")
+        for key in sorted(self.settings):
+            if key in TUNED_SETTINGS:
+                raise InputError(f"--set {key}: the study tunes it; leave it out")
+            if key in _OPTION_SETTINGS:
+                raise InputError(f"--set {key}: set it with {_OPTION_SETTINGS[key]}")
+        from feedvib.train.config import train_config_from_dict
+
+        train_config_from_dict(dict(self.settings))  # unknown keys, wrong types: ConfigError
         return self
 
     @property
@@ -155,6 +166,18 @@ class TuneResult:
 
 
 # --- search space ---------------------------------------------------------------------------
+
+TUNED_SETTINGS = frozenset({
+    "learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef",
+    "clip_range", "lstm_hidden_size", "net_arch"})
+"""The ``TrainConfig`` fields :func:`sample_hyperparameters` proposes."""
+
+_OPTION_SETTINGS = {
+    "run_dir": "-o", "total_steps": "--steps-per-trial", "rig_path": "--rig",
+    "surrogate_path": "--surrogate", "seed": "--seed", "n_envs": "--n-envs",
+    "eval_every_steps": "--eval-every", "eval_episodes": "--eval-episodes",
+    "eval_seed": "the study's fixed held-out moves"}
+"""``TrainConfig`` fields a trial takes from the tuning options, and where they are set."""
 
 def sample_hyperparameters(trial: optuna.Trial, n_envs: int) -> dict[str, Any]:
     """``TrainConfig`` settings proposed by ``trial``: the PPO-LSTM hyperparameters.
@@ -271,7 +294,7 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
         settings = sample_hyperparameters(trial, n_envs)
         run_dir = Path(config.out_dir) / "trials" / trial.study.study_name / f"{trial.number:04d}"
         trial.set_user_attr("worker", worker)
-        trial.set_user_attr("train_config", {**settings, "n_envs": n_envs})
+        trial.set_user_attr("train_config", {**config.settings, **settings, "n_envs": n_envs})
         trial.set_user_attr("run_dir", str(run_dir.resolve()))
         train_config = TrainConfig(
             run_dir=str(run_dir), total_steps=config.steps_per_trial,
@@ -279,7 +302,7 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
             surrogate_path=None if config.surrogate is None else str(config.surrogate),
             seed=config.seed + trial.number, n_envs=n_envs,
             eval_every_steps=config.eval_interval, eval_episodes=config.eval_episodes,
-            eval_seed=config.eval_seed, **settings).validate()
+            eval_seed=config.eval_seed, **config.settings, **settings).validate()
         th.set_num_threads(train_config.torch_threads)
         try:
             # The residual policy's plans take seconds: inside, so a Ctrl-C there is recorded.
