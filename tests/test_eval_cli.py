@@ -138,7 +138,7 @@ def test_eval_over_ads_on_the_virtual_plc(rig_file: Path, tmp_path: Path,
         code, out, err = _run(capsys, "--rig", str(rig), "--methods", "optimal",
                               "--moves", "2", "--json", "--recording",
                               str(tmp_path / "ads.mcap"))
-        late_commands = plc.program.late_commands
+        slip_cycles = plc.program.command_slip_cycles
     assert code == 0, err
     stats = json.loads(out)["tables"][0]["methods"]["optimal"]
     # Whether the open-loop optimum settles on a loaded machine depends on how evenly the
@@ -146,17 +146,16 @@ def test_eval_over_ads_on_the_virtual_plc(rig_file: Path, tmp_path: Path,
     # (The no-missed-steps target at 50 Hz is benchmarks/bench_eval.py's, on a quiet machine;
     # the test machine runs other test suites at the same time.) A missed deadline keeps the
     # command in force one step longer, which can move the open-loop end point by up to
-    # v_max · step; the bound grants exactly that per missed step. A write that reaches the
-    # PLC after its command cycle applies on arrival, less than a step late: the drive keeps
-    # the previous command that much longer, off by at most the change of one step
-    # (a_max · step) for one step; the bound grants that per late command (none on a quiet
-    # machine, where the bound is the plain 0.5 mm).
+    # v_max · step; the bound grants exactly that per missed step. A command that takes over
+    # off the step grid (its write arrived late, or the schedule was anchored anew) leaves the
+    # previous one in force that many PLC cycles too long or short, off by at most 2 · v_max
+    # per cycle; the bound grants that per cycle the PLC counted (none on a quiet machine,
+    # where the bound is the plain 0.5 mm).
     assert stats["faults"] == 0 and stats["steps"] == 2 * 51
-    step_s = CFG.timing.control_step_s
-    per_missed_mm = CFG.limits.velocity_mm_s * step_s
-    per_late_mm = CFG.axis.accel_limit_mm_s2 * step_s * step_s
-    bound_mm = 0.5 + per_missed_mm * stats["missed_steps"] + per_late_mm * late_commands
-    assert stats["final_error_abs_max_mm"] < bound_mm, (stats, late_commands)
+    per_missed_mm = CFG.limits.velocity_mm_s * CFG.timing.control_step_s
+    per_slip_mm = 2.0 * CFG.limits.velocity_mm_s * CFG.timing.plc_cycle_s
+    bound_mm = (0.5 + per_missed_mm * stats["missed_steps"] + per_slip_mm * slip_cycles)
+    assert stats["final_error_abs_max_mm"] < bound_mm, (stats, slip_cycles)
     rec = load_recording(tmp_path / "ads.mcap")
     # Real time: the PLC's 1 ms cycle advances ~20 per control step.
     cycles = np.diff(rec.axis["plc_cycle"].to_numpy())

@@ -70,6 +70,38 @@ def test_command_cycle_zero_applies_at_once_and_a_late_one_on_arrival() -> None:
     assert program.late_commands == 1
 
 
+@pytest.mark.parametrize("batch_cycles", [False, True])
+def test_slip_counts_the_cycles_commands_took_over_off_the_step_grid(batch_cycles: bool
+                                                                    ) -> None:
+    """On the grid nothing slips; a write 3 cycles late, then one 2 cycles early (a schedule
+    anchored anew) add 3 and 2; a whole missed step is a missed step, not a slip."""
+    program = _enabled(batch_cycles=batch_cycles)
+    step = CFG.timing.cycles_per_step
+    due = program.outputs.cycle + 5
+    for k in range(4):  # on the grid
+        _write(program, 10.0 * (k + 1), due)
+        program.run(due - program.outputs.cycle)
+        due += step
+    assert program.command_slip_cycles == 0
+    program.run(step + 2)
+    _write(program, 60.0, due)  # 3 cycles after its cycle: applies on arrival
+    program.run(1)
+    assert (program.late_commands, program.command_slip_cycles) == (1, 3)
+    due += step + 3 - 2  # the next one due a step after the late one, less 2: re-anchored
+    _write(program, 70.0, due)
+    program.run(due - program.outputs.cycle)
+    assert program.command_slip_cycles == 5
+    due += 2 * step  # a missed step
+    _write(program, 80.0, due)
+    program.run(due - program.outputs.cycle)
+    assert program.command_slip_cycles == 5
+    _write(program, 0.0, 0)  # immediate (a stop): the grid starts anew
+    program.run(7)
+    _write(program, 90.0, program.outputs.cycle + 1)
+    program.run(2)
+    assert program.command_slip_cycles == 5
+
+
 def test_a_command_scheduled_past_the_watchdog_is_a_fault_and_halts_the_axis() -> None:
     program = _enabled()
     _write(program, 100.0, 0)

@@ -21,7 +21,7 @@ from optuna.storages.journal import JournalFileBackend, JournalStorage
 
 from feedvib.cli import main
 from feedvib.train.config import TrainConfig
-from feedvib.train.tune import NET_ARCHS, TUNED_SETTINGS, sample_hyperparameters
+from feedvib.train.search_space import NET_ARCHS, TUNED_SETTINGS, sample_hyperparameters
 
 #: The feed-forward choice on 8 distances and 8 moves (not 32 and 64) for every trial.
 SMALL_CHOICE = ["--set", "feedforward_grid=8", "--set", "feedforward_choice_moves=8"]

@@ -115,6 +115,14 @@ class PlcProgram:
         self.late_commands = 0
         """Scheduled commands that arrived after their command cycle (applied on arrival, a
         cycle or more late): the PC's write took longer than ``timing.command_lead_s``."""
+        self.command_slip_cycles = 0
+        """PLC cycles by which scheduled commands took over off the control-step grid, in all:
+        each one's |cycles since the previous one took over − cycles per step|, counted when
+        under a step (late writes and schedules anchored anew; a whole missed step is not a
+        slip). The drive followed the previous command that many cycles too long or short."""
+        self._step_cycles = config.timing.cycles_per_step
+        self._applied_schedule = 0
+        self._applied_at: int | None = None
         self._target_mm_s = 0.0
         self._no_frames = np.zeros((1, 0))
         self._accel = float(self.plant.params.accel_limit_mm_s2[0])
@@ -156,8 +164,10 @@ class PlcProgram:
         scheduled = int(inp.command_cycle) & _UDINT_MASK
         if not enable:
             self._latched_mm_s = 0.0  # a new enable never resumes an old command
+            self._applied_schedule, self._applied_at = 0, None
         elif scheduled == 0 or cycle_reached(this_cycle, scheduled):
             self._count_late(this_cycle, scheduled)
+            self._count_slip(this_cycle, scheduled)
             self._latched_mm_s = float(inp.set_velo_mm_s)
         elif ((scheduled - this_cycle) & _UDINT_MASK) > self._watchdog_cycles:
             # Held this long, the drive would follow an old command while the heartbeat says
@@ -278,6 +288,20 @@ class PlcProgram:
         if scheduled not in (0, self._seen_command_cycle) and this_cycle != scheduled:
             self.late_commands += 1
 
+    def _count_slip(self, this_cycle: int, scheduled: int) -> None:
+        """Add a scheduled command's distance from the step grid as it takes over in
+        ``this_cycle`` (an immediate command, 0, starts the grid anew)."""
+        if scheduled == 0:
+            self._applied_schedule, self._applied_at = 0, None
+            return
+        if scheduled == self._applied_schedule:
+            return  # in force already
+        if self._applied_at is not None:
+            slip = abs(((this_cycle - self._applied_at) & _UDINT_MASK) - self._step_cycles)
+            if slip < self._step_cycles:
+                self.command_slip_cycles += slip
+        self._applied_schedule, self._applied_at = scheduled, this_cycle
+
     def _span_command(self, k: int) -> float | None:
         """The command the next ``k`` (enabled) cycles drive, if it is one for all of them:
         None when a scheduled command takes over inside the span or lies past the watchdog."""
@@ -301,6 +325,7 @@ class PlcProgram:
         first = (self.outputs.cycle + 1) & _UDINT_MASK
         if scheduled == 0 or cycle_reached(first, scheduled):
             self._count_late(first, scheduled)
+            self._count_slip(first, scheduled)
         self._seen_command_cycle = scheduled
         self._latched_mm_s = raw
         if inp.heartbeat != self._last_heartbeat:

@@ -2,8 +2,8 @@
 
 One *trial* trains the agent ``feedvib train`` trains (the env and model of
 :mod:`feedvib.train.ppo_lstm`: fast RecurrentPPO, reward shaping, vectorised rigs) for a fixed
-step budget, with the hyperparameters the TPE sampler proposes (:func:`sample_hyperparameters`),
-into its own folder ``RUN/trials/<study>/<number>``. Every ``eval_every_steps`` the policy runs
+step budget, with the hyperparameters the TPE sampler proposes
+(:func:`~feedvib.train.search_space.sample_hyperparameters`), into its own folder ``RUN/trials/<study>/<number>``. Every ``eval_every_steps`` the policy runs
 a fixed set of held-out moves (:func:`~feedvib.train.evaluation.evaluate_policy_batch`, the
 same moves in every evaluation of every trial, so the values compare); the success rate or the
 mean return is reported to the trial, and the median pruner stops trials that fall below the
@@ -41,6 +41,7 @@ import numpy as np
 
 from feedvib.errors import InputError, OutputError
 from feedvib.policy_file import POLICY_FILES, read_policy_file, write_policy_file
+from feedvib.train.search_space import TUNED_SETTINGS, sample_hyperparameters
 from feedvib.train.study_storage import open_storage
 
 if TYPE_CHECKING:
@@ -48,10 +49,6 @@ if TYPE_CHECKING:
 
     from feedvib.config import RigConfig
     from feedvib.train.evaluation import TrainEvalResult
-
-#: Named MLP shapes between the LSTM and the policy/value heads (Optuna categoricals must be
-#: plain values, so the search picks a name).
-NET_ARCHS: dict[str, list[int]] = {"tiny": [32], "small": [64, 64], "medium": [128, 128]}
 
 METRICS = ("return", "success")
 
@@ -165,41 +162,12 @@ class TuneResult:
         return asdict(self)
 
 
-# --- search space ---------------------------------------------------------------------------
-
-TUNED_SETTINGS = frozenset({
-    "learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef",
-    "clip_range", "lstm_hidden_size", "net_arch"})
-"""The ``TrainConfig`` fields :func:`sample_hyperparameters` proposes."""
-
 _OPTION_SETTINGS = {
     "run_dir": "-o", "total_steps": "--steps-per-trial", "rig_path": "--rig",
     "surrogate_path": "--surrogate", "seed": "--seed", "n_envs": "--n-envs",
     "eval_every_steps": "--eval-every", "eval_episodes": "--eval-episodes",
     "eval_seed": "the study's fixed held-out moves"}
 """``TrainConfig`` fields a trial takes from the tuning options, and where they are set."""
-
-def sample_hyperparameters(trial: optuna.Trial, n_envs: int) -> dict[str, Any]:
-    """``TrainConfig`` settings proposed by ``trial``: the PPO-LSTM hyperparameters.
-
-    Rollouts are whole episodes or halves/doubles of one (the horizon is 150 steps). The
-    minibatch is capped at the rollout (``n_steps × n_envs``): a larger one is not another
-    setting, just a full-batch update.
-    """
-    n_steps = trial.suggest_categorical("n_steps", [75, 150, 300])
-    batch_size = trial.suggest_categorical("batch_size", [300, 600, 1200, 2400])
-    return {
-        "learning_rate": trial.suggest_float("learning_rate", 3e-5, 3e-3, log=True),
-        "n_steps": n_steps,
-        "batch_size": min(batch_size, n_steps * n_envs),
-        "n_epochs": trial.suggest_categorical("n_epochs", [4, 10]),
-        "gamma": trial.suggest_categorical("gamma", [0.95, 0.98, 0.99, 0.995]),
-        "gae_lambda": trial.suggest_categorical("gae_lambda", [0.8, 0.9, 0.95, 0.98, 1.0]),
-        "ent_coef": trial.suggest_float("ent_coef", 1e-6, 0.03, log=True),
-        "clip_range": trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3]),
-        "lstm_hidden_size": trial.suggest_categorical("lstm_hidden_size", [16, 32, 64, 128]),
-        "net_arch": NET_ARCHS[trial.suggest_categorical("net_arch", list(NET_ARCHS))],
-    }
 
 
 # --- reporting to the trial -----------------------------------------------------------------
