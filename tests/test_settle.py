@@ -209,8 +209,10 @@ def test_auto_chooses_the_regulator_on_a_slow_axis_and_the_robust_move_on_a_fast
 
 
 def test_make_planner_refuses_an_unresolved_auto_and_resolve_resolves_it() -> None:
+    from feedvib.train import build
     from feedvib.train.build import make_planner, resolve_feedforward
 
+    build._CHOICES.clear()  # another test may have made this choice in this process
     model = _rig(4.0, 0.01)
     config = TrainConfig(feedforward_grid=4, feedforward_choice_moves=8)
     with pytest.raises(ConfigError, match="resolved"):
@@ -219,6 +221,16 @@ def test_make_planner_refuses_an_unresolved_auto_and_resolve_resolves_it() -> No
     assert resolved.feedforward == choice.chosen.kind == planner.kind
     assert resolved.settle_damping == choice.chosen.settle_damping
     assert planner_for(model, resolved.to_dict()).settle == planner.settle
+    assert not choice.reused and choice.choosing_s > 0
+    # The same model and choice settings again (another training seed): the first choice,
+    # taken without solving anything.
+    again, planner_again, reused = resolve_feedforward(
+        dataclasses.replace(config, seed=config.seed + 1), model)
+    assert reused.reused and reused.choosing_s == 0.0 and planner_again is planner
+    assert reused.chosen == choice.chosen and again.feedforward == resolved.feedforward
+    # Another model is chosen anew.
+    _, _, other = resolve_feedforward(config, _rig(4.4, 0.01))
+    assert not other.reused
     # Settings that are not auto pass through, with their planner.
     fixed = TrainConfig(feedforward="robust", feedforward_grid=4)
     same, robust, none = resolve_feedforward(fixed, model)

@@ -48,18 +48,36 @@ def make_planner(config: TrainConfig, rig: RigConfig) -> Any:
     return planner
 
 
+#: The choices made in this process, by everything a choice depends on (the model and the
+#: choice's settings, not the training seed): a benchmark's second training seed and a tuning
+#: worker's later trials take the first one's instead of spending its 10–60 s again.
+_CHOICES: dict[tuple[Any, ...], Any] = {}
+_CHOICES_KEPT = 8
+
+
 def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfig, Any, Any]:
     """The settings with ``feedforward=auto`` resolved on ``rig`` (the model), their planner
     (every grid distance solved; None without a feed-forward) and the
-    :class:`~feedvib.train.settle_choice.FeedforwardChoice` (None unless ``auto``)."""
+    :class:`~feedvib.train.settle_choice.FeedforwardChoice` (None unless ``auto``; ``reused``
+    when this process made the same choice before)."""
     if config.feedforward != "auto" or config.algo != "ppo-lstm":
         return config, make_planner(config, rig), None
     from feedvib.control.feedforward import distance_grid_mm
     from feedvib.train.settle_choice import choose_feedforward
 
-    choice = choose_feedforward(rig, config.feedforward_detune,
-                                distance_grid_mm(rig, config.feedforward_grid),
-                                n_moves=config.feedforward_choice_moves, seed=config.eval_seed)
+    key = (rig, config.feedforward_detune, config.feedforward_grid,
+           config.feedforward_choice_moves, config.eval_seed)
+    if key in _CHOICES:
+        choice = dataclasses.replace(_CHOICES[key], planning_s=0.0, choosing_s=0.0,
+                                     reused=True)
+    else:
+        choice = choose_feedforward(rig, config.feedforward_detune,
+                                    distance_grid_mm(rig, config.feedforward_grid),
+                                    n_moves=config.feedforward_choice_moves,
+                                    seed=config.eval_seed)
+        if len(_CHOICES) >= _CHOICES_KEPT:
+            _CHOICES.pop(next(iter(_CHOICES)))
+        _CHOICES[key] = choice
     chosen = choice.chosen
     resolved = dataclasses.replace(config, feedforward=chosen.kind,
                                    settle_damping=chosen.settle_damping,

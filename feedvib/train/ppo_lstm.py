@@ -299,6 +299,7 @@ def _write_choice(run_dir: Path, choice: Any) -> None:
     from feedvib.jsonsafe import to_jsonable
 
     document = {"chosen": choice.chosen.label, "choosing_s": choice.choosing_s,
+                "reused": choice.reused,
                 "candidates": [{"label": c.label, **dataclasses.asdict(c)}
                                for c in choice.candidates]}
     try:

@@ -101,6 +101,8 @@ class FeedforwardChoice:
     """Wall time spent solving plans, s."""
     choosing_s: float
     """Wall time of the whole choice, s (planning included)."""
+    reused: bool = False
+    """Taken from an earlier, identical choice in the same process (the times are then 0)."""
 
 
 def choice_shifts(detune: float) -> tuple[float, ...]:

@@ -25,7 +25,6 @@ when this worker ran the best trial, ``best_model.zip`` (for training on) and it
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -255,7 +254,6 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
     from feedvib.train.config import TrainConfig
 
     worker = f"{socket.gethostname()}:{os.getpid()}"
-    choices: dict[tuple, tuple[Any, Any]] = {}
     n_envs = config.n_envs or TrainConfig().n_envs
 
     def objective(trial: optuna.Trial) -> float:
@@ -274,7 +272,7 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
         th.set_num_threads(train_config.torch_threads)
         try:
             # The residual policy's plans take seconds: inside, so a Ctrl-C there is recorded.
-            train_config, planner = _plan(train_config, rig, choices)
+            train_config, planner = _plan(train_config, rig)
             report = trial_callback(trial, rig, config, planner)
             model = _learn(train_config, rig, report, planner)
         except KeyboardInterrupt:
@@ -295,23 +293,13 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
     return objective
 
 
-def _plan(train_config: Any, rig: RigConfig, choices: dict[tuple, tuple[Any, Any]]
-          ) -> tuple[Any, Any]:
-    """The trial's settings with ``feedforward=auto`` resolved, and their planner. The choice
-    depends only on the rig and the plan's settings, so a worker's trials share it (it takes
-    20–60 s)."""
-    from feedvib.train.build import make_planner, resolve_feedforward
+def _plan(train_config: Any, rig: RigConfig) -> tuple[Any, Any]:
+    """The trial's settings with ``feedforward=auto`` resolved, and their planner (a worker's
+    trials share one choice: it depends only on the rig and the plan's settings)."""
+    from feedvib.train.build import resolve_feedforward
 
-    if train_config.feedforward != "auto":
-        return train_config, make_planner(train_config, rig)
-    key = (train_config.feedforward_detune, train_config.feedforward_grid,
-           train_config.feedforward_choice_moves, train_config.eval_seed, train_config.algo)
-    if key not in choices:
-        resolved, planner, _ = resolve_feedforward(train_config, rig)
-        choices[key] = ({name: getattr(resolved, name) for name in (
-            "feedforward", "settle_damping", "settle_bandwidth_per_s", "settle_lead")}, planner)
-    chosen, planner = choices[key]
-    return dataclasses.replace(train_config, **chosen), planner
+    resolved, planner, _ = resolve_feedforward(train_config, rig)
+    return resolved, planner
 
 
 def _learn(train_config: Any, rig: RigConfig, callback: Any, planner: Any = None) -> Any:
