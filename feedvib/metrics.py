@@ -14,7 +14,9 @@ The goal of §4 holds at sample i when ``|position_i − target| ≤ tol(distanc
 * residual vibration: peak |deflection| once the commanded motion has come to rest — from
   the sample after the last command above :data:`REST_COMMAND_FRACTION` of the move's peak
   command, to the end — and its RMS over the same samples (NaN without the commands). What
-  rings there is what the controller left; earlier samples still hold its braking.
+  rings there is what the controller left; earlier samples still hold its braking. Over ADS
+  a command takes effect after the state it answers (``command_lag_steps``): the samples
+  start once the last moving command has ended.
 * arrival vibration: peak |deflection| from the first sample inside the position tolerance
   to the end (NaN if the position never gets there). A fast stop brakes hardest right
   there, so this counts the braking transient too (the time-optimal move scores ~1 mm on
@@ -93,21 +95,27 @@ def settling_index(goal: np.ndarray) -> int | None:
     return 0 if failing.size == 0 else int(failing[-1]) + 1
 
 
-def rest_index(command_mm_s: np.ndarray) -> int:
-    """Index of the first sample after the last command that is not rest (0 if none is).
+def rest_index(command_mm_s: np.ndarray, command_lag_steps: float = 0.0) -> int:
+    """Index of the first sample at or after the end of the last command that is not rest
+    (0 if none is).
 
-    :param command_mm_s: (T,) commands; command j acts between samples j and j+1.
+    :param command_mm_s: (T,) commands; command j acts between samples j + lag and j+1 + lag.
+    :param command_lag_steps: how long after its sample a command takes effect, in steps
+        (over ADS with the PLC's command cycle, half a step).
     """
     command = np.abs(np.asarray(command_mm_s, dtype=np.float64))
     if command.size == 0:
         return 0
     moving = np.flatnonzero(command > REST_COMMAND_FRACTION * command.max())
-    return 0 if moving.size == 0 else int(moving[-1]) + 1
+    if moving.size == 0:
+        return 0
+    return int(moving[-1]) + 1 + math.ceil(command_lag_steps - 1e-9)
 
 
 def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.ndarray,
                  start_mm: float, target_mm: float, task: TaskParams,
-                 command_mm_s: np.ndarray | None = None) -> MoveMetrics:
+                 command_mm_s: np.ndarray | None = None,
+                 command_lag_steps: float = 0.0) -> MoveMetrics:
     """The §7 metrics of one trajectory.
 
     :param time_s: (T+1,) sample times, s (index 0 = move start).
@@ -117,6 +125,7 @@ def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.
     :param target_mm: target position, mm.
     :param task: tolerances and deflection history length.
     :param command_mm_s: (≤ T,) the commands applied (for the residual vibration; None: NaN).
+    :param command_lag_steps: how long after its sample each command took effect, steps.
     :raises InputError: arrays of different or zero length, or non-finite samples.
     """
     time_s = np.asarray(time_s, dtype=np.float64)
@@ -137,7 +146,8 @@ def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.
                else math.nan)
     residual = rms = math.nan
     if command_mm_s is not None:
-        after_rest = deflection_mm[min(rest_index(command_mm_s), len(deflection_mm) - 1):]
+        first = rest_index(command_mm_s, command_lag_steps)
+        after_rest = deflection_mm[min(first, len(deflection_mm) - 1):]
         residual = float(np.max(np.abs(after_rest)))
         rms = float(np.sqrt(np.mean(after_rest ** 2)))
     return MoveMetrics(

@@ -62,7 +62,9 @@ def test_the_policy_sees_on_the_axis_what_it_saw_in_the_env() -> None:
                                   camera_noise_mm=0.0, camera_drop_prob=0.0)
     cfg = CFG.replace(sensors=sensors)
     planned = Move(0, 150.0, 270.0)
-    axis = SimAxis(cfg, position_mm=planned.start_mm, deflection=True)
+    # Commands on arrival, as the env applies them (the command cycle's lead shifts the
+    # observations by half a step: tests/test_command_lead.py).
+    axis = SimAxis(cfg, position_mm=planned.start_mm, deflection=True, command_cycle=False)
     on_axis = Recorder(make_policy("zv", cfg))
     with SafeAxis(axis, cfg) as safe:
         result = Runner(safe, cfg, StateDeflection(), clock=axis.clock).run(

@@ -57,7 +57,10 @@ def test_plan_is_the_time_optimal_move_with_its_tables(planner: MovePlanner) -> 
     np.testing.assert_allclose(plan.commands_mm_s, move.commands_mm_s)
     assert plan.position_error_mm[0] == pytest.approx(-d)
     assert abs(plan.position_error_mm[-1]) < 1e-6  # at the target after the last step
-    assert len(plan.sensed_deflection_mm) == plan.n_steps + 1
+    # The sensor (12 cycles behind) shows the plan's last cycle one step after its end.
+    assert planner.sensor_lag_cycles == 12
+    assert len(plan.sensed_deflection_mm) == plan.n_steps + 2
+    assert abs(plan.sensed_deflection_mm[-1]) < 1e-3
     # A distance within the snap of a grid value reuses its plan.
     assert planner.plan(d + 5e-4) is plan
     assert planner.plan(d + 0.5) is not plan

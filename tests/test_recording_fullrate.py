@@ -33,7 +33,10 @@ def _record(path: Any, axis: Any, program: Program, duration_s: float = 3.0,
 
 
 def test_every_plc_cycle_once_and_equal_to_the_step_rate_log(tmp_path) -> None:
-    full, rec = _record(tmp_path / "full.mcap", SimAxis(CFG, position_mm=250.0, deflection=True),
+    # Commands on arrival (no command cycle), so that a read's cycle shows the command sent
+    # before it (tests/test_command_lead.py times the scheduled ones).
+    full, rec = _record(tmp_path / "full.mcap",
+                        SimAxis(CFG, position_mm=250.0, deflection=True, command_cycle=False),
                         make_program("moves", CFG, np.random.default_rng(0)))
     cycles = rec.axis["plc_cycle"].to_numpy()
     assert full["axis_sampling"] == "plc_cycle" and full["axis_rate_hz"] == 1000.0
@@ -52,7 +55,8 @@ def test_every_plc_cycle_once_and_equal_to_the_step_rate_log(tmp_path) -> None:
     # simulation is deterministic and reads do not disturb it, so its samples are the full-rate
     # log's rows of the same cycles (tolerance: float round-trip through two JSON encodings).
     step, rec20 = _record(tmp_path / "step.mcap",
-                          SimAxis(CFG, position_mm=250.0, deflection=True, sample_buffer=False),
+                          SimAxis(CFG, position_mm=250.0, deflection=True, sample_buffer=False,
+                                  command_cycle=False),
                           make_program("moves", CFG, np.random.default_rng(0)))
     assert step["axis_sampling"] == "control_step" and "overrun_cycles" not in step
     c20 = rec20.axis["plc_cycle"].to_numpy()
@@ -65,7 +69,7 @@ def test_every_plc_cycle_once_and_equal_to_the_step_rate_log(tmp_path) -> None:
     np.testing.assert_allclose(rec.deflection["deflection_mm"].to_numpy()[at],
                                rec20.deflection["deflection_mm"], rtol=0, atol=1e-12)
     # Between two reads every cycle carries the command sent after the earlier one (in force
-    # from the next PLC cycle on: SimAxis applies a command at once).
+    # from the next PLC cycle on: this SimAxis applies a command at once).
     u = rec.axis["command_mm_s"].to_numpy()
     for a, b in zip(at[:-1].tolist(), at[1:].tolist(), strict=True):
         assert np.all(u[a + 1:b + 1] == u[b])

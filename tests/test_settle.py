@@ -135,9 +135,9 @@ def test_the_tracker_plays_the_plan_then_the_regulator_on_the_unplanned_deflecti
         else:
             window = deflection_window_from_observation(obs, model.task)
             expected = regulator.command_mm_s(
-                window[:, -1] - sign * sensed[min(step, n_plan + 1)],
+                window[:, -1] - sign * sensed[min(step, len(sensed) - 1)],
                 position_error_from_observation(obs),
-                window[:, -2] - sign * sensed[min(step - 1, n_plan + 1)],
+                window[:, -2] - sign * sensed[min(step - 1, len(sensed) - 1)],
                 model.timing.control_step_s) / model.limits.velocity_mm_s
             np.testing.assert_allclose(on, np.clip(off + expected, -1, 1), atol=1e-12)
         obs, _, _, _ = env.step(on)

@@ -107,6 +107,13 @@ class AxisIO(Protocol):
 class AxisBase:
     """Context-manager behaviour shared by the implementations: exit always stops."""
 
+    @property
+    def command_lead_cycles(self) -> int:
+        """PLC cycles from the state a command answers to the cycle the drive takes it up: a
+        policy that compares what it reads with a plan must read the plan that many cycles
+        earlier (0: the command applies on arrival, within a cycle or two)."""
+        return 0
+
     def stop(self) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
 
@@ -212,6 +219,11 @@ class PyadsAxis(AxisBase):
         self._last: AxisState | None = None
         # Kept across reconnects: the PLC's counter runs on while the link is down.
         self._cycles = CycleCounter()
+
+    @property
+    def command_lead_cycles(self) -> int:
+        """The schedule's lead on a PLC with the command cycle, else 0 (found by :meth:`open`)."""
+        return self.schedule.lead_cycles if self.has_command_cycle else 0
 
     @property
     def address(self) -> str:

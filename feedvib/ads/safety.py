@@ -50,6 +50,11 @@ class SafeAxis(AxisBase):
         self._fresh = False
         self._atexit_registered = False
 
+    @property
+    def command_lead_cycles(self) -> int:
+        """The wrapped axis's (see :attr:`AxisBase.command_lead_cycles`)."""
+        return int(getattr(self.axis, "command_lead_cycles", 0))
+
     def __enter__(self) -> SafeAxis:
         if not self._atexit_registered:
             atexit.register(self._stop_at_exit)

@@ -27,7 +27,7 @@ import math
 import time
 
 from feedvib.ads.axis import AxisBase, AxisState, sample_rows
-from feedvib.ads.cycles import CycleCounter
+from feedvib.ads.cycles import CommandSchedule, CycleCounter
 from feedvib.config import RigConfig
 from feedvib.errors import ConfigError
 from feedvib.plant.params import PlantBatchParams
@@ -47,11 +47,16 @@ class SimAxis(AxisBase):
         default: when the rig's ``ads.deflection_source`` is an ADS symbol, else NaN (camera).
     :param sample_buffer: serve the PLC's sample buffer in :attr:`AxisState.samples`; False
         is a PLC without it (as ``VirtualPlc(sample_buffer=False)``).
+    :param command_cycle: schedule every command on the PLC's command cycle, the read cycle
+        + ``timing.command_lead_s`` on a grid of whole steps, as
+        :class:`~feedvib.ads.axis.PyadsAxis` does with the shipped PLC program, so a run here
+        has the timing of one over ADS; False applies each command on the next cycle.
     """
 
     def __init__(self, config: RigConfig, params: PlantBatchParams | None = None,
                  position_mm: float | None = None, seed: int = 0, realtime: bool = False,
-                 deflection: bool | None = None, sample_buffer: bool = True) -> None:
+                 deflection: bool | None = None, sample_buffer: bool = True,
+                 command_cycle: bool = True) -> None:
         self.config = config
         self.sample_buffer = bool(sample_buffer)
         self.program = PlcProgram(config, params, position_mm, seed)
@@ -65,6 +70,16 @@ class SimAxis(AxisBase):
         self._t0 = time.perf_counter()
         self._command_mm_s = 0.0
         self._cycles = CycleCounter()
+        self.schedule = (CommandSchedule(config.timing.cycles_per_step,
+                                         config.timing.command_lead_cycles)
+                         if command_cycle else None)
+        """The command cycles (None: every command applies on the next cycle)."""
+        self._read_cycle: int | None = None
+
+    @property
+    def command_lead_cycles(self) -> int:
+        """The schedule's lead, or 0 without one."""
+        return 0 if self.schedule is None else self.schedule.lead_cycles
 
     # -- time ---------------------------------------------------------------------------------
 
@@ -106,7 +121,7 @@ class SimAxis(AxisBase):
         """The PLC outputs of the last cycle."""
         self._catch_up()
         out = self.program.outputs
-        cycle = self._cycles.unwrap(out.cycle)
+        cycle = self._read_cycle = self._cycles.unwrap(out.cycle)
         return AxisState(
             position_mm=out.position_mm, velocity_mm_s=out.velocity_mm_s, plc_cycle=cycle,
             deflection_mm=out.deflection_mm if self.deflection else math.nan,
@@ -121,6 +136,8 @@ class SimAxis(AxisBase):
         inputs = self.program.inputs
         inputs.set_velo_mm_s = float(velocity_mm_s)
         inputs.heartbeat = (inputs.heartbeat + 1) & 0xFFFFFFFF
+        if self.schedule is not None and self._read_cycle is not None:
+            inputs.command_cycle = self.schedule.next(self._read_cycle)
         self._command_mm_s = float(velocity_mm_s)
 
     def enable(self) -> None:
@@ -137,6 +154,7 @@ class SimAxis(AxisBase):
         inputs.set_velo_mm_s = 0.0
         self._command_mm_s = 0.0
         inputs.heartbeat = (inputs.heartbeat + 1) & 0xFFFFFFFF
+        self._apply_at_once()
         inputs.enable = True
 
     def stop(self) -> None:
@@ -146,7 +164,14 @@ class SimAxis(AxisBase):
         inputs.set_velo_mm_s = 0.0
         inputs.enable = False
         inputs.heartbeat = (inputs.heartbeat + 1) & 0xFFFFFFFF
+        self._apply_at_once()
         self._command_mm_s = 0.0
+
+    def _apply_at_once(self) -> None:
+        """Command cycle 0 (the PLC takes the command now) and a new grid after it."""
+        self.program.inputs.command_cycle = 0
+        if self.schedule is not None:
+            self.schedule.reset()
 
     def close(self) -> None:
         """Nothing to release: the simulation stays inspectable after a ``with`` block."""

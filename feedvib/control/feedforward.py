@@ -43,6 +43,7 @@ does, so "measured − planned" is what the model did not predict.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from collections.abc import Mapping
@@ -92,8 +93,8 @@ class PlannedMove:
     commands_mm_s: np.ndarray
     """(N,) planned commands."""
     sensed_deflection_mm: np.ndarray
-    """(N+1,) the model's deflection as the sensor reports it after each step (step 0: the
-    start)."""
+    """(≥ N+1,) the model's deflection as the sensor reports it after each step (step 0: the
+    start), on until the sensor shows the plan's end (a lag of more than a step)."""
     position_error_mm: np.ndarray
     """(N+1,) planned position − target after each step."""
 
@@ -116,12 +117,17 @@ class MovePlanner:
     :param detune: the robust plan's relative frequency half-band (``robust`` only).
     :param settle: the gains of the regulator that damps what a plan leaves ringing once it
         has ended (:mod:`feedvib.control.settle`); None: the policy's correction alone.
+    :param command_lead_cycles: PLC cycles from the state a command answers to the cycle
+        the drive takes it up (``AxisBase.command_lead_cycles``; 0 in the training env).
+        Each step's state is then that much earlier in the plan, so the planned deflection
+        and position the features hold are taken that much earlier too.
     :raises ConfigError: an unknown kind, or a detune outside (0, 1) for ``robust``.
     """
 
     def __init__(self, config: RigConfig, distance_grid_mm: np.ndarray | None = None,
                  snap_mm: float = 1e-3, kind: str = "optimal",
-                 detune: float = DEFAULT_DETUNE, settle: SettleGains | None = None) -> None:
+                 detune: float = DEFAULT_DETUNE, settle: SettleGains | None = None,
+                 command_lead_cycles: int = 0) -> None:
         if kind not in PLAN_KINDS:
             raise ConfigError(f"plan kind must be one of {', '.join(PLAN_KINDS)}, got {kind!r}")
         self.config = config
@@ -141,12 +147,32 @@ class MovePlanner:
         self.sensor_lag_cycles = int(round(
             (sensors.camera_latency_s + 0.5 / sensors.camera_fps) / timing.plc_cycle_s))
         self.cycles_per_step = timing.cycles_per_step
+        self.command_lead_cycles = int(command_lead_cycles)
+        if not 0 <= self.command_lead_cycles < self.cycles_per_step:
+            raise ConfigError(f"a command lead of {command_lead_cycles} PLC cycles is not "
+                              f"within one control step ({self.cycles_per_step} cycles)")
         self._plans: dict[float, PlannedMove] = {}
 
     def with_settle(self, settle: SettleGains | None) -> MovePlanner:
         """This planner with other settle gains; it shares the plans solved so far."""
         other = copy.copy(self)
         other.settle = settle
+        return other
+
+    def with_command_lead(self, lead_cycles: int) -> MovePlanner:
+        """This planner for an axis whose commands apply ``lead_cycles`` after the state they
+        answer (its plans are tabulated anew; a settle lead predicts that much further).
+
+        :raises ConfigError: a lead of a control step or more.
+        """
+        if lead_cycles == self.command_lead_cycles:
+            return self
+        settle = self.settle
+        if settle is not None and settle.lead_s > 0:
+            extra_s = (lead_cycles - self.command_lead_cycles) * self.config.timing.plc_cycle_s
+            settle = dataclasses.replace(settle, lead_s=settle.lead_s + extra_s)
+        other = MovePlanner(self.config, self.grid_mm, self.snap_mm, self.kind, self.detune,
+                            settle, lead_cycles)
         return other
 
     def key(self, distance_mm: float) -> float:
@@ -171,11 +197,16 @@ class MovePlanner:
             solved = self.planner.solve(key, room_mm=key + LIMIT_MARGIN_MM)
             self.solve_s += time.perf_counter() - started
             k = self.cycles_per_step
-            cycles = np.arange(solved.n_steps + 1) * k - self.sensor_lag_cycles
+            lead = self.command_lead_cycles
+            boundaries = np.arange(solved.n_steps + 1) * k
+            # The sensor shows the plan's last cycle this many steps after its end.
+            after = -(-(lead + self.sensor_lag_cycles) // k)
+            cycles = np.arange(solved.n_steps + 1 + after) * k - lead - self.sensor_lag_cycles
             sensed = solved.deflection_mm[np.clip(cycles, 0, len(solved.deflection_mm) - 1)]
             sensed = np.where(cycles < 0, 0.0, sensed)
-            move = PlannedMove(solved.commands_mm_s.copy(), sensed,
-                               solved.states[:, 0] - key)
+            # The position between step boundaries, linearly (the features only).
+            position = np.interp(boundaries - lead, boundaries, solved.states[:, 0])
+            move = PlannedMove(solved.commands_mm_s.copy(), sensed, position - key)
         self._plans[key] = move
         return move
 
@@ -266,7 +297,8 @@ class PlanTracker:
         distance = -position_error_from_observation(np.asarray(observation)[idx])
         plans = [self.planner.plan(float(d)) for d in distance]
         # The last column stays 0: a lookup past a plan's end lands there.
-        width = max([plan.n_steps + 2 for plan in plans], default=0)
+        width = max([len(getattr(plan, name)) + 1 for plan in plans for name in self.TABLES],
+                    default=0)
         for name, table in self._tables.items():
             if width > table.shape[1]:
                 table = np.pad(table, ((0, 0), (0, width - table.shape[1])))
@@ -351,6 +383,17 @@ class FeedforwardPolicy:
     @property
     def last_value(self) -> float:
         return getattr(self.inner, "last_value", math.nan)
+
+    def set_command_lead(self, lead_cycles: int) -> None:
+        """Track the plan on an axis whose commands apply ``lead_cycles`` PLC cycles after
+        the state they answer (:attr:`AxisBase.command_lead_cycles`; before planning ahead).
+
+        :raises ConfigError: a lead of a control step or more.
+        """
+        planner = self.planner.with_command_lead(int(lead_cycles))
+        if planner is not self.planner:
+            self.planner = planner
+            self.tracker = PlanTracker(planner, self.tracker.batch_size)
 
     def plan(self, distance_mm: float) -> np.ndarray:
         """Solve a move's plan ahead of a real-time loop (:meth:`Runner.plan_ahead`)."""

@@ -370,14 +370,19 @@ class Runner:
         arr = np.array(rows, dtype=np.float64).reshape(-1, 5)
         horizon = self.task.horizon_steps
         metrics = None
+        # Commands take effect this many steps after they were sent (the residual vibration
+        # starts once the last one has ended).
+        lag_steps = self.axis.command_lead_cycles / self.config.timing.cycles_per_step
         if len(arr):
             if fault is None and len(arr) == horizon + 1:
                 metrics = move_metrics(arr[:, 0], arr[:, 1], arr[:, 3], move.start_mm,
-                                       move.target_mm, self.task, np.array(commands))
+                                       move.target_mm, self.task, np.array(commands),
+                                       command_lag_steps=lag_steps)
             else:
                 # An aborted move is judged on what happened (and counts as failed).
                 full = move_metrics(arr[:, 0], arr[:, 1], arr[:, 3], move.start_mm,
-                                    move.target_mm, self.task, np.array(commands))
+                                    move.target_mm, self.task, np.array(commands),
+                                    command_lag_steps=lag_steps)
                 metrics = dataclasses.replace(full, settling_time_s=math.inf, success=False)
         return MoveRecord(
             method=method, move=move, time_s=arr[:, 0], position_mm=arr[:, 1],
@@ -414,7 +419,13 @@ class Runner:
              result: RunResult) -> RunResult:
         # Plan every baseline before the axis is enabled: an enabled axis must be commanded
         # every step (the PLC's watchdog), and the optimal move's LPs take seconds in total.
+        lead_cycles = self.axis.command_lead_cycles
         for policy in policies.values():
+            # A residual policy reads its plan as the axis times the commands (over ADS the
+            # state it answers is half a step older than the command's start).
+            set_lead = getattr(policy, "set_command_lead", None)
+            if callable(set_lead):
+                set_lead(lead_cycles)
             self.plan_ahead(policy, moves)
         for method, policy in policies.items():
             records = result.records.setdefault(method, [])
