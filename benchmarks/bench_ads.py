@@ -18,6 +18,7 @@ the client's timing is not mixed up with the server's Python threads.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import math
@@ -111,6 +112,14 @@ def naive_loop(axis: PyadsAxis, duration_s: float, step_s: float = 0.02) -> dict
             "lag_final_ms": round(float(ms[-1]), 3)}
 
 
+def options() -> argparse.ArgumentParser:
+    """The command line's options, named as :func:`run`'s keywords."""
+    parser = argparse.ArgumentParser()
+    parser.add_argument("duration_s", nargs="?", type=float,
+                        help="seconds of the 50 Hz control loop (default 60), e.g. 10")
+    return parser
+
+
 def run(duration_s: float = 60.0) -> dict[str, Any]:
     cfg = reference_rig()
     server, address = _server()
@@ -142,6 +151,6 @@ def run(duration_s: float = 60.0) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    from benchmarks.run import run_one
+    from benchmarks.run import module_main
 
-    run_one("ads", duration_s=float(sys.argv[1]) if len(sys.argv) > 1 else 60.0)
+    module_main("ads")

@@ -115,6 +115,6 @@ def run() -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    from benchmarks.run import run_one
+    from benchmarks.run import module_main
 
-    run_one("distil")
+    module_main("distil")

@@ -106,6 +106,6 @@ def run() -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    from benchmarks.run import run_one
+    from benchmarks.run import module_main
 
-    run_one("export")
+    module_main("export")

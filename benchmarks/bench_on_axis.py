@@ -143,6 +143,6 @@ def run() -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    from benchmarks.run import run_one
+    from benchmarks.run import module_main
 
-    run_one("on_axis")
+    module_main("on_axis")

@@ -233,6 +233,6 @@ def plot(curves: dict[str, Any], rounds: list[dict[str, Any]] | None, path: Path
 
 
 if __name__ == "__main__":
-    from benchmarks.run import run_one
+    from benchmarks.run import module_main
 
-    run_one("on_policy")
+    module_main("on_policy")

@@ -20,9 +20,11 @@ come to rest, final position error; the best classical method (the fastest that 
 ≥ 98 % of the moves) and the policy's ratio to it. Jobs run on two processes (the machine's
 two cores); results and ``policy_family.png`` land in ``benchmarks/results/``.
 
-Environment overrides: ``FEEDVIB_FAMILY_QUICK=1`` (2 rigs, 1 seed, 60k steps: a smoke run),
-``FEEDVIB_FAMILY_RIGS=0,3`` (a subset), ``FEEDVIB_FAMILY_SEEDS=2``, ``FEEDVIB_FAMILY_WORKERS``,
-``FEEDVIB_BENCH_SET="key=value ..."`` (TrainConfig settings to compare against the defaults).
+Options (``python -m benchmarks.bench_policy_family --help``), each also an environment
+variable for ``make bench``: ``--quick`` / ``FEEDVIB_FAMILY_QUICK=1`` (2 rigs, 1 seed, 60k steps:
+a smoke run), ``--rigs 0,3`` / ``FEEDVIB_FAMILY_RIGS`` (a subset), ``--seeds 2`` /
+``FEEDVIB_FAMILY_SEEDS``, ``--workers`` / ``FEEDVIB_FAMILY_WORKERS``, ``--set "key=value ..."`` /
+``FEEDVIB_BENCH_SET`` (TrainConfig settings to compare against the defaults).
 
 Targets (issue: the policy at the physical limit): success ≥ 98 % on every rig (better seed;
 ≥ 95 % worse seed); median ratio ≤ 1.15 (≤ 1.25); faster than every classical method on ≥ 7 of
@@ -32,6 +34,7 @@ shaper's; ≤ 600,000 steps and ≤ 5 CPU minutes per training run.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import math
@@ -378,35 +381,65 @@ def markdown(summary: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run() -> dict[str, Any]:
-    quick = os.environ.get("FEEDVIB_FAMILY_QUICK") == "1"
+def options() -> argparse.ArgumentParser:
+    """The command line's options, named as :func:`run`'s keywords."""
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true", default=None,
+                        help="2 rigs, 1 seed, 60,000 steps: a smoke run of a few minutes")
+    parser.add_argument("--rigs", help="comma-separated rig indices, e.g. --rigs 0,3")
+    parser.add_argument("--seeds", type=int, help="training seeds per rig (default 2)")
+    parser.add_argument("--workers", type=int, help="processes at once (default 2)")
+    parser.add_argument("--set", dest="settings", metavar="'KEY=VALUE ...'",
+                        help="training settings instead of the defaults, "
+                             "e.g. --set 'feedforward=robust'")
+    return parser
+
+
+def run(quick: bool | None = None, rigs: str | None = None, seeds: int | None = None,
+        workers: int | None = None, settings: str | None = None) -> dict[str, Any]:
+    """Fit, train and evaluate on the family; each option falls back on its environment
+    variable (module docstring), then on the full run.
+
+    :param quick: 2 rigs, 1 seed, 60,000 steps, 20 moves per method: a smoke run.
+    :param rigs: comma-separated rig indices, e.g. ``"0,3"``.
+    :param seeds: training seeds per rig (seed 0, 1, ...).
+    :param workers: processes running rigs at once.
+    :param settings: ``"key=value ..."``, TrainConfig settings to compare against the defaults.
+    """
     from feedvib.train.config import parse_settings
 
-    settings = parse_settings(os.environ.get("FEEDVIB_BENCH_SET", "").split())
-    chosen = os.environ.get("FEEDVIB_FAMILY_RIGS")
+    if quick is None:
+        quick = os.environ.get("FEEDVIB_FAMILY_QUICK") == "1"
+    settings_changed = parse_settings(
+        (settings if settings is not None else os.environ.get("FEEDVIB_BENCH_SET", "")).split())
+    chosen = rigs if rigs is not None else os.environ.get("FEEDVIB_FAMILY_RIGS")
     indices = ([int(i) for i in chosen.split(",")] if chosen
                else list(range(2 if quick else N_RIGS)))
-    seeds = tuple(range(int(os.environ.get("FEEDVIB_FAMILY_SEEDS", 1 if quick else 2))))
+    if seeds is None:
+        seeds = int(os.environ.get("FEEDVIB_FAMILY_SEEDS", 1 if quick else 2))
+    training_seeds = tuple(range(seeds))
     steps = 60_000 if quick else None
     n_moves = 20 if quick else MOVES
-    workers = int(os.environ.get("FEEDVIB_FAMILY_WORKERS", 2))
+    if workers is None:
+        workers = int(os.environ.get("FEEDVIB_FAMILY_WORKERS", 2))
     RUNS.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(job, i, seeds, settings, steps, n_moves) for i in indices]
+        futures = [pool.submit(job, i, training_seeds, settings_changed, steps, n_moves)
+                   for i in indices]
         jobs = [f.result() for f in futures]
     wall = time.perf_counter() - t0
-    summary = summarise(jobs, seeds)
-    figure = plot(jobs, seeds, RESULTS / "policy_family.png")
+    summary = summarise(jobs, training_seeds)
+    figure = plot(jobs, training_seeds, RESULTS / "policy_family.png")
     (RESULTS / "policy_family.md").write_text(markdown(summary), encoding="utf-8")
     return {
-        "quick": quick, "settings_changed": settings, "seeds": list(seeds),
+        "quick": quick, "settings_changed": settings_changed, "seeds": list(training_seeds),
         "moves_per_method": n_moves, "wall_s": round(wall, 1), "figure": str(figure),
         "rigs": jobs, "summary": summary, "passed": all(summary["targets"].values()),
     }
 
 
 if __name__ == "__main__":
-    from benchmarks.run import run_one
+    from benchmarks.run import module_main
 
-    run_one("policy_family")
+    module_main("policy_family")

@@ -125,6 +125,6 @@ def run() -> dict:
 
 
 if __name__ == "__main__":
-    from benchmarks.run import run_one
+    from benchmarks.run import module_main
 
-    run_one("record_ads")
+    module_main("record_ads")

@@ -206,6 +206,6 @@ def run() -> dict:
 
 
 if __name__ == "__main__":
-    from benchmarks.run import run_one
+    from benchmarks.run import module_main
 
-    run_one("recording")
+    module_main("recording")

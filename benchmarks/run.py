@@ -1,4 +1,4 @@
-"""Run the benchmarks: ``python -m benchmarks.run [NAME ...]``.
+"""Run the benchmarks: ``python -m benchmarks.run [NAME ...]`` (``make bench`` runs them all).
 
 Each ``benchmarks/bench_*.py`` module has ``run() -> dict`` that measures feedvib against the
 stock alternative in the same run and returns JSON-friendly results (ratios where there is an
@@ -8,6 +8,7 @@ and are summarised on the terminal.
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import json
 import sys
@@ -36,8 +37,43 @@ def run_one(name: str, **kwargs: Any) -> dict[str, Any]:
     return result
 
 
+def bench_names() -> list[str]:
+    """The benchmarks there are: every ``benchmarks/bench_NAME.py``, by NAME."""
+    return sorted(p.stem[len("bench_"):] for p in Path(__file__).parent.glob("bench_*.py"))
+
+
+def module_main(name: str, argv: list[str] | None = None) -> dict[str, Any]:
+    """What ``python -m benchmarks.bench_NAME`` does: parse its options (``--help`` prints the
+    module's docstring and runs nothing; an unknown option exits with 2), then :func:`run_one`.
+
+    A benchmark with options has ``options() -> argparse.ArgumentParser`` whose destinations
+    are ``run()``'s keywords; an option left out is not passed, so ``run()``'s default holds.
+
+    :param name: the benchmark, without ``bench_``.
+    :param argv: the options; ``sys.argv[1:]`` when None.
+    """
+    module = importlib.import_module(f"benchmarks.bench_{name}")
+    parser = module.options() if hasattr(module, "options") else argparse.ArgumentParser()
+    parser.prog = f"python -m benchmarks.bench_{name}"
+    parser.description = module.__doc__
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    chosen = vars(parser.parse_args(sys.argv[1:] if argv is None else argv))
+    return run_one(name, **{k: v for k, v in chosen.items() if v is not None})
+
+
 def main(argv: list[str]) -> int:
-    names = argv or sorted(p.stem[len("bench_"):] for p in Path(__file__).parent.glob("bench_*.py"))
+    known = bench_names()
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.run", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="benchmarks: " + ", ".join(known))
+    parser.add_argument("names", nargs="*", metavar="NAME",
+                        help="benchmarks to run (all when none), e.g. policy_family")
+    names = parser.parse_args(argv).names or known
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        parser.exit(2, f"error: no benchmark {', '.join(unknown)}; "
+                       f"there are: {', '.join(known)}\n")
     failed = []
     for name in names:
         if run_one(name).get("passed") is False:
