@@ -9,13 +9,20 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from feedvib.config import ModeParams, RandomizeParams, reference_rig
 from feedvib.control.feedforward import MovePlanner, PlanTracker, distance_grid_mm, planner_for
 from feedvib.control.settle import LIMIT_FRACTION, SettleGains, SettleRegulator
 from feedvib.errors import ConfigError
 from feedvib.train.config import TrainConfig
-from feedvib.train.settle_choice import choice_shifts, choose_feedforward
+from feedvib.train.settle_choice import (
+    CandidateResult,
+    choice_shifts,
+    choose_feedforward,
+    pick_candidate,
+)
 
 
 def _rig(freq_hz: float, damping: float, latency_s: float = 0.004, tau_s: float = 0.004,
@@ -180,6 +187,8 @@ def test_planner_for_reads_the_settle_gains_and_old_files_have_none() -> None:
     ({"settle_bandwidth_per_s": math.nan}, "settle_bandwidth"),
     ({"settle_damping": 0.2, "feedforward": "none"}, "settle_damping applies"),
     ({"settle_damping": 0.2}, "settle_damping applies"),  # auto chooses it itself
+    ({"feedforward_choice_slack": -0.1}, "feedforward_choice_slack"),
+    ({"feedforward_choice_slack": math.inf}, "feedforward_choice_slack"),
 ])
 def test_train_config_refuses_bad_settle_settings(settings: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
@@ -188,6 +197,56 @@ def test_train_config_refuses_bad_settle_settings(settings: dict, match: str) ->
 
 def test_choice_shifts_span_the_detune() -> None:
     assert choice_shifts(0.2) == pytest.approx((0.8, 0.9, 1.0, 1.1, 1.2))
+
+
+SHIFTS = (0.8, 0.9, 1.0, 1.1, 1.2)
+
+
+def _candidate(medians: tuple[float, ...], success: float = 1.0, damping: float = 0.1
+               ) -> CandidateResult:
+    return CandidateResult("optimal" if damping else "robust", damping, 4.0 if damping else 0.0,
+                           False, SHIFTS, (success,) * len(SHIFTS), medians)
+
+
+def test_pick_candidate_trades_nominal_speed_for_speed_off_the_model_within_the_slack() -> None:
+    robust = _candidate((1.06,) * 5, damping=0.0)  # calm everywhere, 23 % slower nominal
+    quick = _candidate((1.29, 1.46, 0.86, 1.79, 2.01))  # fastest nominal, mean 1.48
+    steady = _candidate((1.44, 1.32, 0.88, 1.40, 1.46))  # a step slower, mean 1.30
+    fastest_but_fails = _candidate((0.80,) * 5, success=0.9)
+    candidates = [robust, quick, steady, fastest_but_fails]
+    # 3 %: 0.86 + max(0.02, 0.026) → quick and steady count, steady is faster off the model.
+    assert pick_candidate(candidates, 0.03, 0.02) == 2
+    # 25 %: the robust move is within 1.075 s and has the lowest mean of all.
+    assert pick_candidate(candidates, 0.25, 0.02) == 0
+    # No slack and a shorter step: only the fastest nominal counts.
+    assert pick_candidate(candidates, 0.0, 0.001) == 1
+    # None eligible: all of them are judged, the failing one too.
+    failing = [dataclasses.replace(c, success_rate=(0.5,) * 5) for c in candidates]
+    assert pick_candidate(failing, 0.03, 0.02) == 3
+    with pytest.raises(ValueError, match="no feed-forward candidates"):
+        pick_candidate([], 0.03, 0.02)
+
+
+_medians = st.lists(st.floats(0.5, 3.0), min_size=5, max_size=5).map(tuple)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(_medians, st.booleans()), min_size=1, max_size=8),
+       st.floats(0.0, 0.5), st.floats(0.0, 0.5))
+def test_pick_candidate_takes_the_best_mean_in_the_window_and_more_slack_never_hurts_it(
+        drawn: list, slack: float, more: float) -> None:
+    candidates = [_candidate(m, 1.0 if ok else 0.5) for m, ok in drawn]
+    chosen = pick_candidate(candidates, slack, 0.02)
+    pool = [c for c in candidates if c.eligible] or candidates
+    assert candidates[chosen] in pool
+    fastest = min(c.nominal_settling_s for c in pool)
+    window = [c for c in pool
+              if c.nominal_settling_s <= fastest + max(0.02, slack * fastest)]
+    assert candidates[chosen] in window
+    mean = float(np.mean(candidates[chosen].median_settling_s))
+    assert all(mean <= float(np.mean(c.median_settling_s)) for c in window)
+    wider = pick_candidate(candidates, slack + more, 0.02)
+    assert float(np.mean(candidates[wider].median_settling_s)) <= mean
 
 
 def test_auto_chooses_the_regulator_on_a_slow_axis_and_the_robust_move_on_a_fast_one() -> None:
@@ -228,9 +287,14 @@ def test_make_planner_refuses_an_unresolved_auto_and_resolve_resolves_it() -> No
         dataclasses.replace(config, seed=config.seed + 1), model)
     assert reused.reused and reused.choosing_s == 0.0 and planner_again is planner
     assert reused.chosen == choice.chosen and again.feedforward == resolved.feedforward
-    # Another model is chosen anew.
+    # Another model, or another slack, is chosen anew; the slack reaches the pick.
     _, _, other = resolve_feedforward(config, _rig(4.4, 0.01))
     assert not other.reused
+    _, _, wider = resolve_feedforward(dataclasses.replace(config, feedforward_choice_slack=1.0),
+                                      model)
+    assert not wider.reused
+    assert wider.candidates[pick_candidate(wider.candidates, 1.0, 0.02)] == wider.chosen
+    assert np.mean(wider.chosen.median_settling_s) <= np.mean(choice.chosen.median_settling_s)
     # Settings that are not auto pass through, with their planner.
     fixed = TrainConfig(feedforward="robust", feedforward_grid=4)
     same, robust, none = resolve_feedforward(fixed, model)

@@ -66,7 +66,7 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
     from feedvib.train.settle_choice import choose_feedforward
 
     key = (rig, config.feedforward_detune, config.feedforward_grid,
-           config.feedforward_choice_moves, config.eval_seed)
+           config.feedforward_choice_moves, config.feedforward_choice_slack, config.eval_seed)
     if key in _CHOICES:
         choice = dataclasses.replace(_CHOICES[key], planning_s=0.0, choosing_s=0.0,
                                      reused=True)
@@ -74,7 +74,8 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
         choice = choose_feedforward(rig, config.feedforward_detune,
                                     distance_grid_mm(rig, config.feedforward_grid),
                                     n_moves=config.feedforward_choice_moves,
-                                    seed=config.eval_seed)
+                                    seed=config.eval_seed,
+                                    slack=config.feedforward_choice_slack)
         if len(_CHOICES) >= _CHOICES_KEPT:
             _CHOICES.pop(next(iter(_CHOICES)))
         _CHOICES[key] = choice

@@ -77,6 +77,11 @@ class TrainConfig:
     feedforward_choice_moves: int = 64
     """With ``feedforward=auto``: seeded moves per candidate and frequency shift that the
     choice simulates on the model (``eval_seed``)."""
+    feedforward_choice_slack: float = 0.03
+    """With ``feedforward=auto``: how much slower on the model (a fraction of the fastest
+    candidate's median settling, or one control step if that is more) a candidate may be and
+    still count as fast; among those, the one fastest over the frequency shifts wins. More
+    slack trades speed on the model for speed with the frequencies off."""
     settle_damping: float = 0.0
     """Damping ratio the settle regulator adds to the model's slowest mode once a plan has
     ended (:mod:`feedvib.control.settle`); 0: no regulator. Set by ``feedforward=auto``."""
@@ -278,6 +283,10 @@ class TrainConfig:
         if self.settle_damping > 0 and self.feedforward not in ("optimal", "robust"):
             raise ConfigError("settle_damping applies to feedforward=optimal or robust "
                               f"(auto chooses it), not {self.feedforward!r}")
+        if not (math.isfinite(self.feedforward_choice_slack)
+                and self.feedforward_choice_slack >= 0):
+            raise ConfigError(f"feedforward_choice_slack must be a finite number ≥ 0, got "
+                              f"{self.feedforward_choice_slack}")
         if self.feedforward_choice_moves < 1:
             raise ConfigError(f"feedforward_choice_moves must be ≥ 1, got "
                               f"{self.feedforward_choice_moves}")

@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,11 +42,12 @@ BANDWIDTH_CANDIDATES_PER_S = (4.0, 8.0)
 SUCCESS_FLOOR = 0.98
 """A candidate must settle this share of the moves at every frequency shift."""
 NOMINAL_SLACK_STEPS = 1
-NOMINAL_SLACK_FRACTION = 0.03
-"""Candidates within this much of the fastest nominal median (a control step, or 3 %) count
-as equally fast there; of those, the one fastest over all shifts is chosen (on the 4.1 Hz
-family axis ζ 0.3 settled the ±20 % moves in 1.1–1.3 s where ζ 0.2, one step faster at
-nominal, took 1.4–1.6 s)."""
+"""Candidates within a control step of the fastest nominal median always count as equally
+fast there (on the 4.1 Hz family axis ζ 0.3 settled the ±20 % moves in 1.1–1.3 s where ζ 0.2,
+one step faster at nominal, took 1.4–1.6 s)."""
+DEFAULT_SLACK = 0.03
+"""The fraction of the fastest nominal median within which candidates count as equally fast
+unless the caller says otherwise (``TrainConfig.feedforward_choice_slack``)."""
 CHOICE_MOVES = 64
 """Moves simulated per candidate and shift."""
 
@@ -156,7 +157,8 @@ def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ..
 
 def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
                        n_moves: int = CHOICE_MOVES, seed: int = 0,
-                       log: Callable[[str], None] | None = None) -> FeedforwardChoice:
+                       log: Callable[[str], None] | None = None,
+                       slack: float = DEFAULT_SLACK) -> FeedforwardChoice:
     """The plan (and settle gains) a policy trained for ``rig`` should correct.
 
     :param rig: the model (the rig or surrogate the policy is trained for).
@@ -166,6 +168,8 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
     :param n_moves: moves per candidate and shift.
     :param seed: the moves' seed.
     :param log: called with one line per candidate (None: quiet).
+    :param slack: candidates within this fraction of the fastest nominal median (or
+        :data:`NOMINAL_SLACK_STEPS` control steps, if more) count as fast.
     """
     started = time.perf_counter()
     shifts = choice_shifts(detune)
@@ -192,11 +196,27 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
             for bandwidth in BANDWIDTH_CANDIDATES_PER_S:
                 gains = SettleGains.for_model(rig, damping, bandwidth, lead)
                 run(optimal.with_settle(gains), damping, bandwidth, lead)
-    eligible = [(r, p) for r, p in results if r.eligible] or results[:1]
-    fastest = min(r.nominal_settling_s for r, _ in eligible)
-    near = fastest + max(NOMINAL_SLACK_STEPS * rig.timing.control_step_s,
-                         NOMINAL_SLACK_FRACTION * fastest)
-    chosen, planner = min(((r, p) for r, p in eligible if r.nominal_settling_s <= near),
-                          key=lambda rp: float(np.mean(rp[0].median_settling_s)))
-    return FeedforwardChoice(chosen, planner, [r for r, _ in results],
+    candidates = [r for r, _ in results]
+    chosen, planner = results[pick_candidate(candidates, slack, rig.timing.control_step_s)]
+    return FeedforwardChoice(chosen, planner, candidates,
                              robust.solve_s + optimal.solve_s, time.perf_counter() - started)
+
+
+def pick_candidate(candidates: Sequence[CandidateResult], slack: float, step_s: float) -> int:
+    """Index of the candidate :func:`choose_feedforward` takes: among the eligible ones (all
+    of them when none is) whose nominal median is within ``max(step_s, slack × fastest)``
+    of the fastest eligible nominal median, the one with the shortest median settling
+    averaged over the shifts (the first of equals).
+
+    :param candidates: the candidates' results, the fallback first.
+    :param slack: the fraction of the fastest nominal median that still counts as as fast.
+    :param step_s: the control step, s (:data:`NOMINAL_SLACK_STEPS` of them always count).
+    :raises ValueError: no candidates.
+    """
+    if not candidates:
+        raise ValueError("no feed-forward candidates to pick from")
+    pool = [i for i, c in enumerate(candidates) if c.eligible] or list(range(len(candidates)))
+    fastest = min(candidates[i].nominal_settling_s for i in pool)
+    near = fastest + max(NOMINAL_SLACK_STEPS * step_s, slack * fastest)
+    return min((i for i in pool if candidates[i].nominal_settling_s <= near),
+               key=lambda i: float(np.mean(candidates[i].median_settling_s)))
