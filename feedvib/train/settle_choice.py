@@ -34,9 +34,11 @@ from feedvib.config import RandomizeParams, RigConfig
 from feedvib.control.feedforward import MovePlanner
 from feedvib.control.settle import SettleGains, lead_is_usable
 
-DAMPING_CANDIDATES = (0.1, 0.2, 0.3, 0.4)
+DAMPING_CANDIDATES = (0.05, 0.1, 0.2, 0.3, 0.4)
 """Damping ratios the regulator may add (0.1–0.4 worked on the family's 4–10 Hz axes; 0.5
-and more went unstable on a 5.6 Hz axis with an 8 ms velocity loop)."""
+and more went unstable on a 5.6 Hz axis with an 8 ms velocity loop; 0.05 is the one that
+stays stable at +20 % on a 10.4 + 30.8 Hz axis with a 4 ms velocity loop, where 0.1 and more
+do not, and it is chosen nowhere else on 16 family axes and the reference rig)."""
 BANDWIDTH_CANDIDATES_PER_S = (4.0, 8.0)
 """Position gains tried, 1/s (without one the damping left up to 7 mm of position error)."""
 SUCCESS_FLOOR = 0.98
