@@ -68,9 +68,8 @@ class AxisEvaluation(BaseCallback):
                  n_envs: int) -> None:
         super().__init__()
         from feedvib.control.feedforward import planner_for
-        from feedvib.control.optimal import OptimalPlanner
-        from feedvib.evaluate.batch import PlannedCommands, run_moves
         from feedvib.evaluate.records import plan_moves
+        from feedvib.onaxis.stint import limit_settling_s
         from feedvib.plant.params import nominal_params
 
         self.truth, self.n_envs = truth, n_envs
@@ -79,12 +78,8 @@ class AxisEvaluation(BaseCallback):
         self.target = np.array([m.target_mm for m in moves])
         self.params = nominal_params(truth, MOVES, n_modes=len(truth.modes))
         self.planner = planner_for(plan_rig, settings)
-        limit = OptimalPlanner(truth, self.params.subset(slice(0, 1)))
-        plans = [limit.solve(t - s, start_mm=s).commands_mm_s
-                 for s, t in zip(self.start, self.target, strict=True)]
-        reference = run_moves(PlannedCommands(plans, truth.limits.velocity_mm_s), truth,
-                              self.start, self.target, self.params)
-        self.limit_s = float(np.median([m.settling_time_s for m in reference]))
+        # The rounds' own denominator (bench_on_axis), so the two benches' ratios compare.
+        self.limit_s = limit_settling_s(truth, MOVES, MOVE_SEED)
         self.episode_s = truth.task.horizon_steps * truth.timing.control_step_s
         self.rows: list[dict[str, Any]] = []
         self.evaluations = 0

@@ -30,7 +30,10 @@ optimal move on the true plant, rounds 1–4; the README has every row): with th
 ±5 % gave 1.33 (9 of 10 settled), 1.18, 1.20, 1.16 and the initial policy's ±20 % 1.17, 1.31,
 1.25, 1.34; with the time-optimal plan, ±5 % gave 1.24, 1.13, 1.15, 1.19 and ±20 % 1.26, 1.15,
 1.25, 1.20. Those ran with every command applied on arrival; with the PLC's command cycle the
-defaults gave 1.11 (round 0, the surrogate alone), 1.14, 1.15 (9 of 10), 1.20, 1.08 (9 of 10). A policy for an axis whose structure drifts (payload, tool) keeps ±20 % with
+robust initial plan gave 1.11 (round 0, the surrogate alone), 1.14, 1.15 (9 of 10), 1.20,
+1.08 (9 of 10); with the optimal move and the settle regulator that ``feedforward=auto`` now
+picks for that model, 2.03, 1.23, 1.00, 1.22, 1.20 (every move settled). A policy for an
+axis whose structure drifts (payload, tool) keeps ±20 % with
 ``--set mode_freq_margin=0.2 feedforward_detune=0.2``."""
 
 
