@@ -211,7 +211,7 @@ def pick_candidate(candidates: Sequence[CandidateResult], slack: float, step_s: 
     averaged over the shifts (the first of equals).
 
     :param candidates: the candidates' results, the fallback first.
-    :param slack: the fraction of the fastest nominal median that still counts as as fast.
+    :param slack: the fraction of the fastest nominal median that still counts as fast.
     :param step_s: the control step, s (:data:`NOMINAL_SLACK_STEPS` of them always count).
     :raises ValueError: no candidates.
     """
