@@ -40,7 +40,12 @@ class AxisParams:
     """The translator: a velocity-controlled linear direct drive."""
 
     tau_v_s: float = 0.008
-    """Time constant of the velocity loop (first-order lag), s."""
+    """Time constant of the velocity loop, s: its proportional gain is 1/τ (mm/s² per mm/s
+    of velocity error). With ``tau_accel_s`` = 0 the loop is a first-order lag."""
+    tau_accel_s: float = 0.0
+    """Lag of the drive's acceleration behind the velocity loop's demand (the current loop),
+    s. 0 keeps the loop first order; above 0 it is second order, with natural frequency
+    ``1/√(τ·τ_a)`` and damping ``½√(τ/τ_a)``."""
     accel_limit_mm_s2: float = 10_000.0
     """Acceleration limit of the drive, mm/s²."""
     coulomb_mm_s2: float = 20.0
@@ -54,6 +59,7 @@ class AxisParams:
 
     def validate(self) -> None:
         _positive("axis.tau_v_s", self.tau_v_s)
+        _non_negative("axis.tau_accel_s", self.tau_accel_s)
         _positive("axis.accel_limit_mm_s2", self.accel_limit_mm_s2)
         _non_negative("axis.coulomb_mm_s2", self.coulomb_mm_s2)
         _non_negative("axis.viscous_1_s", self.viscous_1_s)
@@ -235,6 +241,9 @@ class RandomizeParams:
     """Participation of every mode, drawn uniformly."""
     tau_v_s: Range | None = None
     """Velocity-loop time constant, s, drawn uniformly."""
+    tau_accel_s: Range | None = None
+    """Acceleration lag of a second-order velocity loop, s, drawn uniformly (only for a rig
+    whose ``axis.tau_accel_s`` is above 0: a batch is all first or all second order)."""
     accel_limit_mm_s2: Range | None = None
     """Acceleration limit of the drive, mm/s², drawn uniformly."""
     coulomb_mm_s2: Range | None = None
@@ -258,14 +267,15 @@ class RandomizeParams:
     """Participation of the second mode when drawn."""
 
     def validate(self) -> None:
-        for name in ("freq_hz", "damping", "gain", "tau_v_s", "accel_limit_mm_s2",
+        for name in ("freq_hz", "damping", "gain", "tau_v_s", "tau_accel_s", "accel_limit_mm_s2",
                      "coulomb_mm_s2", "viscous_1_s", "second_mode_freq_ratio",
                      "second_mode_gain"):
             _check_range(f"randomize.{name}", getattr(self, name))
         for name in ("mode_freq_hz", "mode_damping", "mode_gain"):
             for i, value in enumerate(getattr(self, name) or ()):
                 _check_range(f"randomize.{name}[{i}]", value)
-        for name in ("freq_hz", "tau_v_s", "accel_limit_mm_s2", "second_mode_freq_ratio"):
+        for name in ("freq_hz", "tau_v_s", "tau_accel_s", "accel_limit_mm_s2",
+                     "second_mode_freq_ratio"):
             value = getattr(self, name)
             if value is not None and value[0] <= 0:
                 raise ConfigError(f"randomize.{name} must be positive, got {list(value)}")
@@ -396,6 +406,10 @@ class RigConfig:
                 raise ConfigError(
                     f"randomize.{name} has {len(ranges)} ranges but the rig has "
                     f"{len(self.modes)} [[modes]]; give one range per mode")
+        if self.randomize.tau_accel_s is not None and self.axis.tau_accel_s == 0:
+            raise ConfigError("randomize.tau_accel_s needs a second-order velocity loop: set "
+                              "axis.tau_accel_s above 0 (a batch is all first or all second "
+                              "order)")
         self.ads.validate()
         if not (self.axis.stroke_min_mm <= self.limits.soft_min_mm
                 and self.limits.soft_max_mm <= self.axis.stroke_max_mm):

@@ -38,7 +38,7 @@ from feedvib.control.moves import (
 )
 from feedvib.errors import ConfigError
 from feedvib.metrics import move_metrics
-from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.dynamics import BatchPlant, mode_deflection
 
 ACCEL_FRACTIONS = (1.0, 0.7, 0.5, 0.4, 0.3, 0.2, 0.14, 0.1, 0.07, 0.05)
 """Accelerations tried by :func:`choose_accel`, as fractions of the drive's limit."""
@@ -155,7 +155,7 @@ def check_on_model(config: RigConfig, commands_mm_s: np.ndarray, distance_mm: fl
     states = simulate_commands(plant, commands_mm_s, tail_steps=tail)[0]
     dt = config.timing.control_step_s
     time_s = np.arange(len(states)) * dt
-    deflection = states[:, 2::2].sum(axis=1)
+    deflection = mode_deflection(states, plant.n_modes)
     metrics = move_metrics(time_s, states[:, 0], deflection, 0.0, distance_mm, config.task)
     cmd = np.concatenate([commands_mm_s, np.zeros(tail)])
     gap = np.abs(cmd - states[:-1, 1]).max() if len(cmd) else 0.0

@@ -263,4 +263,4 @@ def _pad_modes(params: PlantBatchParams, n_modes: int) -> PlantBatchParams:
         tau_v_s=params.tau_v_s, accel_limit_mm_s2=params.accel_limit_mm_s2,
         coulomb_mm_s2=params.coulomb_mm_s2, viscous_1_s=params.viscous_1_s,
         freq_hz=pad(params.freq_hz, 1.0), damping=pad(params.damping, 0.05),
-        gain=pad(params.gain, 0.0))
+        gain=pad(params.gain, 0.0), tau_accel_s=params.tau_accel_s)

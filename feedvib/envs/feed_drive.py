@@ -133,7 +133,7 @@ class FeedDriveEnv(gym.Env):
         info = {
             "position_mm": state[0],
             "velocity_mm_s": state[1],
-            "deflection_mm": sum(state[2::2]),
+            "deflection_mm": sum(state[2:2 + 2 * b.plant.n_modes:2]),
             "measured_deflection_mm": b.history_mm.item(0, -1),
             "command_mm_s": command,
             "goal": goal,
@@ -151,7 +151,7 @@ class FeedDriveEnv(gym.Env):
         return {
             "position_mm": state[0],
             "velocity_mm_s": state[1],
-            "deflection_mm": sum(state[2::2]),
+            "deflection_mm": sum(state[2:2 + 2 * b.plant.n_modes:2]),
             "measured_deflection_mm": b.history_mm[0, -1].item(),
             "command_mm_s": 0.0,
             "goal": False,

@@ -17,12 +17,19 @@ saturated      v̇ = ±a_max − c·v − f                          \\|v_cmd �
 lag            v̇ = (v_cmd − v)/τ − c·v − f                   otherwise
 =============  ============================================  =============================
 
-with ``f = sign(v_cmd)·min(coulomb, |v_cmd|/τ)`` (:func:`coulomb_deceleration`). Both
-regimes are discretised exactly (zero-order hold via the matrix exponential) and their powers are tabulated for 0…K cycles, so that one control step
-costs a handful of batched matrix-vector products: the saturated cycles all come first (the
-velocity error only shrinks), so a step is ``k_s`` saturated cycles followed by ``K − k_s`` lag
-cycles, and ``k_s`` follows from the tabulated saturated velocity trace. This is identical to
-stepping cycle by cycle, only faster.
+with ``f = sign(v_cmd)·min(coulomb, |v_cmd|/τ)`` (:func:`coulomb_deceleration`).
+
+A second-order velocity loop (``tau_accel_s`` = τ_a > 0) adds the drive's acceleration ``a``
+as the last state: the loop's demand (``(v_cmd − v)/τ`` or ±a_max, same switch) lags by τ_a,
+``ȧ = (demand − a)/τ_a``, ``v̇ = a − c·v − f``: ``1/(τ τ_a s² + τ s + 1)``, first order as τ_a → 0.
+
+Both regimes are discretised exactly (zero-order hold via the matrix exponential) and their
+powers are tabulated for 0…K cycles. With a first-order loop the saturated cycles of a step all
+come first (the velocity error only shrinks), so one control step costs a handful of batched
+matrix-vector products: ``k_s`` saturated cycles followed by ``K − k_s`` lag cycles, and
+``k_s`` follows from the tabulated saturated velocity trace. A second-order loop may overshoot
+back into saturation within a step, so it is stepped cycle by cycle. Both are identical to
+stepping cycle by cycle (tested).
 
 The functions here are pure apart from :class:`BatchPlant`, which holds the state; the
 parameters of a batch of rigs are :class:`~feedvib.plant.params.PlantBatchParams`.
@@ -64,6 +71,17 @@ def limit_blas_threads() -> None:
 OUT_POSITION, OUT_VELOCITY, OUT_DEFLECTION = 0, 1, 2
 
 
+def state_size(n_modes: int, second_order: bool = False) -> int:
+    """Length of a rig's state: position, velocity, two per mode, and the drive's
+    acceleration for a second-order velocity loop."""
+    return 2 + 2 * n_modes + int(second_order)
+
+
+def mode_deflection(state: np.ndarray, n_modes: int) -> np.ndarray:
+    """Deflection ``y = Σ qᵢ`` of states ``(..., n)``."""
+    return state[..., 2:2 + 2 * n_modes:2].sum(axis=-1)
+
+
 def continuous_model(params: PlantBatchParams, saturated: bool) -> tuple[np.ndarray, np.ndarray]:
     """Continuous-time matrices ``ṡ = A s + B u`` of one regime for every rig.
 
@@ -71,33 +89,46 @@ def continuous_model(params: PlantBatchParams, saturated: bool) -> tuple[np.ndar
     saturated regime the drive's acceleration ±a_max (mm/s²); ``f`` is the Coulomb
     deceleration (mm/s²).
 
-    :returns: ``A`` of shape (B, n, n) and ``B`` of shape (B, n, 2), n = 2 + 2M.
+    :returns: ``A`` of shape (B, n, n) and ``B`` of shape (B, n, 2), n = :func:`state_size`.
     """
     batch, n_modes = params.batch_size, params.n_modes
-    n = 2 + 2 * n_modes
-    if saturated:
-        alpha = -params.viscous_1_s
-        beta = np.ones(batch)
-    else:
-        alpha = -1.0 / params.tau_v_s - params.viscous_1_s
-        beta = 1.0 / params.tau_v_s
+    second_order = params.second_order
+    n = state_size(n_modes, second_order)
     a = np.zeros((batch, n, n))
     b = np.zeros((batch, n, 2))
     a[:, 0, 1] = 1.0
-    a[:, 1, 1] = alpha
-    b[:, 1, 0] = beta
-    b[:, 1, 1] = -1.0
+    # The translator's acceleration v̇ as a row over [state; u0; f]: every mode is excited
+    # by it.
+    accel_row = np.zeros((batch, n + 2))
+    accel_row[:, 1] = -params.viscous_1_s
+    accel_row[:, n + 1] = -1.0
+    if second_order:
+        drive = n - 1
+        tau_a = params.tau_accel_s
+        accel_row[:, drive] = 1.0
+        a[:, drive, drive] = -1.0 / tau_a
+        if saturated:
+            b[:, drive, 0] = 1.0 / tau_a
+        else:
+            a[:, drive, 1] = -1.0 / (params.tau_v_s * tau_a)
+            b[:, drive, 0] = 1.0 / (params.tau_v_s * tau_a)
+    elif saturated:
+        accel_row[:, n] = 1.0
+    else:
+        accel_row[:, 1] -= 1.0 / params.tau_v_s
+        accel_row[:, n] = 1.0 / params.tau_v_s
+    a[:, 1, :] += accel_row[:, :n]
+    b[:, 1, :] += accel_row[:, n:]
     omega = 2.0 * np.pi * params.freq_hz
     for i in range(n_modes):
         r = 2 + 2 * i
-        g = params.gain[:, i]
+        g = params.gain[:, i][:, None]
         a[:, r, r + 1] = 1.0
         a[:, r + 1, r] = -omega[:, i] ** 2
         a[:, r + 1, r + 1] = -2.0 * params.damping[:, i] * omega[:, i]
-        # Base excitation by the translator's acceleration v̇ = alpha·v + beta·u0 − f.
-        a[:, r + 1, 1] = -g * alpha
-        b[:, r + 1, 0] = -g * beta
-        b[:, r + 1, 1] = g
+        # Base excitation by the translator's acceleration.
+        a[:, r + 1, :] -= g * accel_row[:, :n]
+        b[:, r + 1, :] -= g * accel_row[:, n:]
     return a, b
 
 
@@ -133,12 +164,12 @@ def power_tables(phi: np.ndarray, gamma: np.ndarray, k_max: int
     return phis, gammas
 
 
-def output_matrix(n_modes: int) -> np.ndarray:
+def output_matrix(n_modes: int, second_order: bool = False) -> np.ndarray:
     """Rows selecting position, velocity and deflection ``y = Σ qᵢ`` from the state, (3, n)."""
-    c = np.zeros((3, 2 + 2 * n_modes))
+    c = np.zeros((3, state_size(n_modes, second_order)))
     c[OUT_POSITION, 0] = 1.0
     c[OUT_VELOCITY, 1] = 1.0
-    c[OUT_DEFLECTION, 2::2] = 1.0
+    c[OUT_DEFLECTION, 2:2 + 2 * n_modes:2] = 1.0
     return c
 
 
@@ -178,8 +209,9 @@ class BatchPlant:
         self.cycles_per_step = int(cycles_per_step)
         self.stroke_mm = (float(stroke_mm[0]), float(stroke_mm[1]))
         self.n_modes = params.n_modes
-        self.n_states = 2 + 2 * self.n_modes
-        self._c = output_matrix(self.n_modes)
+        self.second_order = params.second_order
+        self.n_states = state_size(self.n_modes, self.second_order)
+        self._c = output_matrix(self.n_modes, self.second_order)
         self.state = np.zeros((params.batch_size, self.n_states))
         self.set_params(params)
 
@@ -200,6 +232,9 @@ class BatchPlant:
         """Replace the parameters of all rigs, or of rigs ``index`` (their state is kept)."""
         if params.n_modes != self.n_modes:
             raise ConfigError(f"plant has {self.n_modes} mode slots, params have {params.n_modes}")
+        if params.second_order != self.second_order:
+            order = "second" if self.second_order else "first"
+            raise ConfigError(f"plant has a {order}-order velocity loop, the params do not")
         if index is None:
             if params.batch_size != self.batch_size:
                 self.state = np.zeros((params.batch_size, self.n_states))
@@ -279,7 +314,7 @@ class BatchPlant:
 
     @property
     def deflection_mm(self) -> np.ndarray:
-        return self.state[:, 2::2].sum(axis=1)
+        return mode_deflection(self.state, self.n_modes)
 
     def step(self, velocity_cmd_mm_s: np.ndarray, sample_cycles: np.ndarray | None = None
              ) -> np.ndarray | None:
@@ -290,6 +325,8 @@ class BatchPlant:
             return position, velocity and deflection (0 = the step's start).
         :returns: None, or (B, S, 3) outputs at the requested cycles.
         """
+        if self.second_order:
+            return self._step_cycles(velocity_cmd_mm_s, sample_cycles)
         trans_sat, out_sat, trans_lag, out_lag, vrow_sat, sat_band = self._tables
         k = self.cycles_per_step
         rows = self._rows
@@ -334,14 +371,45 @@ class BatchPlant:
                                         x_mid[:, :, 0])
                 samples = np.where(in_sat[:, :, None], samples_sat, samples_lag)
 
-        # Hard end stops: the carriage stops dead at the end of travel.
+        self._stop_at_ends(s_end)
+        return samples
+
+    def _stop_at_ends(self, s_end: np.ndarray) -> None:
+        """Hard end stops: the carriage stops dead at the end of travel. Sets the state."""
         lo, hi = self.stroke_mm
         hit = (s_end[:, 0] < lo) | (s_end[:, 0] > hi)
         if hit.any():
             s_end[hit, 0] = np.clip(s_end[hit, 0], lo, hi)
             s_end[hit, 1] = 0.0
+            if self.second_order:
+                s_end[hit, -1] = 0.0
         self.end_stop_hit = hit
         self.state = s_end
+
+    def _step_cycles(self, velocity_cmd_mm_s: np.ndarray, sample_cycles: np.ndarray | None
+                     ) -> np.ndarray | None:
+        """:meth:`step` one PLC cycle at a time, each in the regime its start calls for
+        (a second-order loop can overshoot out of the band and saturate again)."""
+        trans_sat, _, trans_lag, _, _, sat_band = self._tables
+        sat_one, lag_one = trans_sat[:, 1], trans_lag[:, 1]  # (B, n, n+2)
+        p = self.params
+        cmd = np.asarray(velocity_cmd_mm_s, dtype=np.float64).reshape(-1)
+        friction = coulomb_deceleration(cmd, p.coulomb_mm_s2, p.tau_v_s)
+        state = self.state
+        trace = [state]
+        for _ in range(self.cycles_per_step):
+            error = cmd - state[:, 1]
+            saturated = np.abs(error) > sat_band
+            u0 = np.where(saturated, np.sign(error) * p.accel_limit_mm_s2, cmd)
+            x = np.concatenate([state, u0[:, None], friction[:, None]], axis=1)[:, :, None]
+            step = np.where(saturated[:, None, None], sat_one, lag_one)
+            state = (step @ x)[:, :, 0]
+            trace.append(state)
+        samples = None
+        if sample_cycles is not None:
+            states = np.stack(trace, axis=1)[:, np.asarray(sample_cycles, dtype=np.intp)]
+            samples = states @ self._c.T
+        self._stop_at_ends(state.copy())
         return samples
 
     def step_one(self, velocity_cmd_mm_s: float, sample_cycles: np.ndarray | None = None
@@ -367,6 +435,13 @@ class BatchPlant:
         :returns: the state after the step (n floats) and the samples: S floats of ``output``,
             or (without it) position, velocity and deflection of each cycle in turn (3·S).
         """
+        if self.second_order:
+            samples = self.step(np.array([float(velocity_cmd_mm_s)]), sample_cycles)
+            state = self.state[0].tolist()
+            if samples is None:
+                return state, []
+            picked = samples[0] if output is None else samples[0][:, output]
+            return state, picked.reshape(-1).tolist()
         n, k = self.n_states, self.cycles_per_step
         coulomb, tau, accel_limit, band = self._scalars
         sat_stack, lag_stacks = self._tables_one or self._build_tables_one()

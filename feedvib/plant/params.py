@@ -7,7 +7,7 @@ env randomises per episode and what the model-based moves (:mod:`feedvib.control
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,6 +36,26 @@ class PlantBatchParams:
     """(B, M) damping ratios."""
     gain: np.ndarray
     """(B, M) participation factors (0 for an absent mode)."""
+    tau_accel_s: np.ndarray = field(default=None)  # type: ignore[assignment]
+    """(B,) lag of the drive's acceleration behind the velocity loop's demand, s; 0 (the
+    default) for a first-order velocity loop. Either every rig of a batch has one or none."""
+
+    def __post_init__(self) -> None:
+        if self.tau_accel_s is None:
+            self.tau_accel_s = np.zeros_like(self.tau_v_s)
+
+    @property
+    def second_order(self) -> bool:
+        """Whether the velocity loops are second order (every ``tau_accel_s`` > 0).
+
+        :raises ConfigError: when some rigs have an acceleration lag and others not.
+        """
+        lagged = self.tau_accel_s > 0
+        if lagged.any() and not lagged.all():
+            raise ConfigError("a batch mixes first- and second-order velocity loops "
+                              f"(tau_accel_s from {self.tau_accel_s.min()} to "
+                              f"{self.tau_accel_s.max()} s)")
+        return bool(lagged.any())
 
     @property
     def batch_size(self) -> int:
@@ -74,6 +94,7 @@ def nominal_params(config: RigConfig, batch_size: int = 1, n_modes: int | None =
     axis = config.axis
     return PlantBatchParams(
         tau_v_s=np.full(batch_size, axis.tau_v_s),
+        tau_accel_s=np.full(batch_size, axis.tau_accel_s),
         accel_limit_mm_s2=np.full(batch_size, axis.accel_limit_mm_s2),
         coulomb_mm_s2=np.full(batch_size, axis.coulomb_mm_s2),
         viscous_1_s=np.full(batch_size, axis.viscous_1_s),
@@ -104,6 +125,8 @@ def sample_params(config: RigConfig, rng: np.random.Generator, batch_size: int) 
             *rnd.gain, size=(batch_size, len(config.modes)))
     if rnd.tau_v_s is not None:
         params.tau_v_s[:] = rng.uniform(*rnd.tau_v_s, size=batch_size)
+    if rnd.tau_accel_s is not None:
+        params.tau_accel_s[:] = rng.uniform(*rnd.tau_accel_s, size=batch_size)
     for name in ("accel_limit_mm_s2", "coulomb_mm_s2", "viscous_1_s"):
         value = getattr(rnd, name)
         if value is not None:

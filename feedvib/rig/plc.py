@@ -140,7 +140,7 @@ class VirtualPlc:
         """Where to reach this PLC (ADS address, AMS Net ID and port, MJPEG URL or None) and
         the true plant it simulates (for checking what identification finds)."""
         p = self.program.plant.params
-        plant = {"tau_v_s": float(p.tau_v_s[0]),
+        plant = {"tau_v_s": float(p.tau_v_s[0]), "tau_accel_s": float(p.tau_accel_s[0]),
                  "accel_limit_mm_s2": float(p.accel_limit_mm_s2[0]),
                  "modes": [{"freq_hz": float(f), "damping": float(z), "gain": float(g)}
                            for f, z, g in zip(p.freq_hz[0], p.damping[0], p.gain[0],
