@@ -31,9 +31,13 @@ if TYPE_CHECKING:
               help="Folder for the frequency-response and residual PNGs.")
 @click.option("--force", is_flag=True, help="Overwrite an existing surrogate file.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the neural fit.")
+@click.option("--loop-order", default="1", show_default=True,
+              help="Velocity-loop order of the drive: 1, 2 or 'auto' (second order when the "
+                   "data ask for it; the planned moves need 1).")
 @json_option
 def fit(recordings: tuple[Path, ...], output: Path, modes: str, holdout: float, model: str,
-        report_dir: Path | None, force: bool, seed: int, as_json: bool) -> None:
+        report_dir: Path | None, force: bool, seed: int, loop_order: str,
+        as_json: bool) -> None:
     """Fit the drive, the vibration modes and the deflection sensor to RECORDINGS.
 
     Recordings logged every PLC cycle (--sim, or over ADS from a PLC with the sample buffer)
@@ -50,7 +54,8 @@ def fit(recordings: tuple[Path, ...], output: Path, modes: str, holdout: float, 
 
     with console.status("fitting…"):
         result = fit_recordings(list(recordings), output, modes=modes, holdout=holdout,
-                                model=model, report_dir=report_dir, force=force, seed=seed)
+                                model=model, report_dir=report_dir, force=force, seed=seed,
+                                loop_order=loop_order)
     if as_json:
         emit_json(result.summary())
     else:
@@ -77,6 +82,8 @@ def summary_table(result: FitResult) -> Table:
                       f"[{lo * scale:.5g}, {hi * scale:.5g}]")
 
     row("drive lag τ", s.axis["tau_v_s"], 1000.0, "ms")
+    if "tau_accel_s" in s.axis:  # a second-order velocity loop
+        row("acceleration lag τ_a", s.axis["tau_accel_s"], 1000.0, "ms")
     row("acceleration limit", s.axis["accel_limit_mm_s2"], 1.0, "mm/s²")
     row("Coulomb friction", s.axis["coulomb_mm_s2"], 1.0, "mm/s²")
     row("viscous friction", s.axis["viscous_1_s"], 1.0, "1/s")

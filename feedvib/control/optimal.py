@@ -127,6 +127,13 @@ class OptimalPlanner:
         self.params = params if params is not None else model_params(config)
         if self.params.batch_size != 1:
             raise ConfigError("the optimal planner needs the parameters of exactly one rig")
+        if self.params.second_order:
+            # Its moves end with one reverse braking step, which brings a first-order loop
+            # to rest exactly; a second-order loop's acceleration is still negative then.
+            raise ConfigError(
+                f"the optimal planner handles first-order velocity loops only; this rig's "
+                f"has an acceleration lag of {1e3 * float(self.params.tau_accel_s[0]):.3g} ms "
+                f"(axis.tau_accel_s): fit with --loop-order 1 or set it to 0")
         self.step_s = config.timing.control_step_s
         self.cycles = config.timing.cycles_per_step
         self.velocity_mm_s = config.limits.velocity_mm_s
@@ -141,7 +148,7 @@ class OptimalPlanner:
             phis, gammas = power_tables(phi, gamma, self.cycles)
             tables.append((phis[0], gammas[0]))  # (K+1, n, n), (K+1, n, 2)
         self._lag, self._sat = tables
-        self._c = output_matrix(self.params.n_modes)
+        self._c = output_matrix(self.params.n_modes, self.params.second_order)
         self._plant = model_plant(config, self.params)
         self._cache: dict[tuple[float, float | None], OptimalMove] = {}
 

@@ -25,6 +25,7 @@ from feedvib.surrogate.greybox import GreyBoxFit, fit_greybox, simulate
 from feedvib.surrogate.model import (
     AXIS_PARAMETERS,
     MODE_PARAMETERS,
+    SECOND_ORDER_PARAMETERS,
     Estimate,
     SensorEstimate,
     Surrogate,
@@ -46,13 +47,25 @@ def parse_modes(value: str | int) -> int | str:
     raise ConfigError(f"--modes must be 'auto' or a number of modes 1…6, got {value!r}")
 
 
+def parse_loop_order(value: str | int) -> int | str:
+    """``--loop-order``: 1, 2 or ``auto``."""
+    text = str(value).strip().lower()
+    if text in ("1", "2"):
+        return int(text)
+    if text == "auto":
+        return "auto"
+    raise ConfigError(f"--loop-order must be 1, 2 or 'auto', got {value!r}")
+
+
 def fit_data(data: list[FitData], modes: int | str = "auto", holdout: float = 0.2,
              model: str = "greybox", sources: list[dict[str, Any]] | None = None,
-             seed: int = 0, neural_epochs: int = 40) -> FitResult:
+             seed: int = 0, neural_epochs: int = 40, loop_order: int | str = 1) -> FitResult:
     """Identify a surrogate from recordings given as arrays.
 
     :param data: the recordings (validated here).
     :param modes: number of modes or ``"auto"``.
+    :param loop_order: velocity-loop order of the drive model: 1 (the default, which every
+        planner handles), 2, or ``"auto"`` (second order when the data ask for it).
     :param holdout: fraction of each recording held out for validation (0 = validate on
         the fitting data).
     :param model: ``greybox``, or ``neural`` to also fit and compare the neural model.
@@ -66,6 +79,7 @@ def fit_data(data: list[FitData], modes: int | str = "auto", holdout: float = 0.
     if model not in ("greybox", "neural"):
         raise ConfigError(f"--model must be 'greybox' or 'neural', got {model!r}")
     modes = parse_modes(modes)
+    loop_order = parse_loop_order(loop_order)
     if not data:
         raise InputError("no recordings given: the fit needs at least one recording")
     for d in data:
@@ -77,7 +91,7 @@ def fit_data(data: list[FitData], modes: int | str = "auto", holdout: float = 0.
     t0 = time.perf_counter()
     masks = [holdout_mask(len(d.time_s), d.dt_s, holdout) for d in data]
     train = [~m for m in masks]
-    fit = fit_greybox(data, train, n_modes=modes)
+    fit = fit_greybox(data, train, n_modes=modes, loop_order=loop_order)
     fit_time = time.perf_counter() - t0
     evaluation = masks if holdout > 0 else train
     sims = [simulate(fit, d, m) for d, m in zip(data, evaluation, strict=True)]
@@ -100,7 +114,8 @@ def to_surrogate(fit: GreyBoxFit, data: list[FitData], validation: dict[str, Any
                  sources: list[dict[str, Any]], fit_time_s: float, model: str) -> Surrogate:
     """The model file's content from a grey-box fit."""
     est = {k: Estimate(v[0], v[1], v[2]) for k, v in fit.estimates().items()}
-    axis = {name: est[name] for name in AXIS_PARAMETERS}
+    axis = {name: est[name] for name in AXIS_PARAMETERS + SECOND_ORDER_PARAMETERS
+            if name in est}
     modes = tuple({name: est[f"modes[{i}].{name}"] for name in MODE_PARAMETERS}
                   for i in range(len(fit.modes)))
     sensor = SensorEstimate(
@@ -133,7 +148,7 @@ def to_surrogate(fit: GreyBoxFit, data: list[FitData], validation: dict[str, Any
 def fit_recordings(paths: list[str | Path], output: str | Path, modes: str | int = "auto",
                    holdout: float = 0.2, model: str = "greybox",
                    report_dir: str | Path | None = None, force: bool = False,
-                   seed: int = 0) -> FitResult:
+                   seed: int = 0, loop_order: int | str = 1) -> FitResult:
     """Read recordings, fit, write the surrogate file (and the report).
 
     :param paths: MCAP recordings of one axis.
@@ -155,7 +170,7 @@ def fit_recordings(paths: list[str | Path], output: str | Path, modes: str | int
         sources.append({"path": str(path), "sha256": _sha256(path),
                         "duration_s": data[-1].duration_s if len(data[-1].time_s) > 1 else 0.0})
     result = fit_data(data, modes=modes, holdout=holdout, model=model, sources=sources,
-                      seed=seed)
+                      seed=seed, loop_order=loop_order)
     if result.neural is not None:
         weights = output.with_suffix(".neural.pt")
         result.neural.save(weights)

@@ -5,7 +5,8 @@ least-squares problem :mod:`feedvib.surrogate.greybox_problem`. The
 fit runs in three stages so that every stage starts close to its minimum:
 
 1. the drive from command → measured velocity (ARX start, then simulation error over short
-   segments that start from the measured velocity, simulated all at once with numpy);
+   segments that start from the measured velocity, simulated all at once with numpy), first
+   or second order (:mod:`feedvib.surrogate.greybox_drive`);
 2. the modes from the simulated velocity → measured deflection, per candidate number of
    modes (spectral-peak start, latency by a grid search, then least squares), the number
    chosen by BIC when asked for ``auto``; every mode is a linear filter (``lfilter``);
@@ -26,9 +27,9 @@ import scipy.optimize
 from feedvib.errors import InputError
 from feedvib.surrogate import spectral
 from feedvib.surrogate.data import NEEDED, FitData
+from feedvib.surrogate.greybox_drive import fit_loop_order, fit_translator
 from feedvib.surrogate.greybox_model import (
     MODE_COORDS,
-    TRANSLATOR_COORDS,
     DriveEstimate,
     Mode,
     Motion,
@@ -68,8 +69,6 @@ MAX_PEAK_DRIFT = 0.1
 #: residual: a BIC gain alone is won by fitting structured noise (sensor timing jitter, a
 #: sample-and-hold) with a tiny, barely damped "mode".
 MIN_RSS_REDUCTION = 0.1
-
-
 @dataclass
 class GreyBoxFit:
     """Result of :func:`fit_greybox`."""
@@ -113,18 +112,6 @@ class GreyBoxFit:
             key = name.replace("log_", "")
             out[key] = interval(float(x), float(s), log_scale=log)
         return out
-
-
-def fit_translator(problem: Problem, guess: DriveEstimate, max_nfev: int = 100
-                   ) -> tuple[DriveEstimate, dict[str, Any]]:
-    """Stage 1: least squares of the simulated velocity, from ``guess``."""
-    def residual(x: np.ndarray) -> np.ndarray:
-        return problem.velocity_residual(problem.motion(DriveEstimate.from_coords(x)))
-
-    sol = scipy.optimize.least_squares(
-        residual, guess.coords(), jac=lambda x: central_jacobian(residual, x, drive_steps(x)),
-        method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10, max_nfev=max_nfev)
-    return DriveEstimate.from_coords(sol.x), {"nfev": int(sol.nfev), "cost": float(sol.cost)}
 
 
 def latency_grid_search(problem: Problem, modes: list[Mode], velocity_full: Motion,
@@ -228,8 +215,9 @@ def block_jackknife(data: list[FitData], masks: list[np.ndarray], command_delay:
     Without each of ``n_blocks`` contiguous blocks (of every recording) the drive and then
     the modes are refitted, starting from the estimate ``x`` (a few solver steps suffice).
     """
-    modes = modes_from(x[4:4 + 3 * n_modes])
-    latency, offset = x[4 + 3 * n_modes], x[5 + 3 * n_modes]
+    nd = len(x) - 3 * n_modes - 2  # drive coordinates: 4, or 5 for a second-order loop
+    modes = modes_from(x[nd:nd + 3 * n_modes])
+    latency, offset = x[nd + 3 * n_modes], x[nd + 1 + 3 * n_modes]
     refits = []
     for b in range(n_blocks):
         kept = []
@@ -239,7 +227,7 @@ def block_jackknife(data: list[FitData], masks: list[np.ndarray], command_delay:
             drop[b * n // n_blocks:(b + 1) * n // n_blocks] = True
             kept.append(mask & ~drop)
         problem = Problem(data, kept, command_delay=command_delay)
-        tr, _ = fit_translator(problem, DriveEstimate.from_coords(x[:4]), max_nfev=4)
+        tr, _ = fit_translator(problem, DriveEstimate.from_coords(x[:nd]), max_nfev=4)
         modes_b, latency_b, offset_b, _ = fit_modes(problem, modes, latency, offset,
                                                     problem.motion(tr), max_nfev=6)
         refits.append(np.concatenate([tr.coords(), mode_coords(modes_b),
@@ -249,7 +237,8 @@ def block_jackknife(data: list[FitData], masks: list[np.ndarray], command_delay:
 
 def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None,
                 n_modes: int | str = "auto", start: str = "spectral",
-                nominal: tuple[DriveEstimate, list[Mode], float] | None = None) -> GreyBoxFit:
+                nominal: tuple[DriveEstimate, list[Mode], float] | None = None,
+                loop_order: int | str = "auto") -> GreyBoxFit:
     """Identify the plant from recordings.
 
     :param data: validated recordings (same PLC cycle).
@@ -258,6 +247,7 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     :param start: ``"spectral"`` (ARX + spectral peaks, no guess needed) or ``"nominal"`` (start
         every stage from ``nominal``, the stock alternative the benchmark compares against).
     :param nominal: (drive, modes, latency) start for ``start="nominal"``.
+    :param loop_order: velocity-loop order, 1, 2 or ``"auto"`` (:func:`fit_loop_order`).
     :raises InputError: no resonance is visible, or fewer than ``n_modes``.
     """
     t_start = time.perf_counter()
@@ -284,6 +274,14 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
         _, delay, guess = min(trials, key=lambda t: t[0])
     problem = Problem(data, masks, command_delay=delay)
     translator, stage1 = fit_translator(problem, guess)
+    if start == "spectral":
+        translator, second_delay, loop = fit_loop_order(data, masks, delay, translator, stage1,
+                                                        loop_order)
+        if second_delay != delay:
+            delay = second_delay
+            problem = Problem(data, masks, command_delay=delay)
+    else:
+        loop = {"chosen": 2 if guess.second_order else 1, "requested": "nominal"}
     timings["drive_s"] = time.perf_counter() - t_start
     v_full = problem.motion(translator)
     sigma_v = float(np.std(problem.velocity_residual(v_full)))
@@ -340,30 +338,32 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     m = chosen
     n_v = problem.n_velocity
 
+    nd = len(translator.coords())
+
     def unpack(x: np.ndarray) -> tuple[DriveEstimate, list[Mode], float, float]:
-        return DriveEstimate.from_coords(x[:4]), modes_from(x[4:4 + 3 * m]), x[4 + 3 * m], \
-            x[5 + 3 * m]
+        return DriveEstimate.from_coords(x[:nd]), modes_from(x[nd:nd + 3 * m]), \
+            x[nd + 3 * m], x[nd + 1 + 3 * m]
 
     def residual(x: np.ndarray) -> np.ndarray:
-        full = problem.motion(DriveEstimate.from_coords(x[:4]))
+        full = problem.motion(DriveEstimate.from_coords(x[:nd]))
         return np.concatenate([w_v * problem.velocity_residual(full),
-                               w_y * deflection_terms(problem, x[4:], full, jac=False)[0]])
+                               w_y * deflection_terms(problem, x[nd:], full, jac=False)[0]])
 
     def jacobian(x: np.ndarray) -> np.ndarray:
         # Block structure: the velocity residual does not depend on the mode coordinates;
-        # only the four drive columns need whole re-simulations (finite differences).
-        full = problem.motion(DriveEstimate.from_coords(x[:4]))
-        r_y, j_yy = deflection_terms(problem, x[4:], full)
+        # only the drive columns need whole re-simulations (finite differences).
+        full = problem.motion(DriveEstimate.from_coords(x[:nd]))
+        r_y, j_yy = deflection_terms(problem, x[nd:], full)
         out = np.zeros((n_v + len(r_y), len(x)))
-        out[n_v:, 4:] = w_y * j_yy
-        out[:, :4] = central_jacobian(lambda xd: residual(np.concatenate([xd, x[4:]])),
-                                      x[:4], drive_steps(x))
+        out[n_v:, nd:] = w_y * j_yy
+        out[:, :nd] = central_jacobian(lambda xd: residual(np.concatenate([xd, x[nd:]])),
+                                       x[:nd], drive_steps(x[:nd]))
         return out
 
     x0 = np.concatenate([translator.coords(), mode_coords(best["modes"]),
                          [best["latency"], best["offset"]]])
     lo, hi = mode_bounds(m, problem.dt_s, min(d.frame_period_s for d in data))
-    bounds = ([-np.inf] * 4 + lo + [-0.05, -np.inf], [np.inf] * 4 + hi + [0.5, np.inf])
+    bounds = ([-np.inf] * nd + lo + [-0.05, -np.inf], [np.inf] * nd + hi + [0.5, np.inf])
     x0 = np.clip(x0, np.array(bounds[0]) + 1e-9, np.array(bounds[1]) - 1e-9)
     sol = scipy.optimize.least_squares(residual, x0, jac=jacobian, method="trf", x_scale="jac",
                                        bounds=bounds, xtol=1e-10, ftol=1e-10, max_nfev=30)
@@ -374,15 +374,15 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
     tr, modes, latency, offset = unpack(sol.x)
     full = problem.motion(tr)
     sigma_v = float(np.std(problem.velocity_residual(full)))
-    r_y, j_y = deflection_terms(problem, sol.x[4:], full)
+    r_y, j_y = deflection_terms(problem, sol.x[nd:], full)
     sigma_y = float(np.std(r_y))
     # The latency column is minus the modelled deflection rate at each frame.
     noise_y, jitter_s = split_noise(r_y, -j_y[:, 3 * m])
     # Report modes lowest frequency first (the coordinates follow the same order).
     order = np.argsort([md.freq_hz for md in modes])
-    perm = np.concatenate([np.arange(4)] + [4 + 3 * i + np.arange(3) for i in order]
-                          + [np.array([4 + 3 * m, 5 + 3 * m])])
-    names = list(TRANSLATOR_COORDS) + [f"modes[{i}].{c}" for i in range(m) for c in MODE_COORDS] \
+    perm = np.concatenate([np.arange(nd)] + [nd + 3 * i + np.arange(3) for i in order]
+                          + [np.array([nd + 3 * m, nd + 1 + 3 * m])])
+    names = list(tr.coord_names) + [f"modes[{i}].{c}" for i in range(m) for c in MODE_COORDS] \
         + list(SENSOR_COORDS)
     t4 = time.perf_counter()
     # The drive's cost is not smooth (regime switches), so the Jacobian alone understates
@@ -402,7 +402,8 @@ def fit_greybox(data: list[FitData], train_masks: list[np.ndarray] | None = None
                    "bic": {str(k): v["bic"] for k, v in results.items()},
                    "rejected": {str(k): v["rejected"] for k, v in results.items()
                                 if v["rejected"]},
-                   "nfev": {str(k): v["nfev"] for k, v in results.items()}},
+                   "nfev": {str(k): v["nfev"] for k, v in results.items()},
+                   "loop_order": loop},
         initial={"translator": None if arx is None else arx.__dict__,
                  "peaks": [] if start != "spectral" else [p.__dict__ for p in peaks]},
         stats={"nfev_drive": stage1["nfev"], "nfev_joint": int(sol.nfev), **timings})

@@ -4,7 +4,9 @@ What :mod:`feedvib.surrogate.greybox` identifies from recordings and simulates o
 
 * drive: ``v̇ = (u − v)/τ − c·v − f·sign(u)`` (lag regime) or ``v̇ = ±a_max − c·v − f·sign(u)``
   when ``|u − v| > a_max·τ`` at the cycle's start (saturated regime), both integrated exactly
-  over the PLC cycle (:func:`simulate_velocity`, vectorised over runs);
+  over the PLC cycle (:func:`simulate_velocity`, vectorised over runs); with a second-order
+  velocity loop (``tau_accel_s`` > 0) that demand reaches the acceleration through a lag,
+  ``ȧ = (demand − a)/τ_a``, ``v̇ = a − c·v − f·sign(u)``;
 * modes: ``q̈ᵢ + 2ζᵢωᵢq̇ᵢ + ωᵢ²qᵢ = −γᵢ v̇``, deflection ``y = Σ qᵢ``
   (:func:`deflection_grid`: every mode an exact linear filter of the cycle's velocity change),
   read between samples by cubic interpolation (:func:`sample_at`).
@@ -18,11 +20,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 import scipy.signal
 
 #: Names of the fit coordinates of the drive (:meth:`DriveEstimate.coords`; log where the
 #: parameter is positive).
 TRANSLATOR_COORDS = ("log_tau_v_s", "log_accel_limit_mm_s2", "coulomb_mm_s2", "viscous_1_s")
+#: The same for a second-order velocity loop: one more, the acceleration lag.
+SECOND_ORDER_COORDS = (*TRANSLATOR_COORDS, "log_tau_accel_s")
 #: Names of the fit coordinates of one mode.
 MODE_COORDS = ("log_freq_hz", "log_damping", "gain")
 
@@ -36,14 +41,29 @@ class DriveEstimate:
     accel_limit_mm_s2: float
     coulomb_mm_s2: float
     viscous_1_s: float
+    tau_accel_s: float = 0.0
+    """0 for a first-order velocity loop."""
+
+    @property
+    def second_order(self) -> bool:
+        return self.tau_accel_s > 0
+
+    @property
+    def coord_names(self) -> tuple[str, ...]:
+        return SECOND_ORDER_COORDS if self.second_order else TRANSLATOR_COORDS
 
     def coords(self) -> np.ndarray:
-        return np.array([np.log(self.tau_v_s), np.log(self.accel_limit_mm_s2),
-                         self.coulomb_mm_s2, self.viscous_1_s])
+        """Fit coordinates: four, five for a second-order loop (see :attr:`coord_names`)."""
+        x = [np.log(self.tau_v_s), np.log(self.accel_limit_mm_s2), self.coulomb_mm_s2,
+             self.viscous_1_s]
+        return np.array(x + [np.log(self.tau_accel_s)] if self.second_order else x)
 
     @classmethod
     def from_coords(cls, x: np.ndarray) -> DriveEstimate:
-        return cls(float(np.exp(x[0])), float(np.exp(x[1])), float(x[2]), float(x[3]))
+        # A lag far below a cycle is numerically a first-order loop; kept off 0 so that the
+        # fit's steps never leave the second-order model.
+        lag = max(float(np.exp(x[4])), 1e-5) if len(x) > 4 else 0.0
+        return cls(float(np.exp(x[0])), float(np.exp(x[1])), float(x[2]), float(x[3]), lag)
 
 
 @dataclass(frozen=True)
@@ -56,13 +76,16 @@ class Mode:
 
 
 def simulate_velocity(tr: DriveEstimate, v0_mm_s: np.ndarray, command_mm_s: np.ndarray,
-                      dt_s: float) -> np.ndarray:
+                      dt_s: float, a0_mm_s2: np.ndarray | None = None) -> np.ndarray:
     """Velocity of ``S`` independent runs of the drive, cycle by cycle, vectorised over runs.
 
     :param v0_mm_s: (S,) initial velocities.
     :param command_mm_s: (S, L) command held over each cycle.
+    :param a0_mm_s2: (S,) initial accelerations of a second-order loop (default 0).
     :returns: (S, L+1) velocity at the start of every cycle and after the last.
     """
+    if tr.second_order:
+        return _simulate_second_order(tr, v0_mm_s, command_mm_s, dt_s, a0_mm_s2)
     runs, steps = command_mm_s.shape
     alpha_lag = -1.0 / tr.tau_v_s - tr.viscous_1_s
     e_lag = np.exp(alpha_lag * dt_s)
@@ -95,6 +118,43 @@ def simulate_velocity(tr: DriveEstimate, v0_mm_s: np.ndarray, command_mm_s: np.n
     return out
 
 
+def _friction(tr: DriveEstimate, command_mm_s: np.ndarray) -> np.ndarray:
+    # As in the plant: friction opposes the commanded direction but never exceeds |u|/τ.
+    friction = np.sign(command_mm_s) * np.minimum(abs(tr.coulomb_mm_s2),
+                                                  np.abs(command_mm_s) / tr.tau_v_s)
+    return friction * np.sign(tr.coulomb_mm_s2)
+
+
+def _simulate_second_order(tr: DriveEstimate, v0_mm_s: np.ndarray, command_mm_s: np.ndarray,
+                           dt_s: float, a0_mm_s2: np.ndarray | None) -> np.ndarray:
+    """:func:`simulate_velocity` for a second-order loop: state (v, a), the same regimes."""
+    runs, steps = command_mm_s.shape
+    tau, tau_a, c = tr.tau_v_s, tr.tau_accel_s, tr.viscous_1_s
+    transitions = []
+    for a_va, a_aa, b_a in ((-1.0 / (tau * tau_a), -1.0 / tau_a, 1.0 / (tau * tau_a)),
+                            (0.0, -1.0 / tau_a, 1.0 / tau_a)):
+        # [v, a, u0, f]: v̇ = a − c·v − f, ȧ = a_va·v + a_aa·a + b_a·u0.
+        aug = np.array([[-c, 1.0, 0.0, -1.0], [a_va, a_aa, b_a, 0.0], [0.0] * 4, [0.0] * 4])
+        transitions.append(scipy.linalg.expm(aug * dt_s)[:2])
+    (lag, sat) = transitions
+    friction = _friction(tr, command_mm_s)
+    band = tr.accel_limit_mm_s2 * tr.tau_v_s
+    out = np.empty((runs, steps + 1))
+    v = np.asarray(v0_mm_s, dtype=np.float64).copy()
+    a = np.zeros(runs) if a0_mm_s2 is None else np.asarray(a0_mm_s2, dtype=np.float64).copy()
+    out[:, 0] = v
+    for k in range(steps):
+        u, f = command_mm_s[:, k], friction[:, k]
+        error = u - v
+        saturated = np.abs(error) > band
+        u0 = np.where(saturated, np.sign(error) * tr.accel_limit_mm_s2, u)
+        m = np.where(saturated[:, None, None], sat, lag)  # (S, 2, 4)
+        v, a = (m[:, 0, 0] * v + m[:, 0, 1] * a + m[:, 0, 2] * u0 + m[:, 0, 3] * f,
+                m[:, 1, 0] * v + m[:, 1, 1] * a + m[:, 1, 2] * u0 + m[:, 1, 3] * f)
+        out[:, k + 1] = v
+    return out
+
+
 @dataclass
 class Motion:
     """The drive's simulated motion: what excites the modes, cycle by cycle."""
@@ -116,6 +176,11 @@ class Motion:
 def motion_of(tr: DriveEstimate, velocity_mm_s: np.ndarray, command_mm_s: np.ndarray) -> Motion:
     """The :class:`Motion` of a velocity trace under the drive model ``tr``."""
     saturated = np.abs(command_mm_s - velocity_mm_s) > tr.accel_limit_mm_s2 * tr.tau_v_s
+    if tr.second_order:
+        # The acceleration is a state: it changes little within a cycle, so the modes see
+        # it as about constant there in both regimes (the within-cycle shape shifts the
+        # response by a fraction of a cycle, which the latency absorbs).
+        return Motion(velocity_mm_s, saturated, -tr.viscous_1_s, -tr.viscous_1_s)
     return Motion(velocity_mm_s, saturated, -1.0 / tr.tau_v_s - tr.viscous_1_s,
                   -tr.viscous_1_s)
 

@@ -150,14 +150,15 @@ def mode_bounds(n_modes: int, dt_s: float, frame_period_s: float) -> tuple[list,
 
 
 def drive_steps(x: np.ndarray) -> np.ndarray:
-    """Central-difference steps of the drive coordinates.
+    """Central-difference steps of the drive coordinates (``x``: those coordinates).
 
     The drive's regime is decided at each cycle's start, so the simulated velocity jumps
     (by a few % of a cycle's velocity change) when a parameter moves a regime switch by one
     cycle. A tiny step may straddle one such jump and see a huge slope; steps of 0.1 %
     average over many switch events and give the slope of the smooth trend.
     """
-    return np.array([1e-3, 1e-3, 1e-3 * max(abs(x[2]), 1.0), 1e-3 * max(abs(x[3]), 0.1)])
+    steps = [1e-3, 1e-3, 1e-3 * max(abs(x[2]), 1.0), 1e-3 * max(abs(x[3]), 0.1)]
+    return np.array(steps + [1e-3] if len(x) > 4 else steps)
 
 
 def central_jacobian(fun: Any, x: np.ndarray, steps: np.ndarray) -> np.ndarray:

@@ -38,6 +38,8 @@ FORMAT_VERSION = 1
 
 #: DriveEstimate parameters, named as in :class:`feedvib.config.AxisParams`.
 AXIS_PARAMETERS = ("tau_v_s", "accel_limit_mm_s2", "coulomb_mm_s2", "viscous_1_s")
+#: Axis parameters only a second-order velocity loop has (absent: a first-order loop).
+SECOND_ORDER_PARAMETERS = ("tau_accel_s",)
 #: Parameters of one vibration mode, named as in :class:`feedvib.config.ModeParams`.
 MODE_PARAMETERS = ("freq_hz", "damping", "gain")
 
@@ -102,7 +104,8 @@ class Surrogate:
     """A fitted plant: translator, modes and deflection sensor with their uncertainty."""
 
     axis: dict[str, Estimate]
-    """Estimates keyed by :data:`AXIS_PARAMETERS`."""
+    """Estimates keyed by :data:`AXIS_PARAMETERS`, and :data:`SECOND_ORDER_PARAMETERS` for
+    a second-order velocity loop."""
     modes: tuple[dict[str, Estimate], ...]
     """One dict per mode keyed by :data:`MODE_PARAMETERS`, lowest frequency first."""
     sensor: SensorEstimate
@@ -139,6 +142,7 @@ class Surrogate:
             raise ConfigError(f"widen must be a non-negative number, got {widen}")
         base = base or reference_rig()
         axis_values = {name: est.value for name, est in self.axis.items()}
+        axis_values.setdefault("tau_accel_s", 0.0)  # a first-order loop, whatever base has
         axis_values["coulomb_mm_s2"] = max(axis_values["coulomb_mm_s2"], 0.0)
         axis_values["viscous_1_s"] = max(axis_values["viscous_1_s"], 0.0)
         axis = dataclasses.replace(base.axis, **axis_values)
@@ -173,6 +177,8 @@ class Surrogate:
             # per-mode fields (which override them) carry every mode.
             freq_hz=mode_freq[0], damping=mode_damping[0], gain=mode_gain[0],
             tau_v_s=positive(self.axis["tau_v_s"]),
+            tau_accel_s=positive(self.axis["tau_accel_s"]) if "tau_accel_s" in self.axis
+            else None,
             accel_limit_mm_s2=positive(self.axis["accel_limit_mm_s2"]),
             coulomb_mm_s2=_clip_low(rng(self.axis["coulomb_mm_s2"], 0.0), axis.coulomb_mm_s2),
             viscous_1_s=_clip_low(rng(self.axis["viscous_1_s"], 0.0), axis.viscous_1_s),
@@ -192,7 +198,9 @@ class Surrogate:
             half = abs(value) * rel_halfwidth
             return Estimate(value, (value - half, value + half), half / 1.96)
 
-        axis = {name: est(getattr(config.axis, name)) for name in AXIS_PARAMETERS}
+        names = AXIS_PARAMETERS + (SECOND_ORDER_PARAMETERS if config.axis.tau_accel_s > 0
+                                   else ())
+        axis = {name: est(getattr(config.axis, name)) for name in names}
         modes = tuple({name: est(getattr(m, name)) for name in MODE_PARAMETERS}
                       for m in config.modes)
         s = config.sensors
@@ -207,7 +215,8 @@ class Surrogate:
             "format_version": FORMAT_VERSION,
             "feedvib_version": self.feedvib_version,
             "model": self.model,
-            "axis": {name: self.axis[name].to_dict() for name in AXIS_PARAMETERS},
+            "axis": {name: self.axis[name].to_dict()
+                     for name in AXIS_PARAMETERS + SECOND_ORDER_PARAMETERS if name in self.axis},
             "modes": [{name: m[name].to_dict() for name in MODE_PARAMETERS} for m in self.modes],
             "sensor": {"latency_s": self.sensor.latency_s.to_dict(),
                        "noise_mm": self.sensor.noise_mm, "drop_prob": self.sensor.drop_prob,
@@ -233,6 +242,8 @@ class Surrogate:
             axis_data = _table(data.get("axis"), "axis")
             axis = {n: Estimate.from_dict(axis_data.get(n), f"axis.{n}")
                     for n in AXIS_PARAMETERS}
+            axis.update({n: Estimate.from_dict(axis_data[n], f"axis.{n}")
+                         for n in SECOND_ORDER_PARAMETERS if n in axis_data})
             modes_data = data.get("modes")
             if not isinstance(modes_data, list) or not modes_data:
                 raise ConfigError("modes must be a non-empty list")

@@ -1,0 +1,99 @@
+"""The fit's velocity-loop order against rigs with known true loops: a second-order loop is
+recognised and its two lags recovered; a first-order one stays first order."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from feedvib.config import ModeParams, reference_rig
+from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.params import nominal_params
+from feedvib.surrogate.data import simulate_recording
+from feedvib.surrogate.fit import fit_data
+from feedvib.surrogate.greybox_model import DriveEstimate, simulate_velocity
+from feedvib.surrogate.model import Surrogate
+
+
+def second_order_rig(tau_v_s: float, tau_accel_s: float):
+    cfg = reference_rig()
+    return cfg.replace(axis=dataclasses.replace(cfg.axis, tau_v_s=tau_v_s,
+                                                tau_accel_s=tau_accel_s),
+                       modes=(ModeParams(7.0, 0.02, 1.0),))
+
+
+def test_second_order_drive_simulation_equals_the_plant():
+    cfg = second_order_rig(0.006, 0.003)
+    plant = BatchPlant(nominal_params(cfg, 1), 0.001, 1)
+    plant.reset(100.0)
+    rng = np.random.default_rng(4)
+    command = np.repeat(rng.choice([-400, -50, -0.05, 0.0, 0.1, 30, 400], size=50), 25)
+    v = [0.0]
+    for u in command:
+        plant.step(np.array([u]))
+        v.append(float(plant.velocity_mm_s[0]))
+    ax = cfg.axis
+    tr = DriveEstimate(ax.tau_v_s, ax.accel_limit_mm_s2, ax.coulomb_mm_s2, ax.viscous_1_s,
+                       ax.tau_accel_s)
+    sim = simulate_velocity(tr, np.zeros(1), command[None, :], 0.001)[0]
+    np.testing.assert_allclose(sim, v, atol=1e-9)
+
+
+@pytest.mark.parametrize(("tau_v_s", "tau_accel_s"), [(0.008, 0.004), (0.005, 0.005)])
+def test_second_order_loop_is_recognised_and_its_lags_recovered(tau_v_s, tau_accel_s):
+    # ζ_v = ½√(τ/τ_a) = 0.71 and 0.5.
+    cfg = second_order_rig(tau_v_s, tau_accel_s)
+    data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 40.0,
+                              np.random.default_rng(8))
+    result = fit_data(data, modes="auto", holdout=0.2, loop_order="auto")
+    s = result.surrogate
+    assert result.greybox.selection["loop_order"]["chosen"] == 2
+    assert s.axis["tau_v_s"].value == pytest.approx(tau_v_s, rel=0.05)
+    assert s.axis["tau_accel_s"].value == pytest.approx(tau_accel_s, rel=0.05)
+    assert s.modes[0]["freq_hz"].value == pytest.approx(7.0, rel=0.005)
+    assert result.validation["greybox"]["velocity"] >= 95.0
+    # The rig it gives for training has the same second-order loop.
+    rig = s.to_rig_config()
+    assert rig.axis.tau_accel_s == pytest.approx(tau_accel_s, rel=0.05)
+    assert nominal_params(rig).second_order
+    # And the file keeps it.
+    again = Surrogate.from_dict(s.to_dict())
+    assert again.axis["tau_accel_s"].value == s.axis["tau_accel_s"].value
+
+
+def test_first_order_loop_stays_first_order():
+    cfg = reference_rig()
+    data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 40.0,
+                              np.random.default_rng(8))
+    result = fit_data(data, modes="auto", holdout=0.2, loop_order="auto")
+    loop = result.greybox.selection["loop_order"]
+    assert loop["chosen"] == 1
+    assert loop["rss_reduction"] < 0.3
+    assert "tau_accel_s" not in result.surrogate.axis
+    assert result.surrogate.to_rig_config().axis.tau_accel_s == 0.0
+    assert result.surrogate.axis["tau_v_s"].value == pytest.approx(cfg.axis.tau_v_s, rel=0.05)
+
+
+def test_the_default_fit_stays_first_order_and_the_planner_says_why():
+    cfg = second_order_rig(0.008, 0.004)
+    data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 20.0,
+                              np.random.default_rng(2))
+    result = fit_data(data, modes=1, holdout=0.0)
+    assert result.greybox.selection["loop_order"] == {"chosen": 1, "requested": 1}
+    assert "tau_accel_s" not in result.surrogate.axis
+    from feedvib.control.optimal import OptimalPlanner
+    from feedvib.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="first-order velocity loops only"):
+        OptimalPlanner(cfg)
+
+
+def test_loop_order_option_is_checked():
+    from feedvib.errors import ConfigError
+    from feedvib.surrogate.fit import parse_loop_order
+
+    assert [parse_loop_order(v) for v in ("1", 2, "AUTO")] == [1, 2, "auto"]
+    with pytest.raises(ConfigError, match="--loop-order must be 1, 2 or 'auto'"):
+        parse_loop_order("3")
