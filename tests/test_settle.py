@@ -227,6 +227,16 @@ def test_pick_candidate_trades_nominal_speed_for_speed_off_the_model_within_the_
         pick_candidate([], 0.03, 0.02)
 
 
+def test_pick_candidate_counts_a_move_that_blew_up_as_never_settling() -> None:
+    # On a surrogate far from its truth a regulator gain can blow up on the model: NaN.
+    robust = _candidate((1.2,) * 5, success=0.5, damping=0.0)
+    blown = _candidate((float("nan"),) * 5, success=0.0)
+    settles = _candidate((1.5, 1.4, 1.3, 1.4, 1.5), success=0.5)
+    assert pick_candidate([robust, blown, settles], 0.03, 0.02) == 0
+    assert pick_candidate([blown, settles], 0.03, 0.02) == 1
+    assert pick_candidate([blown, blown], 0.03, 0.02) == 0
+
+
 _medians = st.lists(st.floats(0.5, 3.0), min_size=5, max_size=5).map(tuple)
 
 

@@ -218,7 +218,13 @@ def pick_candidate(candidates: Sequence[CandidateResult], slack: float, step_s: 
     if not candidates:
         raise ValueError("no feed-forward candidates to pick from")
     pool = [i for i, c in enumerate(candidates) if c.eligible] or list(range(len(candidates)))
-    fastest = min(candidates[i].nominal_settling_s for i in pool)
+    # A move that blew up on the model (NaN) never settled: it counts as infinitely slow.
+    nominal = [_never_if_nan(c.nominal_settling_s) for c in candidates]
+    fastest = min(nominal[i] for i in pool)
     near = fastest + max(NOMINAL_SLACK_STEPS * step_s, slack * fastest)
-    return min((i for i in pool if candidates[i].nominal_settling_s <= near),
-               key=lambda i: float(np.mean(candidates[i].median_settling_s)))
+    return min((i for i in pool if nominal[i] <= near),
+               key=lambda i: _never_if_nan(float(np.mean(candidates[i].median_settling_s))))
+
+
+def _never_if_nan(settling_s: float) -> float:
+    return math.inf if math.isnan(settling_s) else float(settling_s)
