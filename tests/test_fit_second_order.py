@@ -47,7 +47,7 @@ def test_second_order_loop_is_recognised_and_its_lags_recovered(tau_v_s, tau_acc
     cfg = second_order_rig(tau_v_s, tau_accel_s)
     data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 40.0,
                               np.random.default_rng(8))
-    result = fit_data(data, modes="auto", holdout=0.2, loop_order="auto")
+    result = fit_data(data, modes="auto", holdout=0.2)
     s = result.surrogate
     assert result.greybox.selection["loop_order"]["chosen"] == 2
     assert s.axis["tau_v_s"].value == pytest.approx(tau_v_s, rel=0.05)
@@ -67,7 +67,7 @@ def test_first_order_loop_stays_first_order():
     cfg = reference_rig()
     data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 40.0,
                               np.random.default_rng(8))
-    result = fit_data(data, modes="auto", holdout=0.2, loop_order="auto")
+    result = fit_data(data, modes="auto", holdout=0.2)
     loop = result.greybox.selection["loop_order"]
     assert loop["chosen"] == 1
     assert loop["rss_reduction"] < 0.3
@@ -76,18 +76,13 @@ def test_first_order_loop_stays_first_order():
     assert result.surrogate.axis["tau_v_s"].value == pytest.approx(cfg.axis.tau_v_s, rel=0.05)
 
 
-def test_the_default_fit_stays_first_order_and_the_planner_says_why():
+def test_order_one_keeps_a_first_order_model_of_a_second_order_drive():
     cfg = second_order_rig(0.008, 0.004)
     data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 20.0,
                               np.random.default_rng(2))
-    result = fit_data(data, modes=1, holdout=0.0)
+    result = fit_data(data, modes=1, holdout=0.0, loop_order=1)
     assert result.greybox.selection["loop_order"] == {"chosen": 1, "requested": 1}
     assert "tau_accel_s" not in result.surrogate.axis
-    from feedvib.control.optimal import OptimalPlanner
-    from feedvib.errors import ConfigError
-
-    with pytest.raises(ConfigError, match="first-order velocity loops only"):
-        OptimalPlanner(cfg)
 
 
 def test_loop_order_option_is_checked():

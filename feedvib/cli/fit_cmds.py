@@ -31,9 +31,9 @@ if TYPE_CHECKING:
               help="Folder for the frequency-response and residual PNGs.")
 @click.option("--force", is_flag=True, help="Overwrite an existing surrogate file.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the neural fit.")
-@click.option("--loop-order", default="1", show_default=True,
-              help="Velocity-loop order of the drive: 1, 2 or 'auto' (second order when the "
-                   "data ask for it; the planned moves need 1).")
+@click.option("--loop-order", default="auto", show_default=True,
+              help="Velocity-loop order of the drive: 1, 2 or 'auto' (second order when it "
+                   "removes ≥ 30 % of the velocity residual).")
 @json_option
 def fit(recordings: tuple[Path, ...], output: Path, modes: str, holdout: float, model: str,
         report_dir: Path | None, force: bool, seed: int, loop_order: str,

@@ -17,7 +17,9 @@ Friction. The plant's Coulomb friction is ``sign(u)·min(coulomb, |u|/τ)``. Com
 beyond the stiction band ``coulomb·τ`` and in the move's direction, so the friction is the
 known input ``+coulomb``; a forward command can then never stop the axis in finite time, so
 the last step brakes with a small reverse command (friction ``−coulomb``) that ends exactly
-at rest. After the move the command is 0 and the axis stays put.
+at rest. A second-order velocity loop brakes in reverse and then holds one step inside the
+stiction band, where the friction ``u/τ`` is linear in the command (see ``_direction``).
+After the move the command is 0 and the axis stays put.
 
 The search.
 
@@ -127,13 +129,6 @@ class OptimalPlanner:
         self.params = params if params is not None else model_params(config)
         if self.params.batch_size != 1:
             raise ConfigError("the optimal planner needs the parameters of exactly one rig")
-        if self.params.second_order:
-            # Its moves end with one reverse braking step, which brings a first-order loop
-            # to rest exactly; a second-order loop's acceleration is still negative then.
-            raise ConfigError(
-                f"the optimal planner handles first-order velocity loops only; this rig's "
-                f"has an acceleration lag of {1e3 * float(self.params.tau_accel_s[0]):.3g} ms "
-                f"(axis.tau_accel_s): fit with --loop-order 1 or set it to 0")
         self.step_s = config.timing.control_step_s
         self.cycles = config.timing.cycles_per_step
         self.velocity_mm_s = config.limits.velocity_mm_s
@@ -168,7 +163,7 @@ class OptimalPlanner:
         n = self._lag[0].shape[1]
         k_cyc = self.cycles
         vmax = self.velocity_mm_s
-        friction = self.coulomb_mm_s2 * self._direction(n_steps)
+        friction, linear = self._friction(n_steps)
         rows = self._c[[OUT_VELOCITY, OUT_DEFLECTION]]  # (2, n)
         (lag_phi, lag_gam), (sat_phi, sat_gam) = self._lag, self._sat
         p = np.zeros((n, n_steps))
@@ -185,12 +180,14 @@ class OptimalPlanner:
             if m:
                 # Saturated cycles 0…m: the command does not act, only ±a_max and friction.
                 sat_p = sat_phi[:m + 1] @ p  # (m+1, n, N)
+                sat_p[:, :, k] += sat_gam[:m + 1, :, 1] * linear[k]
                 sat_c = sat_phi[:m + 1] @ c + sat_gam[:m + 1] @ np.array([accel, f])
                 a_out[:, k, :m] = np.einsum("on,jnm->ojm", rows, sat_p[:m])
                 b_out[:, k, :m] = (sat_c[:m] @ rows.T).T
                 p, c = sat_p[m], sat_c[m]
             lag_p = lag_phi[:k_cyc - m + 1] @ p  # (K−m+1, n, N)
-            lag_p[:, :, k] += lag_gam[:k_cyc - m + 1, :, 0] * vmax
+            lag_p[:, :, k] += (lag_gam[:k_cyc - m + 1, :, 0] * vmax
+                               + lag_gam[:k_cyc - m + 1, :, 1] * linear[k])
             lag_c = lag_phi[:k_cyc - m + 1] @ c + lag_gam[:k_cyc - m + 1, :, 1] * f
             a_out[:, k, m:] = np.einsum("on,jnm->ojm", rows, lag_p[:k_cyc - m])
             b_out[:, k, m:] = (lag_c[:k_cyc - m] @ rows.T).T
@@ -260,7 +257,11 @@ class OptimalPlanner:
         # Commands stay beyond the stiction band so that the friction is ±coulomb exactly.
         low = max(self.coulomb_mm_s2 * float(self.params.tau_v_s[0]) * (1.0 + 1e-3),
                   MIN_COMMAND_FRACTION * vmax) / vmax
-        bounds = [(low, 1.0) if sg > 0 else (-1.0, -low) for sg in self._direction(n_steps)]
+        # A step held inside the stiction band (direction 0) may take any command there.
+        held = (self.coulomb_mm_s2 * float(self.params.tau_v_s[0]) / vmax
+                if self.coulomb_mm_s2 > 0 else 1.0)
+        bounds = [(low, 1.0) if sg > 0 else (-1.0, -low) if sg < 0 else (-held, held)
+                  for sg in self._direction(n_steps)]
         cost = np.zeros(n_steps)
         if objective:
             # Extra variable t ≥ |y| at sampled cycles: minimise the peak deflection.
@@ -330,18 +331,34 @@ class OptimalPlanner:
                 rows_b.append(g + slope * (room_mm - d_i) - slope * travel_c)
         return rows_a, rows_b
 
-    @staticmethod
-    def _direction(n_steps: int) -> np.ndarray:
-        """Sign of every step's command: forward, except a final braking step.
+    def _direction(self, n_steps: int) -> np.ndarray:
+        """Sign of every step's command: forward, except a final braking step; 0 marks a
+        step whose command stays inside the stiction band.
 
         The plant's friction ``sign(u)·min(coulomb, |u|/τ)`` can not stop the axis in
         finite time under a forward (or zero) command, so the last step commands a small
-        reverse velocity that brings it exactly to rest at the step's end.
+        reverse velocity that brings a first-order loop exactly to rest at the step's end.
+        A second-order loop's acceleration is still negative then (it can not be zero at
+        the same instant under ±coulomb), so its move brakes in reverse and ends with a
+        step inside the stiction band, where friction is ``u/τ`` and the drive can hold the
+        carriage at rest with zero acceleration.
         """
         direction = np.ones(n_steps)
-        if n_steps > 1:
+        if self.params.second_order:
+            direction[-1] = 0.0
+            if n_steps > 2:
+                direction[-2] = -1.0
+        elif n_steps > 1:
             direction[-1] = -1.0
         return direction
+
+    def _friction(self, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every step's friction as ``constant + linear·x`` (x = its command ÷ v_max), mm/s²:
+        ±coulomb outside the stiction band, ``u/τ`` inside it (:meth:`_direction`)."""
+        direction = self._direction(n_steps)
+        inside = (direction == 0) & (self.coulomb_mm_s2 > 0)  # no band without friction
+        linear = np.where(inside, self.velocity_mm_s / float(self.params.tau_v_s[0]), 0.0)
+        return self.coulomb_mm_s2 * direction, linear
 
     def regime_pattern(self, commands_mm_s: np.ndarray) -> np.ndarray:
         """The signed saturated-cycle count of every step when the model plays ``commands``.

@@ -59,13 +59,13 @@ def parse_loop_order(value: str | int) -> int | str:
 
 def fit_data(data: list[FitData], modes: int | str = "auto", holdout: float = 0.2,
              model: str = "greybox", sources: list[dict[str, Any]] | None = None,
-             seed: int = 0, neural_epochs: int = 40, loop_order: int | str = 1) -> FitResult:
+             seed: int = 0, neural_epochs: int = 40, loop_order: int | str = "auto") -> FitResult:
     """Identify a surrogate from recordings given as arrays.
 
     :param data: the recordings (validated here).
     :param modes: number of modes or ``"auto"``.
-    :param loop_order: velocity-loop order of the drive model: 1 (the default, which every
-        planner handles), 2, or ``"auto"`` (second order when the data ask for it).
+    :param loop_order: velocity-loop order of the drive model: 1, 2, or ``"auto"`` (second
+        order when the data ask for it, :func:`~feedvib.surrogate.greybox_drive.fit_loop_order`).
     :param holdout: fraction of each recording held out for validation (0 = validate on
         the fitting data).
     :param model: ``greybox``, or ``neural`` to also fit and compare the neural model.
@@ -148,7 +148,7 @@ def to_surrogate(fit: GreyBoxFit, data: list[FitData], validation: dict[str, Any
 def fit_recordings(paths: list[str | Path], output: str | Path, modes: str | int = "auto",
                    holdout: float = 0.2, model: str = "greybox",
                    report_dir: str | Path | None = None, force: bool = False,
-                   seed: int = 0, loop_order: int | str = 1) -> FitResult:
+                   seed: int = 0, loop_order: int | str = "auto") -> FitResult:
     """Read recordings, fit, write the surrogate file (and the report).
 
     :param paths: MCAP recordings of one axis.
