@@ -3,7 +3,8 @@
 Eight rigs are drawn, seeded, from what a shop floor holds: a first mode of 4–25 Hz with
 damping 0.005–0.06, on half of them a second mode up to 40 Hz (above the 50 Hz control
 rate's Nyquist frequency too), sensor latency 2–12 ms, velocity-loop time constant 4–12 ms,
-acceleration limit 5,000–20,000 mm/s². For each rig, as a user would:
+on half of them (rigs 2, 3 of every 4) a second-order loop (damping 0.72–1.0), acceleration
+limit 5,000–20,000 mm/s². For each rig, as a user would:
 
 1. simulate a 60 s recording of random moves on the TRUE plant and fit the surrogate;
 2. train with the default :class:`~feedvib.train.config.TrainConfig` on the surrogate, for
@@ -83,14 +84,23 @@ def draw_rig(index: int) -> RigConfig:
                                accel_limit_mm_s2=round(float(rng.uniform(5_000, 20_000)), -1))
     sensors = dataclasses.replace(base.sensors,
                                   camera_latency_s=round(float(rng.uniform(0.002, 0.012)), 4))
+    if index % 4 >= 2:
+        # Half the rigs (one- and two-mode alike): a second-order velocity loop of damping
+        # ζ_v (≥ 0.71, what a rig file accepts), τ_a = τ/(4ζ_v²). Its own stream, so that
+        # every other draw stays as it was.
+        zeta_v = float(np.random.default_rng([FAMILY_SEED, index, 3]).uniform(0.72, 1.0))
+        axis = dataclasses.replace(axis, tau_accel_s=round(axis.tau_v_s / (4 * zeta_v**2), 5))
     return base.replace(name=f"family-{index}", axis=axis, modes=tuple(modes), sensors=sensors,
                         randomize=RandomizeParams())
 
 
 def describe(rig: RigConfig) -> str:
     modes = " + ".join(f"{m.freq_hz:.1f} Hz ζ {m.damping:.3f}" for m in rig.modes)
-    return (f"{modes}; τ {rig.axis.tau_v_s * 1e3:.0f} ms, a {rig.axis.accel_limit_mm_s2:.0f} "
-            f"mm/s², latency {rig.sensors.camera_latency_s * 1e3:.0f} ms")
+    lag = (f" + τ_a {rig.axis.tau_accel_s * 1e3:.1f} ms (2nd order)"
+           if rig.axis.tau_accel_s > 0 else "")
+    return (f"{modes}; τ {rig.axis.tau_v_s * 1e3:.0f} ms{lag}, a "
+            f"{rig.axis.accel_limit_mm_s2:.0f} mm/s², latency "
+            f"{rig.sensors.camera_latency_s * 1e3:.0f} ms")
 
 
 # --- one job: fit (cached per rig), train, evaluate --------------------------------------------

@@ -34,6 +34,11 @@ from typing import Any
 
 from feedvib.errors import ConfigError
 
+MAX_ACCEL_LAG_RATIO = 0.5
+"""Largest ``tau_accel_s / tau_v_s``: a second-order loop damped at least ``½√2``. Below that
+its velocity overshoots the command enough to carry the carriage past a soft limit through
+the envelope (measured: 0.02 mm at damping 0.6, 0.18 mm at 0.5; none at 0.7)."""
+
 
 @dataclass(frozen=True)
 class AxisParams:
@@ -57,9 +62,20 @@ class AxisParams:
     stroke_max_mm: float = 500.0
     """Hard end of travel at the high end, mm."""
 
+    @property
+    def stopping_lag_s(self) -> float:
+        """Lag the safety envelope counts for the loop's reaction, s: ``τ``, plus ``τ_a`` for a
+        second-order loop, whose deceleration takes about that long to build up."""
+        return self.tau_v_s + self.tau_accel_s
+
     def validate(self) -> None:
         _positive("axis.tau_v_s", self.tau_v_s)
         _non_negative("axis.tau_accel_s", self.tau_accel_s)
+        if self.tau_accel_s > MAX_ACCEL_LAG_RATIO * self.tau_v_s:
+            raise ConfigError(
+                f"axis.tau_accel_s ({self.tau_accel_s}) is more than half of axis.tau_v_s "
+                f"({self.tau_v_s}): a velocity loop damped below 0.71 overshoots its command, "
+                f"and the safety envelope does not cover that (retune the drive's loop)")
         _positive("axis.accel_limit_mm_s2", self.accel_limit_mm_s2)
         _non_negative("axis.coulomb_mm_s2", self.coulomb_mm_s2)
         _non_negative("axis.viscous_1_s", self.viscous_1_s)

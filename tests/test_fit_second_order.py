@@ -19,9 +19,10 @@ from feedvib.surrogate.model import Surrogate
 
 def second_order_rig(tau_v_s: float, tau_accel_s: float):
     cfg = reference_rig()
-    return cfg.replace(axis=dataclasses.replace(cfg.axis, tau_v_s=tau_v_s,
-                                                tau_accel_s=tau_accel_s),
-                       modes=(ModeParams(7.0, 0.02, 1.0),))
+    # Not validated: a rig file refuses loops damped below 0.71, the simulator does not.
+    return dataclasses.replace(cfg, axis=dataclasses.replace(cfg.axis, tau_v_s=tau_v_s,
+                                                             tau_accel_s=tau_accel_s),
+                               modes=(ModeParams(7.0, 0.02, 1.0),))
 
 
 def test_second_order_drive_simulation_equals_the_plant():
@@ -41,9 +42,9 @@ def test_second_order_drive_simulation_equals_the_plant():
     np.testing.assert_allclose(sim, v, atol=1e-9)
 
 
-@pytest.mark.parametrize(("tau_v_s", "tau_accel_s"), [(0.008, 0.004), (0.005, 0.005)])
+@pytest.mark.parametrize(("tau_v_s", "tau_accel_s"), [(0.008, 0.004), (0.005, 0.0015)])
 def test_second_order_loop_is_recognised_and_its_lags_recovered(tau_v_s, tau_accel_s):
-    # ζ_v = ½√(τ/τ_a) = 0.71 and 0.5.
+    # ζ_v = ½√(τ/τ_a) = 0.71 and 0.91.
     cfg = second_order_rig(tau_v_s, tau_accel_s)
     data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 40.0,
                               np.random.default_rng(8))
@@ -92,3 +93,15 @@ def test_loop_order_option_is_checked():
     assert [parse_loop_order(v) for v in ("1", 2, "AUTO")] == [1, 2, "auto"]
     with pytest.raises(ConfigError, match="--loop-order must be 1, 2 or 'auto'"):
         parse_loop_order("3")
+
+
+def test_a_loop_damped_below_what_a_rig_file_accepts_is_not_taken():
+    # ζ_v 0.5: identified, but the safety envelope does not cover it; the report says why.
+    cfg = second_order_rig(0.005, 0.005)
+    data = simulate_recording(nominal_params(cfg, 1), cfg.sensors, 20.0,
+                              np.random.default_rng(3))
+    result = fit_data(data, modes=1, holdout=0.0, loop_order=2)
+    loop = result.greybox.selection["loop_order"]
+    assert loop["chosen"] == 1
+    assert "damped below 0.71" in loop["rejected"]
+    assert loop["tau_accel_s"] == pytest.approx(0.005, rel=0.05)

@@ -29,7 +29,7 @@ def assert_rest_at(cfg, commands, distance, tol_mm=1e-5):
     assert np.abs(mode_deflection(tail, cfg.max_modes)).max() < tol_mm
 
 
-@pytest.mark.parametrize("tau_accel_s", [0.002, 0.008])
+@pytest.mark.parametrize("tau_accel_s", [0.002, 0.004])
 @pytest.mark.parametrize("distance", [20.0, -150.0, 310.0])
 def test_second_order_model_comes_to_rest_at_the_target(tau_accel_s, distance):
     cfg = second_order(tau_accel_s)
@@ -46,7 +46,7 @@ def test_second_order_model_comes_to_rest_at_the_target(tau_accel_s, distance):
 def test_the_extra_lag_costs_a_few_steps_and_never_saves_any():
     first = OptimalPlanner(reference_rig()).solve(150.0).n_steps
     lagged = [OptimalPlanner(second_order(lag)).solve(150.0).n_steps
-              for lag in (0.002, 0.004, 0.008)]
+              for lag in (0.001, 0.002, 0.004)]
     assert first <= lagged[0] <= lagged[1] <= lagged[2] <= first + 5
 
 

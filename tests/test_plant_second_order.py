@@ -20,7 +20,9 @@ def second_order_rig(tau_accel_s: float = 0.003, accel_limit_mm_s2: float = 10_0
     cfg = reference_rig()
     axis = dataclasses.replace(cfg.axis, tau_accel_s=tau_accel_s, coulomb_mm_s2=coulomb_mm_s2,
                                viscous_1_s=viscous_1_s, accel_limit_mm_s2=accel_limit_mm_s2)
-    return cfg.replace(axis=axis)
+    # Not validated: the plant also simulates loops damped below what a rig file accepts
+    # (the overshooting case below).
+    return dataclasses.replace(cfg, axis=axis)
 
 
 def test_lag_regime_step_response_is_the_second_order_closed_form():
@@ -85,9 +87,9 @@ def test_overshooting_loop_saturates_again_as_an_ode_solver_says():
     # step lags and then saturates the other way.
     cfg = second_order_rig(tau_accel_s=0.04, accel_limit_mm_s2=2_000.0, coulomb_mm_s2=20.0,
                            viscous_1_s=0.2)
-    cfg = cfg.replace(modes=(dataclasses.replace(cfg.modes[0], freq_hz=9.0, damping=0.01),
-                             dataclasses.replace(cfg.modes[0], freq_hz=33.0, damping=0.03,
-                                                 gain=0.3)))
+    cfg = dataclasses.replace(cfg, modes=(
+        dataclasses.replace(cfg.modes[0], freq_hz=9.0, damping=0.01),
+        dataclasses.replace(cfg.modes[0], freq_hz=33.0, damping=0.03, gain=0.3)))
     commands = np.array([100.0] * 8 + [0.0] * 4 + [-60.0] * 4)
     expected = ode_reference(cfg, commands, 20)
     plant = BatchPlant.from_config(cfg)

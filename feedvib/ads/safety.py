@@ -97,7 +97,7 @@ class SafeAxis(AxisBase):
             return 0.0
         axis = self.config.axis
         return float(clamp_velocity(value, position_mm, self.config.limits,
-                                    axis.accel_limit_mm_s2, axis.tau_v_s, self.reaction_s,
+                                    axis.accel_limit_mm_s2, axis.stopping_lag_s, self.reaction_s,
                                     velocity_mm_s=actual_velocity_mm_s))
 
     def command(self, velocity_mm_s: Any) -> None:

@@ -135,6 +135,8 @@ class OptimalPlanner:
         self.coulomb_mm_s2 = float(self.params.coulomb_mm_s2[0])
         self.accel_band_mm_s = float(self.params.accel_limit_mm_s2[0] * self.params.tau_v_s[0])
         self.accel_mm_s2 = float(self.params.accel_limit_mm_s2[0])
+        # The lag the safety envelope counts (feedvib.config.AxisParams.stopping_lag_s).
+        self._stopping_lag_s = float(self.params.tau_v_s[0] + self.params.tau_accel_s[0])
         self.use_saturation = use_saturation
         tables = []
         for saturated in (False, True):
@@ -294,7 +296,7 @@ class OptimalPlanner:
     def _envelope_may_bind(self, distance_mm: float, room_mm: float) -> bool:
         """False when the target is so far from the soft limit that the envelope allows the
         full velocity all the way (the remaining distance never drops below that speed's)."""
-        tau = float(self.params.tau_v_s[0])
+        tau = self._stopping_lag_s
         margin = room_mm - distance_mm - self.velocity_mm_s * tau
         return bool(stopping_speed_mm_s(margin, 0.0, self.accel_mm_s2, tau, self.step_s)
                     < self.velocity_mm_s)
@@ -309,7 +311,7 @@ class OptimalPlanner:
         chords: ``u ≤ chordᵢ(D)`` for every chord is linear and never asks for more than
         the envelope allows.
         """
-        axis_tau = float(self.params.tau_v_s[0])
+        axis_tau = self._stopping_lag_s
         grid = np.asarray(ENVELOPE_GRID_MM)
         speed = stopping_speed_mm_s(grid, 0.0, self.accel_mm_s2, axis_tau, self.step_s)
         slopes = np.diff(speed) / np.diff(grid)

@@ -84,7 +84,7 @@ class FeedDriveBatch:
         axis, task = config.axis, config.task
         # What step_one reads every step, looked up once.
         self._constants_one = (
-            config.limits, axis.accel_limit_mm_s2, axis.tau_v_s, self.dt_s,
+            config.limits, axis.accel_limit_mm_s2, axis.stopping_lag_s, self.dt_s,
             self.velocity_limit_mm_s, config.sensors.encoder_resolution_mm,
             task.position_tol_frac, task.position_tol_min_mm, task.vibration_tol_mm,
             task.horizon_steps)
@@ -166,7 +166,7 @@ class FeedDriveBatch:
             self.velocity_limit_mm_s
         axis = self.config.axis
         return clamp_velocity(request, self.plant.position_mm, self.config.limits,
-                              axis.accel_limit_mm_s2, axis.tau_v_s, self.dt_s,
+                              axis.accel_limit_mm_s2, axis.stopping_lag_s, self.dt_s,
                               self.plant.velocity_mm_s)
 
     def step(self, action: np.ndarray, rng: np.random.Generator) -> StepResult:

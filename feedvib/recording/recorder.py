@@ -111,7 +111,7 @@ def record_sim(config: RigConfig, program: Program, duration_s: float, writer: R
             writer.write_event(t_step, kind, data)
         velocity = float(plant.velocity_mm_s[0])
         command = clamp_velocity_one(wanted, float(plant.position_mm[0]), limits,
-                                     axis.accel_limit_mm_s2, axis.tau_v_s, step_s,
+                                     axis.accel_limit_mm_s2, axis.stopping_lag_s, step_s,
                                      velocity_mm_s=velocity)
         counts["clamped"] += command != wanted
         in_step = (frame_cycle > cycle0) & (frame_cycle <= cycle0 + k) if step else \

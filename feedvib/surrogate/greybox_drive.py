@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
+from feedvib.config import MAX_ACCEL_LAG_RATIO
 from feedvib.surrogate.data import FitData
 from feedvib.surrogate.greybox_model import DriveEstimate
 from feedvib.surrogate.greybox_problem import Problem, central_jacobian, drive_steps
@@ -58,6 +59,9 @@ def fit_loop_order(data: list[FitData], masks: list[np.ndarray], delay: int,
     lag shrinks towards 0 and buys almost nothing.
 
     :param delay: the command delay the first-order fit was made with, cycles.
+    A loop damped below 0.71 (τ_a > τ/2) is not taken, whatever was asked: no rig file
+    accepts it (:data:`feedvib.config.MAX_ACCEL_LAG_RATIO`); the report says why.
+
     :param loop_order: 1, 2 or ``"auto"``.
     :returns: the chosen drive, its command delay and what was compared.
     """
@@ -88,5 +92,10 @@ def fit_loop_order(data: list[FitData], masks: list[np.ndarray], delay: int,
               "nfev": int(sum(t[3]["nfev"] for t in tries))}
     take = loop_order == 2 or (reduction >= MIN_LOOP_RSS_REDUCTION
                                and second.tau_accel_s >= MIN_ACCEL_LAG_S)
+    if take and second.tau_accel_s > MAX_ACCEL_LAG_RATIO * second.tau_v_s:
+        # A rig file refuses such a loop (the safety envelope does not cover it): say so.
+        take = False
+        report["rejected"] = (f"the loop is damped below 0.71 (τ_a {1e3 * second.tau_accel_s:.3g}"
+                              f" ms > τ/2 = {500 * second.tau_v_s:.3g} ms): retune the drive")
     report["chosen"] = 2 if take else 1
     return (second, second_delay, report) if take else (first, delay, report)
