@@ -1,5 +1,5 @@
-"""The optimal move on a second-order velocity loop: exact rest on the simulator, with the
-final step held inside the stiction band (docs/design.md §3)."""
+"""The optimal move on a second-order velocity loop: rest on the simulator, velocity and
+acceleration within their bands of rest (docs/design.md §3)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 from feedvib.config import reference_rig
 from feedvib.control.moves import model_plant, simulate_commands
-from feedvib.control.optimal import OptimalPlanner
+from feedvib.control.optimal import REST_VELOCITY_MM_S, OptimalPlanner
 from feedvib.control.robust_optimal import RobustOptimalPlanner
 from feedvib.plant.dynamics import mode_deflection
 
@@ -20,13 +20,16 @@ def second_order(tau_accel_s: float, **axis):
     return cfg.replace(axis=dataclasses.replace(cfg.axis, tau_accel_s=tau_accel_s, **axis))
 
 
-def assert_rest_at(cfg, commands, distance, tol_mm=1e-5):
+def assert_rest_at(cfg, commands, distance, tol_mm=1e-3):
+    """At the target and at rest within the planner's bands of rest (|v| and |τ_a·a| at most
+    REST_VELOCITY_MM_S): what is left rings below 1 µm, 50× below the vibration tolerance."""
     states = simulate_commands(model_plant(cfg), commands, tail_steps=50)[0]
     tail = states[len(commands):]
+    band = REST_VELOCITY_MM_S * 1.01  # the solver meets a bound to ~1e-8 of it
+    assert abs(tail[0, 1]) <= band
+    assert abs(cfg.axis.tau_accel_s * tail[0, -1]) <= band
     assert np.abs(tail[:, 0] - distance).max() < tol_mm
-    assert np.abs(tail[:, 1]).max() < 1e-4
-    assert np.abs(tail[:, -1]).max() < 1e-3  # the drive's acceleration, mm/s²
-    assert np.abs(mode_deflection(tail, cfg.max_modes)).max() < tol_mm
+    assert np.abs(mode_deflection(tail, cfg.max_modes)).max() < tol_mm < cfg.task.vibration_tol_mm
 
 
 @pytest.mark.parametrize("tau_accel_s", [0.002, 0.004])
@@ -37,17 +40,15 @@ def test_second_order_model_comes_to_rest_at_the_target(tau_accel_s, distance):
     assert np.all(np.abs(move.commands_mm_s) <= cfg.limits.velocity_mm_s + 1e-9)
     assert move.verify_error < 1e-5
     assert_rest_at(cfg, move.commands_mm_s, distance)
-    # It brakes in reverse, then holds inside the stiction band coulomb·τ = 0.16 mm/s.
-    sign = np.sign(distance)
-    assert abs(move.commands_mm_s[-1]) <= cfg.axis.coulomb_mm_s2 * cfg.axis.tau_v_s + 1e-9
-    assert sign * move.commands_mm_s[-2] < 0
+    # It brakes with a reverse command, as on a first-order loop.
+    assert np.sign(distance) * move.commands_mm_s[-1] < 0
 
 
-def test_the_extra_lag_costs_a_few_steps_and_never_saves_any():
-    first = OptimalPlanner(reference_rig()).solve(150.0).n_steps
-    lagged = [OptimalPlanner(second_order(lag)).solve(150.0).n_steps
-              for lag in (0.001, 0.002, 0.004)]
-    assert first <= lagged[0] <= lagged[1] <= lagged[2] <= first + 5
+@pytest.mark.parametrize("distance", [20.0, 150.0])
+def test_the_extra_lag_costs_a_step_or_two_and_never_saves_any(distance):
+    first = OptimalPlanner(reference_rig()).solve(distance).n_steps
+    for lag in (0.0005, 0.001, 0.002, 0.004):
+        assert first <= OptimalPlanner(second_order(lag)).solve(distance).n_steps <= first + 2
 
 
 def test_frictionless_second_order_loop_is_planned_too():

@@ -17,9 +17,8 @@ Friction. The plant's Coulomb friction is ``sign(u)·min(coulomb, |u|/τ)``. Com
 beyond the stiction band ``coulomb·τ`` and in the move's direction, so the friction is the
 known input ``+coulomb``; a forward command can then never stop the axis in finite time, so
 the last step brakes with a small reverse command (friction ``−coulomb``) that ends exactly
-at rest. A second-order velocity loop brakes in reverse and then holds one step inside the
-stiction band, where the friction ``u/τ`` is linear in the command (see ``_direction``).
-After the move the command is 0 and the axis stays put.
+at rest (a second-order loop: within a band of rest, see ``_solve``). After the move the
+command is 0 and the axis stays put.
 
 The search.
 
@@ -56,6 +55,7 @@ import scipy.sparse
 
 from feedvib.config import RigConfig
 from feedvib.control.moves import model_params, model_plant, shaped_move, simulate_commands
+from feedvib.control.optimal_envelope import EnvelopeLimits
 from feedvib.control.shapers import design_shaper
 from feedvib.errors import ConfigError
 from feedvib.plant.dynamics import (
@@ -67,7 +67,6 @@ from feedvib.plant.dynamics import (
     power_tables,
 )
 from feedvib.plant.params import PlantBatchParams
-from feedvib.safety import stopping_speed_mm_s
 
 MIN_COMMAND_FRACTION = 1e-6
 """Smallest command during the move as a fraction of the limit (keeps sign(u) = +1)."""
@@ -75,9 +74,10 @@ SATURATION_MARGIN = 1e-6
 """Relative margin below a_max·τ, so that round-off never tips a cycle into saturation."""
 SATURATION_SEEDS = ("mzv", "zv")
 """Shapers whose moves seed the regime patterns of the saturating search."""
-ENVELOPE_GRID_MM = (0.0, 0.1, 0.3, 0.6, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 11.0, 15.0, 20.0,
-                    30.0, 45.0, 70.0, 120.0, 250.0, 1000.0)
-"""Remaining distances (mm) at which the envelope's stopping speed is interpolated."""
+REST_VELOCITY_MM_S = 0.01
+"""A second-order loop's move ends with |v| and |τ_a·a| at most this, mm/s (see ``_solve``):
+afterwards the carriage drifts ``τ·(v + τ_a·a)`` < 0.2 µm and the modes get an impulse
+that rings below 1 µm (exact rest of both together would ask for an exponential approach)."""
 DEFLECTION_SAMPLE_CYCLES = 5
 """PLC cycles between the deflection samples whose peak the final LP minimises."""
 
@@ -137,6 +137,8 @@ class OptimalPlanner:
         self.accel_mm_s2 = float(self.params.accel_limit_mm_s2[0])
         # The lag the safety envelope counts (feedvib.config.AxisParams.stopping_lag_s).
         self._stopping_lag_s = float(self.params.tau_v_s[0] + self.params.tau_accel_s[0])
+        if self.params.second_order:
+            self._rest_accel_mm_s2 = REST_VELOCITY_MM_S / float(self.params.tau_accel_s[0])
         self.use_saturation = use_saturation
         tables = []
         for saturated in (False, True):
@@ -165,7 +167,7 @@ class OptimalPlanner:
         n = self._lag[0].shape[1]
         k_cyc = self.cycles
         vmax = self.velocity_mm_s
-        friction, linear = self._friction(n_steps)
+        friction = self.coulomb_mm_s2 * self._direction(n_steps)
         rows = self._c[[OUT_VELOCITY, OUT_DEFLECTION]]  # (2, n)
         (lag_phi, lag_gam), (sat_phi, sat_gam) = self._lag, self._sat
         p = np.zeros((n, n_steps))
@@ -182,14 +184,12 @@ class OptimalPlanner:
             if m:
                 # Saturated cycles 0…m: the command does not act, only ±a_max and friction.
                 sat_p = sat_phi[:m + 1] @ p  # (m+1, n, N)
-                sat_p[:, :, k] += sat_gam[:m + 1, :, 1] * linear[k]
                 sat_c = sat_phi[:m + 1] @ c + sat_gam[:m + 1] @ np.array([accel, f])
                 a_out[:, k, :m] = np.einsum("on,jnm->ojm", rows, sat_p[:m])
                 b_out[:, k, :m] = (sat_c[:m] @ rows.T).T
                 p, c = sat_p[m], sat_c[m]
             lag_p = lag_phi[:k_cyc - m + 1] @ p  # (K−m+1, n, N)
-            lag_p[:, :, k] += (lag_gam[:k_cyc - m + 1, :, 0] * vmax
-                               + lag_gam[:k_cyc - m + 1, :, 1] * linear[k])
+            lag_p[:, :, k] += lag_gam[:k_cyc - m + 1, :, 0] * vmax
             lag_c = lag_phi[:k_cyc - m + 1] @ c + lag_gam[:k_cyc - m + 1, :, 1] * f
             a_out[:, k, m:] = np.einsum("on,jnm->ojm", rows, lag_p[:k_cyc - m])
             b_out[:, k, m:] = (lag_c[:k_cyc - m] @ rows.T).T
@@ -219,12 +219,17 @@ class OptimalPlanner:
             row[k] -= vmax
             return row, bv[k, j]
 
+        second_order = self.params.second_order
         for k in steps:
-            # Lag cycles: |u − v| only decays within the lag part of a step (up to the
-            # friction offset (c·v + f)·τ < 1 mm/s ≪ a_max·τ), so its first and last
-            # cycle bound all; saturated cycles: the error shrinks towards the switch, so
-            # the last saturated cycle is the binding one. _predict replays every cycle.
-            for j in sorted({int(m[k]), self.cycles - 1}):
+            # Lag cycles: |u − v| only decays within the lag part of a step of a first-order
+            # loop (up to the friction offset (c·v + f)·τ < 1 mm/s ≪ a_max·τ), so its first
+            # and last cycle bound all; saturated cycles: the error shrinks towards the
+            # switch, so the last saturated cycle is the binding one. A second-order loop's
+            # error need not be monotone (its acceleration is a state), so every cycle is
+            # bound. _predict replays every cycle.
+            lag_cycles = (range(int(m[k]), self.cycles) if second_order
+                          else sorted({int(m[k]), self.cycles - 1}))
+            for j in lag_cycles:
                 # A step saturated in all its cycles has no lag cycle to bound.
                 if j < m[k] or j >= self.cycles:
                     continue
@@ -232,13 +237,14 @@ class OptimalPlanner:
                 hi = band * (1.0 - SATURATION_MARGIN)
                 rows_a += [row, -row]
                 rows_b += [hi - b0, hi + b0]
-            if m[k]:
-                row, b0 = v_minus_u(k, int(m[k]) - 1)
+            for j in (range(int(m[k])) if second_order else [int(m[k]) - 1] if m[k] else []):
+                row, b0 = v_minus_u(k, j)
                 # sign·(u − v) > a_max·τ  ⇔  sign·(v − u) ≤ −a_max·τ(1 + margin)
                 rows_a.append(sign[k] * row)
                 rows_b.append(-band * (1.0 + SATURATION_MARGIN) - sign[k] * b0)
-        if room_mm is not None and self._envelope_may_bind(distance_mm, room_mm):
-            rows_a_env, rows_b_env = self._envelope_rows(start_p, start_c, room_mm)
+        envelope = EnvelopeLimits(vmax, self.accel_mm_s2, self._stopping_lag_s, self.step_s)
+        if room_mm is not None and envelope.may_bind(distance_mm, room_mm):
+            rows_a_env, rows_b_env = envelope.rows(start_p, start_c, room_mm)
             rows_a += rows_a_env
             rows_b += rows_b_env
         a_ub = np.array(rows_a)
@@ -253,17 +259,23 @@ class OptimalPlanner:
         omega = 2 * np.pi * self.params.freq_hz[0]
         scale[3::2] = 1.0 / omega
         a_eq, b_eq = a_eq * scale[:, None], b_eq * scale
+        if self.params.second_order:
+            # Exact rest of velocity and acceleration together is a knife-edge for a stiff
+            # second-order loop (its end state hardly depends on any but the last command):
+            # both end within bands of rest (REST_VELOCITY_MM_S).
+            loose = np.array([1, n - 1])
+            band_end = np.array([REST_VELOCITY_MM_S, self._rest_accel_mm_s2]) * scale[loose]
+            a_ub = np.vstack([a_ub, a_eq[loose], -a_eq[loose]])
+            b_ub = np.concatenate([b_ub, band_end + b_eq[loose], band_end - b_eq[loose]])
+            keep = np.setdiff1d(np.arange(n), loose)
+            a_eq, b_eq = a_eq[keep], b_eq[keep]
         extra = self._extra_rows(pattern)
         if extra is not None:
             a_ub, b_ub = np.vstack([a_ub, extra[0]]), np.concatenate([b_ub, extra[1]])
         # Commands stay beyond the stiction band so that the friction is ±coulomb exactly.
         low = max(self.coulomb_mm_s2 * float(self.params.tau_v_s[0]) * (1.0 + 1e-3),
                   MIN_COMMAND_FRACTION * vmax) / vmax
-        # A step held inside the stiction band (direction 0) may take any command there.
-        held = (self.coulomb_mm_s2 * float(self.params.tau_v_s[0]) / vmax
-                if self.coulomb_mm_s2 > 0 else 1.0)
-        bounds = [(low, 1.0) if sg > 0 else (-1.0, -low) if sg < 0 else (-held, held)
-                  for sg in self._direction(n_steps)]
+        bounds = [(low, 1.0) if sg > 0 else (-1.0, -low) for sg in self._direction(n_steps)]
         cost = np.zeros(n_steps)
         if objective:
             # Extra variable t ≥ |y| at sampled cycles: minimise the peak deflection.
@@ -276,7 +288,7 @@ class OptimalPlanner:
             a_ub = np.vstack([np.hstack([a_ub, np.zeros((a_ub.shape[0], 1))]),
                               np.hstack([y, col]), np.hstack([-y, col])])
             b_ub = np.concatenate([b_ub, -yb, yb])
-            a_eq = np.hstack([a_eq, np.zeros((n, 1))])
+            a_eq = np.hstack([a_eq, np.zeros((a_eq.shape[0], 1))])
             bounds.append((0.0, None))
             cost = np.concatenate([cost, [1.0]])
         result = scipy.optimize.linprog(
@@ -293,74 +305,18 @@ class OptimalPlanner:
         :class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`)."""
         return None
 
-    def _envelope_may_bind(self, distance_mm: float, room_mm: float) -> bool:
-        """False when the target is so far from the soft limit that the envelope allows the
-        full velocity all the way (the remaining distance never drops below that speed's)."""
-        tau = self._stopping_lag_s
-        margin = room_mm - distance_mm - self.velocity_mm_s * tau
-        return bool(stopping_speed_mm_s(margin, 0.0, self.accel_mm_s2, tau, self.step_s)
-                    < self.velocity_mm_s)
-
-    def _envelope_rows(self, start_p: np.ndarray, start_c: np.ndarray, room_mm: float
-                       ) -> tuple[list[np.ndarray], list[float]]:
-        """Rows keeping every command below the envelope's stopping speed.
-
-        :func:`feedvib.safety.stopping_speed_mm_s` is concave in the remaining distance
-        ``D = room − x − τ·v`` (affine in the commands while v ≥ 0), so its piecewise-linear
-        interpolant through :data:`ENVELOPE_GRID_MM` lies below it and is the minimum of its
-        chords: ``u ≤ chordᵢ(D)`` for every chord is linear and never asks for more than
-        the envelope allows.
-        """
-        axis_tau = self._stopping_lag_s
-        grid = np.asarray(ENVELOPE_GRID_MM)
-        speed = stopping_speed_mm_s(grid, 0.0, self.accel_mm_s2, axis_tau, self.step_s)
-        slopes = np.diff(speed) / np.diff(grid)
-        n_steps = start_p.shape[0]
-        vmax = self.velocity_mm_s
-        # Chords starting at or above the velocity limit never bind (u ≤ v_max does).
-        useful = speed[:-1] < vmax
-        speed, slopes, grid = speed[:-1][useful], slopes[useful], grid[:-1][useful]
-        rows_a: list[np.ndarray] = []
-        rows_b: list[float] = []
-        for k in range(n_steps):
-            # u_k ≤ g_i + s_i (room − x_k − τ v_k − D_i)
-            travel_p = start_p[k, 0] + axis_tau * start_p[k, 1]
-            travel_c = start_c[k, 0] + axis_tau * start_c[k, 1]
-            for g, slope, d_i in zip(speed, slopes, grid, strict=True):
-                row = slope * travel_p
-                row[k] += vmax
-                rows_a.append(row)
-                rows_b.append(g + slope * (room_mm - d_i) - slope * travel_c)
-        return rows_a, rows_b
-
-    def _direction(self, n_steps: int) -> np.ndarray:
-        """Sign of every step's command: forward, except a final braking step; 0 marks a
-        step whose command stays inside the stiction band.
+    @staticmethod
+    def _direction(n_steps: int) -> np.ndarray:
+        """Sign of every step's command: forward, except a final braking step.
 
         The plant's friction ``sign(u)·min(coulomb, |u|/τ)`` can not stop the axis in
         finite time under a forward (or zero) command, so the last step commands a small
-        reverse velocity that brings a first-order loop exactly to rest at the step's end.
-        A second-order loop's acceleration is still negative then (it can not be zero at
-        the same instant under ±coulomb), so its move brakes in reverse and ends with a
-        step inside the stiction band, where friction is ``u/τ`` and the drive can hold the
-        carriage at rest with zero acceleration.
+        reverse velocity that brings it exactly to rest at the step's end.
         """
         direction = np.ones(n_steps)
-        if self.params.second_order:
-            direction[-1] = 0.0
-            if n_steps > 2:
-                direction[-2] = -1.0
-        elif n_steps > 1:
+        if n_steps > 1:
             direction[-1] = -1.0
         return direction
-
-    def _friction(self, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """Every step's friction as ``constant + linear·x`` (x = its command ÷ v_max), mm/s²:
-        ±coulomb outside the stiction band, ``u/τ`` inside it (:meth:`_direction`)."""
-        direction = self._direction(n_steps)
-        inside = (direction == 0) & (self.coulomb_mm_s2 > 0)  # no band without friction
-        linear = np.where(inside, self.velocity_mm_s / float(self.params.tau_v_s[0]), 0.0)
-        return self.coulomb_mm_s2 * direction, linear
 
     def regime_pattern(self, commands_mm_s: np.ndarray) -> np.ndarray:
         """The signed saturated-cycle count of every step when the model plays ``commands``.
@@ -490,7 +446,11 @@ class OptimalPlanner:
         states = simulate_commands(plant, commands, tail_steps=0)[0]
         target = np.zeros(states.shape[1])
         target[0] = distance_mm
-        verify = float(np.max(np.abs(states[-1] - target))) if len(commands) else 0.0
+        error = np.abs(states[-1] - target)
+        if self.params.second_order:  # what lies within the bands of rest counts as rest
+            error[1] = max(error[1] - REST_VELOCITY_MM_S, 0.0)
+            error[-1] = max(error[-1] - self._rest_accel_mm_s2, 0.0)
+        verify = float(np.max(error)) if len(commands) else 0.0
         # Deflection at every PLC cycle, for the peak and for plots.
         plant.reset(0.0)
         deflection = [np.zeros(1)]

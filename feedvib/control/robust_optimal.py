@@ -126,7 +126,7 @@ def _final_affine(planner: OptimalPlanner, pattern: np.ndarray
     n = planner._lag[0].shape[1]
     k_cyc = planner.cycles
     vmax = planner.velocity_mm_s
-    friction, linear = planner._friction(n_steps)
+    friction = planner.coulomb_mm_s2 * planner._direction(n_steps)
     (lag_phi, lag_gam), (sat_phi, sat_gam) = planner._lag, planner._sat
     p = np.zeros((n, n_steps))
     c = np.zeros(n)
@@ -135,10 +135,9 @@ def _final_affine(planner: OptimalPlanner, pattern: np.ndarray
         if m:
             accel = math.copysign(planner.accel_mm_s2, pattern[k])
             p = sat_phi[m] @ p
-            p[:, k] += sat_gam[m, :, 1] * linear[k]
             c = sat_phi[m] @ c + sat_gam[m] @ np.array([accel, friction[k]])
         p = lag_phi[k_cyc - m] @ p
-        p[:, k] += lag_gam[k_cyc - m, :, 0] * vmax + lag_gam[k_cyc - m, :, 1] * linear[k]
+        p[:, k] += lag_gam[k_cyc - m, :, 0] * vmax
         c = lag_phi[k_cyc - m] @ c + lag_gam[k_cyc - m, :, 1] * friction[k]
     return p, c
 

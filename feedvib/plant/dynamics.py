@@ -20,8 +20,8 @@ lag            v̇ = (v_cmd − v)/τ − c·v − f                   otherwise
 with ``f = sign(v_cmd)·min(coulomb, |v_cmd|/τ)`` (:func:`coulomb_deceleration`).
 
 A second-order velocity loop (``tau_accel_s`` = τ_a > 0) adds the drive's acceleration ``a``
-as the last state: the loop's demand (``(v_cmd − v)/τ`` or ±a_max, same switch) lags by τ_a,
-``ȧ = (demand − a)/τ_a``, ``v̇ = a − c·v − f``: ``1/(τ τ_a s² + τ s + 1)``, first order as τ_a → 0.
+as the last state: the loop's demand (``(v_cmd − v)/τ`` or ±a_max, same switch, less ``f``) lags
+by τ_a, ``ȧ = (demand − a)/τ_a``, ``v̇ = a − c·v``: ``1/(τ τ_a s² + τ s + 1)``; τ_a → 0 is first order.
 
 Both regimes are discretised exactly (zero-order hold via the matrix exponential) and their
 powers are tabulated for 0…K cycles. With a first-order loop the saturated cycles of a step all
@@ -42,29 +42,10 @@ import scipy.linalg
 
 from feedvib.config import RigConfig
 from feedvib.errors import ConfigError
+from feedvib.plant.blas import limit_blas_threads
 from feedvib.plant.params import PlantBatchParams, nominal_params
 
-_BLAS_LIMITED = False
 _HIT, _NO_HIT = np.array([True]), np.array([False])
-
-
-def limit_blas_threads() -> None:
-    """Run numpy/scipy BLAS on one thread from now on (once per process).
-
-    The plant multiplies many tiny matrices; a multithreaded OpenBLAS spends far more on
-    waking threads than on arithmetic (measured here: ``expm`` of a 10×10 matrix 4 ms with two
-    threads under load, 31 µs with one). Set ``FEEDVIB_BLAS_THREADS`` to keep another number.
-    """
-    global _BLAS_LIMITED
-    if _BLAS_LIMITED:
-        return
-    _BLAS_LIMITED = True
-    import os
-
-    from threadpoolctl import threadpool_limits
-
-    threads = int(os.environ.get("FEEDVIB_BLAS_THREADS", "1"))
-    threadpool_limits(limits=threads, user_api="blas")
 
 
 #: Row indices into the output vector returned by :meth:`BatchPlant.step`.
@@ -103,10 +84,14 @@ def continuous_model(params: PlantBatchParams, saturated: bool) -> tuple[np.ndar
     accel_row[:, 1] = -params.viscous_1_s
     accel_row[:, n + 1] = -1.0
     if second_order:
+        # Friction lowers the loop's demand, so that it is also what the acceleration
+        # balances at standstill: at rest with the command 0 the acceleration is 0 too.
         drive = n - 1
         tau_a = params.tau_accel_s
         accel_row[:, drive] = 1.0
+        accel_row[:, n + 1] = 0.0
         a[:, drive, drive] = -1.0 / tau_a
+        b[:, drive, 1] = -1.0 / tau_a
         if saturated:
             b[:, drive, 0] = 1.0 / tau_a
         else:

@@ -5,8 +5,8 @@ What :mod:`feedvib.surrogate.greybox` identifies from recordings and simulates o
 * drive: ``v̇ = (u − v)/τ − c·v − f·sign(u)`` (lag regime) or ``v̇ = ±a_max − c·v − f·sign(u)``
   when ``|u − v| > a_max·τ`` at the cycle's start (saturated regime), both integrated exactly
   over the PLC cycle (:func:`simulate_velocity`, vectorised over runs); with a second-order
-  velocity loop (``tau_accel_s`` > 0) that demand reaches the acceleration through a lag,
-  ``ȧ = (demand − a)/τ_a``, ``v̇ = a − c·v − f·sign(u)``;
+  velocity loop (``tau_accel_s`` > 0) that demand, less the friction, reaches the
+  acceleration through a lag, ``ȧ = (demand − f·sign(u) − a)/τ_a``, ``v̇ = a − c·v``;
 * modes: ``q̈ᵢ + 2ζᵢωᵢq̇ᵢ + ωᵢ²qᵢ = −γᵢ v̇``, deflection ``y = Σ qᵢ``
   (:func:`deflection_grid`: every mode an exact linear filter of the cycle's velocity change),
   read between samples by cubic interpolation (:func:`sample_at`).
@@ -133,8 +133,10 @@ def _simulate_second_order(tr: DriveEstimate, v0_mm_s: np.ndarray, command_mm_s:
     transitions = []
     for a_va, a_aa, b_a in ((-1.0 / (tau * tau_a), -1.0 / tau_a, 1.0 / (tau * tau_a)),
                             (0.0, -1.0 / tau_a, 1.0 / tau_a)):
-        # [v, a, u0, f]: v̇ = a − c·v − f, ȧ = a_va·v + a_aa·a + b_a·u0.
-        aug = np.array([[-c, 1.0, 0.0, -1.0], [a_va, a_aa, b_a, 0.0], [0.0] * 4, [0.0] * 4])
+        # [v, a, u0, f]: v̇ = a − c·v, ȧ = a_va·v + a_aa·a + b_a·u0 − f/τ_a (friction lowers
+        # the loop's demand, as in the plant).
+        aug = np.array([[-c, 1.0, 0.0, 0.0], [a_va, a_aa, b_a, -1.0 / tau_a], [0.0] * 4,
+                        [0.0] * 4])
         transitions.append(scipy.linalg.expm(aug * dt_s)[:2])
     (lag, sat) = transitions
     friction = _friction(tr, command_mm_s)
