@@ -91,6 +91,7 @@ def test_human_summary_on_stderr(recording, tmp_path, capsys):
     assert code == 0
     assert stdout == ""
     assert "mode 1 frequency" in stderr and "NRMSE" in stderr
+    assert "velocity loop" in stderr and "order 1" in stderr
 
 
 def at_rest(seconds: float, creep: bool = True) -> FitData:
@@ -142,6 +143,7 @@ def test_bad_recordings_exit_2_saying_what_is_needed(case, message, recording, t
 @pytest.mark.parametrize("argv, message", [
     (["--modes", "many"], "--modes"),
     (["--holdout", "0.95"], "--holdout"),
+    (["--loop-order", "3"], "--loop-order"),
 ])
 def test_bad_options_exit_2(argv, message, recording, tmp_path, capsys):
     path, _ = recording

@@ -81,6 +81,11 @@ def summary_table(result: FitResult) -> Table:
         table.add_row(name, f"{est.value * scale:.5g} {unit}",
                       f"[{lo * scale:.5g}, {hi * scale:.5g}]")
 
+    loop = result.greybox.selection.get("loop_order", {})
+    note = loop.get("rejected") or (
+        f"second order removes {100 * loop['rss_reduction']:.0f} % of the velocity residual"
+        if "rss_reduction" in loop else "")
+    table.add_row("velocity loop", f"order {loop.get('chosen', 1)}", note)
     row("drive lag τ", s.axis["tau_v_s"], 1000.0, "ms")
     if "tau_accel_s" in s.axis:  # a second-order velocity loop
         row("acceleration lag τ_a", s.axis["tau_accel_s"], 1000.0, "ms")
