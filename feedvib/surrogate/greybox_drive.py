@@ -31,7 +31,6 @@ SECOND_ORDER_TAU_FACTORS = (0.8, 1.2, 1.8, 2.5, 3.5)
 SECOND_ORDER_LAG_FACTORS = (0.15, 0.3, 0.6, 1.0, 1.6)
 
 
-
 def fit_translator(problem: Problem, guess: DriveEstimate, max_nfev: int = 100
                    ) -> tuple[DriveEstimate, dict[str, Any]]:
     """Stage 1: least squares of the simulated velocity, from ``guess``."""
