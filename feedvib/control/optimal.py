@@ -135,8 +135,8 @@ class OptimalPlanner:
         self.coulomb_mm_s2 = float(self.params.coulomb_mm_s2[0])
         self.accel_band_mm_s = float(self.params.accel_limit_mm_s2[0] * self.params.tau_v_s[0])
         self.accel_mm_s2 = float(self.params.accel_limit_mm_s2[0])
-        # The lag the safety envelope counts (feedvib.config.AxisParams.stopping_lag_s).
-        self._stopping_lag_s = float(self.params.tau_v_s[0] + self.params.tau_accel_s[0])
+        self._envelope = EnvelopeLimits(self.velocity_mm_s, self.accel_mm_s2,
+                                        float(self.params.stopping_lag_s[0]), self.step_s)
         if self.params.second_order:
             self._rest_accel_mm_s2 = REST_VELOCITY_MM_S / float(self.params.tau_accel_s[0])
         self.use_saturation = use_saturation
@@ -242,9 +242,8 @@ class OptimalPlanner:
                 # sign·(u − v) > a_max·τ  ⇔  sign·(v − u) ≤ −a_max·τ(1 + margin)
                 rows_a.append(sign[k] * row)
                 rows_b.append(-band * (1.0 + SATURATION_MARGIN) - sign[k] * b0)
-        envelope = EnvelopeLimits(vmax, self.accel_mm_s2, self._stopping_lag_s, self.step_s)
-        if room_mm is not None and envelope.may_bind(distance_mm, room_mm):
-            rows_a_env, rows_b_env = envelope.rows(start_p, start_c, room_mm)
+        if room_mm is not None and self._envelope.may_bind(distance_mm, room_mm):
+            rows_a_env, rows_b_env = self._envelope.rows(start_p, start_c, room_mm)
             rows_a += rows_a_env
             rows_b += rows_b_env
         a_ub = np.array(rows_a)

@@ -394,7 +394,7 @@ class BatchPlant:
         if sample_cycles is not None:
             states = np.stack(trace, axis=1)[:, np.asarray(sample_cycles, dtype=np.intp)]
             samples = states @ self._c.T
-        self._stop_at_ends(state.copy())
+        self._stop_at_ends(state)
         return samples
 
     def step_one(self, velocity_cmd_mm_s: float, sample_cycles: np.ndarray | None = None

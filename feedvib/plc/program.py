@@ -127,7 +127,7 @@ class PlcProgram:
         self._no_frames = np.zeros((1, 0))
         self._accel = float(self.plant.params.accel_limit_mm_s2[0])
         # The envelope's lag: τ, plus τ_a for a second-order loop (AxisParams.stopping_lag_s).
-        self._tau = float(self.plant.params.tau_v_s[0] + self.plant.params.tau_accel_s[0])
+        self._tau = float(self.plant.params.stopping_lag_s[0])
         # The PLC re-clamps every cycle, so its reaction time is one cycle.
         self._reaction_s = self.dt_s
         self._free_mm = self._free_distance_mm()

@@ -55,12 +55,11 @@ def fit_loop_order(data: list[FitData], masks: list[np.ndarray], delay: int,
     simulation each, and refines the best start of every delay. With ``"auto"`` it
     is taken only when it removes at least :data:`MIN_LOOP_RSS_REDUCTION` of the velocity
     residual with a lag of at least :data:`MIN_ACCEL_LAG_S`: on a first-order drive the extra
-    lag shrinks towards 0 and buys almost nothing.
+    lag shrinks towards 0 and buys almost nothing. A loop damped below 0.71 (τ_a > τ/2) is
+    not taken, whatever was asked: no rig file accepts it
+    (:data:`feedvib.config.MAX_ACCEL_LAG_RATIO`); the report says why.
 
     :param delay: the command delay the first-order fit was made with, cycles.
-    A loop damped below 0.71 (τ_a > τ/2) is not taken, whatever was asked: no rig file
-    accepts it (:data:`feedvib.config.MAX_ACCEL_LAG_RATIO`); the report says why.
-
     :param loop_order: 1, 2 or ``"auto"``.
     :returns: the chosen drive, its command delay and what was compared.
     """
@@ -68,21 +67,19 @@ def fit_loop_order(data: list[FitData], masks: list[np.ndarray], delay: int,
         return first, delay, {"chosen": 1, "requested": 1}
     delays = range(min(delay, 0), max(delay, 0) + 1)
     problems = {trial: Problem(data, masks, command_delay=trial) for trial in delays}
-    grid = []
-    for trial, problem in problems.items():
-        for tau_factor in SECOND_ORDER_TAU_FACTORS:
-            for lag_factor in SECOND_ORDER_LAG_FACTORS:
-                start = dataclasses.replace(first, tau_v_s=first.tau_v_s * tau_factor,
-                                            tau_accel_s=first.tau_v_s * lag_factor)
-                r = problem.velocity_residual(problem.motion(start))
-                grid.append((float(r @ r), trial, start))
-    grid.sort(key=lambda t: t[0])
-    best_per_delay = {}
-    for _, trial, start in grid:
-        best_per_delay.setdefault(trial, start)
+    def simulation_error(problem: Problem, start: DriveEstimate) -> float:
+        r = problem.velocity_residual(problem.motion(start))
+        return float(r @ r)
+
+    starts = [dataclasses.replace(first, tau_v_s=first.tau_v_s * tau_factor,
+                                  tau_accel_s=first.tau_v_s * lag_factor)
+              for tau_factor in SECOND_ORDER_TAU_FACTORS
+              for lag_factor in SECOND_ORDER_LAG_FACTORS]
     tries = []
-    for trial, start in best_per_delay.items():
-        second, info = fit_translator(problems[trial], start)
+    for trial, problem in problems.items():
+        # The first of equals, as a sort would keep it.
+        start = min(starts, key=lambda s, p=problem: simulation_error(p, s))
+        second, info = fit_translator(problem, start)
         tries.append((info["cost"], trial, second, info))
     cost, second_delay, second, _ = min(tries, key=lambda t: t[0])
     reduction = 1.0 - cost / max(first_info["cost"], 1e-300)

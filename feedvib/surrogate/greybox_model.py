@@ -76,16 +76,15 @@ class Mode:
 
 
 def simulate_velocity(tr: DriveEstimate, v0_mm_s: np.ndarray, command_mm_s: np.ndarray,
-                      dt_s: float, a0_mm_s2: np.ndarray | None = None) -> np.ndarray:
+                      dt_s: float) -> np.ndarray:
     """Velocity of ``S`` independent runs of the drive, cycle by cycle, vectorised over runs.
 
     :param v0_mm_s: (S,) initial velocities.
     :param command_mm_s: (S, L) command held over each cycle.
-    :param a0_mm_s2: (S,) initial accelerations of a second-order loop (default 0).
     :returns: (S, L+1) velocity at the start of every cycle and after the last.
     """
     if tr.second_order:
-        return _simulate_second_order(tr, v0_mm_s, command_mm_s, dt_s, a0_mm_s2)
+        return _simulate_second_order(tr, v0_mm_s, command_mm_s, dt_s)
     runs, steps = command_mm_s.shape
     alpha_lag = -1.0 / tr.tau_v_s - tr.viscous_1_s
     e_lag = np.exp(alpha_lag * dt_s)
@@ -95,11 +94,7 @@ def simulate_velocity(tr: DriveEstimate, v0_mm_s: np.ndarray, command_mm_s: np.n
         g_sat = np.expm1(-tr.viscous_1_s * dt_s) / -tr.viscous_1_s
     else:
         e_sat, g_sat = 1.0, dt_s
-    # As in the plant: friction opposes the commanded direction but never exceeds |u|/τ, so
-    # a command too small to overcome it leaves the axis standing.
-    friction = np.sign(command_mm_s) * np.minimum(abs(tr.coulomb_mm_s2),
-                                                  np.abs(command_mm_s) / tr.tau_v_s)
-    friction *= np.sign(tr.coulomb_mm_s2)
+    friction = _friction(tr, command_mm_s)
     # Input terms of both regimes for every cycle, computed at once; the loop only decides
     # the regime, which depends on the velocity reached.
     w_lag = (command_mm_s / tr.tau_v_s - friction) * g_lag
@@ -119,15 +114,17 @@ def simulate_velocity(tr: DriveEstimate, v0_mm_s: np.ndarray, command_mm_s: np.n
 
 
 def _friction(tr: DriveEstimate, command_mm_s: np.ndarray) -> np.ndarray:
-    # As in the plant: friction opposes the commanded direction but never exceeds |u|/τ.
+    # As in the plant: friction opposes the commanded direction but never exceeds |u|/τ, so
+    # a command too small to overcome it leaves the axis standing.
     friction = np.sign(command_mm_s) * np.minimum(abs(tr.coulomb_mm_s2),
                                                   np.abs(command_mm_s) / tr.tau_v_s)
     return friction * np.sign(tr.coulomb_mm_s2)
 
 
 def _simulate_second_order(tr: DriveEstimate, v0_mm_s: np.ndarray, command_mm_s: np.ndarray,
-                           dt_s: float, a0_mm_s2: np.ndarray | None) -> np.ndarray:
-    """:func:`simulate_velocity` for a second-order loop: state (v, a), the same regimes."""
+                           dt_s: float) -> np.ndarray:
+    """:func:`simulate_velocity` for a second-order loop: state (v, a) from a = 0, the same
+    regimes."""
     runs, steps = command_mm_s.shape
     tau, tau_a, c = tr.tau_v_s, tr.tau_accel_s, tr.viscous_1_s
     transitions = []
@@ -143,7 +140,7 @@ def _simulate_second_order(tr: DriveEstimate, v0_mm_s: np.ndarray, command_mm_s:
     band = tr.accel_limit_mm_s2 * tr.tau_v_s
     out = np.empty((runs, steps + 1))
     v = np.asarray(v0_mm_s, dtype=np.float64).copy()
-    a = np.zeros(runs) if a0_mm_s2 is None else np.asarray(a0_mm_s2, dtype=np.float64).copy()
+    a = np.zeros(runs)
     out[:, 0] = v
     for k in range(steps):
         u, f = command_mm_s[:, k], friction[:, k]
