@@ -110,6 +110,35 @@ def test_overshooting_loop_saturates_again_as_an_ode_solver_says():
     assert any(np.any(row[1:] & ~row[:-1]) for row in per_step)
 
 
+def test_two_product_step_equals_stepping_every_cycle():
+    # A batch of loops from well damped (ζ_v 1.0) to overshooting (0.22), driven by random
+    # commands: the tabulated step and the cycle-by-cycle rule take the same regimes.
+    cfg = second_order_rig(coulomb_mm_s2=20.0, viscous_1_s=0.2, accel_limit_mm_s2=4_000.0)
+    params = nominal_params(cfg, 6)
+    params.tau_accel_s = cfg.axis.tau_v_s / (4 * np.array([1.0, 0.9, 0.7, 0.5, 0.3, 0.22])**2)
+    plant = BatchPlant.from_config(cfg, params)
+    plant.reset(250.0)
+    rng = np.random.default_rng(11)
+    cycles = np.arange(21)
+    fell_back = kept = 0
+    for _ in range(60):
+        cmd = rng.uniform(-400.0, 400.0, 6) * rng.integers(0, 2, 6)
+        friction = np.sign(cmd) * np.minimum(params.coulomb_mm_s2, np.abs(cmd) / params.tau_v_s)
+        expected_state, expected_samples = plant._step_each_cycle(np.arange(6), cmd, friction,
+                                                                  cycles)
+        band = params.accel_limit_mm_s2 * params.tau_v_s
+        error = cmd[:, None] - expected_samples[:, :-1, 1]
+        sat = np.abs(error) > band[:, None]
+        # Lag → saturation inside a step is what the cycle-by-cycle fallback is for.
+        back = (sat[:, 1:] & ~sat[:, :-1]).any(axis=1)
+        fell_back += int(back.sum())
+        kept += int((~back).sum())
+        samples = plant.step(cmd, cycles)
+        np.testing.assert_allclose(plant.state, expected_state, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(samples, expected_samples, rtol=1e-9, atol=1e-9)
+    assert fell_back > 0 and kept > fell_back
+
+
 def test_tiny_current_lag_tends_to_the_first_order_loop():
     first = reference_rig()
     second = second_order_rig(tau_accel_s=1e-6, coulomb_mm_s2=first.axis.coulomb_mm_s2,

@@ -373,19 +373,73 @@ class BatchPlant:
 
     def _step_cycles(self, velocity_cmd_mm_s: np.ndarray, sample_cycles: np.ndarray | None
                      ) -> np.ndarray | None:
-        """:meth:`step` one PLC cycle at a time, each in the regime its start calls for
-        (a second-order loop can overshoot out of the band and saturate again)."""
-        trans_sat, _, trans_lag, _, _, sat_band = self._tables
-        sat_one, lag_one = trans_sat[:, 1], trans_lag[:, 1]  # (B, n, n+2)
+        """:meth:`step` for a second-order loop, whose velocity can overshoot out of the lag
+        band and saturate again within a step.
+
+        Most steps still have the first-order shape (some leading cycles saturated, then
+        lag to the end), which tabulated powers give in two products. A rig whose lag part
+        leaves the band is stepped again one PLC cycle at a time
+        (:meth:`_step_each_cycle`), each cycle in the regime its start calls for; both give
+        the same regimes, so they agree to round-off.
+        """
+        trans_sat, out_sat, trans_lag, out_lag, vrow_sat, sat_band = self._tables
+        k = self.cycles_per_step
+        rows = self._rows
         p = self.params
         cmd = np.asarray(velocity_cmd_mm_s, dtype=np.float64).reshape(-1)
         friction = coulomb_deceleration(cmd, p.coulomb_mm_s2, p.tau_v_s)
-        state = self.state
+        s0 = self.state
+        direction = np.sign(cmd - s0[:, 1])
+        x_sat = np.concatenate([s0, (direction * p.accel_limit_mm_s2)[:, None],
+                                friction[:, None]], axis=1)
+        # Leading saturated cycles: those whose start is still beyond the band, in the same
+        # direction, on the all-saturated trajectory.
+        error_sat = cmd[:, None] - np.einsum("bjn,bn->bj", vrow_sat, x_sat)
+        beyond = (np.abs(error_sat) > sat_band[:, None]) & (np.sign(error_sat) == direction[:, None])
+        k_sat = np.cumprod(beyond, axis=1).sum(1)
+        s_mid = np.einsum("bmn,bn->bm", trans_sat[rows, k_sat], x_sat)
+        x_mid = np.concatenate([s_mid, cmd[:, None], friction[:, None]], axis=1)
+        # The lag part must stay inside the band at every later cycle start.
+        cycle = np.arange(k)
+        after = np.maximum(cycle[None, :] - k_sat[:, None], 0)
+        v_lag = np.einsum("bjn,bn->bj", out_lag[rows[:, None], after, OUT_VELOCITY], x_mid)
+        leaves = ((cycle[None, :] >= k_sat[:, None])
+                  & (np.abs(cmd[:, None] - v_lag) > sat_band[:, None])).any(axis=1)
+        s_end = np.einsum("bmn,bn->bm", trans_lag[rows, k - k_sat], x_mid)
+        samples = None
+        if sample_cycles is not None:
+            jj = np.asarray(sample_cycles, dtype=np.intp)[None, :]
+            r = rows[:, None]
+            samples_sat = np.einsum("bsoj,bj->bso", out_sat[r, np.minimum(jj, k_sat[:, None])],
+                                    x_sat)
+            samples_lag = np.einsum("bsoj,bj->bso",
+                                    out_lag[r, np.maximum(jj - k_sat[:, None], 0)], x_mid)
+            samples = np.where((jj <= k_sat[:, None])[:, :, None], samples_sat, samples_lag)
+        if leaves.any():
+            slow = np.flatnonzero(leaves)
+            s_end[slow], slow_samples = self._step_each_cycle(slow, cmd[slow], friction[slow],
+                                                              sample_cycles)
+            if samples is not None:
+                samples[slow] = slow_samples
+        self._stop_at_ends(s_end)
+        return samples
+
+    def _step_each_cycle(self, index: np.ndarray, cmd: np.ndarray, friction: np.ndarray,
+                         sample_cycles: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """One control step of rigs ``index`` taken one PLC cycle at a time, each cycle in
+        the regime its start calls for. Does not change the plant's state.
+
+        :returns: the rigs' states after the step, and their samples (as :meth:`step`).
+        """
+        trans_sat, _, trans_lag, _, _, sat_band = self._tables
+        sat_one, lag_one = trans_sat[index, 1], trans_lag[index, 1]  # (b, n, n+2)
+        accel_limit, band = self.params.accel_limit_mm_s2[index], sat_band[index]
+        state = self.state[index]
         trace = [state]
         for _ in range(self.cycles_per_step):
             error = cmd - state[:, 1]
-            saturated = np.abs(error) > sat_band
-            u0 = np.where(saturated, np.sign(error) * p.accel_limit_mm_s2, cmd)
+            saturated = np.abs(error) > band
+            u0 = np.where(saturated, np.sign(error) * accel_limit, cmd)
             x = np.concatenate([state, u0[:, None], friction[:, None]], axis=1)[:, :, None]
             step = np.where(saturated[:, None, None], sat_one, lag_one)
             state = (step @ x)[:, :, 0]
@@ -394,8 +448,7 @@ class BatchPlant:
         if sample_cycles is not None:
             states = np.stack(trace, axis=1)[:, np.asarray(sample_cycles, dtype=np.intp)]
             samples = states @ self._c.T
-        self._stop_at_ends(state)
-        return samples
+        return state, samples
 
     def step_one(self, velocity_cmd_mm_s: float, sample_cycles: np.ndarray | None = None
                  ) -> np.ndarray | None:
