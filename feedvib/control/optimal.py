@@ -78,6 +78,9 @@ REST_VELOCITY_MM_S = 0.01
 """A second-order loop's move ends with |v| and |τ_a·a| at most this, mm/s (see ``_solve``):
 afterwards the carriage drifts ``τ·(v + τ_a·a)`` < 0.2 µm and the modes get an impulse
 that rings below 1 µm (exact rest of both together would ask for an exponential approach)."""
+LAZY_ROW_TOLERANCE_MM_S = 1e-6
+"""A lazy regime row (see ``_solve``) counts as broken when the solution exceeds it by more
+than this, mm/s (HiGHS's own feasibility tolerance is 1e-7 on the scaled rows)."""
 DEFLECTION_SAMPLE_CYCLES = 5
 """PLC cycles between the deflection samples whose peak the final LP minimises."""
 
@@ -220,28 +223,33 @@ class OptimalPlanner:
             return row, bv[k, j]
 
         second_order = self.params.second_order
+        # Rows only a second-order loop needs; they join the LP once a solution breaks them.
+        lazy_a: list[np.ndarray] = []
+        lazy_b: list[float] = []
         for k in steps:
             # Lag cycles: |u − v| only decays within the lag part of a step of a first-order
             # loop (up to the friction offset (c·v + f)·τ < 1 mm/s ≪ a_max·τ), so its first
             # and last cycle bound all; saturated cycles: the error shrinks towards the
             # switch, so the last saturated cycle is the binding one. A second-order loop's
-            # error need not be monotone (its acceleration is a state), so every cycle is
-            # bound. _predict replays every cycle.
-            lag_cycles = (range(int(m[k]), self.cycles) if second_order
-                          else sorted({int(m[k]), self.cycles - 1}))
+            # error need not be monotone (its acceleration is a state), so every other cycle
+            # is bound too, lazily. _predict replays every cycle.
+            binding = {int(m[k]), self.cycles - 1}
+            lag_cycles = range(int(m[k]), self.cycles) if second_order else sorted(binding)
             for j in lag_cycles:
                 # A step saturated in all its cycles has no lag cycle to bound.
                 if j < m[k] or j >= self.cycles:
                     continue
                 row, b0 = v_minus_u(k, j)
                 hi = band * (1.0 - SATURATION_MARGIN)
-                rows_a += [row, -row]
-                rows_b += [hi - b0, hi + b0]
+                into_a, into_b = (rows_a, rows_b) if j in binding else (lazy_a, lazy_b)
+                into_a += [row, -row]
+                into_b += [hi - b0, hi + b0]
             for j in (range(int(m[k])) if second_order else [int(m[k]) - 1] if m[k] else []):
                 row, b0 = v_minus_u(k, j)
                 # sign·(u − v) > a_max·τ  ⇔  sign·(v − u) ≤ −a_max·τ(1 + margin)
-                rows_a.append(sign[k] * row)
-                rows_b.append(-band * (1.0 + SATURATION_MARGIN) - sign[k] * b0)
+                into_a, into_b = ((rows_a, rows_b) if j == m[k] - 1 else (lazy_a, lazy_b))
+                into_a.append(sign[k] * row)
+                into_b.append(-band * (1.0 + SATURATION_MARGIN) - sign[k] * b0)
         if room_mm is not None and self._envelope.may_bind(distance_mm, room_mm):
             rows_a_env, rows_b_env = self._envelope.rows(start_p, start_c, room_mm)
             rows_a += rows_a_env
@@ -290,14 +298,29 @@ class OptimalPlanner:
             a_eq = np.hstack([a_eq, np.zeros((a_eq.shape[0], 1))])
             bounds.append((0.0, None))
             cost = np.concatenate([cost, [1.0]])
-        result = scipy.optimize.linprog(
-            cost, A_ub=scipy.sparse.csr_matrix(a_ub), b_ub=b_ub,
-            A_eq=scipy.sparse.csr_matrix(a_eq), b_eq=b_eq, bounds=bounds,
-            # The interior-point solver is 3–5× faster than simplex on these dense LPs.
-            method="highs-ipm")
-        if result.status != 0:
-            return None
-        return np.asarray(result.x[:n_steps])
+        a_lazy = np.zeros((0, a_ub.shape[1]))
+        b_lazy = np.zeros(0)
+        if lazy_a:
+            a_lazy = np.array(lazy_a)
+            if objective:
+                a_lazy = np.hstack([a_lazy, np.zeros((a_lazy.shape[0], 1))])
+            b_lazy = np.array(lazy_b)
+        while True:
+            result = scipy.optimize.linprog(
+                cost, A_ub=scipy.sparse.csr_matrix(a_ub), b_ub=b_ub,
+                A_eq=scipy.sparse.csr_matrix(a_eq), b_eq=b_eq, bounds=bounds,
+                # The interior-point solver is 3–5× faster than simplex on these dense LPs.
+                method="highs-ipm")
+            if result.status != 0:
+                return None
+            # Constraint generation: a solution that keeps every lazy row solves the whole
+            # LP; otherwise the rows it breaks join and the LP is solved again.
+            broken = a_lazy @ result.x - b_lazy > LAZY_ROW_TOLERANCE_MM_S
+            if not broken.any():
+                return np.asarray(result.x[:n_steps])
+            a_ub = np.vstack([a_ub, a_lazy[broken]])
+            b_ub = np.concatenate([b_ub, b_lazy[broken]])
+            a_lazy, b_lazy = a_lazy[~broken], b_lazy[~broken]
 
     def _extra_rows(self, pattern: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """More rows ``A x ≤ b`` the move must meet (none here; see
