@@ -23,6 +23,7 @@ import pytest
 from feedvib.ads import ControlLoop, PyadsAxis, SafeAxis
 from feedvib.config import reference_rig
 from feedvib.errors import ConfigError, DeviceError
+from feedvib.plc.settings import SETTINGS
 from feedvib.plc.symbols import ERROR_WATCHDOG
 from feedvib.rig.plc import VirtualPlc
 
@@ -378,7 +379,9 @@ def test_every_symbol_name_is_configurable_and_deflection_comes_over_ads() -> No
                 peak = max(peak, abs(safe.read_state().deflection_mm))
                 safe.command(300.0)
                 time.sleep(STEP_S)
-    assert served == set(renamed.values()) | {"GVL_Axis.fLaser"}
+    # The contract's symbols, the sensor, and the configuration next to the velocity command.
+    settings = {f"GVL_Axis.{spec.variable}" for spec in SETTINGS}
+    assert served == set(renamed.values()) | {"GVL_Axis.fLaser"} | settings
     # At rest the sensor reads its noise (5 µm); accelerating at 10 m/s² bends the 12 Hz mode
     # by about a/ω² ≈ 1.8 mm.
     assert abs(noise) < 0.05
@@ -429,3 +432,35 @@ def test_a_plc_without_the_command_cycle_gets_commands_applied_on_arrival() -> N
             ControlLoop(safe, lambda state, k: 50.0, STEP_S).run(duration_s=0.2)
             assert server.snapshot()[0].set_velo_mm_s == 50.0
             assert server.snapshot()[1].velocity_mm_s > 20.0
+
+
+def test_a_plc_braking_on_the_velocity_loop_lag_alone_is_refused_on_a_second_order_axis(
+) -> None:
+    # The shipped program's default fTauV is the first-order τ; on a second-order loop its
+    # envelope then brakes too late (feedvib.plc.settings).
+    axis = dataclasses.replace(CFG.axis, tau_accel_s=0.002)
+    cfg = CFG.replace(axis=axis)
+    with VirtualPlc(cfg, port=0, plc_settings={"fTauV": axis.tau_v_s}) as server:
+        with pytest.raises(ConfigError, match=r"fTauV is 0.008, below axis.tau_v_s \+ "
+                                              r"axis.tau_accel_s is 0.01: .*brakes too late"):
+            _open(server)
+    with VirtualPlc(cfg, port=0) as server, _open(server) as opened:
+        assert opened.read_state().plc_cycle > 0
+
+
+def test_every_looser_plc_limit_is_named_on_one_line_and_tighter_ones_are_fine() -> None:
+    looser = {"fVeloLimit": 500.0, "fSoftMax": CFG.limits.soft_max_mm + 5.0,
+              "tWatchdog": 2000, "fAccelLimit": 2 * CFG.axis.accel_limit_mm_s2}
+    with VirtualPlc(CFG, port=0, plc_settings=looser) as server:
+        with pytest.raises(ConfigError) as raised:
+            _open(server)
+    message = str(raised.value)
+    assert "\n" not in message
+    for name in looser:
+        assert f"{name} is " in message
+    assert "fSoftMin" not in message and "fTauV" not in message
+    tighter = {"fVeloLimit": 300.0, "fSoftMin": CFG.limits.soft_min_mm + 10.0,
+               "fSoftMax": CFG.limits.soft_max_mm - 10.0, "tWatchdog": 100,
+               "fAccelLimit": 0.5 * CFG.axis.accel_limit_mm_s2, "fTauV": 0.02}
+    with VirtualPlc(CFG, port=0, plc_settings=tighter) as server, _open(server) as opened:
+        assert opened.read_state().plc_cycle > 0

@@ -33,6 +33,7 @@ import numpy as np
 from feedvib.ads.cycles import CommandSchedule, CycleCounter, unwrap_cycles
 from feedvib.config import RigConfig, validate_net_id
 from feedvib.errors import ConfigError, DeviceError
+from feedvib.plc.settings import SETTINGS, setting_problems, setting_symbol
 from feedvib.plc.symbols import (
     COMMAND_CYCLE_PLC_TYPE,
     SAMPLE_COLUMNS,
@@ -248,6 +249,7 @@ class PyadsAxis(AxisBase):
                 self._connect(pyads)
                 connected = True
                 self._check_symbols(pyads)
+                self._check_settings(pyads)
                 self.has_sample_buffer = self._find_optional(
                     pyads, self._samples_name, "samples", SAMPLES_PLC_TYPE)
                 self.has_command_cycle = self._find_optional(
@@ -332,6 +334,34 @@ class PyadsAxis(AxisBase):
                 raise ConfigError(
                     f"{self.address}: symbol {name!r} (ads.symbols.{fld}) is {plc_type} on the "
                     f"PLC, the contract needs {want}")
+
+    def _check_settings(self, pyads: Any) -> None:
+        """Refuse a PLC whose own limits are looser than the rig file's
+        (:mod:`feedvib.plc.settings`); a program without those variables is not checked.
+
+        :raises ConfigError: one line naming every unsafe variable.
+        """
+        present = {}
+        for spec in SETTINGS:
+            name = setting_symbol(self._names["set_velo"], spec.variable)
+            try:
+                self._conn.get_symbol(name)
+            except pyads.ADSError as err:
+                if getattr(err, "err_code", None) in (0x710, 0x701):  # symbol not found
+                    continue
+                raise
+            present[spec.variable] = name
+        if not present:
+            log.warning("%s has none of the shipped program's limit variables (e.g. %s): "
+                        "feedvib cannot check that the PLC's own limits match the rig file",
+                        self.address, setting_symbol(self._names["set_velo"], "fTauV"))
+            return
+        values = self._conn.read_list_by_name(list(present.values()))
+        problems = setting_problems({v: values[n] for v, n in present.items()}, self.config)
+        if problems:
+            raise ConfigError(f"{self.address}: the PLC's own limits are looser than the rig "
+                              f"file's: {'; '.join(problems)}; set them in the PLC program's "
+                              f"VAR PERSISTENT (plc/README.md, step 7)")
 
     def _find_optional(self, pyads: Any, name: str, field: str, plc_type: str) -> bool:
         """Whether the PLC has the optional symbol ``name`` (``ads.symbols.<field>``), of the

@@ -24,6 +24,7 @@ from feedvib.config import RigConfig
 from feedvib.errors import DeviceError
 from feedvib.plant.params import PlantBatchParams
 from feedvib.plc.program import PlcInputs, PlcOutputs, PlcProgram
+from feedvib.plc.settings import SETTINGS, setting_symbol
 from feedvib.plc.symbols import CONTRACT, SAMPLES_PLC_TYPE
 from feedvib.realtime import enter_realtime, lock_memory, realtime, realtime_process
 
@@ -93,14 +94,25 @@ class VirtualPlc:
         False serves a PLC without it (the client then logs only each step's own sample).
     :param command_cycle: serve the optional command cycle (``ads.symbols.command_cycle``);
         False serves a PLC without it, which applies every command on arrival.
+    :param plc_settings: serve these values of the shipped program's configuration
+        variables (``{"fTauV": 0.008}``) instead of the rig's, as a misconfigured PLC would.
     """
 
     def __init__(self, config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT,
                  host: str = "127.0.0.1", params: PlantBatchParams | None = None,
                  position_mm: float | None = None, seed: int = 0,
                  mjpeg_port: int | None = None, rt_priority: int | None = None,
-                 sample_buffer: bool = True, command_cycle: bool = True) -> None:
+                 sample_buffer: bool = True, command_cycle: bool = True,
+                 plc_settings: dict[str, float] | None = None) -> None:
         self.config = config
+        unknown = set(plc_settings or {}) - {spec.variable for spec in SETTINGS}
+        if unknown:
+            raise ValueError(f"no such PLC setting: {', '.join(sorted(unknown))}")
+        self.plc_settings = {spec.variable: spec.rig_value(config) for spec in SETTINGS}
+        """The configuration variables served (``feedvib.plc.settings``): the rig's own
+        values unless ``plc_settings`` says otherwise (the task itself always runs on the
+        rig's values)."""
+        self.plc_settings.update(plc_settings or {})
         self.sample_buffer = bool(sample_buffer)
         self.command_cycle = bool(command_cycle)
         self.rt_priority = rt_priority
@@ -245,6 +257,14 @@ class VirtualPlc:
             var = PLCVariable(symbols.command_cycle, 0, constants.ADST_UINT32, "UDINT")
             handler.add_variable(var)
             self._vars["command_cycle"] = var
+        for spec in SETTINGS:
+            # TIME travels as whole milliseconds in a UDINT, as on TwinCAT.
+            value = self.plc_settings[spec.variable]
+            time_ms = spec.plc_type == "TIME"
+            handler.add_variable(PLCVariable(
+                setting_symbol(symbols.set_velo, spec.variable),
+                int(value) if time_ms else float(value),
+                constants.ADST_UINT32 if time_ms else constants.ADST_REAL64, spec.plc_type))
         if self.sample_buffer:
             var = PLCVariable(symbols.samples, self.program.samples.tobytes(),
                               constants.ADST_REAL64, SAMPLES_PLC_TYPE)
