@@ -312,7 +312,7 @@ class BatchPlant:
         """
         if self.second_order:
             return self._step_cycles(velocity_cmd_mm_s, sample_cycles)
-        trans_sat, out_sat, trans_lag, out_lag, vrow_sat, sat_band = self._tables
+        trans_sat, _, trans_lag, out_lag, vrow_sat, sat_band = self._tables
         k = self.cycles_per_step
         rows = self._rows
         cmd = np.asarray(velocity_cmd_mm_s, dtype=np.float64).reshape(-1)
@@ -346,15 +346,7 @@ class BatchPlant:
             if k_sat is None:
                 samples = np.einsum("bsoj,bj->bso", out_lag[:, j], x_mid[:, :, 0])
             else:
-                jj = j[None, :]
-                in_sat = jj <= k_sat[:, None]
-                r = rows[:, None]
-                samples_sat = np.einsum("bsoj,bj->bso", out_sat[r, np.minimum(jj, k_sat[:, None])],
-                                        x_sat)
-                samples_lag = np.einsum("bsoj,bj->bso",
-                                        out_lag[r, np.maximum(jj - k_sat[:, None], 0)],
-                                        x_mid[:, :, 0])
-                samples = np.where(in_sat[:, :, None], samples_sat, samples_lag)
+                samples = self._samples_after_switch(j, k_sat, x_sat, x_mid[:, :, 0])
 
         self._stop_at_ends(s_end)
         return samples
@@ -382,7 +374,7 @@ class BatchPlant:
         (:meth:`_step_each_cycle`), each cycle in the regime its start calls for; both give
         the same regimes, so they agree to round-off.
         """
-        trans_sat, out_sat, trans_lag, out_lag, vrow_sat, sat_band = self._tables
+        trans_sat, _, trans_lag, out_lag, vrow_sat, sat_band = self._tables
         k = self.cycles_per_step
         rows = self._rows
         p = self.params
@@ -408,13 +400,8 @@ class BatchPlant:
         s_end = np.einsum("bmn,bn->bm", trans_lag[rows, k - k_sat], x_mid)
         samples = None
         if sample_cycles is not None:
-            jj = np.asarray(sample_cycles, dtype=np.intp)[None, :]
-            r = rows[:, None]
-            samples_sat = np.einsum("bsoj,bj->bso", out_sat[r, np.minimum(jj, k_sat[:, None])],
-                                    x_sat)
-            samples_lag = np.einsum("bsoj,bj->bso",
-                                    out_lag[r, np.maximum(jj - k_sat[:, None], 0)], x_mid)
-            samples = np.where((jj <= k_sat[:, None])[:, :, None], samples_sat, samples_lag)
+            samples = self._samples_after_switch(np.asarray(sample_cycles, dtype=np.intp),
+                                                 k_sat, x_sat, x_mid)
         if leaves.any():
             slow = np.flatnonzero(leaves)
             s_end[slow], slow_samples = self._step_each_cycle(slow, cmd[slow], friction[slow],
@@ -423,6 +410,20 @@ class BatchPlant:
                 samples[slow] = slow_samples
         self._stop_at_ends(s_end)
         return samples
+
+    def _samples_after_switch(self, cycles: np.ndarray, k_sat: np.ndarray, x_sat: np.ndarray,
+                              x_mid: np.ndarray) -> np.ndarray:
+        """(B, S, 3) outputs at ``cycles`` of a step whose first ``k_sat`` cycles saturate
+        (from ``[state; ±a_max; friction]`` ``x_sat``) and the rest lag (from ``x_mid``, the
+        augmented state at the switch)."""
+        _, out_sat, _, out_lag, _, _ = self._tables
+        jj = cycles[None, :]
+        r = self._rows[:, None]
+        samples_sat = np.einsum("bsoj,bj->bso", out_sat[r, np.minimum(jj, k_sat[:, None])],
+                                x_sat)
+        samples_lag = np.einsum("bsoj,bj->bso", out_lag[r, np.maximum(jj - k_sat[:, None], 0)],
+                                x_mid)
+        return np.where((jj <= k_sat[:, None])[:, :, None], samples_sat, samples_lag)
 
     def _step_each_cycle(self, index: np.ndarray, cmd: np.ndarray, friction: np.ndarray,
                          sample_cycles: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
