@@ -143,6 +143,9 @@ class OptimalPlanner:
         if self.params.second_order:
             self._rest_accel_mm_s2 = REST_VELOCITY_MM_S / float(self.params.tau_accel_s[0])
         self.use_saturation = use_saturation
+        self.lazy_regime_rows = True
+        """A second-order loop's regime rows other than a first-order loop's join the LP only
+        once a solution breaks them (False: all from the start, the same moves, slower)."""
         tables = []
         for saturated in (False, True):
             phi, gamma = discretize(*continuous_model(self.params, saturated=saturated),
@@ -241,13 +244,15 @@ class OptimalPlanner:
                     continue
                 row, b0 = v_minus_u(k, j)
                 hi = band * (1.0 - SATURATION_MARGIN)
-                into_a, into_b = (rows_a, rows_b) if j in binding else (lazy_a, lazy_b)
+                lazy = self.lazy_regime_rows and j not in binding
+                into_a, into_b = (lazy_a, lazy_b) if lazy else (rows_a, rows_b)
                 into_a += [row, -row]
                 into_b += [hi - b0, hi + b0]
             for j in (range(int(m[k])) if second_order else [int(m[k]) - 1] if m[k] else []):
                 row, b0 = v_minus_u(k, j)
                 # sign·(u − v) > a_max·τ  ⇔  sign·(v − u) ≤ −a_max·τ(1 + margin)
-                into_a, into_b = ((rows_a, rows_b) if j == m[k] - 1 else (lazy_a, lazy_b))
+                lazy = self.lazy_regime_rows and j != m[k] - 1
+                into_a, into_b = (lazy_a, lazy_b) if lazy else (rows_a, rows_b)
                 into_a.append(sign[k] * row)
                 into_b.append(-band * (1.0 + SATURATION_MARGIN) - sign[k] * b0)
         if room_mm is not None and self._envelope.may_bind(distance_mm, room_mm):
