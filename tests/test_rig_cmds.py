@@ -50,6 +50,28 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
+def test_plc_settings_print_the_rig_files_limits_as_structured_text(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from feedvib.config import to_toml
+    from tests.test_ads_plc_program import _declarations, _pou
+
+    code, out, _ = run_cli(["rig", "plc-settings"], capsys)
+    assert code == 0
+    printed = _declarations(out)
+    shipped = _declarations(_pou("MAIN")[0])
+    # The reference rig's lines are the shipped program's defaults, type and value.
+    assert printed and all(shipped[name] == printed[name] for name in printed)
+    # A second-order axis: the braking envelope's lag is τ + τ_a.
+    cfg = CFG.replace(axis=dataclasses.replace(CFG.axis, tau_accel_s=0.0025))
+    path = tmp_path / "second-order.toml"
+    path.write_text(to_toml(cfg))
+    code, out, _ = run_cli(["rig", "plc-settings", "--rig", str(path)], capsys)
+    assert code == 0
+    assert float(_declarations(out)["fTauV"][1]) == pytest.approx(0.0105)
+    code, _, err = run_cli(["rig", "plc-settings", "--rig", str(tmp_path / "none.toml")], capsys)
+    assert code == 2 and "does not exist" in one_error_line(err)
+
+
 def test_show_prints_the_validated_rig(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, err = run_cli(["rig", "show", str(REFERENCE)], capsys)
     assert code == 0

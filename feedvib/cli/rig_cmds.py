@@ -41,6 +41,21 @@ def show(file: Path, as_json: bool) -> None:
     console.print(f"[green]{file}: valid rig file[/green] ({config.name})")
 
 
+@rig.command("plc-settings")
+@rig_option
+def plc_settings(rig_path: Path | None) -> None:
+    """Print the PLC program's limit variables with this rig file's values, to paste into
+    MAIN's VAR PERSISTENT (feedvib refuses a PLC whose limits are looser than the rig's).
+
+    \b
+    Example:
+      feedvib rig plc-settings --rig my-axis.toml
+    """
+    from feedvib.plc.settings import plc_declarations
+
+    click.echo("\n".join(plc_declarations(load_rig_option(rig_path))))
+
+
 def _plc_options(func: object) -> object:
     func = click.option("--ip", default=None,
                         help="IP (or host:port) of the PLC; default from the rig file or NETID.")(

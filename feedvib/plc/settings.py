@@ -107,3 +107,16 @@ def setting_problems(plc_values: Mapping[str, float], config: RigConfig) -> list
         problems.append(f"{spec.variable} is {plc:g}, {side} {spec.rig_key} is {rig:g}: "
                         f"{spec.why}")
     return problems
+
+
+def plc_declarations(config: RigConfig) -> list[str]:
+    """The checked variables as Structured Text declarations with the rig file's values, to
+    paste into the PLC program's ``VAR PERSISTENT`` (``feedvib rig plc-settings``)."""
+    lines = []
+    for spec in SETTINGS:
+        value = spec.rig_value(config)
+        literal = (f"T#{int(value)}MS" if spec.plc_type == "TIME"
+                   else repr(float(value)))
+        lines.append(f"    {spec.variable:<14} : {spec.plc_type:<5} := {literal};"
+                     f"  (* {spec.rig_key} *)")
+    return lines
