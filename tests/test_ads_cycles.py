@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from feedvib.ads.axis import sample_rows
+from feedvib.ads.axis_io import sample_rows
 from feedvib.ads.cycles import UDINT_WRAP, CycleCounter, unwrap_cycle, unwrap_cycles
 from feedvib.plc.symbols import SAMPLE_COLUMNS, SAMPLE_SLOTS
 

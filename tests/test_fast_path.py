@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 
 from feedvib.config import reference_rig
 from feedvib.envs import FeedDriveEnv
-from feedvib.plant.dynamics import OUT_DEFLECTION, BatchPlant
+from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import OUT_DEFLECTION
 from feedvib.plant.params import sample_params
 from feedvib.plant.sensors import FrameSensor
 from feedvib.task import make_observation, make_observation_one

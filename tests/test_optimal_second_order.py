@@ -12,7 +12,7 @@ from feedvib.config import reference_rig
 from feedvib.control.moves import model_plant, simulate_commands
 from feedvib.control.optimal import REST_VELOCITY_MM_S, OptimalPlanner
 from feedvib.control.robust_optimal import RobustOptimalPlanner
-from feedvib.plant.dynamics import mode_deflection
+from feedvib.plant.model import mode_deflection
 
 
 def second_order(tau_accel_s: float, **axis):

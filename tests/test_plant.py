@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from feedvib.config import reference_rig
-from feedvib.plant.dynamics import BatchPlant, static_deflection_mm
+from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import static_deflection_mm
 from feedvib.plant.params import nominal_params, sample_params
 
 

@@ -11,7 +11,8 @@ import scipy.integrate
 
 from feedvib.config import reference_rig
 from feedvib.errors import ConfigError
-from feedvib.plant.dynamics import BatchPlant, continuous_model
+from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import continuous_model
 from feedvib.plant.params import nominal_params, sample_params
 
 

@@ -9,7 +9,8 @@ import pytest
 
 from feedvib.config import reference_rig
 from feedvib.errors import ConfigError
-from feedvib.plant.dynamics import OUT_DEFLECTION, OUT_POSITION, BatchPlant
+from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import OUT_DEFLECTION, OUT_POSITION
 from feedvib.plant.sensors import quantize_position
 from feedvib.recording import RecordingWriter, load_recording
 from feedvib.recording.inspect import inspect_recording

@@ -12,8 +12,8 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "AxisIO": "feedvib.ads.axis",
-    "AxisState": "feedvib.ads.axis",
+    "AxisIO": "feedvib.ads.axis_io",
+    "AxisState": "feedvib.ads.axis_io",
     "PyadsAxis": "feedvib.ads.axis",
     "SimAxis": "feedvib.ads.sim_axis",
     "SafeAxis": "feedvib.ads.safety",

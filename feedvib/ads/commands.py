@@ -12,7 +12,8 @@ import math
 import time
 from typing import Any
 
-from feedvib.ads.axis import AxisState, PyadsAxis
+from feedvib.ads.axis import PyadsAxis
+from feedvib.ads.axis_io import AxisState
 from feedvib.ads.loop import ControlLoop
 from feedvib.ads.safety import SafeAxis
 from feedvib.config import RigConfig, validate_net_id

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from feedvib.ads.axis import AxisIO, AxisState
+from feedvib.ads.axis_io import AxisIO, AxisState
 from feedvib.errors import ConfigError, SafetyError
 from feedvib.plc.symbols import describe_error
 from feedvib.realtime import realtime_process

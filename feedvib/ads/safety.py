@@ -22,7 +22,7 @@ import logging
 import math
 from typing import Any
 
-from feedvib.ads.axis import AxisBase, AxisIO, AxisState
+from feedvib.ads.axis_io import AxisBase, AxisIO, AxisState
 from feedvib.config import RigConfig
 from feedvib.safety import clamp_velocity
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 
-from feedvib.ads.axis import AxisBase, AxisState, sample_rows
+from feedvib.ads.axis_io import AxisBase, AxisState, sample_rows
 from feedvib.ads.cycles import CommandSchedule, CycleCounter
 from feedvib.config import RigConfig
 from feedvib.errors import ConfigError

@@ -6,7 +6,7 @@ the velocity limit) that take the model from rest at 0 to rest at the distance `
 
 Keeping the model linear. In every PLC cycle the drive is either in its lag regime or
 saturates its acceleration (``|u − v| > a_max·τ`` at the cycle's start, see
-:mod:`feedvib.plant.dynamics`); both regimes are linear. Given a *regime pattern* — for each step,
+:mod:`feedvib.plant.model`); both regimes are linear. Given a *regime pattern* — for each step,
 how many leading cycles saturate and in which direction — every state is an affine function
 of the commands (tabulated powers of each regime's exact zero-order-hold transition), and the
 pattern itself is a set of linear inequalities (``|u − v| ≤ a_max·τ`` in lag cycles,
@@ -58,7 +58,7 @@ from feedvib.control.moves import model_params, model_plant, shaped_move, simula
 from feedvib.control.optimal_envelope import EnvelopeLimits
 from feedvib.control.shapers import design_shaper
 from feedvib.errors import ConfigError
-from feedvib.plant.dynamics import (
+from feedvib.plant.model import (
     OUT_DEFLECTION,
     OUT_VELOCITY,
     continuous_model,

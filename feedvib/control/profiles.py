@@ -18,7 +18,7 @@ shaping, and the residual after shaping scales with that.
 * :func:`choose_accel`: the profile's acceleration, like Klipper's ``max_accel``: a few
   accelerations are tried on the MODEL plant for moves from short to long; those whose
   moves saturate the drive (``|v_cmd − v| > a_max·τ`` at a step start, where the drive
-  leaves its linear regime — see :mod:`feedvib.plant.dynamics` — and no linear shaper holds) or
+  leaves its linear regime — see :mod:`feedvib.plant.model` — and no linear shaper holds) or
   do not settle are dropped, and the fastest of the rest (least total settling time) wins.
 """
 
@@ -38,7 +38,8 @@ from feedvib.control.moves import (
 )
 from feedvib.errors import ConfigError
 from feedvib.metrics import move_metrics
-from feedvib.plant.dynamics import BatchPlant, mode_deflection
+from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import mode_deflection
 
 ACCEL_FRACTIONS = (1.0, 0.7, 0.5, 0.4, 0.3, 0.2, 0.14, 0.1, 0.07, 0.05)
 """Accelerations tried by :func:`choose_accel`, as fractions of the drive's limit."""

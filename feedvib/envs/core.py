@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from feedvib.config import RigConfig
-from feedvib.plant.dynamics import OUT_DEFLECTION, BatchPlant
+from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import OUT_DEFLECTION
 from feedvib.plant.params import PlantBatchParams, nominal_params, sample_params
 from feedvib.plant.sensors import FrameSensor, quantize_position
 from feedvib.safety import clamp_velocity, clamp_velocity_one

@@ -12,7 +12,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from feedvib.ads.axis import AxisState
+from feedvib.ads.axis_io import AxisState
 
 
 @dataclass(frozen=True)

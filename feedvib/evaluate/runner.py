@@ -47,7 +47,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from feedvib.ads.axis import AxisState
+from feedvib.ads.axis_io import AxisState
 from feedvib.ads.loop import Clock, ControlLoop, LoopStats, WallClock
 from feedvib.ads.safety import SafeAxis
 from feedvib.config import RigConfig

@@ -25,7 +25,8 @@ import numpy as np
 
 from feedvib.config import RigConfig
 from feedvib.errors import DeviceError
-from feedvib.plant.dynamics import OUT_DEFLECTION, OUT_POSITION, OUT_VELOCITY, BatchPlant
+from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import OUT_DEFLECTION, OUT_POSITION, OUT_VELOCITY
 from feedvib.plant.params import PlantBatchParams
 from feedvib.plant.sensors import FrameSensor
 from feedvib.plc.symbols import (

@@ -68,7 +68,8 @@ def record_sim(config: RigConfig, program: Program, duration_s: float, writer: R
     :returns: counts and the camera latency used.
     :raises ConfigError: ``axis_rate_hz`` does not divide the PLC rate.
     """
-    from feedvib.plant.dynamics import OUT_DEFLECTION, OUT_POSITION, OUT_VELOCITY, BatchPlant
+    from feedvib.plant.dynamics import BatchPlant
+    from feedvib.plant.model import OUT_DEFLECTION, OUT_POSITION, OUT_VELOCITY
     from feedvib.plant.sensors import quantize_position
     from feedvib.safety import clamp_velocity_one
 

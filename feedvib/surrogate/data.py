@@ -33,7 +33,8 @@ import numpy as np
 
 from feedvib.config import LimitParams, SensorParams
 from feedvib.errors import InputError
-from feedvib.plant.dynamics import OUT_DEFLECTION, OUT_POSITION, OUT_VELOCITY, BatchPlant
+from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import OUT_DEFLECTION, OUT_POSITION, OUT_VELOCITY
 from feedvib.plant.params import PlantBatchParams
 from feedvib.plant.sensors import quantize_position
 
