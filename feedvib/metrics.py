@@ -12,9 +12,13 @@ The goal of §4 holds at sample i when ``|position_i − target| ≤ tol(distanc
 * settling time: ``time_s[i*] − time_s[0]`` for the first i* from which the goal holds at
   every later sample up to the end; ``inf`` when it does not hold at the end.
 * residual vibration: peak |deflection| once the commanded motion has come to rest — from
-  the sample after the last command above :data:`REST_COMMAND_FRACTION` of the move's peak
-  command, to the end — and its RMS over the same samples (NaN without the commands). What
-  rings there is what the controller left; earlier samples still hold its braking. Over ADS
+  the first sample, at or after the end of the last command above
+  :data:`REST_COMMAND_FRACTION` of the move's peak command, at which the carriage has come to
+  rest too (it moved at most that fraction of the peak command over the step that ends
+  there), to the end — and its RMS over the same samples (NaN without the commands). What
+  rings there is what the controller left; earlier samples still hold its braking, and so
+  does the sample that ends the last moving command while the drive's velocity loop still
+  catches up (on a 19.6 Hz axis 0.15 mm there, ≤ 0.025 mm from the next sample on). Over ADS
   a command takes effect after the state it answers (``command_lag_steps``): the samples
   start once the last moving command has ended.
 * arrival vibration: peak |deflection| from the first sample inside the position tolerance
@@ -56,8 +60,8 @@ class MoveMetrics:
     settling_time_s: float
     """Time from the move start until the goal holds for good, s (inf if never)."""
     residual_vibration_mm: float
-    """Peak |deflection| once the commanded motion has come to rest, mm (NaN without the
-    commands)."""
+    """Peak |deflection| once the commanded motion has come to rest (the commands and the
+    carriage), mm (NaN without the commands)."""
     peak_deflection_mm: float
     """Peak |deflection| over the whole trajectory, mm."""
     final_error_mm: float
@@ -112,6 +116,28 @@ def rest_index(command_mm_s: np.ndarray, command_lag_steps: float = 0.0) -> int:
     return int(moving[-1]) + 1 + math.ceil(command_lag_steps - 1e-9)
 
 
+def motion_rest_index(time_s: np.ndarray, position_mm: np.ndarray, command_mm_s: np.ndarray,
+                      command_lag_steps: float = 0.0) -> int:
+    """Index of the first sample at which the commanded motion has come to rest: at or after
+    :func:`rest_index`, and the carriage moved at most :data:`REST_COMMAND_FRACTION` of the
+    peak |command| over the step that ends there. The last sample if it never does.
+
+    :param time_s: (T+1,) sample times, s.
+    :param position_mm: (T+1,) carriage position, mm.
+    :param command_mm_s: (≤ T,) the commands applied.
+    :param command_lag_steps: as for :func:`rest_index`.
+    """
+    last = len(position_mm) - 1
+    first = min(rest_index(command_mm_s, command_lag_steps), last)
+    command = np.abs(np.asarray(command_mm_s, dtype=np.float64))
+    if first == 0 or command.size == 0:
+        return first
+    rest_speed = REST_COMMAND_FRACTION * float(command.max())
+    speed = np.abs(np.diff(position_mm[first - 1:])) / np.diff(time_s[first - 1:])
+    calm = np.flatnonzero(speed <= rest_speed)
+    return first + int(calm[0]) if calm.size else last
+
+
 def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.ndarray,
                  start_mm: float, target_mm: float, task: TaskParams,
                  command_mm_s: np.ndarray | None = None,
@@ -146,8 +172,8 @@ def move_metrics(time_s: np.ndarray, position_mm: np.ndarray, deflection_mm: np.
                else math.nan)
     residual = rms = math.nan
     if command_mm_s is not None:
-        first = rest_index(command_mm_s, command_lag_steps)
-        after_rest = deflection_mm[min(first, len(deflection_mm) - 1):]
+        first = motion_rest_index(time_s, position_mm, command_mm_s, command_lag_steps)
+        after_rest = deflection_mm[first:]
         residual = float(np.max(np.abs(after_rest)))
         rms = float(np.sqrt(np.mean(after_rest ** 2)))
     return MoveMetrics(

@@ -12,9 +12,12 @@ from hypothesis import strategies as st
 from feedvib.config import TaskParams
 from feedvib.errors import InputError
 from feedvib.metrics import (
+    REST_COMMAND_FRACTION,
     MoveMetrics,
     goal_trace,
+    motion_rest_index,
     move_metrics,
+    rest_index,
     settling_index,
     summarize,
 )
@@ -49,6 +52,34 @@ def test_residual_counts_from_the_commanded_rest():
     assert m.residual_vibration_mm == pytest.approx(0.3)
     assert m.residual_rms_mm == pytest.approx(math.sqrt((0.09 + 0.04 + 0.01) / 4))
     assert m.arrival_vibration_mm == pytest.approx(0.5)  # in position from sample 3
+
+
+def test_residual_waits_for_the_carriage_to_follow_the_commands_to_rest():
+    # The commands rest from sample 3 on, but the lagging drive still carries the carriage
+    # 0.3 mm (15 mm/s, above 0.5 % of the 100 mm/s peak) over the step to sample 4: that
+    # sample's 0.45 mm is the braking, the residual starts at sample 5.
+    t = np.arange(8) * 0.02
+    pos = np.array([0, 2, 4, 5, 5.3, 5.3, 5.3, 5.3])
+    defl = np.array([0, 0.2, -0.4, 0.5, -0.45, 0.2, -0.1, 0.0])
+    commands = np.array([100.0, 100.0, 50.0, 0.0, 0.0, 0.0, 0.0])
+    assert motion_rest_index(t, pos, commands) == 5
+    m = move_metrics(t, pos, defl, 0.0, 5.3, TASK, commands)
+    assert m.residual_vibration_mm == pytest.approx(0.2)
+    assert m.residual_rms_mm == pytest.approx(math.sqrt((0.04 + 0.01) / 3))
+
+
+@given(st.lists(st.floats(-400, 400), min_size=1, max_size=30),
+       st.lists(st.floats(-1, 1), min_size=31, max_size=31), st.floats(0, 1.0))
+def test_the_motion_rests_no_earlier_than_the_commands(commands, steps_mm, lag_steps):
+    commands = np.array(commands)
+    position = np.cumsum(steps_mm)[:len(commands) + 1]
+    t = np.arange(len(position)) * 0.02
+    first = motion_rest_index(t, position, commands, lag_steps)
+    assert min(rest_index(commands, lag_steps), len(position) - 1) <= first <= len(position) - 1
+    if first < len(position) - 1 and first > 0:
+        peak = np.abs(commands).max()
+        assert abs(position[first] - position[first - 1]) <= REST_COMMAND_FRACTION * peak * 0.02 \
+            + 1e-12
 
 
 def test_a_command_that_never_rests_leaves_the_last_sample():
