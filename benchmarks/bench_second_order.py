@@ -24,6 +24,7 @@ from benchmarks.bench_policy_family import draw_rig
 from feedvib.control.optimal import OptimalPlanner
 from feedvib.control.robust_optimal import RobustOptimalPlanner
 from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import coulomb_deceleration
 from feedvib.plant.params import nominal_params
 
 AXES = (2, 3, 6, 7)
@@ -57,7 +58,7 @@ def _plant(index: int, batch: int) -> dict[str, Any]:
         began = time.process_time()
         fast.step(cmd, cycles)
         fast_cpu += time.process_time() - began
-        friction = np.sign(cmd) * np.minimum(params.coulomb_mm_s2, np.abs(cmd) / params.tau_v_s)
+        friction = coulomb_deceleration(cmd, params.coulomb_mm_s2, params.tau_v_s)
         began = time.process_time()
         stock.state, _ = stock._step_each_cycle(every, cmd, friction, cycles)
         stock_cpu += time.process_time() - began

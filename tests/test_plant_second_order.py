@@ -12,7 +12,7 @@ import scipy.integrate
 from feedvib.config import reference_rig
 from feedvib.errors import ConfigError
 from feedvib.plant.dynamics import BatchPlant
-from feedvib.plant.model import continuous_model
+from feedvib.plant.model import continuous_model, coulomb_deceleration
 from feedvib.plant.params import nominal_params, sample_params
 
 
@@ -124,7 +124,7 @@ def test_two_product_step_equals_stepping_every_cycle():
     fell_back = kept = 0
     for _ in range(60):
         cmd = rng.uniform(-400.0, 400.0, 6) * rng.integers(0, 2, 6)
-        friction = np.sign(cmd) * np.minimum(params.coulomb_mm_s2, np.abs(cmd) / params.tau_v_s)
+        friction = coulomb_deceleration(cmd, params.coulomb_mm_s2, params.tau_v_s)
         expected_state, expected_samples = plant._step_each_cycle(np.arange(6), cmd, friction,
                                                                   cycles)
         band = params.accel_limit_mm_s2 * params.tau_v_s

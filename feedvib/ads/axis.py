@@ -227,20 +227,29 @@ class PyadsAxis(AxisBase):
             if fld == "deflection" and "deflection" not in self._read_fields:
                 continue
             try:
-                symbol = self._conn.get_symbol(name)
-                plc_type = str(symbol.symbol_type).upper()
+                plc_type = self._plc_type(pyads, name)
             except pyads.ADSError as err:
-                if getattr(err, "err_code", None) in (0x710, 0x701):  # symbol not found
-                    raise ConfigError(
-                        f"{self.address} has no symbol {name!r} (ads.symbols.{fld}); fix the "
-                        f"name in the rig file's [ads.symbols] or the PLC program") from None
                 raise DeviceError(f"{self.address}: reading symbol {name!r} failed: "
                                   f"{_ads_text(err)}") from None
+            if plc_type is None:
+                raise ConfigError(
+                    f"{self.address} has no symbol {name!r} (ads.symbols.{fld}); fix the "
+                    f"name in the rig file's [ads.symbols] or the PLC program")
             want = SPECS[fld].plc_type
             if plc_type != want:
                 raise ConfigError(
                     f"{self.address}: symbol {name!r} (ads.symbols.{fld}) is {plc_type} on the "
                     f"PLC, the contract needs {want}")
+
+    def _plc_type(self, pyads: Any, name: str) -> str | None:
+        """The PLC type of symbol ``name``, upper case without spaces; None if the PLC has no
+        such symbol (other ADS errors are raised)."""
+        try:
+            return str(self._conn.get_symbol(name).symbol_type).upper().replace(" ", "")
+        except pyads.ADSError as err:
+            if getattr(err, "err_code", None) in (0x710, 0x701):  # symbol not found
+                return None
+            raise
 
     def _check_settings(self, pyads: Any) -> None:
         """Refuse a PLC whose own limits are looser than the rig file's
@@ -251,13 +260,8 @@ class PyadsAxis(AxisBase):
         present = {}
         for spec in SETTINGS:
             name = setting_symbol(self._names["set_velo"], spec.variable)
-            try:
-                self._conn.get_symbol(name)
-            except pyads.ADSError as err:
-                if getattr(err, "err_code", None) in (0x710, 0x701):  # symbol not found
-                    continue
-                raise
-            present[spec.variable] = name
+            if self._plc_type(pyads, name) is not None:
+                present[spec.variable] = name
         if not present:
             log.warning("%s has none of the shipped program's limit variables (e.g. %s): "
                         "feedvib cannot check that the PLC's own limits match the rig file",
@@ -273,12 +277,9 @@ class PyadsAxis(AxisBase):
     def _find_optional(self, pyads: Any, name: str, field: str, plc_type: str) -> bool:
         """Whether the PLC has the optional symbol ``name`` (``ads.symbols.<field>``), of the
         contract's type; without it feedvib does without (see feedvib.plc.symbols)."""
-        try:
-            found = str(self._conn.get_symbol(name).symbol_type).upper().replace(" ", "")
-        except pyads.ADSError as err:
-            if getattr(err, "err_code", None) in (0x710, 0x701):
-                return False
-            raise
+        found = self._plc_type(pyads, name)
+        if found is None:
+            return False
         if found != plc_type.replace(" ", ""):
             raise ConfigError(
                 f"{self.address}: symbol {name!r} (ads.symbols.{field}) is {found} on the PLC, "
