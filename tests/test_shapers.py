@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from feedvib.config import reference_rig
 from feedvib.control.moves import (
+    MIN_MATCHED_GAIN,
     REALISATIONS,
     discrete_shaper,
     model_plant,
@@ -166,6 +167,26 @@ def test_discrete_taps_keep_the_distance(kind, freq, damping, realisation):
     taps = discrete_shaper(design_shaper(kind, freq, damping), 0.02, realisation)
     assert taps.sum() == pytest.approx(1.0, abs=1e-12)
     assert taps.min() >= -1e-12  # never a command beyond the velocity limit
+
+
+@settings(max_examples=40, deadline=None)
+@given(freq=st.floats(2.0, 24.0), damping=st.floats(0.0, 0.1))
+def test_negative_impulse_taps_stay_bounded(freq, damping):
+    """UM-ZV's impulses (1, −1, 1) last a third of a period: above ~16 Hz they fit in one
+    20 ms step, where matched pairs cancel to nothing and normalising them divided by ~0."""
+    shaper = design_shaper("um-zv", freq, damping)
+    taps = discrete_shaper(shaper, 0.02)
+    assert np.isfinite(taps).all()
+    assert taps.sum() == pytest.approx(1.0, abs=1e-9)
+    assert np.abs(taps).sum() <= 2 * np.abs(shaper.amplitudes).sum() / MIN_MATCHED_GAIN
+
+
+def test_negative_impulse_taps_fall_back_only_when_short():
+    short = design_shaper("um-zv", 19.5, 0.03)  # 17 ms long: inside one step
+    np.testing.assert_allclose(discrete_shaper(short, 0.02),
+                               discrete_shaper(short, 0.02, "split"))
+    long = design_shaper("um-zv", 8.0, 0.03)  # 42 ms: matched, not split
+    assert not np.allclose(discrete_shaper(long, 0.02), discrete_shaper(long, 0.02, "split"))
 
 
 @settings(max_examples=40, deadline=None)

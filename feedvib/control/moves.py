@@ -32,7 +32,9 @@ Three realisations (``realisation=``):
     The discrete shaper's transfer function then vanishes at the mode's discrete pole, so
     the zero-vibration property holds exactly for any command sequence in the linear (lag)
     regime. Taps are positive for θ < π (mode below the control step's Nyquist frequency,
-    25 Hz at 20 ms); above that (θ ≥ 0.95π) it falls back to ``split``.
+    25 Hz at 20 ms); above that (θ ≥ 0.95π) it falls back to ``split``, and so it does
+    when the pairs keep less than :data:`MIN_MATCHED_GAIN` of the shaper's DC gain (a
+    shaper with negative impulses, UM-ZV, lasting less than about a step).
 
 Measured (``tests/test_shapers.py::test_matched_realisation_cancels_exactly`` checks the
 first row), mean residual mode amplitude in mm on the model after moves of 20, 55,
@@ -121,6 +123,12 @@ def _average_taps(shaper: Shaper, step_s: float, cycle_s: float) -> np.ndarray:
     return np.trim_zeros(shaped.reshape(n_steps, k).mean(axis=1), "b")
 
 
+MIN_MATCHED_GAIN = 0.5
+"""The matched pairs must keep at least this share of the shaper's DC gain (its impulses'
+sum); below it the taps, normalised to sum 1, would amplify the command more than twice, and
+the shaper is realised ``split`` instead."""
+
+
 def _matched_taps(shaper: Shaper, step_s: float, freq_hz: float, damping: float) -> np.ndarray:
     omega = 2.0 * math.pi * freq_hz
     sigma = damping * omega
@@ -138,6 +146,10 @@ def _matched_taps(shaper: Shaper, step_s: float, freq_hz: float, damping: float)
         w1 = math.exp(sigma * (alpha - 1.0) * step_s) * math.sin(alpha * theta) / math.sin(theta)
         taps[k] += amp * w0
         taps[k + 1] += amp * w1
+    if abs(taps.sum()) < MIN_MATCHED_GAIN * abs(sum(shaper.amplitudes)):
+        # A shaper with negative impulses shorter than about a step (UM-ZV above ~16 Hz at
+        # 20 ms): the pairs nearly cancel, and normalising would blow the taps up.
+        return _split_taps(shaper, step_s)
     return np.trim_zeros(taps / taps.sum(), "b")
 
 
