@@ -146,3 +146,17 @@ def test_a_step_saturated_in_every_cycle_is_planned():
     states = simulate_commands(model_plant(cfg), move.commands_mm_s, tail_steps=20)[0]
     assert np.abs(states[move.n_steps:, 0] - 100.0).max() < 1e-4
     assert np.abs(states[move.n_steps:, 2:]).max() < 1e-4
+
+
+@settings(max_examples=6, deadline=None)
+@given(order=st.permutations([5.0, 18.0, 19.0, 60.0, 61.0, 240.0]))
+def test_length_search_does_not_depend_on_what_was_solved_before(order):
+    """The all-lag search starts from the lengths of neighbouring distances solved earlier;
+    in any order it finds what a fresh planner finds, and one step fewer is infeasible."""
+    cfg = reference_rig()
+    hinted = OptimalPlanner(cfg, use_saturation=False)
+    for distance in order:
+        n = hinted._search_linear(distance, None)
+        assert n == OptimalPlanner(cfg, use_saturation=False)._search_linear(distance, None)
+        if n > 1:
+            assert hinted._solve(distance, np.zeros(n - 1, dtype=int), False, None) is None

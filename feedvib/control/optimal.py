@@ -156,6 +156,8 @@ class OptimalPlanner:
         self._c = output_matrix(self.params.n_modes, self.params.second_order)
         self._plant = model_plant(config, self.params)
         self._cache: dict[tuple[float, float | None], OptimalMove] = {}
+        self._linear_lengths: dict[float, int] = {}
+        """The all-lag length found per distance: the next search's first guess."""
 
     # --- the LP -------------------------------------------------------------------------
 
@@ -403,25 +405,55 @@ class OptimalPlanner:
         self._cache[key] = move
         return move
 
+    NO_MOVE_ADVICE = "check the rig's model"
+    """What the error says to do when no all-lag move exists within the search's limit."""
+
     def _search_linear(self, d: float, room: float | None) -> int:
-        """Fewest steps of a move that never saturates (all-lag pattern)."""
-        # Start near the usual answer (the distance at full speed plus the ramps' cost) and
-        # walk: down while feasible, or up until feasible. Feasibility is monotone in N.
+        """Fewest steps of a move that never saturates (all-lag pattern).
+
+        Feasibility is monotone in N, so the search gallops from a first guess (down while
+        feasible, or up until feasible, doubling the stride) and bisects the last stride.
+        The guess is the at-speed estimate, kept within the lengths found for the nearest
+        shorter and longer distances solved so far: the robust move is 10–30 steps longer
+        than the estimate, and from the estimate alone the search took 6–9 LPs per move of
+        a training grid on a slow axis, where neighbouring distances differ by 0–2 steps.
+        """
+        def feasible(n: int) -> bool:
+            return n > 0 and self._solve(d, np.zeros(n, dtype=int), False, room) is not None
+
         at_speed = d / (self.velocity_mm_s * self.step_s)
         ramp = 2.0 * self.velocity_mm_s / (0.9 * self.accel_band_mm_s) / 2.0
-        n = max(1, math.ceil(at_speed + min(ramp, at_speed)))
-        limit = 4 * n + 40
-        if self._solve(d, np.zeros(n, dtype=int), False, room) is not None:
-            while n > 1 and self._solve(d, np.zeros(n - 1, dtype=int), False, room) is not None:
-                n -= 1
-            return n
-        while True:
-            n += 1
-            if n > limit:
-                raise ConfigError(f"no vibration-free move of {d} mm found within {limit} "
-                                  "control steps; check the rig's model")
-            if self._solve(d, np.zeros(n, dtype=int), False, room) is not None:
-                return n
+        estimate = max(1, math.ceil(at_speed + min(ramp, at_speed)))
+        limit = 4 * estimate + 80
+        # A longer move needs at least as many steps: the lengths found for the nearest
+        # shorter and longer distances bracket the guess.
+        shorter = [n for solved, n in self._linear_lengths.items() if solved <= d]
+        longer = [n for solved, n in self._linear_lengths.items() if solved >= d]
+        guess = min(max(estimate, max(shorter, default=1)), min(longer, default=limit), limit)
+        stride = 1
+        if feasible(guess):
+            lo, hi = guess - 1, guess  # lo: the next to try below a feasible hi
+            while feasible(lo):
+                hi, stride = lo, 2 * stride
+                lo = max(hi - stride, 0)
+        else:
+            lo = guess
+            while True:
+                hi = min(lo + stride, limit)
+                if feasible(hi):
+                    break
+                if hi == limit:
+                    raise ConfigError(f"no vibration-free move of {d} mm found within {limit} "
+                                      f"control steps; {self.NO_MOVE_ADVICE}")
+                lo, stride = hi, 2 * stride
+        while hi - lo > 1:  # lo infeasible, hi feasible
+            mid = (lo + hi) // 2
+            if feasible(mid):
+                hi = mid
+            else:
+                lo = mid
+        self._linear_lengths[d] = hi
+        return hi
 
     @staticmethod
     def _drop_cruise(pattern: np.ndarray, length: int) -> np.ndarray | None:

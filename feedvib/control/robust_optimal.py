@@ -69,6 +69,8 @@ class RobustOptimalPlanner(OptimalPlanner):
             other.freq_hz *= factor
             self._others.append(OptimalPlanner(config, other, use_saturation=False))
 
+    NO_MOVE_ADVICE = "narrow the detune"
+
     def _extra_rows(self, pattern: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rows, rhs = [], []
         box = self.residual_mm / math.sqrt(2.0)
@@ -81,41 +83,6 @@ class RobustOptimalPlanner(OptimalPlanner):
             rows += [a, -a]
             rhs += [box - c, box + c]
         return np.vstack(rows), np.concatenate(rhs)
-
-    def _search_linear(self, d: float, room: float | None) -> int:
-        """Fewest all-lag steps, by galloping up from the nominal guess and bisecting.
-
-        The robust move is often 10–30 steps longer than the nominal guess; walking up one
-        step (one LP) at a time, as the nominal planner does, spent most of the planning
-        time. Feasibility is monotone in N, so doubling the step and bisecting finds the
-        same N in about 2·log₂ of the LPs.
-        """
-        def feasible(n: int) -> bool:
-            return self._solve(d, np.zeros(n, dtype=int), False, room) is not None
-
-        at_speed = d / (self.velocity_mm_s * self.step_s)
-        ramp = 2.0 * self.velocity_mm_s / (0.9 * self.accel_band_mm_s) / 2.0
-        guess = max(1, math.ceil(at_speed + min(ramp, at_speed)))
-        limit = 4 * guess + 80
-        if feasible(guess):
-            lo, hi = 0, guess  # lo infeasible (0 steps never reach d > 0), hi feasible
-        else:
-            lo, jump = guess, 1
-            while True:
-                hi = min(lo + jump, limit)
-                if feasible(hi):
-                    break
-                if hi == limit:
-                    raise ConfigError(f"no robust vibration-free move of {d} mm found within "
-                                      f"{limit} control steps; narrow the detune")
-                lo, jump = hi, 2 * jump
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if feasible(mid):
-                hi = mid
-            else:
-                lo = mid
-        return hi
 
 
 def _final_affine(planner: OptimalPlanner, pattern: np.ndarray
