@@ -23,7 +23,8 @@ command is 0 and the axis stays put.
 The search.
 
 1. All-lag pattern (the drive never saturates, the brief's "linear lag model is exact"):
-   walk N from a good guess to the smallest feasible N (feasibility is monotone in N).
+   gallop and bisect from a good guess to the smallest feasible N (feasibility is monotone
+   in N); the guess uses the lengths already found for neighbouring distances.
 2. Saturating patterns: the regime patterns of the MZV and ZV moves (which use the
    acceleration limit fully) seed LPs that keep the pattern and re-plan every command; lag
    steps are then dropped from the cruise while the LP stays feasible.
