@@ -157,8 +157,13 @@ class OptimalPlanner:
         self._c = output_matrix(self.params.n_modes, self.params.second_order)
         self._plant = model_plant(config, self.params)
         self._cache: dict[tuple[float, float | None], OptimalMove] = {}
+        self.reuse_lengths = True
+        """The all-lag search starts from the lengths found for neighbouring distances
+        (False: from the at-speed estimate alone; the same moves, more LPs)."""
         self._linear_lengths: dict[float, int] = {}
         """The all-lag length found per distance: the next search's first guess."""
+        self.lp_solves = 0
+        """LPs solved so far (HiGHS runs, lazy-row re-solves included)."""
 
     # --- the LP -------------------------------------------------------------------------
 
@@ -314,6 +319,7 @@ class OptimalPlanner:
                 a_lazy = np.hstack([a_lazy, np.zeros((a_lazy.shape[0], 1))])
             b_lazy = np.array(lazy_b)
         while True:
+            self.lp_solves += 1
             result = scipy.optimize.linprog(
                 cost, A_ub=scipy.sparse.csr_matrix(a_ub), b_ub=b_ub,
                 A_eq=scipy.sparse.csr_matrix(a_eq), b_eq=b_eq, bounds=bounds,
@@ -428,8 +434,9 @@ class OptimalPlanner:
         limit = 4 * estimate + 80
         # A longer move needs at least as many steps: the lengths found for the nearest
         # shorter and longer distances bracket the guess.
-        shorter = [n for solved, n in self._linear_lengths.items() if solved <= d]
-        longer = [n for solved, n in self._linear_lengths.items() if solved >= d]
+        known = self._linear_lengths if self.reuse_lengths else {}
+        shorter = [n for solved, n in known.items() if solved <= d]
+        longer = [n for solved, n in known.items() if solved >= d]
         guess = min(max(estimate, max(shorter, default=1)), min(longer, default=limit), limit)
         stride = 1
         if feasible(guess):
