@@ -25,6 +25,7 @@ import numpy as np
 from benchmarks.bench_policy_family import draw_rig
 from feedvib.config import RigConfig, reference_rig
 from feedvib.control.optimal import OptimalPlanner
+from feedvib.control.pattern_search import drop_cruise
 from feedvib.evaluate.batch import PlannedCommands, run_moves
 from feedvib.plant.params import nominal_params
 from feedvib.task import position_tolerance_mm
@@ -82,7 +83,7 @@ def goal_move(planner: GoalPlanner, distance_mm: float, alpha: float) -> np.ndar
     best: tuple[int, np.ndarray] | None = None
     for extra in range(4):
         for length in range(n - 4, n + extra + 1):
-            candidate = planner._drop_cruise(
+            candidate = drop_cruise(
                 np.concatenate([pattern, np.zeros(extra, dtype=int)]), length)
             if candidate is None:
                 continue

@@ -57,6 +57,7 @@ import scipy.sparse
 from feedvib.config import RigConfig
 from feedvib.control.moves import model_params, model_plant, shaped_move, simulate_commands
 from feedvib.control.optimal_envelope import EnvelopeLimits
+from feedvib.control.pattern_search import bracketed_guess, drop_cruise, fewest_feasible
 from feedvib.control.shapers import design_shaper
 from feedvib.errors import ConfigError
 from feedvib.plant.model import (
@@ -418,64 +419,23 @@ class OptimalPlanner:
     def _search_linear(self, d: float, room: float | None) -> int:
         """Fewest steps of a move that never saturates (all-lag pattern).
 
-        Feasibility is monotone in N, so the search gallops from a first guess (down while
-        feasible, or up until feasible, doubling the stride) and bisects the last stride.
-        The guess is the at-speed estimate, kept within the lengths found for the nearest
-        shorter and longer distances solved so far: the robust move is 10–30 steps longer
-        than the estimate, and from the estimate alone the search took 6–9 LPs per move of
-        a training grid on a slow axis, where neighbouring distances differ by 0–2 steps.
-        """
-        def feasible(n: int) -> bool:
-            return n > 0 and self._solve(d, np.zeros(n, dtype=int), False, room) is not None
-
+        Gallops and bisects (feasibility is monotone in N) from the at-speed estimate, kept
+        within the lengths found for the nearest shorter and longer distances: the robust
+        move is 10–30 steps longer than the estimate, which alone took 6–9 LPs per move of
+        a training grid on a slow axis, where neighbours differ by 0–2 steps."""
         at_speed = d / (self.velocity_mm_s * self.step_s)
         ramp = 2.0 * self.velocity_mm_s / (0.9 * self.accel_band_mm_s) / 2.0
         estimate = max(1, math.ceil(at_speed + min(ramp, at_speed)))
         limit = 4 * estimate + 80
-        # A longer move needs at least as many steps: the lengths found for the nearest
-        # shorter and longer distances bracket the guess.
         known = self._linear_lengths if self.reuse_lengths else {}
-        shorter = [n for solved, n in known.items() if solved <= d]
-        longer = [n for solved, n in known.items() if solved >= d]
-        guess = min(max(estimate, max(shorter, default=1)), min(longer, default=limit), limit)
-        stride = 1
-        if feasible(guess):
-            lo, hi = guess - 1, guess  # lo: the next to try below a feasible hi
-            while feasible(lo):
-                hi, stride = lo, 2 * stride
-                lo = max(hi - stride, 0)
-        else:
-            lo = guess
-            while True:
-                hi = min(lo + stride, limit)
-                if feasible(hi):
-                    break
-                if hi == limit:
-                    raise ConfigError(f"no vibration-free move of {d} mm found within {limit} "
-                                      f"control steps; {self.NO_MOVE_ADVICE}")
-                lo, stride = hi, 2 * stride
-        while hi - lo > 1:  # lo infeasible, hi feasible
-            mid = (lo + hi) // 2
-            if feasible(mid):
-                hi = mid
-            else:
-                lo = mid
-        self._linear_lengths[d] = hi
-        return hi
-
-    @staticmethod
-    def _drop_cruise(pattern: np.ndarray, length: int) -> np.ndarray | None:
-        """``pattern`` shortened to ``length`` by dropping lag steps from the cruise (the
-        middle of the longest run of lag steps); None if it has too few."""
-        pattern = np.asarray(pattern)
-        while len(pattern) > length:
-            zero = np.flatnonzero(pattern == 0)
-            if zero.size == 0:
-                return None
-            runs = np.split(zero, np.flatnonzero(np.diff(zero) != 1) + 1)
-            run = max(runs, key=len)
-            pattern = np.delete(pattern, run[len(run) // 2])
-        return pattern
+        n = fewest_feasible(
+            lambda n: self._solve(d, np.zeros(n, dtype=int), False, room) is not None,
+            bracketed_guess(estimate, known, d, limit), limit)
+        if n is None:
+            raise ConfigError(f"no vibration-free move of {d} mm found within {limit} "
+                              f"control steps; {self.NO_MOVE_ADVICE}")
+        self._linear_lengths[d] = n
+        return n
 
     def _search(self, d: float, room: float | None) -> np.ndarray:
         best = np.zeros(self._search_linear(d, room), dtype=int)
@@ -493,12 +453,12 @@ class OptimalPlanner:
                 # appended give the LP room to stop exactly.
                 for extra in range(3):
                     padded = np.concatenate([seed, np.zeros(extra, dtype=int)])
-                    candidate = self._drop_cruise(padded, len(best) - 1)
+                    candidate = drop_cruise(padded, len(best) - 1)
                     improved = False
                     while (candidate is not None
                            and self._solve(d, candidate, False, room) is not None):
                         best, improved = candidate, True
-                        candidate = self._drop_cruise(best, len(best) - 1)
+                        candidate = drop_cruise(best, len(best) - 1)
                     if improved:
                         break
         x = self._solve(d, best, True, room)
