@@ -175,3 +175,17 @@ def test_fits_the_sample_recording_made_by_feedvib_record(tmp_path, capsys):
     assert s.axis["tau_v_s"].value == pytest.approx(rig.axis.tau_v_s, rel=0.10)
     assert abs(s.sensor.latency_s.value - rig.sensors.camera_latency_s) < 1.0 / 120.0
     assert json.loads(stdout)["validation"]["greybox"]["deflection"] >= 90.0
+
+
+def test_the_loop_order_note_reads_sensibly_when_the_first_order_fit_is_exact():
+    from feedvib.cli.fit_cmds import loop_order_note
+
+    # The virtual rig's drive is fitted exactly to first order: the relative gain of the
+    # second order was printed as "-177737241938947296 %".
+    assert loop_order_note({"chosen": 1, "rss_reduction": -1.8e15}) == \
+        "second order fits no better"
+    assert loop_order_note({"chosen": 2, "rss_reduction": 0.81}) == \
+        "second order removes 81 % of the velocity residual"
+    assert loop_order_note({"chosen": 1, "rss_reduction": 0.9, "rejected": "damped below"}) == \
+        "damped below"
+    assert loop_order_note({"chosen": 1}) == ""

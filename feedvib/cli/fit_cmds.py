@@ -66,6 +66,22 @@ def fit(recordings: tuple[Path, ...], output: Path, modes: str, holdout: float, 
         console.print(f"[yellow]warning:[/] {line}", soft_wrap=True, highlight=False)
 
 
+def loop_order_note(loop: dict[str, Any]) -> str:
+    """The fit summary's word on the velocity loop's order (the fit's ``loop_order`` report).
+
+    A first-order drive fitted exactly (the virtual rig's) leaves a velocity residual near
+    0, so the second order's relative gain is a huge negative number: it "fits no better".
+    """
+    if loop.get("rejected"):
+        return str(loop["rejected"])
+    if "rss_reduction" not in loop:
+        return ""
+    reduction = float(loop["rss_reduction"])
+    if not reduction > 0:
+        return "second order fits no better"
+    return f"second order removes {100 * reduction:.0f} % of the velocity residual"
+
+
 def summary_table(result: FitResult) -> Table:
     """One-screen summary: every parameter with its 95 % interval, then the validation."""
     from rich.table import Table
@@ -82,10 +98,7 @@ def summary_table(result: FitResult) -> Table:
                       f"[{lo * scale:.5g}, {hi * scale:.5g}]")
 
     loop = result.greybox.selection.get("loop_order", {})
-    note = loop.get("rejected") or (
-        f"second order removes {100 * loop['rss_reduction']:.0f} % of the velocity residual"
-        if "rss_reduction" in loop else "")
-    table.add_row("velocity loop", f"order {loop.get('chosen', 1)}", note)
+    table.add_row("velocity loop", f"order {loop.get('chosen', 1)}", loop_order_note(loop))
     row("drive lag τ", s.axis["tau_v_s"], 1000.0, "ms")
     if "tau_accel_s" in s.axis:  # a second-order velocity loop
         row("acceleration lag τ_a", s.axis["tau_accel_s"], 1000.0, "ms")
