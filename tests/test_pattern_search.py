@@ -41,7 +41,7 @@ def test_a_right_guess_costs_two_calls_and_the_first_step_one():
 def test_the_guess_stays_within_the_neighbours_lengths(known, distance, estimate):
     # Lengths of a monotone problem: a longer distance never needs fewer steps.
     ordered = dict(zip(sorted(known), sorted(known.values()), strict=True))
-    guess = bracketed_guess(estimate, ordered, distance, limit=200)
+    guess = bracketed_guess(estimate, ordered, distance)
     below = [n for d, n in ordered.items() if d <= distance]
     above = [n for d, n in ordered.items() if d >= distance]
     assert max(below, default=1) <= guess <= min(above, default=200)

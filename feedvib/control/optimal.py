@@ -429,8 +429,8 @@ class OptimalPlanner:
         limit = 4 * estimate + 80
         known = self._linear_lengths if self.reuse_lengths else {}
         n = fewest_feasible(
-            lambda n: self._solve(d, np.zeros(n, dtype=int), False, room) is not None,
-            bracketed_guess(estimate, known, d, limit), limit)
+            lambda steps: self._solve(d, np.zeros(steps, dtype=int), False, room) is not None,
+            bracketed_guess(estimate, known, d), limit)
         if n is None:
             raise ConfigError(f"no vibration-free move of {d} mm found within {limit} "
                               f"control steps; {self.NO_MOVE_ADVICE}")

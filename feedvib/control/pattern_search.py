@@ -50,21 +50,19 @@ def fewest_feasible(feasible: Callable[[int], bool], guess: int, limit: int) -> 
     return hi
 
 
-def bracketed_guess(estimate: int, known: Mapping[float, int], distance_mm: float,
-                    limit: int) -> int:
+def bracketed_guess(estimate: int, known: Mapping[float, int], distance_mm: float) -> int:
     """``estimate`` kept within the lengths ``known`` for the nearest shorter and longer
-    distances (a longer move needs at least as many steps), and within ``1..limit``.
+    distances (a longer move needs at least as many steps); :func:`fewest_feasible` clips it
+    to its own range.
 
     :param estimate: the first guess, steps.
     :param known: distance (mm) → fewest steps found for it.
     :param distance_mm: the distance searched now.
-    :param limit: the search's limit, steps.
     """
     shorter = [n for solved, n in known.items() if solved <= distance_mm]
     longer = [n for solved, n in known.items() if solved >= distance_mm]
-    low = max(shorter, default=1)
-    high = min(longer, default=limit)
-    return min(max(estimate, low), high, limit)
+    guess = max(estimate, max(shorter, default=1))
+    return min(guess, min(longer, default=guess))
 
 
 def drop_cruise(pattern: np.ndarray, length: int) -> np.ndarray | None:
