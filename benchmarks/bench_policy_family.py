@@ -216,6 +216,7 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
         model = FastRecurrentPPO.load(run_dir / "best_model.zip", device="cpu")
         trained = json.loads((run_dir / "config.json").read_text())["train"]
         key = (trained["feedforward"], trained.get("feedforward_detune"),
+               trained.get("feedforward_residual_mm", 0.0),
                trained.get("settle_damping", 0.0), trained.get("settle_bandwidth_per_s", 0.0),
                trained.get("settle_lead", False))
         if key not in rl_planners:

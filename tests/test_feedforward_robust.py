@@ -1,5 +1,6 @@
 """A residual policy on the robust optimal move (``feedforward=robust``): the plan it plays,
-what that plan leaves on a detuned plant, and the kind reaching the deployed planner."""
+what that plan leaves on a detuned plant, and the kind (its band and allowed residual)
+reaching the deployed planner."""
 
 from __future__ import annotations
 
@@ -95,14 +96,34 @@ def test_robust_plan_rests_on_the_model_and_stays_calm_15_percent_off(
     assert _residual_mm(nominal.commands_mm_s, float(DISTANCES[1]), factor) > tol
 
 
+def test_a_smaller_residual_is_calmer_at_the_band_edges_and_costs_time(
+        robust: MovePlanner) -> None:
+    """``feedforward_residual_mm`` reaches the LP: the plan leaves at most that much at the
+    band's edges (sampled plants), where the default plan leaves more, and it is longer."""
+    calm = MovePlanner(RIG, DISTANCES, kind="robust", detune=0.2, residual_mm=0.005)
+    d = float(DISTANCES[1])
+    strict, default = calm.plan(d), robust.plan(d)
+    for factor in (0.8, 1.2):
+        assert _residual_mm(strict.commands_mm_s, d, factor) <= 0.005 + 1e-6
+    assert max(_residual_mm(default.commands_mm_s, d, f) for f in (0.8, 1.2)) > 0.005
+    assert strict.n_steps >= default.n_steps
+    assert calm.with_command_lead(1).planner.residual_mm == pytest.approx(0.005)
+
+
 def test_planner_for_reads_the_training_settings() -> None:
     assert planner_for(RIG, None) is None
     assert planner_for(RIG, {"feedforward": "none"}) is None
     assert planner_for(RIG, {"feedforward": "optimal"}).kind == "optimal"
     chosen = planner_for(RIG, {"feedforward": "robust", "feedforward_detune": 0.1})
     assert chosen.kind == "robust" and chosen.planner.detune == pytest.approx(0.1)
+    assert chosen.planner.residual_mm == pytest.approx(0.5 * RIG.task.vibration_tol_mm)
+    strict = planner_for(RIG, {"feedforward": "robust", "feedforward_residual_mm": 0.004})
+    assert strict.planner.residual_mm == pytest.approx(0.004)
     with pytest.raises(ConfigError):
         TrainConfig(feedforward="robust", feedforward_detune=0.0).validate()
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(ConfigError, match="feedforward_residual_mm"):
+            TrainConfig(feedforward="robust", feedforward_residual_mm=bad).validate()
 
 
 def test_robust_kind_round_trips_through_the_policy_file(tmp_path: Path) -> None:
@@ -119,7 +140,8 @@ def test_robust_kind_round_trips_through_the_policy_file(tmp_path: Path) -> None
                                batch_size=100, n_epochs=1, lstm_hidden_size=16, net_arch=[16],
                                eval_every_steps=200, eval_episodes=4,
                                checkpoint_every_steps=200, plot_moves=0, feedforward_grid=2,
-                               feedforward="robust", feedforward_detune=0.1),
+                               feedforward="robust", feedforward_detune=0.1,
+                               feedforward_residual_mm=0.01),
                    rig=RIG.replace(randomize=dataclasses.replace(reference_rig().randomize)),
                    progress=False)
     assert result.planning_s > 0
@@ -131,7 +153,10 @@ def test_robust_kind_round_trips_through_the_policy_file(tmp_path: Path) -> None
     assert deployed.planner.kind == "robust"
     assert isinstance(deployed.planner.planner, RobustOptimalPlanner)
     assert deployed.planner.planner.detune == pytest.approx(0.1)
+    assert deployed.planner.planner.residual_mm == pytest.approx(0.01)
     teacher = deployed_teacher(load_policy(run), RIG)
     assert teacher.planner.kind == "robust" and teacher.planner.detune == pytest.approx(0.1)
+    assert teacher.planner.planner.residual_mm == pytest.approx(0.01)
     env = distil_env(load_policy(run), RIG, n_envs=2, seed=0)
     assert env.planner.kind == "robust" and env.planner.detune == pytest.approx(0.1)
+    assert env.planner.planner.residual_mm == pytest.approx(0.01)

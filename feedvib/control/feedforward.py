@@ -115,6 +115,8 @@ class MovePlanner:
         :class:`~feedvib.control.optimal.OptimalPlanner`, ``robust`` with
         :class:`~feedvib.control.robust_optimal.RobustOptimalPlanner` at ``detune``.
     :param detune: the robust plan's relative frequency half-band (``robust`` only).
+    :param residual_mm: the vibration the robust plan may leave at the band's sampled plants,
+        mm (``robust`` only; None: the planner's default, half the task's tolerance).
     :param settle: the gains of the regulator that damps what a plan leaves ringing once it
         has ended (:mod:`feedvib.control.settle`); None: the policy's correction alone.
     :param command_lead_cycles: PLC cycles from the state a command answers to the cycle
@@ -127,15 +129,17 @@ class MovePlanner:
     def __init__(self, config: RigConfig, distance_grid_mm: np.ndarray | None = None,
                  snap_mm: float = 1e-3, kind: str = "optimal",
                  detune: float = DEFAULT_DETUNE, settle: SettleGains | None = None,
-                 command_lead_cycles: int = 0) -> None:
+                 command_lead_cycles: int = 0, residual_mm: float | None = None) -> None:
         if kind not in PLAN_KINDS:
             raise ConfigError(f"plan kind must be one of {', '.join(PLAN_KINDS)}, got {kind!r}")
         self.config = config
         self.kind = kind
         self.detune = float(detune)
+        self.residual_mm = residual_mm
         self.settle = settle
-        self.planner: OptimalPlanner = (RobustOptimalPlanner(config, detune=self.detune)
-                                        if kind == "robust" else OptimalPlanner(config))
+        self.planner: OptimalPlanner = (
+            RobustOptimalPlanner(config, detune=self.detune, residual_mm=residual_mm)
+            if kind == "robust" else OptimalPlanner(config))
         self.solve_s = 0.0
         """Wall time spent solving plans so far, s (a robust plan takes about a second)."""
         self.grid_mm = None if distance_grid_mm is None else np.sort(np.abs(distance_grid_mm))
@@ -172,7 +176,7 @@ class MovePlanner:
             extra_s = (lead_cycles - self.command_lead_cycles) * self.config.timing.plc_cycle_s
             settle = dataclasses.replace(settle, lead_s=settle.lead_s + extra_s)
         other = MovePlanner(self.config, self.grid_mm, self.snap_mm, self.kind, self.detune,
-                            settle, lead_cycles)
+                            settle, lead_cycles, self.residual_mm)
         return other
 
     def key(self, distance_mm: float) -> float:
@@ -235,6 +239,8 @@ def planner_for(config: RigConfig, train: Mapping[str, Any] | None,
         return None
     # Only robust plans read the detune; files from before it was a setting are never robust.
     detune = settings.get("feedforward_detune", DEFAULT_DETUNE)
+    # 0 (and files from before the setting): the robust planner's own default.
+    residual = float(settings.get("feedforward_residual_mm", 0.0)) or None
     # Files from before the settle regulator have no gains: it stays off for them.
     damping = float(settings.get("settle_damping", 0.0))
     settle = (SettleGains.for_model(config, damping,
@@ -242,7 +248,7 @@ def planner_for(config: RigConfig, train: Mapping[str, Any] | None,
                                     bool(settings.get("settle_lead", False)))
               if damping > 0 else None)
     return MovePlanner(config, distance_grid_mm, kind=kind, detune=float(detune),
-                       settle=settle)
+                       settle=settle, residual_mm=residual)
 
 
 def distance_grid_mm(config: RigConfig, n: int) -> np.ndarray:

@@ -65,8 +65,9 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
     from feedvib.control.feedforward import distance_grid_mm
     from feedvib.train.settle_choice import choose_feedforward
 
-    key = (rig, config.feedforward_detune, config.feedforward_grid,
-           config.feedforward_choice_moves, config.feedforward_choice_slack, config.eval_seed)
+    key = (rig, config.feedforward_detune, config.feedforward_residual_mm,
+           config.feedforward_grid, config.feedforward_choice_moves,
+           config.feedforward_choice_slack, config.eval_seed)
     if key in _CHOICES:
         choice = dataclasses.replace(_CHOICES[key], planning_s=0.0, choosing_s=0.0,
                                      reused=True)
@@ -75,7 +76,8 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
                                     distance_grid_mm(rig, config.feedforward_grid),
                                     n_moves=config.feedforward_choice_moves,
                                     seed=config.eval_seed,
-                                    slack=config.feedforward_choice_slack)
+                                    slack=config.feedforward_choice_slack,
+                                    residual_mm=config.feedforward_residual_mm or None)
         if len(_CHOICES) >= _CHOICES_KEPT:
             _CHOICES.pop(next(iter(_CHOICES)))
         _CHOICES[key] = choice

@@ -74,6 +74,13 @@ class TrainConfig:
     default grid); deployed, one per move before the loop. At 0.1 the policy was slower on the
     slow axes (4.1 Hz: 1.46× against 1.37× the limit) and settled 38–58 % of the moves at
     −20 % on three of four axes, where at 0.2 it settled all of them."""
+    feedforward_residual_mm: float = 0.0
+    """The vibration the robust plan may leave at the plants it samples over ±
+    ``feedforward_detune``, mm; 0: half the task's vibration tolerance (0.025 mm). Smaller
+    buys calm with the frequencies off at the price of time with them right: on three family
+    axes, planned on the fitted surrogate, 0.005 mm left 0.004–0.008 mm at ±20 % (0.019–0.025 at
+    the default) and took 1.04–1.19× the limit at nominal (1.02–1.15×). Used wherever the
+    robust plan is (``feedforward=robust``, and ``auto``'s robust candidate)."""
     feedforward_choice_moves: int = 64
     """With ``feedforward=auto``: seeded moves per candidate and frequency shift that the
     choice simulates on the model (``eval_seed``)."""
@@ -276,7 +283,7 @@ class TrainConfig:
         if not 0.0 < self.feedforward_detune < 1.0:
             raise ConfigError(f"feedforward_detune must be in (0, 1), got "
                               f"{self.feedforward_detune}")
-        for name in ("settle_damping", "settle_bandwidth_per_s"):
+        for name in ("settle_damping", "settle_bandwidth_per_s", "feedforward_residual_mm"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be a finite number ≥ 0, got {value}")

@@ -160,7 +160,8 @@ def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ..
 def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
                        n_moves: int = CHOICE_MOVES, seed: int = 0,
                        log: Callable[[str], None] | None = None,
-                       slack: float = DEFAULT_SLACK) -> FeedforwardChoice:
+                       slack: float = DEFAULT_SLACK, residual_mm: float | None = None
+                       ) -> FeedforwardChoice:
     """The plan (and settle gains) a policy trained for ``rig`` should correct.
 
     :param rig: the model (the rig or surrogate the policy is trained for).
@@ -172,10 +173,12 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
     :param log: called with one line per candidate (None: quiet).
     :param slack: candidates within this fraction of the fastest nominal median (or
         :data:`NOMINAL_SLACK_STEPS` control steps, if more) count as fast.
+    :param residual_mm: the robust move's allowed vibration at its sampled plants, mm (None:
+        the planner's default).
     """
     started = time.perf_counter()
     shifts = choice_shifts(detune)
-    robust = MovePlanner(rig, grid_mm, kind="robust", detune=detune)
+    robust = MovePlanner(rig, grid_mm, kind="robust", detune=detune, residual_mm=residual_mm)
     robust.plan_all(grid_mm)
     optimal = MovePlanner(rig, grid_mm, kind="optimal")
     optimal.plan_all(grid_mm)
