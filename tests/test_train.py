@@ -288,3 +288,19 @@ def test_plan_rig_plans_on_the_model_while_the_episodes_run_on_another_plant(
     assert recorded["modes"][0]["freq_hz"] == pytest.approx(12.0)
     with pytest.raises(ConfigError, match="plan_rig"):
         train(config, resume=True, plan_rig=model_rig)
+
+
+def test_help_names_the_defaults_that_apply(capsys: pytest.CaptureFixture[str]) -> None:
+    """The help's bracketed defaults are the settings' own (it once said 300000 steps
+    while a run trained 600000)."""
+    from feedvib.onaxis.options import OnAxisOptions
+
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--help"])
+        raise SystemExit(0)  # main returns where the help ends without an exit
+    assert not exc.value.code
+    text = " ".join(capsys.readouterr().out.split())
+    defaults = TrainConfig()
+    assert f"[{defaults.total_steps};" in text
+    assert f"per round, {OnAxisOptions.steps_per_round}]" in text
+    assert f"[{defaults.n_envs}]" in text
