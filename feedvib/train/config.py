@@ -77,10 +77,11 @@ class TrainConfig:
     feedforward_residual_mm: float = 0.0
     """The vibration the robust plan may leave at the plants it samples over ±
     ``feedforward_detune``, mm; 0: half the task's vibration tolerance (0.025 mm). Smaller
-    buys calm with the frequencies off at the price of time with them right: on three family
-    axes, planned on the fitted surrogate, 0.005 mm left 0.004–0.008 mm at ±20 % (0.019–0.025 at
-    the default) and took 1.04–1.19× the limit at nominal (1.02–1.15×). Used wherever the
-    robust plan is (``feedforward=robust``, and ``auto``'s robust candidate)."""
+    buys calm with the frequencies off at the price of time with them right: with
+    ``feedforward=robust`` and 0.005 the policy left 0.004–0.012 mm at ±20 % on the family's
+    axes 16–23 (the default recipe: 0.005–0.19 mm) and took 1.00–1.45× the limit at nominal
+    (1.00–1.07×; README, "Calm at ±20 %"). Used wherever the robust plan is
+    (``feedforward=robust``, and ``auto``'s robust candidate)."""
     feedforward_choice_moves: int = 64
     """With ``feedforward=auto``: seeded moves per candidate and frequency shift that the
     choice simulates on the model (``eval_seed``)."""
