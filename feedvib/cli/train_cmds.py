@@ -18,15 +18,17 @@ _DEFAULTS = TrainConfig()
 @rig_option
 @click.option("--surrogate", "surrogate_path", type=click.Path(path_type=Path), default=None,
               help="Surrogate file from `feedvib fit` (its uncertainty is randomised over).")
-@click.option("--steps", type=int, default=None, help=f"Env steps to train for [{_DEFAULTS.total_steps}; "
-              f"--ads: per round, {OnAxisOptions.steps_per_round}].")
+@click.option("--steps", type=int, default=None,
+              help=f"Env steps to train for [{_DEFAULTS.total_steps}; --ads: per round, "
+                   f"{OnAxisOptions.steps_per_round}].")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
 @click.option("-o", "--output", "run_dir", type=click.Path(file_okay=False, path_type=Path),
               required=True, help="Run folder (models, checkpoints, eval.csv, tb/, plots).")
 @click.option("--resume", is_flag=True, help="Continue the run in -o from its last checkpoint.")
 @click.option("--algo", type=click.Choice(ALGOS), default="ppo-lstm", show_default=True,
               help="ppo-lstm (recurrent) or a frame-stacked SB3 baseline.")
-@click.option("--n-envs", type=int, default=None, help=f"Rigs simulated in parallel [{_DEFAULTS.n_envs}].")
+@click.option("--n-envs", type=int, default=None,
+              help=f"Rigs simulated in parallel [{_DEFAULTS.n_envs}].")
 @click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
               help="Any other training setting (a TrainConfig field), e.g. --set gamma=0.99.")
 @click.option("--init", "init", type=click.Path(path_type=Path), default=None,
