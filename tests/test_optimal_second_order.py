@@ -70,3 +70,40 @@ def test_robust_move_on_a_second_order_loop_is_calm_off_the_model():
         states = simulate_commands(model_plant(shifted), m.commands_mm_s, tail_steps=50)[0]
         residual[name] = np.abs(mode_deflection(states[m.n_steps:], 1)).max()
     assert residual["robust"] < 0.5 * residual["nominal"]
+
+
+def test_robust_move_on_a_slow_second_order_axis_is_as_short_as_feasible():
+    """A 4.1 Hz, ζ 0.006 mode on a 10.3 + 4.2 ms loop (family axis 102): HiGHS's interior
+    point gave up on some of these LPs ("numerical difficulties"), which counted as
+    infeasible, so feasibility was not monotone in N and the search returned 143 steps where
+    68 are feasible. The dual simplex decides those now."""
+    cfg = second_order(0.00416, tau_v_s=0.0103, accel_limit_mm_s2=9300.0)
+    cfg = cfg.replace(modes=(dataclasses.replace(cfg.modes[0], freq_hz=4.138,
+                                                 damping=0.0057),))
+    planner = RobustOptimalPlanner(cfg, detune=0.2)
+    move = planner.solve(363.7, room_mm=364.7)
+    assert move.n_steps <= 72
+    assert planner._solve(363.7, np.zeros(move.n_steps - 4, dtype=int), False, 364.7) is None
+    assert_rest_at(cfg, move.commands_mm_s, 363.7, tol_mm=2e-3)
+
+
+def test_the_dual_simplex_decides_where_the_interior_point_gives_up(monkeypatch):
+    import scipy.optimize
+
+    from feedvib.control import lp
+
+    calls = []
+    real = scipy.optimize.linprog
+
+    def linprog(cost, method, **problem):
+        calls.append(method)
+        if method == "highs-ipm":
+            return scipy.optimize.OptimizeResult(status=4, x=None)
+        return real(cost, method=method, **problem)
+
+    monkeypatch.setattr(scipy.optimize, "linprog", linprog)
+    # min x0 + x1 with x0 + x1 ≥ 1, x0 = 0.25, 0 ≤ x ≤ 1: x = (0.25, 0.75).
+    result = lp.solve_lp(np.ones(2), -np.ones((1, 2)), np.array([-1.0]),
+                         np.array([[1.0, 0.0]]), np.array([0.25]), [(0, 1), (0, 1)])
+    assert calls == ["highs-ipm", "highs-ds"]
+    assert result.status == 0 and np.allclose(result.x, [0.25, 0.75])

@@ -11,7 +11,7 @@ how many leading cycles saturate and in which direction — every state is an af
 of the commands (tabulated powers of each regime's exact zero-order-hold transition), and the
 pattern itself is a set of linear inequalities (``|u − v| ≤ a_max·τ`` in lag cycles,
 ``±(u − v) > a_max·τ`` in saturated ones). So for a fixed N and pattern, "reach rest at the
-target" is a linear feasibility problem (HiGHS via ``scipy.optimize.linprog``).
+target" is a linear feasibility problem (HiGHS, :mod:`feedvib.control.lp`).
 
 Friction. The plant's Coulomb friction is ``sign(u)·min(coulomb, |u|/τ)``. Commands are kept
 beyond the stiction band ``coulomb·τ`` and in the move's direction, so the friction is the
@@ -51,10 +51,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize
-import scipy.sparse
 
 from feedvib.config import RigConfig
+from feedvib.control.lp import solve_lp
 from feedvib.control.moves import model_params, model_plant, shaped_move, simulate_commands
 from feedvib.control.optimal_envelope import EnvelopeLimits
 from feedvib.control.pattern_search import bracketed_guess, drop_cruise, fewest_feasible
@@ -321,11 +320,7 @@ class OptimalPlanner:
             b_lazy = np.array(lazy_b)
         while True:
             self.lp_solves += 1
-            result = scipy.optimize.linprog(
-                cost, A_ub=scipy.sparse.csr_matrix(a_ub), b_ub=b_ub,
-                A_eq=scipy.sparse.csr_matrix(a_eq), b_eq=b_eq, bounds=bounds,
-                # The interior-point solver is 3–5× faster than simplex on these dense LPs.
-                method="highs-ipm")
+            result = solve_lp(cost, a_ub, b_ub, a_eq, b_eq, bounds)
             if result.status != 0:
                 return None
             # Constraint generation: a solution that keeps every lazy row solves the whole
