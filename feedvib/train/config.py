@@ -80,7 +80,7 @@ class TrainConfig:
     buys calm with the frequencies off at the price of time with them right: with
     ``feedforward=robust`` and 0.005 the policy left 0.004–0.012 mm at ±20 % on the family's
     axes 16–23 (the default recipe: 0.005–0.19 mm) and took 1.00–1.45× the limit at nominal
-    (1.00–1.07×; README, "Calm at ±20 %"). Used wherever the robust plan is
+    (0.99–1.07×; README, "Calm at ±20 %"). Used wherever the robust plan is
     (``feedforward=robust``, and ``auto``'s robust candidate)."""
     feedforward_choice_moves: int = 64
     """With ``feedforward=auto``: seeded moves per candidate and frequency shift that the
