@@ -8,8 +8,7 @@ from pathlib import Path
 import click
 
 from feedvib.cli._common import console, emit_json, json_option, rig_option
-from feedvib.onaxis.options import OnAxisOptions
-from feedvib.train.config import ALGOS, TrainConfig
+from feedvib.train.config import ALGOS, ON_AXIS_ROUND_STEPS, TrainConfig
 
 _DEFAULTS = TrainConfig()
 
@@ -20,7 +19,7 @@ _DEFAULTS = TrainConfig()
               help="Surrogate file from `feedvib fit` (its uncertainty is randomised over).")
 @click.option("--steps", type=int, default=None,
               help=f"Env steps to train for [{_DEFAULTS.total_steps}; --ads: per round, "
-                   f"{OnAxisOptions.steps_per_round}].")
+                   f"{ON_AXIS_ROUND_STEPS}].")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
 @click.option("-o", "--output", "run_dir", type=click.Path(file_okay=False, path_type=Path),
               required=True, help="Run folder (models, checkpoints, eval.csv, tb/, plots).")

@@ -12,6 +12,7 @@ from typing import Any, Literal
 from feedvib.config import RigConfig
 from feedvib.errors import ConfigError
 from feedvib.evaluate.runner import RunnerSettings
+from feedvib.train.config import ON_AXIS_ROUND_STEPS
 
 Progress = Callable[[dict[str, Any]], None]
 """Called with dicts: ``event`` ``move`` (round, move, moves, success, settling_s,
@@ -55,7 +56,7 @@ class OnAxisOptions:
     """Axis time budget, minutes (None: no limit but ``rounds``)."""
     moves_per_round: int = 10
     """Moves per stint on the axis."""
-    steps_per_round: int = 150_000
+    steps_per_round: int = ON_AXIS_ROUND_STEPS
     """Simulated training steps per round."""
     seed: int = 0
     resume: bool = False

@@ -31,6 +31,11 @@ ALGOS = ("ppo-lstm", "ppo", "sac", "ddpg")
 SB3 baselines for the comparison the paper mentions."""
 
 
+ON_AXIS_ROUND_STEPS = 150_000
+"""Simulated training steps per round of ``train --ads`` (``OnAxisOptions.steps_per_round``);
+here, where the CLI's help can name it without importing the on-axis machinery."""
+
+
 @dataclass
 class TrainConfig:
     """Settings of one training run."""
