@@ -5,7 +5,7 @@ HiGHS's interior point is 3–5× faster than its simplex on the planners' dense
 badly conditioned ones (the robust move of a slow, lightly damped axis with a second-order
 velocity loop, after rounds of added rows) it stops with "numerical difficulties". Taken as
 "infeasible", that made feasibility non-monotone in the move length, and the length search
-then found moves up to 2.5× longer than needed (166 steps where 68 are feasible).
+then found moves up to 2.5× longer than needed (143–176 steps where 68–71 are feasible).
 """
 
 from __future__ import annotations
