@@ -138,3 +138,37 @@ def test_shaped_trapezoids_settle_where_shaped_steps_do_not():
     assert settled["zv"] == 3 and settled["zvd"] == 3
     assert settled["zv-step"] < 3
     assert isinstance(make_policy("zvd", cfg), ProfileShaperPolicy)
+
+
+@pytest.mark.parametrize("kind", ["zv", "ei", "trapezoid"])
+def test_the_secant_trim_lands_where_the_bracketing_one_does(kind, monkeypatch):
+    """The trim's two paths (secant steps first, Brent on a bracket when they fail) give
+    the same move within 1e-6 mm/s, and both end within 1e-9 mm of the target."""
+    from feedvib.control import moves
+
+    cfg = _rig()
+    policy = ProfileShaperPolicy(cfg, kind)
+    accel, taps = policy.accel_mm_s2, policy.taps
+    plant = model_plant(cfg)
+    calls = {"n": 0}
+    simulate = moves.simulate_commands
+
+    def counted(*args, **kwargs):
+        calls["n"] += 1
+        return simulate(*args, **kwargs)
+
+    monkeypatch.setattr(moves, "simulate_commands", counted)
+    for distance in (3.0, -57.0, 350.0):
+        calls["n"] = 0
+        secant = profile_move(cfg, distance, accel, taps, plant)
+        secant_sims = calls["n"]
+        with monkeypatch.context() as only_brent:
+            only_brent.setattr(moves, "SECANT_STEPS", 0)
+            calls["n"] = 0
+            brent = profile_move(cfg, distance, accel, taps, plant)
+            brent_sims = calls["n"]
+        assert len(secant) == len(brent)
+        np.testing.assert_allclose(secant, brent, rtol=0, atol=1e-6)
+        for commands in (secant, brent):
+            assert simulate(plant, commands)[0, -1, 0] == pytest.approx(distance, abs=1e-9)
+        assert secant_sims < brent_sims

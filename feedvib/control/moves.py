@@ -197,6 +197,10 @@ def model_plant(config: RigConfig, params: PlantBatchParams | None = None) -> Ba
     return plant
 
 
+SECANT_STEPS = 4
+"""Secant steps :func:`trim_to_distance` tries before it brackets the distance."""
+
+
 def simulate_commands(plant: BatchPlant, commands_mm_s: np.ndarray, tail_steps: int = 15,
                       start_mm: float = 0.0) -> np.ndarray:
     """Run a command sequence on every rig of a plant, from rest at ``start_mm``.
@@ -222,12 +226,15 @@ def trim_to_distance(build: Callable[[float], np.ndarray], distance_mm: float,
 
     Friction and the acceleration limit make the displacement differ from ``Σ cmd·Δ`` (by
     up to a few mm for a move at 400 mm/s); it is continuous and monotone in the nominal
-    distance, so a bracketing root finder (Brent) on the model converges in a few
-    simulations.
+    distance and, between the steps where the profile's shape changes, linear in it. So
+    secant steps from ``d' = d`` (slope 1 at first) usually land within ``tol_mm`` in 2–3
+    simulations of the model; when they do not, a bracketing root finder (Brent) takes
+    over (8–10 simulations).
 
     :param build: nominal distance (> 0) → command sequence.
     :param distance_mm: the signed distance the model must travel.
     :param plant: the one-rig model (see :func:`model_plant`).
+    :param tol_mm: the final position error allowed, mm.
     :raises ConfigError: no nominal distance reaches it (a broken model).
     """
     if distance_mm == 0:
@@ -238,6 +245,21 @@ def trim_to_distance(build: Callable[[float], np.ndarray], distance_mm: float,
     def error(nominal: float) -> float:
         return sign * float(simulate_commands(plant, build(sign * nominal))[0, -1, 0]) - d
 
+    nominal, miss = d, error(d)
+    slope = 1.0
+    for _ in range(SECANT_STEPS):
+        if abs(miss) <= tol_mm:
+            return build(sign * nominal)
+        step = -miss / slope
+        if not (math.isfinite(step) and 0.5 * d < nominal + step < 1.5 * d + 20.0):
+            break
+        following = error(nominal + step)
+        slope = (following - miss) / step
+        nominal, miss = nominal + step, following
+        if not slope > 0:  # monotone: a flat or falling secant means a kink, bracket it
+            break
+    if abs(miss) <= tol_mm:
+        return build(sign * nominal)
     low, high = 0.5 * d, 1.5 * d + 20.0
     if not error(low) < 0 < error(high):
         raise ConfigError(f"could not plan a move of {distance_mm} mm on the model: the "
