@@ -56,6 +56,7 @@ from feedvib.config import RigConfig
 from feedvib.control.optimal import OptimalPlanner
 from feedvib.control.robust_optimal import RobustOptimalPlanner
 from feedvib.control.settle import SettleGains, SettleRegulator
+from feedvib.control.shaped_plan import SHAPED_PLAN_KINDS, ShapedPlanner
 from feedvib.errors import ConfigError
 from feedvib.task import (
     DEFLECTION_SCALE_MM,
@@ -73,9 +74,10 @@ N_FEATURES = len(FEATURE_NAMES)
 LIMIT_MARGIN_MM = 1.0
 """Plans assume the target lies this far inside a soft limit (the observation does not say
 where the move is; see :class:`~feedvib.control.policies.OptimalPolicy`)."""
-PLAN_KINDS = ("optimal", "robust")
-"""What a plan is: the time-optimal move on the model, or the robust optimal move (at rest
-on the model, calm on plants with the frequencies off by up to ± the detune)."""
+PLAN_KINDS = ("optimal", "robust", *SHAPED_PLAN_KINDS)
+"""What a plan is: the time-optimal move on the model, the robust optimal move (at rest
+on the model, calm on plants with the frequencies off by up to ± the detune), or a shaper's
+trapezoid (:mod:`feedvib.control.shaped_plan`)."""
 DEFAULT_DETUNE = 0.2
 """The robust plan's relative frequency half-band unless a policy's settings say otherwise
 (``TrainConfig.feedforward_detune``)."""
@@ -113,7 +115,8 @@ class MovePlanner:
     :param snap_mm: how close a distance must be to a grid value to share its plan.
     :param kind: one of :data:`PLAN_KINDS`: ``optimal`` plans with
         :class:`~feedvib.control.optimal.OptimalPlanner`, ``robust`` with
-        :class:`~feedvib.control.robust_optimal.RobustOptimalPlanner` at ``detune``.
+        :class:`~feedvib.control.robust_optimal.RobustOptimalPlanner` at ``detune``, a
+        shaper's name (``zv`` …) with :class:`~feedvib.control.shaped_plan.ShapedPlanner`.
     :param detune: the robust plan's relative frequency half-band (``robust`` only).
     :param residual_mm: the vibration the robust plan may leave at the band's sampled plants,
         mm (``robust`` only; None: the planner's default, half the task's tolerance).
@@ -137,9 +140,14 @@ class MovePlanner:
         self.detune = float(detune)
         self.residual_mm = residual_mm
         self.settle = settle
-        self.planner: OptimalPlanner = (
-            RobustOptimalPlanner(config, detune=self.detune, residual_mm=residual_mm)
-            if kind == "robust" else OptimalPlanner(config))
+        self.planner: OptimalPlanner
+        if kind == "robust":
+            self.planner = RobustOptimalPlanner(config, detune=self.detune,
+                                                residual_mm=residual_mm)
+        elif kind in SHAPED_PLAN_KINDS:
+            self.planner = ShapedPlanner(config, kind)
+        else:
+            self.planner = OptimalPlanner(config)
         self.solve_s = 0.0
         """Wall time spent solving plans so far, s (a robust plan takes about a second)."""
         self.grid_mm = None if distance_grid_mm is None else np.sort(np.abs(distance_grid_mm))

@@ -20,10 +20,11 @@ from typing import Any
 
 from feedvib.errors import ConfigError, InputError
 
-FEEDFORWARD_KINDS = ("none", "optimal", "robust", "auto")
-"""Feed-forwards a policy can correct (:mod:`feedvib.control.feedforward`); ``auto`` is
-resolved to ``optimal`` with settle gains or ``robust`` when a run starts
-(:mod:`feedvib.train.settle_choice`)."""
+FEEDFORWARD_KINDS = ("none", "optimal", "robust", "zv", "mzv", "zvd", "ei", "auto")
+"""Feed-forwards a policy can correct (:mod:`feedvib.control.feedforward`; the shapers'
+names are :data:`feedvib.control.shaped_plan.SHAPED_PLAN_KINDS`, spelled out here so that
+the settings load without numpy); ``auto`` is resolved to one of the others when a run
+starts (:mod:`feedvib.train.settle_choice`)."""
 BEST_BY = ("return", "success")
 """How a run's evaluations are ranked for ``best_model.zip`` (``TrainConfig.best_by``)."""
 ALGOS = ("ppo-lstm", "ppo", "sac", "ddpg")
@@ -57,17 +58,18 @@ class TrainConfig:
     """Rigs simulated in parallel (one numpy call per step)."""
     feedforward: str = "auto"
     """``auto`` (default): the plan is chosen per model when the run starts
-    (:func:`feedvib.train.settle_choice.choose_feedforward`): the robust optimal move, or the
-    time-optimal move followed by the settle regulator, whichever settles every simulated
-    move of the model at frequency shifts up to ± ``feedforward_detune`` and is faster on the
+    (:func:`feedvib.train.settle_choice.choose_feedforward`): the robust optimal move, the
+    time-optimal move followed by the settle regulator, or a shaper's trapezoid, whichever
+    settles every simulated move of the model at frequency shifts up to ± ``feedforward_detune`` and is faster on the
     model; the run's ``config.json`` keeps the choice (``feedforward``, ``settle_damping``,
     ``settle_bandwidth_per_s``) and ``feedforward_choice.json`` every candidate's numbers.
     ``robust``: the policy corrects the robust optimal move planned on its model
     (:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`: at rest on the model and
     calm with the frequencies off by ± ``feedforward_detune``), see
     :mod:`feedvib.control.feedforward`; ``optimal``: the time-optimal move on the model (the
-    rig or surrogate); ``none``: it commands the axis alone, as in the paper. ``ppo-lstm``
-    only: the frame-stacked baselines command alone. On the eight family axes (seed 0)
+    rig or surrogate); ``zv``, ``mzv``, ``zvd``, ``ei``: that shaper's trapezoid planned on
+    the model (:mod:`feedvib.control.shaped_plan`); ``none``: it commands the axis alone, as
+    in the paper. ``ppo-lstm`` only: the frame-stacked baselines command alone. On the eight family axes (seed 0)
     ``robust`` settled every move at ±20 % (``optimal``: 52 % and 2 % on two axes) at
     1.03–1.37× the limit (``optimal``: 1.00–1.29×); ``auto`` chose the regulator on six of
     them and settled every move nominal and at ±20 % at 1.00–1.04× (two seeds)."""

@@ -1,6 +1,6 @@
 """``feedforward=auto``: which plan a residual policy corrects, chosen by simulating the model.
 
-Two ways to stay calm when the true frequencies are off the model's:
+Three ways to stay calm when the true frequencies are off the model's:
 
 * the robust optimal move (:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`),
   open loop, calm over ± the detune by construction; it costs time on slow, lightly damped
@@ -8,11 +8,16 @@ Two ways to stay calm when the true frequencies are off the model's:
 * the time-optimal move on the model followed by the settle regulator
   (:mod:`feedvib.control.settle`), which damps what the move left ringing; as fast as the
   optimal move where the model is right, but only as good as the feedback loop's delay lets
-  it be (it destabilised the family's 13–23 Hz axes).
+  it be (it destabilised the family's 13–23 Hz axes);
+* a shaper's trapezoid (:mod:`feedvib.control.shaped_plan`), open loop; the way out where
+  the band runs past the control rate's Nyquist frequency, no regulator settles and the
+  robust move has to leave every sampled plant calm (family axis 175, 24.6 Hz: ZV 0.77 s
+  on the model, the robust move 0.82 s).
 
-:func:`choose_feedforward` plays each candidate (the robust move, and the optimal move with
+:func:`choose_feedforward` plays each candidate (the robust move, the optimal move with
 each regulator gain of :data:`DAMPING_CANDIDATES` × :data:`BANDWIDTH_CANDIDATES_PER_S`,
-without and, where the sampling allows it, with the lead over the loop's delay) on
+without and, where the sampling allows it, with the lead over the loop's delay, and the
+trapezoids of :data:`~feedvib.control.shaped_plan.SHAPED_PLAN_KINDS`) on
 the same seeded moves of the model with its mode frequencies scaled over
 :func:`choice_shifts` and keeps, among the candidates that settle at least
 :data:`SUCCESS_FLOOR` of the moves at every shift and are about as fast as the fastest of
@@ -33,6 +38,7 @@ import numpy as np
 from feedvib.config import RandomizeParams, RigConfig
 from feedvib.control.feedforward import MovePlanner
 from feedvib.control.settle import SettleGains, lead_is_usable
+from feedvib.control.shaped_plan import SHAPED_PLAN_KINDS
 
 DAMPING_CANDIDATES = (0.05, 0.1, 0.2, 0.3, 0.4)
 """Damping ratios the regulator may add (0.1–0.4 worked on the family's 4–10 Hz axes; 0.5
@@ -59,7 +65,7 @@ class CandidateResult:
     """One candidate's moves on the model at each shift."""
 
     kind: str
-    """The plan: ``robust`` or ``optimal``."""
+    """The plan: ``robust``, ``optimal`` or a shaper (:data:`SHAPED_PLAN_KINDS`)."""
     settle_damping: float
     """Damping the regulator adds (0: no regulator)."""
     settle_bandwidth_per_s: float
@@ -201,10 +207,17 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
             for bandwidth in BANDWIDTH_CANDIDATES_PER_S:
                 gains = SettleGains.for_model(rig, damping, bandwidth, lead)
                 run(optimal.with_settle(gains), damping, bandwidth, lead)
+    # Planned as the moves need them: a trapezoid that fails at the first shift played
+    # is not planned for the whole grid.
+    shaped = [MovePlanner(rig, grid_mm, kind=kind) for kind in SHAPED_PLAN_KINDS]
+    for trapezoid in shaped:
+        run(trapezoid, 0.0, 0.0, False)
     candidates = [r for r, _ in results]
     chosen, planner = results[pick_candidate(candidates, slack, rig.timing.control_step_s)]
+    planner.plan_all(grid_mm)
     return FeedforwardChoice(chosen, planner, candidates,
-                             robust.solve_s + optimal.solve_s, time.perf_counter() - started)
+                             robust.solve_s + optimal.solve_s + sum(p.solve_s for p in shaped),
+                             time.perf_counter() - started)
 
 
 def pick_candidate(candidates: Sequence[CandidateResult], slack: float, step_s: float) -> int:
