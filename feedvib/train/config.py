@@ -253,13 +253,17 @@ class TrainConfig:
     floor the plan alone (step 0: 93 % of the validation moves, those on a detuned plant
     failing) outranked every trained model on the 12.9 Hz family rig by half a step of mean
     return."""
-    best_final_error_mm: float = 0.1
+    best_final_error_mm: float = 0.05
     """With ``best_by=return``: among the evaluations at ``best_success_floor``, those whose
     moves stop further than this from their targets on average (mm) rank below every one that
     stops closer. Why: the goal's position tolerance is 1 % of the distance, and the return
     rewards entering it early, so a model that brakes short of the target by a few tenths of
     a millimetre outranked the plan alone (0.37 mm mean on the 22.6 Hz family rig, 0.38 mm in
-    a ``make demo``); a machine tool expects its target."""
+    a ``make demo``); a machine tool expects its target. Half the 0.1 mm a user should get on
+    the true plant: with 0.1 the 24.8 Hz axis 72 kept a model at 0.090 mm on the validation
+    moves, 0.101 mm on the true plant, for a mean return 0.01 step better than the plan's;
+    0.05 keeps one at 0.010 mm and the same return, and changes nothing in 48 other family
+    runs."""
     checkpoint_every_steps: int = 60_000
     """Save a resumable checkpoint every this many steps."""
     torch_threads: int = 1
