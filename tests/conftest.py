@@ -1,4 +1,5 @@
-"""Test-wide settings: a non-interactive plotting backend and one BLAS thread."""
+"""Test-wide settings: a non-interactive plotting backend, one BLAS thread, no terminal size
+from the environment."""
 
 from __future__ import annotations
 
@@ -10,6 +11,11 @@ import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("FEEDVIB_BLAS_THREADS", "1")
+# The CLI's console takes its width from COLUMNS when the process starts; pytest-xdist's
+# workers start with COLUMNS=80, a shell may export its own. The tests that need a width
+# set it themselves.
+os.environ.pop("COLUMNS", None)
+os.environ.pop("LINES", None)
 
 
 @pytest.fixture
