@@ -175,6 +175,29 @@ def test_serve_on_a_busy_port_exits_2(capsys: pytest.CaptureFixture[str]) -> Non
     assert plc.address in one_error_line(err)
 
 
+def test_a_plc_stopped_before_its_accept_loop_starts_leaves_no_thread_error(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fault injection: the ADS thread is held back until stop() has closed the socket (as
+    a busy machine did under two test workers); the thread then ends quietly."""
+    import threading
+
+    from feedvib.rig import plc as plc_module
+
+    errors: list[BaseException] = []
+    release = threading.Event()
+    monkeypatch.setattr(threading, "excepthook", lambda args: errors.append(args.exc_value))
+    monkeypatch.setattr(plc_module, "enter_realtime", lambda priority: release.wait(5.0))
+    plc = VirtualPlc(CFG, port=0).start()
+    ads_thread = plc._ads_thread
+    plc._running = False  # what stop() does first; the task thread ends by itself
+    plc._server.close()
+    release.set()
+    ads_thread.join(timeout=5.0)
+    plc.stop()
+    assert not ads_thread.is_alive()
+    assert errors == []
+
+
 def test_serve_on_port_0_prints_the_port_it_bound(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = run_cli(["rig", "serve", "--port", "0", "--duration", "0.1", "--json"],
                            capsys)

@@ -196,8 +196,8 @@ class VirtualPlc:
         self._task.start()
         # The server's accept loop runs in our own thread so that it (and the connection
         # threads it spawns, which inherit its scheduling) can get the real-time priority.
-        self._ads_thread = threading.Thread(target=self._serve_ads, name="virtual-plc-ads",
-                                            daemon=True)
+        self._ads_thread = threading.Thread(target=self._serve_ads, args=(server,),
+                                            name="virtual-plc-ads", daemon=True)
         self._ads_thread.start()
         if self.mjpeg_port is not None:
             self._start_camera()
@@ -299,9 +299,15 @@ class VirtualPlc:
 
     # -- the real-time task -----------------------------------------------------------------------
 
-    def _serve_ads(self) -> None:
+    def _serve_ads(self, server: Any) -> None:
         enter_realtime(self.rt_priority)
-        self._server.run()
+        try:
+            server.run()
+        except OSError:
+            # stop() closed the socket before the accept loop began (a PLC stopped at once):
+            # there is nothing left to serve.
+            if self._running:
+                raise
 
     def _run_task(self) -> None:
         enter_realtime(self.rt_priority)
