@@ -10,6 +10,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from inner_policies import ZeroCorrection
 
 from feedvib.ads.safety import SafeAxis
 from feedvib.ads.sim_axis import SimAxis
@@ -27,15 +28,6 @@ STEP = RIG.timing.cycles_per_step
 #: The plan plus the settle regulator with its lead, as feedforward=auto picks it here.
 SETTINGS = {"feedforward": "optimal", "settle_damping": 0.1, "settle_bandwidth_per_s": 4.0,
             "settle_lead": True}
-
-
-class ZeroCorrection:
-    """An inner policy that never corrects: the plan and the regulator alone."""
-
-    obs_dim = 0
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        return np.zeros((len(observation), 1), np.float32), state
 
 
 class UnawareOfTheLead(FeedforwardPolicy):

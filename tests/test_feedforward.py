@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from inner_policies import ZeroCorrection
 
 from feedvib.config import RandomizeParams, reference_rig
 from feedvib.control.feedforward import (
@@ -25,17 +26,6 @@ from feedvib.plant.params import nominal_params
 from feedvib.task import observation_size
 
 RIG = reference_rig().replace(randomize=RandomizeParams())
-
-
-class ZeroCorrection:
-    """An inner policy that never corrects (what a fresh network's mean is close to)."""
-
-    def __init__(self) -> None:
-        self.inputs: list[np.ndarray] = []
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        self.inputs.append(np.asarray(observation))
-        return np.zeros((len(observation), 1), np.float32), state
 
 
 @pytest.fixture(scope="module")

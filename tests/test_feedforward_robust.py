@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from inner_policies import ZeroCorrection
 
 from feedvib.config import RandomizeParams, reference_rig
 from feedvib.control.feedforward import FeedforwardPolicy, MovePlanner, planner_for
@@ -23,13 +24,6 @@ from feedvib.train.config import TrainConfig
 RIG = reference_rig().replace(randomize=RandomizeParams())
 DISTANCES = np.array([35.0, 180.0])
 """A short and a long move (each robust plan takes about a second to solve)."""
-
-
-class ZeroCorrection:
-    """An inner policy that never corrects (a fresh, zero-headed network)."""
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        return np.zeros((len(observation), 1), np.float32), state
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from inner_policies import ZeroCorrection
 
 from feedvib.config import ModeParams, RandomizeParams, reference_rig
 from feedvib.control.feedforward import FeedforwardPolicy, MovePlanner, planner_for
@@ -36,15 +37,6 @@ def _near_nyquist_rig():
                                  accel_limit_mm_s2=12580.0),
         sensors=dataclasses.replace(base.sensors, camera_latency_s=0.0056),
         randomize=RandomizeParams())
-
-
-class ZeroCorrection:
-    """An inner policy that never corrects."""
-
-    obs_dim = 0
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        return np.zeros((len(observation), 1), np.float32), state
 
 
 @pytest.mark.parametrize("kind", SHAPED_PLAN_KINDS)
