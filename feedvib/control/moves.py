@@ -197,10 +197,6 @@ def model_plant(config: RigConfig, params: PlantBatchParams | None = None) -> Ba
     return plant
 
 
-SECANT_STEPS = 4
-"""Secant steps :func:`trim_to_distance` tries before it brackets the distance."""
-
-
 def simulate_commands(plant: BatchPlant, commands_mm_s: np.ndarray, tail_steps: int = 15,
                       start_mm: float = 0.0) -> np.ndarray:
     """Run a command sequence on every rig of a plant, from rest at ``start_mm``.
@@ -218,6 +214,10 @@ def simulate_commands(plant: BatchPlant, commands_mm_s: np.ndarray, tail_steps: 
         plant.step(np.full(plant.batch_size, cmd))
         states.append(plant.state.copy())
     return np.stack(states, axis=1)
+
+
+SECANT_STEPS = 4
+"""Secant steps :func:`trim_to_distance` tries before it brackets the distance."""
 
 
 def trim_to_distance(build: Callable[[float], np.ndarray], distance_mm: float,
@@ -245,13 +245,11 @@ def trim_to_distance(build: Callable[[float], np.ndarray], distance_mm: float,
     def error(nominal: float) -> float:
         return sign * float(simulate_commands(plant, build(sign * nominal))[0, -1, 0]) - d
 
-    nominal, miss = d, error(d)
-    slope = 1.0
+    low, high = 0.5 * d, 1.5 * d + 20.0
+    nominal, miss, slope = d, error(d), 1.0
     for _ in range(SECANT_STEPS):
-        if abs(miss) <= tol_mm:
-            return build(sign * nominal)
         step = -miss / slope
-        if not (math.isfinite(step) and 0.5 * d < nominal + step < 1.5 * d + 20.0):
+        if abs(miss) <= tol_mm or not (math.isfinite(step) and low < nominal + step < high):
             break
         following = error(nominal + step)
         slope = (following - miss) / step
@@ -260,7 +258,6 @@ def trim_to_distance(build: Callable[[float], np.ndarray], distance_mm: float,
             break
     if abs(miss) <= tol_mm:
         return build(sign * nominal)
-    low, high = 0.5 * d, 1.5 * d + 20.0
     if not error(low) < 0 < error(high):
         raise ConfigError(f"could not plan a move of {distance_mm} mm on the model: the "
                           "displacement does not bracket it; check the rig's axis parameters")

@@ -60,18 +60,18 @@ class TrainConfig:
     """``auto`` (default): the plan is chosen per model when the run starts
     (:func:`feedvib.train.settle_choice.choose_feedforward`): the robust optimal move, the
     time-optimal move followed by the settle regulator, or a shaper's trapezoid, whichever
-    settles every simulated move of the model at frequency shifts up to ± ``feedforward_detune`` and is faster on the
-    model; the run's ``config.json`` keeps the choice (``feedforward``, ``settle_damping``,
-    ``settle_bandwidth_per_s``) and ``feedforward_choice.json`` every candidate's numbers.
-    ``robust``: the policy corrects the robust optimal move planned on its model
-    (:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`: at rest on the model and
-    calm with the frequencies off by ± ``feedforward_detune``), see
-    :mod:`feedvib.control.feedforward`; ``optimal``: the time-optimal move on the model (the
-    rig or surrogate); ``zv``, ``mzv``, ``zvd``, ``ei``: that shaper's trapezoid planned on
-    the model (:mod:`feedvib.control.shaped_plan`); ``none``: it commands the axis alone, as
-    in the paper. ``ppo-lstm`` only: the frame-stacked baselines command alone. On the eight family axes (seed 0)
-    ``robust`` settled every move at ±20 % (``optimal``: 52 % and 2 % on two axes) at
-    1.03–1.37× the limit (``optimal``: 1.00–1.29×); ``auto`` chose the regulator on six of
+    settles every simulated move of the model at frequency shifts up to ± ``feedforward_detune``
+    and is faster on the model; the run's ``config.json`` keeps the choice (``feedforward``,
+    ``settle_damping``, ``settle_bandwidth_per_s``) and ``feedforward_choice.json`` every
+    candidate's numbers. ``robust``: the policy corrects the robust optimal move planned on its
+    model (:class:`~feedvib.control.robust_optimal.RobustOptimalPlanner`: at rest on the model
+    and calm with the frequencies off by ± ``feedforward_detune``), see
+    :mod:`feedvib.control.feedforward`; ``optimal``: the time-optimal move on the model (the rig
+    or surrogate); ``zv``, ``mzv``, ``zvd``, ``ei``: that shaper's trapezoid planned on the
+    model (:mod:`feedvib.control.shaped_plan`); ``none``: it commands the axis alone, as in the
+    paper. ``ppo-lstm`` only: the frame-stacked baselines command alone. On the eight family
+    axes (seed 0) ``robust`` settled every move at ±20 % (``optimal``: 52 % and 2 % on two axes)
+    at 1.03–1.37× the limit (``optimal``: 1.00–1.29×); ``auto`` chose the regulator on six of
     them and settled every move nominal and at ±20 % at 1.00–1.04× (two seeds)."""
     feedforward_detune: float = 0.2
     """With ``feedforward=robust``: the relative frequency half-band the plan stays calm
