@@ -170,9 +170,9 @@ def test_two_modes_recorded_over_real_ads_at_full_rate(tmp_path, capsys) -> None
     assert first["freq_hz"].value == pytest.approx(truth[0].freq_hz, rel=0.005)
     assert first["damping"].value == pytest.approx(truth[0].damping, rel=0.1)
     # The command comes from the PLC's buffer, as the drive got it over the cycle ending at
-    # each sample, whenever the PC's write arrived: the fit needs no transport delay but the
-    # one-cycle shift of that convention (FitData's command acts over the cycle after it).
-    assert s.fit["command_delay_cycles"] == -1
+    # each sample, whenever the PC's write arrived; the reader shifts that convention to
+    # FitData's (the command acts over the cycle after its sample): no delay is left.
+    assert s.fit["command_delay_cycles"] == 0
     assert s.fit["nrmse_pct"]["greybox"]["velocity"] > 99.9
     # The band it vouches for is the deflection sensor's (120 Hz: blind above 60 Hz).
     band = s.band

@@ -105,3 +105,32 @@ def test_a_loop_damped_below_what_a_rig_file_accepts_is_not_taken():
     assert loop["chosen"] == 1
     assert "damped below 0.71" in loop["rejected"]
     assert loop["tau_accel_s"] == pytest.approx(0.005, rel=0.05)
+
+
+def test_a_recorded_second_order_loop_is_fitted_with_its_lags(tmp_path):
+    """Through feedvib's own recorder and reader (every PLC cycle in the MCAP file): the
+    recorders log with each sample the command of the cycle that ends there, which the
+    reader turns into FitData's "acts over the next cycle". Left to the fit as a delay of −1,
+    the loop's lag, read by the first-order fit as a delay ≥ 0, hid it: τ and τ_a came out
+    10–35 % short on the family's second-order axes."""
+    from feedvib.recording import RecordingWriter, load_recording
+    from feedvib.recording.programs import make_program
+    from feedvib.recording.recorder import record_sim
+    from feedvib.surrogate.data import from_recording
+
+    cfg = second_order_rig(0.0094, 0.00265)
+    cfg = dataclasses.replace(cfg, axis=dataclasses.replace(cfg.axis, accel_limit_mm_s2=18780.0))
+    path = tmp_path / "second-order.mcap"
+    with RecordingWriter(path, cfg) as writer:
+        record_sim(cfg, make_program("moves", cfg, np.random.default_rng(3)), 30.0, writer,
+                   seed=3)
+    result = fit_data([from_recording(load_recording(path), path.name)], modes="auto",
+                      holdout=0.2)
+    s = result.surrogate
+    assert result.greybox.selection["loop_order"]["chosen"] == 2
+    assert result.greybox.command_delay_cycles == 0
+    assert s.axis["tau_v_s"].value == pytest.approx(0.0094, rel=0.01)
+    assert s.axis["tau_accel_s"].value == pytest.approx(0.00265, rel=0.01)
+    # The deflection's latency, rounded to the PLC cycle by the recorder.
+    assert s.sensor.latency_s.value == pytest.approx(
+        round(cfg.sensors.camera_latency_s, 3), abs=2e-4)

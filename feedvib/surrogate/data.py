@@ -235,8 +235,16 @@ def from_recording(recording: Any, name: str = "<recording>") -> FitData:
                                           > 1.5 * info["axis_step_cycles"]))
         return FitData(*grid[:4], frame_time_s=frame_t, deflection_mm=frame_y, name=name,
                        info=info, measured=grid[4])
+    command = columns["command_mm_s"]
+    if cycles is not None and len(command) > 1:
+        # Every PLC cycle, logged by feedvib's recorders with the command of the cycle that
+        # ends at the sample (to_cycle_grid): FitData's command acts over the cycle after its
+        # sample, so each sample takes the next one's. Left to the fit as a delay of −1, a
+        # second-order loop's lag (which a first-order fit reads as a delay ≥ 0) hid it, and
+        # τ and τ_a came out 10–35 % short.
+        command = np.append(command[1:], command[-1])
     return FitData(
-        time_s=columns["time_s"], command_mm_s=columns["command_mm_s"],
+        time_s=columns["time_s"], command_mm_s=command,
         position_mm=columns["position_mm"], velocity_mm_s=columns["velocity_mm_s"],
         frame_time_s=frame_t, deflection_mm=frame_y, name=name, info=info)
 
