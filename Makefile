@@ -28,7 +28,7 @@ test: install postgres
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 demo: install
-	$(PY) -m feedvib.demo
+	$(PY) -m feedvib.demo $(if $(RIG),--rig $(RIG))
 
 bench: install
 	$(PY) -m benchmarks.run

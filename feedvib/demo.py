@@ -8,13 +8,16 @@ the virtual camera served as MJPEG over HTTP::
     2 record      random moves over ADS, deflection tracked on the MJPEG camera stream, then
                   random moves over ADS with the PLC's deflection sensor (the fit input)
     3 fit         grey-box surrogate with confidence intervals from the ADS recording
-    4 train       PPO-LSTM on the surrogate, randomised over its uncertainty and ±25 % of
-                  the mode's frequency (600,000 steps, a few minutes)
-    5 eval        the policy vs. unshaped, ZV, ZVD, EI and the optimal move, over ADS
+    4 train       the residual PPO-LSTM on the surrogate with the defaults, randomised over
+                  its uncertainty and ±20 % of the modes' frequencies (600,000 steps, a few
+                  minutes)
+    5 eval        the policy vs. unshaped, ZV, ZVD, the recommended shaper and the optimal
+                  move, over ADS
     6 robustness  the same on the simulated rig with the true frequency ±20 % off the model
 
 It ends by printing where the report is. ``python -m feedvib.demo --quick`` runs the same
-pipeline with tiny budgets (the smoke test does that).
+pipeline with tiny budgets (the smoke test does that); ``--rig FILE`` (``make demo
+RIG=FILE``) runs it on another axis described by a rig file instead of the reference rig.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from feedvib.config import RigConfig, reference_rig, to_toml
+from feedvib.config import RigConfig, load_rig, reference_rig, to_toml
 from feedvib.errors import FeedvibError, OutputError
 
 ADS_PORT = 49040
@@ -75,12 +78,18 @@ class DemoError(FeedvibError):
     """A stage of the demo failed (its own error line was printed above)."""
 
 
-def demo_rig(ads_port: int = ADS_PORT) -> RigConfig:
-    """The reference rig, reached over ADS on loopback, deflection from the PLC's sensor."""
-    rig = reference_rig()
+def demo_rig(ads_port: int = ADS_PORT, axis: RigConfig | None = None) -> RigConfig:
+    """The axis the demo's virtual PLCs simulate, reached over ADS on loopback.
+
+    :param ads_port: the first PLC's TCP port (0: a free one).
+    :param axis: the axis to simulate (a user's rig file); None: the reference rig. Its
+        ``[ads]`` address is replaced by loopback and its deflection source by the PLC's
+        sensor, because the demo serves the axis itself.
+    """
+    rig = axis or reference_rig()
     ads = dataclasses.replace(rig.ads, ip=f"127.0.0.1:{ads_port}",
                               deflection_source=rig.ads.symbols.deflection)
-    return rig.replace(name="virtual-rig", ads=ads)
+    return rig.replace(name="virtual-rig" if axis is None else f"virtual-{rig.name}", ads=ads)
 
 
 def _nth_port(first_port: int, n: int) -> int:
@@ -241,14 +250,18 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m feedvib.demo [--quick] [--workdir DIR]``."""
+    """``python -m feedvib.demo [--quick] [--workdir DIR] [--rig FILE]``."""
     parser = argparse.ArgumentParser(prog="python -m feedvib.demo", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="tiny budgets (a smoke test)")
     parser.add_argument("--workdir", default="demo-out", help="output folder (replaced)")
+    parser.add_argument("--rig", metavar="FILE", default=None,
+                        help="the axis to simulate, a rig TOML file (default: the embedded "
+                             "reference rig); e.g. --rig my-axis.toml")
     args = parser.parse_args(argv)
     try:
-        run_demo(args.workdir, QUICK if args.quick else FULL)
+        axis = None if args.rig is None else load_rig(args.rig)
+        run_demo(args.workdir, QUICK if args.quick else FULL, rig=demo_rig(ADS_PORT, axis))
     except FeedvibError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(exc.exit_code)
