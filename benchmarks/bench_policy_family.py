@@ -142,13 +142,16 @@ def evaluate_rig(truth: RigConfig, policies: dict[str, Any], start: np.ndarray,
         planner = OptimalPlanner(truth, params.subset(slice(0, 1)))
         limit_plans = [planner.solve(target[i] - start[i], start_mm=start[i]).commands_mm_s
                        for i in range(n_moves)]
+        # Commands take effect as on a PLC with the command cycle (eval --sim, ADS), half a
+        # step after the state they answer: a regulator judged without it looks too stable.
+        lead = truth.timing.command_lead_cycles
         reference = run_moves(PlannedCommands(limit_plans, truth.limits.velocity_mm_s),
-                              truth, start, target, params)
+                              truth, start, target, params, command_lead_cycles=lead)
         ref_s = np.array([m.settling_time_s for m in reference])
         rows: dict[str, Any] = {}
         for name, policy in policies.items():
             metrics = run_moves(policy() if callable(policy) else policy, truth, start, target,
-                                params)
+                                params, command_lead_cycles=lead)
             settle = np.array([m.settling_time_s for m in metrics])
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratio = np.where(np.isfinite(settle), settle / ref_s, np.inf)

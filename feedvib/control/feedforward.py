@@ -173,18 +173,24 @@ class MovePlanner:
 
     def with_command_lead(self, lead_cycles: int) -> MovePlanner:
         """This planner for an axis whose commands apply ``lead_cycles`` after the state they
-        answer (its plans are tabulated anew; a settle lead predicts that much further).
+        answer (its plans are tabulated anew from the solutions it shares with this one; a
+        settle lead predicts that much further).
 
         :raises ConfigError: a lead of a control step or more.
         """
         if lead_cycles == self.command_lead_cycles:
             return self
+        if not 0 <= lead_cycles < self.cycles_per_step:
+            raise ConfigError(f"a command lead of {lead_cycles} PLC cycles is not within one "
+                              f"control step ({self.cycles_per_step} cycles)")
         settle = self.settle
         if settle is not None and settle.lead_s > 0:
             extra_s = (lead_cycles - self.command_lead_cycles) * self.config.timing.plc_cycle_s
             settle = dataclasses.replace(settle, lead_s=settle.lead_s + extra_s)
-        other = MovePlanner(self.config, self.grid_mm, self.snap_mm, self.kind, self.detune,
-                            settle, lead_cycles, self.residual_mm)
+        other = copy.copy(self)  # the same solver, whose solutions are cached
+        other.settle = settle
+        other.command_lead_cycles = int(lead_cycles)
+        other._plans = {}
         return other
 
     def key(self, distance_mm: float) -> float:

@@ -8,11 +8,13 @@ step the same physics in the same way.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from feedvib.config import RigConfig
+from feedvib.errors import ConfigError
 from feedvib.plant.dynamics import BatchPlant
 from feedvib.plant.model import OUT_DEFLECTION
 from feedvib.plant.params import PlantBatchParams, nominal_params, sample_params
@@ -53,10 +55,24 @@ class FeedDriveBatch:
         goes to the nearest); None: any distance in the task's range. A residual policy's
         training uses a grid so that it plans each distance once.
     :param nominal_share: see :attr:`nominal_share`.
+    :param command_lead_cycles: PLC cycles from the state an action answers to the cycle the
+        drive takes it up; the step's first cycles still run the last command. 0 (training):
+        at once. A PLC with the command cycle takes ``timing.command_lead_cycles`` (half a
+        step, docs/design.md §4 "The command lead"), and a feedback loop judged without that
+        delay is judged too stable.
     """
 
     def __init__(self, config: RigConfig, batch_size: int = 1, randomize: bool = True,
-                 distance_grid_mm: np.ndarray | None = None, nominal_share: float = 0.0) -> None:
+                 distance_grid_mm: np.ndarray | None = None, nominal_share: float = 0.0,
+                 command_lead_cycles: int = 0) -> None:
+        k = config.timing.cycles_per_step
+        if not 0 <= command_lead_cycles < k:
+            raise ConfigError(f"command_lead_cycles must be in [0, {k}) PLC cycles, got "
+                              f"{command_lead_cycles}")
+        self.command_lead_cycles = int(command_lead_cycles)
+        # With a lead the plant steps in sub-steps of the lead's and the step's common
+        # divisor: the first ones hold the last command, the rest the new one.
+        self._sub_cycles = math.gcd(k, self.command_lead_cycles) if command_lead_cycles else k
         self.config = config
         self.nominal_share = nominal_share
         """With ``randomize``: this fraction of the episodes (drawn per episode) runs the
@@ -68,7 +84,8 @@ class FeedDriveBatch:
         self.task = config.task
         self.velocity_limit_mm_s = config.limits.velocity_mm_s
         self.dt_s = config.timing.control_step_s
-        self.plant = BatchPlant.from_config(config, nominal_params(config, batch_size))
+        self.plant = BatchPlant.from_config(config, nominal_params(config, batch_size),
+                                            cycles_per_step=self._sub_cycles)
         self.sensor = FrameSensor(config.sensors, config.timing.plc_cycle_s,
                                   config.timing.cycles_per_step, batch_size)
         self.start_mm = np.zeros(batch_size)
@@ -174,7 +191,10 @@ class FeedDriveBatch:
         """Apply one action per rig for one control step."""
         command = self.command_from_action(action)
         cycles = self.sensor.request()
-        samples = self.plant.step(command, cycles)
+        if self.command_lead_cycles:
+            samples = self._step_with_lead(command, cycles)
+        else:
+            samples = self.plant.step(command, cycles)
         measured = self.sensor.push(samples[:, :, 2], rng)
         self.history_mm[:, :-1] = self.history_mm[:, 1:]
         self.history_mm[:, -1] = measured
@@ -188,12 +208,30 @@ class FeedDriveBatch:
         truncated = self.steps >= self.task.horizon_steps
         return StepResult(self._observation(error), reward, goal, truncated, command)
 
+    def _step_with_lead(self, command: np.ndarray, cycles: np.ndarray) -> np.ndarray:
+        """One control step in sub-steps: the last command until the lead has passed, then
+        ``command``; the outputs at ``cycles`` (0…K of the step), in order."""
+        g = self._sub_cycles
+        held = self.command_lead_cycles // g
+        parts = []
+        for j in range(self.config.timing.cycles_per_step // g):
+            # Cycle 0 (an episode's first sample) belongs to the first sub-step.
+            inside = cycles[(cycles > j * g) & (cycles <= (j + 1) * g) | (cycles == 0) & (j == 0)]
+            out = self.plant.step(self.last_command_mm_s if j < held else command,
+                                  inside - j * g if len(inside) else None)
+            if len(inside):
+                parts.append(out)
+        return np.concatenate(parts, axis=1) if parts else np.zeros((self.batch_size, 0, 3))
+
     def step_one(self, action: float, rng: np.random.Generator
                  ) -> tuple[np.ndarray, float, bool, bool, float]:
         """:meth:`step` for a batch of one rig in scalar arithmetic (same results, tested).
 
         :returns: observation (obs_dim,), reward, goal, truncated, applied command (mm/s).
+        :raises ConfigError: the batch has a command lead (only :meth:`step` plays it).
         """
+        if self.command_lead_cycles:
+            raise ConfigError("step_one plays no command lead; use step")
         plant = self.plant
         state = plant.state
         (limits, accel_limit, tau, dt, v_limit, resolution, tol_frac, tol_min, vibration_tol,

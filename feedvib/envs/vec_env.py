@@ -33,12 +33,14 @@ class FeedDriveVecEnv(VecEnv):
     :param distance_grid_mm: draw move distances from these values only (see
         :class:`~feedvib.envs.core.FeedDriveBatch`).
     :param nominal_share: fraction of episodes on the nominal plant (see there).
+    :param command_lead_cycles: PLC cycles before a command takes effect (see there; 0:
+        at once, as in training).
     """
 
     def __init__(self, config: RigConfig | str | Path | None = None, n_envs: int = 16,
                  seed: int | None = None, surrogate: str | Path | None = None,
                  randomize: bool = True, distance_grid_mm: np.ndarray | None = None,
-                 nominal_share: float = 0.0) -> None:
+                 nominal_share: float = 0.0, command_lead_cycles: int = 0) -> None:
         self.config = resolve_config(config, surrogate)
         obs_dim = observation_size(self.config.task)
         self.render_mode = None
@@ -49,7 +51,8 @@ class FeedDriveVecEnv(VecEnv):
         )
         self.batch = FeedDriveBatch(self.config, n_envs, randomize=randomize,
                                     distance_grid_mm=distance_grid_mm,
-                                    nominal_share=nominal_share)
+                                    nominal_share=nominal_share,
+                                    command_lead_cycles=command_lead_cycles)
         self.rng = np.random.default_rng(seed)
         self._actions = np.zeros(n_envs)
 

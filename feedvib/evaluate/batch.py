@@ -49,7 +49,8 @@ class PlannedCommands:
 
 
 def run_moves(policy: Any, truth: RigConfig, start_mm: np.ndarray, target_mm: np.ndarray,
-              params: PlantBatchParams, seed: int = 0) -> list[MoveMetrics]:
+              params: PlantBatchParams, seed: int = 0, command_lead_cycles: int = 0
+              ) -> list[MoveMetrics]:
     """Run ``policy`` deterministically on every move for the task's horizon.
 
     :param policy: SB3's ``predict`` contract on a batch (trained agents, the baselines of
@@ -59,12 +60,19 @@ def run_moves(policy: Any, truth: RigConfig, start_mm: np.ndarray, target_mm: np
     :param target_mm: (B,) targets.
     :param params: (B rigs) the TRUE plant of every move.
     :param seed: seed of the sensor noise.
+    :param command_lead_cycles: PLC cycles from a state to its command taking effect, as on a
+        PLC with the command cycle (``truth.timing.command_lead_cycles``; 0: at once). A
+        policy with ``set_command_lead`` (a residual policy) is told, as ``feedvib eval``'s
+        runner tells it.
     """
     from feedvib.envs.core import FeedDriveBatch
 
     n = len(start_mm)
     rng = np.random.default_rng(seed)
-    batch = FeedDriveBatch(truth, n, randomize=False)
+    batch = FeedDriveBatch(truth, n, randomize=False, command_lead_cycles=command_lead_cycles)
+    set_lead = getattr(policy, "set_command_lead", None)
+    if command_lead_cycles and set_lead is not None:
+        set_lead(command_lead_cycles)
     obs = batch.reset(rng, start_mm=np.asarray(start_mm, float),
                       target_mm=np.asarray(target_mm, float), params=params)
     horizon = truth.task.horizon_steps

@@ -120,10 +120,18 @@ def choice_shifts(detune: float) -> tuple[float, ...]:
 
 
 def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ...],
-                   n_moves: int = CHOICE_MOVES, seed: int = 0, stop_below: float = 0.0
+                   n_moves: int = CHOICE_MOVES, seed: int = 0, stop_below: float = 0.0,
+                   command_lead_cycles: int | None = None
                    ) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Play ``planner``'s plans (and its regulator) with no correction on ``n_moves`` seeded
     moves of ``rig``'s nominal plant with the mode frequencies scaled by each shift.
+
+    The commands take effect as on a PLC with the command cycle, ``command_lead_cycles``
+    after the state they answer, and the plans are read that much earlier, as the deployed
+    policy reads them (docs/design.md §4, "The command lead"). Without the delay the
+    regulator's loop looks more stable than it is: on family axis 35 (4.15 Hz) ζ 0.3, 8/s
+    settled every move at +20 % in 1.5 s in the training env, and half of them in 2.7 s on
+    the simulated PLC.
 
     :param rig: the model.
     :param planner: the plans (on the model), with or without settle gains.
@@ -133,6 +141,8 @@ def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ..
     :param stop_below: stop at the first shift that settles less than this share (the widest
         shifts are played first, where a candidate fails if it fails at all); the shifts not
         played get NaN.
+    :param command_lead_cycles: PLC cycles from a state to its command taking effect (None:
+        the rig's ``timing.command_lead_cycles``; 0: at once, as the training env).
     :return: the share of moves settled and the median settling time (s; inf when half did
         not settle), per shift in the order given.
     """
@@ -142,12 +152,15 @@ def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ..
     success = dict.fromkeys(shifts, math.nan)
     median = dict.fromkeys(shifts, math.nan)
     calm = rig.replace(randomize=RandomizeParams())
+    lead = rig.timing.command_lead_cycles if command_lead_cycles is None else command_lead_cycles
+    planner = planner.with_command_lead(lead)
     for shift in sorted(shifts, key=lambda factor: -abs(factor - 1)):
         shifted = calm.replace(modes=tuple(dataclasses.replace(m, freq_hz=m.freq_hz * shift)
                                            for m in calm.modes))
         env = FeedforwardVecEnv(FeedDriveVecEnv(shifted, n_moves, seed=seed,
                                                 distance_grid_mm=planner.grid_mm,
-                                                randomize=False), planner)
+                                                randomize=False, command_lead_cycles=lead),
+                                planner)
         env.reset()
         zero = np.zeros((n_moves, 1), dtype=np.float32)
         infos: list[dict] = []
