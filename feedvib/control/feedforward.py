@@ -105,6 +105,14 @@ class PlannedMove:
         return int(self.commands_mm_s.shape[0])
 
 
+def _checked_lead(lead_cycles: int, cycles_per_step: int) -> int:
+    """``lead_cycles`` as an int, or :class:`ConfigError` if it is not within one step."""
+    if not 0 <= lead_cycles < cycles_per_step:
+        raise ConfigError(f"a command lead of {lead_cycles} PLC cycles is not within one "
+                          f"control step ({cycles_per_step} cycles)")
+    return int(lead_cycles)
+
+
 class MovePlanner:
     """Time-optimal (or robust optimal) plans on one model, cached per distance.
 
@@ -159,10 +167,7 @@ class MovePlanner:
         self.sensor_lag_cycles = int(round(
             (sensors.camera_latency_s + 0.5 / sensors.camera_fps) / timing.plc_cycle_s))
         self.cycles_per_step = timing.cycles_per_step
-        self.command_lead_cycles = int(command_lead_cycles)
-        if not 0 <= self.command_lead_cycles < self.cycles_per_step:
-            raise ConfigError(f"a command lead of {command_lead_cycles} PLC cycles is not "
-                              f"within one control step ({self.cycles_per_step} cycles)")
+        self.command_lead_cycles = _checked_lead(command_lead_cycles, self.cycles_per_step)
         self._plans: dict[float, PlannedMove] = {}
 
     def with_settle(self, settle: SettleGains | None) -> MovePlanner:
@@ -180,16 +185,14 @@ class MovePlanner:
         """
         if lead_cycles == self.command_lead_cycles:
             return self
-        if not 0 <= lead_cycles < self.cycles_per_step:
-            raise ConfigError(f"a command lead of {lead_cycles} PLC cycles is not within one "
-                              f"control step ({self.cycles_per_step} cycles)")
+        lead_cycles = _checked_lead(lead_cycles, self.cycles_per_step)
         settle = self.settle
         if settle is not None and settle.lead_s > 0:
             extra_s = (lead_cycles - self.command_lead_cycles) * self.config.timing.plc_cycle_s
             settle = dataclasses.replace(settle, lead_s=settle.lead_s + extra_s)
         other = copy.copy(self)  # the same solver, whose solutions are cached
         other.settle = settle
-        other.command_lead_cycles = int(lead_cycles)
+        other.command_lead_cycles = lead_cycles
         other._plans = {}
         return other
 
