@@ -22,6 +22,8 @@ from feedvib.train.settle_choice import (
     choice_shifts,
     choose_feedforward,
     pick_candidate,
+    plan_label,
+    simulate_plans,
 )
 
 
@@ -205,7 +207,7 @@ SHIFTS = (0.8, 0.9, 1.0, 1.1, 1.2)
 def _candidate(medians: tuple[float, ...], success: float = 1.0, damping: float = 0.1
                ) -> CandidateResult:
     return CandidateResult("optimal" if damping else "robust", damping, 4.0 if damping else 0.0,
-                           False, SHIFTS, (success,) * len(SHIFTS), medians)
+                           False, 1.0, SHIFTS, (success,) * len(SHIFTS), medians)
 
 
 def test_pick_candidate_trades_nominal_speed_for_speed_off_the_model_within_the_slack() -> None:
@@ -309,3 +311,60 @@ def test_make_planner_refuses_an_unresolved_auto_and_resolve_resolves_it() -> No
     fixed = TrainConfig(feedforward="robust", feedforward_grid=4)
     same, robust, none = resolve_feedforward(fixed, model)
     assert same is fixed and robust.kind == "robust" and none is None
+
+
+def test_a_lead_fraction_scales_the_prediction_and_a_bad_one_is_refused() -> None:
+    model = _rig(8.0, 0.01)
+    whole = SettleGains.for_model(model, 0.2, 4.0, lead=True)
+    half = SettleGains.for_model(model, 0.2, 4.0, lead=True, lead_fraction=0.5)
+    assert half.lead_s == pytest.approx(0.5 * whole.lead_s)
+    assert half.deflection_gain_per_s == whole.deflection_gain_per_s
+    # Without a lead the fraction has nothing to scale.
+    assert SettleGains.for_model(model, 0.2, 4.0, lead_fraction=0.5).lead_s == 0.0
+    for fraction in (0.0, 1.5, math.nan):
+        with pytest.raises(ConfigError, match="settle_lead_fraction"):
+            SettleGains.for_model(model, 0.2, 4.0, lead=True, lead_fraction=fraction)
+        with pytest.raises(ConfigError, match="settle_lead_fraction"):
+            TrainConfig(settle_lead_fraction=fraction).validate()
+
+
+def test_planner_for_reads_the_lead_fraction_and_old_files_lead_over_the_whole_delay() -> None:
+    model = _rig(8.0, 0.01)
+    settings = {"feedforward": "optimal", "settle_damping": 0.2,
+                "settle_bandwidth_per_s": 4.0, "settle_lead": True}
+    assert planner_for(model, settings).settle == SettleGains.for_model(model, 0.2, 4.0, True)
+    halved = planner_for(model, {**settings, "settle_lead_fraction": 0.5}).settle
+    assert halved == SettleGains.for_model(model, 0.2, 4.0, True, 0.5)
+
+
+def test_the_plan_label_names_the_lead_fraction() -> None:
+    assert plan_label("robust", 0.0, 0.0, False) == "robust"
+    assert plan_label("optimal", 0.2, 4.0, True) == "optimal + settle ζ 0.2, 4/s, lead"
+    assert plan_label("optimal", 0.2, 4.0, True, 0.5) == "optimal + settle ζ 0.2, 4/s, lead × 0.5"
+    assert plan_label("optimal", 0.2, 4.0, False, 0.5) == "optimal + settle ζ 0.2, 4/s"
+
+
+def test_half_the_lead_keeps_a_slow_axis_calm_on_both_sides_of_its_frequency() -> None:
+    """Family axis 22 (4.9 Hz, ζ 0.011, a 9.6 + 3.8 ms second-order loop, 8 ms camera
+    latency), the optimal move with ζ 0.2, 4/s on the PLC's timing: without a lead the
+    loop's delay turns the damping into excitation at +20 %; a lead over the whole delay
+    damps +20 % but rings on at −20 % (2.2 s here; 91 % settled on the axis's fitted model,
+    under the choice's 98 % floor); half the delay settles both, −20 % in 1.7 s."""
+    base = reference_rig()
+    rig = base.replace(modes=(ModeParams(4.933, 0.0105, 1.0),),
+                       axis=dataclasses.replace(base.axis, tau_v_s=0.0096, tau_accel_s=0.0038,
+                                                accel_limit_mm_s2=13610.0),
+                       sensors=dataclasses.replace(base.sensors, camera_fps=120.0,
+                                                   camera_latency_s=0.0081),
+                       randomize=RandomizeParams())
+    optimal = MovePlanner(rig, np.geomspace(20.0, 400.0, 8))
+
+    def settled(lead: bool, fraction: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        gains = SettleGains.for_model(rig, 0.2, 4.0, lead, fraction)
+        return simulate_plans(rig, optimal.with_settle(gains), (0.8, 1.2), 16)
+
+    (none, _), (_, whole_s), (half, half_s) = settled(False, 1.0), settled(True, 1.0), \
+        settled(True, 0.5)
+    assert min(half) >= 0.98, half
+    assert none[1] <= 0.5, none
+    assert half_s[0] <= whole_s[0] - 0.3, (half_s, whole_s)

@@ -262,7 +262,8 @@ def planner_for(config: RigConfig, train: Mapping[str, Any] | None,
     damping = float(settings.get("settle_damping", 0.0))
     settle = (SettleGains.for_model(config, damping,
                                     float(settings.get("settle_bandwidth_per_s", 0.0)),
-                                    bool(settings.get("settle_lead", False)))
+                                    bool(settings.get("settle_lead", False)),
+                                    float(settings.get("settle_lead_fraction", 1.0)))
               if damping > 0 else None)
     return MovePlanner(config, distance_grid_mm, kind=kind, detune=float(detune),
                        settle=settle, residual_mm=residual)

@@ -35,6 +35,14 @@ LIMIT_FRACTION = 0.25
 """The regulator's command is clipped to this fraction of the velocity limit (a wrong gain or
 a sensor glitch can not drive the axis at full speed; the envelope still applies on top)."""
 
+LEAD_FRACTIONS = (1.0, 0.5)
+"""Shares of :func:`loop_delay_s` the choice lets the lead predict over. The whole delay is
+the right phase at the model's frequency. Half of it is what family axis 22 (4.9 Hz,
+ζ 0.011, a 9.6 + 3.8 ms loop) needed with the PLC's half-step command delay: there, ζ 0.2,
+4/s settled 91 % of the model's −20 % moves with the whole delay and 100 % with half of
+it (median 2.47 s and 1.64 s), every shift of ±20 % with half; without a lead none of the
++20 % moves."""
+
 MIN_LEAD_CONDITION = 0.5
 """The lead's prediction divides by ``sin ωh``: below 0.5 (a mode outside 4.2–20.8 Hz at 20 ms
 steps) it would amplify the camera's noise more than twice. Below 4.2 Hz the loop's delay is a
@@ -58,21 +66,27 @@ class SettleGains:
 
     @classmethod
     def for_model(cls, config: RigConfig, added_damping: float,
-                  position_bandwidth_per_s: float, lead: bool = False) -> SettleGains:
+                  position_bandwidth_per_s: float, lead: bool = False,
+                  lead_fraction: float = 1.0) -> SettleGains:
         """The gains that add ``added_damping`` (ζ) to ``config``'s slowest mode.
 
         :param config: the model (rig or surrogate) the plan was made for.
         :param added_damping: damping ratio to add (≥ 0).
         :param position_bandwidth_per_s: ``c_x`` (≥ 0, 1/s).
-        :param lead: predict the deflection :func:`loop_delay_s` ahead (see
-            :meth:`SettleRegulator.command_mm_s`).
-        :raises ConfigError: a negative or non-finite gain, a model without modes, or a lead
-            the model's sampling can not give (:func:`lead_is_usable`).
+        :param lead: predict the deflection ahead (see :meth:`SettleRegulator.command_mm_s`).
+        :param lead_fraction: with a lead, the share of :func:`loop_delay_s` it predicts over
+            (in (0, 1]; the command's own delay on a PLC is added in full by
+            :meth:`~feedvib.control.feedforward.MovePlanner.with_command_lead`).
+        :raises ConfigError: a negative or non-finite gain, a lead fraction outside (0, 1],
+            a model without modes, or a lead the model's sampling can not give
+            (:func:`lead_is_usable`).
         """
         for name, value in (("settle_damping", added_damping),
                             ("settle_bandwidth_per_s", position_bandwidth_per_s)):
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be a finite number ≥ 0, got {value}")
+        if not 0.0 < lead_fraction <= 1.0:
+            raise ConfigError(f"settle_lead_fraction must be in (0, 1], got {lead_fraction}")
         if not config.modes:
             raise ConfigError("the settle regulator needs a model with a vibration mode")
         slowest = min(config.modes, key=lambda mode: mode.freq_hz)
@@ -84,7 +98,7 @@ class SettleGains:
                               f"{slowest.freq_hz:g} Hz is not")
         return cls(2 * added_damping * omega / slowest.gain, float(position_bandwidth_per_s),
                    LIMIT_FRACTION * config.limits.velocity_mm_s, omega,
-                   loop_delay_s(config) if lead else 0.0)
+                   lead_fraction * loop_delay_s(config) if lead else 0.0)
 
 
 def lead_is_usable(config: RigConfig) -> bool:

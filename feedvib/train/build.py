@@ -85,7 +85,8 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
     resolved = dataclasses.replace(config, feedforward=chosen.kind,
                                    settle_damping=chosen.settle_damping,
                                    settle_bandwidth_per_s=chosen.settle_bandwidth_per_s,
-                                   settle_lead=chosen.settle_lead)
+                                   settle_lead=chosen.settle_lead,
+                                   settle_lead_fraction=chosen.settle_lead_fraction)
     return resolved, choice.planner, choice
 
 

@@ -105,6 +105,9 @@ class TrainConfig:
     settle_lead: bool = False
     """The settle regulator predicts the deflection over the feedback loop's delay (camera
     latency, half a frame and a step, the velocity loop) before it damps it."""
+    settle_lead_fraction: float = 1.0
+    """With ``settle_lead``: the share of that delay the prediction covers, in (0, 1] (the
+    command's own delay on a PLC is always covered). Set by ``feedforward=auto``."""
     zero_init_correction: bool = True
     """With a feed-forward: the action head's weights and bias start at 0, so a fresh policy
     plays the plan exactly instead of the plan plus its random initial output. On the 4.1 Hz
@@ -281,6 +284,9 @@ class TrainConfig:
                      "log_std_anneal_steps", "shaping_fade_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be ≥ 1, got {getattr(self, name)}")
+        if not 0.0 < self.settle_lead_fraction <= 1.0:
+            raise ConfigError(f"settle_lead_fraction must be in (0, 1], got "
+                              f"{self.settle_lead_fraction}")
         if self.learning_starts < 0 or self.plot_moves < 0:
             raise ConfigError("learning_starts and plot_moves must be ≥ 0")
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:

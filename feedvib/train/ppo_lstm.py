@@ -50,6 +50,7 @@ from feedvib.train.build import (
     resolve_feedforward,
 )
 from feedvib.train.config import TrainConfig, load_train_config, train_config_from_dict
+from feedvib.train.settle_choice import plan_label
 
 
 @dataclass(frozen=True)
@@ -209,7 +210,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
         planner = make_planner(config, rig)
     planning_s = (choice.choosing_s if choice is not None
                   else 0.0 if planner is None else planner.solve_s)
-    plan_label = "" if planner is None else _plan_label(config)
+    plan_text = "" if planner is None else _plan_label(config)
     env = make_train_env(config, rig, planner)
     model = (_load_model(config, checkpoint, env) if checkpoint is not None
              else make_model(config, env, tensorboard_log=str(run_dir / "tb")))
@@ -276,7 +277,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                            last.mean_settling_s if last else math.nan,
                            last.median_settling_s if last else math.nan,
                            _best(evaluator), True, path, planning_s=planning_s,
-                           feedforward=plan_label)
+                           feedforward=plan_text)
 
     # 6. Final model, a checkpoint to extend the run from, last evaluation, plots.
     model.save(run_dir / "model.zip")
@@ -291,7 +292,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                        (model.num_timesteps - start_steps) / max(wall, 1e-9),
                        final.success_rate, final.mean_settling_s, final.median_settling_s,
                        _best(evaluator), False, run_dir / "model.zip", policy_path,
-                       planning_s, final.final_error_abs_mean_mm, plan_label)
+                       planning_s, final.final_error_abs_mean_mm, plan_text)
 
 
 def _write_choice(run_dir: Path, choice: Any) -> None:
@@ -311,10 +312,9 @@ def _write_choice(run_dir: Path, choice: Any) -> None:
 
 def _plan_label(config: TrainConfig) -> str:
     """What the policy corrects, in words (``robust``, ``optimal + settle ζ 0.3, 8/s``)."""
-    if config.settle_damping <= 0:
-        return config.feedforward
-    return (f"{config.feedforward} + settle ζ {config.settle_damping:g}, "
-            f"{config.settle_bandwidth_per_s:g}/s{', lead' if config.settle_lead else ''}")
+    return plan_label(config.feedforward, config.settle_damping,
+                      config.settle_bandwidth_per_s, config.settle_lead,
+                      config.settle_lead_fraction)
 
 
 def train_from_options(run_dir: Path, rig_path: Path | None = None,

@@ -16,7 +16,8 @@ Three ways to stay calm when the true frequencies are off the model's:
 
 :func:`choose_feedforward` plays each candidate (the robust move, the optimal move with
 each regulator gain of :data:`DAMPING_CANDIDATES` × :data:`BANDWIDTH_CANDIDATES_PER_S`,
-without and, where the sampling allows it, with the lead over the loop's delay, and the
+without and, where the sampling allows it, with the lead over each share
+:data:`~feedvib.control.settle.LEAD_FRACTIONS` of the loop's delay, and the
 trapezoids of :data:`~feedvib.control.shaped_plan.SHAPED_PLAN_KINDS`) on
 the same seeded moves of the model with its mode frequencies scaled over
 :func:`choice_shifts` and keeps, among the candidates that settle at least
@@ -37,7 +38,7 @@ import numpy as np
 
 from feedvib.config import RandomizeParams, RigConfig
 from feedvib.control.feedforward import MovePlanner
-from feedvib.control.settle import SettleGains, lead_is_usable
+from feedvib.control.settle import LEAD_FRACTIONS, SettleGains, lead_is_usable
 from feedvib.control.shaped_plan import SHAPED_PLAN_KINDS
 
 DAMPING_CANDIDATES = (0.05, 0.1, 0.2, 0.3, 0.4)
@@ -72,6 +73,8 @@ class CandidateResult:
     """The regulator's position gain, 1/s."""
     settle_lead: bool
     """The regulator predicts the deflection over the loop's delay."""
+    settle_lead_fraction: float
+    """With a lead: the share of the loop's delay it predicts over."""
     shifts: tuple[float, ...]
     """Mode frequency factors the moves ran at."""
     success_rate: tuple[float, ...]
@@ -83,8 +86,8 @@ class CandidateResult:
     def label(self) -> str:
         if self.settle_damping <= 0:
             return self.kind
-        return (f"{self.kind} + settle ζ {self.settle_damping:g}, "
-                f"{self.settle_bandwidth_per_s:g}/s{', lead' if self.settle_lead else ''}")
+        return plan_label(self.kind, self.settle_damping, self.settle_bandwidth_per_s,
+                          self.settle_lead, self.settle_lead_fraction)
 
     @property
     def eligible(self) -> bool:
@@ -112,6 +115,18 @@ class FeedforwardChoice:
     """Wall time of the whole choice, s (planning included)."""
     reused: bool = False
     """Taken from an earlier, identical choice in the same process (the times are then 0)."""
+
+
+def plan_label(kind: str, damping: float, bandwidth_per_s: float, lead: bool,
+               lead_fraction: float = 1.0) -> str:
+    """A plan and its regulator in words: ``robust``, ``optimal + settle ζ 0.2, 4/s, lead``,
+    ``optimal + settle ζ 0.2, 4/s, lead × 0.5``."""
+    if damping <= 0:
+        return kind
+    suffix = ""
+    if lead:
+        suffix = ", lead" if lead_fraction == 1.0 else f", lead × {lead_fraction:g}"
+    return f"{kind} + settle ζ {damping:g}, {bandwidth_per_s:g}/s{suffix}"
 
 
 def choice_shifts(detune: float) -> tuple[float, ...]:
@@ -203,10 +218,11 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
     optimal.plan_all(grid_mm)
     results: list[tuple[CandidateResult, MovePlanner]] = []
 
-    def run(planner: MovePlanner, damping: float, bandwidth: float, lead: bool) -> None:
+    def run(planner: MovePlanner, damping: float, bandwidth: float, lead: bool,
+            lead_fraction: float = 1.0) -> None:
         success, median = simulate_plans(rig, planner, shifts, n_moves, seed, SUCCESS_FLOOR)
-        result = CandidateResult(planner.kind, damping, bandwidth, lead, shifts, success,
-                                 median)
+        result = CandidateResult(planner.kind, damping, bandwidth, lead, lead_fraction,
+                                 shifts, success, median)
         results.append((result, planner))
         if log is not None:
             cells = ", ".join(f"{s:.2f}: {r:.0%} {t:.2f} s" for s, r, t in
@@ -215,11 +231,14 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
             log(f"  {result.label}: {cells}")
 
     run(robust, 0.0, 0.0, False)
-    for lead in (False, True) if lead_is_usable(rig) else (False,):
+    leads = [(False, 1.0)]
+    if lead_is_usable(rig):
+        leads += [(True, fraction) for fraction in LEAD_FRACTIONS]
+    for lead, fraction in leads:
         for damping in DAMPING_CANDIDATES:
             for bandwidth in BANDWIDTH_CANDIDATES_PER_S:
-                gains = SettleGains.for_model(rig, damping, bandwidth, lead)
-                run(optimal.with_settle(gains), damping, bandwidth, lead)
+                gains = SettleGains.for_model(rig, damping, bandwidth, lead, fraction)
+                run(optimal.with_settle(gains), damping, bandwidth, lead, fraction)
     # Planned as the moves need them: a trapezoid that fails at the first shift played
     # is not planned for the whole grid.
     shaped = [MovePlanner(rig, grid_mm, kind=kind) for kind in SHAPED_PLAN_KINDS]
