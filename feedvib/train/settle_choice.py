@@ -84,8 +84,6 @@ class CandidateResult:
 
     @property
     def label(self) -> str:
-        if self.settle_damping <= 0:
-            return self.kind
         return plan_label(self.kind, self.settle_damping, self.settle_bandwidth_per_s,
                           self.settle_lead, self.settle_lead_fraction)
 
