@@ -284,9 +284,6 @@ class TrainConfig:
                      "log_std_anneal_steps", "shaping_fade_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be ≥ 1, got {getattr(self, name)}")
-        if not 0.0 < self.settle_lead_fraction <= 1.0:
-            raise ConfigError(f"settle_lead_fraction must be in (0, 1], got "
-                              f"{self.settle_lead_fraction}")
         if self.learning_starts < 0 or self.plot_moves < 0:
             raise ConfigError("learning_starts and plot_moves must be ≥ 0")
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
@@ -305,6 +302,9 @@ class TrainConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be a finite number ≥ 0, got {value}")
+        if not 0.0 < self.settle_lead_fraction <= 1.0:
+            raise ConfigError(f"settle_lead_fraction must be in (0, 1], got "
+                              f"{self.settle_lead_fraction}")
         if self.settle_damping > 0 and self.feedforward not in ("optimal", "robust"):
             raise ConfigError("settle_damping applies to feedforward=optimal or robust "
                               f"(auto chooses it), not {self.feedforward!r}")
