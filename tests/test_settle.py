@@ -14,7 +14,13 @@ from hypothesis import strategies as st
 
 from feedvib.config import ModeParams, RandomizeParams, reference_rig
 from feedvib.control.feedforward import MovePlanner, PlanTracker, distance_grid_mm, planner_for
-from feedvib.control.settle import LIMIT_FRACTION, SettleGains, SettleRegulator
+from feedvib.control.settle import (
+    LIMIT_FRACTION,
+    MIN_LEAD_CONDITION,
+    SettleGains,
+    SettleRegulator,
+    lead_is_usable,
+)
 from feedvib.errors import ConfigError
 from feedvib.train.config import TrainConfig
 from feedvib.train.settle_choice import (
@@ -169,9 +175,15 @@ def test_the_lead_predicts_a_sinusoid_at_the_model_frequency_exactly(freq_hz: fl
 
 
 def test_a_lead_is_refused_where_the_two_samples_can_not_give_it() -> None:
-    with pytest.raises(ConfigError, match="settle lead"):
-        SettleGains.for_model(_rig(24.0, 0.01), 0.1, 4.0, lead=True)
-    assert SettleGains.for_model(_rig(12.0, 0.01), 0.1, 4.0, lead=True).lead_s > 0
+    # sin ωh at 20 ms steps: 24 Hz 0.13, 3.0 Hz 0.37 (under the floor), 4.1 Hz 0.49, 12 Hz 0.95.
+    for freq_hz in (24.0, 3.0):
+        assert not lead_is_usable(_rig(freq_hz, 0.01))
+        with pytest.raises(ConfigError, match="settle lead"):
+            SettleGains.for_model(_rig(freq_hz, 0.01), 0.1, 4.0, lead=True)
+    for freq_hz in (4.1, 12.0):
+        assert SettleGains.for_model(_rig(freq_hz, 0.01), 0.1, 4.0, lead=True).lead_s > 0
+    assert math.sin(2 * math.pi * 3.0 * 0.02) < MIN_LEAD_CONDITION < math.sin(
+        2 * math.pi * 4.1 * 0.02)
 
 
 def test_planner_for_reads_the_settle_gains_and_old_files_have_none() -> None:
@@ -368,3 +380,27 @@ def test_half_the_lead_keeps_a_slow_axis_calm_on_both_sides_of_its_frequency() -
     assert min(half) >= 0.98, half
     assert none[1] <= 0.5, none
     assert half_s[0] <= whole_s[0] - 0.3, (half_s, whole_s)
+
+
+def test_a_slow_mode_under_the_old_floor_settles_both_shifts_with_the_half_lead() -> None:
+    """Family axis 102 (4.1 Hz, ζ 0.006, a 10.3 + 4.2 ms second-order loop, 6.4 ms camera
+    latency; sin ωh 0.49, under the lead's old floor of 0.5), the optimal move with ζ 0.3,
+    4/s on the PLC's timing: without a lead +20 % rings on (3 % settled on the axis's fitted
+    model), so the choice fell back on the robust move at 1.37× the limit; with half the lead
+    every ±20 % move settles (1.2–1.5 s on the model)."""
+    base = reference_rig()
+    rig = base.replace(modes=(ModeParams(4.138, 0.0057, 1.0),),
+                       axis=dataclasses.replace(base.axis, tau_v_s=0.0103, tau_accel_s=0.00416,
+                                                accel_limit_mm_s2=9300.0),
+                       sensors=dataclasses.replace(base.sensors, camera_fps=120.0,
+                                                   camera_latency_s=0.0064),
+                       randomize=RandomizeParams())
+    optimal = MovePlanner(rig, np.geomspace(20.0, 400.0, 8))
+
+    def success(lead: bool) -> tuple[float, ...]:
+        gains = SettleGains.for_model(rig, 0.3, 4.0, lead, 0.5)
+        return simulate_plans(rig, optimal.with_settle(gains), (0.8, 1.2), 16)[0]
+
+    none, half = success(False), success(True)
+    assert min(half) >= 0.98, half
+    assert none[1] <= 0.5, none

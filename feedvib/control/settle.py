@@ -43,10 +43,13 @@ the right phase at the model's frequency. Half of it is what family axis 22 (4.9
 it (median 2.47 s and 1.64 s), every shift of ±20 % with half; without a lead none of the
 +20 % moves."""
 
-MIN_LEAD_CONDITION = 0.5
-"""The lead's prediction divides by ``sin ωh``: below 0.5 (a mode outside 4.2–20.8 Hz at 20 ms
-steps) it would amplify the camera's noise more than twice. Below 4.2 Hz the loop's delay is a
-small part of the period and the regulator works without the lead."""
+MIN_LEAD_CONDITION = 0.4
+"""The lead's prediction divides by ``sin ωh``: below 0.4 (a mode outside 3.3–21.7 Hz at 20 ms
+steps) it would amplify the camera's noise more than 2.5 times. The floor was 0.5 until family
+axis 102 (4.1 Hz, ζ 0.006, a 10 + 4.2 ms loop, sin ωh ≈ 0.49) showed that the delay matters
+there too: without a lead no regulator settled every ±20 % shift on its model, and the robust
+move took 1.37× the limit; with the half lead ζ 0.3, 4/s settled every shift at 0.82 s nominal.
+The family's modes start at 4 Hz; a slower one gets no lead and relies on the robust move."""
 
 
 @dataclass(frozen=True)
