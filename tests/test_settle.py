@@ -356,19 +356,25 @@ def test_the_plan_label_names_the_lead_fraction() -> None:
     assert plan_label("optimal", 0.2, 4.0, False, 0.5) == "optimal + settle ζ 0.2, 4/s"
 
 
+def _second_order_axis(mode: ModeParams, tau_s: float, tau_accel_s: float,
+                       accel_limit_mm_s2: float, latency_s: float):
+    """A family axis's true plant: one mode, a second-order velocity loop, a 120 fps camera."""
+    base = reference_rig()
+    return base.replace(modes=(mode,),
+                        axis=dataclasses.replace(base.axis, tau_v_s=tau_s, tau_accel_s=tau_accel_s,
+                                                 accel_limit_mm_s2=accel_limit_mm_s2),
+                        sensors=dataclasses.replace(base.sensors, camera_fps=120.0,
+                                                    camera_latency_s=latency_s),
+                        randomize=RandomizeParams())
+
+
 def test_half_the_lead_keeps_a_slow_axis_calm_on_both_sides_of_its_frequency() -> None:
     """Family axis 22 (4.9 Hz, ζ 0.011, a 9.6 + 3.8 ms second-order loop, 8 ms camera
     latency), the optimal move with ζ 0.2, 4/s on the PLC's timing: without a lead the
     loop's delay turns the damping into excitation at +20 %; a lead over the whole delay
     damps +20 % but rings on at −20 % (2.2 s here; 91 % settled on the axis's fitted model,
     under the choice's 98 % floor); half the delay settles both, −20 % in 1.7 s."""
-    base = reference_rig()
-    rig = base.replace(modes=(ModeParams(4.933, 0.0105, 1.0),),
-                       axis=dataclasses.replace(base.axis, tau_v_s=0.0096, tau_accel_s=0.0038,
-                                                accel_limit_mm_s2=13610.0),
-                       sensors=dataclasses.replace(base.sensors, camera_fps=120.0,
-                                                   camera_latency_s=0.0081),
-                       randomize=RandomizeParams())
+    rig = _second_order_axis(ModeParams(4.933, 0.0105, 1.0), 0.0096, 0.0038, 13610.0, 0.0081)
     optimal = MovePlanner(rig, np.geomspace(20.0, 400.0, 8))
 
     def settled(lead: bool, fraction: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -388,13 +394,7 @@ def test_a_slow_mode_under_the_old_floor_settles_both_shifts_with_the_half_lead(
     4/s on the PLC's timing: without a lead +20 % rings on (3 % settled on the axis's fitted
     model), so the choice fell back on the robust move at 1.37× the limit; with half the lead
     every ±20 % move settles (1.2–1.5 s on the model)."""
-    base = reference_rig()
-    rig = base.replace(modes=(ModeParams(4.138, 0.0057, 1.0),),
-                       axis=dataclasses.replace(base.axis, tau_v_s=0.0103, tau_accel_s=0.00416,
-                                                accel_limit_mm_s2=9300.0),
-                       sensors=dataclasses.replace(base.sensors, camera_fps=120.0,
-                                                   camera_latency_s=0.0064),
-                       randomize=RandomizeParams())
+    rig = _second_order_axis(ModeParams(4.138, 0.0057, 1.0), 0.0103, 0.00416, 9300.0, 0.0064)
     optimal = MovePlanner(rig, np.geomspace(20.0, 400.0, 8))
 
     def success(lead: bool) -> tuple[float, ...]:
