@@ -106,12 +106,16 @@ def _median_settling_s(policy: FeedforwardPolicy, command_cycle: bool) -> float:
 def test_a_residual_policy_told_the_lead_settles_as_fast_as_without_one() -> None:
     """On the model itself the plan ends at rest; over the lead, a regulator that compares
     the deflection with the plan's at the wrong time reads a braking transient the plan
-    predicted as ringing, and pushes the carriage off its target."""
-    at_once = _median_settling_s(FeedforwardPolicy(ZeroCorrection(), planner_for(RIG, SETTINGS)),
+    predicted as ringing, and pushes the carriage off its target. The regulator starts at
+    the plan's end here: its quiet steps after it would hide most of the misreading."""
+    def planner() -> MovePlanner:
+        made = planner_for(RIG, SETTINGS)
+        return made.with_settle(dataclasses.replace(made.settle, quiet_steps=0))
+
+    at_once = _median_settling_s(FeedforwardPolicy(ZeroCorrection(), planner()),
                                  command_cycle=False)
-    told = _median_settling_s(FeedforwardPolicy(ZeroCorrection(), planner_for(RIG, SETTINGS)),
-                              command_cycle=True)
-    unaware = _median_settling_s(UnawareOfTheLead(ZeroCorrection(), planner_for(RIG, SETTINGS)),
+    told = _median_settling_s(FeedforwardPolicy(ZeroCorrection(), planner()), command_cycle=True)
+    unaware = _median_settling_s(UnawareOfTheLead(ZeroCorrection(), planner()),
                                  command_cycle=True)
     step_s = RIG.timing.control_step_s
     assert told <= at_once + 1.5 * step_s

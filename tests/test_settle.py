@@ -145,8 +145,9 @@ def test_the_tracker_plays_the_plan_then_the_regulator_on_the_unplanned_deflecti
             tracker.features(obs)
         off = tracked["off"].action(np.zeros(4))
         on = tracked["on"].action(np.zeros(4))
-        if step < n_plan:
-            np.testing.assert_array_equal(on, off)  # silent during the plan
+        if step < n_plan + gains.quiet_steps:
+            # Silent during the plan, and until its samples were all taken after the end.
+            np.testing.assert_array_equal(on, off)
         else:
             window = deflection_window_from_observation(obs, model.task)
             expected = regulator.command_mm_s(
@@ -157,6 +158,7 @@ def test_the_tracker_plays_the_plan_then_the_regulator_on_the_unplanned_deflecti
             np.testing.assert_allclose(on, np.clip(off + expected, -1, 1), atol=1e-12)
         obs, _, _, _ = env.step(on)
     assert np.abs(off).max() == 0.0  # the plan alone commands nothing after its end
+    assert gains.quiet_steps == 2  # 4 ms latency + a 120 fps frame: 1 step, and the lead's 1
 
 
 @pytest.mark.parametrize("freq_hz, lead_s", [(4.0, 0.03), (12.0, 0.03), (18.0, 0.01)])
@@ -356,9 +358,10 @@ def test_the_plan_label_names_the_lead_fraction() -> None:
     assert plan_label("optimal", 0.2, 4.0, False, 0.5) == "optimal + settle ζ 0.2, 4/s"
 
 
-def _second_order_axis(mode: ModeParams, tau_s: float, tau_accel_s: float,
-                       accel_limit_mm_s2: float, latency_s: float):
-    """A family axis's true plant: one mode, a second-order velocity loop, a 120 fps camera."""
+def _family_axis(mode: ModeParams, tau_s: float, tau_accel_s: float, accel_limit_mm_s2: float,
+                 latency_s: float):
+    """A family axis's true plant: one mode, a velocity loop (second order if
+    ``tau_accel_s`` > 0), a 120 fps camera."""
     base = reference_rig()
     return base.replace(modes=(mode,),
                         axis=dataclasses.replace(base.axis, tau_v_s=tau_s, tau_accel_s=tau_accel_s,
@@ -374,7 +377,7 @@ def test_half_the_lead_keeps_a_slow_axis_calm_on_both_sides_of_its_frequency() -
     loop's delay turns the damping into excitation at +20 %; a lead over the whole delay
     damps +20 % but rings on at −20 % (2.2 s here; 91 % settled on the axis's fitted model,
     under the choice's 98 % floor); half the delay settles both, −20 % in 1.7 s."""
-    rig = _second_order_axis(ModeParams(4.933, 0.0105, 1.0), 0.0096, 0.0038, 13610.0, 0.0081)
+    rig = _family_axis(ModeParams(4.933, 0.0105, 1.0), 0.0096, 0.0038, 13610.0, 0.0081)
     optimal = MovePlanner(rig, np.geomspace(20.0, 400.0, 8))
 
     def settled(lead: bool, fraction: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -394,7 +397,7 @@ def test_a_slow_mode_under_the_old_floor_settles_both_shifts_with_the_half_lead(
     4/s on the PLC's timing: without a lead +20 % rings on (3 % settled on the axis's fitted
     model), so the choice fell back on the robust move at 1.37× the limit; with half the lead
     every ±20 % move settles (1.2–1.5 s on the model)."""
-    rig = _second_order_axis(ModeParams(4.138, 0.0057, 1.0), 0.0103, 0.00416, 9300.0, 0.0064)
+    rig = _family_axis(ModeParams(4.138, 0.0057, 1.0), 0.0103, 0.00416, 9300.0, 0.0064)
     optimal = MovePlanner(rig, np.geomspace(20.0, 400.0, 8))
 
     def success(lead: bool) -> tuple[float, ...]:
@@ -404,3 +407,37 @@ def test_a_slow_mode_under_the_old_floor_settles_both_shifts_with_the_half_lead(
     none, half = success(False), success(True)
     assert min(half) >= 0.98, half
     assert none[1] <= 0.5, none
+
+
+def test_the_regulator_waits_for_samples_taken_after_the_plan() -> None:
+    """Family axis 0 (5.6 Hz, ζ 0.025, τ 7.7 ms, 5.5 ms latency) as its own model, the optimal
+    move with ζ 0.1, 8/s and the half lead on the PLC's timing: read at the plan's end, the
+    braking samples' frame-phase error is taken for ringing and the first command kicks the
+    mode (0.1–0.18 s later on 11 of 16 moves here); after the quiet steps the regulator leaves
+    the nominal moves to the plan."""
+    from inner_policies import ZeroCorrection
+
+    from feedvib.control.feedforward import FeedforwardPolicy
+    from feedvib.envs.core import FeedDriveBatch
+    from feedvib.evaluate.batch import run_moves
+    from feedvib.plant.params import nominal_params
+
+    rig = _family_axis(ModeParams(5.552, 0.0245, 1.0), 0.0077, 0.0, 10560.0, 0.0055)
+    optimal = MovePlanner(rig, np.geomspace(20.0, 400.0, 8))
+    gains = SettleGains.for_model(rig, 0.1, 8.0, lead=True, lead_fraction=0.5)
+    assert gains.quiet_steps == 2  # 5.5 ms + a frame < one step, and the lead's sample before
+    start, target = FeedDriveBatch(rig, 16, randomize=False).sample_move(
+        np.random.default_rng(5), 16)
+
+    def settling_s(settle: SettleGains | None) -> np.ndarray:
+        policy = FeedforwardPolicy(ZeroCorrection(), optimal.with_settle(settle), 16)
+        metrics = run_moves(policy, rig, start, target, nominal_params(rig, 16),
+                            command_lead_cycles=rig.timing.command_lead_cycles)
+        return np.array([m.settling_time_s for m in metrics])
+
+    step_s = rig.timing.control_step_s
+    alone, quiet = settling_s(None), settling_s(gains)
+    at_end = settling_s(dataclasses.replace(gains, quiet_steps=0))
+    assert np.isfinite(alone).all()
+    np.testing.assert_allclose(quiet, alone, atol=0.5 * step_s)
+    assert np.sum(at_end >= alone + 2 * step_s) >= 8, at_end - alone

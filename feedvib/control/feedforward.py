@@ -362,8 +362,8 @@ class PlanTracker:
             previous = (window[:, -2] - self.sign * self._at("sensed_deflection_mm", -1)
                         if window.shape[1] > 1 else None)
             command = self.regulator.command_mm_s(newest, error, previous, self.step_s)
-            self._settle_action = np.where(self.step >= self.n_steps, command, 0.0) \
-                / self.velocity_mm_s
+            acting = self.step >= self.n_steps + self.regulator.gains.quiet_steps
+            self._settle_action = np.where(acting, command, 0.0) / self.velocity_mm_s
         return np.concatenate([obs, extra.astype(np.float32)], axis=1)
 
     def action(self, correction: np.ndarray) -> np.ndarray:

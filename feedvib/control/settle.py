@@ -18,7 +18,9 @@ are chosen by simulating the model (:mod:`feedvib.train.settle_choice`), and 0 m
 During the plan the regulator is silent: on the model the plan alone ends at rest, and the
 camera's frame phase makes the measured deflection differ from the planned one by up to a
 millimetre mid-move (a 4.1 Hz axis), which feedback during the plan would turn into
-position error.
+position error. For the same reason it waits after the plan's end until every sample it
+reads was taken after that end (:func:`settle_quiet_steps`): a sample of the braking carries
+the frame phase's error, which the first command would turn into a kick.
 """
 
 from __future__ import annotations
@@ -66,6 +68,9 @@ class SettleGains:
     """The damped mode's angular frequency on the model, rad/s (for the lead)."""
     lead_s: float = 0.0
     """How far ahead the deflection is predicted, s (0: the newest sample as it is)."""
+    quiet_steps: int = 0
+    """Control steps after the plan's end before the regulator acts
+    (:func:`settle_quiet_steps`)."""
 
     @classmethod
     def for_model(cls, config: RigConfig, added_damping: float,
@@ -101,7 +106,8 @@ class SettleGains:
                               f"{slowest.freq_hz:g} Hz is not")
         return cls(2 * added_damping * omega / slowest.gain, float(position_bandwidth_per_s),
                    LIMIT_FRACTION * config.limits.velocity_mm_s, omega,
-                   lead_fraction * loop_delay_s(config) if lead else 0.0)
+                   lead_fraction * loop_delay_s(config) if lead else 0.0,
+                   settle_quiet_steps(config, lead))
 
 
 def lead_is_usable(config: RigConfig) -> bool:
@@ -111,6 +117,23 @@ def lead_is_usable(config: RigConfig) -> bool:
     omega_h = 2 * math.pi * slowest.freq_hz * config.timing.control_step_s
     return (config.task.deflection_history >= 2 and omega_h < math.pi
             and math.sin(omega_h) >= MIN_LEAD_CONDITION)
+
+
+def settle_quiet_steps(config: RigConfig, lead: bool) -> int:
+    """Control steps after a plan's end until every deflection sample the regulator reads
+    was taken after that end: the newest sample seen at a step is up to the camera's latency
+    and a frame old, and a lead also reads the step before's.
+
+    Why: while the plan brakes, the deflection changes by up to ~60 mm/s (family axis 0,
+    5.6 Hz), and the frame phase, which the plan can not know, puts a sample that many
+    milliseconds off: 0.1–0.5 mm of mismatch on axis 0. Read as ringing, it made the first
+    command a kick of 4 mm/s that left the attachment above the tolerance; starting at the
+    plan's end, the regulator settled 38 of 50 nominal moves 0.1–0.2 s after the plan alone
+    (median 0.85 against 0.78 s), starting 2 steps later none of them (0.78 s).
+    """
+    age_s = config.sensors.camera_latency_s + 1.0 / config.sensors.camera_fps
+    steps = math.ceil(age_s / config.timing.control_step_s - 1e-9)
+    return steps + (1 if lead else 0)
 
 
 def loop_delay_s(config: RigConfig) -> float:
