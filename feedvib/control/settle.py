@@ -128,7 +128,7 @@ def settle_quiet_steps(config: RigConfig, lead: bool) -> int:
     5.6 Hz), and the frame phase, which the plan can not know, puts a sample that many
     milliseconds off: 0.1–0.5 mm of mismatch on axis 0. Read as ringing, it made the first
     command a kick of 4 mm/s that left the attachment above the tolerance; starting at the
-    plan's end, the regulator settled 38 of 50 nominal moves 0.1–0.2 s after the plan alone
+    plan's end, the regulator settled 37 of 50 nominal moves 0.1–0.2 s after the plan alone
     (median 0.85 against 0.78 s), starting 2 steps later none of them (0.78 s).
     """
     age_s = config.sensors.camera_latency_s + 1.0 / config.sensors.camera_fps
