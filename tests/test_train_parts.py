@@ -398,3 +398,76 @@ def test_best_model_ranking_puts_models_that_stop_short_below_those_that_reach_t
     resumed = PeriodicEval(run, rig, 100, 4, 0, final_error_bound_mm=0.1)
     # The old rows carry no final error: they count as within the bound.
     assert resumed.best_key == resumed._key(1.0, 0.8, -40.0)
+
+
+def test_a_gain_in_return_alone_replaces_the_kept_model_only_when_clear_of_noise(
+        tmp_path, monkeypatch) -> None:
+    """Scripted evaluations through :meth:`PeriodicEval.evaluate`: a network 0.06 steps better
+    on average (9 moves a step sooner, 3 a step later: 1.7 standard errors), does not replace the plan at z = 3
+    and does at z = 0; one a step better on every move does; one that settles more moves
+    below the success floor does whatever its noise. A resumed run reads the kept returns
+    back and judges by them."""
+    from feedvib.train import callbacks
+    from feedvib.train.callbacks import BEST_RETURNS_FILE, PeriodicEval
+
+    rng = np.random.default_rng(3)
+    plan = -35.0 - rng.integers(0, 10, 100).astype(float)
+    noisy = plan.copy()
+    noisy[:9] += 1.0   # the family axis's pattern: 9 moves a step sooner, 3 a step later
+    noisy[9:12] -= 1.0
+    clear = plan + 1.0
+    saves: list[str] = []
+
+    class Model:
+        logger = type("Logger", (), {"record": staticmethod(lambda *a, **k: None)})()
+
+        def save(self, path) -> None:
+            saves.append(self.name)
+            path.write_text(self.name)
+
+    def scripted(success: float, returns: np.ndarray):
+        def evaluate(*args, **kwargs):
+            settling = np.where(np.arange(len(returns)) < success * len(returns), 0.8, np.nan)
+            result = summarize_episodes(~np.isnan(settling), settling, returns)
+            return dataclasses.replace(result, final_error_abs_mean_mm=0.01)
+        return evaluate
+
+    def run(evaluator: PeriodicEval, name: str, success: float, returns: np.ndarray) -> None:
+        monkeypatch.setattr(callbacks, "evaluate_policy_batch", scripted(success, returns))
+        model = Model()
+        model.name = name
+        evaluator.model = model
+        evaluator.evaluate()
+
+    rig = reference_rig()
+    strict = PeriodicEval(tmp_path / "strict", rig, 100, 100, 0, min_gain_z=3.0)
+    lax = PeriodicEval(tmp_path / "lax", rig, 100, 100, 0, min_gain_z=0.0)
+    for evaluator in (strict, lax):
+        evaluator.run_dir.mkdir()
+        run(evaluator, "plan", 1.0, plan)
+        run(evaluator, "noisy", 1.0, noisy)
+    gain = noisy - plan
+    assert 1.0 < gain.mean() / (gain.std(ddof=1) / 10) < 3.0
+    assert (strict.run_dir / "best_model.zip").read_text() == "plan"
+    assert (lax.run_dir / "best_model.zip").read_text() == "noisy"
+    run(strict, "clear", 1.0, clear)
+    assert (strict.run_dir / "best_model.zip").read_text() == "clear"
+    assert strict.best_key[2] == pytest.approx(clear.mean())
+
+    # Below the floor success ranks first, and no noise test applies.
+    floor = PeriodicEval(tmp_path / "floor", rig, 100, 100, 0, min_gain_z=3.0)
+    floor.run_dir.mkdir()
+    run(floor, "plan", 0.95, plan)
+    run(floor, "settles more", 0.97, noisy)
+    assert (floor.run_dir / "best_model.zip").read_text() == "settles more"
+
+    # Resumed (from its eval.csv), the strict run compares with the returns it kept.
+    assert (strict.run_dir / BEST_RETURNS_FILE).is_file()
+    resumed = PeriodicEval(strict.run_dir, rig, 100, 100, 0, min_gain_z=3.0)
+    np.testing.assert_allclose(resumed.best_returns, clear)
+    run(resumed, "noisy again", 1.0, clear + (noisy - plan))
+    assert (strict.run_dir / "best_model.zip").read_text() == "clear"
+    with pytest.raises(ConfigError, match="best_gain_z"):
+        TrainConfig(best_gain_z=-1.0).validate()
+    with pytest.raises(ConfigError, match="best_gain_z"):
+        TrainConfig(best_gain_z=math.nan).validate()

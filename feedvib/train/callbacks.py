@@ -4,7 +4,8 @@ Each callback does one thing and writes into the run folder:
 
 * :class:`TrainingStats` → ``training.csv`` (episode reward, deflection, velocity commands,
   entropy loss over steps: the curves of the paper's Figure 4),
-* :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip`` (with ``best_policy.json``),
+* :class:`PeriodicEval` → ``eval.csv`` and ``best_model.zip`` (with ``best_policy.json`` and
+  ``best_returns.json``),
 * :class:`Checkpoints` → ``checkpoints/step_<N>.zip`` (resumable),
 * :class:`ProgressHook` → steps, steps/s and the latest success rate and settling time as
   dicts, for a progress display (the CLI's bar),
@@ -15,6 +16,7 @@ Each callback does one thing and writes into the run folder:
 from __future__ import annotations
 
 import csv
+import json
 import math
 import time
 from collections.abc import Callable
@@ -32,6 +34,8 @@ from feedvib.train.evaluation import TrainEvalResult, evaluate_policy_batch
 
 EVAL_FIELDS = ("steps", "success_rate", "mean_settling_s", "median_settling_s", "mean_return",
                "final_error_abs_mean_mm", "wall_s")
+BEST_RETURNS_FILE = "best_returns.json"
+"""Per-move returns of the evaluation ``best_model.zip`` was saved at (and its step count)."""
 TRAINING_FIELDS = ("steps", "episode_reward", "mean_abs_deflection_mm", "max_abs_deflection_mm",
                    "mean_abs_command_mm_s", "entropy_loss")
 
@@ -134,6 +138,14 @@ class PeriodicEval(BaseCallback):
     settle, a failed move counting the whole horizon); with ``best_by="success"``, a higher
     success rate, ties broken by a shorter mean settling time.
 
+    Where only the return ranks two evaluations (success at the floor or equal, precision
+    equal), the later one replaces the kept one only if its gain is clear of the moves' noise:
+    the mean of the per-move return gains (the same moves, so paired) at least
+    ``min_gain_z`` standard errors above 0. Why: a residual policy's first evaluation is its
+    plan; networks that beat it by a few hundredths of a step on the model (an axis of the
+    family: 0.06 steps, 1.75 standard errors) were deployed, and on the true plant such a
+    network was as often slower than its plan as faster, and stopped further from the target.
+
     :param run_dir: the run folder (``eval.csv``, ``best_model.zip``).
     :param config: the rig the moves are drawn on.
     :param every_steps: evaluation interval, env steps.
@@ -151,6 +163,8 @@ class PeriodicEval(BaseCallback):
     :param save_policy: ``save_policy(model, model_path)`` after each save of
         ``best_model.zip``: writes its weights-only file (``best_policy.json``), what
         deployment reads.
+    :param min_gain_z: with ``return``: standard errors by which a gain in return alone must
+        clear 0 (0: any gain).
     """
 
     def __init__(self, run_dir: Path, config: RigConfig, every_steps: int, n_moves: int,
@@ -159,7 +173,8 @@ class PeriodicEval(BaseCallback):
                  distance_grid_mm: np.ndarray | None = None,
                  save_policy: Callable[[Any, Path], Any] | None = None,
                  nominal_share: float = 0.0, best_by: str = "return",
-                 success_floor: float = 0.98, final_error_bound_mm: float = math.inf) -> None:
+                 success_floor: float = 0.98, final_error_bound_mm: float = math.inf,
+                 min_gain_z: float = 0.0) -> None:
         super().__init__()
         if best_by not in BEST_BY:
             raise ConfigError(f"best_by must be one of {', '.join(BEST_BY)}, got {best_by!r}")
@@ -178,7 +193,10 @@ class PeriodicEval(BaseCallback):
         self.frame_stack = frame_stack
         self.last: TrainEvalResult | None = None
         self.last_steps = -1
+        self.min_gain_z = min_gain_z
         self.best_key: tuple[float, ...] = (-math.inf, -math.inf, -math.inf)
+        # The kept evaluation's per-move returns (best_returns.json), to judge a gain by.
+        self.best_returns: np.ndarray | None = None
         self._next_eval = 0
         self._start = time.perf_counter()
         previous = read_csv(run_dir / "eval.csv")
@@ -189,6 +207,9 @@ class PeriodicEval(BaseCallback):
             self.best_key = max(self._key(*row) for row in
                                 zip(previous["success_rate"], previous["mean_settling_s"],
                                     previous["mean_return"], final_error, strict=True))
+            if (run_dir / BEST_RETURNS_FILE).is_file():
+                self.best_returns = np.asarray(json.loads(
+                    (run_dir / BEST_RETURNS_FILE).read_text(encoding="utf-8"))["returns"])
 
     def _on_training_start(self) -> None:
         if self.deployable is not None and self.num_timesteps == 0:
@@ -223,12 +244,30 @@ class PeriodicEval(BaseCallback):
         self.logger.record("eval/final_error_abs_mean_mm", result.final_error_abs_mean_mm)
         key = self._key(result.success_rate, result.mean_settling_s, result.mean_return,
                         result.final_error_abs_mean_mm)
-        if key > self.best_key:
+        if key > self.best_key and self._clear_gain(key, result.returns):
             self.best_key = key
+            self.best_returns = np.asarray(result.returns)
             self.model.save(self.run_dir / "best_model.zip")
             if self.save_policy is not None:
                 self.save_policy(self.model, self.run_dir / "best_model.zip")
+            (self.run_dir / BEST_RETURNS_FILE).write_text(json.dumps(
+                {"steps": self.num_timesteps, "returns": list(result.returns)}),
+                encoding="utf-8")
         return result
+
+    def _clear_gain(self, key: tuple[float, ...], returns: tuple[float, ...]) -> bool:
+        """Whether an evaluation that ranks above the kept one does so by more than noise.
+
+        Only a ranking by return alone is tested (see the class docstring); with no per-move
+        returns to compare (an older run resumed, a different number of moves) any gain counts.
+        """
+        if (self.best_by != "return" or key[:-1] != self.best_key[:-1]
+                or self.best_returns is None or len(returns) != len(self.best_returns)
+                or len(returns) < 2):
+            return True
+        gain = np.asarray(returns) - self.best_returns
+        standard_error = float(np.std(gain, ddof=1)) / math.sqrt(len(gain))
+        return float(np.mean(gain)) > self.min_gain_z * standard_error
 
 
     def _key(self, success_rate: float, mean_settling_s: float, mean_return: float,

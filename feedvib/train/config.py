@@ -267,6 +267,12 @@ class TrainConfig:
     moves, 0.101 mm on the true plant, for a mean return 0.01 step better than the plan's;
     0.05 keeps one at 0.010 mm and the same return, and changes nothing in 48 other family
     runs."""
+    best_gain_z: float = 3.0
+    """With ``best_by=return``: where the return alone ranks an evaluation above the kept one,
+    it replaces that one only if the mean of its per-move return gains (the same validation
+    moves) is this many standard errors above 0 (0: any gain). Why: the plan is a residual
+    policy's first evaluation, and most runs end with no network clearly better than it; the
+    ones that were kept instead won by noise (0.01–0.06 steps of mean return)."""
     checkpoint_every_steps: int = 60_000
     """Save a resumable checkpoint every this many steps."""
     torch_threads: int = 1
@@ -320,6 +326,8 @@ class TrainConfig:
         if not 0.0 <= self.best_success_floor <= 1.0:
             raise ConfigError(f"best_success_floor must be in [0, 1], got "
                               f"{self.best_success_floor}")
+        if not (math.isfinite(self.best_gain_z) and self.best_gain_z >= 0):
+            raise ConfigError(f"best_gain_z must be a finite number ≥ 0, got {self.best_gain_z}")
         if not self.best_final_error_mm > 0:
             raise ConfigError(f"best_final_error_mm must be positive, got "
                               f"{self.best_final_error_mm}")

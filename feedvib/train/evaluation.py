@@ -42,6 +42,9 @@ class TrainEvalResult:
     final_error_abs_mean_mm: float = float("nan")
     """Mean |carriage position − target| at the episode's end over all moves, mm (NaN when
     the episodes did not report it)."""
+    returns: tuple[float, ...] = ()
+    """Undiscounted return of every move, in move order (the same seed, the same moves: two
+    evaluations compare move by move)."""
 
 
 def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int,
@@ -110,6 +113,7 @@ def summarize_episodes(success: np.ndarray, settling_s: np.ndarray, returns: np.
         median_settling_s=float(np.median(counted)),
         mean_return=float(np.mean(returns)),
         settling_s=tuple(float(s) for s in settling_s),
+        returns=tuple(float(r) for r in returns),
     )
 
 

@@ -238,7 +238,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                              distance_grid_mm=None if planner is None else planner.grid_mm,
                              save_policy=save_policy, nominal_share=config.nominal_share,
                              best_by=config.best_by, success_floor=config.best_success_floor,
-                             final_error_bound_mm=config.best_final_error_mm)
+                             final_error_bound_mm=config.best_final_error_mm,
+                             min_gain_z=config.best_gain_z)
     checkpoints = Checkpoints(run_dir, config.checkpoint_every_steps)
     stats_every = config.n_steps * config.n_envs if config.algo in ("ppo-lstm", "ppo") \
         else 10 * config.n_envs * rig.task.horizon_steps
