@@ -128,3 +128,40 @@ def test_the_residual_starts_once_the_last_command_has_ended() -> None:
     assert rest_index(commands, command_lag_steps=0.5) == 5
     assert rest_index(commands, command_lag_steps=1.0) == 5
     assert rest_index(np.zeros(4), command_lag_steps=0.5) == 0
+
+
+def test_training_runs_its_episodes_and_its_plan_with_the_rigs_command_delay() -> None:
+    """``make_train_env`` (training and its evaluations) plays the plan with the commands
+    taking effect ``LEAD`` cycles late, as deployed: its observations equal an env built with
+    that delay and differ from one that applies commands at once; ``command_lead=False``
+    gives the latter."""
+    from feedvib.envs import FeedDriveVecEnv
+    from feedvib.envs.feedforward import FeedforwardVecEnv
+    from feedvib.train.build import command_lead_cycles, make_planner, make_train_env
+    from feedvib.train.config import TrainConfig
+
+    def observations(env) -> np.ndarray:
+        seen = [env.reset()]
+        for _ in range(12):
+            seen.append(env.step(np.zeros((4, 1), np.float32))[0])
+        env.close()
+        return np.array(seen)
+
+    def by_hand(lead: int, planner) -> np.ndarray:
+        env = FeedDriveVecEnv(RIG, n_envs=4, seed=5, distance_grid_mm=planner.grid_mm,
+                              nominal_share=0.9, command_lead_cycles=lead)
+        return observations(FeedforwardVecEnv(env, planner.with_command_lead(lead)))
+
+    settings = {**SETTINGS, "settle_damping": 0.0, "settle_bandwidth_per_s": 0.0,
+                "settle_lead": False, "n_envs": 4, "seed": 5, "feedforward_grid": 4,
+                "shaping_position_weight": 0.0, "shaping_precision_weight": 0.0,
+                "shaping_vibration_weight": 0.0, "arrival_vibration_weight": 0.0}
+    for delayed in (True, False):
+        config = TrainConfig(command_lead=delayed, **settings)
+        planner = make_planner(config, RIG)
+        lead = command_lead_cycles(config, RIG)
+        assert lead == (LEAD if delayed else 0) and planner.command_lead_cycles == lead
+        trained = observations(make_train_env(config, RIG, planner))
+        np.testing.assert_allclose(trained, by_hand(lead, planner), atol=1e-6)
+        other = by_hand(0 if delayed else LEAD, planner)
+        assert np.max(np.abs(trained - other)) > 1e-3

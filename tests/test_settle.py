@@ -305,7 +305,10 @@ def test_make_planner_refuses_an_unresolved_auto_and_resolve_resolves_it() -> No
     resolved, planner, choice = resolve_feedforward(config, model)
     assert resolved.feedforward == choice.chosen.kind == planner.kind
     assert resolved.settle_damping == choice.chosen.settle_damping
-    assert planner_for(model, resolved.to_dict()).settle == planner.settle
+    # Timed for the model's command delay, as training runs (command_lead).
+    assert planner.command_lead_cycles == model.timing.command_lead_cycles > 0
+    assert planner_for(model, resolved.to_dict()).with_command_lead(
+        planner.command_lead_cycles).settle == planner.settle
     assert not choice.reused and choice.choosing_s > 0
     # The same model and choice settings again (another training seed): the first choice,
     # taken without solving anything.

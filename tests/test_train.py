@@ -277,11 +277,15 @@ def test_plan_rig_plans_on_the_model_while_the_episodes_run_on_another_plant(
         config = TrainConfig(run_dir=str(run), total_steps=600, seed=1, **settings)
         train(config, rig=axis, progress=False, plan_rig=plan_rig)
         step0[name] = read_csv(run / "eval.csv")["mean_return"][0]
+    # Training and its evaluations run with the axis's command delay (command_lead).
+    lead = axis.timing.command_lead_cycles
+    assert lead > 0
     planner = planner_for(model_rig, config.to_dict(),
                           distance_grid_mm(model_rig, config.feedforward_grid))
-    expected = evaluate_policy_batch(FeedforwardPolicy(NoCorrection(), planner, 8), axis, 8,
-                                     config.eval_seed, distance_grid_mm=planner.grid_mm,
-                                     nominal_share=1.0)
+    expected = evaluate_policy_batch(
+        FeedforwardPolicy(NoCorrection(), planner.with_command_lead(lead), 8), axis, 8,
+        config.eval_seed, distance_grid_mm=planner.grid_mm, nominal_share=1.0,
+        command_lead_cycles=lead)
     assert step0["model"] == pytest.approx(expected.mean_return, abs=1e-9)
     assert step0["model"] != pytest.approx(step0["axis"], abs=0.5)
     recorded = read_policy_file(tmp_path / "model" / "best_policy.json").meta["rig"]

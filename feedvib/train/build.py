@@ -27,11 +27,17 @@ def policy_saver(config: TrainConfig, rig: RigConfig) -> Any:
     return save
 
 
+def command_lead_cycles(config: TrainConfig, rig: RigConfig) -> int:
+    """PLC cycles from a state to its command taking effect in training and validation: the
+    rig's ``timing.command_lead_cycles`` with ``config.command_lead``, else 0 (at once)."""
+    return rig.timing.command_lead_cycles if config.command_lead else 0
+
+
 def make_planner(config: TrainConfig, rig: RigConfig) -> Any:
     """The feed-forward's planner on the rig's nominal model (optimal or robust, as
     ``config.feedforward`` says, with its settle gains), every grid distance solved; its
     ``solve_s`` says how long that took (None without a feed-forward, and for the
-    frame-stacked baselines).
+    frame-stacked baselines). It times its plan for :func:`command_lead_cycles`.
 
     :raises ConfigError: ``feedforward=auto``, which :func:`resolve_feedforward` resolves
         first (the choice belongs in the settings a run or trial saves).
@@ -45,7 +51,7 @@ def make_planner(config: TrainConfig, rig: RigConfig) -> Any:
 
     planner = planner_for(rig, config.to_dict(), distance_grid_mm(rig, config.feedforward_grid))
     planner.plan_all(planner.grid_mm)
-    return planner
+    return planner.with_command_lead(command_lead_cycles(config, rig))
 
 
 #: The choices made in this process, by everything a choice depends on (the model and the
@@ -59,7 +65,8 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
     """The settings with ``feedforward=auto`` resolved on ``rig`` (the model), their planner
     (every grid distance solved; None without a feed-forward) and the
     :class:`~feedvib.train.settle_choice.FeedforwardChoice` (None unless ``auto``; ``reused``
-    when this process made the same choice before)."""
+    when this process made the same choice before). The planner times its plan for
+    :func:`command_lead_cycles`."""
     if config.feedforward != "auto" or config.algo != "ppo-lstm":
         return config, make_planner(config, rig), None
     from feedvib.control.feedforward import distance_grid_mm
@@ -67,7 +74,7 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
 
     key = (rig, config.feedforward_detune, config.feedforward_residual_mm,
            config.feedforward_grid, config.feedforward_choice_moves,
-           config.feedforward_choice_slack, config.eval_seed)
+           config.feedforward_choice_slack, config.eval_seed, command_lead_cycles(config, rig))
     if key in _CHOICES:
         choice = dataclasses.replace(_CHOICES[key], planning_s=0.0, choosing_s=0.0,
                                      reused=True)
@@ -78,6 +85,8 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
                                     seed=config.eval_seed,
                                     slack=config.feedforward_choice_slack,
                                     residual_mm=config.feedforward_residual_mm or None)
+        choice = dataclasses.replace(choice, planner=choice.planner.with_command_lead(
+            command_lead_cycles(config, rig)))
         if len(_CHOICES) >= _CHOICES_KEPT:
             _CHOICES.pop(next(iter(_CHOICES)))
         _CHOICES[key] = choice
@@ -101,15 +110,17 @@ def deployable_policy(model: Any, batch_size: int, planner: Any) -> Any:
 
 def make_train_env(config: TrainConfig, rig: RigConfig, planner: Any = None) -> Any:
     """The vectorised, shaped (and for the baselines frame-stacked) training env; around it
-    the feed-forward when ``planner`` is given (the shaping sees the task's observations)."""
+    the feed-forward when ``planner`` is given (the shaping sees the task's observations).
+    Commands take effect :func:`command_lead_cycles` after the state they answer."""
     from stable_baselines3.common.vec_env import VecFrameStack
 
     from feedvib.envs import FeedDriveVecEnv
     from feedvib.train.shaping import PotentialShaping
 
+    lead = command_lead_cycles(config, rig)
     env: Any = FeedDriveVecEnv(rig, n_envs=config.n_envs, seed=config.seed,
                                distance_grid_mm=None if planner is None else planner.grid_mm,
-                               nominal_share=config.nominal_share)
+                               nominal_share=config.nominal_share, command_lead_cycles=lead)
     if (config.shaping_position_weight > 0 or config.shaping_precision_weight > 0
             or config.shaping_vibration_weight > 0 or config.reward_scale != 1.0
             or config.arrival_vibration_weight > 0):
@@ -124,7 +135,7 @@ def make_train_env(config: TrainConfig, rig: RigConfig, planner: Any = None) -> 
     if planner is not None:
         from feedvib.envs.feedforward import FeedforwardVecEnv
 
-        env = FeedforwardVecEnv(env, planner)
+        env = FeedforwardVecEnv(env, planner.with_command_lead(lead))
     return env
 
 

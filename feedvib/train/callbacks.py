@@ -165,6 +165,8 @@ class PeriodicEval(BaseCallback):
         deployment reads.
     :param min_gain_z: with ``return``: standard errors by which a gain in return alone must
         clear 0 (0: any gain).
+    :param command_lead_cycles: PLC cycles from a state to its command taking effect (as
+        training has them).
     """
 
     def __init__(self, run_dir: Path, config: RigConfig, every_steps: int, n_moves: int,
@@ -174,7 +176,7 @@ class PeriodicEval(BaseCallback):
                  save_policy: Callable[[Any, Path], Any] | None = None,
                  nominal_share: float = 0.0, best_by: str = "return",
                  success_floor: float = 0.98, final_error_bound_mm: float = math.inf,
-                 min_gain_z: float = 0.0) -> None:
+                 min_gain_z: float = 0.0, command_lead_cycles: int = 0) -> None:
         super().__init__()
         if best_by not in BEST_BY:
             raise ConfigError(f"best_by must be one of {', '.join(BEST_BY)}, got {best_by!r}")
@@ -194,6 +196,7 @@ class PeriodicEval(BaseCallback):
         self.last: TrainEvalResult | None = None
         self.last_steps = -1
         self.min_gain_z = min_gain_z
+        self.command_lead_cycles = command_lead_cycles
         self.best_key: tuple[float, ...] = (-math.inf, -math.inf, -math.inf)
         # The kept evaluation's per-move returns (best_returns.json), to judge a gain by.
         self.best_returns: np.ndarray | None = None
@@ -230,7 +233,7 @@ class PeriodicEval(BaseCallback):
             self.deployable(self.model, self.n_moves)
         result = evaluate_policy_batch(policy, self.config, self.n_moves, self.seed,
                                        self.frame_stack, self.distance_grid_mm,
-                                       self.nominal_share)
+                                       self.nominal_share, self.command_lead_cycles)
         self.last, self.last_steps = result, self.num_timesteps
         _append_row(self.run_dir / "eval.csv", EVAL_FIELDS, {
             "steps": self.num_timesteps, "success_rate": result.success_rate,

@@ -174,6 +174,14 @@ class TrainConfig:
     tried the residual policy then settles 96–100 % of the moves at ±20 %, where every
     classical method but one fails."""
 
+    command_lead: bool = True
+    """Train and validate with the rig's command delay (``timing.command_lead_cycles``: on a
+    PLC with the command cycle each command takes effect half a step after the state it
+    answers), as ``eval`` and the ADS runner play the policy; False: commands act at once
+    (the training env before). Why: the plan and its regulator are told the delay when
+    deployed, but a network correction learnt without it met it only there. On family axis 43
+    the final network of a run settled 100 % of the validation moves and 2 % of the moves on
+    the true plant with the delay (100 % without it)."""
     nominal_share: float = 0.9
     """Fraction of the training episodes (drawn per episode) on the model's nominal plant
     instead of a randomised one: the plant the policy will most likely meet. Measured on the

@@ -50,7 +50,8 @@ class TrainEvalResult:
 def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int,
                           frame_stack: int | None = None,
                           distance_grid_mm: np.ndarray | None = None,
-                          nominal_share: float = 0.0) -> TrainEvalResult:
+                          nominal_share: float = 0.0, command_lead_cycles: int = 0
+                          ) -> TrainEvalResult:
     """Run ``model`` deterministically on ``n_moves`` moves drawn with ``seed``.
 
     :param model: an SB3 model (recurrent or not); its ``predict`` is called once per step
@@ -62,13 +63,16 @@ def evaluate_policy_batch(model: Any, config: RigConfig, n_moves: int, seed: int
     :param distance_grid_mm: draw distances from these values only (as a residual policy's
         training does, so its plans are solved already).
     :param nominal_share: fraction of the moves on the nominal plant (as in training).
+    :param command_lead_cycles: PLC cycles from a state to its command taking effect (as in
+        training; a residual policy's planner must be timed for the same).
     """
     from stable_baselines3.common.vec_env import VecFrameStack
 
     from feedvib.envs import FeedDriveVecEnv
 
     env: Any = FeedDriveVecEnv(config, n_envs=n_moves, seed=seed,
-                               distance_grid_mm=distance_grid_mm, nominal_share=nominal_share)
+                               distance_grid_mm=distance_grid_mm, nominal_share=nominal_share,
+                               command_lead_cycles=command_lead_cycles)
     if frame_stack:
         env = VecFrameStack(env, frame_stack)
     obs = env.reset()

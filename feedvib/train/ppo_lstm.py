@@ -42,6 +42,7 @@ from feedvib.errors import ConfigError, InputError, OutputError
 from feedvib.policy_file import policy_path_for_model
 from feedvib.train.build import (
     algo_class,
+    command_lead_cycles,
     deployable_policy,
     make_model,
     make_planner,
@@ -211,6 +212,9 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     planning_s = (choice.choosing_s if choice is not None
                   else 0.0 if planner is None else planner.solve_s)
     plan_text = "" if planner is None else _plan_label(config)
+    lead_cycles = command_lead_cycles(config, rig)
+    if planner is not None:  # timed as the episodes run, whichever rig it plans on
+        planner = planner.with_command_lead(lead_cycles)
     env = make_train_env(config, rig, planner)
     model = (_load_model(config, checkpoint, env) if checkpoint is not None
              else make_model(config, env, tensorboard_log=str(run_dir / "tb")))
@@ -239,7 +243,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                              save_policy=save_policy, nominal_share=config.nominal_share,
                              best_by=config.best_by, success_floor=config.best_success_floor,
                              final_error_bound_mm=config.best_final_error_mm,
-                             min_gain_z=config.best_gain_z)
+                             min_gain_z=config.best_gain_z,
+                             command_lead_cycles=lead_cycles)
     checkpoints = Checkpoints(run_dir, config.checkpoint_every_steps)
     stats_every = config.n_steps * config.n_envs if config.algo in ("ppo-lstm", "ppo") \
         else 10 * config.n_envs * rig.task.horizon_steps
@@ -288,7 +293,9 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     final = evaluator.last
     if final is None or evaluator.last_steps != model.num_timesteps:
         final = evaluator.evaluate()
-    _write_plots(run_dir, deployable_policy(model, 1, planner), rig, config)
+    # The traces' env and baselines act at once: so does the plan drawn there.
+    _write_plots(run_dir, deployable_policy(
+        model, 1, None if planner is None else planner.with_command_lead(0)), rig, config)
     return TrainResult(run_dir, config.algo, model.num_timesteps, wall,
                        (model.num_timesteps - start_steps) / max(wall, 1e-9),
                        final.success_rate, final.mean_settling_s, final.median_settling_s,

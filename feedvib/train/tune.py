@@ -177,12 +177,14 @@ def metric_value(result: TrainEvalResult, metric: str) -> float:
 
 
 def trial_callback(trial: optuna.Trial, rig: RigConfig, config: TuneConfig,
-                   planner: Any = None) -> Any:
+                   planner: Any = None, command_lead_cycles: int = 0) -> Any:
     """The SB3 callback of a trial's ``model.learn``: evaluates every ``config.eval_interval``
     steps on the held-out moves, reports to ``trial``, stops learning when the pruner says so,
     and evaluates once more at the end (the trial's value).
 
-    :param planner: a residual policy's plans (``build.make_planner``); None: none."""
+    :param planner: a residual policy's plans (``build.make_planner``); None: none.
+    :param command_lead_cycles: PLC cycles from a state to its command taking effect, as the
+        trial's training env has them (``build.command_lead_cycles``)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     from feedvib.train.build import deployable_policy
@@ -200,7 +202,8 @@ def trial_callback(trial: optuna.Trial, rig: RigConfig, config: TuneConfig,
             policy = deployable_policy(self.model, config.eval_episodes, planner)
             self.last = evaluate_policy_batch(
                 policy, rig, config.eval_episodes, config.eval_seed,
-                distance_grid_mm=None if planner is None else planner.grid_mm)
+                distance_grid_mm=None if planner is None else planner.grid_mm,
+                command_lead_cycles=command_lead_cycles)
             self.last_step = self.num_timesteps
             trial.report(metric_value(self.last, config.metric), step=self.num_timesteps)
             trial.set_user_attr("success_rate", self.last.success_rate)
@@ -251,6 +254,7 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
     import optuna
     import torch as th
 
+    from feedvib.train.build import command_lead_cycles
     from feedvib.train.config import TrainConfig
 
     worker = f"{socket.gethostname()}:{os.getpid()}"
@@ -273,7 +277,8 @@ def make_objective(config: TuneConfig, rig: RigConfig) -> Callable[[optuna.Trial
         try:
             # The residual policy's plans take seconds: inside, so a Ctrl-C there is recorded.
             train_config, planner = _plan(train_config, rig)
-            report = trial_callback(trial, rig, config, planner)
+            report = trial_callback(trial, rig, config, planner,
+                                    command_lead_cycles(train_config, rig))
             model = _learn(train_config, rig, report, planner)
         except KeyboardInterrupt:
             trial.set_user_attr("fail_reason", "interrupted (Ctrl-C)")
