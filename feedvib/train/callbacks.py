@@ -142,9 +142,10 @@ class PeriodicEval(BaseCallback):
     equal), the later one replaces the kept one only if its gain is clear of the moves' noise:
     the mean of the per-move return gains (the same moves, so paired) at least
     ``min_gain_z`` standard errors above 0. Why: a residual policy's first evaluation is its
-    plan; networks that beat it by a few hundredths of a step on the model (an axis of the
-    family: 0.06 steps, 1.75 standard errors) were deployed, and on the true plant such a
-    network was as often slower than its plan as faster, and stopped further from the target.
+    plan, and networks that beat it by a few hundredths of a step were deployed. On family
+    axis 43 (0.06 steps, 1.75 standard errors) that network settled within 1 % of its plan on
+    the true plant, nominal and ±20 % off, and stopped 0.022 mm from the target where the
+    plan stops 0.001 mm.
 
     :param run_dir: the run folder (``eval.csv``, ``best_model.zip``).
     :param config: the rig the moves are drawn on.
