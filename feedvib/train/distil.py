@@ -271,16 +271,17 @@ def _train_settings(teacher: PolicyFile) -> Any:
 
 def distil_env(teacher: PolicyFile, rig: Any, n_envs: int, seed: int) -> Any:
     """The teacher's training env (its rig's randomisation, nominal share and, for a residual
-    policy, the feed-forward on the same plan grid), without the reward shaping (DAgger needs
-    no rewards)."""
+    policy, the feed-forward on the same plan grid; the command delay as deployed), without
+    the reward shaping (DAgger needs no rewards)."""
     from feedvib.envs import FeedDriveVecEnv
-    from feedvib.train.build import make_planner
+    from feedvib.train.build import command_lead_cycles, make_planner
 
     settings = _train_settings(teacher)
     planner = make_planner(dataclasses.replace(settings, algo="ppo-lstm"), rig)
     env: Any = FeedDriveVecEnv(rig, n_envs=n_envs, seed=seed,
                                distance_grid_mm=None if planner is None else planner.grid_mm,
-                               nominal_share=settings.nominal_share)
+                               nominal_share=settings.nominal_share,
+                               command_lead_cycles=command_lead_cycles(settings, rig))
     if planner is not None:
         from feedvib.envs.feedforward import FeedforwardVecEnv
 
