@@ -437,6 +437,7 @@ def test_a_gain_in_return_alone_replaces_the_kept_model_only_when_clear_of_noise
         model = Model()
         model.name = name
         evaluator.model = model
+        evaluator.num_timesteps += 1000
         evaluator.evaluate()
 
     rig = reference_rig()
@@ -461,11 +462,15 @@ def test_a_gain_in_return_alone_replaces_the_kept_model_only_when_clear_of_noise
     run(floor, "settles more", 0.97, noisy)
     assert (floor.run_dir / "best_model.zip").read_text() == "settles more"
 
-    # Resumed (from its eval.csv), the strict run compares with the returns it kept.
+    # Resumed (from its eval.csv), the strict run compares with the row and returns it kept,
+    # not with the higher-ranked row it turned down.
+    run(strict, "noisy again", 1.0, clear + (noisy - plan))
+    assert (strict.run_dir / "best_model.zip").read_text() == "clear"
     assert (strict.run_dir / BEST_RETURNS_FILE).is_file()
     resumed = PeriodicEval(strict.run_dir, rig, 100, 100, 0, min_gain_z=3.0)
     np.testing.assert_allclose(resumed.best_returns, clear)
-    run(resumed, "noisy again", 1.0, clear + (noisy - plan))
+    assert resumed.best_key == strict.best_key == pytest.approx((0.98, 1.0, clear.mean()))
+    run(resumed, "noisy once more", 1.0, clear + (noisy - plan))
     assert (strict.run_dir / "best_model.zip").read_text() == "clear"
     with pytest.raises(ConfigError, match="best_gain_z"):
         TrainConfig(best_gain_z=-1.0).validate()

@@ -59,6 +59,14 @@ def _append_row(path: Path, fields: tuple[str, ...], row: dict[str, Any]) -> Non
         writer.writerow({k: row.get(k, "") for k in fields})
 
 
+def _read_best_returns(path: Path) -> tuple[int, np.ndarray] | None:
+    """The step count and per-move returns in ``best_returns.json`` (None: no such file)."""
+    if not path.is_file():
+        return None
+    kept = json.loads(path.read_text(encoding="utf-8"))
+    return int(kept["steps"]), np.asarray(kept["returns"], dtype=np.float64)
+
+
 def read_csv(path: Path) -> dict[str, np.ndarray]:
     """A CSV written by these callbacks as columns of floats (empty when missing)."""
     if not path.exists():
@@ -205,15 +213,18 @@ class PeriodicEval(BaseCallback):
         self._start = time.perf_counter()
         previous = read_csv(run_dir / "eval.csv")
         if previous:
-            # On resume the best so far is the best of the rows already written.
+            # On resume the best so far is the kept row (best_returns.json names its step
+            # count), else (an older run) the best of the rows already written.
             final_error = previous.get("final_error_abs_mean_mm",
                                        np.full(len(previous["steps"]), math.nan))
-            self.best_key = max(self._key(*row) for row in
-                                zip(previous["success_rate"], previous["mean_settling_s"],
-                                    previous["mean_return"], final_error, strict=True))
-            if (run_dir / BEST_RETURNS_FILE).is_file():
-                self.best_returns = np.asarray(json.loads(
-                    (run_dir / BEST_RETURNS_FILE).read_text(encoding="utf-8"))["returns"])
+            keys = [self._key(*row) for row in
+                    zip(previous["success_rate"], previous["mean_settling_s"],
+                        previous["mean_return"], final_error, strict=True)]
+            self.best_key = max(keys)
+            kept = _read_best_returns(run_dir / BEST_RETURNS_FILE)
+            rows = [] if kept is None else np.flatnonzero(previous["steps"] == kept[0])
+            if len(rows):
+                self.best_key, self.best_returns = keys[int(rows[-1])], kept[1]
 
     def _on_training_start(self) -> None:
         if self.deployable is not None and self.num_timesteps == 0:
