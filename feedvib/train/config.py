@@ -281,7 +281,7 @@ class TrainConfig:
     moves) is this many standard errors above 0 (0: any gain). Why: the plan is a residual
     policy's first evaluation, and most runs end with no network clearly better than it; on
     family axes 43 and 72 networks were kept that beat it by 0.06 and 0.01 steps of mean
-    return (1.75 standard errors on axis 43) and stopped 20–50× further from the target on the
+    return (1.75 standard errors on axis 43) and stopped 20–80× further from the target on the
     true plant, no faster."""
     checkpoint_every_steps: int = 60_000
     """Save a resumable checkpoint every this many steps."""
