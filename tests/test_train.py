@@ -231,7 +231,13 @@ def test_cli_settings_reach_the_run(tmp_path: Path, capsys: pytest.CaptureFixtur
                                                    "shaping_fade_start_steps": 300}.items()]
     main(["train", "-o", str(run), "--steps", "600", "--json",
           *[arg for item in sets for arg in ("--set", item)]])
-    assert json.loads(capsys.readouterr().out)["steps"] == 600
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["steps"] == 600
+    # The deployed evaluation is the one best_returns.json keeps.
+    kept = json.loads((run / "best_returns.json").read_text())
+    assert printed["deployed_steps"] == kept["steps"]
+    assert len(kept["returns"]) == TINY["eval_episodes"]
+    assert printed["deployed_plan_alone"] == (kept["steps"] == 0)
     saved = json.loads((run / "config.json").read_text())
     assert saved["train"]["mode_freq_margin"] == 0.3 and saved["train"]["lstm_hidden_size"] == 16
     np.testing.assert_allclose(saved["rig"]["randomize"]["freq_hz"], [8.4, 15.6])
@@ -308,3 +314,22 @@ def test_help_names_the_defaults_that_apply(capsys: pytest.CaptureFixture[str]) 
     assert f"[{defaults.total_steps};" in text
     assert f"per round, {OnAxisOptions.steps_per_round}]" in text
     assert f"[{defaults.n_envs}]" in text
+
+
+def test_the_summary_says_which_evaluation_is_deployed(tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    """The summary names the evaluation ``best_policy.json`` is from: a residual run's step-0
+    evaluation is the plan alone when its correction starts at exactly 0, and a network when
+    it starts from a random head (``zero_init_correction=false``)."""
+    for zero in (True, False):
+        run = tmp_path / f"zero-{zero}"
+        sets = {**TINY, "plot_moves": 0, "feedforward": "optimal",
+                "zero_init_correction": zero, "best_gain_z": 1e6}
+        main(["train", "-o", str(run), "--steps", "600",
+              *[arg for k, v in sets.items() for arg in ("--set", f"{k}={json.dumps(v)}")]])
+        printed = capsys.readouterr()
+        steps = json.loads((run / "best_returns.json").read_text())["steps"]
+        expected = ("the plan alone" if zero and steps == 0
+                    else f"the network of the evaluation at {steps:,} steps")
+        assert f"deployed (best_policy.json): {expected}" in printed.out + printed.err

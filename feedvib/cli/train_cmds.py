@@ -87,6 +87,11 @@ def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None,
             # Robust plans take about a second each: say where the time before the bar went.
             console.print(f"feed-forward: {result.feedforward} (plans solved and chosen in "
                           f"{result.planning_s:.1f} s)")
+        if result.deployed_steps is not None:
+            what = ("the plan alone (the evaluation at step 0; no network correction)"
+                    if result.deployed_plan_alone else
+                    f"the network of the evaluation at {result.deployed_steps:,} steps")
+            console.print(f"deployed (best_policy.json): {what}")
     if result.interrupted:
         console.print(f"resume with: feedvib train -o {run_dir} --resume")
         sys.exit(130)

@@ -209,6 +209,9 @@ class PeriodicEval(BaseCallback):
         self.best_key: tuple[float, ...] = (-math.inf, -math.inf, -math.inf)
         # The kept evaluation's per-move returns (best_returns.json), to judge a gain by.
         self.best_returns: np.ndarray | None = None
+        self.best_steps: int | None = None
+        """Env steps of the evaluation ``best_model.zip`` is from (None: none yet, or an
+        older run resumed)."""
         self._next_eval = 0
         self._start = time.perf_counter()
         previous = read_csv(run_dir / "eval.csv")
@@ -225,6 +228,7 @@ class PeriodicEval(BaseCallback):
             rows = [] if kept is None else np.flatnonzero(previous["steps"] == kept[0])
             if len(rows):
                 self.best_key, self.best_returns = keys[int(rows[-1])], kept[1]
+                self.best_steps = kept[0]
 
     def _on_training_start(self) -> None:
         if self.deployable is not None and self.num_timesteps == 0:
@@ -262,6 +266,7 @@ class PeriodicEval(BaseCallback):
         if key > self.best_key and self._clear_gain(key, result.returns):
             self.best_key = key
             self.best_returns = np.asarray(result.returns)
+            self.best_steps = self.num_timesteps
             self.model.save(self.run_dir / "best_model.zip")
             if self.save_policy is not None:
                 self.save_policy(self.model, self.run_dir / "best_model.zip")

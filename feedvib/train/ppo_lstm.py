@@ -89,6 +89,12 @@ class TrainResult:
     """Mean |final position error| of the final model's held-out moves, mm."""
     feedforward: str = ""
     """The plan the policy corrects, e.g. ``optimal + settle ζ 0.3, 8/s`` (empty: none)."""
+    deployed_steps: int | None = None
+    """Env steps of the evaluation the deployed ``best_policy.json`` is from (None: no
+    evaluation kept)."""
+    deployed_plan_alone: bool = False
+    """The deployed policy is the plan alone: a residual policy's step-0 evaluation, whose
+    zero-initialised correction is exactly 0."""
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
@@ -216,6 +222,11 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     if planner is not None:  # timed as the episodes run, whichever rig it plans on
         planner = planner.with_command_lead(lead_cycles)
     env = make_train_env(config, rig, planner)
+
+    def plan_alone(steps: int | None) -> bool:
+        return (steps == 0 and planner is not None and config.zero_init_correction
+                and source is None)
+
     model = (_load_model(config, checkpoint, env) if checkpoint is not None
              else make_model(config, env, tensorboard_log=str(run_dir / "tb")))
     if source is not None:
@@ -283,7 +294,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                            last.mean_settling_s if last else math.nan,
                            last.median_settling_s if last else math.nan,
                            _best(evaluator), True, path, planning_s=planning_s,
-                           feedforward=plan_text)
+                           feedforward=plan_text, deployed_steps=evaluator.best_steps,
+                           deployed_plan_alone=plan_alone(evaluator.best_steps))
 
     # 6. Final model, a checkpoint to extend the run from, last evaluation, plots.
     model.save(run_dir / "model.zip")
@@ -300,7 +312,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                        (model.num_timesteps - start_steps) / max(wall, 1e-9),
                        final.success_rate, final.mean_settling_s, final.median_settling_s,
                        _best(evaluator), False, run_dir / "model.zip", policy_path,
-                       planning_s, final.final_error_abs_mean_mm, plan_text)
+                       planning_s, final.final_error_abs_mean_mm, plan_text,
+                       evaluator.best_steps, plan_alone(evaluator.best_steps))
 
 
 def _write_choice(run_dir: Path, choice: Any) -> None:
