@@ -13,6 +13,30 @@ import numpy as np
 
 from feedvib.config import LimitParams
 
+LIMIT_MARGIN_MM = 1.0
+"""Plans assume the target lies this far inside a soft limit (the observation does not say
+where the move is; see :class:`~feedvib.control.policies.OptimalPolicy`), unless they are
+told the room ahead (:func:`room_ahead_mm`)."""
+
+
+def room_ahead_mm(limits: LimitParams, start_mm: float, distance_mm: float) -> float:
+    """The room a plan may assume from a move's start to the soft limit ahead, mm.
+
+    The room there less :data:`LIMIT_MARGIN_MM` (positioning leaves the start a fraction of
+    the tolerance off the planned one), but never less than the ``|d| + LIMIT_MARGIN_MM`` a
+    plan assumes when it does not know where the move is. Why: the safety envelope (stop
+    before the limit, with the loop's lag) slows every arrival planned for a target next to a
+    limit; on a family axis braking at 5,620 mm/s² the moves planned so took 4–5 steps longer
+    than with the start known.
+
+    :param limits: the axis's limits (``soft_min_mm``, ``soft_max_mm``).
+    :param start_mm: the move's planned start.
+    :param distance_mm: its signed distance.
+    """
+    room = (limits.soft_max_mm - start_mm) if distance_mm >= 0 else (start_mm - limits.soft_min_mm)
+    return max(abs(float(distance_mm)) + LIMIT_MARGIN_MM, float(room) - LIMIT_MARGIN_MM)
+
+
 BRAKING_MARGIN = 0.8
 """Fraction of the drive's acceleration limit the envelope plans to brake with (the rest
 covers friction and the lag catching up)."""

@@ -58,6 +58,7 @@ from feedvib.control.robust_optimal import RobustOptimalPlanner
 from feedvib.control.settle import SettleGains, SettleRegulator
 from feedvib.control.shaped_plan import SHAPED_PLAN_KINDS, ShapedPlanner
 from feedvib.errors import ConfigError
+from feedvib.safety import LIMIT_MARGIN_MM
 from feedvib.task import (
     DEFLECTION_SCALE_MM,
     OBS_CLIP,
@@ -71,9 +72,6 @@ FEATURE_NAMES = ("planned_command", "planned_next_command", "planned_deflection"
                  "deviation_from_plan", "plan_time_left_s")
 """The channels appended to the task's observation, in order."""
 N_FEATURES = len(FEATURE_NAMES)
-LIMIT_MARGIN_MM = 1.0
-"""Plans assume the target lies this far inside a soft limit (the observation does not say
-where the move is; see :class:`~feedvib.control.policies.OptimalPolicy`)."""
 PLAN_KINDS = ("optimal", "robust", *SHAPED_PLAN_KINDS)
 """What a plan is: the time-optimal move on the model, the robust optimal move (at rest
 on the model, calm on plants with the frequencies off by up to ± the detune), or a shaper's
@@ -168,7 +166,7 @@ class MovePlanner:
             (sensors.camera_latency_s + 0.5 / sensors.camera_fps) / timing.plc_cycle_s))
         self.cycles_per_step = timing.cycles_per_step
         self.command_lead_cycles = _checked_lead(command_lead_cycles, self.cycles_per_step)
-        self._plans: dict[float, PlannedMove] = {}
+        self._plans: dict[tuple[float, float], PlannedMove] = {}
 
     def with_settle(self, settle: SettleGains | None) -> MovePlanner:
         """This planner with other settle gains; it shares the plans solved so far."""
@@ -205,17 +203,25 @@ class MovePlanner:
                 return float(self.grid_mm[i])
         return round(d, 6)
 
-    def plan(self, distance_mm: float) -> PlannedMove:
-        """The plan for ``|distance_mm|`` (positive direction); solved once per key."""
+    def plan(self, distance_mm: float, room_mm: float | None = None) -> PlannedMove:
+        """The plan for ``|distance_mm|`` (positive direction); solved once per key and room.
+
+        :param room_mm: the room from the start to the soft limit ahead
+            (:func:`room_ahead_mm`); None: the worst case, the target
+            :data:`LIMIT_MARGIN_MM` inside a limit (training's grid plans).
+        """
         key = self.key(distance_mm)
-        known = self._plans.get(key)
+        room = key + LIMIT_MARGIN_MM if room_mm is None else max(float(room_mm),
+                                                                 key + LIMIT_MARGIN_MM)
+        cache_key = (key, round(room, 3))
+        known = self._plans.get(cache_key)
         if known is not None:
             return known
         if key == 0.0:
             move = PlannedMove(np.zeros(0), np.zeros(1), np.zeros(1))
         else:
             started = time.perf_counter()
-            solved = self.planner.solve(key, room_mm=key + LIMIT_MARGIN_MM)
+            solved = self.planner.solve(key, room_mm=room)
             self.solve_s += time.perf_counter() - started
             k = self.cycles_per_step
             lead = self.command_lead_cycles
@@ -228,7 +234,7 @@ class MovePlanner:
             # The position between step boundaries, linearly (the features only).
             position = np.interp(boundaries - lead, boundaries, solved.states[:, 0])
             move = PlannedMove(solved.commands_mm_s.copy(), sensed, position - key)
-        self._plans[key] = move
+        self._plans[cache_key] = move
         return move
 
     def plan_all(self, distances_mm: np.ndarray) -> None:
@@ -311,15 +317,20 @@ class PlanTracker:
         self._tables = {name: np.zeros((batch_size, 2)) for name in self.TABLES}
         self._rows = np.arange(batch_size)
 
-    def start(self, observation: np.ndarray, index: np.ndarray | None = None) -> None:
+    def start(self, observation: np.ndarray, index: np.ndarray | None = None,
+              room_mm: np.ndarray | None = None) -> None:
         """Start moves from their first observations (the distance is −position error).
 
         :param observation: (B, obs) task observations of the tracked batch (all rows).
         :param index: rows that start a move now (all when None).
+        :param room_mm: (B,) every row's room to the soft limit ahead, where known
+            (:func:`room_ahead_mm`); None: the worst case.
         """
         idx = np.arange(self.batch_size) if index is None else np.asarray(index)
         distance = -position_error_from_observation(np.asarray(observation)[idx])
-        plans = [self.planner.plan(float(d)) for d in distance]
+        rooms = [None] * len(idx) if room_mm is None else np.asarray(room_mm, float)[idx]
+        plans = [self.planner.plan(float(d), None if r is None else float(r))
+                 for d, r in zip(distance, rooms, strict=True)]
         # The last column stays 0: a lookup past a plan's end lands there.
         width = max([len(getattr(plan, name)) + 1 for plan in plans for name in self.TABLES],
                     default=0)
@@ -397,6 +408,8 @@ class FeedforwardPolicy:
         self.tracker = PlanTracker(planner, batch_size)
         self.last_input: np.ndarray | None = None
         """The inner policy's input of the last call: the observations with the plan's view."""
+        self.move_rooms_mm: np.ndarray | None = None
+        """(B,) the room to the soft limit ahead of every env's next move (None: unknown)."""
 
     @property
     def obs_dim(self) -> int:
@@ -419,9 +432,17 @@ class FeedforwardPolicy:
             self.planner = planner
             self.tracker = PlanTracker(planner, self.tracker.batch_size)
 
+    def set_move_rooms(self, room_mm: np.ndarray | None) -> None:
+        """Plan the next moves for this room to the soft limit ahead, one per env
+        (:func:`room_ahead_mm`; the runner knows where a move starts, the observation does
+        not); None: the worst case again."""
+        self.move_rooms_mm = None if room_mm is None else np.asarray(room_mm, float).reshape(-1)
+
     def plan(self, distance_mm: float) -> np.ndarray:
-        """Solve a move's plan ahead of a real-time loop (:meth:`Runner.plan_ahead`)."""
-        return self.planner.plan(distance_mm).commands_mm_s
+        """Solve a move's plan ahead of a real-time loop (:meth:`Runner.plan_ahead`), for
+        the first env's room (:meth:`set_move_rooms`)."""
+        room = None if self.move_rooms_mm is None else float(self.move_rooms_mm[0])
+        return self.planner.plan(distance_mm, room).commands_mm_s
 
     def reset(self) -> None:
         reset = getattr(self.inner, "reset", None)
@@ -441,7 +462,10 @@ class FeedforwardPolicy:
                                  f"{self.tracker.batch_size}: start them all together")
             self.tracker = PlanTracker(self.planner, len(obs))
         if starts.any():
-            self.tracker.start(obs, np.flatnonzero(starts))
+            rooms = self.move_rooms_mm
+            if rooms is not None and len(rooms) != len(obs):
+                raise ValueError(f"{len(rooms)} move rooms for a batch of {len(obs)}")
+            self.tracker.start(obs, np.flatnonzero(starts), rooms)
         extended = self.last_input = self.tracker.features(obs)
         correction, state = self.inner.predict(extended, state=state, episode_start=starts,
                                                deterministic=deterministic)

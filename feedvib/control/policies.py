@@ -96,16 +96,31 @@ class SequencePolicy:
     def __init__(self, config: RigConfig) -> None:
         self.config = config
         self.velocity_mm_s = config.limits.velocity_mm_s
-        self._plans: dict[float, np.ndarray] = {}
+        self._plans: dict[tuple[float, float | None], np.ndarray] = {}
+        self.move_rooms_mm: np.ndarray | None = None
+        """(n_envs,) the room to the soft limit ahead of every env's next move, where the
+        caller knows it (:meth:`set_move_rooms`); None: unknown."""
 
-    def plan(self, distance_mm: float) -> np.ndarray:
-        """The command sequence (mm/s per control step) for a signed distance; cached."""
-        key = round(float(distance_mm), 6)
+    def set_move_rooms(self, room_mm: np.ndarray | None) -> None:
+        """Plan the next moves for this room to the soft limit ahead, one per env
+        (``feedforward.room_ahead_mm``); None: unknown again. Only plans that respect the
+        safety envelope (the optimal moves) read it."""
+        self.move_rooms_mm = None if room_mm is None else np.asarray(room_mm, float).reshape(-1)
+
+    def plan(self, distance_mm: float, room_mm: float | None = None) -> np.ndarray:
+        """The command sequence (mm/s per control step) for a signed distance; cached.
+
+        :param room_mm: the room to the soft limit ahead; None: the first env's
+            :meth:`set_move_rooms`, or unknown.
+        """
+        if room_mm is None and self.move_rooms_mm is not None:
+            room_mm = float(self.move_rooms_mm[0])
+        key = (round(float(distance_mm), 6), None if room_mm is None else round(room_mm, 3))
         if key not in self._plans:
-            self._plans[key] = np.asarray(self._plan(key), dtype=np.float64)
+            self._plans[key] = np.asarray(self._plan(key[0], room_mm), dtype=np.float64)
         return self._plans[key]
 
-    def _plan(self, distance_mm: float) -> np.ndarray:
+    def _plan(self, distance_mm: float, room_mm: float | None = None) -> np.ndarray:
         raise NotImplementedError
 
     def predict(self, observation: np.ndarray, state: SequenceState | None = None,
@@ -135,7 +150,11 @@ class SequencePolicy:
             distance = -position_error_from_observation(obs[starting])
             if not np.isfinite(distance).all():
                 raise InputError("observation holds a non-finite position error")
-            plans = [self.plan(d) for d in distance]
+            rooms = self.move_rooms_mm
+            if rooms is not None and len(rooms) != n_envs:
+                raise InputError(f"{len(rooms)} move rooms for a batch of {n_envs}")
+            plans = [self.plan(d, None if rooms is None else float(rooms[row]))
+                     for d, row in zip(distance, np.flatnonzero(starting), strict=True)]
             width = max([state.commands_mm_s.shape[1], *(len(p) for p in plans)])
             commands = np.pad(state.commands_mm_s,
                               ((0, 0), (0, width - state.commands_mm_s.shape[1])))
@@ -161,7 +180,7 @@ class UnshapedPolicy(SequencePolicy):
         super().__init__(config)
         self._plant = model_plant(config)
 
-    def _plan(self, distance_mm: float) -> np.ndarray:
+    def _plan(self, distance_mm: float, room_mm: float | None = None) -> np.ndarray:
         v, dt = self.velocity_mm_s, self.config.timing.control_step_s
         return trim_to_distance(lambda d: unshaped_commands(d, v, dt), distance_mm, self._plant)
 
@@ -197,7 +216,7 @@ class ShaperPolicy(SequencePolicy):
         self.name = shapers[0].kind + STEP_SUFFIX
         self._plant = model_plant(config)
 
-    def _plan(self, distance_mm: float) -> np.ndarray:
+    def _plan(self, distance_mm: float, room_mm: float | None = None) -> np.ndarray:
         v, dt = self.velocity_mm_s, self.config.timing.control_step_s
         return trim_to_distance(
             lambda d: shape_commands(unshaped_commands(d, v, dt), self.taps), distance_mm,
@@ -243,7 +262,7 @@ class ProfileShaperPolicy(SequencePolicy):
                                        jerk_steps=self.jerk_steps)
         return self._accel
 
-    def _plan(self, distance_mm: float) -> np.ndarray:
+    def _plan(self, distance_mm: float, room_mm: float | None = None) -> np.ndarray:
         return profile_move(self.config, distance_mm, self.accel_mm_s2, self.taps, self._plant,
                             self.jerk_steps)
 
@@ -264,12 +283,14 @@ class OptimalPolicy(SequencePolicy):
 
     The observation does not say where the move is, so the policy can not know how close
     its target lies to a soft limit, where the safety envelope would clamp a fast arrival
-    (and the clamped move rings). By default it plans every move as if its target were
+    (and the clamped move rings). Unless told the room ahead (:meth:`set_move_rooms`, as the
+    runner and ``run_moves`` tell it), it plans every move as if its target were
     ``limit_margin_mm`` inside a soft limit — the env draws targets at least 1 mm inside —
     which on the reference rig costs one extra control step on about a third of the
-    distances and nothing otherwise; ``limit_margin_mm=None`` ignores the envelope. With the
-    absolute start known, ``OptimalPlanner.solve(d, start_mm=...)`` and
-    :class:`ReplayPolicy` give the true physical limit of a move.
+    distances, and more on an axis that brakes slowly; ``limit_margin_mm=None`` ignores the
+    envelope. Told the room, it plans the move solved with its start known
+    (``OptimalPlanner.solve(d, start_mm=...)``, less 1 mm), the physical limit of a move on
+    its model.
 
     :param config: the model.
     :param params: one rig's plant parameters to plan on instead of the rig file's (e.g.
@@ -285,8 +306,11 @@ class OptimalPolicy(SequencePolicy):
         self.planner = OptimalPlanner(config, params)
         self.limit_margin_mm = limit_margin_mm
 
-    def _plan(self, distance_mm: float) -> np.ndarray:
-        room = None if self.limit_margin_mm is None else abs(distance_mm) + self.limit_margin_mm
+    def _plan(self, distance_mm: float, room_mm: float | None = None) -> np.ndarray:
+        if self.limit_margin_mm is None:
+            return self.planner.solve(distance_mm).commands_mm_s
+        worst = abs(distance_mm) + self.limit_margin_mm
+        room = worst if room_mm is None else max(room_mm, worst)
         return self.planner.solve(distance_mm, room_mm=room).commands_mm_s
 
 
@@ -327,7 +351,7 @@ class ReplayPolicy(SequencePolicy):
         super().__init__(config)
         self.commands_mm_s = np.asarray(commands_mm_s, dtype=np.float64)
 
-    def plan(self, distance_mm: float) -> np.ndarray:
+    def plan(self, distance_mm: float, room_mm: float | None = None) -> np.ndarray:
         return self.commands_mm_s
 
 

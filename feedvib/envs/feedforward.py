@@ -23,18 +23,31 @@ class FeedforwardVecEnv(VecEnvWrapper):
 
     :param venv: a VecEnv with the task's observations and actions (not frame-stacked).
     :param planner: the plans, on the policy's model.
+    :param tell_rooms: plan each move for the room from its start to the soft limit ahead,
+        as deployed (the choice of plan); False: for a target next to a limit, as the
+        observation alone allows (training: one plan per grid distance).
     """
 
-    def __init__(self, venv: VecEnv, planner: MovePlanner) -> None:
+    def __init__(self, venv: VecEnv, planner: MovePlanner, tell_rooms: bool = False) -> None:
         size = venv.observation_space.shape[0] + N_FEATURES
         super().__init__(venv, observation_space=spaces.Box(-OBS_CLIP, OBS_CLIP, (size,),
                                                             np.float32))
         self.planner = planner
         self.tracker = PlanTracker(planner, venv.num_envs)
+        self.tell_rooms = tell_rooms
+
+    def _rooms(self) -> np.ndarray | None:
+        if not self.tell_rooms:
+            return None
+        from feedvib.safety import room_ahead_mm
+
+        batch = self.venv.batch
+        return np.array([room_ahead_mm(batch.config.limits, float(s), float(t - s))
+                         for s, t in zip(batch.start_mm, batch.target_mm, strict=True)])
 
     def reset(self) -> np.ndarray:
         obs = self.venv.reset()
-        self.tracker.start(obs)
+        self.tracker.start(obs, None, self._rooms())
         return self.tracker.features(obs)
 
     def step_async(self, actions: np.ndarray) -> None:

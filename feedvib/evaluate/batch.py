@@ -18,6 +18,7 @@ import numpy as np
 from feedvib.config import RigConfig
 from feedvib.metrics import MoveMetrics, move_metrics
 from feedvib.plant.params import PlantBatchParams
+from feedvib.safety import room_ahead_mm
 
 
 class PlannedCommands:
@@ -63,7 +64,8 @@ def run_moves(policy: Any, truth: RigConfig, start_mm: np.ndarray, target_mm: np
     :param command_lead_cycles: PLC cycles from a state to its command taking effect, as on a
         PLC with the command cycle (``truth.timing.command_lead_cycles``; 0: at once). A
         policy with ``set_command_lead`` (a residual policy) is told, as ``feedvib eval``'s
-        runner tells it.
+        runner tells it. A policy with ``set_move_rooms`` (one that plans) is told the room
+        to the soft limit ahead of each move, as the runner tells it.
     """
     from feedvib.envs.core import FeedDriveBatch
 
@@ -73,6 +75,10 @@ def run_moves(policy: Any, truth: RigConfig, start_mm: np.ndarray, target_mm: np
     set_lead = getattr(policy, "set_command_lead", None)
     if command_lead_cycles and set_lead is not None:
         set_lead(command_lead_cycles)
+    set_rooms = getattr(policy, "set_move_rooms", None)
+    if callable(set_rooms):  # where each move starts, as the runner tells it
+        set_rooms(np.array([room_ahead_mm(truth.limits, float(s), float(t) - float(s))
+                            for s, t in zip(start_mm, target_mm, strict=True)]))
     obs = batch.reset(rng, start_mm=np.asarray(start_mm, float),
                       target_mm=np.asarray(target_mm, float), params=params)
     horizon = truth.task.horizon_steps

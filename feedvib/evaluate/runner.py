@@ -56,6 +56,7 @@ from feedvib.evaluate.deflection import DeflectionReading, DeflectionSource
 from feedvib.evaluate.records import Move, MoveRecord, RunResult
 from feedvib.metrics import move_metrics
 from feedvib.realtime import realtime_process
+from feedvib.safety import room_ahead_mm
 from feedvib.task import (
     make_observation,
     position_error_from_observation,
@@ -237,7 +238,17 @@ class Runner:
         for move in moves:
             tol = float(position_tolerance_mm(self.task, move.distance_mm))
             obs = make_observation(-move.distance_mm, 0.0, zeros, self.velocity_limit, tol, 0.0)
+            self._tell_room(policy, move)
             plan(-position_error_from_observation(obs))
+
+    def _tell_room(self, policy: Any, move: Move) -> None:
+        """Tell a policy that plans (``set_move_rooms``) the room to the soft limit ahead of
+        ``move``, from its planned start: the same value when planned ahead and when it
+        starts, so the plan made ahead is the one played."""
+        set_rooms = getattr(policy, "set_move_rooms", None)
+        if callable(set_rooms):
+            set_rooms(np.array([room_ahead_mm(self.config.limits, move.start_mm,
+                                              move.distance_mm)]))
 
     def run_move(self, method: str, policy: Any, planned: Move) -> MoveRecord:
         """Position, run one move with ``policy`` and judge it; faults end up in the record.
@@ -320,6 +331,7 @@ class Runner:
             return command
 
         fault: str | None = None
+        self._tell_room(policy, planned)
         try:
             self.position_to(planned.start_mm)
             self.deflection.reset()

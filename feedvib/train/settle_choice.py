@@ -173,7 +173,7 @@ def simulate_plans(rig: RigConfig, planner: MovePlanner, shifts: tuple[float, ..
         env = FeedforwardVecEnv(FeedDriveVecEnv(shifted, n_moves, seed=seed,
                                                 distance_grid_mm=planner.grid_mm,
                                                 randomize=False, command_lead_cycles=lead),
-                                planner)
+                                planner, tell_rooms=True)
         env.reset()
         zero = np.zeros((n_moves, 1), dtype=np.float32)
         infos: list[dict] = []
