@@ -183,7 +183,7 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
     from feedvib.control.feedforward import MovePlanner, planner_for
     from feedvib.control.policies import make_policy
     from feedvib.evaluate.batch import PlannedCommands
-    from feedvib.safety import room_ahead_mm
+    from feedvib.safety import rooms_ahead_mm
     from feedvib.train.build import deployable_policy
     from feedvib.train.config import TrainConfig, train_config_from_dict
     from feedvib.train.fast_recurrent import FastRecurrentPPO
@@ -197,9 +197,10 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
     planner = MovePlanner(model_rig)
     start, target = _moves(truth, n_moves)
     # Planned for the room ahead of each move's start, as the runner tells a policy.
-    optimal_plans = [planner.plan(t - s, room_ahead_mm(model_rig.limits, s, t - s)
-                                  ).commands_mm_s * np.sign(t - s)
-                     for s, t in zip(start, target, strict=True)]
+    optimal_plans = [planner.plan(d, room).commands_mm_s * np.sign(d)
+                     for d, room in zip(target - start,
+                                        rooms_ahead_mm(model_rig.limits, start, target),
+                                        strict=True)]
     # Open-loop baselines cache their plans per distance: one object serves every condition.
     policies: dict[str, Any] = {
         "unshaped": make_policy("unshaped", model_rig),

@@ -19,6 +19,12 @@ where the move is; see :class:`~feedvib.control.policies.OptimalPolicy`), unless
 told the room ahead (:func:`room_ahead_mm`)."""
 
 
+def room_to_limit_mm(limits: LimitParams, start_mm: float, distance_mm: float) -> float:
+    """Distance from ``start_mm`` to the soft limit a move of ``distance_mm`` heads for, mm."""
+    return float(limits.soft_max_mm - start_mm if distance_mm >= 0
+                 else start_mm - limits.soft_min_mm)
+
+
 def room_ahead_mm(limits: LimitParams, start_mm: float, distance_mm: float) -> float:
     """The room a plan may assume from a move's start to the soft limit ahead, mm.
 
@@ -33,8 +39,15 @@ def room_ahead_mm(limits: LimitParams, start_mm: float, distance_mm: float) -> f
     :param start_mm: the move's planned start.
     :param distance_mm: its signed distance.
     """
-    room = (limits.soft_max_mm - start_mm) if distance_mm >= 0 else (start_mm - limits.soft_min_mm)
-    return max(abs(float(distance_mm)) + LIMIT_MARGIN_MM, float(room) - LIMIT_MARGIN_MM)
+    return max(abs(float(distance_mm)) + LIMIT_MARGIN_MM,
+               room_to_limit_mm(limits, start_mm, distance_mm) - LIMIT_MARGIN_MM)
+
+
+def rooms_ahead_mm(limits: LimitParams, start_mm: np.ndarray, target_mm: np.ndarray
+                   ) -> np.ndarray:
+    """:func:`room_ahead_mm` of every move of a batch, (B,) mm."""
+    return np.array([room_ahead_mm(limits, float(s), float(t) - float(s))
+                     for s, t in zip(np.ravel(start_mm), np.ravel(target_mm), strict=True)])
 
 
 BRAKING_MARGIN = 0.8

@@ -68,6 +68,7 @@ from feedvib.plant.model import (
     power_tables,
 )
 from feedvib.plant.params import PlantBatchParams
+from feedvib.safety import room_to_limit_mm
 
 MIN_COMMAND_FRACTION = 1e-6
 """Smallest command during the move as a fraction of the limit (keeps sign(u) = +1)."""
@@ -392,7 +393,7 @@ class OptimalPlanner:
             raise ConfigError(f"room_mm ({room}) must be at least the distance {distance_mm}")
         if start_mm is not None:
             lim = self.config.limits
-            room = (lim.soft_max_mm - start_mm) if distance_mm >= 0 else (start_mm - lim.soft_min_mm)
+            room = room_to_limit_mm(lim, start_mm, distance_mm)
             if not room >= abs(distance_mm):
                 raise ConfigError(f"a move of {distance_mm} mm from {start_mm} mm leaves the "
                                   f"soft limits {lim.soft_min_mm}–{lim.soft_max_mm} mm")

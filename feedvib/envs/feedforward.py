@@ -39,11 +39,10 @@ class FeedforwardVecEnv(VecEnvWrapper):
     def _rooms(self) -> np.ndarray | None:
         if not self.tell_rooms:
             return None
-        from feedvib.safety import room_ahead_mm
+        from feedvib.safety import rooms_ahead_mm
 
         batch = self.venv.batch
-        return np.array([room_ahead_mm(batch.config.limits, float(s), float(t - s))
-                         for s, t in zip(batch.start_mm, batch.target_mm, strict=True)])
+        return rooms_ahead_mm(batch.config.limits, batch.start_mm, batch.target_mm)
 
     def reset(self) -> np.ndarray:
         obs = self.venv.reset()

@@ -18,7 +18,7 @@ import numpy as np
 from feedvib.config import RigConfig
 from feedvib.metrics import MoveMetrics, move_metrics
 from feedvib.plant.params import PlantBatchParams
-from feedvib.safety import room_ahead_mm
+from feedvib.safety import rooms_ahead_mm
 
 
 class PlannedCommands:
@@ -77,8 +77,7 @@ def run_moves(policy: Any, truth: RigConfig, start_mm: np.ndarray, target_mm: np
         set_lead(command_lead_cycles)
     set_rooms = getattr(policy, "set_move_rooms", None)
     if callable(set_rooms):  # where each move starts, as the runner tells it
-        set_rooms(np.array([room_ahead_mm(truth.limits, float(s), float(t) - float(s))
-                            for s, t in zip(start_mm, target_mm, strict=True)]))
+        set_rooms(rooms_ahead_mm(truth.limits, start_mm, target_mm))
     obs = batch.reset(rng, start_mm=np.asarray(start_mm, float),
                       target_mm=np.asarray(target_mm, float), params=params)
     horizon = truth.task.horizon_steps
