@@ -24,6 +24,7 @@ from feedvib.control.settle import (
 from feedvib.errors import ConfigError
 from feedvib.train.config import TrainConfig
 from feedvib.train.settle_choice import (
+    DEFAULT_SLACK,
     CandidateResult,
     choice_shifts,
     choose_feedforward,
@@ -241,6 +242,19 @@ def test_pick_candidate_trades_nominal_speed_for_speed_off_the_model_within_the_
     assert pick_candidate(failing, 0.03, 0.02) == 3
     with pytest.raises(ValueError, match="no feed-forward candidates"):
         pick_candidate([], 0.03, 0.02)
+
+
+def test_the_default_slack_buys_calm_off_the_model_for_a_few_percent_on_it() -> None:
+    # Family axis 42's choice table (18 Hz, a 2nd-order loop): the regulator is 3 steps
+    # faster on the model and more than twice as slow at −20 %.
+    robust = _candidate((0.82,) * 5, damping=0.0)
+    regulator = _candidate((1.76, 1.16, 0.76, 1.00, 1.14), damping=0.05)
+    assert TrainConfig().feedforward_choice_slack == DEFAULT_SLACK
+    assert pick_candidate([robust, regulator], DEFAULT_SLACK, 0.02) == 0
+    assert pick_candidate([robust, regulator], 0.03, 0.02) == 1  # the old default
+    # A robust move 12 % slower than the regulator stays out of the window.
+    slower = _candidate((0.76 * 1.12,) * 5, damping=0.0)
+    assert pick_candidate([slower, regulator], DEFAULT_SLACK, 0.02) == 1
 
 
 def test_pick_candidate_counts_a_move_that_blew_up_as_never_settling() -> None:

@@ -92,7 +92,7 @@ class TrainConfig:
     feedforward_choice_moves: int = 64
     """With ``feedforward=auto``: seeded moves per candidate and frequency shift that the
     choice simulates on the model (``eval_seed``)."""
-    feedforward_choice_slack: float = 0.03
+    feedforward_choice_slack: float = 0.10
     """With ``feedforward=auto``: how much slower on the model (a fraction of the fastest
     candidate's median settling, or one control step if that is more) a candidate may be and
     still count as fast; among those, the one fastest over the frequency shifts wins. More

@@ -54,9 +54,18 @@ NOMINAL_SLACK_STEPS = 1
 """Candidates within a control step of the fastest nominal median always count as equally
 fast there (on the 4.1 Hz family axis ζ 0.3 settled the ±20 % moves in 1.1–1.3 s where ζ 0.2,
 one step faster at nominal, took 1.4–1.6 s)."""
-DEFAULT_SLACK = 0.03
+DEFAULT_SLACK = 0.10
 """The fraction of the fastest nominal median within which candidates count as equally fast
-unless the caller says otherwise (``TrainConfig.feedforward_choice_slack``)."""
+unless the caller says otherwise (``TrainConfig.feedforward_choice_slack``). It was 0.03,
+where a regulator that settles every shift won wherever it is a step faster on the model;
+with the frequencies 20 % off it then takes 1.4–2.8× the fastest nominal median, where the
+robust move takes 1.03–1.13×. On the choice tables of 48 family axes and the reference rig,
+0.10 takes the robust move on 9 more of them (21 in all): there the policy is 5–8 % slower
+at nominal (the mean over the 49 tables 1.001 → 1.014×, the worst 1.08×) and 1.05–1.08×
+instead of 1.23–2.62× at −20 %. On the true plants of family axes 1, 42 and 54 it then ran at
+1.06–1.08× the limit, faster than every shaper (1.09–1.14×), and at 1.03–1.16× with the
+frequencies 20 % off, leaving 0.02–0.03 mm of residual vibration there; axes 1 and 42 had run
+at 1.00×, at 1.43–2.26× off the model and with 0.10–0.18 mm left."""
 CHOICE_MOVES = 64
 """Moves simulated per candidate and shift."""
 
