@@ -27,6 +27,7 @@ from feedvib.train.settle_choice import (
     DEFAULT_SLACK,
     CandidateResult,
     choice_shifts,
+    choice_trade,
     choose_feedforward,
     pick_candidate,
     plan_label,
@@ -255,6 +256,18 @@ def test_the_default_slack_buys_calm_off_the_model_for_a_few_percent_on_it() -> 
     # A robust move 12 % slower than the regulator stays out of the window.
     slower = _candidate((0.76 * 1.12,) * 5, damping=0.0)
     assert pick_candidate([slower, regulator], DEFAULT_SLACK, 0.02) == 1
+
+
+def test_choice_trade_says_what_the_pick_gave_up_on_the_model() -> None:
+    robust = _candidate((0.82,) * 5, damping=0.0)
+    regulator = _candidate((1.76, 1.16, 0.76, 1.00, 1.14), damping=0.05)
+    failing = _candidate((0.70,) * 5, success=0.5)  # faster, but not eligible
+    text = choice_trade([robust, regulator, failing], robust)
+    # 0.82 / 0.76 − 1 = 7.9 %; mean 1.164 / 0.82 = 1.42×.
+    assert text == ("8 % slower on the model than optimal + settle ζ 0.05, 4/s, 1.42× faster "
+                    "on average with its frequencies × 0.8–1.2")
+    assert choice_trade([robust, regulator, failing], regulator) == ""
+    assert choice_trade([failing], failing) == ""
 
 
 def test_pick_candidate_counts_a_move_that_blew_up_as_never_settling() -> None:

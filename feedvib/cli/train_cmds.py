@@ -87,6 +87,8 @@ def train(rig_path: Path | None, surrogate_path: Path | None, steps: int | None,
             # Robust plans take about a second each: say where the time before the bar went.
             console.print(f"feed-forward: {result.feedforward} (plans solved and chosen in "
                           f"{result.planning_s:.1f} s)")
+        if result.feedforward_trade:
+            console.print(f"  chosen for calm off the model: {result.feedforward_trade}")
         if result.deployed_steps is not None:
             what = ("the plan alone (the evaluation at step 0; no network correction)"
                     if result.deployed_plan_alone else

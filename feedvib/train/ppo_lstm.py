@@ -51,7 +51,7 @@ from feedvib.train.build import (
     resolve_feedforward,
 )
 from feedvib.train.config import TrainConfig, load_train_config, train_config_from_dict
-from feedvib.train.settle_choice import plan_label
+from feedvib.train.settle_choice import choice_trade, plan_label
 
 
 @dataclass(frozen=True)
@@ -95,6 +95,9 @@ class TrainResult:
     deployed_plan_alone: bool = False
     """The deployed policy is the plan alone: a residual policy's step-0 evaluation, whose
     zero-initialised correction is exactly 0."""
+    feedforward_trade: str = ""
+    """With ``feedforward=auto``: what the choice gave up on the model for speed off it
+    (:func:`~feedvib.train.settle_choice.choice_trade`; empty: it took the fastest)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
@@ -218,6 +221,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
     planning_s = (choice.choosing_s if choice is not None
                   else 0.0 if planner is None else planner.solve_s)
     plan_text = "" if planner is None else _plan_label(config)
+    trade = "" if choice is None else choice_trade(choice.candidates, choice.chosen)
     lead_cycles = command_lead_cycles(config, rig)
     if planner is not None:  # timed as the episodes run, whichever rig it plans on
         planner = planner.with_command_lead(lead_cycles)
@@ -295,7 +299,8 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                            last.median_settling_s if last else math.nan,
                            _best(evaluator), True, path, planning_s=planning_s,
                            feedforward=plan_text, deployed_steps=evaluator.best_steps,
-                           deployed_plan_alone=plan_alone(evaluator.best_steps))
+                           deployed_plan_alone=plan_alone(evaluator.best_steps),
+                           feedforward_trade=trade)
 
     # 6. Final model, a checkpoint to extend the run from, last evaluation, plots.
     model.save(run_dir / "model.zip")
@@ -313,7 +318,7 @@ def train(config: TrainConfig, rig: RigConfig | None = None, resume: bool = Fals
                        final.success_rate, final.mean_settling_s, final.median_settling_s,
                        _best(evaluator), False, run_dir / "model.zip", policy_path,
                        planning_s, final.final_error_abs_mean_mm, plan_text,
-                       evaluator.best_steps, plan_alone(evaluator.best_steps))
+                       evaluator.best_steps, plan_alone(evaluator.best_steps), trade)
 
 
 def _write_choice(run_dir: Path, choice: Any) -> None:

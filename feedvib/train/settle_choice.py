@@ -281,5 +281,27 @@ def pick_candidate(candidates: Sequence[CandidateResult], slack: float, step_s: 
                key=lambda i: _never_if_nan(float(np.mean(candidates[i].median_settling_s))))
 
 
+def choice_trade(candidates: Sequence[CandidateResult], chosen: CandidateResult) -> str:
+    """What the pick traded, in words, against the fastest eligible candidate on the model:
+    ``"7 % slower on the model than optimal + settle ζ 0.1, 4/s, lead, 1.52× faster on
+    average with its frequencies × 0.8–1.2"``; empty when the chosen one is that candidate (or none is eligible).
+
+    :param candidates: every candidate of the choice.
+    :param chosen: the one :func:`pick_candidate` took.
+    """
+    pool = [c for c in candidates if c.eligible]
+    if not pool:
+        return ""
+    fastest = min(pool, key=lambda c: _never_if_nan(c.nominal_settling_s))
+    if fastest == chosen:
+        return ""
+    slower = chosen.nominal_settling_s / fastest.nominal_settling_s - 1
+    gain = (float(np.mean(fastest.median_settling_s))
+            / float(np.mean(chosen.median_settling_s)))
+    return (f"{100 * slower:.0f} % slower on the model than {fastest.label}, {gain:.2f}× "
+            f"faster on average with its frequencies × {min(chosen.shifts):g}–"
+            f"{max(chosen.shifts):g}")
+
+
 def _never_if_nan(settling_s: float) -> float:
     return math.inf if math.isnan(settling_s) else float(settling_s)
