@@ -284,7 +284,8 @@ def pick_candidate(candidates: Sequence[CandidateResult], slack: float, step_s: 
 def choice_trade(candidates: Sequence[CandidateResult], chosen: CandidateResult) -> str:
     """What the pick traded, in words, against the fastest eligible candidate on the model:
     ``"7 % slower on the model than optimal + settle ζ 0.1, 4/s, lead, 1.52× faster on
-    average with its frequencies × 0.8–1.2"``; empty when the chosen one is that candidate (or none is eligible).
+    average with its frequencies × 0.8–1.2"``; empty when the chosen one is that candidate
+    (or none is eligible).
 
     :param candidates: every candidate of the choice.
     :param chosen: the one :func:`pick_candidate` took.
@@ -293,7 +294,7 @@ def choice_trade(candidates: Sequence[CandidateResult], chosen: CandidateResult)
     if not pool:
         return ""
     fastest = min(pool, key=lambda c: _never_if_nan(c.nominal_settling_s))
-    if fastest == chosen:
+    if fastest.label == chosen.label:  # labels name candidates uniquely
         return ""
     slower = chosen.nominal_settling_s / fastest.nominal_settling_s - 1
     gain = (float(np.mean(fastest.median_settling_s))
