@@ -21,6 +21,7 @@ Options (``python -m benchmarks.bench_choice_slack --help``): ``--rigs 0-15,refe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -29,7 +30,12 @@ from typing import Any
 import numpy as np
 
 from feedvib.jsonsafe import to_jsonable
-from feedvib.train.settle_choice import CandidateResult, pick_candidate
+from feedvib.train.settle_choice import (
+    CandidateResult,
+    fastest_candidate,
+    never_settled_if_nan,
+    pick_candidate,
+)
 
 DEFAULT_RIGS = "0-15,reference"
 DEFAULT_SLACKS = "0.03,0.05,0.1,0.15"
@@ -54,8 +60,6 @@ def parse_rigs(text: str) -> list[int | str]:
 
 def candidate_table(rig_name: int | str) -> dict[str, Any]:
     """The choice's candidates for one rig's fitted model (or the reference rig itself)."""
-    import dataclasses
-
     from benchmarks.bench_policy_family import draw_rig, fit_surrogate
     from feedvib.config import RandomizeParams, reference_rig
     from feedvib.control.feedforward import distance_grid_mm
@@ -73,7 +77,7 @@ def candidate_table(rig_name: int | str) -> dict[str, Any]:
                                 seed=config.eval_seed, slack=config.feedforward_choice_slack)
     return {"rig": rig_name, "step_s": model.timing.control_step_s,
             "choosing_s": round(choice.choosing_s, 1),
-            "candidates": [dataclasses.asdict(c) for c in choice.candidates]}
+            "candidates": choice.candidates}
 
 
 def picks(candidates: Sequence[CandidateResult], step_s: float,
@@ -85,13 +89,13 @@ def picks(candidates: Sequence[CandidateResult], step_s: float,
     :param step_s: the control step, s.
     :param slacks: the slacks to pick at.
     """
-    eligible = [c for c in candidates if c.eligible] or list(candidates)
-    fastest = min(_finite_or_inf(c.nominal_settling_s) for c in eligible)
+    fastest = never_settled_if_nan(candidates[fastest_candidate(candidates)].nominal_settling_s)
     out: dict[float, dict[str, Any]] = {}
     for slack in slacks:
         chosen = candidates[pick_candidate(candidates, slack, step_s)]
         shifts = chosen.shifts
-        ratio = {label: _finite_or_inf(chosen.median_settling_s[shifts.index(shift)]) / fastest
+        ratio = {label: never_settled_if_nan(chosen.median_settling_s[shifts.index(shift)])
+                 / fastest
                  for label, shift in (("nominal", 1.0), ("low", min(shifts)),
                                       ("high", max(shifts)))}
         out[slack] = {"label": chosen.label, "robust": chosen.kind == "robust", **ratio}
@@ -114,15 +118,6 @@ def summarise(per_rig: Sequence[dict[float, dict[str, Any]]],
             "high_shift_mean": round(float(np.mean([r["high"] for r in rows])), 3),
         }
     return summary
-
-
-def _finite_or_inf(seconds: float) -> float:
-    return math.inf if math.isnan(seconds) else float(seconds)
-
-
-def _as_candidates(table: dict[str, Any]) -> list[CandidateResult]:
-    return [CandidateResult(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()})
-            for c in table["candidates"]]
 
 
 def _rigs_option(text: str) -> str:
@@ -168,12 +163,13 @@ def run(rigs: str = DEFAULT_RIGS, slacks: str = DEFAULT_SLACKS,
     chosen_slacks = [float(s) for s in slacks.split(",") if s.strip()]
     with ProcessPoolExecutor(max_workers=workers) as pool:
         tables = list(pool.map(candidate_table, names))
-    per_rig = [picks(_as_candidates(t), t["step_s"], chosen_slacks) for t in tables]
+    per_rig = [picks(t["candidates"], t["step_s"], chosen_slacks) for t in tables]
     return to_jsonable({
         "slacks": chosen_slacks,
         "summary": summarise(per_rig, chosen_slacks),
         "rigs": [{"rig": t["rig"], "choosing_s": t["choosing_s"],
-                  "picks": {f"{s:g}": p for s, p in picked.items()}, "candidates": t["candidates"]}
+                  "picks": {f"{s:g}": p for s, p in picked.items()},
+                  "candidates": [dataclasses.asdict(c) for c in t["candidates"]]}
                  for t, picked in zip(tables, per_rig, strict=True)],
     })
 

@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-import json
-
 import pytest
 
 from benchmarks import run as bench_run
-from benchmarks.bench_choice_slack import _as_candidates, parse_rigs, picks, summarise
+from benchmarks.bench_choice_slack import parse_rigs, picks, summarise
 from feedvib.train.settle_choice import CandidateResult
 
 SHIFTS = (0.8, 0.9, 1.0, 1.1, 1.2)
@@ -44,11 +41,6 @@ def test_picks_divide_by_the_fastest_eligible_nominal_median() -> None:
     assert summary["0.03"]["robust_picked"] == 1 and summary["0.1"]["robust_picked"] == 2
     assert summary["0.1"]["nominal_worst"] == pytest.approx(0.82 / 0.76, abs=1e-3)
     assert summary["0.03"]["low_shift_mean"] == pytest.approx((1.76 / 0.76 + 1) / 2, abs=1e-3)
-
-
-def test_a_table_survives_json() -> None:
-    table = {"candidates": [dataclasses.asdict(c) for c in (ROBUST, REGULATOR)]}
-    assert _as_candidates(json.loads(json.dumps(table))) == [ROBUST, REGULATOR]
 
 
 @pytest.mark.parametrize("argv", [["--rigs", "zero"], ["--slacks", "-0.1"], ["--slacks", "x"]])

@@ -272,13 +272,31 @@ def pick_candidate(candidates: Sequence[CandidateResult], slack: float, step_s: 
     """
     if not candidates:
         raise ValueError("no feed-forward candidates to pick from")
-    pool = [i for i, c in enumerate(candidates) if c.eligible] or list(range(len(candidates)))
+    pool = _judged(candidates)
     # A move that blew up on the model (NaN) never settled: it counts as infinitely slow.
-    nominal = [_never_if_nan(c.nominal_settling_s) for c in candidates]
-    fastest = min(nominal[i] for i in pool)
+    nominal = [never_settled_if_nan(c.nominal_settling_s) for c in candidates]
+    fastest = nominal[fastest_candidate(candidates)]
     near = fastest + max(NOMINAL_SLACK_STEPS * step_s, slack * fastest)
     return min((i for i in pool if nominal[i] <= near),
-               key=lambda i: _never_if_nan(float(np.mean(candidates[i].median_settling_s))))
+               key=lambda i: never_settled_if_nan(
+                   float(np.mean(candidates[i].median_settling_s))))
+
+
+def fastest_candidate(candidates: Sequence[CandidateResult]) -> int:
+    """Index of the fastest nominal median among the eligible candidates (all of them when
+    none is): the one :func:`pick_candidate`'s slack is measured from.
+
+    :raises ValueError: no candidates.
+    """
+    if not candidates:
+        raise ValueError("no feed-forward candidates to pick from")
+    return min(_judged(candidates),
+               key=lambda i: never_settled_if_nan(candidates[i].nominal_settling_s))
+
+
+def _judged(candidates: Sequence[CandidateResult]) -> list[int]:
+    """The eligible candidates' indices, or every index when none is eligible."""
+    return [i for i, c in enumerate(candidates) if c.eligible] or list(range(len(candidates)))
 
 
 def choice_trade(candidates: Sequence[CandidateResult], chosen: CandidateResult) -> str:
@@ -290,10 +308,9 @@ def choice_trade(candidates: Sequence[CandidateResult], chosen: CandidateResult)
     :param candidates: every candidate of the choice.
     :param chosen: the one :func:`pick_candidate` took.
     """
-    pool = [c for c in candidates if c.eligible]
-    if not pool:
+    if not any(c.eligible for c in candidates):
         return ""
-    fastest = min(pool, key=lambda c: _never_if_nan(c.nominal_settling_s))
+    fastest = candidates[fastest_candidate(candidates)]
     if fastest.label == chosen.label:  # labels name candidates uniquely
         return ""
     slower = chosen.nominal_settling_s / fastest.nominal_settling_s - 1
@@ -304,5 +321,6 @@ def choice_trade(candidates: Sequence[CandidateResult], chosen: CandidateResult)
             f"{max(chosen.shifts):g}")
 
 
-def _never_if_nan(settling_s: float) -> float:
+def never_settled_if_nan(settling_s: float) -> float:
+    """A settling time with NaN (a move that blew up on the model) as never settling: inf."""
     return math.inf if math.isnan(settling_s) else float(settling_s)
