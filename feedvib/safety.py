@@ -8,10 +8,11 @@ for, so that even a hostile policy can not drive the carriage into the end stop.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from feedvib.config import LimitParams
+from feedvib.config import AxisParams, LimitParams
 
 LIMIT_MARGIN_MM = 1.0
 """Plans assume the target lies this far inside a soft limit (the observation does not say
@@ -51,49 +52,123 @@ def rooms_ahead_mm(limits: LimitParams, start_mm: np.ndarray, target_mm: np.ndar
 
 
 BRAKING_MARGIN = 0.8
-"""Fraction of the drive's acceleration limit the envelope plans to brake with (the rest
-covers friction and the lag catching up)."""
+"""Fraction of the drive's acceleration limit the envelope plans the last braking with (the
+rest covers friction and the drive's own ramp)."""
 
 
-def stopping_speed_mm_s(distance_mm: np.ndarray, velocity_now_mm_s: np.ndarray,
-                        accel_limit_mm_s2: float, tau_v_s: float, reaction_s: float
+@dataclass(frozen=True)
+class Braking:
+    """The drive as the envelope sees it: how hard it can brake and how late it reacts."""
+
+    accel_limit_mm_s2: float
+    """The drive's acceleration limit, mm/s²."""
+    tau_v_s: float
+    """Time constant of the velocity loop, s."""
+    tau_accel_s: float
+    """Lag of a second-order loop's acceleration, s (0: first order)."""
+    reaction_s: float
+    """Time until the next command can stop the axis (the control step; the PLC's cycle)."""
+
+    @classmethod
+    def of_axis(cls, axis: AxisParams, reaction_s: float) -> Braking:
+        """The braking of a rig file's axis, reacting after ``reaction_s``."""
+        return cls(axis.accel_limit_mm_s2, axis.tau_v_s, axis.tau_accel_s, reaction_s)
+
+    @property
+    def lag_s(self) -> float:
+        """Lag counted on the velocity toward the limit: ``τ + τ_a``."""
+        return self.tau_v_s + self.tau_accel_s
+
+    @property
+    def worst_acceleration_mm_s2(self) -> float:
+        """The acceleration toward a limit the envelope assumes where it is not measured: the
+        limit on a second-order loop, 0 on a first-order one (which has no such state)."""
+        return self.accel_limit_mm_s2 if self.tau_accel_s > 0 else 0.0
+
+
+def stopping_speed_mm_s(distance_mm: np.ndarray | float, velocity_now_mm_s: np.ndarray | float,
+                        acceleration_now_mm_s2: np.ndarray | float, braking: Braking
                         ) -> np.ndarray:
     """Largest command from which the axis still stops within ``distance_mm``.
 
-    Commanding ``v`` for one control step (``reaction_s``) and then 0, a first-order velocity
-    loop travels ``v·T + v₀·τ`` (``v₀`` the velocity now, toward the limit) before braking
-    distance ``v²/(2a)`` is added by the acceleration limit. Solving
-    ``v²/(2a) + v·T = d − v₀·τ`` for v gives the limit.
+    Command ``u`` for one reaction time ``T``, then 0. With ``v₀`` the velocity toward the
+    limit now and ``a₀`` the drive's acceleration toward it (second-order loops), the drive
+    is headed for ``v = v₀⁺ + τ_a·a₀⁺``, and it travels at most
+
+    - ``u·T + (τ + τ_a)·v`` — exact for a linear lag (``u·T + τ·v₀ + τ·τ_a·a₀``);
+    - ``+ (v − u − a·τ)⁺²/(2a)`` when it must catch up from ``v`` down to ``u`` faster than
+      its acceleration limit ``a`` allows (the lag would brake harder than ``a``);
+    - ``+ u²/(2·0.8·a)`` braking from ``u`` (the same saturation, at the margin).
+
+    The limit is the largest ``u ≥ 0`` whose travel fits ``distance_mm`` (0 if none does:
+    stop). Without the catch-up term a first-order loop of τ = 4 ms overshot a soft limit by
+    0.12 mm, and without ``a₀`` a second-order loop of damping 0.71 by 0.45 mm at the PLC's
+    1 ms reaction (random command sequences, ``tests/test_safety.py``).
     """
-    a = BRAKING_MARGIN * accel_limit_mm_s2
-    d = np.asarray(distance_mm, dtype=np.float64) - np.maximum(velocity_now_mm_s, 0.0) * tau_v_s
-    d = np.maximum(d, 0.0)
-    t = reaction_s
-    return a * (np.sqrt(t * t + 2.0 * d / a) - t)
+    a = braking.accel_limit_mm_s2
+    a_margin = BRAKING_MARGIN * a
+    t = braking.reaction_s
+    headed = np.maximum(velocity_now_mm_s, 0.0) + \
+        braking.tau_accel_s * np.maximum(acceleration_now_mm_s2, 0.0)
+    room = np.asarray(distance_mm, dtype=np.float64) - braking.lag_s * headed
+    # Without the catch-up: u²/(2a') + u·T = room.
+    free = a_margin * (np.sqrt(t * t + 2.0 * np.maximum(room, 0.0) / a_margin) - t)
+    # With it (u below v − a·τ): the larger root of a quadratic in u.
+    excess = headed - a * braking.tau_v_s
+    half_curv = 0.5 / a_margin + 0.5 / a
+    slope = t - excess / a
+    disc = slope * slope - 4.0 * half_curv * (excess * excess / (2.0 * a) - room)
+    caught = np.maximum((-slope + np.sqrt(np.maximum(disc, 0.0))) / (2.0 * half_curv), 0.0)
+    return np.where(free >= excess, np.where(room >= 0.0, free, 0.0),
+                    np.where(disc >= 0.0, caught, 0.0))
+
+
+def _stopping_speed_one(distance_mm: float, velocity_now_mm_s: float,
+                        acceleration_now_mm_s2: float, braking: Braking) -> float:
+    """:func:`stopping_speed_mm_s` in plain floats."""
+    a = braking.accel_limit_mm_s2
+    a_margin = BRAKING_MARGIN * a
+    t = braking.reaction_s
+    headed = max(velocity_now_mm_s, 0.0) + braking.tau_accel_s * max(acceleration_now_mm_s2, 0.0)
+    room = distance_mm - braking.lag_s * headed
+    free = a_margin * (math.sqrt(t * t + 2.0 * max(room, 0.0) / a_margin) - t)
+    excess = headed - a * braking.tau_v_s
+    if free >= excess:
+        return free if room >= 0.0 else 0.0
+    half_curv = 0.5 / a_margin + 0.5 / a
+    slope = t - excess / a
+    disc = slope * slope - 4.0 * half_curv * (excess * excess / (2.0 * a) - room)
+    if disc < 0.0:
+        return 0.0
+    return max((-slope + math.sqrt(disc)) / (2.0 * half_curv), 0.0)
 
 
 def clamp_velocity(velocity_cmd_mm_s: np.ndarray | float, position_mm: np.ndarray | float,
-                   limits: LimitParams, accel_limit_mm_s2: float, tau_v_s: float,
-                   reaction_s: float, velocity_mm_s: np.ndarray | float = 0.0) -> np.ndarray:
+                   limits: LimitParams, braking: Braking, velocity_mm_s: np.ndarray | float,
+                   acceleration_mm_s2: np.ndarray | float | None) -> np.ndarray:
     """Clamp commands to the envelope; NaN or ±inf becomes 0 (stop).
 
     :param velocity_cmd_mm_s: requested velocity (any shape).
     :param position_mm: current position, same shape or broadcastable.
     :param limits: the configured limits.
-    :param accel_limit_mm_s2: the drive's deceleration capability.
-    :param tau_v_s: velocity-loop time constant.
-    :param reaction_s: time until the next command can stop the axis (the control step).
+    :param braking: the drive's braking (:meth:`Braking.of_axis`).
     :param velocity_mm_s: current velocity (its lag adds travel before braking).
+    :param acceleration_mm_s2: the drive's acceleration now (a second-order loop's state; 0 for
+        a first-order loop); None where it is not measured: then toward either limit at
+        :attr:`Braking.worst_acceleration_mm_s2`.
     :returns: float64 array of safe commands.
     """
     cmd = np.asarray(velocity_cmd_mm_s, dtype=np.float64)
     cmd = np.where(np.isfinite(cmd), cmd, 0.0)
     pos = np.asarray(position_mm, dtype=np.float64)
     vel = np.asarray(velocity_mm_s, dtype=np.float64)
-    up = stopping_speed_mm_s(limits.soft_max_mm - pos, vel, accel_limit_mm_s2, tau_v_s,
-                             reaction_s)
-    down = stopping_speed_mm_s(pos - limits.soft_min_mm, -vel, accel_limit_mm_s2, tau_v_s,
-                               reaction_s)
+    if acceleration_mm_s2 is None:
+        acc_up = acc_down = braking.worst_acceleration_mm_s2
+    else:
+        acc_up = np.asarray(acceleration_mm_s2, dtype=np.float64)
+        acc_down = -acc_up
+    up = stopping_speed_mm_s(limits.soft_max_mm - pos, vel, acc_up, braking)
+    down = stopping_speed_mm_s(pos - limits.soft_min_mm, -vel, acc_down, braking)
     # minimum/maximum rather than np.clip: this runs every control step, and np.clip's
     # wrapper costs more than the arithmetic for small batches.
     up = np.minimum(up, limits.velocity_mm_s)
@@ -102,18 +177,19 @@ def clamp_velocity(velocity_cmd_mm_s: np.ndarray | float, position_mm: np.ndarra
 
 
 def clamp_velocity_one(velocity_cmd_mm_s: float, position_mm: float, limits: LimitParams,
-                       accel_limit_mm_s2: float, tau_v_s: float, reaction_s: float,
-                       velocity_mm_s: float = 0.0) -> float:
+                       braking: Braking, velocity_mm_s: float,
+                       acceleration_mm_s2: float | None) -> float:
     """:func:`clamp_velocity` for one axis in plain floats (same result, no numpy overhead)."""
     cmd = float(velocity_cmd_mm_s)
     if not math.isfinite(cmd):
         return 0.0
-    # stopping_speed_mm_s inlined for both directions: this runs every step of a single env.
-    a = BRAKING_MARGIN * accel_limit_mm_s2
-    t = reaction_s
     v_max = limits.velocity_mm_s
-    d_up = limits.soft_max_mm - position_mm - max(velocity_mm_s, 0.0) * tau_v_s
-    d_down = position_mm - limits.soft_min_mm - max(-velocity_mm_s, 0.0) * tau_v_s
-    up = min(a * (math.sqrt(t * t + 2.0 * max(d_up, 0.0) / a) - t), v_max)
-    down = min(a * (math.sqrt(t * t + 2.0 * max(d_down, 0.0) / a) - t), v_max)
+    if acceleration_mm_s2 is None:
+        acc_up = acc_down = braking.worst_acceleration_mm_s2
+    else:
+        acc_up, acc_down = acceleration_mm_s2, -acceleration_mm_s2
+    up = min(_stopping_speed_one(limits.soft_max_mm - position_mm, velocity_mm_s, acc_up,
+                                 braking), v_max)
+    down = min(_stopping_speed_one(position_mm - limits.soft_min_mm, -velocity_mm_s, acc_down,
+                                   braking), v_max)
     return max(min(cmd, up), -down)

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from feedvib.config import reference_rig
 from feedvib.plc import symbols
-from feedvib.safety import BRAKING_MARGIN, stopping_speed_mm_s
+from feedvib.safety import BRAKING_MARGIN, Braking, stopping_speed_mm_s
 
 PLC = Path(__file__).resolve().parents[1] / "plc"
 CFG = reference_rig()
@@ -81,6 +81,7 @@ def test_configuration_defaults_are_the_reference_rig() -> None:
     assert value["tWatchdog"] == f"T#{round(CFG.limits.watchdog_s * 1000)}MS"
     assert float(value["fAccelLimit"]) == CFG.axis.accel_limit_mm_s2
     assert float(value["fTauV"]) == CFG.axis.tau_v_s
+    assert float(value["fTauAccel"]) == CFG.axis.tau_accel_s
     assert float(value["fCycleTime"]) == CFG.timing.plc_cycle_s
 
 
@@ -91,6 +92,9 @@ def test_main_drives_the_axis_with_tc2_mc2() -> None:
     body = _pou("MAIN")[1]
     for call in ("fbPower(", "fbMove(", "fbHalt(", "fbWatchdog(", "F_StoppingSpeed("):
         assert call in body
+    # The envelope reads the drive's acceleration, toward each limit.
+    assert "fAccelToward := Axis.NcToPlc.ActAcc" in body
+    assert "fAccelToward := -Axis.NcToPlc.ActAcc" in body
 
 
 def _stopping_speed_from_st() -> object:
@@ -98,10 +102,12 @@ def _stopping_speed_from_st() -> object:
     margin = float(_declarations(decl)["BRAKING_MARGIN"][1])
     py = body.replace(":=", "=").replace(";", "").replace("MAX(", "max(").replace(
         "SQRT(", "math.sqrt(").replace("BRAKING_MARGIN", repr(margin))
-    source = "def f(fDistance, fVeloToward, fAccel, fTau, fReaction):\n" + "".join(
+    source = ("def f(fDistance, fVeloToward, fAccelToward, fAccel, fTau, fTauAccel, "
+              "fReaction):\n") + "".join(
         f"    {line.strip()}\n" for line in py.strip().splitlines()) + \
         "    return F_StoppingSpeed\n"
-    namespace: dict[str, object] = {"math": math}
+    # SEL(G, IN0, IN1) is IEC 61131-3's selection: IN1 when G, else IN0.
+    namespace: dict[str, object] = {"math": math, "SEL": lambda g, in0, in1: in1 if g else in0}
     exec(compile(source, "F_StoppingSpeed.TcPOU", "exec"), namespace)  # noqa: S102
     return namespace["f"]
 
@@ -111,14 +117,18 @@ def test_braking_margin_is_the_client_s() -> None:
     assert float(decl["BRAKING_MARGIN"][1]) == BRAKING_MARGIN
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(distance=st.floats(-50.0, 600.0), velocity=st.floats(-500.0, 500.0),
-       accel=st.floats(100.0, 50_000.0), tau=st.floats(0.0, 0.05),
+       acceleration=st.floats(-50_000.0, 50_000.0), accel=st.floats(100.0, 50_000.0),
+       tau=st.floats(0.0005, 0.05), tau_accel=st.sampled_from([0.0, 0.001, 0.004]),
        reaction=st.floats(0.0005, 0.05))
-def test_st_stopping_speed_equals_feedvib_safety(distance: float, velocity: float, accel: float,
-                                                 tau: float, reaction: float) -> None:
-    plc = _stopping_speed_from_st()(distance, velocity, accel, tau, reaction)
-    pc = float(stopping_speed_mm_s(distance, velocity, accel, tau, reaction))
+def test_st_stopping_speed_equals_feedvib_safety(distance: float, velocity: float,
+                                                 acceleration: float, accel: float, tau: float,
+                                                 tau_accel: float, reaction: float) -> None:
+    plc = _stopping_speed_from_st()(distance, velocity, acceleration, accel, tau, tau_accel,
+                                    reaction)
+    braking = Braking(accel, tau, tau_accel, reaction)
+    pc = float(stopping_speed_mm_s(distance, velocity, acceleration, braking))
     assert math.isclose(plc, pc, rel_tol=1e-12, abs_tol=1e-9)
 
 

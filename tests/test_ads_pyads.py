@@ -434,15 +434,15 @@ def test_a_plc_without_the_command_cycle_gets_commands_applied_on_arrival() -> N
             assert server.snapshot()[1].velocity_mm_s > 20.0
 
 
-def test_a_plc_braking_on_the_velocity_loop_lag_alone_is_refused_on_a_second_order_axis(
+def test_a_plc_braking_without_the_acceleration_lag_is_refused_on_a_second_order_axis(
 ) -> None:
-    # The shipped program's default fTauV is the first-order τ; on a second-order loop its
+    # The shipped program's default fTauAccel is 0 (first order); on a second-order loop its
     # envelope then brakes too late (feedvib.plc.settings).
     axis = dataclasses.replace(CFG.axis, tau_accel_s=0.002)
     cfg = CFG.replace(axis=axis)
-    with VirtualPlc(cfg, port=0, plc_settings={"fTauV": axis.tau_v_s}) as server:
-        with pytest.raises(ConfigError, match=r"fTauV is 0.008, below axis.tau_v_s \+ "
-                                              r"axis.tau_accel_s is 0.01: .*brakes too late"):
+    with VirtualPlc(cfg, port=0, plc_settings={"fTauAccel": 0.0}) as server:
+        with pytest.raises(ConfigError, match=r"fTauAccel is 0, below axis.tau_accel_s is "
+                                              r"0.002: .*brakes too late"):
             _open(server)
     with VirtualPlc(cfg, port=0) as server, _open(server) as opened:
         assert opened.read_state().plc_cycle > 0

@@ -27,7 +27,7 @@ from feedvib.plc.symbols import (
     ERROR_WATCHDOG,
     describe_error,
 )
-from feedvib.safety import clamp_velocity
+from feedvib.safety import Braking, clamp_velocity
 
 CFG = reference_rig()
 LIMITS = CFG.limits
@@ -153,9 +153,8 @@ def test_plc_shortcut_only_where_the_clamp_is_the_identity(position: float, velo
     pos = LIMITS.soft_min_mm + free + position * (LIMITS.soft_max_mm - LIMITS.soft_min_mm
                                                   - 2 * free)
     vmax = LIMITS.velocity_mm_s
-    clamped = float(clamp_velocity(cmd * vmax, pos, LIMITS, CFG.axis.accel_limit_mm_s2,
-                                   CFG.axis.tau_v_s, CFG.timing.plc_cycle_s,
-                                   velocity_mm_s=velocity * vmax))
+    braking = Braking.of_axis(CFG.axis, CFG.timing.plc_cycle_s)
+    clamped = float(clamp_velocity(cmd * vmax, pos, LIMITS, braking, velocity * vmax, None))
     assert clamped == cmd * vmax
 
 

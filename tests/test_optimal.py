@@ -119,7 +119,7 @@ def test_envelope_aware_move_is_never_clamped_near_a_soft_limit(planner):
 @settings(max_examples=6, deadline=None)
 @given(start=st.floats(6.0, 494.0), target=st.floats(6.0, 494.0))
 def test_envelope_aware_moves_stay_inside_the_envelope(planner, start, target):
-    from feedvib.safety import clamp_velocity
+    from feedvib.safety import Braking, clamp_velocity
 
     assume(abs(target - start) >= 1.0)
     cfg = reference_rig()
@@ -128,8 +128,8 @@ def test_envelope_aware_moves_stay_inside_the_envelope(planner, start, target):
                                start_mm=start)[0]
     axis = cfg.axis
     clamped = clamp_velocity(move.commands_mm_s, states[:-1, 0], cfg.limits,
-                             axis.accel_limit_mm_s2, axis.tau_v_s,
-                             cfg.timing.control_step_s, states[:-1, 1])
+                             Braking.of_axis(axis, cfg.timing.control_step_s), states[:-1, 1],
+                             0.0)
     np.testing.assert_allclose(clamped, move.commands_mm_s, atol=1e-6)
     assert abs(states[-1, 0] - target) < 1e-5 and np.abs(states[-1, 1:]).max() < 1e-4
 

@@ -61,13 +61,14 @@ def test_plc_settings_print_the_rig_files_limits_as_structured_text(
     shipped = _declarations(_pou("MAIN")[0])
     # The reference rig's lines are the shipped program's defaults, type and value.
     assert printed and all(shipped[name] == printed[name] for name in printed)
-    # A second-order axis: the braking envelope's lag is τ + τ_a.
+    # A second-order axis: the braking envelope counts τ and τ_a.
     cfg = CFG.replace(axis=dataclasses.replace(CFG.axis, tau_accel_s=0.0025))
     path = tmp_path / "second-order.toml"
     path.write_text(to_toml(cfg))
     code, out, _ = run_cli(["rig", "plc-settings", "--rig", str(path)], capsys)
     assert code == 0
-    assert float(_declarations(out)["fTauV"][1]) == pytest.approx(0.0105)
+    assert float(_declarations(out)["fTauV"][1]) == pytest.approx(0.008)
+    assert float(_declarations(out)["fTauAccel"][1]) == pytest.approx(0.0025)
     code, _, err = run_cli(["rig", "plc-settings", "--rig", str(tmp_path / "none.toml")], capsys)
     assert code == 2 and "does not exist" in one_error_line(err)
 

@@ -24,7 +24,7 @@ from typing import Any
 
 from feedvib.ads.axis_io import AxisBase, AxisIO, AxisState
 from feedvib.config import RigConfig
-from feedvib.safety import clamp_velocity
+from feedvib.safety import Braking, clamp_velocity
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +41,8 @@ class SafeAxis(AxisBase):
         self.axis = axis
         self.config = config
         self.reaction_s = config.timing.control_step_s
+        self.braking = Braking.of_axis(config.axis, self.reaction_s)
+        """The envelope's view of the drive (reaction: one control step)."""
         self.faults: list[str] = []
         """Refused commands (NaN, inf, not a number), newest last."""
         self.n_commands = 0
@@ -95,10 +97,10 @@ class SafeAxis(AxisBase):
             value = math.nan
         if not math.isfinite(value):
             return 0.0
-        axis = self.config.axis
-        return float(clamp_velocity(value, position_mm, self.config.limits,
-                                    axis.accel_limit_mm_s2, axis.stopping_lag_s, self.reaction_s,
-                                    velocity_mm_s=actual_velocity_mm_s))
+        # The drive's acceleration is not read over ADS (None: the worst toward either
+        # limit); the PLC, which reads it, clamps again.
+        return float(clamp_velocity(value, position_mm, self.config.limits, self.braking,
+                                    actual_velocity_mm_s, None))
 
     def command(self, velocity_mm_s: Any) -> None:
         """Clamp and send; a non-finite or non-numeric command sends 0 and logs a fault."""

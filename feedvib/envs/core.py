@@ -19,7 +19,7 @@ from feedvib.plant.dynamics import BatchPlant
 from feedvib.plant.model import OUT_DEFLECTION
 from feedvib.plant.params import PlantBatchParams, nominal_params, sample_params
 from feedvib.plant.sensors import FrameSensor, quantize_position
-from feedvib.safety import clamp_velocity, clamp_velocity_one
+from feedvib.safety import Braking, clamp_velocity, clamp_velocity_one
 from feedvib.task import (
     goal_holds,
     make_observation,
@@ -101,8 +101,10 @@ class FeedDriveBatch:
         self.state_one: list[float] = []
         axis, task = config.axis, config.task
         # What step_one reads every step, looked up once.
+        self.braking = Braking.of_axis(axis, self.dt_s)
+        """The safety envelope's view of the rig file's drive."""
         self._constants_one = (
-            config.limits, axis.accel_limit_mm_s2, axis.stopping_lag_s, self.dt_s,
+            config.limits, self.braking,
             self.velocity_limit_mm_s, config.sensors.encoder_resolution_mm,
             task.position_tol_frac, task.position_tol_min_mm, task.vibration_tol_mm,
             task.horizon_steps)
@@ -182,10 +184,8 @@ class FeedDriveBatch:
         # The envelope clips to the velocity limit; NaN stays NaN and becomes a stop there.
         request = np.asarray(action, dtype=np.float64).reshape(self.batch_size) * \
             self.velocity_limit_mm_s
-        axis = self.config.axis
-        return clamp_velocity(request, self.plant.position_mm, self.config.limits,
-                              axis.accel_limit_mm_s2, axis.stopping_lag_s, self.dt_s,
-                              self.plant.velocity_mm_s)
+        return clamp_velocity(request, self.plant.position_mm, self.config.limits, self.braking,
+                              self.plant.velocity_mm_s, self.plant.loop_acceleration_mm_s2)
 
     def step(self, action: np.ndarray, rng: np.random.Generator) -> StepResult:
         """Apply one action per rig for one control step."""
@@ -234,10 +234,11 @@ class FeedDriveBatch:
             raise ConfigError("step_one plays no command lead; use step")
         plant = self.plant
         state = plant.state
-        (limits, accel_limit, tau, dt, v_limit, resolution, tol_frac, tol_min, vibration_tol,
+        (limits, braking, v_limit, resolution, tol_frac, tol_min, vibration_tol,
          horizon) = self._constants_one
-        command = clamp_velocity_one(float(action) * v_limit, state.item(0), limits,
-                                     accel_limit, tau, dt, state.item(1))
+        command = clamp_velocity_one(float(action) * v_limit, state.item(0), limits, braking,
+                                     state.item(1),
+                                     state.item(-1) if plant.second_order else 0.0)
         cycles = self.sensor.request()
         end, deflection = plant.advance_one(command, cycles, OUT_DEFLECTION)
         measured = self.sensor.push_one(deflection, rng)

@@ -160,6 +160,14 @@ class BatchPlant:
     def deflection_mm(self) -> np.ndarray:
         return mode_deflection(self.state, self.n_modes)
 
+    @property
+    def loop_acceleration_mm_s2(self) -> np.ndarray:
+        """A second-order loop's acceleration state (what the safety envelope reads); zeros
+        for a first-order loop, which has none."""
+        if self.second_order:
+            return self.state[:, -1]
+        return np.zeros(self.state.shape[0])
+
     def step(self, velocity_cmd_mm_s: np.ndarray, sample_cycles: np.ndarray | None = None
              ) -> np.ndarray | None:
         """Advance every rig by one control step with the command held.

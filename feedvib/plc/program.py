@@ -39,7 +39,7 @@ from feedvib.plc.symbols import (
     SAMPLE_SLOTS,
     cycle_reached,
 )
-from feedvib.safety import clamp_velocity, stopping_speed_mm_s
+from feedvib.safety import Braking, clamp_velocity, stopping_speed_mm_s
 
 log = logging.getLogger(__name__)
 
@@ -126,11 +126,10 @@ class PlcProgram:
         self._applied_at: int | None = None
         self._target_mm_s = 0.0
         self._no_frames = np.zeros((1, 0))
-        self._accel = float(self.plant.params.accel_limit_mm_s2[0])
-        # The envelope's lag: τ, plus τ_a for a second-order loop (AxisParams.stopping_lag_s).
-        self._tau = float(self.plant.params.stopping_lag_s[0])
+        params = self.plant.params
         # The PLC re-clamps every cycle, so its reaction time is one cycle.
-        self._reaction_s = self.dt_s
+        self._braking = Braking(float(params.accel_limit_mm_s2[0]), float(params.tau_v_s[0]),
+                                float(params.tau_accel_s[0]), self.dt_s)
         self._free_mm = self._free_distance_mm()
         self._publish()
         # The start state is a published cycle too: a recording that starts at once logs the
@@ -196,8 +195,9 @@ class PlcProgram:
                     <= limits.soft_max_mm - self._free_mm):
                 target = raw  # far from the limits the clamp is the identity (see below)
             else:
-                target = float(clamp_velocity(raw, position, limits, self._accel, self._tau,
-                                              self._reaction_s, velocity_mm_s=velocity))
+                target = float(clamp_velocity(
+                    raw, position, limits, self._braking, velocity,
+                    float(self.plant.loop_acceleration_mm_s2[0])))
         else:
             target = 0.0  # halt: the drive ramps down at its acceleration limit
         self._target_mm_s = target
@@ -225,16 +225,18 @@ class PlcProgram:
         """Distance from a soft limit beyond which the clamp never binds.
 
         The stop-before-limit speed grows with the distance and shrinks with the speed toward
-        the limit, so once it reaches the velocity limit at full speed it does so at any
-        speed: commands within the velocity limit pass unchanged. Found by bisection on
+        the limit and with the drive's acceleration toward it, so once it reaches the velocity
+        limit at full speed and acceleration it does so at any: commands within the velocity limit pass unchanged. Found by bisection on
         :func:`feedvib.safety.stopping_speed_mm_s` itself, so the shortcut can not drift from
         the rule it skips (it only saves the PLC a numpy call per cycle).
         """
         vmax = self.config.limits.velocity_mm_s
+        # The stopping speed only falls as the speed or acceleration toward the limit grows.
+        worst_acceleration = self._braking.worst_acceleration_mm_s2
 
         def binds(d: float) -> bool:
-            return float(stopping_speed_mm_s(d, vmax, self._accel, self._tau,
-                                             self._reaction_s)) < vmax
+            return float(stopping_speed_mm_s(d, vmax, worst_acceleration,
+                                             self._braking)) < vmax
 
         lo, hi = 0.0, 1.0
         while binds(hi):

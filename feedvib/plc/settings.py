@@ -2,12 +2,11 @@
 
 The shipped TwinCAT program (``plc/MAIN.TcPOU``) keeps its configuration in ``VAR
 PERSISTENT``: the velocity limit, the soft limits, the watchdog, the acceleration limit it
-brakes with and the velocity loop's lag of its braking envelope. The PLC enforces them on its
-own, so that an axis stays safe when the PC misbehaves; that only holds when they are no
-looser than the rig file's. ``plc/README.md`` (step 7) asks the user to copy them by hand;
-:func:`setting_problems` says where the copy is unsafe. On a second-order velocity loop the
-lag is ``axis.tau_v_s + axis.tau_accel_s`` (:attr:`~feedvib.config.AxisParams.stopping_lag_s`);
-with ``tau_v_s`` alone the envelope brakes too late (measured: 0.15–0.32 mm past a soft limit).
+brakes with and the velocity loop's time constants its braking envelope counts (``fTauV``,
+and ``fTauAccel`` for a second-order loop). The PLC enforces them on its own, so that an axis
+stays safe when the PC misbehaves; that only holds when they are no looser than the rig
+file's (a longer lag only brakes earlier). ``plc/README.md`` (step 7) asks the user to copy
+them by hand; :func:`setting_problems` says where the copy is unsafe.
 
 The variables sit in the program that holds ``fSetVelo`` (``MAIN.`` by default). A PLC
 program without them (not the shipped one) is not checked. Nothing here imports pyads.
@@ -59,8 +58,11 @@ SETTINGS: tuple[SettingSpec, ...] = (
     SettingSpec("fAccelLimit", "LREAL", "axis.accel_limit_mm_s2",
                 lambda c: c.axis.accel_limit_mm_s2, "at_most",
                 "the PLC's envelope counts on harder braking than the drive has"),
-    SettingSpec("fTauV", "LREAL", "axis.tau_v_s + axis.tau_accel_s",
-                lambda c: c.axis.stopping_lag_s, "at_least",
+    SettingSpec("fTauV", "LREAL", "axis.tau_v_s",
+                lambda c: c.axis.tau_v_s, "at_least",
+                "the PLC's envelope brakes too late and the axis overshoots the soft limits"),
+    SettingSpec("fTauAccel", "LREAL", "axis.tau_accel_s",
+                lambda c: c.axis.tau_accel_s, "at_least",
                 "the PLC's envelope brakes too late and the axis overshoots the soft limits"),
     SettingSpec("fCycleTime", "LREAL", "timing.plc_cycle_s",
                 lambda c: c.timing.plc_cycle_s, "equal",
@@ -85,8 +87,8 @@ def setting_problems(plc_values: Mapping[str, float], config: RigConfig) -> list
     :param plc_values: variable name (e.g. ``fTauV``) → value read from the PLC; variables
         the PLC does not have are simply absent.
     :param config: the rig file.
-    :returns: phrases such as ``"fTauV is 0.008, below axis.tau_v_s + axis.tau_accel_s is
-        0.0112: the PLC's envelope brakes too late …"``; empty when all is safe.
+    :returns: phrases such as ``"fTauAccel is 0, below axis.tau_accel_s is 0.0032: the PLC's
+        envelope brakes too late …"``; empty when all is safe.
     """
     problems = []
     for spec in SETTINGS:

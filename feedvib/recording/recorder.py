@@ -71,13 +71,14 @@ def record_sim(config: RigConfig, program: Program, duration_s: float, writer: R
     from feedvib.plant.dynamics import BatchPlant
     from feedvib.plant.model import OUT_DEFLECTION, OUT_POSITION, OUT_VELOCITY
     from feedvib.plant.sensors import quantize_position
-    from feedvib.safety import clamp_velocity_one
+    from feedvib.safety import Braking, clamp_velocity_one
 
     rng = np.random.default_rng(seed)
     k = config.timing.cycles_per_step
     dt = config.timing.plc_cycle_s
     step_s = config.timing.control_step_s
     plant = BatchPlant.from_config(config, cycles_per_step=k)
+    braking = Braking.of_axis(config.axis, step_s)
     position0 = program.center_mm if start_mm is None else start_mm
     plant.reset(position0)
     sensors = config.sensors
@@ -95,7 +96,7 @@ def record_sim(config: RigConfig, program: Program, duration_s: float, writer: R
         every = round(ratio)
     axis_cycles = np.arange(1, k + 1)
     n_steps = int(round(duration_s / step_s))
-    limits, axis = config.limits, config.axis
+    limits = config.limits
     counts = {"axis": 0, "frames": 0, "dropped_frames": 0, "clamped": 0}
     t_wall0 = time.monotonic()
     next_report = 0.0
@@ -111,9 +112,8 @@ def record_sim(config: RigConfig, program: Program, duration_s: float, writer: R
         for kind, data in events:
             writer.write_event(t_step, kind, data)
         velocity = float(plant.velocity_mm_s[0])
-        command = clamp_velocity_one(wanted, float(plant.position_mm[0]), limits,
-                                     axis.accel_limit_mm_s2, axis.stopping_lag_s, step_s,
-                                     velocity_mm_s=velocity)
+        command = clamp_velocity_one(wanted, float(plant.position_mm[0]), limits, braking,
+                                     velocity, float(plant.loop_acceleration_mm_s2[0]))
         counts["clamped"] += command != wanted
         in_step = (frame_cycle > cycle0) & (frame_cycle <= cycle0 + k) if step else \
             (frame_cycle <= k)
