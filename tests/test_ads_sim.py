@@ -338,3 +338,23 @@ def test_batched_cycles_equal_cycle_by_cycle(start: float,
         slow, fast = outs
         assert slow[:3] == fast[:3]
         np.testing.assert_allclose(fast[3:], slow[3:], rtol=0, atol=1e-8)
+
+
+def test_safe_axis_reads_the_drive_s_acceleration_from_the_sample_buffer() -> None:
+    # A second-order loop accelerating: the buffer's newest velocities give the drive's
+    # acceleration state; without a buffer the envelope assumes the worst (None).
+    from feedvib.ads.safety import measured_acceleration_mm_s2
+
+    cfg = CFG.replace(axis=dataclasses.replace(CFG.axis, tau_accel_s=0.003))
+    sim = SimAxis(cfg, position_mm=100.0)
+    sim.enable()
+    sim.command(60.0)
+    sim.advance(0.006)
+    state = sim.read_state()
+    truth = float(sim.program.plant.loop_acceleration_mm_s2[0])
+    measured = measured_acceleration_mm_s2(state, cfg.timing.plc_cycle_s)
+    assert truth > 1_000.0
+    # The mean over the last two cycles of an acceleration that changes within τ_a.
+    assert measured == pytest.approx(truth, rel=0.25)
+    blind = SimAxis(cfg, position_mm=100.0, sample_buffer=False)
+    assert measured_acceleration_mm_s2(blind.read_state(), cfg.timing.plc_cycle_s) is None

@@ -5,7 +5,8 @@ through it:
 
 - every command is clamped by :func:`feedvib.safety.clamp_velocity` to the velocity limit and
   to a speed from which the axis still stops before the soft limit it heads for (reaction time:
-  one control step, since the next command can come no sooner);
+  one control step, since the next command can come no sooner; the drive's acceleration from
+  the PLC's sample buffer, or its limit toward either side without one);
 - NaN, ±inf and anything that is not a number become 0 and a logged fault (:attr:`faults`);
 - the heartbeat goes out with every command (the wrapped axis writes both in one request), so
   a caller that stops commanding trips the PLC's watchdog;
@@ -27,6 +28,28 @@ from feedvib.config import RigConfig
 from feedvib.safety import Braking, clamp_velocity
 
 log = logging.getLogger(__name__)
+
+ACCELERATION_SPAN_CYCLES = 2
+"""PLC cycles over which the sample buffer's velocities give the drive's acceleration: the
+newest ones (a second-order loop's acceleration changes within τ_a, a few ms), over two
+cycles to halve the velocity's noise."""
+
+
+def measured_acceleration_mm_s2(state: AxisState, cycle_s: float) -> float | None:
+    """The drive's acceleration from the newest velocities in ``state.samples``, mm/s²; None
+    without a buffer (the envelope then assumes the worst toward either limit).
+
+    :param state: a state read with the PLC's sample buffer.
+    :param cycle_s: the PLC cycle, s.
+    """
+    samples = state.samples
+    if samples is None or len(samples) <= ACCELERATION_SPAN_CYCLES:
+        return None
+    newest, older = samples[-1], samples[-1 - ACCELERATION_SPAN_CYCLES]
+    cycles = float(newest[0] - older[0])
+    if not cycles > 0:
+        return None
+    return float(newest[2] - older[2]) / (cycles * cycle_s)
 
 
 class SafeAxis(AxisBase):
@@ -87,20 +110,18 @@ class SafeAxis(AxisBase):
         self._fresh = True
         return self._last
 
-    def safe_command(self, velocity_mm_s: Any, position_mm: float,
-                     actual_velocity_mm_s: float = 0.0) -> float:
-        """The command that would be sent for ``velocity_mm_s`` at ``position_mm`` while the
-        axis moves at ``actual_velocity_mm_s``."""
+    def safe_command(self, velocity_mm_s: Any, state: AxisState) -> float:
+        """The command that would be sent for ``velocity_mm_s`` with the axis in ``state``
+        (its position, velocity and, from the sample buffer, acceleration)."""
         try:
             value = float(velocity_mm_s)
         except (TypeError, ValueError):
             value = math.nan
         if not math.isfinite(value):
             return 0.0
-        # The drive's acceleration is not read over ADS (None: the worst toward either
-        # limit); the PLC, which reads it, clamps again.
-        return float(clamp_velocity(value, position_mm, self.config.limits, self.braking,
-                                    actual_velocity_mm_s, None))
+        return float(clamp_velocity(value, state.position_mm, self.config.limits, self.braking,
+                                    state.velocity_mm_s, measured_acceleration_mm_s2(
+                                        state, self.config.timing.plc_cycle_s)))
 
     def command(self, velocity_mm_s: Any) -> None:
         """Clamp and send; a non-finite or non-numeric command sends 0 and logs a fault."""
@@ -115,7 +136,7 @@ class SafeAxis(AxisBase):
         # Clamp against a state read since the last command (the loop reads once per step;
         # a caller that only commands gets a read here), never against an old position.
         state = self._last if self._fresh else self.read_state()
-        safe = self.safe_command(value, state.position_mm, state.velocity_mm_s)
+        safe = self.safe_command(value, state)
         self.n_commands += 1
         if safe != value:
             self.n_clamped += 1

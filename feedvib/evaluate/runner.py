@@ -323,8 +323,7 @@ class Runner:
                 self._log_step(state, 0.0, reading, obs, a, value_estimate)
                 raise MoveFault(f"the {method} policy returned a non-finite action ({a})")
             a = min(max(a, -1.0), 1.0)
-            command = self.axis.safe_command(a * self.velocity_limit, state.position_mm,
-                                             state.velocity_mm_s)
+            command = self.axis.safe_command(a * self.velocity_limit, state)
             actions.append(a)
             commands.append(command)
             self._log_step(state, command, reading, obs, a, value_estimate)
