@@ -13,6 +13,8 @@ from feedvib.config import reference_rig
 from feedvib.plc.settings import SETTINGS, setting_problems, setting_symbol
 
 CFG = reference_rig()
+SECOND_ORDER = CFG.replace(axis=dataclasses.replace(CFG.axis, tau_accel_s=0.003))
+"""A rig on which every setting has an unsafe side (the reference rig's fTauAccel is 0)."""
 
 
 def _rig_values(cfg=CFG) -> dict[str, float]:
@@ -27,11 +29,11 @@ def test_the_rig_files_own_values_are_safe() -> None:
 @pytest.mark.parametrize("spec", SETTINGS, ids=lambda s: s.variable)
 @given(factor=st.floats(1.01, 10.0))
 def test_only_the_unsafe_side_of_each_limit_is_a_problem(spec, factor: float) -> None:
-    values = _rig_values()
+    values = _rig_values(SECOND_ORDER)
     rig = values[spec.variable]
     for value, unsafe in ((rig * factor, spec.bound in ("at_most", "equal")),
                           (rig / factor, spec.bound in ("at_least", "equal"))):
-        problems = setting_problems({**values, spec.variable: value}, CFG)
+        problems = setting_problems({**values, spec.variable: value}, SECOND_ORDER)
         assert bool(problems) == unsafe
         if unsafe:
             assert len(problems) == 1 and problems[0].startswith(f"{spec.variable} is ")
@@ -50,11 +52,12 @@ def test_a_nan_on_the_plc_is_a_problem() -> None:
     assert problems and problems[0].startswith("fAccelLimit is nan")
 
 
-def test_the_velocity_loop_lag_counts_the_current_loop_on_a_second_order_axis() -> None:
-    cfg = CFG.replace(axis=dataclasses.replace(CFG.axis, tau_accel_s=0.003))
-    (problem,) = setting_problems({"fTauV": CFG.axis.tau_v_s}, cfg)
-    assert "0.008, below axis.tau_v_s + axis.tau_accel_s is 0.011" in problem
-    assert setting_problems({"fTauV": 0.011}, cfg) == []
+def test_a_first_order_plc_envelope_is_refused_on_a_second_order_axis() -> None:
+    # The shipped program's default fTauAccel is 0; fTauV is τ alone, and an old program's
+    # τ + τ_a there only brakes earlier.
+    (problem,) = setting_problems({"fTauV": CFG.axis.tau_v_s, "fTauAccel": 0.0}, SECOND_ORDER)
+    assert problem.startswith("fTauAccel is 0, below axis.tau_accel_s is 0.003: ")
+    assert setting_problems({"fTauV": 0.011, "fTauAccel": 0.003}, SECOND_ORDER) == []
 
 
 def test_the_watchdog_is_compared_in_milliseconds() -> None:

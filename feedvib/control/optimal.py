@@ -68,7 +68,7 @@ from feedvib.plant.model import (
     power_tables,
 )
 from feedvib.plant.params import PlantBatchParams
-from feedvib.safety import Braking, room_to_limit_mm
+from feedvib.safety import room_to_limit_mm
 
 MIN_COMMAND_FRACTION = 1e-6
 """Smallest command during the move as a fraction of the limit (keeps sign(u) = +1)."""
@@ -140,11 +140,7 @@ class OptimalPlanner:
         self.coulomb_mm_s2 = float(self.params.coulomb_mm_s2[0])
         self.accel_band_mm_s = float(self.params.accel_limit_mm_s2[0] * self.params.tau_v_s[0])
         self.accel_mm_s2 = float(self.params.accel_limit_mm_s2[0])
-        braking = Braking(self.accel_mm_s2, float(self.params.tau_v_s[0]),
-                          float(self.params.tau_accel_s[0]), self.step_s)
-        fastest_decel = self.accel_mm_s2 + self.coulomb_mm_s2 + \
-            float(self.params.viscous_1_s[0]) * self.velocity_mm_s
-        self._envelope = EnvelopeLimits(self.velocity_mm_s, braking, fastest_decel)
+        self._envelope = EnvelopeLimits.of_model(self.params, self.velocity_mm_s, self.step_s)
         if self.params.second_order:
             self._rest_accel_mm_s2 = REST_VELOCITY_MM_S / float(self.params.tau_accel_s[0])
         self.use_saturation = use_saturation

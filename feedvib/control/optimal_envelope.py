@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from feedvib.plant.params import PlantBatchParams
 from feedvib.safety import Braking, stopping_speed_mm_s
 
 ENVELOPE_GRID_MM = (0.0, 0.1, 0.3, 0.6, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 11.0, 15.0, 20.0,
@@ -28,6 +29,16 @@ class EnvelopeLimits:
     """The drive's braking; its reaction time is the control step."""
     fastest_decel_mm_s2: float
     """The most the drive decelerates in a saturated cycle (its limit plus friction), mm/s²."""
+
+    @classmethod
+    def of_model(cls, params: PlantBatchParams, velocity_mm_s: float, step_s: float
+                 ) -> EnvelopeLimits:
+        """The envelope of a model's one rig, reacting after a control step of ``step_s``."""
+        accel = float(params.accel_limit_mm_s2[0])
+        braking = Braking(accel, float(params.tau_v_s[0]), float(params.tau_accel_s[0]), step_s)
+        fastest = accel + float(params.coulomb_mm_s2[0]) + \
+            float(params.viscous_1_s[0]) * velocity_mm_s
+        return cls(velocity_mm_s, braking, fastest)
 
     def may_bind(self, distance_mm: float, room_mm: float) -> bool:
         """False when the target is so far from the soft limit that the envelope allows the
