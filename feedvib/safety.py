@@ -108,19 +108,22 @@ def stopping_speed_mm_s(distance_mm: np.ndarray | float, velocity_now_mm_s: np.n
     a = braking.accel_limit_mm_s2
     a_margin = BRAKING_MARGIN * a
     t = braking.reaction_s
-    headed = np.maximum(velocity_now_mm_s, 0.0) + \
-        braking.tau_accel_s * np.maximum(acceleration_now_mm_s2, 0.0)
-    room = np.asarray(distance_mm, dtype=np.float64) - braking.lag_s * headed
-    # Without the catch-up: u²/(2a') + u·T = room.
-    free = a_margin * (np.sqrt(t * t + 2.0 * np.maximum(room, 0.0) / a_margin) - t)
-    # With it (u below v − a·τ): the larger root of a quadratic in u.
-    excess = headed - a * braking.tau_v_s
-    half_curv = 0.5 / a_margin + 0.5 / a
-    slope = t - excess / a
-    disc = slope * slope - 4.0 * half_curv * (excess * excess / (2.0 * a) - room)
-    caught = np.maximum((-slope + np.sqrt(np.maximum(disc, 0.0))) / (2.0 * half_curv), 0.0)
-    return np.where(free >= excess, np.where(room >= 0.0, free, 0.0),
-                    np.where(disc >= 0.0, caught, 0.0))
+    # A state that is not a number compares false everywhere below: 0, stop (quietly).
+    with np.errstate(invalid="ignore"):
+        headed = np.maximum(velocity_now_mm_s, 0.0) + \
+            braking.tau_accel_s * np.maximum(acceleration_now_mm_s2, 0.0)
+        room = np.asarray(distance_mm, dtype=np.float64) - braking.lag_s * headed
+        # Without the catch-up: u²/(2a') + u·T = room.
+        free = a_margin * (np.sqrt(t * t + 2.0 * np.maximum(room, 0.0) / a_margin) - t)
+        # Commands below v − a·τ catch up saturated: the larger root of a quadratic in u.
+        saturating_below = headed - a * braking.tau_v_s
+        half_curv = 0.5 / a_margin + 0.5 / a
+        slope = t - saturating_below / a
+        disc = slope * slope - 4.0 * half_curv * (saturating_below**2 / (2.0 * a) - room)
+        caught = np.maximum((-slope + np.sqrt(np.maximum(disc, 0.0))) / (2.0 * half_curv),
+                            0.0)
+        return np.where(free >= saturating_below, np.where(room >= 0.0, free, 0.0),
+                        np.where(disc >= 0.0, caught, 0.0))
 
 
 def _stopping_speed_one(distance_mm: float, velocity_now_mm_s: float,
@@ -132,12 +135,12 @@ def _stopping_speed_one(distance_mm: float, velocity_now_mm_s: float,
     headed = max(velocity_now_mm_s, 0.0) + braking.tau_accel_s * max(acceleration_now_mm_s2, 0.0)
     room = distance_mm - braking.lag_s * headed
     free = a_margin * (math.sqrt(t * t + 2.0 * max(room, 0.0) / a_margin) - t)
-    excess = headed - a * braking.tau_v_s
-    if free >= excess:
+    saturating_below = headed - a * braking.tau_v_s
+    if free >= saturating_below:
         return free if room >= 0.0 else 0.0
     half_curv = 0.5 / a_margin + 0.5 / a
-    slope = t - excess / a
-    disc = slope * slope - 4.0 * half_curv * (excess * excess / (2.0 * a) - room)
+    slope = t - saturating_below / a
+    disc = slope * slope - 4.0 * half_curv * (saturating_below**2 / (2.0 * a) - room)
     if disc < 0.0:
         return 0.0
     return max((-slope + math.sqrt(disc)) / (2.0 * half_curv), 0.0)
@@ -181,8 +184,9 @@ def clamp_velocity_one(velocity_cmd_mm_s: float, position_mm: float, limits: Lim
                        acceleration_mm_s2: float | None) -> float:
     """:func:`clamp_velocity` for one axis in plain floats (same result, no numpy overhead)."""
     cmd = float(velocity_cmd_mm_s)
-    if not math.isfinite(cmd):
-        return 0.0
+    state = (position_mm, velocity_mm_s, 0.0 if acceleration_mm_s2 is None else acceleration_mm_s2)
+    if not (math.isfinite(cmd) and all(math.isfinite(x) for x in state)):
+        return 0.0  # a state that is not a number stops the axis, as the array clamp does
     v_max = limits.velocity_mm_s
     if acceleration_mm_s2 is None:
         acc_up = acc_down = braking.worst_acceleration_mm_s2

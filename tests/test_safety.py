@@ -27,6 +27,16 @@ def test_nan_and_inf_become_stop_and_limits_hold():
     np.testing.assert_array_equal(cmd, [0.0, 0.0, 0.0, 400.0, -400.0, 100.0])
 
 
+@pytest.mark.parametrize("state", [(np.nan, 0.0, 0.0), (250.0, np.nan, 0.0),
+                                   (250.0, 0.0, np.nan), (250.0, np.inf, 0.0)])
+def test_a_state_that_is_not_a_number_stops_the_axis(state):
+    position, velocity, acceleration = state
+    braking = Braking(10_000.0, 0.008, 0.002, 0.02)
+    assert clamp_velocity(100.0, position, CFG.limits, braking, velocity, acceleration) == 0.0
+    assert clamp_velocity_one(100.0, position, CFG.limits, braking, velocity,
+                              acceleration) == 0.0
+
+
 def test_no_motion_allowed_beyond_a_soft_limit():
     lim = CFG.limits
     assert clamp_velocity(50.0, lim.soft_max_mm + 1.0, lim, BRAKING, 0.0, 0.0) == 0.0
