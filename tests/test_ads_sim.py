@@ -358,3 +358,35 @@ def test_safe_axis_reads_the_drive_s_acceleration_from_the_sample_buffer() -> No
     assert measured == pytest.approx(truth, rel=0.25)
     blind = SimAxis(cfg, position_mm=100.0, sample_buffer=False)
     assert measured_acceleration_mm_s2(blind.read_state(), cfg.timing.plc_cycle_s) is None
+
+
+@pytest.mark.parametrize("sample_buffer", [True, False])
+def test_safe_axis_passes_a_plan_next_to_a_limit_when_it_reads_the_acceleration(
+        sample_buffer: bool) -> None:
+    # A laggy second-order loop (family axis 19's): the optimal move told its room ends 1 mm
+    # inside the soft limit. With the buffer's acceleration the envelope passes every command;
+    # assuming the acceleration limit it clamps the arrival (safe, and short of the target).
+    from feedvib.ads.safety import SafeAxis
+    from feedvib.control.optimal import OptimalPlanner
+    from feedvib.safety import room_ahead_mm
+
+    axis = dataclasses.replace(CFG.axis, tau_v_s=0.0107, tau_accel_s=0.00442,
+                               accel_limit_mm_s2=15_690.0)
+    cfg = CFG.replace(axis=axis)
+    start, target = 100.0, LIMITS.soft_max_mm - 1.0
+    move = OptimalPlanner(cfg).solve(target - start,
+                                     room_mm=room_ahead_mm(LIMITS, start, target - start))
+    sim = SimAxis(cfg, position_mm=start, sample_buffer=sample_buffer, command_cycle=False)
+    with SafeAxis(sim, cfg) as safe:
+        safe.enable()
+        for command in [*move.commands_mm_s, *[0.0] * 30]:
+            safe.read_state()
+            safe.command(command)
+            sim.advance(STEP_S)
+        end_mm = safe.read_state().position_mm
+    if sample_buffer:
+        assert safe.n_clamped == 0
+        assert end_mm == pytest.approx(target, abs=0.02)
+    else:
+        assert safe.n_clamped > 0
+        assert end_mm < target - 0.05
