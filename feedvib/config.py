@@ -62,12 +62,6 @@ class AxisParams:
     stroke_max_mm: float = 500.0
     """Hard end of travel at the high end, mm."""
 
-    @property
-    def stopping_lag_s(self) -> float:
-        """Lag the safety envelope counts for the loop's reaction, s: ``τ``, plus ``τ_a`` for a
-        second-order loop, whose deceleration takes about that long to build up."""
-        return self.tau_v_s + self.tau_accel_s
-
     def validate(self) -> None:
         _positive("axis.tau_v_s", self.tau_v_s)
         _non_negative("axis.tau_accel_s", self.tau_accel_s)

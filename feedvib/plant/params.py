@@ -45,12 +45,6 @@ class PlantBatchParams:
             self.tau_accel_s = np.zeros_like(self.tau_v_s)
 
     @property
-    def stopping_lag_s(self) -> np.ndarray:
-        """(B,) the lag the safety envelope counts, s (as
-        :attr:`feedvib.config.AxisParams.stopping_lag_s`)."""
-        return self.tau_v_s + self.tau_accel_s
-
-    @property
     def second_order(self) -> bool:
         """Whether the velocity loops are second order (every ``tau_accel_s`` > 0).
 
