@@ -13,7 +13,7 @@ Also the cost of one clamp, new ÷ old, scalar and batched.
 ``passed``: the envelope never leaves the soft limits by more than round-off (1 nm).
 
 Options (``python -m benchmarks.bench_envelope --help``): ``--rigs 1000`` per drive,
-``--steps 150`` control steps. About 4 minutes at the defaults on one core.
+``--steps 150`` control steps. About a minute at the defaults on one core.
 """
 
 from __future__ import annotations

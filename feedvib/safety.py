@@ -115,15 +115,19 @@ def stopping_speed_mm_s(distance_mm: np.ndarray | float, velocity_now_mm_s: np.n
         room = np.asarray(distance_mm, dtype=np.float64) - braking.lag_s * headed
         # Without the catch-up: u²/(2a') + u·T = room.
         free = a_margin * (np.sqrt(t * t + 2.0 * np.maximum(room, 0.0) / a_margin) - t)
-        # Commands below v − a·τ catch up saturated: the larger root of a quadratic in u.
+        fits = np.where(room >= 0.0, free, 0.0)
+        # Commands below v − a·τ catch up saturated: the larger root of a quadratic in u
+        # (only where that is below the root without it: near a limit, braking hard).
         saturating_below = headed - a * braking.tau_v_s
+        catching_up = free < saturating_below
+        if not np.any(catching_up):
+            return fits
         half_curv = 0.5 / a_margin + 0.5 / a
         slope = t - saturating_below / a
         disc = slope * slope - 4.0 * half_curv * (saturating_below**2 / (2.0 * a) - room)
         caught = np.maximum((-slope + np.sqrt(np.maximum(disc, 0.0))) / (2.0 * half_curv),
                             0.0)
-        return np.where(free >= saturating_below, np.where(room >= 0.0, free, 0.0),
-                        np.where(disc >= 0.0, caught, 0.0))
+        return np.where(catching_up, np.where(disc >= 0.0, caught, 0.0), fits)
 
 
 def _stopping_speed_one(distance_mm: float, velocity_now_mm_s: float,
