@@ -448,6 +448,21 @@ def test_a_plc_braking_without_the_acceleration_lag_is_refused_on_a_second_order
         assert opened.read_state().plc_cycle > 0
 
 
+def test_a_plc_program_older_than_the_acceleration_term_is_named_on_a_second_order_axis(
+        caplog: pytest.LogCaptureFixture) -> None:
+    # A program without fTauAccel has the envelope without the drive's acceleration.
+    cfg = CFG.replace(axis=dataclasses.replace(CFG.axis, tau_accel_s=0.002))
+    with VirtualPlc(cfg, port=0, plc_settings={"fTauAccel": None}) as server:
+        with caplog.at_level("WARNING"), _open(server) as opened:
+            assert opened.read_state().plc_cycle > 0
+    assert any("has no MAIN.fTauAccel" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with VirtualPlc(CFG, port=0, plc_settings={"fTauAccel": None}) as server:
+        with caplog.at_level("WARNING"), _open(server):
+            pass
+    assert not any("fTauAccel" in r.getMessage() for r in caplog.records)  # first order
+
+
 def test_every_looser_plc_limit_is_named_on_one_line_and_tighter_ones_are_fine() -> None:
     looser = {"fVeloLimit": 500.0, "fSoftMax": CFG.limits.soft_max_mm + 5.0,
               "tWatchdog": 2000, "fAccelLimit": 2 * CFG.axis.accel_limit_mm_s2}

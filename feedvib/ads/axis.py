@@ -267,6 +267,11 @@ class PyadsAxis(AxisBase):
                         "feedvib cannot check that the PLC's own limits match the rig file",
                         self.address, setting_symbol(self._names["set_velo"], "fTauV"))
             return
+        if self.config.axis.tau_accel_s > 0 and "fTauAccel" not in present:
+            log.warning("%s: the PLC program has no %s: its braking envelope predates the "
+                        "drive's acceleration and can let a second-order axis past a soft "
+                        "limit (0.45 mm in simulation); update it from plc/ (plc/README.md)",
+                        self.address, setting_symbol(self._names["set_velo"], "fTauAccel"))
         values = self._conn.read_list_by_name(list(present.values()))
         problems = setting_problems({v: values[n] for v, n in present.items()}, self.config)
         if problems:

@@ -95,7 +95,8 @@ class VirtualPlc:
     :param command_cycle: serve the optional command cycle (``ads.symbols.command_cycle``);
         False serves a PLC without it, which applies every command on arrival.
     :param plc_settings: serve these values of the shipped program's configuration
-        variables (``{"fTauV": 0.008}``) instead of the rig's, as a misconfigured PLC would.
+        variables (``{"fTauV": 0.008}``) instead of the rig's, as a misconfigured PLC would;
+        None for a variable serves a program without it (an older one).
     """
 
     def __init__(self, config: RigConfig, port: int = DEFAULT_ADS_TCP_PORT,
@@ -103,12 +104,13 @@ class VirtualPlc:
                  position_mm: float | None = None, seed: int = 0,
                  mjpeg_port: int | None = None, rt_priority: int | None = None,
                  sample_buffer: bool = True, command_cycle: bool = True,
-                 plc_settings: dict[str, float] | None = None) -> None:
+                 plc_settings: dict[str, float | None] | None = None) -> None:
         self.config = config
         unknown = set(plc_settings or {}) - {spec.variable for spec in SETTINGS}
         if unknown:
             raise ValueError(f"no such PLC setting: {', '.join(sorted(unknown))}")
-        self.plc_settings = {spec.variable: spec.rig_value(config) for spec in SETTINGS}
+        self.plc_settings: dict[str, float | None] = {
+            spec.variable: spec.rig_value(config) for spec in SETTINGS}
         """The configuration variables served (``feedvib.plc.settings``): the rig's own
         values unless ``plc_settings`` says otherwise (the task itself always runs on the
         rig's values)."""
@@ -260,6 +262,8 @@ class VirtualPlc:
         for spec in SETTINGS:
             # TIME travels as whole milliseconds in a UDINT, as on TwinCAT.
             value = self.plc_settings[spec.variable]
+            if value is None:
+                continue
             time_ms = spec.plc_type == "TIME"
             handler.add_variable(PLCVariable(
                 setting_symbol(symbols.set_velo, spec.variable),
