@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 
-from benchmarks import run as bench_run
 from benchmarks.bench_choice_slack import parse_rigs, picks, summarise
 from feedvib.train.settle_choice import CandidateResult
 
@@ -41,12 +40,3 @@ def test_picks_divide_by_the_fastest_eligible_nominal_median() -> None:
     assert summary["0.03"]["robust_picked"] == 1 and summary["0.1"]["robust_picked"] == 2
     assert summary["0.1"]["nominal_worst"] == pytest.approx(0.82 / 0.76, abs=1e-3)
     assert summary["0.03"]["low_shift_mean"] == pytest.approx((1.76 / 0.76 + 1) / 2, abs=1e-3)
-
-
-@pytest.mark.parametrize("argv", [["--rigs", "zero"], ["--slacks", "-0.1"], ["--slacks", "x"]])
-def test_bad_options_exit_with_2_before_running(argv, capsys, monkeypatch) -> None:
-    monkeypatch.setattr(bench_run, "run_one", lambda *a, **k: pytest.fail("ran"))
-    with pytest.raises(SystemExit) as stop:
-        bench_run.module_main("choice_slack", argv)
-    assert stop.value.code == 2
-    assert "expected" in capsys.readouterr().err

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
-
-import benchmarks.run as bench_run
 from benchmarks.bench_envelope import _drive, worst_excursion_mm
 
 
@@ -18,12 +15,3 @@ def test_at_the_plc_s_cycle_the_acceleration_matters() -> None:
     lagging = _drive(0.012, 0.71, 20_000.0)
     assert worst_excursion_mm(lagging, 1, 200, 25, seed=1, earlier=True) > 0.01
     assert worst_excursion_mm(lagging, 1, 200, 25, seed=1) <= 1e-6
-
-
-@pytest.mark.parametrize("argv", [["--rigs", "0"], ["--steps", "x"]])
-def test_bad_options_exit_with_2_before_running(argv, capsys, monkeypatch) -> None:
-    monkeypatch.setattr(bench_run, "run_one", lambda *a, **k: pytest.fail("ran"))
-    with pytest.raises(SystemExit) as stop:
-        bench_run.module_main("envelope", argv)
-    assert stop.value.code == 2
-    assert "error: argument --" in capsys.readouterr().err

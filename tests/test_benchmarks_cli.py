@@ -34,6 +34,22 @@ def test_an_unknown_option_exits_with_2_before_running(capsys, monkeypatch):
     assert "--fast" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("name, argv, message", [
+    ("choice_slack", ["--rigs", "zero"], "expected"),
+    ("choice_slack", ["--slacks", "-0.1"], "expected"),
+    ("choice_slack", ["--slacks", "x"], "expected"),
+    ("envelope", ["--rigs", "0"], "expected a whole number of at least 3"),
+    ("envelope", ["--steps", "x"], "--steps"),
+])
+def test_bad_option_values_exit_with_2_before_running(name, argv, message, capsys,
+                                                      monkeypatch):
+    monkeypatch.setattr(bench_run, "run_one", lambda *a, **k: pytest.fail("ran"))
+    with pytest.raises(SystemExit) as stop:
+        bench_run.module_main(name, argv)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv, expected", [
     (["--rigs", "0,3", "--seeds", "1"], {"rigs": "0,3", "seeds": 1}),
     (["--quick", "--set", "feedforward=robust"], {"quick": True, "settings": "feedforward=robust"}),
