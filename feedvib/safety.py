@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from feedvib.config import AxisParams, LimitParams
+
+if TYPE_CHECKING:
+    from feedvib.plant.params import PlantBatchParams
 
 LIMIT_MARGIN_MM = 1.0
 """Plans assume the target lies this far inside a soft limit (the observation does not say
@@ -73,6 +77,12 @@ class Braking:
     def of_axis(cls, axis: AxisParams, reaction_s: float) -> Braking:
         """The braking of a rig file's axis, reacting after ``reaction_s``."""
         return cls(axis.accel_limit_mm_s2, axis.tau_v_s, axis.tau_accel_s, reaction_s)
+
+    @classmethod
+    def of_params(cls, params: PlantBatchParams, reaction_s: float) -> Braking:
+        """The braking of a plant batch's first rig (a model or the simulated axis)."""
+        return cls(float(params.accel_limit_mm_s2[0]), float(params.tau_v_s[0]),
+                   float(params.tau_accel_s[0]), reaction_s)
 
     @property
     def lag_s(self) -> float:

@@ -63,9 +63,9 @@ class SafeAxis(AxisBase):
     def __init__(self, axis: AxisIO, config: RigConfig) -> None:
         self.axis = axis
         self.config = config
-        self.reaction_s = config.timing.control_step_s
-        self.braking = Braking.of_axis(config.axis, self.reaction_s)
-        """The envelope's view of the drive (reaction: one control step)."""
+        self.braking = Braking.of_axis(config.axis, config.timing.control_step_s)
+        """The envelope's view of the drive (reaction: one control step, since the next command
+        can come no sooner)."""
         self.faults: list[str] = []
         """Refused commands (NaN, inf, not a number), newest last."""
         self.n_commands = 0

@@ -34,9 +34,8 @@ class EnvelopeLimits:
     def of_model(cls, params: PlantBatchParams, velocity_mm_s: float, step_s: float
                  ) -> EnvelopeLimits:
         """The envelope of a model's one rig, reacting after a control step of ``step_s``."""
-        accel = float(params.accel_limit_mm_s2[0])
-        braking = Braking(accel, float(params.tau_v_s[0]), float(params.tau_accel_s[0]), step_s)
-        fastest = accel + float(params.coulomb_mm_s2[0]) + \
+        braking = Braking.of_params(params, step_s)
+        fastest = braking.accel_limit_mm_s2 + float(params.coulomb_mm_s2[0]) + \
             float(params.viscous_1_s[0]) * velocity_mm_s
         return cls(velocity_mm_s, braking, fastest)
 

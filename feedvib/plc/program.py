@@ -126,10 +126,8 @@ class PlcProgram:
         self._applied_at: int | None = None
         self._target_mm_s = 0.0
         self._no_frames = np.zeros((1, 0))
-        params = self.plant.params
         # The PLC re-clamps every cycle, so its reaction time is one cycle.
-        self._braking = Braking(float(params.accel_limit_mm_s2[0]), float(params.tau_v_s[0]),
-                                float(params.tau_accel_s[0]), self.dt_s)
+        self._braking = Braking.of_params(self.plant.params, self.dt_s)
         self._free_mm = self._free_distance_mm()
         self._publish()
         # The start state is a published cycle too: a recording that starts at once logs the
@@ -224,11 +222,12 @@ class PlcProgram:
     def _free_distance_mm(self) -> float:
         """Distance from a soft limit beyond which the clamp never binds.
 
-        The stop-before-limit speed grows with the distance and shrinks with the speed toward
-        the limit and with the drive's acceleration toward it, so once it reaches the velocity
-        limit at full speed and acceleration it does so at any: commands within the velocity limit pass unchanged. Found by bisection on
-        :func:`feedvib.safety.stopping_speed_mm_s` itself, so the shortcut can not drift from
-        the rule it skips (it only saves the PLC a numpy call per cycle).
+        The stop-before-limit speed grows with the distance and shrinks with the speed and the
+        drive's acceleration toward the limit, so once it reaches the velocity limit at full
+        speed and acceleration it does so at any: commands within the velocity limit pass
+        unchanged. Found by bisection on :func:`feedvib.safety.stopping_speed_mm_s` itself, so
+        the shortcut can not drift from the rule it skips (it only saves the PLC a numpy call
+        per cycle).
         """
         vmax = self.config.limits.velocity_mm_s
         # The stopping speed only falls as the speed or acceleration toward the limit grows.
