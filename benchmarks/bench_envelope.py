@@ -4,8 +4,8 @@ For every drive of a grid (first- and second-order velocity loops, τ 4–12 ms,
 0.71 and 1, acceleration limits 5,000 and 20,000 mm/s²) and both reaction times the envelope
 runs at (feedvib's 20 ms control step and the PLC's 1 ms cycle), a batch of rigs starts
 anywhere in the stroke and plays random requests through :func:`feedvib.safety.clamp_velocity`
-(requests anywhere up to ±1,000 mm/s, ±the velocity limit, a crawl, 0; some rigs change them
-every step, some rarely). Per drive: the worst excursion past a soft limit (µm; negative: the
+(requests anywhere up to ±1,000 mm/s, ±the velocity limit, a crawl, 0, NaN/±inf; some rigs
+change them every step, some rarely). Per drive: the worst excursion past a soft limit (µm; negative: the
 closest any rig came), for the envelope and, as the stock alternative, the one feedvib had
 until 2026-12-24 (``v²/(2·0.8a) + v·T = d − v₀·(τ + τ_a)``: no catch-up, no acceleration).
 Also the cost of one clamp, new ÷ old, scalar and batched.
@@ -55,7 +55,9 @@ def earlier_clamp(cmd: np.ndarray, position_mm: np.ndarray, cfg: RigConfig, reac
     return np.maximum(np.minimum(cmd, up), -down)
 
 
-def _drive(tau_v_s: float, zeta_v: float | None, accel_mm_s2: float) -> RigConfig:
+def drive(tau_v_s: float, zeta_v: float | None, accel_mm_s2: float) -> RigConfig:
+    """The reference rig with another velocity loop: first order (``zeta_v`` None) or second
+    order of damping ``zeta_v`` (τ_a = τ/(4ζ²), a hair under so that ζ 0.71 validates)."""
     base = reference_rig()
     tau_a = 0.0 if zeta_v is None else tau_v_s / (4 * zeta_v**2) * (1 - 1e-9)
     axis = dataclasses.replace(base.axis, tau_v_s=tau_v_s, tau_accel_s=tau_a,
@@ -64,8 +66,18 @@ def _drive(tau_v_s: float, zeta_v: float | None, accel_mm_s2: float) -> RigConfi
 
 
 def worst_excursion_mm(cfg: RigConfig, cycles_per_step: int, n_rigs: int, n_steps: int,
-                       seed: int, earlier: bool = False) -> float:
-    """The furthest any rig got past a soft limit (negative: the closest it came), mm."""
+                       seed: int, earlier: bool = False, acceleration_known: bool = True
+                       ) -> float:
+    """The furthest any rig got past a soft limit (negative: the closest it came), mm.
+
+    Each rig starts anywhere and every control step keeps or changes its request (to anything
+    up to ±1,000 mm/s, ±the velocity limit, a crawl, 0, or NaN/±inf), some rigs often, some
+    rarely; the envelope re-clamps every ``cycles_per_step`` PLC cycles.
+
+    :param earlier: play the envelope before 2026-12-24 (:func:`earlier_clamp`) instead.
+    :param acceleration_known: pass the drive's acceleration; False passes None (unmeasured,
+        as :class:`~feedvib.ads.safety.SafeAxis` without a sample buffer).
+    """
     rng = np.random.default_rng(seed)
     lim = cfg.limits
     plant = BatchPlant.from_config(cfg, nominal_params(cfg, n_rigs),
@@ -74,7 +86,7 @@ def worst_excursion_mm(cfg: RigConfig, cycles_per_step: int, n_rigs: int, n_step
     braking = Braking.of_axis(cfg.axis, reaction_s)
     plant.reset(rng.uniform(lim.soft_min_mm, lim.soft_max_mm, n_rigs))
     change_rate = rng.choice([0.05, 0.3, 0.8], n_rigs)
-    special = np.array([400.0, -400.0, 20.0, -20.0, 0.0])
+    special = np.array([400.0, -400.0, 20.0, -20.0, 0.0, np.nan, np.inf, -np.inf])
     request = rng.uniform(-400.0, 400.0, n_rigs)
     worst = -math.inf
     for _ in range(n_steps):
@@ -86,8 +98,9 @@ def worst_excursion_mm(cfg: RigConfig, cycles_per_step: int, n_rigs: int, n_step
                 cmd = earlier_clamp(request, plant.position_mm, cfg, reaction_s,
                                     plant.velocity_mm_s)
             else:
+                acceleration = plant.loop_acceleration_mm_s2 if acceleration_known else None
                 cmd = clamp_velocity(request, plant.position_mm, lim, braking,
-                                     plant.velocity_mm_s, plant.loop_acceleration_mm_s2)
+                                     plant.velocity_mm_s, acceleration)
             plant.step(cmd)
             worst = max(worst, float(np.maximum(plant.position_mm - lim.soft_max_mm,
                                                 lim.soft_min_mm - plant.position_mm).max()))
@@ -132,7 +145,7 @@ def run(n_rigs: int = 1000, n_steps: int = 150) -> dict[str, Any]:
         for loop, zeta in LOOPS:
             for tau in TAUS_S:
                 for accel in ACCELS_MM_S2:
-                    cfg = _drive(tau, zeta, accel)
+                    cfg = drive(tau, zeta, accel)
                     now = worst_excursion_mm(cfg, cycles, n_rigs, steps, seed=1)
                     before = worst_excursion_mm(cfg, cycles, n_rigs, steps, seed=1,
                                                 earlier=True)

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from benchmarks.bench_envelope import drive, worst_excursion_mm
 from feedvib.config import reference_rig
 from feedvib.errors import ConfigError
 from feedvib.plant.dynamics import BatchPlant
-from feedvib.plant.params import nominal_params
 from feedvib.safety import Braking, clamp_velocity, clamp_velocity_one, stopping_speed_mm_s
 
 CFG = reference_rig()
@@ -100,32 +100,11 @@ def test_a_second_order_loop_accelerating_toward_the_limit_travels_further():
 
 def _stays_inside(cfg, seed: int, cycles_per_step: int, measured_acceleration: bool = True,
                   n_rigs: int = 256, n_steps: int = 120) -> None:
-    """Play random requests through the envelope on a batch of the rig, re-clamped every
-    ``cycles_per_step`` PLC cycles; assert no carriage ever passes a soft limit.
-
-    Each rig starts anywhere and every control step keeps or changes its request (to
-    anything, ±the velocity limit, a crawl, 0, or NaN/±inf), some rigs often, some rarely.
-    """
-    rng = np.random.default_rng(seed)
-    lim = cfg.limits
-    plant = BatchPlant.from_config(cfg, nominal_params(cfg, n_rigs),
-                                   cycles_per_step=cycles_per_step)
-    braking = Braking.of_axis(cfg.axis, cycles_per_step * cfg.timing.plc_cycle_s)
-    plant.reset(rng.uniform(lim.soft_min_mm, lim.soft_max_mm, n_rigs))
-    change_rate = rng.choice([0.05, 0.3, 0.8], n_rigs)
-    special = np.array([400.0, -400.0, 20.0, -20.0, 0.0, np.nan, np.inf, -np.inf])
-    request = rng.uniform(-400.0, 400.0, n_rigs)
-    for _ in range(n_steps):
-        new = np.where(rng.random(n_rigs) < 0.5, rng.uniform(-1e3, 1e3, n_rigs),
-                       rng.choice(special, n_rigs))
-        request = np.where(rng.random(n_rigs) < change_rate, new, request)
-        for _ in range(cfg.timing.cycles_per_step // cycles_per_step):
-            acceleration = plant.loop_acceleration_mm_s2 if measured_acceleration else None
-            plant.step(clamp_velocity(request, plant.position_mm, lim, braking,
-                                      plant.velocity_mm_s, acceleration))
-            worst = np.maximum(plant.position_mm - lim.soft_max_mm,
-                               lim.soft_min_mm - plant.position_mm).max()
-            assert worst <= INSIDE_MM, f"{worst * 1e3:.3f} µm past a soft limit"
+    """Random requests on a batch of the rig (:func:`benchmarks.bench_envelope.
+    worst_excursion_mm`): no carriage ever passes a soft limit."""
+    worst = worst_excursion_mm(cfg, cycles_per_step, n_rigs, n_steps, seed,
+                               acceleration_known=measured_acceleration)
+    assert worst <= INSIDE_MM, f"{worst * 1e3:.3f} µm past a soft limit"
 
 
 SEEDS = st.integers(0, 2**32 - 1)
@@ -143,15 +122,7 @@ def test_any_command_sequence_stays_inside_the_soft_limits(seed):
 def test_fast_first_order_loops_stay_inside_the_soft_limits(seed, tau_v_s, accel_limit_mm_s2):
     # τ = 4 ms against a 20 ms step: the envelope without its catch-up term let such a drive
     # 0.12 mm past a soft limit.
-    axis = dataclasses.replace(CFG.axis, tau_v_s=tau_v_s, accel_limit_mm_s2=accel_limit_mm_s2)
-    _stays_inside(CFG.replace(axis=axis).validate(), seed, CFG.timing.cycles_per_step)
-
-
-def _second_order(tau_v_s: float, zeta_v: float, accel_limit_mm_s2: float):
-    axis = dataclasses.replace(CFG.axis, tau_v_s=tau_v_s,
-                               tau_accel_s=tau_v_s / (4 * zeta_v**2) * (1 - 1e-9),
-                               accel_limit_mm_s2=accel_limit_mm_s2)
-    return CFG.replace(axis=axis).validate()
+    _stays_inside(drive(tau_v_s, None, accel_limit_mm_s2), seed, CFG.timing.cycles_per_step)
 
 
 SECOND_ORDER = dict(tau_v_s=st.floats(min_value=0.004, max_value=0.012),
@@ -163,7 +134,7 @@ SECOND_ORDER = dict(tau_v_s=st.floats(min_value=0.004, max_value=0.012),
 @given(seed=SEEDS, **SECOND_ORDER)
 def test_second_order_loops_stay_inside_the_soft_limits(seed, tau_v_s, zeta_v,
                                                         accel_limit_mm_s2):
-    cfg = _second_order(tau_v_s, zeta_v, accel_limit_mm_s2)
+    cfg = drive(tau_v_s, zeta_v, accel_limit_mm_s2)
     _stays_inside(cfg, seed, cfg.timing.cycles_per_step)
 
 
@@ -173,7 +144,7 @@ def test_second_order_loops_stay_inside_at_the_plc_s_reaction(seed, tau_v_s, zet
                                                               accel_limit_mm_s2):
     # The PLC clamps every 1 ms cycle: without the drive's acceleration the envelope let a
     # loop of damping 0.71 0.45 mm past a soft limit there.
-    _stays_inside(_second_order(tau_v_s, zeta_v, accel_limit_mm_s2), seed, 1, n_steps=60)
+    _stays_inside(drive(tau_v_s, zeta_v, accel_limit_mm_s2), seed, 1, n_steps=60)
 
 
 @settings(max_examples=5, deadline=None)
@@ -181,13 +152,13 @@ def test_second_order_loops_stay_inside_at_the_plc_s_reaction(seed, tau_v_s, zet
 def test_unmeasured_acceleration_assumed_at_its_limit_stays_inside(seed, tau_v_s, zeta_v,
                                                                    accel_limit_mm_s2):
     # What SafeAxis does over ADS, where the drive's acceleration is not read.
-    cfg = _second_order(tau_v_s, zeta_v, accel_limit_mm_s2)
+    cfg = drive(tau_v_s, zeta_v, accel_limit_mm_s2)
     _stays_inside(cfg, seed, cfg.timing.cycles_per_step, measured_acceleration=False)
 
 
 def test_the_envelope_is_close_not_only_safe():
     # Full speed at a limit, the request held: the carriage stops within 0.1 mm of it.
-    cfg = _second_order(0.008, 0.8, 10_000.0)
+    cfg = drive(0.008, 0.8, 10_000.0)
     lim = cfg.limits
     braking = Braking.of_axis(cfg.axis, cfg.timing.control_step_s)
     plant = BatchPlant.from_config(cfg)
