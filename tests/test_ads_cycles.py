@@ -44,8 +44,7 @@ def test_sample_buffer_rows_sort_across_the_wrap() -> None:
     assert raw[0, 0] == 0 and raw[-1, 0] == UDINT_WRAP - 1
 
 
-def test_command_schedule_keeps_a_step_grid_through_read_jitter_and_re_anchors_on_drift(
-        ) -> None:
+def test_command_schedule_keeps_a_step_grid_while_every_command_can_last_one_step() -> None:
     from feedvib.ads.cycles import CommandSchedule
 
     schedule = CommandSchedule(step_cycles=20, lead_cycles=10)
@@ -53,12 +52,18 @@ def test_command_schedule_keeps_a_step_grid_through_read_jitter_and_re_anchors_o
     reads = 1000 + 20 * np.arange(8) + np.array([0, 2, -3, 1, 3, -2, 0, 1])
     cycles = [schedule.next(int(r)) for r in reads]
     assert cycles == [1010 + 20 * k for k in range(8)] and schedule.anchors == 1
-    # A missed step (the next read 40 cycles on) and a paused PLC (8 cycles short) anchor anew.
-    assert schedule.next(int(reads[-1]) + 40) == int(reads[-1]) + 50
-    assert schedule.next(int(reads[-1]) + 40 + 12) == int(reads[-1]) + 62
-    assert schedule.anchors == 3
+    # A missed step (the next read 40 cycles on) anchors anew.
+    last = int(reads[-1]) + 40
+    assert schedule.next(last) == last + 10 and schedule.anchors == 2
+    # A PLC that paused 8 cycles, or a read 8 cycles late, keeps the grid: every command still
+    # drives one step (8 late leaves the write 2 cycles, a fifth of the lead).
+    assert schedule.lag_cycles(last + 12) == 8 and schedule.next(last + 12) == last + 30
+    assert schedule.lag_cycles(last + 48) == -8 and schedule.next(last + 48) == last + 50
+    # 11 cycles paused: the last command has not taken over yet; 9 late: no time to write.
+    assert schedule.next(last + 49) == last + 59
+    assert schedule.next(last + 78) == last + 88 and schedule.anchors == 4
     schedule.reset()
-    assert schedule.next(5000) == 5010 and schedule.anchors == 4
+    assert schedule.next(5000) == 5010 and schedule.anchors == 5
     # The counter wraps; 0 ("at once") is never a schedule.
     wrap = CommandSchedule(step_cycles=20, lead_cycles=10)
     assert wrap.next(2**32 - 15) == 2**32 - 5

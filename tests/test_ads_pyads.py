@@ -423,6 +423,28 @@ def test_commands_reach_the_drive_a_whole_step_apart_on_the_command_cycle(
         assert changes[0] == read_cycles[0] + lead
 
 
+def test_the_loop_waits_for_a_stalled_plc_instead_of_overwriting_its_command(
+        plc: VirtualPlc) -> None:
+    """A virtual PLC whose task the host stalls for 40 ms resumes where it stopped (its time
+    paused, like a TwinCAT task that overran). Over ADS the loop sees the read fall behind
+    the command grid, moves its deadlines to the PLC's time and reads again, so the command
+    it then sends cannot overwrite one the PLC has not taken up yet."""
+    axis = _open(plc)
+
+    def stall() -> None:
+        with plc.lock:  # the task's cycles and the ADS answers both wait
+            time.sleep(0.04)
+
+    with SafeAxis(axis, CFG) as safe:
+        safe.enable()
+        timer = threading.Timer(0.4, stall)
+        timer.start()
+        stats = ControlLoop(safe, lambda state, k: 20.0, STEP_S).run(duration_s=1.0)
+        timer.join()
+    assert plc.paused_cycles >= 30
+    assert stats.retimed_steps >= 1 and stats.plc_waits >= 1
+
+
 def test_a_plc_without_the_command_cycle_gets_commands_applied_on_arrival() -> None:
     with VirtualPlc(CFG, port=0, command_cycle=False) as server:
         axis = _open(server)

@@ -134,6 +134,14 @@ class PyadsAxis(AxisBase):
         return self.schedule.lead_cycles if self.has_command_cycle else 0
 
     @property
+    def read_lag_s(self) -> float | None:
+        """See :attr:`~feedvib.ads.axis_io.AxisBase.read_lag_s`."""
+        if not self.has_command_cycle or self._last is None:
+            return None
+        lag = self.schedule.lag_cycles(self._last.plc_cycle)
+        return None if lag is None else lag * self.config.timing.plc_cycle_s
+
+    @property
     def address(self) -> str:
         """``NETID:PORT at IP`` for messages."""
         return f"PLC {self.net_id}:{self.ams_port} at {self.ip}"

@@ -95,6 +95,14 @@ class AxisBase:
         earlier (0: the command applies on arrival, within a cycle or two)."""
         return 0
 
+    @property
+    def read_lag_s(self) -> float | None:
+        """How much earlier in the PLC's time than the command grid expects it the last state
+        was read, s (see :meth:`~feedvib.ads.cycles.CommandSchedule.lag_cycles`): what
+        :class:`~feedvib.ads.loop.ControlLoop` corrects to keep the PLC's time. None: no
+        grid (a PLC without the command cycle, or before the first command)."""
+        return None
+
     def stop(self) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
 

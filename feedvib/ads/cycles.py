@@ -47,9 +47,12 @@ class CommandSchedule:
     an even grid whatever the jitter of the PC's writes.
 
     Each command is due ``lead_cycles`` after the cycle of the state it answers; the schedule
-    keeps one step on from the last command's cycle and anchors anew at that due cycle when
-    the two drift apart by more than a quarter step (the first command, a missed step, a PLC
-    task that paused).
+    keeps one step on from the last command's cycle, so that every command drives the axis
+    for exactly one step, while that can hold: the write must reach the PLC before its
+    command cycle (a read up to :attr:`late_tolerance_cycles` late leaves it a fifth of the
+    lead) and after the last command took over (a read up to ``step − lead`` cycles early).
+    Otherwise (the first command, a missed step, a long pause of the PLC's task) it anchors
+    anew at the due cycle, and the command before lasts more or less than a step.
 
     :param step_cycles: PLC cycles per control step.
     :param lead_cycles: PLC cycles from a read to its command.
@@ -61,17 +64,31 @@ class CommandSchedule:
         """The unwrapped cycle of the last scheduled command (None: none since a reset)."""
         self.anchors = 0
         """Commands that anchored the grid anew (the first after a reset included)."""
+        self.late_tolerance_cycles = max(0, lead_cycles - max(1, lead_cycles // 5))
+        """A read this many cycles late still keeps the grid (its write has a fifth of the lead,
+        at least a cycle, to arrive before its command cycle)."""
+        self.early_tolerance_cycles = max(1, step_cycles - lead_cycles)
+        """A read this many cycles early still keeps the grid (the last command took over)."""
 
     def next(self, read_cycle: int) -> int:
         """The command cycle (a UDINT, never the "at once" 0) for a command answering the
         state read at the unwrapped ``read_cycle``."""
-        due = read_cycle + self.lead_cycles
-        cycle = None if self.last is None else self.last + self.step_cycles
-        if cycle is None or abs(cycle - due) > self.step_cycles // 4:
-            cycle = due
+        lag = self.lag_cycles(read_cycle)
+        if lag is None or not -self.late_tolerance_cycles <= lag <= self.early_tolerance_cycles:
+            self.last = read_cycle + self.lead_cycles - self.step_cycles
             self.anchors += 1
+        cycle = self.last + self.step_cycles
         self.last = cycle
         return (cycle % UDINT_WRAP) or 1
+
+    def lag_cycles(self, read_cycle: int) -> int | None:
+        """How many cycles earlier than the grid expects it the state was read at the
+        unwrapped ``read_cycle`` (the next command is due ``lead_cycles`` after it): positive
+        when the PLC is behind the PC (its task paused, or its clock runs slow), negative when
+        the read came late; None before the first command of a grid."""
+        if self.last is None:
+            return None
+        return self.last + self.step_cycles - self.lead_cycles - int(read_cycle)
 
     def reset(self) -> None:
         """Forget the grid (a command applied at once: stop, enable, a new session)."""

@@ -7,6 +7,15 @@ step late is *missed*: its deadline is skipped rather than run in a burst, becau
 stale commands is worse than one lost step. :class:`LoopStats` reports the jitter (start time
 minus deadline), late and missed steps, and the time spent in I/O and in the callback.
 
+On a PLC with the command cycle the deadlines keep the PLC's time, not the PC's: each command
+drives the axis for one step of PLC cycles, and a loop on the PC's clock would read further
+and further off that grid as the two clocks drift apart (two crystals, tens of ppm; a virtual
+PLC that a loaded host stalls pauses its time). When a read lies more than
+:data:`PLC_CLOCK_TOLERANCE` of a step off the grid, beyond what the step's own lateness
+explains, ``t₀`` moves by the difference; when it came early (the PLC behind), the step reads
+again at the PLC's time before it commands, since the PLC may not yet have taken up the last
+command, which the new one would overwrite.
+
 The loop does not stop the axis at its end: the ``with`` block around the axis does (see
 :class:`~feedvib.ads.safety.SafeAxis`). SIGTERM is turned into ``KeyboardInterrupt`` while
 the loop runs in the main thread, so ``kill`` stops the axis the same way Ctrl-C does.
@@ -35,6 +44,15 @@ Callback = Callable[[AxisState, int], Any]
 TIMELINE_COLUMNS = ("deadline_s", "start_s", "read_done_s", "callback_done_s", "end_s")
 """Columns of :attr:`ControlLoop.timeline`: the deadline of a step, when it started, when its
 sum-read returned, when the callback returned and when the command was sent."""
+PLC_CLOCK_TOLERANCE = 0.1
+"""A read this far off the PLC's command grid, as a fraction of the step, moves the loop's
+deadlines to the PLC's time (the read's own phase in a PLC cycle jitters by a cycle)."""
+MAX_PLC_DRIFT_STEPS = 5
+"""A read further off the grid than this many steps is not drift but a grid of the past (a
+loop started long after the last command): the command anchors a new one."""
+MAX_PLC_WAITS = 3
+"""Reads of one step repeated at most this often while the PLC is behind its grid (a PLC
+whose time stands still must not hold the loop)."""
 
 
 class Clock(Protocol):
@@ -88,6 +106,10 @@ class LoopStats:
     duration_s: float
     realtime_priority: bool = False
     """Whether the loop ran under SCHED_FIFO."""
+    retimed_steps: int = 0
+    """Steps whose read found the PLC's time off the loop's (the deadlines moved to it)."""
+    plc_waits: int = 0
+    """Reads repeated because the PLC was behind its command grid."""
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -168,10 +190,13 @@ class ControlLoop:
         clock, step_s = self.clock, self.step_s
         timeline = np.zeros((steps, len(TIMELINE_COLUMNS)))
         self.timeline = timeline
-        missed = late = 0
+        missed = late = retimed = waits = 0
+        tolerance_s = PLC_CLOCK_TOLERANCE * step_s
         t0 = clock.now()
         k = 0  # deadline index
         done = 0
+        last_k = -1  # deadline of the last command; a run continues the last one's rhythm
+        step_waits = 0
         try:
             while done < steps:
                 deadline = t0 + k * step_s
@@ -192,10 +217,24 @@ class ControlLoop:
                     raise SafetyError(f"the PLC reports fault {state.error_id} "
                                       f"({describe_error(state.error_id)}) at cycle "
                                       f"{state.plc_cycle}; the axis is halted")
+                lag_s = getattr(self.axis, "read_lag_s", None)
+                # What the loop's own timing leaves of the lag: its lateness, and the
+                # deadlines skipped since its last command (the grid steps once a command).
+                drift_s = (math.nan if lag_s is None else
+                           lag_s + (start - deadline) + (k - last_k - 1) * step_s)
+                if tolerance_s < abs(drift_s) <= MAX_PLC_DRIFT_STEPS * step_s:
+                    t0 += drift_s
+                    retimed += 1
+                    if lag_s > tolerance_s and step_waits < MAX_PLC_WAITS:
+                        step_waits += 1
+                        waits += 1
+                        continue  # read again at the step's deadline in the PLC's time
+                step_waits = 0
                 t_read = clock.now()
                 command = self.callback(state, done)
                 t_cb = clock.now()
                 self.axis.command(command)
+                last_k = k
                 timeline[done] = (deadline, start, t_read, t_cb, clock.now())
                 done += 1
                 k += 1
@@ -214,7 +253,8 @@ class ControlLoop:
                          step_ms=1000.0 * step_s, late_ms=1000.0 * self.late_s,
                          jitter_p50_ms=j50, jitter_p99_ms=j99, jitter_max_ms=jmax,
                          io_p50_ms=i50, io_p99_ms=i99, callback_p99_ms=c99,
-                         duration_s=duration, realtime_priority=realtime)
+                         duration_s=duration, realtime_priority=realtime,
+                         retimed_steps=retimed, plc_waits=waits)
 
 
 def _interrupt(signum: int, frame: object) -> None:

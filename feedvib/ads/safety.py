@@ -80,6 +80,11 @@ class SafeAxis(AxisBase):
         """The wrapped axis's (see :attr:`AxisBase.command_lead_cycles`)."""
         return int(getattr(self.axis, "command_lead_cycles", 0))
 
+    @property
+    def read_lag_s(self) -> float | None:
+        """The wrapped axis's (see :attr:`AxisBase.read_lag_s`)."""
+        return getattr(self.axis, "read_lag_s", None)
+
     def __enter__(self) -> SafeAxis:
         if not self._atexit_registered:
             atexit.register(self._stop_at_exit)

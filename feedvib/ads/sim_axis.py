@@ -81,6 +81,14 @@ class SimAxis(AxisBase):
         """The schedule's lead, or 0 without one."""
         return 0 if self.schedule is None else self.schedule.lead_cycles
 
+    @property
+    def read_lag_s(self) -> float | None:
+        """See :attr:`AxisBase.read_lag_s`."""
+        if self.schedule is None or self._read_cycle is None:
+            return None
+        lag = self.schedule.lag_cycles(self._read_cycle)
+        return None if lag is None else lag * self.dt_s
+
     # -- time ---------------------------------------------------------------------------------
 
     @property

@@ -123,7 +123,8 @@ class RunResult:
 
 
 def loop_timing(records: Iterable[MoveRecord]) -> dict[str, float]:
-    """Inference and loop timing over many moves (ms): p50/p99 inference, jitter, late steps."""
+    """Inference and loop timing over many moves (ms): p50/p99 inference, jitter, late steps,
+    and the steps where the loop moved to the PLC's clock (:mod:`feedvib.ads.loop`)."""
     records = list(records)
     inf = np.concatenate([r.inference_s for r in records if r.inference_s.size] or
                          [np.zeros(0)]) * 1000.0
@@ -138,6 +139,8 @@ def loop_timing(records: Iterable[MoveRecord]) -> dict[str, float]:
         "jitter_p99_ms": float(max(s.jitter_p99_ms for s in stats)) if stats else math.nan,
         "late_steps": int(sum(s.late_steps for s in stats)),
         "missed_steps": int(sum(s.missed_steps for s in stats)),
+        "retimed_steps": int(sum(s.retimed_steps for s in stats)),
+        "plc_waits": int(sum(s.plc_waits for s in stats)),
         "steps": int(sum(s.steps for s in stats)),
         "realtime_priority": bool(stats) and all(s.realtime_priority for s in stats),
     }

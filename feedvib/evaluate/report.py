@@ -89,9 +89,15 @@ def timing_line(result: EvalResult) -> str:
     late = sum(s.get("late_steps", 0) for s in stats)
     missed = sum(s.get("missed_steps", 0) for s in stats)
     jitter = max((s.get("jitter_p99_ms", math.nan) for s in stats), default=math.nan)
+    retimed = sum(s.get("retimed_steps", 0) for s in stats)
+    waits = sum(s.get("plc_waits", 0) for s in stats)
     where = "simulated clock" if result.options.target == "sim" else "wall clock"
-    return (f"loop ({where}): {steps} steps, {late} late, {missed} missed, "
+    line = (f"loop ({where}): {steps} steps, {late} late, {missed} missed, "
             f"jitter p99 {_fmt(jitter, '.3f')} ms")
+    if retimed or waits:
+        line += (f"; moved to the PLC's clock {retimed} times (it ran off the PC's), "
+                 f"{waits} reads repeated while the PLC was behind")
+    return line
 
 
 def best_classical_line(table: Table) -> str:

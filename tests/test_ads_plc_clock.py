@@ -1,0 +1,135 @@
+"""The control loop keeps the PLC's time, not the PC's.
+
+On a PLC with the command cycle every command applies on a grid of whole control steps, so an
+open-loop move (a shaper, the optimal move) ends where the sum of its commands says only if
+each command drives the axis for exactly one step of PLC time. The PC's clock and the PLC's
+drift apart (two crystals; a virtual PLC that a loaded host stalls pauses its time), and
+commands read off the wrong clock last a few cycles more or less: 400 mm/s for 5 cycles too
+long is 2 mm. These tests run a manual :class:`SimAxis` under a PC clock that the PLC does
+not follow (it pauses, or runs fast) and check that every command still lasts one step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from feedvib.ads import ControlLoop, SafeAxis, SimAxis
+from feedvib.ads.loop import LoopStats
+from feedvib.config import reference_rig
+
+CFG = reference_rig()
+STEP_S = CFG.timing.control_step_s
+CYCLE_S = CFG.timing.plc_cycle_s
+START_MM = 100.0
+
+
+class DriftingPlcClock:
+    """The PC's clock for a manual :class:`SimAxis` whose PLC keeps its own time.
+
+    At PC time ``t`` the PLC has run ``⌊t·rate / cycle⌋`` cycles, less the cycles of every
+    pause that began by then (a stalled task resumes where it stopped, as the virtual PLC
+    does); a PC that wakes late (``late``: PC time → seconds) sleeps that much longer once.
+
+    :param sim: the simulated axis (manual clock).
+    :param rate: the PLC's clock rate against the PC's (1.0005: 500 ppm fast).
+    :param pauses: ``(pc_time_s, cycles)``: the PLC's task stops for that many cycles then.
+    :param late: ``{pc_time_s: seconds}``: the first sleep ending at or after the time
+        overshoots by the seconds.
+    """
+
+    def __init__(self, sim: SimAxis, rate: float = 1.0,
+                 pauses: tuple[tuple[float, int], ...] = (),
+                 late: dict[float, float] | None = None) -> None:
+        self.sim, self.rate, self.pauses = sim, rate, pauses
+        self.late = dict(late or {})
+        self.t_s = 0.0
+
+    def now(self) -> float:
+        return self.t_s
+
+    def sleep_until(self, t_s: float) -> None:
+        for at_s in sorted(self.late):
+            if t_s >= at_s:
+                t_s += self.late.pop(at_s)
+                break
+        self.t_s = max(self.t_s, t_s)
+        paused = sum(cycles for at_s, cycles in self.pauses if at_s <= self.t_s)
+        due = math.floor(self.t_s * self.rate / CYCLE_S + 1e-9) - paused
+        if due > self.sim.cycles_run:
+            self.sim.advance_cycles(due - self.sim.cycles_run)
+
+
+def _trapezoid_mm_s() -> np.ndarray:
+    """An open-loop move: 10 steps of ramp to 400 mm/s, 20 at it, 10 down, 20 at rest."""
+    ramp = np.linspace(40.0, 400.0, 10)
+    return np.concatenate([ramp, np.full(20, 400.0), ramp[::-1], np.zeros(20)])
+
+
+def _play(clock_kwargs: dict | None) -> tuple[float, SimAxis, LoopStats]:
+    """Play the trapezoid through the loop: the final position, the axis, the loop's stats."""
+    commands = _trapezoid_mm_s()
+    sim = SimAxis(CFG, position_mm=START_MM)
+    clock = DriftingPlcClock(sim, **clock_kwargs) if clock_kwargs is not None else sim.clock
+    with SafeAxis(sim, CFG) as safe:
+        safe.enable()
+        loop = ControlLoop(safe, lambda state, k: float(commands[k]), STEP_S, clock=clock)
+        stats = loop.run(steps=len(commands))
+        clock.sleep_until(clock.now() + 0.2)  # the last command runs out, the axis rests
+        final_mm = safe.read_state().position_mm
+    return final_mm, sim, stats
+
+
+@pytest.mark.parametrize(("clock_kwargs", "plc_behind"), [
+    pytest.param({"pauses": ((0.31, 28),)}, True, id="PLC task paused 28 cycles mid-cruise"),
+    pytest.param({"pauses": ((0.31, 7), (0.55, 45))}, True, id="paused 7, then 45 cycles"),
+    pytest.param({"rate": 1.004}, False, id="PLC clock 0.4 % fast"),
+    pytest.param({"rate": 0.996}, True, id="PLC clock 0.4 % slow"),
+    pytest.param({"late": {0.3: 0.007}}, None, id="PC wakes 7 ms late once"),
+])
+def test_every_command_lasts_one_step_of_plc_time(clock_kwargs: dict,
+                                                  plc_behind: bool | None) -> None:
+    undisturbed_mm, _, calm = _play(None)
+    final_mm, sim, stats = _play(clock_kwargs)
+    travel_mm = float(np.sum(_trapezoid_mm_s())) * STEP_S
+    assert undisturbed_mm - START_MM == pytest.approx(travel_mm, rel=0.02)  # friction's share
+    # The same commands for the same PLC time: the same place, to the encoder's resolution.
+    assert final_mm == pytest.approx(undisturbed_mm, abs=CFG.sensors.encoder_resolution_mm)
+    assert sim.program.command_slip_cycles == 0 and sim.program.late_commands == 0
+    assert sim.schedule is not None and sim.schedule.anchors == 1
+    assert (calm.retimed_steps, calm.plc_waits) == (0, 0) and stats.steps == calm.steps
+    # The loop moved its deadlines to the PLC's time where the PLC's clock went its own way
+    # (not for the PC's own lateness), and read again while the PLC was behind.
+    assert (stats.retimed_steps > 0) == (plc_behind is not None)
+    assert (stats.plc_waits > 0) == bool(plc_behind)
+
+
+def test_shaped_moves_through_the_runner_end_where_they_would_on_a_punctual_plc() -> None:
+    """The evaluation runner chains many loop runs per move (positioning, the move itself):
+    with the PLC's clock running slow and its task pausing twice, every ZV move (open loop
+    once started) stops where it stops with the clocks in step."""
+    from feedvib.control.policies import make_policy
+    from feedvib.evaluate.deflection import StateDeflection
+    from feedvib.evaluate.records import Move, loop_timing
+    from feedvib.evaluate.runner import Runner
+
+    moves = [Move(0, 150.0, 330.0), Move(1, 330.0, 180.0), Move(2, 180.0, 395.0)]
+
+    def final_errors_mm(clock_kwargs: dict | None) -> tuple[np.ndarray, dict]:
+        sim = SimAxis(CFG, position_mm=moves[0].start_mm, deflection=True)
+        clock = DriftingPlcClock(sim, **clock_kwargs) if clock_kwargs is not None else sim.clock
+        with SafeAxis(sim, CFG) as safe:
+            result = Runner(safe, CFG, StateDeflection(), clock=clock).run(
+                {"zv": make_policy("zv", CFG)}, moves)
+        records = result.records["zv"]
+        assert all(r.fault is None for r in records)
+        errors = np.array([r.position_mm[-1] - r.move.target_mm for r in records])
+        return errors, loop_timing(records)
+
+    punctual, calm = final_errors_mm(None)
+    drifting, timing = final_errors_mm({"rate": 0.998, "pauses": ((1.5, 30), (4.0, 60))})
+    np.testing.assert_allclose(drifting, punctual, atol=CFG.sensors.encoder_resolution_mm)
+    assert calm["retimed_steps"] == calm["plc_waits"] == 0
+    assert timing["retimed_steps"] > 0 and timing["plc_waits"] > 0
