@@ -229,6 +229,7 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
                  "--policy", str(work / "run"), "--surrogate", str(work / "surrogate.json"),
                  "--methods", b.eval_methods, "--moves", str(b.eval_moves),
                  "--report", str(work / "report"))
+        say(plc.timing_line())
         done()
 
     done = stage("robustness", f"{b.sim_moves} moves on the simulated rig, detune {b.detune}")

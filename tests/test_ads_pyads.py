@@ -443,6 +443,9 @@ def test_the_loop_waits_for_a_stalled_plc_instead_of_overwriting_its_command(
         timer.join()
     assert plc.paused_cycles >= 30
     assert stats.retimed_steps >= 1 and stats.plc_waits >= 1
+    line = plc.timing_line()  # what the demo prints after its evaluation
+    assert f"{plc.overruns} stalls of the task ({plc.paused_cycles} cycles lost)" in line
+    assert plc.overruns >= 1 and "\n" not in line
 
 
 def test_a_plc_without_the_command_cycle_gets_commands_applied_on_arrival() -> None:

@@ -162,6 +162,15 @@ class VirtualPlc:
         return {"ads": self.address, "net_id": self.config.ads.net_id,
                 "ams_port": self.config.ads.port, "mjpeg": self.mjpeg_url, "plant": plant}
 
+    def timing_line(self) -> str:
+        """How well the task kept real time so far, in one line: the host's stalls (cycles
+        that never ran), and the scheduled commands that came late or took over off the step
+        grid (what would make an open-loop move end elsewhere)."""
+        p = self.program
+        return (f"virtual PLC: {p.outputs.cycle} cycles, {self.overruns} stalls of the task ({self.paused_cycles} cycles "
+                f"lost), {p.late_commands} commands late, {p.command_slip_cycles} cycles of "
+                f"commands off the step grid")
+
     def client_config(self) -> RigConfig:
         """The rig config with ``ads.ip`` pointing at this server."""
         return self.config.replace(ads=dataclasses.replace(self.config.ads, ip=self.address))
