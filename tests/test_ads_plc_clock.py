@@ -133,3 +133,22 @@ def test_shaped_moves_through_the_runner_end_where_they_would_on_a_punctual_plc(
     np.testing.assert_allclose(drifting, punctual, atol=CFG.sensors.encoder_resolution_mm)
     assert calm["retimed_steps"] == calm["plc_waits"] == 0
     assert timing["retimed_steps"] > 0 and timing["plc_waits"] > 0
+
+
+def test_the_recorder_keeps_the_plc_time_too(tmp_path) -> None:
+    """``record_axis`` wraps the axis for its PLC-clock estimate; the loop still sees the
+    grid through it: with the PLC's clock 0.4 % slow, it moves to the PLC's time, and every
+    PLC cycle is logged once."""
+    from feedvib.recording import RecordingWriter, load_recording
+    from feedvib.recording.programs import make_program
+    from feedvib.recording.recorder import record_axis
+
+    sim = SimAxis(CFG, position_mm=250.0, deflection=True)
+    path = tmp_path / "drift.mcap"
+    with RecordingWriter(path, CFG) as writer:
+        result = record_axis(sim, CFG, make_program("moves", CFG, np.random.default_rng(0)),
+                             3.0, writer, deflection_symbol="MAIN.fDeflection",
+                             clock=DriftingPlcClock(sim, rate=0.996))
+    assert result["loop"]["retimed_steps"] > 0 and result["loop"]["plc_waits"] > 0
+    cycles = load_recording(path).axis["plc_cycle"].to_numpy()
+    np.testing.assert_array_equal(cycles, np.arange(cycles[0], cycles[-1] + 1))

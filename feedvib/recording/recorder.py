@@ -214,6 +214,10 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
             def command(self, value: float) -> None:
                 safe.command(value)
 
+            @property
+            def read_lag_s(self) -> float | None:  # the loop keeps the PLC's time
+                return safe.read_lag_s
+
         def step(state: Any, index: int) -> float:
             t = cycle_time_s(state.plc_cycle, dt)
             gap = None if last_read[0] is None else state.plc_cycle - last_read[0]
