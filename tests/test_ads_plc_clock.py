@@ -82,15 +82,15 @@ def _play(clock_kwargs: dict | None) -> tuple[float, SimAxis, LoopStats]:
     return final_mm, sim, stats
 
 
-@pytest.mark.parametrize(("clock_kwargs", "plc_behind"), [
-    pytest.param({"pauses": ((0.31, 28),)}, True, id="PLC task paused 28 cycles mid-cruise"),
-    pytest.param({"pauses": ((0.31, 7), (0.55, 45))}, True, id="paused 7, then 45 cycles"),
-    pytest.param({"rate": 1.004}, False, id="PLC clock 0.4 % fast"),
-    pytest.param({"rate": 0.996}, True, id="PLC clock 0.4 % slow"),
-    pytest.param({"late": {0.3: 0.007}}, None, id="PC wakes 7 ms late once"),
+@pytest.mark.parametrize(("clock_kwargs", "retimes", "waits"), [
+    pytest.param({"pauses": ((0.31, 28),)}, True, True, id="PLC task paused 28 cycles mid-cruise"),
+    pytest.param({"pauses": ((0.31, 7), (0.55, 45))}, True, True, id="paused 7, then 45 cycles"),
+    pytest.param({"rate": 1.004}, True, False, id="PLC clock 0.4 % fast"),
+    pytest.param({"rate": 0.996}, True, False, id="PLC clock 0.4 % slow"),
+    pytest.param({"late": {0.3: 0.007}}, False, False, id="PC wakes 7 ms late once"),
 ])
-def test_every_command_lasts_one_step_of_plc_time(clock_kwargs: dict,
-                                                  plc_behind: bool | None) -> None:
+def test_every_command_lasts_one_step_of_plc_time(clock_kwargs: dict, retimes: bool,
+                                                  waits: bool) -> None:
     undisturbed_mm, _, calm = _play(None)
     final_mm, sim, stats = _play(clock_kwargs)
     travel_mm = float(np.sum(_trapezoid_mm_s())) * STEP_S
@@ -101,9 +101,9 @@ def test_every_command_lasts_one_step_of_plc_time(clock_kwargs: dict,
     assert sim.schedule is not None and sim.schedule.anchors == 1
     assert (calm.retimed_steps, calm.plc_waits) == (0, 0) and stats.steps == calm.steps
     # The loop moved its deadlines to the PLC's time where the PLC's clock went its own way
-    # (not for the PC's own lateness), and read again while the PLC was behind.
-    assert (stats.retimed_steps > 0) == (plc_behind is not None)
-    assert (stats.plc_waits > 0) == bool(plc_behind)
+    # (not for the PC's own lateness): a drifting clock before any read came 2 ms off the
+    # grid; a paused task's reads were repeated until the PLC had caught up.
+    assert (stats.retimed_steps > 0, stats.plc_waits > 0) == (retimes, waits)
 
 
 def test_shaped_moves_through_the_runner_end_where_they_would_on_a_punctual_plc() -> None:
@@ -137,7 +137,7 @@ def test_shaped_moves_through_the_runner_end_where_they_would_on_a_punctual_plc(
 
 def test_the_recorder_keeps_the_plc_time_too(tmp_path) -> None:
     """``record_axis`` wraps the axis for its PLC-clock estimate; the loop still sees the
-    grid through it: with the PLC's clock 0.4 % slow, it moves to the PLC's time, and every
+    grid through it: with the PLC's clock 0.4 % slow it moves to the PLC's time, and every
     PLC cycle is logged once."""
     from feedvib.recording import RecordingWriter, load_recording
     from feedvib.recording.programs import make_program
@@ -149,6 +149,38 @@ def test_the_recorder_keeps_the_plc_time_too(tmp_path) -> None:
         result = record_axis(sim, CFG, make_program("moves", CFG, np.random.default_rng(0)),
                              3.0, writer, deflection_symbol="MAIN.fDeflection",
                              clock=DriftingPlcClock(sim, rate=0.996))
-    assert result["loop"]["retimed_steps"] > 0 and result["loop"]["plc_waits"] > 0
+    assert result["loop"]["retimed_steps"] > 0
     cycles = load_recording(path).axis["plc_cycle"].to_numpy()
     np.testing.assert_array_equal(cycles, np.arange(cycles[0], cycles[-1] + 1))
+
+
+class SlowAnswers(SimAxis):
+    """A simulated PLC whose answer to some reads takes a while: the state it returns is of
+    the moment the answer leaves, the round trip's end."""
+
+    def __init__(self, *args, slow_reads: dict[int, float], **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.slow_reads, self.reads = slow_reads, 0
+        self.pc_clock: DriftingPlcClock | None = None
+
+    def read_state(self):  # noqa: ANN201
+        self.reads += 1
+        delay_s = self.slow_reads.get(self.reads, 0.0)
+        if delay_s and self.pc_clock is not None:
+            self.pc_clock.sleep_until(self.pc_clock.now() + delay_s)
+        return super().read_state()
+
+
+def test_one_slow_answer_does_not_move_the_loop_off_the_plcs_time() -> None:
+    """A read answered 6 ms late looks as if the PLC ran 6 ms ahead, unless the loop allows
+    for the round trip: the PLC may have answered at its end, and then it is on time."""
+    commands = _trapezoid_mm_s()
+    sim = SlowAnswers(CFG, position_mm=START_MM, slow_reads={20: 0.006, 41: 0.006})
+    clock = sim.pc_clock = DriftingPlcClock(sim)
+    with SafeAxis(sim, CFG) as safe:
+        safe.enable()
+        stats = ControlLoop(safe, lambda state, k: float(commands[k]), STEP_S,
+                            clock=clock).run(steps=len(commands))
+    assert stats.retimed_steps == 0 and stats.plc_waits == 0
+    assert sim.schedule is not None and sim.schedule.anchors == 1
+    assert sim.program.command_slip_cycles == 0

@@ -10,10 +10,11 @@ minus deadline), late and missed steps, and the time spent in I/O and in the cal
 On a PLC with the command cycle the deadlines keep the PLC's time, not the PC's: each command
 drives the axis for one step of PLC cycles, and a loop on the PC's clock would read further
 and further off that grid as the two clocks drift apart (two crystals, tens of ppm; a virtual
-PLC that a loaded host stalls pauses its time). When a read lies more than
-:data:`PLC_CLOCK_TOLERANCE` of a step off the grid, beyond what the step's own lateness
-explains, ``t₀`` moves by the difference; when it came early (the PLC behind), the step reads
-again at the PLC's time before it commands, since the PLC may not yet have taken up the last
+PLC that a loaded host stalls pauses its time). After each command the loop compares its next
+deadline with the moment the PLC reaches the grid's next read, as the read just made places
+it; more than :data:`PLC_CLOCK_TOLERANCE` of a step apart, beyond the read's round trip,
+``t₀`` moves by the difference. A read that came early (the PLC behind its grid) is repeated
+at the PLC's time before the step commands, since the PLC may not yet have taken up the last
 command, which the new one would overwrite.
 
 The loop does not stop the axis at its end: the ``with`` block around the axis does (see
@@ -186,6 +187,15 @@ class ControlLoop:
             if in_main:
                 signal.signal(signal.SIGTERM, previous)
 
+    def _read(self) -> AxisState:
+        state = self.axis.read_state()
+        self.last_state = state
+        if state.error and self.stop_on_fault:
+            raise SafetyError(f"the PLC reports fault {state.error_id} "
+                              f"({describe_error(state.error_id)}) at cycle "
+                              f"{state.plc_cycle}; the axis is halted")
+        return state
+
     def _run(self, steps: int, realtime: bool) -> LoopStats:
         clock, step_s = self.clock, self.step_s
         timeline = np.zeros((steps, len(TIMELINE_COLUMNS)))
@@ -195,8 +205,6 @@ class ControlLoop:
         t0 = clock.now()
         k = 0  # deadline index
         done = 0
-        last_k = -1  # deadline of the last command; a run continues the last one's rhythm
-        step_waits = 0
         try:
             while done < steps:
                 deadline = t0 + k * step_s
@@ -211,30 +219,33 @@ class ControlLoop:
                 start = clock.now()
                 if start - deadline > self.late_s:
                     late += 1
-                state = self.axis.read_state()
-                self.last_state = state
-                if state.error and self.stop_on_fault:
-                    raise SafetyError(f"the PLC reports fault {state.error_id} "
-                                      f"({describe_error(state.error_id)}) at cycle "
-                                      f"{state.plc_cycle}; the axis is halted")
+                state = self._read()
+                read_start, read_done = start, clock.now()
                 lag_s = getattr(self.axis, "read_lag_s", None)
-                # What the loop's own timing leaves of the lag: its lateness, and the
-                # deadlines skipped since its last command (the grid steps once a command).
-                drift_s = (math.nan if lag_s is None else
-                           lag_s + (start - deadline) + (k - last_k - 1) * step_s)
-                if tolerance_s < abs(drift_s) <= MAX_PLC_DRIFT_STEPS * step_s:
-                    t0 += drift_s
-                    retimed += 1
-                    if lag_s > tolerance_s and step_waits < MAX_PLC_WAITS:
-                        step_waits += 1
-                        waits += 1
-                        continue  # read again at the step's deadline in the PLC's time
-                step_waits = 0
+                for _ in range(MAX_PLC_WAITS):  # behind its grid: read at the PLC's time
+                    if lag_s is None or lag_s <= tolerance_s:
+                        break
+                    clock.sleep_until(clock.now() + lag_s)
+                    read_start = clock.now()
+                    state = self._read()
+                    read_done = clock.now()
+                    lag_s = getattr(self.axis, "read_lag_s", None)
+                    waits += 1
                 t_read = clock.now()
                 command = self.callback(state, done)
                 t_cb = clock.now()
                 self.axis.command(command)
-                last_k = k
+                # When the PLC reaches the grid's next read, had it kept its rate since the
+                # read (known within the read's round trip), against the next deadline.
+                next_lag_s = getattr(self.axis, "read_lag_s", None)
+                if next_lag_s is not None:
+                    next_deadline = t0 + (k + 1) * step_s
+                    shift_s = _plc_drift_s(read_start + next_lag_s - next_deadline,
+                                           read_done + next_lag_s - next_deadline,
+                                           tolerance_s, MAX_PLC_DRIFT_STEPS * step_s)
+                    if shift_s:
+                        t0 += shift_s
+                        retimed += 1
                 timeline[done] = (deadline, start, t_read, t_cb, clock.now())
                 done += 1
                 k += 1
@@ -255,6 +266,26 @@ class ControlLoop:
                          io_p50_ms=i50, io_p99_ms=i99, callback_p99_ms=c99,
                          duration_s=duration, realtime_priority=realtime,
                          retimed_steps=retimed, plc_waits=waits)
+
+
+def _plc_drift_s(earliest_s: float, latest_s: float, tolerance_s: float, max_s: float) -> float:
+    """How far to move the loop's deadlines to the PLC's time (0: not at all).
+
+    After each command the grid says at which PLC cycle the next read is due, and the read
+    just made says when, on the PC's clock, the PLC gets there at its rate: within the read's
+    round trip, since the PLC answered at some moment of it. The PLC is behind if the next
+    deadline is early even had it answered at the round trip's start, ahead if it is late even
+    had it answered at the end; a slow answer is neither.
+
+    :param earliest_s: when the next read is due at the PLC's time, less the next deadline,
+        had the PLC answered at the start of the round trip, s.
+    :param latest_s: the same had it answered at the end, s.
+    :param tolerance_s: a difference left alone (a read's phase in a PLC cycle jitters by one).
+    :param max_s: a larger one is a grid of the past (a new one starts), not drift.
+    """
+    drift_s = (earliest_s if earliest_s > tolerance_s else
+               latest_s if latest_s < -tolerance_s else 0.0)
+    return drift_s if abs(drift_s) <= max_s else 0.0
 
 
 def _interrupt(signum: int, frame: object) -> None:
