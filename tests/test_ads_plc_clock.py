@@ -38,12 +38,15 @@ class DriftingPlcClock:
     :param pauses: ``(pc_time_s, cycles)``: the PLC's task stops for that many cycles then.
     :param late: ``{pc_time_s: seconds}``: the first sleep ending at or after the time
         overshoots by the seconds.
+    :param hiccups: ``(pc_time_s, cycles)``: the PLC's task stands still that long, then
+        runs the cycles it missed at once (a task that woke late, catching up).
     """
 
     def __init__(self, sim: SimAxis, rate: float = 1.0,
                  pauses: tuple[tuple[float, int], ...] = (),
-                 late: dict[float, float] | None = None) -> None:
-        self.sim, self.rate, self.pauses = sim, rate, pauses
+                 late: dict[float, float] | None = None,
+                 hiccups: tuple[tuple[float, int], ...] = ()) -> None:
+        self.sim, self.rate, self.pauses, self.hiccups = sim, rate, pauses, hiccups
         self.late = dict(late or {})
         self.t_s = 0.0
 
@@ -58,6 +61,9 @@ class DriftingPlcClock:
         self.t_s = max(self.t_s, t_s)
         paused = sum(cycles for at_s, cycles in self.pauses if at_s <= self.t_s)
         due = math.floor(self.t_s * self.rate / CYCLE_S + 1e-9) - paused
+        for at_s, cycles in self.hiccups:  # stands still, then catches up at once
+            if at_s <= self.t_s < at_s + cycles * CYCLE_S:
+                due = min(due, math.floor(at_s * self.rate / CYCLE_S + 1e-9) - paused)
         if due > self.sim.cycles_run:
             self.sim.advance_cycles(due - self.sim.cycles_run)
 
@@ -88,6 +94,11 @@ def _play(clock_kwargs: dict | None) -> tuple[float, SimAxis, LoopStats]:
     pytest.param({"rate": 1.004}, True, False, id="PLC clock 0.4 % fast"),
     pytest.param({"rate": 0.996}, True, False, id="PLC clock 0.4 % slow"),
     pytest.param({"late": {0.3: 0.007}}, False, False, id="PC wakes 7 ms late once"),
+    # Each hiccup catches a read 2 cycles behind, sent 1 ms late: the PLC looks 3 ms behind,
+    # past the loop's tolerance, for one step only.
+    pytest.param({"hiccups": tuple((0.198 + 0.2 * i, 5) for i in range(4)),
+                  "late": {0.2 + 0.2 * i - 1e-9: 0.001 for i in range(4)}}, False, False,
+                 id="PLC task catches up after a few cycles, four times"),
 ])
 def test_every_command_lasts_one_step_of_plc_time(clock_kwargs: dict, retimes: bool,
                                                   waits: bool) -> None:

@@ -13,7 +13,7 @@ and further off that grid as the two clocks drift apart (two crystals, tens of p
 PLC that a loaded host stalls pauses its time). After each command the loop compares its next
 deadline with the moment the PLC reaches the grid's next read, as the read just made places
 it; more than :data:`PLC_CLOCK_TOLERANCE` of a step apart, beyond the read's round trip,
-``t₀`` moves by the difference. A read that came early (the PLC behind its grid) is repeated
+``t₀`` moves by the difference once two steps in a row say so. A read that came early (the PLC behind its grid) is repeated
 at the PLC's time before the step commands, since the PLC may not yet have taken up the last
 command, which the new one would overwrite.
 
@@ -202,6 +202,7 @@ class ControlLoop:
         self.timeline = timeline
         missed = late = retimed = waits = 0
         tolerance_s = PLC_CLOCK_TOLERANCE * step_s
+        drift = _PlcDrift(tolerance_s, MAX_PLC_DRIFT_STEPS * step_s)
         t0 = clock.now()
         k = 0  # deadline index
         done = 0
@@ -240,9 +241,8 @@ class ControlLoop:
                 next_lag_s = getattr(self.axis, "read_lag_s", None)
                 if next_lag_s is not None:
                     next_deadline = t0 + (k + 1) * step_s
-                    shift_s = _plc_drift_s(read_start + next_lag_s - next_deadline,
-                                           read_done + next_lag_s - next_deadline,
-                                           tolerance_s, MAX_PLC_DRIFT_STEPS * step_s)
+                    shift_s = drift.shift_s(read_start + next_lag_s - next_deadline,
+                                            read_done + next_lag_s - next_deadline)
                     if shift_s:
                         t0 += shift_s
                         retimed += 1
@@ -268,24 +268,40 @@ class ControlLoop:
                          retimed_steps=retimed, plc_waits=waits)
 
 
-def _plc_drift_s(earliest_s: float, latest_s: float, tolerance_s: float, max_s: float) -> float:
-    """How far to move the loop's deadlines to the PLC's time (0: not at all).
+class _PlcDrift:
+    """When the loop's deadlines move to the PLC's time (see the module's docstring).
 
     After each command the grid says at which PLC cycle the next read is due, and the read
     just made says when, on the PC's clock, the PLC gets there at its rate: within the read's
     round trip, since the PLC answered at some moment of it. The PLC is behind if the next
     deadline is early even had it answered at the round trip's start, ahead if it is late even
-    had it answered at the end; a slow answer is neither.
+    had it answered at the end; a slow answer is neither. One such step is as likely a PLC
+    task that woke a little late and catches up at once (the virtual PLC's, on a loaded
+    host: the deadlines then chattered by ±2–4 ms); two in a row on the same side move the
+    deadlines, by the second one's amount.
 
-    :param earliest_s: when the next read is due at the PLC's time, less the next deadline,
-        had the PLC answered at the start of the round trip, s.
-    :param latest_s: the same had it answered at the end, s.
     :param tolerance_s: a difference left alone (a read's phase in a PLC cycle jitters by one).
     :param max_s: a larger one is a grid of the past (a new one starts), not drift.
     """
-    drift_s = (earliest_s if earliest_s > tolerance_s else
-               latest_s if latest_s < -tolerance_s else 0.0)
-    return drift_s if abs(drift_s) <= max_s else 0.0
+
+    def __init__(self, tolerance_s: float, max_s: float) -> None:
+        self.tolerance_s, self.max_s = tolerance_s, max_s
+        self.pending_s = 0.0
+
+    def shift_s(self, earliest_s: float, latest_s: float) -> float:
+        """How far to move the deadlines after a step (0: not at all).
+
+        :param earliest_s: when the next read is due at the PLC's time, less the next
+            deadline, had the PLC answered at the start of the round trip, s.
+        :param latest_s: the same had it answered at the end, s.
+        """
+        drift_s = (earliest_s if earliest_s > self.tolerance_s else
+                   latest_s if latest_s < -self.tolerance_s else 0.0)
+        if abs(drift_s) > self.max_s:
+            drift_s = 0.0
+        confirmed = self.pending_s * drift_s > 0.0
+        self.pending_s = 0.0 if confirmed else drift_s
+        return drift_s if confirmed else 0.0
 
 
 def _interrupt(signum: int, frame: object) -> None:
