@@ -195,3 +195,20 @@ def test_one_slow_answer_does_not_move_the_loop_off_the_plcs_time() -> None:
     assert stats.retimed_steps == 0 and stats.plc_waits == 0
     assert sim.schedule is not None and sim.schedule.anchors == 1
     assert sim.program.command_slip_cycles == 0
+
+
+def test_a_plc_whose_task_stopped_ends_the_loop_with_a_clear_error() -> None:
+    """A PLC that answers but whose cycle counter stands still has stopped its task, and its
+    watchdog with it: the loop must not go on commanding into it (nor wait for it forever)."""
+    from feedvib.errors import DeviceError
+
+    sim = SimAxis(CFG, position_mm=START_MM)
+    clock = DriftingPlcClock(sim, pauses=((0.3, 10**6),))
+    with SafeAxis(sim, CFG) as safe:
+        safe.enable()
+        loop = ControlLoop(safe, lambda state, k: 100.0, STEP_S, clock=clock)
+        with pytest.raises(DeviceError, match="cycle counter stood at 280"):
+            loop.run(steps=100)
+    # Its last cycle ran at 0.28 s; the loop gives up half a second later, within a few steps.
+    assert 0.28 + 0.5 < clock.now() < 0.28 + 0.5 + 4 * STEP_S
+    assert sim.program.inputs.enable is False  # the with block stopped the axis

@@ -14,8 +14,10 @@ PLC that a loaded host stalls pauses its time). After each command the loop comp
 deadline with the moment the PLC reaches the grid's next read, as the read just made places
 it; more than :data:`PLC_CLOCK_TOLERANCE` of a step apart, beyond the read's round trip,
 ``t₀`` moves by the difference once two steps in a row say so. A read that came early (the PLC behind its grid) is repeated
-at the PLC's time before the step commands, since the PLC may not yet have taken up the last
-command, which the new one would overwrite.
+at the PLC's time before the step commands (each wait at most a step, three at most), since
+the PLC may not yet have taken up the last command, which the new one would overwrite. A PLC
+that answers while its cycle counter stands still for :data:`FROZEN_PLC_S` has stopped its
+task, and the loop raises :class:`~feedvib.errors.DeviceError`.
 
 The loop does not stop the axis at its end: the ``with`` block around the axis does (see
 :class:`~feedvib.ads.safety.SafeAxis`). SIGTERM is turned into ``KeyboardInterrupt`` while
@@ -35,7 +37,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from feedvib.ads.axis_io import AxisIO, AxisState
-from feedvib.errors import ConfigError, SafetyError
+from feedvib.errors import ConfigError, DeviceError, SafetyError
 from feedvib.plc.symbols import describe_error
 from feedvib.realtime import realtime_process
 
@@ -51,6 +53,10 @@ deadlines to the PLC's time (the read's own phase in a PLC cycle jitters by a cy
 MAX_PLC_DRIFT_STEPS = 5
 """A read further off the grid than this many steps is not drift but a grid of the past (a
 loop started long after the last command): the command anchors a new one."""
+FROZEN_PLC_S = 0.5
+"""A PLC whose cycle counter has not moved for this long while it answers has stopped its task
+(or a host stalls it that long): the loop raises :class:`~feedvib.errors.DeviceError` rather
+than command into it (the PLC's watchdog stands still with its task)."""
 MAX_PLC_WAITS = 3
 """Reads of one step repeated at most this often while the PLC is behind its grid (a PLC
 whose time stands still must not hold the loop)."""
@@ -162,6 +168,7 @@ class ControlLoop:
         self.next_deadline_s: float | None = None
         """Clock time at which the step after the last one run would start: the last
         command is in force until then (wait for it before stopping)."""
+        self._cycle_moved_s = 0.0
         self.timeline: np.ndarray = np.zeros((0, len(TIMELINE_COLUMNS)))
         """Per step of the last run, clock times (s) in the columns of
         :data:`TIMELINE_COLUMNS`: which phase of a late step was late."""
@@ -189,11 +196,18 @@ class ControlLoop:
 
     def _read(self) -> AxisState:
         state = self.axis.read_state()
-        self.last_state = state
+        previous, self.last_state = self.last_state, state
         if state.error and self.stop_on_fault:
             raise SafetyError(f"the PLC reports fault {state.error_id} "
                               f"({describe_error(state.error_id)}) at cycle "
                               f"{state.plc_cycle}; the axis is halted")
+        now = self.clock.now()
+        if previous is None or state.plc_cycle != previous.plc_cycle:
+            self._cycle_moved_s = now
+        elif now - self._cycle_moved_s > FROZEN_PLC_S:
+            raise DeviceError(f"the PLC's cycle counter stood at {state.plc_cycle} for "
+                              f"{now - self._cycle_moved_s:.2f} s while it answered: its task "
+                              f"is not running; check the PLC")
         return state
 
     def _run(self, steps: int, realtime: bool) -> LoopStats:
@@ -226,7 +240,7 @@ class ControlLoop:
                 for _ in range(MAX_PLC_WAITS):  # behind its grid: read at the PLC's time
                     if lag_s is None or lag_s <= tolerance_s:
                         break
-                    clock.sleep_until(clock.now() + lag_s)
+                    clock.sleep_until(clock.now() + min(lag_s, step_s))
                     read_start = clock.now()
                     state = self._read()
                     read_done = clock.now()
