@@ -11,61 +11,17 @@ not follow (it pauses, or runs fast) and check that every command still lasts on
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
 from feedvib.ads import ControlLoop, SafeAxis, SimAxis
-from feedvib.ads.loop import LoopStats
+from feedvib.ads.loop import FROZEN_PLC_S, LoopStats
+from feedvib.ads.sim_axis import DriftingPlcClock
 from feedvib.config import reference_rig
 
 CFG = reference_rig()
 STEP_S = CFG.timing.control_step_s
-CYCLE_S = CFG.timing.plc_cycle_s
 START_MM = 100.0
-
-
-class DriftingPlcClock:
-    """The PC's clock for a manual :class:`SimAxis` whose PLC keeps its own time.
-
-    At PC time ``t`` the PLC has run ``⌊t·rate / cycle⌋`` cycles, less the cycles of every
-    pause that began by then (a stalled task resumes where it stopped, as the virtual PLC
-    does); a PC that wakes late (``late``: PC time → seconds) sleeps that much longer once.
-
-    :param sim: the simulated axis (manual clock).
-    :param rate: the PLC's clock rate against the PC's (1.0005: 500 ppm fast).
-    :param pauses: ``(pc_time_s, cycles)``: the PLC's task stops for that many cycles then.
-    :param late: ``{pc_time_s: seconds}``: the first sleep ending at or after the time
-        overshoots by the seconds.
-    :param hiccups: ``(pc_time_s, cycles)``: the PLC's task stands still that long, then
-        runs the cycles it missed at once (a task that woke late, catching up).
-    """
-
-    def __init__(self, sim: SimAxis, rate: float = 1.0,
-                 pauses: tuple[tuple[float, int], ...] = (),
-                 late: dict[float, float] | None = None,
-                 hiccups: tuple[tuple[float, int], ...] = ()) -> None:
-        self.sim, self.rate, self.pauses, self.hiccups = sim, rate, pauses, hiccups
-        self.late = dict(late or {})
-        self.t_s = 0.0
-
-    def now(self) -> float:
-        return self.t_s
-
-    def sleep_until(self, t_s: float) -> None:
-        for at_s in sorted(self.late):
-            if t_s >= at_s:
-                t_s += self.late.pop(at_s)
-                break
-        self.t_s = max(self.t_s, t_s)
-        paused = sum(cycles for at_s, cycles in self.pauses if at_s <= self.t_s)
-        due = math.floor(self.t_s * self.rate / CYCLE_S + 1e-9) - paused
-        for at_s, cycles in self.hiccups:  # stands still, then catches up at once
-            if at_s <= self.t_s < at_s + cycles * CYCLE_S:
-                due = min(due, math.floor(at_s * self.rate / CYCLE_S + 1e-9) - paused)
-        if due > self.sim.cycles_run:
-            self.sim.advance_cycles(due - self.sim.cycles_run)
 
 
 def _trapezoid_mm_s() -> np.ndarray:
@@ -209,6 +165,6 @@ def test_a_plc_whose_task_stopped_ends_the_loop_with_a_clear_error() -> None:
         loop = ControlLoop(safe, lambda state, k: 100.0, STEP_S, clock=clock)
         with pytest.raises(DeviceError, match="cycle counter stood at 280"):
             loop.run(steps=100)
-    # Its last cycle ran at 0.28 s; the loop gives up half a second later, within a few steps.
-    assert 0.28 + 0.5 < clock.now() < 0.28 + 0.5 + 4 * STEP_S
+    # Its last cycle ran at 0.28 s; the loop gives up FROZEN_PLC_S later, within a step or two.
+    assert 0.28 + FROZEN_PLC_S < clock.now() < 0.28 + FROZEN_PLC_S + 2 * STEP_S
     assert sim.program.inputs.enable is False  # the with block stopped the axis

@@ -40,6 +40,8 @@ def test_an_unknown_option_exits_with_2_before_running(capsys, monkeypatch):
     ("choice_slack", ["--slacks", "x"], "expected"),
     ("envelope", ["--rigs", "0"], "expected a whole number of at least 3"),
     ("envelope", ["--steps", "x"], "--steps"),
+    ("plc_clock", ["--seeds", "0"], "expected a whole number of at least 1"),
+    ("plc_clock", ["--moves", "many"], "--moves"),
 ])
 def test_bad_option_values_exit_with_2_before_running(name, argv, message, capsys,
                                                       monkeypatch):

@@ -14,10 +14,11 @@ PLC that a loaded host stalls pauses its time). After each command the loop comp
 deadline with the moment the PLC reaches the grid's next read, as the read just made places
 it; more than :data:`PLC_CLOCK_TOLERANCE` of a step apart, beyond the read's round trip,
 ``t₀`` moves by the difference once two steps in a row say so. A read that came early (the PLC behind its grid) is repeated
-at the PLC's time before the step commands (each wait at most a step, three at most), since
-the PLC may not yet have taken up the last command, which the new one would overwrite. A PLC
-that answers while its cycle counter stands still for :data:`FROZEN_PLC_S` has stopped its
-task, and the loop raises :class:`~feedvib.errors.DeviceError`.
+at the PLC's time (every step at most) until the PLC has caught up, before the step
+commands, since the PLC may not yet have taken up the last command, which the new one would
+overwrite. A PLC that answers while its cycle counter stands still for
+:data:`FROZEN_PLC_S` has stopped its task, and the loop raises
+:class:`~feedvib.errors.DeviceError`.
 
 The loop does not stop the axis at its end: the ``with`` block around the axis does (see
 :class:`~feedvib.ads.safety.SafeAxis`). SIGTERM is turned into ``KeyboardInterrupt`` while
@@ -53,13 +54,11 @@ deadlines to the PLC's time (the read's own phase in a PLC cycle jitters by a cy
 MAX_PLC_DRIFT_STEPS = 5
 """A read further off the grid than this many steps is not drift but a grid of the past (a
 loop started long after the last command): the command anchors a new one."""
-FROZEN_PLC_S = 0.5
-"""A PLC whose cycle counter has not moved for this long while it answers has stopped its task
-(or a host stalls it that long): the loop raises :class:`~feedvib.errors.DeviceError` rather
-than command into it (the PLC's watchdog stands still with its task)."""
-MAX_PLC_WAITS = 3
-"""Reads of one step repeated at most this often while the PLC is behind its grid (a PLC
-whose time stands still must not hold the loop)."""
+FROZEN_PLC_S = 2.0
+"""A PLC whose cycle counter has not moved for this long while it answers has stopped its task:
+the loop raises :class:`~feedvib.errors.DeviceError` rather than command into it, or wait for
+it forever (the PLC's watchdog stands still with its task). Long against the virtual PLC's
+stalls on a loaded host (tens of ms), whose ADS server may answer while its task waits."""
 
 
 class Clock(Protocol):
@@ -148,11 +147,15 @@ class ControlLoop:
         garbage collector skips the objects made before the run
         (:func:`~feedvib.realtime.realtime_process`: a normal thread holding the
         interpreter lock while preempted would stall the loop).
+    :param keep_plc_time: pace on the PLC's cycle counter where the axis has a command grid
+        (module docstring); False paces on the PC's clock alone, as the loop did until
+        2026-12-24 (``benchmarks/bench_plc_clock.py`` compares the two).
     """
 
     def __init__(self, axis: AxisIO, callback: Callback, step_s: float,
                  clock: Clock | None = None, late_s: float = 0.002,
-                 stop_on_fault: bool = True, rt_priority: int | None = None) -> None:
+                 stop_on_fault: bool = True, rt_priority: int | None = None,
+                 keep_plc_time: bool = True) -> None:
         if not (math.isfinite(step_s) and step_s > 0):
             raise ConfigError(f"control step must be a positive time, got {step_s} s")
         self.axis = axis
@@ -164,6 +167,7 @@ class ControlLoop:
         if rt_priority is not None and not 1 <= rt_priority <= 99:
             raise ConfigError(f"rt_priority must be in 1..99, got {rt_priority}")
         self.rt_priority = rt_priority
+        self.keep_plc_time = bool(keep_plc_time)
         self.last_state: AxisState | None = None
         self.next_deadline_s: float | None = None
         """Clock time at which the step after the last one run would start: the last
@@ -193,6 +197,9 @@ class ControlLoop:
         finally:
             if in_main:
                 signal.signal(signal.SIGTERM, previous)
+
+    def _read_lag_s(self) -> float | None:
+        return getattr(self.axis, "read_lag_s", None) if self.keep_plc_time else None
 
     def _read(self) -> AxisState:
         state = self.axis.read_state()
@@ -236,15 +243,15 @@ class ControlLoop:
                     late += 1
                 state = self._read()
                 read_start, read_done = start, clock.now()
-                lag_s = getattr(self.axis, "read_lag_s", None)
-                for _ in range(MAX_PLC_WAITS):  # behind its grid: read at the PLC's time
-                    if lag_s is None or lag_s <= tolerance_s:
-                        break
+                lag_s = self._read_lag_s()
+                # Behind its grid: read again at the PLC's time (a PLC whose counter stands
+                # still ends the wait: _read raises).
+                while lag_s is not None and lag_s > tolerance_s:
                     clock.sleep_until(clock.now() + min(lag_s, step_s))
                     read_start = clock.now()
                     state = self._read()
                     read_done = clock.now()
-                    lag_s = getattr(self.axis, "read_lag_s", None)
+                    lag_s = self._read_lag_s()
                     waits += 1
                 t_read = clock.now()
                 command = self.callback(state, done)
@@ -252,7 +259,7 @@ class ControlLoop:
                 self.axis.command(command)
                 # When the PLC reaches the grid's next read, had it kept its rate since the
                 # read (known within the read's round trip), against the next deadline.
-                next_lag_s = getattr(self.axis, "read_lag_s", None)
+                next_lag_s = self._read_lag_s()
                 if next_lag_s is not None:
                     next_deadline = t0 + (k + 1) * step_s
                     shift_s = drift.shift_s(read_start + next_lag_s - next_deadline,

@@ -200,3 +200,48 @@ class SimClock:
         due = math.ceil(t_s / self.axis.dt_s - 1e-9)
         if due > self.axis.cycles_run:
             self.axis.advance_cycles(due - self.axis.cycles_run)
+
+
+class DriftingPlcClock:
+    """The PC's clock for a manual :class:`SimAxis` whose PLC keeps its own time: what
+    :class:`SimClock` is, with the PLC's clock running off the PC's (fault injection for the
+    control loop, ``tests/test_ads_plc_clock.py``, ``benchmarks/bench_plc_clock.py``).
+
+    At PC time ``t`` the PLC has run ``⌊t·rate / cycle⌋`` cycles, less the cycles of every
+    pause that began by then (a stalled task resumes where it stopped, as the virtual PLC
+    does); a PC that wakes late (``late``: PC time → seconds) sleeps that much longer once.
+
+    :param sim: the simulated axis (manual clock).
+    :param rate: the PLC's clock rate against the PC's (1.0005: 500 ppm fast).
+    :param pauses: ``(pc_time_s, cycles)``: the PLC's task stops for that many cycles then.
+    :param late: ``{pc_time_s: seconds}``: the first sleep ending at or after the time
+        overshoots by the seconds.
+    :param hiccups: ``(pc_time_s, cycles)``: the PLC's task stands still that long, then
+        runs the cycles it missed at once (a task that woke late, catching up).
+    """
+
+    def __init__(self, sim: SimAxis, rate: float = 1.0,
+                 pauses: tuple[tuple[float, int], ...] = (),
+                 late: dict[float, float] | None = None,
+                 hiccups: tuple[tuple[float, int], ...] = ()) -> None:
+        self.sim, self.rate, self.pauses, self.hiccups = sim, rate, pauses, hiccups
+        self.late = dict(late or {})
+        self.t_s = 0.0
+
+    def now(self) -> float:
+        return self.t_s
+
+    def sleep_until(self, t_s: float) -> None:
+        for at_s in sorted(self.late):
+            if t_s >= at_s:
+                t_s += self.late.pop(at_s)
+                break
+        self.t_s = max(self.t_s, t_s)
+        paused = sum(cycles for at_s, cycles in self.pauses if at_s <= self.t_s)
+        cycle_s = self.sim.dt_s
+        due = math.floor(self.t_s * self.rate / cycle_s + 1e-9) - paused
+        for at_s, cycles in self.hiccups:  # stands still, then catches up at once
+            if at_s <= self.t_s < at_s + cycles * cycle_s:
+                due = min(due, math.floor(at_s * self.rate / cycle_s + 1e-9) - paused)
+        if due > self.sim.cycles_run:
+            self.sim.advance_cycles(due - self.sim.cycles_run)
