@@ -13,11 +13,11 @@ and further off that grid as the two clocks drift apart (two crystals, tens of p
 PLC that a loaded host stalls pauses its time). After each command the loop compares its next
 deadline with the moment the PLC reaches the grid's next read, as the read just made places
 it; more than :data:`PLC_CLOCK_TOLERANCE` of a step apart, beyond the read's round trip,
-``t₀`` moves by the difference once two steps in a row say so. A read that came early (the PLC behind its grid) is repeated
-at the PLC's time (every step at most) until the PLC has caught up, before the step
-commands, since the PLC may not yet have taken up the last command, which the new one would
-overwrite. A PLC that answers while its cycle counter stands still for
-:data:`FROZEN_PLC_S` has stopped its task, and the loop raises
+``t₀`` moves by the difference once two steps in a row say so. A read that came early (the
+PLC behind its grid) is repeated at the PLC's time (every step at most) until the PLC has
+caught up, before the step commands, since the PLC may not yet have taken up the last
+command, which the new one would overwrite. A PLC that answers while its cycle counter
+stands still for :data:`FROZEN_PLC_S` has stopped its task, and the loop raises
 :class:`~feedvib.errors.DeviceError`.
 
 The loop does not stop the axis at its end: the ``with`` block around the axis does (see
@@ -53,7 +53,8 @@ PLC_CLOCK_TOLERANCE = 0.1
 deadlines to the PLC's time (the read's own phase in a PLC cycle jitters by a cycle)."""
 MAX_PLC_DRIFT_STEPS = 5
 """A read further off the grid than this many steps is not drift but a grid of the past (a
-loop started long after the last command): the command anchors a new one."""
+loop started long after the last command, a PLC whose counter started anew): the command
+anchors a new one."""
 FROZEN_PLC_S = 2.0
 """A PLC whose cycle counter has not moved for this long while it answers has stopped its task:
 the loop raises :class:`~feedvib.errors.DeviceError` rather than command into it, or wait for
@@ -223,7 +224,8 @@ class ControlLoop:
         self.timeline = timeline
         missed = late = retimed = waits = 0
         tolerance_s = PLC_CLOCK_TOLERANCE * step_s
-        drift = _PlcDrift(tolerance_s, MAX_PLC_DRIFT_STEPS * step_s)
+        max_drift_s = MAX_PLC_DRIFT_STEPS * step_s
+        drift = _PlcDrift(tolerance_s, max_drift_s)
         t0 = clock.now()
         k = 0  # deadline index
         done = 0
@@ -245,8 +247,9 @@ class ControlLoop:
                 read_start, read_done = start, clock.now()
                 lag_s = self._read_lag_s()
                 # Behind its grid: read again at the PLC's time (a PLC whose counter stands
-                # still ends the wait: _read raises).
-                while lag_s is not None and lag_s > tolerance_s:
+                # still ends the wait: _read raises; one further off than MAX_PLC_DRIFT_STEPS,
+                # a counter that started anew, gets a new grid instead).
+                while lag_s is not None and tolerance_s < lag_s <= max_drift_s:
                     clock.sleep_until(clock.now() + min(lag_s, step_s))
                     read_start = clock.now()
                     state = self._read()
