@@ -167,9 +167,9 @@ class VirtualPlc:
         that never ran), and the scheduled commands that came late or took over off the step
         grid (what would make an open-loop move end elsewhere)."""
         p = self.program
-        return (f"virtual PLC: {p.outputs.cycle} cycles, {self.overruns} stalls of the task ({self.paused_cycles} cycles "
-                f"lost), {p.late_commands} commands late, {p.command_slip_cycles} cycles of "
-                f"commands off the step grid")
+        return (f"virtual PLC: {p.outputs.cycle} cycles, {self.overruns} stalls of the task "
+                f"({self.paused_cycles} cycles lost), {p.late_commands} commands late, "
+                f"{p.command_slip_cycles} cycles of commands off the step grid")
 
     def client_config(self) -> RigConfig:
         """The rig config with ``ads.ip`` pointing at this server."""
