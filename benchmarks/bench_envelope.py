@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.run import whole_number
 from feedvib.config import RigConfig, reference_rig
 from feedvib.plant.dynamics import BatchPlant
 from feedvib.plant.params import nominal_params
@@ -123,17 +124,11 @@ def clamp_cost_ratios() -> dict[str, float]:
     return ratios
 
 
-def _count(text: str) -> int:
-    value = int(text)
-    if value < 3:
-        raise argparse.ArgumentTypeError(f"expected a whole number of at least 3, got {text}")
-    return value
-
-
 def options() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--rigs", dest="n_rigs", type=_count, help="rigs per drive (1000)")
-    parser.add_argument("--steps", dest="n_steps", type=_count,
+    parser.add_argument("--rigs", dest="n_rigs", type=whole_number(3),
+                        help="rigs per drive (1000)")
+    parser.add_argument("--steps", dest="n_steps", type=whole_number(3),
                         help="control steps (150; a third of them at the PLC's cycle)")
     return parser
 

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.run import whole_number
 from feedvib.ads import ControlLoop, SafeAxis, SimAxis
 from feedvib.ads.sim_axis import DriftingPlcClock
 from feedvib.config import reference_rig
@@ -95,17 +96,12 @@ def disturbance(seed: int, duration_s: float) -> dict[str, Any]:
             "pauses": tuple((float(t), int(c)) for t, c in zip(times, cycles, strict=True))}
 
 
-def _count(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text}")
-    return value
-
-
 def options() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--seeds", dest="n_seeds", type=_count, help="disturbances drawn (6)")
-    parser.add_argument("--moves", dest="n_moves", type=_count, help="moves per chain (30)")
+    parser.add_argument("--seeds", dest="n_seeds", type=whole_number(1),
+                        help="disturbances drawn (6)")
+    parser.add_argument("--moves", dest="n_moves", type=whole_number(1),
+                        help="moves per chain (30)")
     return parser
 
 

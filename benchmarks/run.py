@@ -13,10 +13,28 @@ import importlib
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 RESULTS = Path(__file__).parent / "results"
+
+
+def whole_number(minimum: int) -> Callable[[str], int]:
+    """An option's type: a whole number of at least ``minimum`` (argparse turns anything else
+    into a one-line error and exit code 2)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise argparse.ArgumentTypeError(
+                f"expected a whole number of at least {minimum}, got {text}")
+        return value
+
+    return parse
 
 
 def run_one(name: str, **kwargs: Any) -> dict[str, Any]:
