@@ -203,7 +203,8 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
         safe.enable()
 
         class TimedAxis:
-            """SafeAxis whose reads also feed the PLC clock estimate."""
+            """SafeAxis whose reads also feed the PLC clock estimate; everything else is the
+            SafeAxis's (the loop also asks it where the command grid expects the read)."""
 
             def read_state(self):  # noqa: ANN202
                 before = time.monotonic()
@@ -211,12 +212,8 @@ def record_axis(axis: Any, config: RigConfig, program: Program, duration_s: floa
                 plc_clock.observe(before, time.monotonic(), state.plc_cycle)
                 return state
 
-            def command(self, value: float) -> None:
-                safe.command(value)
-
-            @property
-            def read_lag_s(self) -> float | None:  # the loop keeps the PLC's time
-                return safe.read_lag_s
+            def __getattr__(self, name: str) -> Any:
+                return getattr(safe, name)
 
         def step(state: Any, index: int) -> float:
             t = cycle_time_s(state.plc_cycle, dt)
