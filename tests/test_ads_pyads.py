@@ -427,8 +427,8 @@ def test_the_loop_waits_for_a_stalled_plc_instead_of_overwriting_its_command(
         plc: VirtualPlc) -> None:
     """A virtual PLC whose task the host stalls for 40 ms resumes where it stopped (its time
     paused, like a TwinCAT task that overran). Over ADS the loop sees the read fall behind
-    the command grid, moves its deadlines to the PLC's time and reads again, so the command
-    it then sends cannot overwrite one the PLC has not taken up yet."""
+    the command grid and reads again at the PLC's time, so the command it then sends cannot
+    overwrite one the PLC has not taken up yet."""
     axis = _open(plc)
 
     def stall() -> None:
