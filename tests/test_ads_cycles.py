@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from feedvib.ads.axis_io import sample_rows
 from feedvib.ads.cycles import UDINT_WRAP, CycleCounter, unwrap_cycle, unwrap_cycles
+from feedvib.errors import DeviceError
 from feedvib.plc.symbols import SAMPLE_COLUMNS, SAMPLE_SLOTS
 
 
@@ -20,6 +22,16 @@ def test_unwrap_across_the_wrap() -> None:
     raws = [UDINT_WRAP - 40, UDINT_WRAP - 20, 0, 20, 40]
     assert [counter.unwrap(r) for r in raws] == [UDINT_WRAP - 40, UDINT_WRAP - 20, UDINT_WRAP,
                                                 UDINT_WRAP + 20, UDINT_WRAP + 40]
+
+
+def test_a_counter_that_goes_back_is_a_restarted_plc_said_once() -> None:
+    counter = CycleCounter()
+    # A wrap counts on, and the same cycle read twice (two reads within 1 ms) stands.
+    raws = (UDINT_WRAP - 3, 2, 2)
+    assert [counter.unwrap(r) for r in raws] == [UDINT_WRAP - 3, UDINT_WRAP + 2, UDINT_WRAP + 2]
+    with pytest.raises(DeviceError, match="went back from 2 to 0: its task restarted"):
+        counter.unwrap(0)
+    assert counter.unwrap(7) == UDINT_WRAP + 7  # counting on from the new start
 
 
 @given(near=st.integers(0, 1 << 45), delta=st.integers(-(1 << 31) + 1, (1 << 31) - 1))

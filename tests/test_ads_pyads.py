@@ -23,6 +23,7 @@ import pytest
 from feedvib.ads import ControlLoop, PyadsAxis, SafeAxis
 from feedvib.config import reference_rig
 from feedvib.errors import ConfigError, DeviceError
+from feedvib.plc.program import PlcProgram
 from feedvib.plc.settings import SETTINGS
 from feedvib.plc.symbols import ERROR_WATCHDOG
 from feedvib.rig.plc import VirtualPlc
@@ -446,6 +447,32 @@ def test_the_loop_waits_for_a_stalled_plc_instead_of_overwriting_its_command(
     line = plc.timing_line()  # what the demo prints after its evaluation
     assert f"{plc.overruns} stalls of the task ({plc.paused_cycles} cycles lost)" in line
     assert plc.overruns >= 1 and "\n" not in line
+
+
+def test_a_plc_that_restarts_mid_move_ends_the_loop_and_the_axis_stays_stopped() -> None:
+    """The PLC's task starts anew mid-move (a cold reset: a fresh program, its cycle counter
+    back at 0, while the PC's enable stays written). The loop's next read sees the counter go
+    back and says so, and the session stops the axis: at most the command in flight reaches
+    the new task."""
+    commands_at_restart: list[int] = []
+
+    def restart() -> None:
+        with plc.lock:
+            plc.program = PlcProgram(CFG, None, plc.program.true_position_mm, 1)
+            commands_at_restart.append(len(plc.received_commands))
+
+    with VirtualPlc(CFG, port=0) as plc:
+        with SafeAxis(_open(plc), CFG) as safe, \
+                pytest.raises(DeviceError, match="cycle counter went back .* task restarted"):
+            safe.enable()
+            timer = threading.Timer(0.3, restart)
+            timer.start()
+            ControlLoop(safe, lambda state, k: 20.0, STEP_S).run(duration_s=3.0)
+        timer.join()
+        inputs = plc.snapshot()[0]  # after the session's exit: it stops on any exception
+        after = list(plc.received_commands)[commands_at_restart[0]:]
+    assert inputs.set_velo_mm_s == 0.0 and not inputs.enable
+    assert after[-1] == 0.0 and len([v for v in after if v != 0.0]) <= 1
 
 
 def test_a_plc_without_the_command_cycle_gets_commands_applied_on_arrival() -> None:

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from feedvib.errors import DeviceError
+
 UDINT_WRAP = 1 << 32
 """Values of a UDINT."""
 _HALF = 1 << 31
@@ -36,8 +38,22 @@ class CycleCounter:
         """The last unwrapped cycle (None before the first read)."""
 
     def unwrap(self, raw: int) -> int:
-        """The unwrapped value of the next read (the first read is taken as is)."""
-        self.last = int(raw) if self.last is None else unwrap_cycle(raw, self.last)
+        """The unwrapped value of the next read (the first read is taken as is).
+
+        :raises DeviceError: the counter went back: the PLC's task started anew (a cold
+            reset, a new download). Its program state, watchdog and command grid are new,
+            and a log's time base would run backwards. The next read goes on from the new
+            count, so the session can stop the axis and be enabled again.
+        """
+        if self.last is None:
+            self.last = int(raw)
+            return self.last
+        cycle = unwrap_cycle(raw, self.last)
+        if cycle < self.last:
+            before, self.last = self.last, cycle
+            raise DeviceError(f"the PLC's cycle counter went back from {before % UDINT_WRAP} "
+                              f"to {int(raw)}: its task restarted; enable the axis again")
+        self.last = cycle
         return self.last
 
 
