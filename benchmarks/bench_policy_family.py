@@ -226,7 +226,8 @@ def job(index: int, seeds: tuple[int, ...], settings: dict[str, Any], steps: int
         key = (trained["feedforward"], trained.get("feedforward_detune"),
                trained.get("feedforward_residual_mm", 0.0),
                trained.get("settle_damping", 0.0), trained.get("settle_bandwidth_per_s", 0.0),
-               trained.get("settle_lead", False), trained.get("settle_lead_fraction", 1.0))
+               trained.get("settle_lead", False), trained.get("settle_lead_fraction", 1.0),
+               trained.get("settle_adapt", False))
         if key not in rl_planners:
             made = planner_for(model_rig, trained)
             rl_planners[key] = (planner.with_settle(made.settle)

@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from feedvib.config import RigConfig
+from feedvib.control.frequency_match import FrequencyMatch, scaled_deflections_mm
 from feedvib.control.optimal import OptimalPlanner
 from feedvib.control.robust_optimal import RobustOptimalPlanner
 from feedvib.control.settle import SettleGains, SettleRegulator
@@ -97,6 +98,9 @@ class PlannedMove:
     start), on until the sensor shows the plan's end (a lag of more than a step)."""
     position_error_mm: np.ndarray
     """(N+1,) planned position − target after each step."""
+    scaled_deflection_mm: np.ndarray | None = None
+    """(S, like ``sensed_deflection_mm``) the same with the model's frequencies multiplied by
+    each of the settle gains' ``frequency_scales`` (None without them)."""
 
     @property
     def n_steps(self) -> int:
@@ -214,11 +218,13 @@ class MovePlanner:
         room = key + LIMIT_MARGIN_MM if room_mm is None else max(float(room_mm),
                                                                  key + LIMIT_MARGIN_MM)
         cache_key = (key, round(room, 3))
+        scales = () if self.settle is None else self.settle.frequency_scales
         known = self._plans.get(cache_key)
-        if known is not None:
+        if known is not None and (not scales or known.scaled_deflection_mm is not None):
             return known
         if key == 0.0:
-            move = PlannedMove(np.zeros(0), np.zeros(1), np.zeros(1))
+            move = PlannedMove(np.zeros(0), np.zeros(1), np.zeros(1),
+                               np.zeros((len(scales), 1)) if scales else None)
         else:
             started = time.perf_counter()
             solved = self.planner.solve(key, room_mm=room)
@@ -229,11 +235,15 @@ class MovePlanner:
             # The sensor shows the plan's last cycle this many steps after its end.
             after = -(-(lead + self.sensor_lag_cycles) // k)
             cycles = np.arange(solved.n_steps + 1 + after) * k - lead - self.sensor_lag_cycles
-            sensed = solved.deflection_mm[np.clip(cycles, 0, len(solved.deflection_mm) - 1)]
-            sensed = np.where(cycles < 0, 0.0, sensed)
+            sensed = _sensed(solved.deflection_mm, cycles)
+            scaled = None
+            if scales:
+                per_cycle = scaled_deflections_mm(self.config, solved.commands_mm_s,
+                                                  np.array(scales), int(cycles[-1]))
+                scaled = np.stack([_sensed(row, cycles) for row in per_cycle])
             # The position between step boundaries, linearly (the features only).
             position = np.interp(boundaries - lead, boundaries, solved.states[:, 0])
-            move = PlannedMove(solved.commands_mm_s.copy(), sensed, position - key)
+            move = PlannedMove(solved.commands_mm_s.copy(), sensed, position - key, scaled)
         self._plans[cache_key] = move
         return move
 
@@ -241,6 +251,13 @@ class MovePlanner:
         """Solve every distance's plan now (before a real-time loop or a training run)."""
         for d in np.asarray(distances_mm, dtype=np.float64).reshape(-1):
             self.plan(float(d))
+
+
+def _sensed(deflection_mm: np.ndarray, cycles: np.ndarray) -> np.ndarray:
+    """A per-cycle deflection as the sensor shows it at each of ``cycles`` (0 before the
+    start, the last value after the end)."""
+    sensed = deflection_mm[np.clip(cycles, 0, len(deflection_mm) - 1)]
+    return np.where(cycles < 0, 0.0, sensed)
 
 
 def planner_for(config: RigConfig, train: Mapping[str, Any] | None,
@@ -269,7 +286,9 @@ def planner_for(config: RigConfig, train: Mapping[str, Any] | None,
     settle = (SettleGains.for_model(config, damping,
                                     float(settings.get("settle_bandwidth_per_s", 0.0)),
                                     bool(settings.get("settle_lead", False)),
-                                    float(settings.get("settle_lead_fraction", 1.0)))
+                                    float(settings.get("settle_lead_fraction", 1.0)),
+                                    # Files from before it act at the model's frequency.
+                                    bool(settings.get("settle_adapt", False)))
               if damping > 0 else None)
     return MovePlanner(config, distance_grid_mm, kind=kind, detune=float(detune),
                        settle=settle, residual_mm=residual)
@@ -311,6 +330,10 @@ class PlanTracker:
         self.regulator = None if planner.settle is None else SettleRegulator(planner.settle)
         self._settle_action = np.zeros(batch_size)
         """The regulator's command (÷ velocity limit) for the last observations seen."""
+        scales = () if planner.settle is None else planner.settle.frequency_scales
+        self.frequency_match = FrequencyMatch(np.array(scales), batch_size) if scales else None
+        """Each move's estimate of the true frequency factor (an adaptive regulator)."""
+        self._scaled = np.zeros((len(scales), batch_size, 2))
         self.step = np.zeros(batch_size, dtype=np.int64)
         self.n_steps = np.zeros(batch_size, dtype=np.int64)
         # (B, W) tables, looked up every step with one fancy index instead of a loop.
@@ -342,6 +365,16 @@ class PlanTracker:
             for i, plan in zip(idx, plans, strict=True):
                 values = getattr(plan, name)
                 table[i, :len(values)] = values
+        if self.frequency_match is not None:
+            if width > self._scaled.shape[2]:
+                self._scaled = np.pad(self._scaled,
+                                      ((0, 0), (0, 0), (0, width - self._scaled.shape[2])))
+            self._scaled[:, idx] = 0.0
+            for i, plan in zip(idx, plans, strict=True):
+                assert plan.scaled_deflection_mm is not None, "planned with the scales"
+                self._scaled[:, i, :plan.scaled_deflection_mm.shape[1]] = \
+                    plan.scaled_deflection_mm
+            self.frequency_match.reset(idx)
         self.n_steps[idx] = [plan.n_steps for plan in plans]
         self.sign[idx] = np.where(distance >= 0, 1.0, -1.0)
         self.tolerance_mm[idx] = position_tolerance_mm(self.config.task, distance)
@@ -372,8 +405,15 @@ class PlanTracker:
             newest = window[:, -1] - self.sign * self._at("sensed_deflection_mm", 0)
             previous = (window[:, -2] - self.sign * self._at("sensed_deflection_mm", -1)
                         if window.shape[1] > 1 else None)
-            command = self.regulator.command_mm_s(newest, error, previous, self.step_s)
             acting = self.step >= self.n_steps + self.regulator.gains.quiet_steps
+            scale: np.ndarray | float = 1.0
+            if self.frequency_match is not None:
+                # Until the regulator acts, the axis rings as the plan alone makes it.
+                column = np.minimum(self.step, self._scaled.shape[2] - 1)
+                predicted = self.sign[:, None] * self._scaled[:, self._rows, column].T
+                self.frequency_match.add(window[:, -1], predicted, ~acting)
+                scale = self.frequency_match.best_scale()
+            command = self.regulator.command_mm_s(newest, error, previous, self.step_s, scale)
             self._settle_action = np.where(acting, command, 0.0) / self.velocity_mm_s
         return np.concatenate([obs, extra.astype(np.float32)], axis=1)
 

@@ -37,6 +37,10 @@ LIMIT_FRACTION = 0.25
 """The regulator's command is clipped to this fraction of the velocity limit (a wrong gain or
 a sensor glitch can not drive the axis at full speed; the envelope still applies on top)."""
 
+ADAPT_SCALES = tuple(round(0.75 + 0.05 * i, 2) for i in range(11))
+"""The factors on the model's frequencies an adaptive regulator chooses among, 0.75–1.25:
+the ±20 % the benchmarks detune and the ±25 % training randomises."""
+
 LEAD_FRACTIONS = (1.0, 0.5)
 """Shares of :func:`loop_delay_s` the choice lets the lead predict over. The whole delay is
 the right phase at the model's frequency. Half of it is what family axis 22 (4.9 Hz,
@@ -71,11 +75,15 @@ class SettleGains:
     quiet_steps: int = 0
     """Control steps after the plan's end before the regulator acts
     (:func:`settle_quiet_steps`)."""
+    frequency_scales: tuple[float, ...] = ()
+    """Factors on the model's frequencies among which each move's regulator acts for the one
+    that matched the measured deflection best during the plan
+    (:mod:`feedvib.control.frequency_match`); empty: always the model's."""
 
     @classmethod
     def for_model(cls, config: RigConfig, added_damping: float,
                   position_bandwidth_per_s: float, lead: bool = False,
-                  lead_fraction: float = 1.0) -> SettleGains:
+                  lead_fraction: float = 1.0, adapt: bool = False) -> SettleGains:
         """The gains that add ``added_damping`` (ζ) to ``config``'s slowest mode.
 
         :param config: the model (rig or surrogate) the plan was made for.
@@ -85,6 +93,8 @@ class SettleGains:
         :param lead_fraction: with a lead, the share of :func:`loop_delay_s` it predicts over
             (in (0, 1]; the command's own delay on a PLC is added in full by
             :meth:`~feedvib.control.feedforward.MovePlanner.with_command_lead`).
+        :param adapt: act, per move, for the frequency the plan's ringing showed
+            (:data:`ADAPT_SCALES`; with a lead, those at which it stays well conditioned).
         :raises ConfigError: a negative or non-finite gain, a lead fraction outside (0, 1],
             a model without modes, or a lead the model's sampling can not give
             (:func:`lead_is_usable`).
@@ -104,10 +114,17 @@ class SettleGains:
                               f"well below the control rate's Nyquist frequency "
                               f"(|sin ωh| ≥ {MIN_LEAD_CONDITION}); the model's "
                               f"{slowest.freq_hz:g} Hz is not")
+        h = config.timing.control_step_s
+        scales = tuple(scale for scale in ADAPT_SCALES if not lead
+                       or _lead_conditioned(omega * scale * h)) if adapt else ()
         return cls(2 * added_damping * omega / slowest.gain, float(position_bandwidth_per_s),
                    LIMIT_FRACTION * config.limits.velocity_mm_s, omega,
                    lead_fraction * loop_delay_s(config) if lead else 0.0,
-                   settle_quiet_steps(config, lead))
+                   settle_quiet_steps(config, lead), scales if len(scales) > 1 else ())
+
+
+def _lead_conditioned(omega_h: float) -> bool:
+    return omega_h < math.pi and math.sin(omega_h) >= MIN_LEAD_CONDITION
 
 
 def lead_is_usable(config: RigConfig) -> bool:
@@ -115,8 +132,7 @@ def lead_is_usable(config: RigConfig) -> bool:
     ``|sin ωh| ≥`` :data:`MIN_LEAD_CONDITION` (it divides by it), and two samples observed."""
     slowest = min(config.modes, key=lambda mode: mode.freq_hz)
     omega_h = 2 * math.pi * slowest.freq_hz * config.timing.control_step_s
-    return (config.task.deflection_history >= 2 and omega_h < math.pi
-            and math.sin(omega_h) >= MIN_LEAD_CONDITION)
+    return config.task.deflection_history >= 2 and _lead_conditioned(omega_h)
 
 
 def settle_quiet_steps(config: RigConfig, lead: bool) -> int:
@@ -156,7 +172,8 @@ class SettleRegulator:
 
     def command_mm_s(self, deflection_mm: np.ndarray, position_error_mm: np.ndarray,
                      previous_deflection_mm: np.ndarray | None = None,
-                     step_s: float = 0.02) -> np.ndarray:
+                     step_s: float = 0.02, frequency_scale: np.ndarray | float = 1.0
+                     ) -> np.ndarray:
         """(B,) velocity commands, mm/s, for the newest deflection samples and position
         errors (position − target) of a batch. NaN stays NaN (the envelope stops it).
 
@@ -169,16 +186,19 @@ class SettleRegulator:
         :param position_error_mm: (B,) encoder position − target, mm.
         :param previous_deflection_mm: (B,) the sample before, mm (needed with a lead).
         :param step_s: time between the two samples, s.
+        :param frequency_scale: (B,) or one factor on the model's frequency to act for (the
+            gain ``c_q`` and the lead's ω scale with it; :attr:`SettleGains.frequency_scales`).
         """
         g = self.gains
+        scale = np.asarray(frequency_scale, dtype=np.float64)
         deflection = np.asarray(deflection_mm, dtype=np.float64)
         if g.lead_s > 0:
             if previous_deflection_mm is None:
                 raise ValueError("a regulator with a lead needs the previous deflection sample")
-            w, lead = g.omega_rad_s, g.lead_s
-            deflection = ((math.sin(w * (lead + step_s)) * deflection
-                           - math.sin(w * lead) * np.asarray(previous_deflection_mm))
-                          / math.sin(w * step_s))
-        command = (g.deflection_gain_per_s * deflection
+            w, lead = g.omega_rad_s * scale, g.lead_s
+            deflection = ((np.sin(w * (lead + step_s)) * deflection
+                           - np.sin(w * lead) * np.asarray(previous_deflection_mm))
+                          / np.sin(w * step_s))
+        command = (g.deflection_gain_per_s * scale * deflection
                    - g.position_gain_per_s * np.asarray(position_error_mm, dtype=np.float64))
         return np.clip(command, -g.limit_mm_s, g.limit_mm_s)

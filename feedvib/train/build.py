@@ -95,7 +95,8 @@ def resolve_feedforward(config: TrainConfig, rig: RigConfig) -> tuple[TrainConfi
                                    settle_damping=chosen.settle_damping,
                                    settle_bandwidth_per_s=chosen.settle_bandwidth_per_s,
                                    settle_lead=chosen.settle_lead,
-                                   settle_lead_fraction=chosen.settle_lead_fraction)
+                                   settle_lead_fraction=chosen.settle_lead_fraction,
+                                   settle_adapt=chosen.settle_adapt)
     return resolved, choice.planner, choice
 
 

@@ -108,6 +108,11 @@ class TrainConfig:
     settle_lead_fraction: float = 1.0
     """With ``settle_lead``: the share of that delay the prediction covers, in (0, 1] (the
     command's own delay on a PLC is always covered). Set by ``feedforward=auto``."""
+    settle_adapt: bool = False
+    """The settle regulator acts, move by move, for the frequency the plan's ringing showed
+    (:mod:`feedvib.control.frequency_match`: the factor on the model's frequencies, 0.75–1.25,
+    whose predicted deflection matched the measured one best while the plan played) instead
+    of the model's. Set by ``feedforward=auto``, which tries each regulator both ways."""
     zero_init_correction: bool = True
     """With a feed-forward: the action head's weights and bias start at 0, so a fresh policy
     plays the plan exactly instead of the plan plus its random initial output. On the 4.1 Hz

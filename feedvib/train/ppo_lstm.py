@@ -340,7 +340,7 @@ def _plan_label(config: TrainConfig) -> str:
     """What the policy corrects, in words (``robust``, ``optimal + settle ζ 0.3, 8/s``)."""
     return plan_label(config.feedforward, config.settle_damping,
                       config.settle_bandwidth_per_s, config.settle_lead,
-                      config.settle_lead_fraction)
+                      config.settle_lead_fraction, config.settle_adapt)
 
 
 def train_from_options(run_dir: Path, rig_path: Path | None = None,

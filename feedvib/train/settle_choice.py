@@ -90,11 +90,14 @@ class CandidateResult:
     """Share of the moves settled, per shift (NaN: not played, another shift failed)."""
     median_settling_s: tuple[float, ...]
     """Median settling time per shift, s (inf when half did not settle)."""
+    settle_adapt: bool = False
+    """The regulator acts for the frequency each move's plan showed
+    (:attr:`~feedvib.control.settle.SettleGains.frequency_scales`)."""
 
     @property
     def label(self) -> str:
         return plan_label(self.kind, self.settle_damping, self.settle_bandwidth_per_s,
-                          self.settle_lead, self.settle_lead_fraction)
+                          self.settle_lead, self.settle_lead_fraction, self.settle_adapt)
 
     @property
     def eligible(self) -> bool:
@@ -125,14 +128,16 @@ class FeedforwardChoice:
 
 
 def plan_label(kind: str, damping: float, bandwidth_per_s: float, lead: bool,
-               lead_fraction: float = 1.0) -> str:
+               lead_fraction: float = 1.0, adapt: bool = False) -> str:
     """A plan and its regulator in words: ``robust``, ``optimal + settle ζ 0.2, 4/s, lead``,
-    ``optimal + settle ζ 0.2, 4/s, lead × 0.5``."""
+    ``optimal + settle ζ 0.2, 4/s, lead × 0.5, adaptive``."""
     if damping <= 0:
         return kind
     suffix = ""
     if lead:
         suffix = ", lead" if lead_fraction == 1.0 else f", lead × {lead_fraction:g}"
+    if adapt:
+        suffix += ", adaptive"
     return f"{kind} + settle ζ {damping:g}, {bandwidth_per_s:g}/s{suffix}"
 
 
@@ -226,10 +231,10 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
     results: list[tuple[CandidateResult, MovePlanner]] = []
 
     def run(planner: MovePlanner, damping: float, bandwidth: float, lead: bool,
-            lead_fraction: float = 1.0) -> None:
+            lead_fraction: float = 1.0, adapt: bool = False) -> None:
         success, median = simulate_plans(rig, planner, shifts, n_moves, seed, SUCCESS_FLOOR)
         result = CandidateResult(planner.kind, damping, bandwidth, lead, lead_fraction,
-                                 shifts, success, median)
+                                 shifts, success, median, adapt)
         results.append((result, planner))
         if log is not None:
             cells = ", ".join(f"{s:.2f}: {r:.0%} {t:.2f} s" for s, r, t in
@@ -241,11 +246,14 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
     leads = [(False, 1.0)]
     if lead_is_usable(rig):
         leads += [(True, fraction) for fraction in LEAD_FRACTIONS]
-    for lead, fraction in leads:
-        for damping in DAMPING_CANDIDATES:
-            for bandwidth in BANDWIDTH_CANDIDATES_PER_S:
-                gains = SettleGains.for_model(rig, damping, bandwidth, lead, fraction)
-                run(optimal.with_settle(gains), damping, bandwidth, lead, fraction)
+    for adapt in (False, True):
+        for lead, fraction in leads:
+            for damping in DAMPING_CANDIDATES:
+                for bandwidth in BANDWIDTH_CANDIDATES_PER_S:
+                    gains = SettleGains.for_model(rig, damping, bandwidth, lead, fraction, adapt)
+                    if adapt and not gains.frequency_scales:
+                        continue  # no scale but the model's keeps the lead conditioned
+                    run(optimal.with_settle(gains), damping, bandwidth, lead, fraction, adapt)
     # Planned as the moves need them: a trapezoid that fails at the first shift played
     # is not planned for the whole grid.
     shaped = [MovePlanner(rig, grid_mm, kind=kind) for kind in SHAPED_PLAN_KINDS]
