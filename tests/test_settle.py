@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from feedvib.config import ModeParams, RandomizeParams, reference_rig
-from feedvib.control.feedforward import MovePlanner, PlanTracker, distance_grid_mm, planner_for
+from feedvib.control.feedforward import MovePlanner, distance_grid_mm, planner_for
+from feedvib.control.plan_tracker import PlanTracker
 from feedvib.control.settle import (
     LIMIT_FRACTION,
     MIN_LEAD_CONDITION,

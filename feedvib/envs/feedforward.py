@@ -14,7 +14,8 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvStepReturn, VecEnvWrapper
 
-from feedvib.control.feedforward import N_FEATURES, MovePlanner, PlanTracker
+from feedvib.control.feedforward import N_FEATURES, MovePlanner
+from feedvib.control.plan_tracker import PlanTracker
 from feedvib.task import OBS_CLIP
 
 
