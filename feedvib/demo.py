@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import shutil
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -97,15 +98,28 @@ def _nth_port(first_port: int, n: int) -> int:
     return first_port + n if first_port else 0
 
 
-def _feedvib(*args: str) -> None:
-    """Run one ``feedvib`` command in-process; raise :class:`DemoError` if it fails."""
-    from feedvib.cli import main
+def _feedvib(*args: str, own_process: bool = False) -> None:
+    """Run one ``feedvib`` command; raise :class:`DemoError` if it fails.
 
-    try:
-        main(list(args))
-    except SystemExit as exc:
-        if exc.code not in (0, None):
-            raise DemoError(f"`feedvib {' '.join(args)}` failed (exit {exc.code})") from None
+    :param own_process: run it as its own process, as a user would type it: for the
+        commands that talk over ADS to a virtual PLC served by this process. In-process
+        they shared one interpreter with the PLC's 1 ms task, which then stalled 51–66
+        times a demo (1,248–1,658 cycles lost); the evaluation over ADS in its own process
+        left it no stall in 426 s.
+    """
+    if own_process:
+        sys.stdout.flush()  # the demo's lines before the command's own
+        code = subprocess.run([sys.executable, "-m", "feedvib.cli", *args]).returncode
+    else:
+        from feedvib.cli import main
+
+        try:
+            main(list(args))
+            code = 0
+        except SystemExit as exc:
+            code = 0 if exc.code is None else exc.code
+    if code != 0:
+        raise DemoError(f"`feedvib {' '.join(args)}` failed (exit {code})")
 
 
 def _plane_image(path: Path) -> tuple[float, int]:
@@ -184,7 +198,7 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
                      f"sensor for the fit")
         try:
             _feedvib(*record, "--camera", str(plc.mjpeg_url),
-                     "--calibration", str(work / "camera.yaml"))
+                     "--calibration", str(work / "camera.yaml"), own_process=True)
         except DemoError:
             # Rendering, JPEG coding and tracking 120 frames/s share the CPU with the
             # real-time ADS loop; on a machine too busy for both, the link times out.
@@ -201,7 +215,7 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
         sensor_file.write_text(to_toml(plc.client_config()))
         _feedvib("record", "--ads", rig.ads.net_id, "--rig", str(sensor_file), "--program",
                  "moves", "--duration", str(b.record_s), "-o", str(recording), "--force",
-                 "--deflection-symbol", rig.ads.symbols.deflection)
+                 "--deflection-symbol", rig.ads.symbols.deflection, own_process=True)
     done()
 
     done = stage("fit", "grey-box surrogate with 95 % intervals, from the ADS recording")
@@ -228,7 +242,7 @@ def run_demo(workdir: str | Path = "demo-out", budget: Budget = FULL, ads_port: 
         _feedvib("eval", "--ads", rig.ads.net_id, "--rig", str(eval_file),
                  "--policy", str(work / "run"), "--surrogate", str(work / "surrogate.json"),
                  "--methods", b.eval_methods, "--moves", str(b.eval_moves),
-                 "--report", str(work / "report"))
+                 "--report", str(work / "report"), own_process=True)
         say(plc.timing_line())
         done()
 
