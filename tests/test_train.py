@@ -206,6 +206,8 @@ def test_bad_input_exits_2_with_one_line(tmp_path: Path,
     rig.write_text("[axis]\ntau_v_s = -1.0\n")
     assert "tau_v_s" in _cli(capsys, "--rig", str(rig), "-o", out)
     assert "gamma must be a number" in _cli(capsys, "--set", "gamma=abc", "-o", out)
+    assert "settle_adapt must be true or false, got 'yes'" in _cli(
+        capsys, "--set", "settle_adapt=yes", "-o", out)
     assert "unknown training setting 'lr'" in _cli(capsys, "--set", "lr=0.1", "-o", out)
     assert "KEY=VALUE" in _cli(capsys, "--set", "gamma", "-o", out)
     assert "mode_freq_margin" in _cli(capsys, "--set", "mode_freq_margin=2", "-o", out)

@@ -390,6 +390,9 @@ def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
         if number and value is not None and (not isinstance(value, (int, float))
                                              or isinstance(value, bool)):
             raise ConfigError(f"training setting {key} must be a number, got {value!r}")
+        if isinstance(default, bool) and not isinstance(value, bool):
+            # A bare word is a string, and any string but "" would count as true.
+            raise ConfigError(f"training setting {key} must be true or false, got {value!r}")
     try:
         return TrainConfig(**data).validate()
     except TypeError as exc:  # e.g. a string where a number belongs
