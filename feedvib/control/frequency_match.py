@@ -24,9 +24,8 @@ import dataclasses
 import numpy as np
 
 from feedvib.config import RigConfig
-from feedvib.control.moves import model_params, model_plant
-from feedvib.plant.model import OUT_DEFLECTION
-from feedvib.plant.params import PlantBatchParams
+from feedvib.control.moves import cycle_deflections_mm, model_plant
+from feedvib.plant.params import nominal_params
 
 
 def scaled_deflections_mm(config: RigConfig, commands_mm_s: np.ndarray,
@@ -41,29 +40,14 @@ def scaled_deflections_mm(config: RigConfig, commands_mm_s: np.ndarray,
     :param n_cycles: PLC cycles to simulate (at least the plan's own are useful).
     """
     scales = np.asarray(scales, dtype=np.float64).reshape(-1)
-    params = _repeat(model_params(config), len(scales))
-    params = dataclasses.replace(params, freq_hz=params.freq_hz * scales[:, None])
-    plant = model_plant(config, params)
-    plant.reset(0.0)
-    k = plant.cycles_per_step
-    steps = -(-n_cycles // k)
+    params = nominal_params(config, len(scales), n_modes=len(config.modes))  # the model's
+    plant = model_plant(config, dataclasses.replace(
+        params, freq_hz=params.freq_hz * scales[:, None]))
+    steps = -(-n_cycles // plant.cycles_per_step)
     commands = np.zeros(steps)
     n = min(len(commands_mm_s), steps)
     commands[:n] = np.asarray(commands_mm_s, dtype=np.float64)[:n]
-    cycles = np.arange(1, k + 1)
-    out = [np.zeros((len(scales), 1))]
-    for command in commands:
-        out.append(plant.step(np.full(len(scales), command), cycles)[:, :, OUT_DEFLECTION])
-    return np.concatenate(out, axis=1)[:, :n_cycles + 1]
-
-
-def _repeat(params: PlantBatchParams, n: int) -> PlantBatchParams:
-    """A one-rig parameter set repeated for ``n`` rigs."""
-    fields: dict[str, np.ndarray | None] = {}
-    for f in dataclasses.fields(params):
-        value = getattr(params, f.name)
-        fields[f.name] = None if value is None else np.repeat(value, n, axis=0)
-    return dataclasses.replace(params, **fields)
+    return cycle_deflections_mm(plant, commands)[:, :n_cycles + 1]
 
 
 class FrequencyMatch:

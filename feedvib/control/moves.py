@@ -68,6 +68,7 @@ from feedvib.config import RigConfig
 from feedvib.control.shapers import Shaper
 from feedvib.errors import ConfigError
 from feedvib.plant.dynamics import BatchPlant
+from feedvib.plant.model import OUT_DEFLECTION
 from feedvib.plant.params import PlantBatchParams, nominal_params
 
 REALISATIONS = ("matched", "split", "average")
@@ -214,6 +215,21 @@ def simulate_commands(plant: BatchPlant, commands_mm_s: np.ndarray, tail_steps: 
         plant.step(np.full(plant.batch_size, cmd))
         states.append(plant.state.copy())
     return np.stack(states, axis=1)
+
+
+def cycle_deflections_mm(plant: BatchPlant, commands_mm_s: np.ndarray) -> np.ndarray:
+    """(B, N·K + 1) every rig's deflection at each PLC cycle of a command sequence, one
+    command held per control step from rest at 0 (column 0: the start).
+
+    :param plant: the plant (its state is overwritten).
+    :param commands_mm_s: (N,) commands, one per control step (no safety envelope).
+    """
+    plant.reset(0.0)
+    cycles = np.arange(1, plant.cycles_per_step + 1)
+    deflection = [np.zeros((plant.batch_size, 1))]
+    for cmd in commands_mm_s:
+        deflection.append(plant.step(np.full(plant.batch_size, cmd), cycles)[:, :, OUT_DEFLECTION])
+    return np.concatenate(deflection, axis=1)
 
 
 SECANT_STEPS = 4

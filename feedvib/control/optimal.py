@@ -54,7 +54,13 @@ import numpy as np
 
 from feedvib.config import RigConfig
 from feedvib.control.lp import solve_lp
-from feedvib.control.moves import model_params, model_plant, shaped_move, simulate_commands
+from feedvib.control.moves import (
+    cycle_deflections_mm,
+    model_params,
+    model_plant,
+    shaped_move,
+    simulate_commands,
+)
 from feedvib.control.optimal_envelope import EnvelopeLimits
 from feedvib.control.pattern_search import bracketed_guess, drop_cruise, fewest_feasible
 from feedvib.control.shapers import design_shaper
@@ -476,13 +482,7 @@ class OptimalPlanner:
             error[-1] = max(error[-1] - self._rest_accel_mm_s2, 0.0)
         verify = float(np.max(error)) if len(commands) else 0.0
         # Deflection at every PLC cycle, for the peak and for plots.
-        plant.reset(0.0)
-        deflection = [np.zeros(1)]
-        cycles = np.arange(1, self.cycles + 1)
-        for cmd in commands:
-            out = plant.step(np.array([cmd]), cycles)
-            deflection.append(out[0, :, OUT_DEFLECTION])
-        deflection_mm = np.concatenate(deflection)
+        deflection_mm = cycle_deflections_mm(plant, commands)[0]
         return OptimalMove(
             commands_mm_s=commands, states=states, deflection_mm=deflection_mm,
             distance_mm=distance_mm, step_s=self.step_s,
