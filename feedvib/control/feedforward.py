@@ -61,9 +61,7 @@ from feedvib.control.settle import SettleGains
 from feedvib.control.shaped_plan import SHAPED_PLAN_KINDS, ShapedPlanner
 from feedvib.errors import ConfigError
 from feedvib.safety import LIMIT_MARGIN_MM
-from feedvib.task import (
-    observation_size,
-)
+from feedvib.task import observation_size
 
 FEATURE_NAMES = ("planned_command", "planned_next_command", "planned_deflection",
                  "deviation_from_plan", "plan_time_left_s")

@@ -59,7 +59,8 @@ class PlanTracker:
 
     TABLES = ("commands_mm_s", "sensed_deflection_mm", "position_error_mm")
     """The :class:`PlannedMove` tables kept per move, zero-padded to one width: past its
-    end a plan commands 0 and the model rests at the target."""
+    end a plan commands 0 and the model rests at the target (with an adaptive regulator
+    also ``scaled_deflection_mm``, one row per frequency factor)."""
 
     def __init__(self, planner: Plans, batch_size: int) -> None:
         self.planner = planner
@@ -75,11 +76,13 @@ class PlanTracker:
         scales = () if planner.settle is None else planner.settle.frequency_scales
         self.frequency_match = FrequencyMatch(np.array(scales), batch_size) if scales else None
         """Each move's estimate of the true frequency factor (an adaptive regulator)."""
-        self._scaled = np.zeros((len(scales), batch_size, 2))
         self.step = np.zeros(batch_size, dtype=np.int64)
         self.n_steps = np.zeros(batch_size, dtype=np.int64)
-        # (B, W) tables, looked up every step with one fancy index instead of a loop.
+        # (B, W) tables ((B, S, W) for the factors), looked up every step with one fancy
+        # index instead of a loop.
         self._tables = {name: np.zeros((batch_size, 2)) for name in self.TABLES}
+        if scales:
+            self._tables["scaled_deflection_mm"] = np.zeros((batch_size, len(scales), 2))
         self._rows = np.arange(batch_size)
 
     def start(self, observation: np.ndarray, index: np.ndarray | None = None,
@@ -97,25 +100,18 @@ class PlanTracker:
         plans = [self.planner.plan(float(d), None if r is None else float(r))
                  for d, r in zip(distance, rooms, strict=True)]
         # The last column stays 0: a lookup past a plan's end lands there.
-        width = max([len(getattr(plan, name)) + 1 for plan in plans for name in self.TABLES],
-                    default=0)
+        width = max([getattr(plan, name).shape[-1] + 1 for plan in plans
+                     for name in self._tables], default=0)
         for name, table in self._tables.items():
-            if width > table.shape[1]:
-                table = np.pad(table, ((0, 0), (0, width - table.shape[1])))
+            if width > table.shape[-1]:
+                pad = [(0, 0)] * (table.ndim - 1) + [(0, width - table.shape[-1])]
+                table = np.pad(table, pad)
                 self._tables[name] = table
             table[idx] = 0.0
             for i, plan in zip(idx, plans, strict=True):
                 values = getattr(plan, name)
-                table[i, :len(values)] = values
+                table[i, ..., :values.shape[-1]] = values
         if self.frequency_match is not None:
-            if width > self._scaled.shape[2]:
-                self._scaled = np.pad(self._scaled,
-                                      ((0, 0), (0, 0), (0, width - self._scaled.shape[2])))
-            self._scaled[:, idx] = 0.0
-            for i, plan in zip(idx, plans, strict=True):
-                assert plan.scaled_deflection_mm is not None, "planned with the scales"
-                self._scaled[:, i, :plan.scaled_deflection_mm.shape[1]] = \
-                    plan.scaled_deflection_mm
             self.frequency_match.reset(idx)
         self.n_steps[idx] = [plan.n_steps for plan in plans]
         self.sign[idx] = np.where(distance >= 0, 1.0, -1.0)
@@ -123,9 +119,10 @@ class PlanTracker:
         self.step[idx] = 0
 
     def _at(self, name: str, offset: int) -> np.ndarray:
-        """Every move's value of table ``name`` at its step + ``offset`` (0 past the end)."""
+        """Every move's value of table ``name`` at its step + ``offset`` (0 past the end):
+        (B,), or (B, S) for the factors' table."""
         table = self._tables[name]
-        return table[self._rows, np.minimum(self.step + offset, table.shape[1] - 1)]
+        return table[self._rows, ..., np.minimum(self.step + offset, table.shape[-1] - 1)]
 
     def features(self, observation: np.ndarray) -> np.ndarray:
         """(B, obs + :data:`N_FEATURES`) float32: the observations with the plan's view."""
@@ -151,8 +148,7 @@ class PlanTracker:
             scale: np.ndarray | float = 1.0
             if self.frequency_match is not None:
                 # Until the regulator acts, the axis rings as the plan alone makes it.
-                column = np.minimum(self.step, self._scaled.shape[2] - 1)
-                predicted = self.sign[:, None] * self._scaled[:, self._rows, column].T
+                predicted = self.sign[:, None] * self._at("scaled_deflection_mm", 0)
                 self.frequency_match.add(window[:, -1], predicted, ~acting)
                 scale = self.frequency_match.best_scale()
             command = self.regulator.command_mm_s(newest, error, previous, self.step_s, scale)
