@@ -29,6 +29,7 @@ shifts. The robust move is the fallback.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -246,14 +247,12 @@ def choose_feedforward(rig: RigConfig, detune: float, grid_mm: np.ndarray,
     leads = [(False, 1.0)]
     if lead_is_usable(rig):
         leads += [(True, fraction) for fraction in LEAD_FRACTIONS]
-    for adapt in (False, True):
-        for lead, fraction in leads:
-            for damping in DAMPING_CANDIDATES:
-                for bandwidth in BANDWIDTH_CANDIDATES_PER_S:
-                    gains = SettleGains.for_model(rig, damping, bandwidth, lead, fraction, adapt)
-                    if adapt and not gains.frequency_scales:
-                        continue  # no scale but the model's keeps the lead conditioned
-                    run(optimal.with_settle(gains), damping, bandwidth, lead, fraction, adapt)
+    for adapt, (lead, fraction), damping, bandwidth in itertools.product(
+            (False, True), leads, DAMPING_CANDIDATES, BANDWIDTH_CANDIDATES_PER_S):
+        gains = SettleGains.for_model(rig, damping, bandwidth, lead, fraction, adapt)
+        if adapt and not gains.frequency_scales:
+            continue  # no scale but the model's keeps the lead conditioned
+        run(optimal.with_settle(gains), damping, bandwidth, lead, fraction, adapt)
     # Planned as the moves need them: a trapezoid that fails at the first shift played
     # is not planned for the whole grid.
     shaped = [MovePlanner(rig, grid_mm, kind=kind) for kind in SHAPED_PLAN_KINDS]
